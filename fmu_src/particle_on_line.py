@@ -1,0 +1,186 @@
+"""The ParticleOnLine FMU: the slides' particle dragged off a penalty line.
+
+FMI plumbing only: the physics is :class:`integrator.ParticleOnLineFirstOrder`
+(``order = 1``, the slides' ``X' = [fx, fy - k y]``) or
+:func:`integrator.particle_on_line_scene` (``order = 2``,
+``m x'' = [fx, fy] + [0, -k y] - c v``), advanced by :func:`integrator.advance`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from pythonfmu import Fmi2Causality, Fmi2Variability, Integer, Real, String
+
+from integrator import (
+    DEFAULT_METHOD,
+    STEPPERS,
+    StepFailure,
+    MassSpringSystem,
+    ParticleOnLineFirstOrder,
+    SecondOrderState,
+    advance,
+    make_stepper,
+    particle_on_line_scene,
+    substep_count,
+)
+
+from .slave_support import ParameterError, SafeSlave, require_real
+
+P, I, O = Fmi2Causality.parameter, Fmi2Causality.input, Fmi2Causality.output
+FIXED, TUNABLE = Fmi2Variability.fixed, Fmi2Variability.tunable
+CONTINUOUS, DISCRETE = Fmi2Variability.continuous, Fmi2Variability.discrete
+
+
+class ParticleOnLine(SafeSlave):
+    """A particle in the plane, a penalty force ``[0, -k y]`` and a dragging force ``[fx, fy]``."""
+
+    author = "stiffspring"
+    description = (
+        "Particle on a penalty line (Baraff's implicit-methods example), integrated with "
+        "linearized implicit Euler or, for comparison, explicit or symplectic Euler."
+    )
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self.k = 1000.0
+        self.h = 1e-3
+        self.method = DEFAULT_METHOD
+        self.order = 1
+        self.m = 1.0
+        self.c = 0.0
+        self.x0 = 0.0
+        self.y0 = 0.0
+        self.vx0 = 0.0
+        self.vy0 = 0.0
+        self.fx = 0.0
+        self.fy = 0.0
+        self.x = self.y = self.vx = self.vy = 0.0
+        self.constraint_error = 0.0
+        self.substeps = 0
+
+        add = self.add_variable
+        add(Real("k", causality=P, variability=TUNABLE, description="penalty stiffness pulling the particle onto y = 0"), unit="N/m")
+        add(Real("h", causality=P, variability=TUNABLE,
+                 description="internal step size (0: one step per communication step)"), unit="s")
+        add(String("method", causality=P, variability=TUNABLE,
+                   description="integration method: " + ", ".join(STEPPERS)))
+        add(Integer("order", causality=P, variability=FIXED,
+                    description="1: first-order form X' = f (the slides'); 2: Newtonian m x'' = f - c v"))
+        add(Real("m", causality=P, variability=TUNABLE, description="particle mass (order 2)"), unit="kg")
+        add(Real("c", causality=P, variability=TUNABLE, description="linear damping coefficient (order 2)"), unit="N.s/m")
+        add(Real("x0", causality=P, variability=FIXED, description="initial x position"), unit="m")
+        add(Real("y0", causality=P, variability=FIXED, description="initial y position"), unit="m")
+        add(Real("vx0", causality=P, variability=FIXED, description="initial x velocity (order 2)"), unit="m/s")
+        add(Real("vy0", causality=P, variability=FIXED, description="initial y velocity (order 2)"), unit="m/s")
+        add(Real("fx", causality=I, variability=CONTINUOUS, description="dragging force, x component"), unit="N")
+        add(Real("fy", causality=I, variability=CONTINUOUS, description="dragging force, y component"), unit="N")
+        add(Real("x", causality=O, variability=CONTINUOUS, description="particle x position"), unit="m")
+        add(Real("y", causality=O, variability=CONTINUOUS, description="particle y position"), unit="m")
+        add(Real("vx", causality=O, variability=CONTINUOUS,
+                 description="particle x velocity (order 1: the rate f(X))"), unit="m/s")
+        add(Real("vy", causality=O, variability=CONTINUOUS,
+                 description="particle y velocity (order 1: the rate f(X))"), unit="m/s")
+        add(Real("constraint_error", causality=O, variability=CONTINUOUS,
+                 description="distance |y| from the line y = 0"), unit="m")
+        add(Integer("substeps", causality=O, variability=DISCRETE,
+                    description="internal steps taken in the last communication step"))
+
+        self._order = 1
+        self._state = None
+        self._system_cache = None  # (k, m, c) -> MassSpringSystem, rebuilt when they change
+        self._warned_unstable = None
+
+    # -- parameters ----------------------------------------------------
+    def _read_parameters(self):
+        """The tunable parameters, checked; raises ParameterError naming the culprit."""
+        k = require_real("k", self.k, minimum=0.0, what=" (penalty stiffness, N/m)")
+        h = require_real("h", self.h, minimum=0.0, what=" (internal step, s; 0 means one step per communication step)")
+        if not isinstance(self.method, str) or self.method not in STEPPERS:
+            raise ParameterError(f"`method` = {self.method!r} is not a known method; valid methods: {', '.join(STEPPERS)}.")
+        m = require_real("m", self.m, minimum=0.0, strict=self._order == 2, what=" (mass, kg)")
+        c = require_real("c", self.c, minimum=0.0, what=" (damping, N s/m)")
+        if self._order == 1 and self.method == "symplectic_euler":
+            raise ParameterError("`method` = 'symplectic_euler' needs `order` = 2 (a second-order system); got `order` = 1.")
+        return k, h, self.method, m, c
+
+    def _read_inputs(self):
+        return (require_real("fx", self.fx, what=" (dragging force input, N)"),
+                require_real("fy", self.fy, what=" (dragging force input, N)"))
+
+    def _dynamics(self, k, m, c, fx, fy):
+        if self._order == 1:
+            return ParticleOnLineFirstOrder(k=k, fx=fx, fy=fy)
+        key = (k, m, c)
+        if self._system_cache is None or self._system_cache[0] != key:
+            self._system_cache = (key, MassSpringSystem(particle_on_line_scene(k=k, m=m, c=c)))
+        return self._system_cache[1].bind((fx, fy))
+
+    # -- lifecycle -----------------------------------------------------
+    def initialize(self):
+        if self.order not in (1, 2):
+            raise ParameterError(f"`order` must be 1 or 2, got {self.order!r}.")
+        self._order = int(self.order)
+        start = [require_real(name, getattr(self, name), what=" (initial state)") for name in ("x0", "y0", "vx0", "vy0")]
+        k, h, method, m, c = self._read_parameters()
+        fx, fy = self._read_inputs()
+        if self._order == 1:
+            self._state = np.array(start[:2])
+        else:
+            self._state = SecondOrderState(np.array(start[:2]), np.array(start[2:]))
+        self.substeps = 0
+        self._publish(self._state, k, fx, fy)
+
+    def advance(self, current_time, step_size):
+        k, h, method, m, c = self._read_parameters()
+        fx, fy = self._read_inputs()
+        stepper = make_stepper(method)
+        substep = step_size / substep_count(step_size, h)
+        self._warn_if_unstable(stepper, k, m, c, substep)
+        try:
+            result = advance(self._dynamics(k, m, c, fx, fy), self._state, stepper, step_size, h)
+        except StepFailure as failure:
+            raise StepFailure(f"{failure}{self._stability_note(stepper, k, m, c, substep)}") from None
+        # Only now, with the step complete and finite, is the state replaced.
+        self._state = result.state
+        self.substeps = result.substeps
+        self._publish(result.state, k, fx, fy)
+
+    def _publish(self, state, k, fx, fy):
+        if self._order == 1:
+            self.x, self.y = float(state[0]), float(state[1])
+            self.vx, self.vy = fx, fy - k * self.y
+        else:
+            self.x, self.y = float(state.x[0]), float(state.x[1])
+            self.vx, self.vy = float(state.v[0]), float(state.v[1])
+        self.constraint_error = abs(self.y)
+
+    # -- stability diagnostics -----------------------------------------
+    def _stability_note(self, stepper, k, m, c, substep) -> str:
+        """Where ``substep`` stands against the method's stability bound ('' when inside it)."""
+        if self._order == 1:
+            rate, damping_ratio, product = k, 0.0, "h*k"
+        else:
+            rate = math.sqrt(k / m)
+            damping_ratio = c / (2.0 * math.sqrt(k * m)) if k > 0 else math.inf
+            product = "h*sqrt(k/m)"
+        limit = stepper.stable_step_limit(self._order, rate, damping_ratio)
+        if math.isinf(limit) or substep <= limit:
+            return ""
+        if limit == 0:
+            return (f"; {product} = {substep * rate:g}: {stepper.name} is unstable for an undamped "
+                    f"oscillator at any step; use method 'implicit_euler' or 'symplectic_euler'")
+        return (f"; {product} = {substep * rate:g} exceeds {stepper.name}'s stability bound "
+                f"{product} <= {limit * rate:g}: use h < {limit:g} s or method 'implicit_euler'")
+
+    def _warn_if_unstable(self, stepper, k, m, c, substep):
+        """Warn once per setting when an explicit method runs past its stability bound."""
+        key = (stepper.name, k, m, c, substep)
+        if key == self._warned_unstable:
+            return
+        self._warned_unstable = key
+        note = self._stability_note(stepper, k, m, c, substep)
+        if note:
+            self.warn(f"the internal step {substep:g} s is past the stability bound{note}")
+

@@ -1,0 +1,189 @@
+"""FMI plumbing shared by stiffspring's pythonfmu slaves.
+
+pythonfmu turns any exception escaping a slave method into ``fmi2Fatal``,
+after which every call on the instance (``fmi2FreeInstance`` included) has
+been seen to segfault the host. So this base class
+
+* never lets an exception escape ``exit_initialization_mode`` or ``do_step``:
+  a refusal is logged and ``do_step`` returns ``False`` (``fmi2Discard``,
+  which fmpy and libcosim treat as a clean stop at the last good time);
+* leaves setters as plain attribute stores (a setter must not raise): values
+  are checked where they are used;
+* reports every refusal twice: through the FMI logger (seen when the host
+  enables logging) and through Python's ``logging`` (printed on stderr by
+  Python's last-resort handler when the host configured none), so a user who
+  runs ``fmpy simulate`` without debug logging still learns why it stopped;
+* writes what pythonfmu's model description lacks and ``fmpy validate``
+  demands: explicit variabilities, units (with ``UnitDefinitions``) and
+  ``ModelStructure/InitialUnknowns``.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import math
+from xml.etree.ElementTree import Element, SubElement
+
+from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability
+from pythonfmu.enums import Fmi2Initial, Fmi2Status
+
+from integrator import StepFailure
+
+LOGGER = logging.getLogger("stiffspring.fmu")
+
+#: SI base-unit exponents of every unit the slaves use (FMI 2.0 BaseUnit).
+UNIT_DEFINITIONS = {
+    "m": {"m": 1},
+    "m/s": {"m": 1, "s": -1},
+    "s": {"s": 1},
+    "kg": {"kg": 1},
+    "N": {"kg": 1, "m": 1, "s": -2},
+    "N/m": {"kg": 1, "s": -2},
+    "N.s/m": {"kg": 1, "s": -1},
+}
+
+
+def hold_loader_reference(module_globals: dict) -> None:
+    """Give the slave module's namespace one more reference; call from the slave module's top level.
+
+    pythonfmu 0.7.0's loader (``findClass`` in its C++ export library) runs
+    the slave module's source with the module's ``__dict__`` as globals and
+    then ``Py_DECREF``s that dict, although ``PyModule_GetDict`` returned a
+    borrowed reference. Once per instantiation the dict loses a reference it
+    never had; for a module without functions (whose ``__globals__`` would
+    hold it) the second instance found a freed namespace ("module has no
+    attribute 'ParticleOnLine'") and later ones could crash. The loader runs
+    the module's code just before that decrement, so a call from the module's
+    top level adds the reference that is about to be taken away: the count
+    stays balanced however many instances are made.
+    """
+    ctypes.pythonapi.Py_IncRef(ctypes.py_object(module_globals))
+
+
+class ParameterError(ValueError):
+    """A variable holds a value the model cannot run with."""
+
+
+def require_real(name: str, value, *, minimum: float | None = None, strict: bool = False, what: str = "") -> float:
+    """Return ``value`` as a float, or raise :class:`ParameterError` naming ``name`` and the value."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ParameterError(f"`{name}` must be a number, got {value!r}{what}.") from None
+    if not math.isfinite(number):
+        raise ParameterError(f"`{name}` must be finite, got {number!r}{what}.")
+    if minimum is not None and (number < minimum or (strict and number == minimum)):
+        relation = ">" if strict else ">="
+        raise ParameterError(f"`{name}` must be {relation} {minimum:g}, got {number!r}{what}.")
+    return number
+
+
+class SafeSlave(Fmi2Slave):
+    """A pythonfmu slave that refuses bad input instead of failing fatally.
+
+    Subclasses implement :meth:`initialize` (check parameters, set up the
+    state) and :meth:`advance` (one communication step); both may raise
+    :class:`ParameterError` or any other exception, which becomes a logged
+    refusal. :meth:`advance` must only change the instance's state once the
+    step has succeeded.
+    """
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self._units: dict[str, str] = {}
+        self._refusal: str | None = None
+
+    # -- model description ---------------------------------------------
+    def add_variable(self, var, *, unit: str | None = None):
+        """Register ``var`` (which must carry a description and a variability) with its unit."""
+        if var.description is None or var.variability is None:
+            raise TypeError(f"variable {var.name!r} needs a description and an explicit variability")
+        if unit is not None:
+            if unit not in UNIT_DEFINITIONS:
+                raise KeyError(f"unit {unit!r} of {var.name!r} is not in UNIT_DEFINITIONS")
+            self._units[var.name] = unit
+        self.register_variable(var)
+
+    def to_xml(self, model_options=None) -> Element:
+        root = super().to_xml(model_options or {})
+        used_units = sorted(set(self._units.values()))
+        if used_units:
+            units = Element("UnitDefinitions")
+            for unit in used_units:
+                SubElement(SubElement(units, "Unit", name=unit), "BaseUnit",
+                           {k: str(v) for k, v in UNIT_DEFINITIONS[unit].items()})
+            # FMI 2.0 orders UnitDefinitions right after the CoSimulation element.
+            position = list(root).index(root.find("CoSimulation")) + 1
+            root.insert(position, units)
+        for node in root.find("ModelVariables"):
+            unit = self._units.get(node.get("name"))
+            if unit is not None:
+                node.find("Real").set("unit", unit)
+        structure = root.find("ModelStructure")
+        initial_unknowns = [
+            index for index, var in enumerate(self.vars.values(), start=1)
+            if var.causality == Fmi2Causality.output and var.initial in (None, Fmi2Initial.calculated, Fmi2Initial.approx)
+        ]
+        if initial_unknowns:
+            node = SubElement(structure, "InitialUnknowns")
+            for index in initial_unknowns:
+                SubElement(node, "Unknown", index=str(index))
+        return root
+
+    # -- refusals ------------------------------------------------------
+    def refuse(self, message: str) -> bool:
+        """Report why a step is not taken; returns ``False`` for ``do_step``."""
+        text = f"{self.modelName} instance '{self.instance_name}': {message}"
+        self.log(text, Fmi2Status.error)
+        LOGGER.error(text)
+        return False
+
+    def warn(self, message: str) -> None:
+        text = f"{self.modelName} instance '{self.instance_name}': {message}"
+        self.log(text, Fmi2Status.warning)
+        LOGGER.warning(text)
+
+    # -- lifecycle -----------------------------------------------------
+    def exit_initialization_mode(self):
+        try:
+            self._refusal = None
+            self.initialize()
+        except Exception as error:  # noqa: BLE001 -- escaping would be fmi2Fatal
+            self._refusal = f"initialization refused: {describe(error)}"
+            self.refuse(self._refusal)
+
+    def do_step(self, current_time: float, step_size: float) -> bool:
+        try:
+            if self._refusal is not None:
+                return self.refuse(f"{self._refusal} (no step taken at t = {current_time:g} s)")
+            if not (math.isfinite(step_size) and step_size > 0):
+                return self.refuse(
+                    f"the communication step size must be > 0 and finite but was {step_size!r} "
+                    f"(at t = {current_time:g} s); no step taken."
+                )
+            self.advance(current_time, step_size)
+            return True
+        except Exception as error:  # noqa: BLE001 -- escaping would be fmi2Fatal
+            return self.refuse(
+                f"step from t = {current_time:g} s by {step_size:g} s refused, state kept at t = {current_time:g} s: "
+                f"{describe(error)}"
+            )
+
+    def initialize(self) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def advance(self, current_time: float, step_size: float) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+def describe(error: Exception) -> str:
+    """The message of an expected error, or its type and message for an unexpected one."""
+    if isinstance(error, (ParameterError, StepFailure)):
+        return str(error)
+    return f"internal error {type(error).__name__}: {error}"
+
+
+__all__ = [
+    "Fmi2Causality", "Fmi2Variability", "Fmi2Initial", "ParameterError", "SafeSlave", "require_real", "LOGGER",
+]

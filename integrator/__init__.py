@@ -1,0 +1,44 @@
+"""stiffspring's numerical library: implicit integration of stiff mass-spring systems.
+
+Implements David Baraff's linearized implicit Euler (SIGGRAPH 2001 course
+notes) for first-order systems ``X' = f(X)`` and, in Baraff-Witkin's velocity
+form, for mass-spring systems ``M x'' = f(x, v)``; with explicit and
+symplectic Euler to compare against and a Newton-solved implicit Euler for
+nonlinear springs. Knows nothing of FMI.
+
+All internal imports are relative, so the package also works when the FMU
+build bundles it under another name.
+"""
+
+from .advance import AdvanceResult, advance, simulate, substep_count
+from .errors import IntegratorError, StepFailure
+from .first_order import Decay, ParticleOnLineFirstOrder
+from .linear_solvers import ConjugateGradient, DirectSolver, LinearSolveResult, make_solver
+from .mass_spring import (
+    MassSpringSystem,
+    PenaltyLines,
+    Scene,
+    SecondOrderState,
+    Springs,
+    particle_on_line_scene,
+)
+from .steppers import (
+    DEFAULT_METHOD,
+    STEPPERS,
+    ExplicitEuler,
+    LinearizedImplicitEuler,
+    NewtonImplicitEuler,
+    Stepper,
+    SymplecticEuler,
+    make_stepper,
+)
+
+__all__ = [
+    "AdvanceResult", "advance", "simulate", "substep_count",
+    "IntegratorError", "StepFailure",
+    "Decay", "ParticleOnLineFirstOrder",
+    "ConjugateGradient", "DirectSolver", "LinearSolveResult", "make_solver",
+    "MassSpringSystem", "PenaltyLines", "Scene", "SecondOrderState", "Springs", "particle_on_line_scene",
+    "DEFAULT_METHOD", "STEPPERS", "ExplicitEuler", "LinearizedImplicitEuler", "NewtonImplicitEuler",
+    "Stepper", "SymplecticEuler", "make_stepper",
+]

@@ -1,0 +1,119 @@
+"""Advancing a system over an interval ``H`` with internal step ``h``.
+
+``n = ceil(H / h)`` equal substeps of ``H / n`` are taken. The ratio is
+rounded with a small relative tolerance (:data:`SUBSTEP_RTOL`) first, because
+``H / h`` carries round-off: ``1.0 / 0.1`` is ``10.000000000000002``, and a
+plain ``ceil`` would take 11 substeps instead of 10. ``h = 0`` or ``h >= H``
+means a single step of size ``H``.
+
+Times are computed from integer counters (``t0 + i * H / n``), never by
+adding ``h`` repeatedly, so they do not drift over long runs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import StepFailure
+
+#: Relative tolerance on H / h before rounding up to a substep count.
+SUBSTEP_RTOL = 1e-9
+
+
+def substep_count(H: float, h: float) -> int:
+    """Number of equal substeps ``ceil(H / h)`` for an interval ``H`` and maximum step ``h``.
+
+    Raises
+    ------
+    ValueError
+        If ``H`` is not positive and finite or ``h`` is negative or not finite.
+    """
+    if not (math.isfinite(H) and H > 0):
+        raise ValueError(f"the interval `H` must be positive and finite, got {H!r}.")
+    if not (math.isfinite(h) and h >= 0):
+        raise ValueError(f"the step `h` must be non-negative and finite (0 for one step), got {h!r}.")
+    if h == 0 or h >= H:
+        return 1
+    ratio = H / h
+    return max(1, math.ceil(ratio * (1.0 - SUBSTEP_RTOL)))
+
+
+@dataclass(frozen=True)
+class AdvanceResult:
+    """A state after an interval, with the work it took."""
+
+    state: object
+    substeps: int
+    linear_iterations: int
+    newton_iterations: int
+
+
+def is_finite_state(state) -> bool:
+    if isinstance(state, np.ndarray):
+        return bool(np.all(np.isfinite(state)))
+    return state.is_finite()
+
+
+def advance(dynamics, state, stepper, H: float, h: float) -> AdvanceResult:
+    """Advance ``state`` of ``dynamics`` over ``H`` with substeps of at most ``h``.
+
+    Parameters
+    ----------
+    dynamics : first- or second-order dynamics (input held fixed)
+    state : ndarray, shape (n,) for first order, or SecondOrderState
+    stepper : Stepper
+    H, h : float
+        Interval and maximum internal step, s.
+
+    Raises
+    ------
+    StepFailure
+        If a substep fails (linear or Newton solve) or produces a non-finite
+        state. ``state`` itself is untouched, so the caller keeps the last good
+        state.
+    """
+    n = substep_count(H, h)
+    dt = H / n
+    linear_iterations = newton_iterations = 0
+    current = state
+    for substep in range(n):
+        try:
+            current, stats = stepper.step(dynamics, current, dt)
+        except StepFailure as failure:
+            raise StepFailure(
+                f"substep {substep + 1} of {n}: {failure.message}",
+                linear_iterations=linear_iterations + failure.linear_iterations,
+                newton_iterations=newton_iterations + failure.newton_iterations,
+            ) from None
+        linear_iterations += stats.linear_iterations
+        newton_iterations += stats.newton_iterations
+        if not is_finite_state(current):
+            raise StepFailure(
+                f"{stepper.name} produced a non-finite state at substep {substep + 1} of {n} (step {dt:g} s)",
+                linear_iterations=linear_iterations,
+                newton_iterations=newton_iterations,
+            )
+    return AdvanceResult(current, n, linear_iterations, newton_iterations)
+
+
+def simulate(dynamics, state, stepper, *, t_end: float, interval: float, h: float):
+    """Advance over ``[0, t_end]``, recording the state every ``interval``.
+
+    Returns
+    -------
+    times : ndarray, shape (m + 1,)
+        ``i * interval`` from the integer counter ``i`` (the last may be
+        shortened to end exactly at ``t_end``).
+    states : list of states, length m + 1
+    """
+    n_intervals = substep_count(t_end, interval)
+    times = np.minimum(np.arange(n_intervals + 1) * interval, t_end)
+    times[-1] = t_end
+    states = [state]
+    for i in range(n_intervals):
+        state = advance(dynamics, state, stepper, times[i + 1] - times[i], h).state
+        states.append(state)
+    return times, states

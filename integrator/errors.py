@@ -1,0 +1,31 @@
+"""Exceptions raised by the integrator.
+
+Every failure that would otherwise leave a silently wrong state is raised as a
+:class:`StepFailure`, which carries a human-readable message and the counters
+gathered up to the failure. Callers (the FMU layer, scripts) catch it and keep
+the state from before the step, which the library never modifies in place.
+"""
+
+from __future__ import annotations
+
+
+class IntegratorError(Exception):
+    """Base class of the integrator's own errors."""
+
+
+class StepFailure(IntegratorError):
+    """A step could not be completed; the input state is still valid.
+
+    Parameters
+    ----------
+    message : str
+        What went wrong, naming the quantity and its value.
+    linear_iterations, newton_iterations : int
+        Work done before the failure (for diagnostics).
+    """
+
+    def __init__(self, message: str, *, linear_iterations: int = 0, newton_iterations: int = 0):
+        super().__init__(message)
+        self.message = message
+        self.linear_iterations = linear_iterations
+        self.newton_iterations = newton_iterations

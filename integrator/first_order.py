@@ -1,0 +1,81 @@
+"""First-order systems ``dX/dt = f(X)`` with a sparse Jacobian ``df/dX``.
+
+These are the slides' examples. A first-order system is any object with
+
+* ``order = 1`` and ``size`` (the length of ``X``),
+* ``rhs(X) -> ndarray, shape (size,)``,
+* ``jacobian(X) -> scipy.sparse matrix, shape (size, size)``.
+
+Systems are immutable: an input (the dragging force) or a parameter change
+makes a new, cheap object.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+
+def gershgorin_rate(jacobian) -> float:
+    """Upper bound on the spectral radius of ``jacobian`` (Gershgorin discs).
+
+    Used to bound the largest stable explicit step. For a diagonal Jacobian
+    (the slides' examples) the bound is exact.
+    """
+    absolute = abs(sp.csr_matrix(jacobian))
+    row_sums = np.asarray(absolute.sum(axis=1)).ravel()
+    return float(row_sums.max()) if row_sums.size else 0.0
+
+
+@dataclass(frozen=True)
+class Decay:
+    """Scalar decay ``x' = -k x`` (the slides' and Dahlquist's test equation).
+
+    Exact solution ``x(t) = x0 exp(-k t)``.
+    """
+
+    k: float
+    order = 1
+    size = 1
+
+    def rhs(self, X: np.ndarray) -> np.ndarray:
+        return -self.k * X
+
+    def jacobian(self, X: np.ndarray):
+        return sp.csr_matrix(np.array([[-self.k]]))
+
+    def exact(self, X0: np.ndarray, t: float) -> np.ndarray:
+        return X0 * np.exp(-self.k * t)
+
+
+@dataclass(frozen=True)
+class ParticleOnLineFirstOrder:
+    """The slides' particle-on-line in first-order form, ``X = [x, y]``.
+
+    ``X' = f(X) = [fx, fy - k y]``: the dragging force moves the particle
+    directly and the penalty force ``-k y`` pulls it back onto the x-axis.
+    ``df/dX = diag(0, -k)``.
+
+    Exact solution: ``x(t) = x0 + fx t``,
+    ``y(t) = fy/k + (y0 - fy/k) exp(-k t)`` (``y0 + fy t`` when ``k = 0``).
+    """
+
+    k: float
+    fx: float = 0.0
+    fy: float = 0.0
+    order = 1
+    size = 2
+
+    def rhs(self, X: np.ndarray) -> np.ndarray:
+        return np.array([self.fx, self.fy - self.k * X[1]])
+
+    def jacobian(self, X: np.ndarray):
+        return sp.diags([0.0, -self.k], format="csr")
+
+    def exact(self, X0: np.ndarray, t: float) -> np.ndarray:
+        if self.k == 0:
+            return np.array([X0[0] + self.fx * t, X0[1] + self.fy * t])
+        equilibrium = self.fy / self.k
+        return np.array([X0[0] + self.fx * t, equilibrium + (X0[1] - equilibrium) * np.exp(-self.k * t)])

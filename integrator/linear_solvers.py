@@ -1,0 +1,164 @@
+"""Linear solvers for the implicit steps' systems ``A dx = b``.
+
+Two families, as the slides suggest:
+
+* :class:`DirectSolver` -- dense LU for tiny systems (below
+  :data:`DENSE_SIZE_LIMIT` unknowns, where scipy.sparse's per-call overhead
+  dominates), sparse LU (SuperLU) otherwise.
+* :class:`ConjugateGradient` -- CG with a Jacobi (diagonal) preconditioner,
+  for large symmetric positive definite systems.
+
+Both return a :class:`LinearSolveResult` with a convergence flag, the
+iteration count and the *true* relative residual ``|b - A x| / |b|``,
+recomputed after the solve: CG's own recursive residual can drift from the
+true one (and is meaningless on a non-symmetric matrix), so it is not trusted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+#: Systems with at most this many unknowns are solved densely: for them
+#: numpy's LAPACK call is cheaper than building SuperLU's data structures.
+DENSE_SIZE_LIMIT = 64
+
+#: Relative residual above which a direct solve is reported as failed
+#: (a singular or badly conditioned matrix; round-off alone stays far below).
+DIRECT_RESIDUAL_LIMIT = 1e-8
+
+
+@dataclass(frozen=True)
+class LinearSolveResult:
+    """Outcome of one linear solve.
+
+    Attributes
+    ----------
+    x : ndarray, shape (n,)
+        The solution (meaningless when ``converged`` is false).
+    converged : bool
+        Whether the solve met its tolerance.
+    iterations : int
+        Iterations taken (0 for direct solves).
+    residual : float
+        True relative residual ``|b - A x|_2 / |b|_2`` (0 when ``b = 0``).
+    method : str
+        Which path ran: ``"dense"``, ``"sparse_lu"`` or ``"cg"``.
+    """
+
+    x: np.ndarray
+    converged: bool
+    iterations: int
+    residual: float
+    method: str
+
+    def describe(self) -> str:
+        return (
+            f"{self.method} solve {'converged' if self.converged else 'did not converge'}: "
+            f"{self.iterations} iterations, relative residual {self.residual:.3e}"
+        )
+
+
+def relative_residual(A, x: np.ndarray, b: np.ndarray) -> float:
+    """Return ``|b - A x|_2 / |b|_2``, or ``|A x|_2`` when ``b`` is zero."""
+    r = b - A @ x
+    b_norm = np.linalg.norm(b)
+    r_norm = np.linalg.norm(r)
+    if not np.isfinite(r_norm):
+        return float("inf")
+    return float(r_norm / b_norm) if b_norm > 0 else float(r_norm)
+
+
+class DirectSolver:
+    """Direct solve: dense LU for tiny systems, sparse LU otherwise.
+
+    Exact up to round-off for any non-singular matrix (symmetric or not).
+    A singular matrix, or one so ill-conditioned that the residual exceeds
+    :data:`DIRECT_RESIDUAL_LIMIT`, is reported as not converged.
+    """
+
+    name = "direct"
+
+    def solve(self, A, b: np.ndarray, x0: np.ndarray | None = None) -> LinearSolveResult:
+        n = b.shape[0]
+        if n <= DENSE_SIZE_LIMIT:
+            dense = A.toarray() if sp.issparse(A) else np.asarray(A)
+            method = "dense"
+            try:
+                x = np.linalg.solve(dense, b)
+            except np.linalg.LinAlgError:
+                return LinearSolveResult(np.full(n, np.nan), False, 0, float("inf"), method)
+            residual = relative_residual(dense, x, b)
+        else:
+            method = "sparse_lu"
+            matrix = sp.csc_matrix(A)
+            try:
+                x = spla.splu(matrix).solve(b)
+            except RuntimeError:  # SuperLU: "Factor is exactly singular"
+                return LinearSolveResult(np.full(n, np.nan), False, 0, float("inf"), method)
+            residual = relative_residual(matrix, x, b)
+        converged = bool(np.all(np.isfinite(x)) and residual <= DIRECT_RESIDUAL_LIMIT)
+        return LinearSolveResult(x, converged, 0, residual, method)
+
+
+class ConjugateGradient:
+    """Jacobi-preconditioned conjugate gradients (scipy.sparse.linalg.cg).
+
+    Valid for symmetric positive definite matrices, which the Baraff-Witkin
+    system ``M - h df/dv - h^2 df/dx`` is for springs under tension with
+    symmetric damping. On other matrices it may fail; the failure is then
+    reported through the flag and the true residual, never hidden.
+
+    Parameters
+    ----------
+    rtol : float
+        Relative residual to reach.
+    maxiter : int or None
+        Iteration cap; ``None`` means ``10 n``.
+    """
+
+    name = "cg"
+
+    def __init__(self, *, rtol: float = 1e-10, maxiter: int | None = None):
+        if not (np.isfinite(rtol) and rtol > 0):
+            raise ValueError(f"`rtol` must be positive and finite, got {rtol!r}.")
+        self.rtol = rtol
+        self.maxiter = maxiter
+
+    def solve(self, A, b: np.ndarray, x0: np.ndarray | None = None) -> LinearSolveResult:
+        n = b.shape[0]
+        matrix = sp.csr_matrix(A)
+        diagonal = matrix.diagonal()
+        if np.any(diagonal <= 0) or not np.all(np.isfinite(diagonal)):
+            # Jacobi needs a positive diagonal; an SPD matrix always has one.
+            return LinearSolveResult(np.full(n, np.nan), False, 0, float("inf"), self.name)
+        preconditioner = sp.diags(1.0 / diagonal)
+        iterations = 0
+
+        def count(_xk):
+            nonlocal iterations
+            iterations += 1
+
+        maxiter = self.maxiter if self.maxiter is not None else 10 * n
+        x, info = spla.cg(
+            matrix, b, x0=x0, rtol=self.rtol, atol=0.0, maxiter=maxiter, M=preconditioner, callback=count
+        )
+        residual = relative_residual(matrix, x, b)
+        # Allow a little slack over rtol: the recursive residual CG stops on
+        # and the true residual differ by round-off.
+        converged = bool(info == 0 and np.all(np.isfinite(x)) and residual <= 10 * self.rtol)
+        return LinearSolveResult(x, converged, iterations, residual, self.name)
+
+
+SOLVERS = {"direct": DirectSolver, "cg": ConjugateGradient}
+
+
+def make_solver(name: str):
+    """Return a solver instance by name (``"direct"`` or ``"cg"``)."""
+    try:
+        return SOLVERS[name]()
+    except KeyError:
+        raise ValueError(f"unknown linear solver {name!r}; valid names: {', '.join(SOLVERS)}") from None

@@ -1,0 +1,289 @@
+"""Second-order mass-spring systems ``M x'' = f(x, v)``.
+
+Three things are kept apart:
+
+* :class:`Scene` -- immutable configuration: particles (mass, pinned), springs,
+  penalty lines, gravity, linear damping and the handle particle;
+* :class:`SecondOrderState` -- positions and velocities, flattened to degrees
+  of freedom (``dof = particle * dim + axis``);
+* :class:`MassSpringSystem` -- a scene plus the data derived from it once
+  (mass per dof, free dofs), and :meth:`MassSpringSystem.bind` to hold an input
+  (the dragging force) fixed over a step.
+
+Pinned particles are eliminated from the implicit systems (their rows and
+columns are dropped) rather than held by stiff springs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from . import forces as F
+from .first_order import gershgorin_rate
+
+
+def _as_float_array(value, shape, name: str) -> np.ndarray:
+    array = np.broadcast_to(np.asarray(value, dtype=float), shape).copy()
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"`{name}` must be finite, got {value!r}.")
+    return array
+
+
+@dataclass(frozen=True)
+class Springs:
+    """Springs between particle pairs.
+
+    Attributes
+    ----------
+    pairs : ndarray of int, shape (s, 2)
+    stiffness, rest_length, damping : ndarray, shape (s,)
+        N/m, m, N s/m.
+    """
+
+    pairs: np.ndarray
+    stiffness: np.ndarray
+    rest_length: np.ndarray
+    damping: np.ndarray
+
+    @classmethod
+    def create(cls, pairs, stiffness, rest_length, damping=0.0) -> "Springs":
+        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        s = pairs.shape[0]
+        springs = cls(
+            pairs,
+            _as_float_array(stiffness, (s,), "stiffness"),
+            _as_float_array(rest_length, (s,), "rest_length"),
+            _as_float_array(damping, (s,), "damping"),
+        )
+        for name in ("stiffness", "rest_length", "damping"):
+            if np.any(getattr(springs, name) < 0):
+                raise ValueError(f"spring `{name}` must be non-negative, got {getattr(springs, name).min()!r}.")
+        return springs
+
+
+@dataclass(frozen=True)
+class PenaltyLines:
+    """Penalty forces pulling particles onto lines (see :func:`forces.penalty_line_forces`)."""
+
+    particles: np.ndarray
+    points: np.ndarray
+    directions: np.ndarray
+    stiffness: np.ndarray
+
+    @classmethod
+    def create(cls, particles, points, directions, stiffness) -> "PenaltyLines":
+        particles = np.atleast_1d(np.asarray(particles, dtype=np.int64))
+        q = particles.shape[0]
+        points = np.atleast_2d(np.asarray(points, dtype=float))
+        dim = points.shape[1]
+        directions = _as_float_array(directions, (q, dim), "directions")
+        norms = np.linalg.norm(directions, axis=1)
+        if np.any(norms == 0):
+            raise ValueError("penalty line `directions` must be non-zero vectors.")
+        stiffness = _as_float_array(stiffness, (q,), "stiffness")
+        if np.any(stiffness < 0):
+            raise ValueError(f"penalty `stiffness` must be non-negative, got {stiffness.min()!r}.")
+        return cls(particles, _as_float_array(points, (q, dim), "points"), directions / norms[:, None], stiffness)
+
+
+@dataclass(frozen=True)
+class Scene:
+    """Immutable configuration of a mass-spring system.
+
+    Attributes
+    ----------
+    mass : ndarray, shape (n,)
+        Particle masses, kg (positive for free particles).
+    pinned : ndarray of bool, shape (n,)
+        Pinned particles never move.
+    dim : int
+        Spatial dimension (2 or 3).
+    springs : Springs or None
+    penalty_lines : PenaltyLines or None
+    gravity : ndarray, shape (dim,)
+        m/s^2.
+    linear_damping : float
+        Damping of every particle's velocity, ``f = -c v``, N s/m.
+    handle : int or None
+        Particle the dragging force acts on.
+    """
+
+    mass: np.ndarray
+    pinned: np.ndarray
+    dim: int
+    springs: Springs | None = None
+    penalty_lines: PenaltyLines | None = None
+    gravity: np.ndarray | None = None
+    linear_damping: float = 0.0
+    handle: int | None = None
+
+    def __post_init__(self):
+        n = self.mass.shape[0]
+        free_mass = self.mass[~self.pinned]
+        if not np.all(np.isfinite(self.mass)) or np.any(free_mass <= 0):
+            raise ValueError(f"free particles need positive finite `mass`, got {free_mass.min()!r}.")
+        if self.springs is not None and self.springs.pairs.size and (
+            self.springs.pairs.min() < 0 or self.springs.pairs.max() >= n
+        ):
+            raise ValueError(f"spring `pairs` must index particles 0..{n - 1}.")
+        if self.handle is not None and not 0 <= self.handle < n:
+            raise ValueError(f"`handle` must index a particle 0..{n - 1}, got {self.handle!r}.")
+        if not (np.isfinite(self.linear_damping) and self.linear_damping >= 0):
+            raise ValueError(f"`linear_damping` must be non-negative and finite, got {self.linear_damping!r}.")
+
+    @property
+    def n_particles(self) -> int:
+        return self.mass.shape[0]
+
+
+@dataclass(frozen=True)
+class SecondOrderState:
+    """Positions and velocities, flattened: ``x, v : ndarray, shape (n * dim,)``."""
+
+    x: np.ndarray
+    v: np.ndarray
+
+    def is_finite(self) -> bool:
+        return bool(np.all(np.isfinite(self.x)) and np.all(np.isfinite(self.v)))
+
+
+@dataclass(frozen=True)
+class ForceEvaluation:
+    """``f`` (shape ``(ndof,)``) and the sparse Jacobians ``df/dx``, ``df/dv``."""
+
+    f: np.ndarray
+    dfdx: sp.csr_matrix
+    dfdv: sp.csr_matrix
+
+
+class MassSpringSystem:
+    """A scene plus the data derived from it.
+
+    The derived data (mass per degree of freedom, the free dofs) are computed
+    here once; a new scene makes a new system, so nothing can go stale.
+    """
+
+    order = 2
+
+    def __init__(self, scene: Scene):
+        self.scene = scene
+        self.ndof = scene.n_particles * scene.dim
+        self.mass_per_dof = np.repeat(scene.mass, scene.dim)
+        self.free_dofs = np.flatnonzero(~np.repeat(scene.pinned, scene.dim))
+
+    def initial_state(self, positions, velocities=None) -> SecondOrderState:
+        shape = (self.scene.n_particles, self.scene.dim)
+        x = _as_float_array(positions, shape, "positions").ravel()
+        v = np.zeros(self.ndof) if velocities is None else _as_float_array(velocities, shape, "velocities").ravel()
+        return SecondOrderState(x, v)
+
+    def force_terms(self, x: np.ndarray, v: np.ndarray, drag=None) -> list[F.ForceTerms]:
+        """Every force acting, as kernel outputs (x, v flattened)."""
+        scene = self.scene
+        shape = (scene.n_particles, scene.dim)
+        xs, vs = x.reshape(shape), v.reshape(shape)
+        terms = []
+        if scene.springs is not None and scene.springs.pairs.size:
+            s = scene.springs
+            terms.append(F.spring_forces(xs, vs, s.pairs, s.stiffness, s.rest_length, s.damping))
+        if scene.penalty_lines is not None:
+            p = scene.penalty_lines
+            terms.append(F.penalty_line_forces(xs, p.particles, p.points, p.directions, p.stiffness))
+        if scene.linear_damping:
+            terms.append(F.viscous_forces(vs, scene.linear_damping))
+        if scene.gravity is not None:
+            terms.append(F.gravity_forces(scene.mass, scene.gravity))
+        if drag is not None and scene.handle is not None:
+            terms.append(F.handle_forces(scene.n_particles, scene.handle, drag))
+        return terms
+
+    def evaluate(self, x: np.ndarray, v: np.ndarray, drag=None) -> ForceEvaluation:
+        """Total force and Jacobians at ``(x, v)`` with dragging force ``drag``."""
+        terms = self.force_terms(x, v, drag)
+        f = np.zeros(self.ndof)
+        for term in terms:
+            f += term.force.ravel()
+        return ForceEvaluation(f, self._assemble(t.dfdx for t in terms), self._assemble(t.dfdv for t in terms))
+
+    def _assemble(self, parts) -> sp.csr_matrix:
+        parts = [p for p in parts if p is not None]
+        if not parts:
+            return sp.csr_matrix((self.ndof, self.ndof))
+        rows = np.concatenate([p.rows for p in parts])
+        cols = np.concatenate([p.cols for p in parts])
+        values = np.concatenate([p.values for p in parts])
+        # COO -> CSR sums duplicate entries, which is how blocks add up.
+        return sp.csr_matrix((values, (rows, cols)), shape=(self.ndof, self.ndof))
+
+    def energy(self, state: SecondOrderState) -> tuple[float, float]:
+        """Kinetic and potential energy (springs, penalty lines, gravity), J."""
+        scene = self.scene
+        kinetic = 0.5 * float(np.sum(self.mass_per_dof * state.v**2))
+        shape = (scene.n_particles, scene.dim)
+        xs = state.x.reshape(shape)
+        potential = 0.0
+        if scene.springs is not None and scene.springs.pairs.size:
+            s = scene.springs
+            length = np.linalg.norm(xs[s.pairs[:, 0]] - xs[s.pairs[:, 1]], axis=1)
+            potential += 0.5 * float(np.sum(s.stiffness * (length - s.rest_length) ** 2))
+        if scene.penalty_lines is not None:
+            p = scene.penalty_lines
+            offset = xs[p.particles] - p.points
+            along = np.einsum("qa,qa->q", offset, p.directions)[:, None] * p.directions
+            potential += 0.5 * float(np.sum(p.stiffness * np.sum((offset - along) ** 2, axis=1)))
+        if scene.gravity is not None:
+            potential -= float(np.sum(scene.mass[:, None] * xs * scene.gravity[None, :]))
+        return kinetic, potential
+
+    def bind(self, drag=None) -> "BoundMassSpring":
+        """The dynamics with the dragging force held at ``drag`` (shape ``(dim,)``)."""
+        return BoundMassSpring(self, None if drag is None else np.asarray(drag, dtype=float))
+
+
+@dataclass(frozen=True)
+class BoundMassSpring:
+    """A mass-spring system with its input held fixed: what a stepper integrates."""
+
+    system: MassSpringSystem
+    drag: np.ndarray | None = field(default=None)
+    order = 2
+
+    @property
+    def mass_per_dof(self) -> np.ndarray:
+        return self.system.mass_per_dof
+
+    @property
+    def free_dofs(self) -> np.ndarray:
+        return self.system.free_dofs
+
+    def evaluate(self, x: np.ndarray, v: np.ndarray) -> ForceEvaluation:
+        return self.system.evaluate(x, v, self.drag)
+
+    def angular_rate(self, state: SecondOrderState) -> float:
+        """Upper bound on the fastest angular frequency ``sqrt(|eig(M^-1 df/dx)|)``.
+
+        From Gershgorin discs of ``M^-1 df/dx`` over the free dofs; exact for
+        a single particle on a penalty line (``sqrt(k/m)``).
+        """
+        free = self.free_dofs
+        stiffness = self.evaluate(state.x, state.v).dfdx[free][:, free]
+        scaled = sp.diags(1.0 / self.mass_per_dof[free]) @ stiffness
+        return float(np.sqrt(gershgorin_rate(scaled)))
+
+
+def particle_on_line_scene(*, k: float, m: float = 1.0, c: float = 0.0) -> Scene:
+    """One particle in the plane on the penalty line ``y = 0`` (the slides' example).
+
+    ``m x'' = [fx, fy] + [0, -k y] - c v``.
+    """
+    return Scene(
+        mass=np.array([float(m)]),
+        pinned=np.array([False]),
+        dim=2,
+        penalty_lines=PenaltyLines.create([0], [[0.0, 0.0]], [[1.0, 0.0]], [k]),
+        linear_damping=float(c),
+        handle=0,
+    )
