@@ -81,7 +81,10 @@ def advance(dynamics, state, stepper, H: float, h: float) -> AdvanceResult:
     current = state
     for substep in range(n):
         try:
-            current, stats = stepper.step(dynamics, current, dt)
+            # An exploding explicit run overflows; that is detected and
+            # reported below, so numpy's own overflow warnings are only noise.
+            with np.errstate(over="ignore", invalid="ignore"):
+                current, stats = stepper.step(dynamics, current, dt)
         except StepFailure as failure:
             raise StepFailure(
                 f"substep {substep + 1} of {n}: {failure.message}",

@@ -1,0 +1,21 @@
+"""Shared helpers of the test-suite (finite differences, order fits)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def finite_difference_jacobian(function, z: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    """Central differences of ``function`` (R^n -> R^m) at ``z``: shape (m, n)."""
+    columns = []
+    for i in range(z.shape[0]):
+        step = np.zeros_like(z)
+        step[i] = eps * max(1.0, abs(z[i]))
+        columns.append((function(z + step) - function(z - step)) / (2 * step[i]))
+    return np.stack(columns, axis=1)
+
+
+def fitted_order(step_sizes, errors) -> float:
+    """Slope of log(error) against log(step size), least squares."""
+    slope, _ = np.polyfit(np.log(step_sizes), np.log(errors), 1)
+    return float(slope)

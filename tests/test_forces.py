@@ -1,0 +1,157 @@
+"""Every force kernel's Jacobians against central finite differences, and force invariants."""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from integrator import MassSpringSystem, PenaltyLines, Scene, Springs
+from integrator import forces as F
+from tests.helpers import finite_difference_jacobian
+
+RNG_SEED = 20011
+
+
+def dense(triplets, ndof):
+    if triplets is None:
+        return np.zeros((ndof, ndof))
+    return sp.coo_matrix((triplets.values, (triplets.rows, triplets.cols)), shape=(ndof, ndof)).toarray()
+
+
+def random_springs(rng, n, s, dim):
+    pairs = np.array([rng.choice(n, 2, replace=False) for _ in range(s)])
+    x = rng.normal(size=(n, dim))
+    v = rng.normal(size=(n, dim))
+    stiffness = rng.uniform(1, 100, s)
+    rest = rng.uniform(0.1, 2.0, s)  # mixes stretched and compressed springs
+    damping = rng.uniform(0.5, 3.0, s)
+    return x, v, pairs, stiffness, rest, damping
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("with_damping", [False, True])
+def test_spring_dfdx_matches_finite_differences(dim, with_damping):
+    rng = np.random.default_rng(RNG_SEED + dim)
+    n, s = 5, 7
+    x, v, pairs, k, rest, c = random_springs(rng, n, s, dim)
+    c = c if with_damping else np.zeros(s)
+    terms = F.spring_forces(x, v, pairs, k, rest, c)
+    numeric = finite_difference_jacobian(
+        lambda z: F.spring_forces(z.reshape(n, dim), v, pairs, k, rest, c).force.ravel(), x.ravel()
+    )
+    np.testing.assert_allclose(dense(terms.dfdx, n * dim), numeric, rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_spring_dfdv_matches_finite_differences(dim):
+    rng = np.random.default_rng(RNG_SEED + 10 + dim)
+    n, s = 4, 6
+    x, v, pairs, k, rest, c = random_springs(rng, n, s, dim)
+    terms = F.spring_forces(x, v, pairs, k, rest, c)
+    numeric = finite_difference_jacobian(
+        lambda z: F.spring_forces(x, z.reshape(n, dim), pairs, k, rest, c).force.ravel(), v.ravel()
+    )
+    np.testing.assert_allclose(dense(terms.dfdv, n * dim), numeric, rtol=1e-6, atol=1e-8)
+
+
+def test_undamped_spring_has_no_velocity_jacobian():
+    x = np.array([[0.0, 0.0], [1.5, 0.0]])
+    terms = F.spring_forces(x, np.zeros_like(x), np.array([[0, 1]]), np.array([10.0]), np.array([1.0]), np.zeros(1))
+    assert terms.dfdv is None
+
+
+def test_spring_forces_conserve_momentum():
+    rng = np.random.default_rng(RNG_SEED + 20)
+    x, v, pairs, k, rest, c = random_springs(rng, 6, 9, 3)
+    force = F.spring_forces(x, v, pairs, k, rest, c).force
+    np.testing.assert_allclose(force.sum(axis=0), 0.0, atol=1e-10)
+
+
+def test_spring_force_is_hookes_law_along_the_spring():
+    x = np.array([[0.0, 0.0], [0.0, 3.0]])
+    terms = F.spring_forces(x, np.zeros_like(x), np.array([[0, 1]]), np.array([2.0]), np.array([1.0]), np.zeros(1))
+    # stretched by 2 m with k = 2 N/m: 4 N pulling particle 0 towards particle 1
+    np.testing.assert_allclose(terms.force, [[0.0, 4.0], [0.0, -4.0]])
+
+
+def test_zero_rest_length_spring_is_linear_with_jacobian_minus_k_identity():
+    x = np.array([[0.3, -0.2], [0.0, 0.0]])
+    terms = F.spring_forces(x, np.zeros_like(x), np.array([[0, 1]]), np.array([5.0]), np.array([0.0]), np.zeros(1))
+    np.testing.assert_allclose(terms.force[0], -5.0 * x[0])
+    np.testing.assert_allclose(dense(terms.dfdx, 4)[:2, :2], -5.0 * np.eye(2))
+
+
+def test_coincident_particles_with_zero_rest_length_give_finite_force():
+    x = np.zeros((2, 3))
+    terms = F.spring_forces(x, np.ones_like(x), np.array([[0, 1]]), np.array([5.0]), np.array([0.0]), np.ones(1))
+    assert np.all(np.isfinite(terms.force)) and np.all(np.isfinite(terms.dfdx.values))
+
+
+def test_penalty_line_force_is_the_slides_minus_k_y():
+    x = np.array([[0.7, 0.25]])
+    terms = F.penalty_line_forces(x, np.array([0]), np.zeros((1, 2)), np.array([[1.0, 0.0]]), np.array([40.0]))
+    np.testing.assert_allclose(terms.force, [[0.0, -10.0]])
+
+
+def test_penalty_line_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(RNG_SEED + 30)
+    x = rng.normal(size=(3, 3))
+    direction = rng.normal(size=(2, 3))
+    direction /= np.linalg.norm(direction, axis=1)[:, None]
+    args = (np.array([0, 2]), rng.normal(size=(2, 3)), direction, np.array([3.0, 7.0]))
+    terms = F.penalty_line_forces(x, *args)
+    numeric = finite_difference_jacobian(lambda z: F.penalty_line_forces(z.reshape(3, 3), *args).force.ravel(), x.ravel())
+    np.testing.assert_allclose(dense(terms.dfdx, 9), numeric, rtol=1e-7, atol=1e-7)
+
+
+def test_viscous_damping_jacobian_matches_finite_differences():
+    v = np.random.default_rng(RNG_SEED + 40).normal(size=(2, 2))
+    terms = F.viscous_forces(v, 0.8)
+    numeric = finite_difference_jacobian(lambda z: F.viscous_forces(z.reshape(2, 2), 0.8).force.ravel(), v.ravel())
+    np.testing.assert_allclose(dense(terms.dfdv, 4), numeric, atol=1e-9)
+
+
+def chain_scene(n=4, dim=3):
+    positions = np.zeros((n, dim))
+    positions[:, 0] = np.arange(n) * 1.1
+    pairs = np.stack([np.arange(n - 1), np.arange(1, n)], axis=1)
+    return Scene(
+        mass=np.linspace(1.0, 2.0, n),
+        pinned=np.array([True] + [False] * (n - 1)),
+        dim=dim,
+        springs=Springs.create(pairs, 50.0, 1.0, 0.7),
+        penalty_lines=PenaltyLines.create([n - 1], [np.zeros(dim)], [np.eye(dim)[0]], [20.0]),
+        gravity=np.array([0.0, 0.0, -9.81])[:dim],
+        linear_damping=0.3,
+        handle=n - 1,
+    ), positions
+
+
+def test_assembled_system_jacobians_match_finite_differences():
+    scene, positions = chain_scene()
+    system = MassSpringSystem(scene)
+    rng = np.random.default_rng(RNG_SEED + 50)
+    x = positions.ravel() + 0.1 * rng.normal(size=system.ndof)
+    v = rng.normal(size=system.ndof)
+    drag = np.array([1.0, -2.0, 0.5])
+    evaluation = system.evaluate(x, v, drag)
+    np.testing.assert_allclose(
+        evaluation.dfdx.toarray(), finite_difference_jacobian(lambda z: system.evaluate(z, v, drag).f, x), atol=1e-6
+    )
+    np.testing.assert_allclose(
+        evaluation.dfdv.toarray(), finite_difference_jacobian(lambda z: system.evaluate(x, z, drag).f, v), atol=1e-6
+    )
+
+
+def test_potential_energy_gradient_is_minus_conservative_force():
+    scene, positions = chain_scene()
+    undamped = Scene(**{**scene.__dict__, "springs": Springs.create(scene.springs.pairs, 50.0, 1.0, 0.0),
+                        "linear_damping": 0.0})
+    system = MassSpringSystem(undamped)
+    x = positions.ravel() + 0.05 * np.random.default_rng(RNG_SEED + 60).normal(size=system.ndof)
+    v = np.zeros(system.ndof)
+    from integrator import SecondOrderState
+
+    gradient = finite_difference_jacobian(
+        lambda z: np.array([system.energy(SecondOrderState(z, v))[1]]), x
+    ).ravel()
+    np.testing.assert_allclose(-gradient, system.evaluate(x, v).f, rtol=1e-6, atol=1e-6)

@@ -1,0 +1,60 @@
+"""Direct and conjugate-gradient solves: exact answers, and failures reported, not hidden."""
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from integrator import ConjugateGradient, DirectSolver
+from integrator.linear_solvers import DENSE_SIZE_LIMIT
+
+
+def laplacian_spd(n, shift=0.1):
+    """1-D Laplacian plus a shift: symmetric positive definite."""
+    return sp.diags([-np.ones(n - 1), (2 + shift) * np.ones(n), -np.ones(n - 1)], [-1, 0, 1], format="csr")
+
+
+@pytest.mark.parametrize("n, method", [(5, "dense"), (DENSE_SIZE_LIMIT + 50, "sparse_lu")])
+def test_direct_solver_recovers_the_solution(n, method):
+    A = laplacian_spd(n)
+    x_true = np.sin(np.arange(n))
+    result = DirectSolver().solve(A, A @ x_true)
+    assert result.converged and result.method == method
+    np.testing.assert_allclose(result.x, x_true, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("n", [5, 200])
+def test_direct_solver_reports_a_singular_matrix(n):
+    A = laplacian_spd(n, shift=0.0).tolil()
+    A[0, :] = 0.0
+    result = DirectSolver().solve(A.tocsr(), np.ones(n))
+    assert not result.converged
+
+
+def test_conjugate_gradient_recovers_the_solution():
+    A = laplacian_spd(300)
+    x_true = np.cos(np.arange(300) / 7)
+    result = ConjugateGradient(rtol=1e-12).solve(A, A @ x_true)
+    assert result.converged and result.iterations > 0 and result.residual <= 1e-11
+    np.testing.assert_allclose(result.x, x_true, rtol=1e-8, atol=1e-9)
+
+
+def test_conjugate_gradient_reports_non_convergence_with_counts():
+    A = laplacian_spd(300, shift=1e-6)
+    result = ConjugateGradient(rtol=1e-12, maxiter=3).solve(A, np.ones(300))
+    assert not result.converged
+    assert result.iterations == 3
+    assert result.residual > 1e-12
+    assert "did not converge" in result.describe()
+
+
+def test_conjugate_gradient_refuses_a_non_positive_diagonal():
+    A = -laplacian_spd(10)
+    result = ConjugateGradient().solve(A, np.ones(10))
+    assert not result.converged
+
+
+def test_jacobi_preconditioning_makes_a_badly_scaled_system_easy():
+    # diag(1, 1e8) scaling: Jacobi makes this the identity, one iteration.
+    A = sp.diags(np.logspace(0, 8, 50), format="csr")
+    result = ConjugateGradient(rtol=1e-12).solve(A, np.ones(50))
+    assert result.converged and result.iterations <= 2
