@@ -137,7 +137,7 @@ class ParticleOnLine(SafeSlave):
         fx, fy = self._read_inputs()
         stepper = make_stepper(method)
         substep = step_size / substep_count(step_size, h)
-        self._warn_if_unstable(stepper, k, m, c, substep)
+        self._warn_if_unstable(stepper, k, h, m, c, substep)
         try:
             result = advance(self._dynamics(k, m, c, fx, fy), self._state, stepper, step_size, h)
         except StepFailure as failure:
@@ -174,13 +174,15 @@ class ParticleOnLine(SafeSlave):
         return (f"; {product} = {substep * rate:g} exceeds {stepper.name}'s stability bound "
                 f"{product} <= {limit * rate:g}: use h < {limit:g} s or method 'implicit_euler'")
 
-    def _warn_if_unstable(self, stepper, k, m, c, substep):
-        """Warn once per setting when an explicit method runs past its stability bound."""
-        key = (stepper.name, k, m, c, substep)
+    def _warn_if_unstable(self, stepper, k, h, m, c, substep):
+        """Warn once per parameter setting when a method runs past its stability bound."""
+        # Keyed on the parameters, not on the substep itself, which varies by
+        # round-off with the host's communication step.
+        key = (stepper.name, k, h, m, c)
         if key == self._warned_unstable:
             return
         self._warned_unstable = key
         note = self._stability_note(stepper, k, m, c, substep)
         if note:
-            self.warn(f"the internal step {substep:g} s is past the stability bound{note}")
+            self.warn(f"the internal step {substep:g} s is outside {stepper.name}'s stability region{note}")
 
