@@ -84,8 +84,8 @@ def build(fmu_name: str, dest: Path) -> Path:
             script,
             dest=dest / f"{fmu_name}.fmu",
             project_files=[bundle],
-            canGetAndSetFMUstate=False,
-            canSerializeFMUstate=False,
+            canGetAndSetFMUstate=True,
+            canSerializeFMUstate=True,
         )
 
 

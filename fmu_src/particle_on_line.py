@@ -26,6 +26,7 @@ from integrator import (
     substep_count,
 )
 
+from .fmu_state import InvalidState, check_value, float_list
 from .slave_support import ParameterError, SafeSlave, require_real
 
 P, I, O = Fmi2Causality.parameter, Fmi2Causality.input, Fmi2Causality.output
@@ -155,6 +156,44 @@ class ParticleOnLine(SafeSlave):
             self.x, self.y = float(state.x[0]), float(state.x[1])
             self.vx, self.vy = float(state.v[0]), float(state.v[1])
         self.constraint_error = abs(self.y)
+
+    # -- FMU state -----------------------------------------------------
+    def internal_state(self) -> dict:
+        if self._state is None:
+            arrays = None
+        elif self._order == 1:
+            arrays = {"X": self._state.tolist()}
+        else:
+            arrays = {"x": self._state.x.tolist(), "v": self._state.v.tolist()}
+        return {"order": self._order, "state": arrays,
+                "warned_unstable": None if self._warned_unstable is None else list(self._warned_unstable)}
+
+    def check_internal_state(self, internal: dict):
+        if set(internal) != {"order", "state", "warned_unstable"}:
+            raise InvalidState(f"ParticleOnLine internal state fields must be order, state, warned_unstable; got {sorted(internal)}")
+        order = check_value("order", internal["order"], "Integer")
+        if order not in (1, 2):
+            raise InvalidState(f"FMU state field 'order' must be 1 or 2, got {order!r}")
+        arrays = internal["state"]
+        if arrays is None:
+            state = None
+        elif not isinstance(arrays, dict):
+            raise InvalidState(f"FMU state field 'state' must be an object or null, got {arrays!r}")
+        elif order == 1:
+            state = np.array(float_list("X", arrays.get("X"), 2))
+        else:
+            state = SecondOrderState(np.array(float_list("x", arrays.get("x"), 2)),
+                                     np.array(float_list("v", arrays.get("v"), 2)))
+        warned = internal["warned_unstable"]
+        if warned is not None and not (isinstance(warned, list) and len(warned) == 5):
+            raise InvalidState(f"FMU state field 'warned_unstable' must be null or a list of 5, got {warned!r}")
+
+        def apply():
+            self._order, self._state = order, state
+            self._warned_unstable = None if warned is None else tuple(warned)
+            self._system_cache = None  # derived from (k, m, c): rebuilt at the next step
+
+        return apply
 
     # -- stability diagnostics -----------------------------------------
     def _stability_note(self, stepper, k, m, c, substep) -> str:

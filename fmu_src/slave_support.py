@@ -20,15 +20,20 @@ been seen to segfault the host. So this base class
 
 from __future__ import annotations
 
+import atexit
 import ctypes
 import logging
 import math
+import sys
+from pathlib import Path
 from xml.etree.ElementTree import Element, SubElement
 
-from pythonfmu import Fmi2Causality, Fmi2Slave, Fmi2Variability
+from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
 from pythonfmu.enums import Fmi2Initial, Fmi2Status
 
 from integrator import StepFailure
+
+from . import fmu_state
 
 LOGGER = logging.getLogger("stiffspring.fmu")
 
@@ -59,6 +64,43 @@ def hold_loader_reference(module_globals: dict) -> None:
     stays balanced however many instances are made.
     """
     ctypes.pythonapi.Py_IncRef(ctypes.py_object(module_globals))
+
+
+#: Library copies whose exit-time finalizer is already registered (by path).
+_EXIT_GUARDED: dict[str, ctypes.CDLL] = {}
+
+
+def guard_library_exit(resources: str | None, model_identifier: str) -> None:
+    """Release pythonfmu's interpreter guard early, at Python exit, to avoid a double free.
+
+    pythonfmu 0.7.0's export library keeps a static ``std::shared_ptr<PyState>``
+    and also resets it from an ``__attribute__((destructor))`` function. At
+    process exit the C++ static destructor frees the PyState first; the
+    destructor function then releases the already-destroyed shared_ptr again
+    (valgrind: "Invalid read of size 4 ... inside a block of size 128 free'd",
+    in ``finalizePythonInterpreter``). The decrement lands in freed memory and,
+    in about 5% of ``fmpy simulate`` runs here, corrupted the heap: the host
+    aborted at exit with "corrupted double-linked list". Calling the library's
+    exported ``finalizePythonInterpreter`` from an ``atexit`` handler (which
+    Python runs before the C exit handlers) empties the shared_ptr while it is
+    still valid, so both later releases find it empty. The library is opened by
+    path now, while the FMU's folder still exists (fmpy deletes it after a run).
+    """
+    if not resources:
+        return
+    suffix = {"win32": ".dll", "darwin": ".dylib"}.get(sys.platform, ".so")
+    binaries = Path(resources).parent / "binaries"
+    for library in binaries.glob(f"*/{model_identifier}{suffix}"):
+        key = str(library.resolve())
+        if key in _EXIT_GUARDED:
+            continue
+        try:
+            handle = ctypes.CDLL(key)
+            finalizer = handle.finalizePythonInterpreter
+        except (OSError, AttributeError):  # another platform's binary, or a pythonfmu without the bug
+            continue
+        _EXIT_GUARDED[key] = handle
+        atexit.register(finalizer)
 
 
 class ParameterError(ValueError):
@@ -93,6 +135,7 @@ class SafeSlave(Fmi2Slave):
         super().__init__(**kwargs)
         self._units: dict[str, str] = {}
         self._refusal: str | None = None
+        guard_library_exit(self.resources, type(self).__name__)
 
     # -- model description ---------------------------------------------
     def add_variable(self, var, *, unit: str | None = None):
@@ -144,6 +187,76 @@ class SafeSlave(Fmi2Slave):
         self.log(text, Fmi2Status.warning)
         LOGGER.warning(text)
 
+    # -- FMU state (get/set and serialize; see fmu_state for the format) --
+    def _get_fmu_state(self) -> dict:
+        try:
+            variables = {var.name: _plain(var.getter()) for var in self.vars.values()}
+            return {
+                "format": fmu_state.STATE_FORMAT, "version": fmu_state.STATE_VERSION, "model": type(self).__name__,
+                "variables": variables,
+                "internal": {"refusal": self._refusal, **self.internal_state()},
+            }
+        except Exception as error:  # noqa: BLE001 -- escaping would be fmi2Fatal
+            message = f"could not take the FMU state: {describe(error)}"
+            self.refuse(message)
+            return {"invalid": message}
+
+    def _set_fmu_state(self, state) -> None:
+        try:
+            if isinstance(state, dict) and "invalid" in state:
+                raise fmu_state.InvalidState(state["invalid"])
+            fmu_state.check_envelope(state, type(self).__name__)
+            variables = state["variables"]
+            expected = {var.name: _fmi_type(var) for var in self.vars.values()}
+            if set(variables) != set(expected):
+                missing, extra = sorted(set(expected) - set(variables)), sorted(set(variables) - set(expected))
+                raise fmu_state.InvalidState(f"FMU state variables do not match: missing {missing}, unknown {extra}")
+            checked = {name: fmu_state.check_value(name, variables[name], expected[name]) for name in expected}
+            internal = dict(state["internal"])
+            refusal = internal.pop("refusal", None)
+            if refusal is not None and not isinstance(refusal, str):
+                raise fmu_state.InvalidState(f"FMU state field 'refusal' must be a string or null, got {refusal!r}")
+            restore_internal = self.check_internal_state(internal)
+        except Exception as error:  # noqa: BLE001 -- escaping would be fmi2Fatal
+            self.refuse(f"FMU state not restored, the instance is unchanged: {describe(error)}")
+            return
+        # Everything is checked: only now is the instance changed.
+        for name, value in checked.items():
+            setattr(self, name, value)
+        self._refusal = refusal
+        restore_internal()
+
+    @staticmethod
+    def _fmu_state_to_bytes(state) -> bytes:
+        try:
+            return fmu_state.encode(state)
+        except Exception:  # noqa: BLE001 -- escaping would be fmi2Fatal; the empty blob will not load
+            return b""
+
+    @classmethod
+    def _fmu_state_from_bytes(cls, blob) -> dict:
+        # Called on the class by pythonfmu: an error cannot be logged here
+        # (no instance), so it travels in the returned object and is reported
+        # by _set_fmu_state, which leaves the instance unchanged.
+        try:
+            return fmu_state.decode(blob, cls.__name__)
+        except Exception as error:  # noqa: BLE001 -- escaping would be fmi2Fatal
+            return {"invalid": f"serialized FMU state rejected: {describe(error)}"}
+
+    def internal_state(self) -> dict:
+        """JSON-able copy of what decides the future besides the variables (subclasses extend)."""
+        return {}
+
+    def check_internal_state(self, internal: dict):
+        """Check ``internal`` (from :meth:`internal_state`) and return a function that applies it.
+
+        Raises :class:`fmu_state.InvalidState` (or :class:`ParameterError`)
+        without changing the instance when something is wrong.
+        """
+        if internal:
+            raise fmu_state.InvalidState(f"unexpected internal FMU state fields {sorted(internal)}")
+        return lambda: None
+
     # -- lifecycle -----------------------------------------------------
     def exit_initialization_mode(self):
         try:
@@ -177,9 +290,23 @@ class SafeSlave(Fmi2Slave):
         raise NotImplementedError
 
 
+def _fmi_type(var) -> str:
+    for cls in (Real, Integer, Boolean, String):
+        if isinstance(var, cls):
+            return cls.__name__
+    raise TypeError(f"unsupported variable type {type(var).__name__}")
+
+
+def _plain(value):
+    """A JSON-able, non-aliasing copy of a variable's value."""
+    if isinstance(value, (bool, int, float, str)) or value is None:
+        return value
+    return value.item()  # a numpy scalar
+
+
 def describe(error: Exception) -> str:
     """The message of an expected error, or its type and message for an unexpected one."""
-    if isinstance(error, (ParameterError, StepFailure)):
+    if isinstance(error, (ParameterError, StepFailure, fmu_state.InvalidState)):
         return str(error)
     return f"internal error {type(error).__name__}: {error}"
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from ctypes import byref
 
 from fmpy import read_model_description
@@ -10,6 +11,27 @@ from fmpy.fmi2 import FMU2Slave, fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
 from fmpy.fmi2 import fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE
 from fmpy.logging import addLoggerProxy
 from fmpy import calloc, free
+
+
+# fmpy's native logger proxy (which formats the variadic message) keeps ONE
+# Python logger for the whole process: the last one installed receives every
+# instance's messages. So one router is installed and dispatches by instance
+# name; every Driven instance gets a unique name.
+_RECORDERS: dict[str, list] = {}
+_instance_counter = itertools.count()
+
+
+def _route(environment, instance_name, status, category, message):
+    recorder = _RECORDERS.get(instance_name.decode())
+    if recorder is not None:
+        recorder.append((status, message.decode()))
+
+
+_CALLBACKS = fmi2CallbackFunctions()
+_CALLBACKS.logger = fmi2CallbackLoggerTYPE(_route)
+_CALLBACKS.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+_CALLBACKS.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+addLoggerProxy(byref(_CALLBACKS))
 
 
 class Driven:
@@ -21,20 +43,20 @@ class Driven:
     def __init__(self, unzipdir, *, instance_name="instance", start_values=None, start_time=0.0):
         self.description = read_model_description(str(unzipdir))
         self.variables = {v.name: v for v in self.description.modelVariables}
+        self.instance_name = f"{instance_name}#{next(_instance_counter)}"
         self.messages: list[tuple[int, str]] = []
+        _RECORDERS[self.instance_name] = self.messages
         self.last_status = 0
         self.fmu = FMU2Slave(
             guid=self.description.guid,
             unzipDirectory=str(unzipdir),
             modelIdentifier=self.description.coSimulation.modelIdentifier,
-            instanceName=instance_name,
+            instanceName=self.instance_name,
         )
-        self._callbacks = fmi2CallbackFunctions()
-        self._callbacks.logger = fmi2CallbackLoggerTYPE(self._record)
-        self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
-        self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        addLoggerProxy(byref(self._callbacks))
-        self.fmu.instantiate(callbacks=self._callbacks, loggingOn=True)
+        self.fmu.instantiate(callbacks=_CALLBACKS, loggingOn=True)
+        self.initialize(start_values, start_time)
+
+    def initialize(self, start_values=None, start_time=0.0):
         self.fmu.setupExperiment(startTime=start_time)
         self.fmu.enterInitializationMode()
         for name, value in (start_values or {}).items():
@@ -42,8 +64,19 @@ class Driven:
         self.fmu.exitInitializationMode()
         self.time = start_time
 
-    def _record(self, environment, instance_name, status, category, message):
-        self.messages.append((status, message.decode()))
+    def reset(self, start_values=None, start_time=0.0):
+        """``fmi2Reset``, then initialise again."""
+        self.fmu.reset()
+        self.initialize(start_values, start_time)
+
+    def run(self, sizes) -> list[dict]:
+        """Step through ``sizes``; the outputs after each step (stops at a refused step)."""
+        outputs = []
+        for size in sizes:
+            if not self.step(size):
+                break
+            outputs.append({name: self.get(name) for name, v in self.variables.items() if v.causality == "output"})
+        return outputs
 
     @property
     def errors(self) -> list[str]:
@@ -79,3 +112,4 @@ class Driven:
     def close(self):
         self.fmu.terminate()
         self.fmu.freeInstance()
+        _RECORDERS.pop(self.instance_name, None)

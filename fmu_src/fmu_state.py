@@ -1,0 +1,96 @@
+"""FMU state snapshots and their serialized form.
+
+In memory a snapshot is a plain dict (lists, not arrays: pythonfmu keeps the
+state object by reference, so nothing in it may alias the live instance).
+Serialized, it is UTF-8 JSON in this documented, versioned format::
+
+    {
+      "format": "stiffspring-fmu-state",
+      "version": 1,
+      "model": "ParticleOnLine",
+      "variables": {"k": 1000.0, "method": "implicit_euler", "order": 1, ...},
+      "internal": {...}            # model-specific, e.g. {"X": [x, y]}
+    }
+
+Every registered variable appears under ``variables`` with its FMI type's
+JSON type (Real: number, Integer: integer, Boolean: true/false, String:
+string); non-finite Reals are written as the JSON extensions ``NaN``,
+``Infinity`` and ``-Infinity`` (as Python's json module does). Floats are
+written with ``repr``, which round-trips exactly, so a restored instance
+continues bit for bit.
+
+Loading parses JSON only (never pickle) and checks the envelope, then every
+field's name and type, before anything of the instance is changed; a blob
+that fails any check is reported and ignored.
+"""
+
+from __future__ import annotations
+
+import json
+
+STATE_FORMAT = "stiffspring-fmu-state"
+STATE_VERSION = 1
+#: A blob larger than this is refused before parsing (real states are < 10 kB).
+MAX_STATE_BYTES = 1 << 20
+
+
+class InvalidState(ValueError):
+    """A serialized or in-memory FMU state that cannot be restored."""
+
+
+def encode(state: dict) -> bytes:
+    return json.dumps(state, separators=(",", ":")).encode("utf-8")
+
+
+def decode(blob: bytes, model: str) -> dict:
+    """Parse and check the envelope of a serialized state; raises InvalidState."""
+    if not isinstance(blob, (bytes, bytearray)):
+        raise InvalidState(f"serialized state must be bytes, got {type(blob).__name__}")
+    if len(blob) > MAX_STATE_BYTES:
+        raise InvalidState(f"serialized state of {len(blob)} bytes exceeds the limit of {MAX_STATE_BYTES}")
+    try:
+        state = json.loads(bytes(blob).decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as error:
+        raise InvalidState(f"serialized state is not valid UTF-8 JSON (truncated or corrupted?): {error}") from None
+    check_envelope(state, model)
+    return state
+
+
+def check_envelope(state, model: str) -> None:
+    if not isinstance(state, dict):
+        raise InvalidState(f"FMU state must be a JSON object, got {type(state).__name__}")
+    if state.get("format") != STATE_FORMAT:
+        raise InvalidState(f"not a stiffspring FMU state (format {state.get('format')!r}, expected {STATE_FORMAT!r})")
+    if state.get("version") != STATE_VERSION:
+        raise InvalidState(f"unsupported FMU state version {state.get('version')!r} (this FMU reads {STATE_VERSION})")
+    if state.get("model") != model:
+        raise InvalidState(f"FMU state of model {state.get('model')!r} cannot be loaded into {model!r}")
+    for key in ("variables", "internal"):
+        if not isinstance(state.get(key), dict):
+            raise InvalidState(f"FMU state field {key!r} must be an object")
+
+
+def check_value(name: str, value, fmi_type: str):
+    """Return ``value`` checked against its FMI type; raises InvalidState."""
+    if fmi_type == "Real":
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise InvalidState(f"FMU state variable {name!r} must be a number, got {value!r}")
+        return float(value)
+    if fmi_type == "Integer":
+        if isinstance(value, bool) or not isinstance(value, int) or not -2**31 <= value < 2**31:
+            raise InvalidState(f"FMU state variable {name!r} must be a 32-bit integer, got {value!r}")
+        return value
+    if fmi_type == "Boolean":
+        if not isinstance(value, bool):
+            raise InvalidState(f"FMU state variable {name!r} must be true or false, got {value!r}")
+        return value
+    if not isinstance(value, str):
+        raise InvalidState(f"FMU state variable {name!r} must be a string, got {value!r}")
+    return value
+
+
+def float_list(name: str, value, length: int) -> list[float]:
+    """A list of ``length`` numbers (finite or not), checked; raises InvalidState."""
+    if not isinstance(value, list) or len(value) != length:
+        raise InvalidState(f"FMU state field {name!r} must be a list of {length} numbers, got {value!r}")
+    return [check_value(f"{name}[{i}]", item, "Real") for i, item in enumerate(value)]

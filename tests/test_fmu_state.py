@@ -1,0 +1,152 @@
+"""FMU state through fmpy's FMU2Slave: snapshots continue bit for bit, bad blobs change nothing,
+fmi2Reset gives a fresh instance."""
+
+from __future__ import annotations
+
+import json
+import pickle
+
+import pytest
+from fmpy import read_model_description
+
+from tests.fmu_driver import Driven
+
+STEPS = [0.01] * 4 + [0.003, 0.02]
+
+SETUPS = {
+    "order1-implicit": dict(k=2e3, h=1e-3, y0=1.0, fy=5.0),
+    "order1-explicit": dict(k=2e3, h=5e-4, y0=1.0, fx=1.0, method="explicit_euler"),
+    "order2-implicit": dict(order=2, k=300.0, m=0.5, c=0.2, h=2e-3, y0=0.4, vx0=1.0, fy=2.0),
+    "order2-newton": dict(order=2, k=300.0, m=0.5, h=2e-3, y0=0.4, method="implicit_euler_newton"),
+    "order2-symplectic": dict(order=2, k=300.0, h=2e-3, y0=0.4, method="symplectic_euler"),
+}
+
+
+def test_model_description_declares_state_capabilities(particle_fmu):
+    cosim = read_model_description(str(particle_fmu)).coSimulation
+    assert cosim.canGetAndSetFMUstate and cosim.canSerializeFMUstate
+
+
+def prepared(unzipdir, setup, name="original"):
+    """An instance run a few steps, with tunable parameters changed before the snapshot."""
+    fmu = Driven(unzipdir, instance_name=name, start_values=SETUPS[setup])
+    fmu.run([0.01, 0.01])
+    fmu.set("k", 2.5 * SETUPS[setup]["k"])
+    fmu.set("h", SETUPS[setup]["h"] / 2)
+    fmu.set("fy", -3.0)
+    return fmu
+
+
+@pytest.mark.parametrize("setup", SETUPS)
+def test_restored_state_continues_bit_for_bit_in_the_same_instance(particle_unzipped, setup):
+    fmu = prepared(particle_unzipped, setup)
+    try:
+        state, t = fmu.fmu.getFMUstate(), fmu.time
+        reference = fmu.run(STEPS)
+        fmu.set("k", 1.0)  # disturb: the restore must bring back the parameters too
+        fmu.set("method", "explicit_euler")
+        fmu.fmu.setFMUstate(state)
+        fmu.time = t
+        assert fmu.run(STEPS) == reference
+        fmu.fmu.freeFMUstate(state)
+    finally:
+        fmu.close()
+
+
+@pytest.mark.parametrize("setup", SETUPS)
+def test_serialized_state_continues_bit_for_bit_in_a_fresh_instance(particle_unzipped, setup):
+    original = prepared(particle_unzipped, setup)
+    fresh = Driven(particle_unzipped, instance_name="fresh")
+    try:
+        state = original.fmu.getFMUstate()
+        blob = original.fmu.serializeFMUstate(state)
+        original.fmu.freeFMUstate(state)
+        t = original.time
+        reference = original.run(STEPS)
+
+        restored = fresh.fmu.deSerializeFMUstate(blob)
+        fresh.fmu.setFMUstate(restored)
+        fresh.fmu.freeFMUstate(restored)
+        fresh.time = t
+        assert fresh.errors == []
+        assert fresh.run(STEPS) == reference
+    finally:
+        original.close()
+        fresh.close()
+
+
+def serialized(unzipdir) -> bytes:
+    fmu = prepared(unzipdir, "order2-implicit", name="source")
+    try:
+        state = fmu.fmu.getFMUstate()
+        blob = bytes(fmu.fmu.serializeFMUstate(state))
+        fmu.fmu.freeFMUstate(state)
+        return blob
+    finally:
+        fmu.close()
+
+
+def edited(blob: bytes, edit) -> bytes:
+    state = json.loads(blob)
+    edit(state)
+    return json.dumps(state).encode()
+
+
+BAD_BLOBS = {
+    "truncated": lambda b: b[: len(b) // 2],
+    "empty": lambda b: b"",
+    "random bytes": lambda b: bytes(range(256)) * 3,
+    "pickle": lambda b: pickle.dumps({"format": "stiffspring-fmu-state"}),
+    "foreign json": lambda b: b'{"hello": "world"}',
+    "json array": lambda b: b"[1, 2, 3]",
+    "newer version": lambda b: edited(b, lambda s: s.update(version=99)),
+    "other model": lambda b: edited(b, lambda s: s.update(model="DragController")),
+    "string for a real": lambda b: edited(b, lambda s: s["variables"].update(k="1000")),
+    "float for an integer": lambda b: edited(b, lambda s: s["variables"].update(substeps=1.5)),
+    "missing variable": lambda b: edited(b, lambda s: s["variables"].pop("y")),
+    "unknown variable": lambda b: edited(b, lambda s: s["variables"].update(z=1.0)),
+    "short position array": lambda b: edited(b, lambda s: s["internal"]["state"].update(x=[0.0])),
+    "bad order": lambda b: edited(b, lambda s: s["internal"].update(order=7)),
+    "oversized": lambda b: b" " * (2 << 20),
+}
+
+
+@pytest.mark.parametrize("corruption", BAD_BLOBS)
+def test_a_bad_blob_is_refused_and_leaves_the_instance_as_it_was(particle_unzipped, corruption):
+    blob = BAD_BLOBS[corruption](serialized(particle_unzipped))
+    target = Driven(particle_unzipped, instance_name="target", start_values=dict(k=50.0, y0=1.0))
+    twin = Driven(particle_unzipped, instance_name="twin", start_values=dict(k=50.0, y0=1.0))
+    try:
+        target.run([0.01, 0.01])
+        twin.run([0.01, 0.01])
+        state = target.fmu.deSerializeFMUstate(blob)
+        target.fmu.setFMUstate(state)
+        target.fmu.freeFMUstate(state)
+        target.get("y")  # pythonfmu 0.7.0 passes queued log messages on at the next get/set/step call
+        assert any("FMU state not restored, the instance is unchanged" in e for e in target.errors), target.errors
+        assert target.run(STEPS) == twin.run(STEPS)
+    finally:
+        target.close()
+        twin.close()
+
+
+def test_reset_returns_the_instance_to_a_fresh_one(particle_unzipped):
+    start = dict(order=2, k=400.0, h=1e-3, y0=0.3, fy=1.0)
+    used = Driven(particle_unzipped, instance_name="used", start_values=dict(start, k=9.0, method="explicit_euler"))
+    fresh = Driven(particle_unzipped, instance_name="fresh", start_values=start)
+    try:
+        used.run([0.05] * 3)
+        used.reset(start_values=start)
+        assert used.run(STEPS) == fresh.run(STEPS)
+    finally:
+        used.close()
+        fresh.close()
+
+
+def test_reset_restores_default_parameters(particle_unzipped):
+    fmu = Driven(particle_unzipped, start_values=dict(k=7.0, method="explicit_euler"))
+    try:
+        fmu.reset()
+        assert (fmu.get("k"), fmu.get("method")) == (1000.0, "implicit_euler")
+    finally:
+        fmu.close()
