@@ -1,13 +1,17 @@
-"""Build stiffspring's FMUs into ``dist/``: ``python build_fmu.py [--dest DIR]``.
+"""Build stiffspring's FMUs (and the SSP of the dragged particle) into ``dist/``: ``python build_fmu.py [--dest DIR]``.
 
 pythonfmu loads a slave by module name and caches it in ``sys.modules``; two
 FMUs whose slave modules (or bundled packages) share a name run the first
 one's code (see shared/FMI-NOTES.md). So each FMU's resources hold
 
-* ``stiffspring_<digest>/`` -- this repository's ``integrator`` and
+* ``stiffspring_<fmu>_<digest>/`` -- this repository's ``integrator`` and
   ``fmu_src`` packages, where ``<digest>`` hashes their sources, so only
   identical code ever shares a name; ``from integrator ...`` lines in
-  ``fmu_src`` become relative imports of the bundled copy;
+  ``fmu_src`` become relative imports of the bundled copy. The FMU's name is
+  part of it because a package, once imported, keeps looking for its
+  submodules in the folder it was first imported from: fmpy deletes that
+  folder after a run, and a second FMU sharing the package name would then
+  fail to import its own slave module;
 * ``<fmu>_<digest>.py`` -- a small slave module importing the slave class
   (and working around a reference-count bug of pythonfmu 0.7.0's loader, see
   ``fmu_src.slave_support.hold_loader_reference``).
@@ -23,6 +27,7 @@ import re
 import shutil
 import sys
 import tempfile
+import zipfile
 from pathlib import Path
 
 from pythonfmu import FmuBuilder
@@ -33,6 +38,12 @@ PACKAGES = ("integrator", "fmu_src")
 #: FMU name -> (module in fmu_src, slave class).
 FMUS = {
     "ParticleOnLine": ("particle_on_line", "ParticleOnLine"),
+    "DragController": ("drag_controller", "DragController"),
+}
+
+#: SSP archives: name -> (system structure in pipelines/, FMUs it references).
+SSPS = {
+    "DraggedParticle": ("DraggedParticle.ssd", ("ParticleOnLine", "DragController")),
 }
 
 ABSOLUTE_IMPORT = re.compile(r"^(\s*)from integrator(\.| )", re.MULTILINE)
@@ -66,7 +77,7 @@ def stage_bundle(staging: Path, bundle_name: str) -> Path:
 def build(fmu_name: str, dest: Path) -> Path:
     module, class_name = FMUS[fmu_name]
     digest = source_digest()
-    bundle_name = f"stiffspring_{digest}"
+    bundle_name = f"stiffspring_{module.replace('_', '')}_{digest}"
     with tempfile.TemporaryDirectory(prefix="stiffspring_build_") as tmp:
         staging = Path(tmp)
         bundle = stage_bundle(staging, bundle_name)
@@ -89,6 +100,17 @@ def build(fmu_name: str, dest: Path) -> Path:
         )
 
 
+def build_ssp(ssp_name: str, dest: Path) -> Path:
+    """Pack ``pipelines/<ssd>`` with the already built FMUs from ``dest`` into ``dest/<name>.ssp``."""
+    ssd, fmus = SSPS[ssp_name]
+    target = dest / f"{ssp_name}.ssp"
+    with zipfile.ZipFile(target, "w", zipfile.ZIP_DEFLATED) as archive:
+        archive.write(ROOT / "pipelines" / ssd, "SystemStructure.ssd")
+        for fmu in fmus:
+            archive.write(dest / f"{fmu}.fmu", f"resources/{fmu}.fmu")
+    return target
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dest", type=Path, default=ROOT / "dist", help="output folder (default: dist/)")
@@ -99,6 +121,9 @@ def main(argv=None) -> int:
         if name not in FMUS:
             parser.error(f"unknown FMU {name!r}; known: {', '.join(FMUS)}")
         print(f"built {build(name, args.dest)}")
+    for name, (_, needed) in SSPS.items():
+        if all((args.dest / f"{fmu}.fmu").exists() for fmu in needed):
+            print(f"built {build_ssp(name, args.dest)}")
     return 0
 
 

@@ -15,6 +15,8 @@ def fmu_dir(tmp_path_factory) -> Path:
     dest = tmp_path_factory.mktemp("dist")
     for name in build_fmu.FMUS:
         build_fmu.build(name, dest)
+    for name in build_fmu.SSPS:
+        build_fmu.build_ssp(name, dest)
     return dest
 
 
@@ -30,3 +32,17 @@ def particle_unzipped(particle_fmu, tmp_path_factory) -> Path:
     target = tmp_path_factory.mktemp("ParticleOnLine")
     shutil.rmtree(target)
     return Path(extract(str(particle_fmu), unzipdir=str(target)))
+
+
+@pytest.fixture(scope="session")
+def drag_fmu(fmu_dir) -> Path:
+    return fmu_dir / "DragController.fmu"
+
+
+@pytest.fixture(scope="session")
+def drag_unzipped(drag_fmu, tmp_path_factory) -> Path:
+    from fmpy import extract
+
+    target = tmp_path_factory.mktemp("DragController")
+    shutil.rmtree(target)
+    return Path(extract(str(drag_fmu), unzipdir=str(target)))

@@ -109,6 +109,13 @@ class Driven:
         self.time += size
         return True
 
+    def step_to(self, time) -> bool:
+        """``fmi2DoStep`` from the current time to ``time`` (the step size is their difference)."""
+        if not self.step(time - self.time):
+            return False
+        self.time = time
+        return True
+
     def close(self):
         self.fmu.terminate()
         self.fmu.freeInstance()

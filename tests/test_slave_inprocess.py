@@ -55,7 +55,7 @@ def test_bundle_rewrites_library_imports_to_the_bundled_copy(particle_fmu):
         slave_sources = [archive.read(n).decode() for n in archive.namelist() if "/fmu_src/" in n and n.endswith(".py")]
         names = archive.namelist()
     digest = build_fmu.source_digest()
-    assert f"resources/stiffspring_{digest}/integrator/__init__.py" in names
+    assert f"resources/stiffspring_particleonline_{digest}/integrator/__init__.py" in names
     assert f"resources/particle_on_line_{digest}.py" in names
     assert slave_sources and not any("from integrator" in source for source in slave_sources)
 
