@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .closed_form import advance_closed_form
 from .errors import StepFailure
 
 #: Relative tolerance on H / h before rounding up to a substep count.
@@ -43,12 +44,17 @@ def substep_count(H: float, h: float) -> int:
 
 @dataclass(frozen=True)
 class AdvanceResult:
-    """A state after an interval, with the work it took."""
+    """A state after an interval, with the work it took and the path that ran.
+
+    ``path`` is ``"closed_form"`` (decoupled linear dynamics: all substeps as
+    one affine map) or ``"stepwise"`` (one stepper call per substep).
+    """
 
     state: object
     substeps: int
     linear_iterations: int
     newton_iterations: int
+    path: str = "stepwise"
 
 
 def is_finite_state(state) -> bool:
@@ -57,8 +63,13 @@ def is_finite_state(state) -> bool:
     return state.is_finite()
 
 
-def advance(dynamics, state, stepper, H: float, h: float) -> AdvanceResult:
+def advance(dynamics, state, stepper, H: float, h: float, *, closed_form: bool = True) -> AdvanceResult:
     """Advance ``state`` of ``dynamics`` over ``H`` with substeps of at most ``h``.
+
+    When the dynamics are decoupled and linear (``decoupled_modes``) and the
+    stepper offers its per-step affine map, the ``n`` substeps are applied at
+    once (:mod:`integrator.closed_form`): same result up to round-off, cost
+    independent of ``n``. ``closed_form=False`` forces the stepwise path.
 
     Parameters
     ----------
@@ -77,6 +88,13 @@ def advance(dynamics, state, stepper, H: float, h: float) -> AdvanceResult:
     """
     n = substep_count(H, h)
     dt = H / n
+    if closed_form:
+        with np.errstate(over="ignore", invalid="ignore"):
+            jumped = advance_closed_form(dynamics, state, stepper, dt, n)
+        if jumped is not None:
+            if not is_finite_state(jumped):
+                raise StepFailure(f"{stepper.name} produced a non-finite state within {n} substeps of {dt:g} s")
+            return AdvanceResult(jumped, n, 0, 0, "closed_form")
     linear_iterations = newton_iterations = 0
     current = state
     for substep in range(n):

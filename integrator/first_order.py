@@ -46,6 +46,10 @@ class Decay:
     def jacobian(self, X: np.ndarray):
         return sp.csr_matrix(np.array([[-self.k]]))
 
+    def decoupled_modes(self):
+        """``X' = lam X + b`` per dof, for the closed-form path."""
+        return "first", [(-self.k, 0.0)]
+
     def exact(self, X0: np.ndarray, t: float) -> np.ndarray:
         return X0 * np.exp(-self.k * t)
 
@@ -73,6 +77,10 @@ class ParticleOnLineFirstOrder:
 
     def jacobian(self, X: np.ndarray):
         return sp.diags([0.0, -self.k], format="csr")
+
+    def decoupled_modes(self):
+        """``X' = lam X + b`` per dof, for the closed-form path: two independent scalar equations."""
+        return "first", [(0.0, self.fx), (-self.k, self.fy)]
 
     def exact(self, X0: np.ndarray, t: float) -> np.ndarray:
         if self.k == 0:

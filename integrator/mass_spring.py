@@ -168,11 +168,44 @@ class MassSpringSystem:
 
     order = 2
 
+    #: Decoupled scenes with at most this many dofs take the closed-form path
+    #: (a Python loop per dof: cheaper than numpy below this size).
+    CLOSED_FORM_MAX_DOFS = 8
+
     def __init__(self, scene: Scene):
         self.scene = scene
         self.ndof = scene.n_particles * scene.dim
         self.mass_per_dof = np.repeat(scene.mass, scene.dim)
         self.free_dofs = np.flatnonzero(~np.repeat(scene.pinned, scene.dim))
+        self.decoupled = self._decoupled_coefficients()
+
+    def _decoupled_coefficients(self):
+        """Per-dof ``(kappa, gamma, constant force)`` when every dof evolves on its own, else None.
+
+        True without springs when each penalty line runs along a coordinate
+        axis (its projector is diagonal): the force on a dof then depends only
+        on that dof's position and velocity, linearly.
+        """
+        scene = self.scene
+        if scene.springs is not None and scene.springs.pairs.size or self.ndof > self.CLOSED_FORM_MAX_DOFS:
+            return None
+        kappa = np.zeros(self.ndof)
+        constant = np.zeros(self.ndof)
+        if scene.gravity is not None:
+            constant += (scene.mass[:, None] * scene.gravity[None, :]).ravel()
+        if scene.penalty_lines is not None:
+            p = scene.penalty_lines
+            projector = np.eye(scene.dim)[None] - p.directions[:, :, None] * p.directions[:, None, :]
+            if np.any(np.abs(projector - np.eye(scene.dim)[None] * np.diagonal(projector, axis1=1, axis2=2)[:, None, :]) > 0):
+                return None
+            for line, particle in enumerate(p.particles):
+                dofs = particle * scene.dim + np.arange(scene.dim)
+                diagonal = np.diagonal(projector[line])
+                kappa[dofs] -= p.stiffness[line] * diagonal
+                constant[dofs] += p.stiffness[line] * diagonal * p.points[line]
+        pinned = np.repeat(scene.pinned, scene.dim)
+        return [(float(kp), -scene.linear_damping, None if pin else float(m), float(c))
+                for kp, m, c, pin in zip(kappa, self.mass_per_dof, constant, pinned)]
 
     def initial_state(self, positions, velocities=None) -> SecondOrderState:
         shape = (self.scene.n_particles, self.scene.dim)
@@ -261,6 +294,17 @@ class BoundMassSpring:
 
     def evaluate(self, x: np.ndarray, v: np.ndarray) -> ForceEvaluation:
         return self.system.evaluate(x, v, self.drag)
+
+    def decoupled_modes(self):
+        """Per-dof ``(kappa, gamma, m, b)`` of ``m p'' = b + kappa p + gamma v`` for the closed-form path."""
+        coefficients = self.system.decoupled
+        if coefficients is None:
+            return None
+        scene = self.system.scene
+        drag = np.zeros(self.system.ndof)
+        if self.drag is not None and scene.handle is not None:
+            drag[scene.handle * scene.dim:(scene.handle + 1) * scene.dim] = self.drag
+        return "second", [(kappa, gamma, m, b + float(f)) for (kappa, gamma, m, b), f in zip(coefficients, drag)]
 
     def angular_rate(self, state: SecondOrderState) -> float:
         """Upper bound on the fastest angular frequency ``sqrt(|eig(M^-1 df/dx)|)``.

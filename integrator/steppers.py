@@ -108,6 +108,15 @@ class ExplicitEuler(Stepper):
         dv = _free_acceleration(dynamics, evaluation.f) * h
         return SecondOrderState(state.x + h * state.v, state.v + dv), StepStats()
 
+    @staticmethod
+    def first_order_map(h, lam, b):
+        return 1.0 + h * lam, h * b
+
+    @staticmethod
+    def second_order_map(h, kappa, gamma, m, b):
+        # p1 = p + h v;  v1 = v + h (b + kappa p + gamma v) / m
+        return ((1.0, h), (h * kappa / m, 1.0 + h * gamma / m)), (0.0, h * b / m)
+
     def stable_step_limit(self, order, rate, damping_ratio=0.0):
         if rate == 0:
             return math.inf
@@ -145,9 +154,28 @@ class SymplecticEuler(Stepper):
         v1 = state.v + h * _free_acceleration(dynamics, evaluation.f)
         return SecondOrderState(state.x + h * v1, v1), StepStats()
 
+    @staticmethod
+    def second_order_map(h, kappa, gamma, m, b):
+        # v1 = v + h (b + kappa p + gamma v) / m;  p1 = p + h v1
+        a_p, a_v, a_b = h * kappa / m, 1.0 + h * gamma / m, h * b / m
+        return ((1.0 + h * a_p, h * a_v), (a_p, a_v)), (h * a_b, a_b)
+
     def stable_step_limit(self, order, rate, damping_ratio=0.0):
         # The undamped bound; damping moves it only slightly for small zeta.
         return 2.0 / rate if rate > 0 else math.inf
+
+
+def _implicit_first_order_map(h, lam, b):
+    # X1 = X0 + h (lam X1 + b)
+    denominator = 1.0 - h * lam
+    return 1.0 / denominator, h * b / denominator
+
+
+def _implicit_second_order_map(h, kappa, gamma, m, b):
+    # (m - h gamma - h^2 kappa) dv = h (b + kappa p + (gamma + h kappa) v); v1 = v + dv; p1 = p + h v1
+    a = m - h * gamma - h * h * kappa
+    v_p, v_v, v_b = h * kappa / a, 1.0 + h * (gamma + h * kappa) / a, h * b / a
+    return ((1.0 + h * v_p, h * v_v), (v_p, v_v)), (h * v_b, v_b)
 
 
 class LinearizedImplicitEuler(Stepper):
@@ -182,6 +210,10 @@ class LinearizedImplicitEuler(Stepper):
         dv, stats = _velocity_correction(self.solver, dynamics, evaluation, rhs, h)
         v1 = state.v + dv
         return SecondOrderState(state.x + h * v1, v1), stats
+
+    # On linear problems the linearized step is exact implicit Euler (closed_form uses these).
+    first_order_map = staticmethod(_implicit_first_order_map)
+    second_order_map = staticmethod(_implicit_second_order_map)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(solver={type(self.solver).__name__})"
@@ -223,6 +255,10 @@ class NewtonImplicitEuler(Stepper):
         self.solver = solver if solver is not None else DirectSolver()
         self.tol = tol
         self.max_iterations = max_iterations
+
+    # Newton converges in one iteration on linear problems: the same maps as the linearized step.
+    first_order_map = staticmethod(_implicit_first_order_map)
+    second_order_map = staticmethod(_implicit_second_order_map)
 
     def _converged(self, correction, value) -> bool:
         return bool(np.all(np.abs(correction) <= self.tol * (1.0 + np.abs(value))))

@@ -1,0 +1,88 @@
+"""The closed-form path for decoupled linear dynamics equals stepping substep by substep."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import integrator as lib
+from integrator.closed_form import affine_power
+
+#: Tolerance of the comparison: repeated squaring rounds differently from
+#: stepping, by a few ulps per squaring (log2 of the substep count).
+RTOL = 1e-11
+
+
+def test_affine_power_is_n_applications():
+    matrix, offset = ((0.9, 0.1), (-0.2, 0.95)), (0.3, -0.1)
+    z = np.array([1.0, 2.0])
+    stepped = z.copy()
+    for _ in range(37):
+        stepped = np.array(matrix) @ stepped + np.array(offset)
+    power, accumulated = affine_power(matrix, offset, 37)
+    np.testing.assert_allclose(np.array(power) @ z + np.array(accumulated), stepped, rtol=1e-13)
+
+
+FIRST_ORDER = ["explicit_euler", "implicit_euler", "implicit_euler_newton"]
+SECOND_ORDER = FIRST_ORDER + ["symplectic_euler"]
+
+
+FIRST_ORDER_CASES = [(1e3, 1e-4, 0.01), (1.0, 0.1, 1.0), (1e6, 1e-2, 1.0), (0.0, 1e-3, 0.05), (40.0, 0.0, 0.3)]
+
+
+@pytest.mark.parametrize("method, k, h, H", [
+    (method, *case) for method in FIRST_ORDER for case in FIRST_ORDER_CASES
+    # explicit Euler past h k = 2 diverges; its blow-up is tested on its own
+    if not (method == "explicit_euler" and case[1] * case[0] > 2)
+])
+def test_first_order_closed_form_equals_stepping(method, k, h, H):
+    dynamics = lib.ParticleOnLineFirstOrder(k=k, fx=2.0, fy=-3.0)
+    X0 = np.array([0.5, 0.25])
+    fast = lib.advance(dynamics, X0, lib.make_stepper(method), H, h)
+    slow = lib.advance(dynamics, X0, lib.make_stepper(method), H, h, closed_form=False)
+    assert (fast.path, slow.path, fast.substeps) == ("closed_form", "stepwise", slow.substeps)
+    np.testing.assert_allclose(fast.state, slow.state, rtol=RTOL, atol=1e-15)
+
+
+@pytest.mark.parametrize("method", SECOND_ORDER)
+@pytest.mark.parametrize("k, m, c, h, H", [(400.0, 1.0, 0.0, 1e-3, 0.05), (1e4, 2.0, 3.0, 1e-3, 0.1),
+                                           (0.0, 1.0, 0.5, 1e-2, 0.2), (25.0, 0.5, 0.0, 0.0, 0.01)])
+def test_second_order_closed_form_equals_stepping(method, k, m, c, h, H):
+    system = lib.MassSpringSystem(lib.particle_on_line_scene(k=k, m=m, c=c))
+    state = lib.SecondOrderState(np.array([0.1, 0.3]), np.array([-0.5, 1.0]))
+    dynamics = system.bind((1.5, -2.0))
+    fast = lib.advance(dynamics, state, lib.make_stepper(method), H, h)
+    slow = lib.advance(dynamics, state, lib.make_stepper(method), H, h, closed_form=False)
+    assert fast.path == "closed_form"
+    np.testing.assert_allclose(fast.state.x, slow.state.x, rtol=RTOL, atol=1e-14)
+    np.testing.assert_allclose(fast.state.v, slow.state.v, rtol=RTOL, atol=1e-14)
+
+
+def test_a_thousand_substeps_in_closed_form_match_stepping():
+    dynamics = lib.ParticleOnLineFirstOrder(k=1e3, fy=10.0)
+    fast = lib.advance(dynamics, np.array([0.0, 1.0]), lib.LinearizedImplicitEuler(), 1.0, 1e-3)
+    slow = lib.advance(dynamics, np.array([0.0, 1.0]), lib.LinearizedImplicitEuler(), 1.0, 1e-3, closed_form=False)
+    assert fast.substeps == 1000
+    np.testing.assert_allclose(fast.state, slow.state, rtol=RTOL)
+
+
+def test_coupled_scenes_take_the_stepwise_path():
+    positions = np.array([[0.0, 0.0], [1.2, 0.0]])
+    scene = lib.Scene(mass=np.ones(2), pinned=np.array([True, False]), dim=2,
+                      springs=lib.Springs.create([[0, 1]], 10.0, 1.0), handle=1)
+    system = lib.MassSpringSystem(scene)
+    result = lib.advance(system.bind((0.0, 1.0)), system.initial_state(positions), lib.LinearizedImplicitEuler(), 0.1, 0.01)
+    assert result.path == "stepwise"
+
+
+def test_a_slanted_penalty_line_couples_the_axes_and_takes_the_stepwise_path():
+    scene = lib.Scene(mass=np.ones(1), pinned=np.array([False]), dim=2, handle=0,
+                      penalty_lines=lib.PenaltyLines.create([0], [[0.0, 0.0]], [[1.0, 1.0]], [100.0]))
+    system = lib.MassSpringSystem(scene)
+    result = lib.advance(system.bind((0.0, 1.0)), system.initial_state([[0.0, 1.0]]), lib.LinearizedImplicitEuler(), 0.1, 0.01)
+    assert result.path == "stepwise"
+
+
+def test_closed_form_reports_an_explicit_blow_up():
+    with pytest.raises(lib.StepFailure, match="non-finite"):
+        lib.advance(lib.Decay(k=1e4), np.array([1.0]), lib.ExplicitEuler(), 10.0, 1e-2)
