@@ -90,10 +90,27 @@ class ParticleOnLine(SafeSlave):
 
         self._order = 1
         self._state = None
-        self._system_cache = None  # (k, m, c) -> MassSpringSystem, rebuilt when they change
+        # Derived from the tunable parameters, rebuilt in _checked_parameters when
+        # any of them changes (the one place that invalidates them).
+        self._parameters_seen = None   # the raw (k, h, method, m, c) last checked
+        self._checked = None           # (k, h, m, c, stepper, explicit) for them
+        self._system_cache = None      # (k, m, c) -> MassSpringSystem (order 2)
         self._warned_unstable = None
 
     # -- parameters ----------------------------------------------------
+    def _checked_parameters(self):
+        """``(k, h, m, c, stepper, explicit)``, re-checked and rebuilt only when a parameter changed."""
+        raw = (self.k, self.h, self.method, self.m, self.c)
+        if raw != self._parameters_seen or self._checked is None:
+            k, h, method, m, c = self._read_parameters()
+            stepper = make_stepper(method)
+            explicit = math.isfinite(stepper.stable_step_limit(self._order, 1.0))
+            self._checked = (k, h, m, c, stepper, explicit)
+            self._parameters_seen = raw
+            if self._order == 2 and (self._system_cache is None or self._system_cache[0] != (k, m, c)):
+                self._system_cache = ((k, m, c), MassSpringSystem(particle_on_line_scene(k=k, m=m, c=c)))
+        return self._checked
+
     def _read_parameters(self):
         """The tunable parameters, checked; raises ParameterError naming the culprit."""
         k = require_real("k", self.k, minimum=0.0, what=" (penalty stiffness, N/m)")
@@ -107,16 +124,11 @@ class ParticleOnLine(SafeSlave):
         return k, h, self.method, m, c
 
     def _read_inputs(self):
-        return (require_real("fx", self.fx, what=" (dragging force input, N)"),
-                require_real("fy", self.fy, what=" (dragging force input, N)"))
-
-    def _dynamics(self, k, m, c, fx, fy):
-        if self._order == 1:
-            return ParticleOnLineFirstOrder(k=k, fx=fx, fy=fy)
-        key = (k, m, c)
-        if self._system_cache is None or self._system_cache[0] != key:
-            self._system_cache = (key, MassSpringSystem(particle_on_line_scene(k=k, m=m, c=c)))
-        return self._system_cache[1].bind((fx, fy))
+        fx, fy = self.fx, self.fy
+        if type(fx) is float and type(fy) is float and math.isfinite(fx) and math.isfinite(fy):
+            return fx, fy  # the common case, without the formatting of require_real
+        return (require_real("fx", fx, what=" (dragging force input, N)"),
+                require_real("fy", fy, what=" (dragging force input, N)"))
 
     # -- lifecycle -----------------------------------------------------
     def initialize(self):
@@ -124,7 +136,8 @@ class ParticleOnLine(SafeSlave):
             raise ParameterError(f"`order` must be 1 or 2, got {self.order!r}.")
         self._order = int(self.order)
         start = [require_real(name, getattr(self, name), what=" (initial state)") for name in ("x0", "y0", "vx0", "vy0")]
-        k, h, method, m, c = self._read_parameters()
+        self._parameters_seen = self._checked = None
+        k = self._checked_parameters()[0]
         fx, fy = self._read_inputs()
         if self._order == 1:
             self._state = np.array(start[:2])
@@ -134,14 +147,16 @@ class ParticleOnLine(SafeSlave):
         self._publish(self._state, k, fx, fy)
 
     def advance(self, current_time, step_size):
-        k, h, method, m, c = self._read_parameters()
+        k, h, m, c, stepper, explicit = self._checked_parameters()
         fx, fy = self._read_inputs()
-        stepper = make_stepper(method)
-        substep = step_size / substep_count(step_size, h)
-        self._warn_if_unstable(stepper, k, h, m, c, substep)
+        if explicit:
+            self._warn_if_unstable(stepper, k, h, m, c, step_size / substep_count(step_size, h))
+        # order 1 inline: building the dynamics is most of this method's own cost
+        dynamics = ParticleOnLineFirstOrder(k, fx, fy) if self._order == 1 else self._system_cache[1].bind((fx, fy))
         try:
-            result = advance(self._dynamics(k, m, c, fx, fy), self._state, stepper, step_size, h)
+            result = advance(dynamics, self._state, stepper, step_size, h)
         except StepFailure as failure:
+            substep = step_size / substep_count(step_size, h)
             raise StepFailure(f"{failure}{self._stability_note(stepper, k, m, c, substep)}") from None
         # Only now, with the step complete and finite, is the state replaced.
         self._state = result.state
@@ -150,11 +165,11 @@ class ParticleOnLine(SafeSlave):
 
     def _publish(self, state, k, fx, fy):
         if self._order == 1:
-            self.x, self.y = float(state[0]), float(state[1])
+            self.x, self.y = state.tolist()
             self.vx, self.vy = fx, fy - k * self.y
         else:
-            self.x, self.y = float(state.x[0]), float(state.x[1])
-            self.vx, self.vy = float(state.v[0]), float(state.v[1])
+            self.x, self.y = state.x.tolist()
+            self.vx, self.vy = state.v.tolist()
         self.constraint_error = abs(self.y)
 
     # -- FMU state -----------------------------------------------------
@@ -191,7 +206,8 @@ class ParticleOnLine(SafeSlave):
         def apply():
             self._order, self._state = order, state
             self._warned_unstable = None if warned is None else tuple(warned)
-            self._system_cache = None  # derived from (k, m, c): rebuilt at the next step
+            # derived from the parameters: rebuilt at the next step
+            self._parameters_seen = self._checked = self._system_cache = None
 
         return apply
 

@@ -13,7 +13,7 @@ adding ``h`` repeatedly, so they do not drift over long runs.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -42,8 +42,7 @@ def substep_count(H: float, h: float) -> int:
     return max(1, math.ceil(ratio * (1.0 - SUBSTEP_RTOL)))
 
 
-@dataclass(frozen=True)
-class AdvanceResult:
+class AdvanceResult(NamedTuple):
     """A state after an interval, with the work it took and the path that ran.
 
     ``path`` is ``"closed_form"`` (decoupled linear dynamics: all substeps as
@@ -89,11 +88,10 @@ def advance(dynamics, state, stepper, H: float, h: float, *, closed_form: bool =
     n = substep_count(H, h)
     dt = H / n
     if closed_form:
-        with np.errstate(over="ignore", invalid="ignore"):
-            jumped = advance_closed_form(dynamics, state, stepper, dt, n)
+        jumped = advance_closed_form(dynamics, state, stepper, dt, n)
+        if jumped is False:
+            raise StepFailure(f"{stepper.name} produced a non-finite state within {n} substeps of {dt:g} s")
         if jumped is not None:
-            if not is_finite_state(jumped):
-                raise StepFailure(f"{stepper.name} produced a non-finite state within {n} substeps of {dt:g} s")
             return AdvanceResult(jumped, n, 0, 0, "closed_form")
     linear_iterations = newton_iterations = 0
     current = state

@@ -1,91 +1,153 @@
-"""Closed-form advance of decoupled linear systems: ``n`` substeps for the price of ``log2 n``.
+"""Closed-form advance of decoupled linear systems: the cost does not grow with the substep count.
 
 The particle on a line is two independent scalar equations (first order,
 ``X' = [fx, fy - k y]``) or two independent 2x2 systems (second order, one
-per axis, ``m p'' = b + kappa p + gamma v``). With the input held over a
+per axis, ``m p'' = b + kappa p + gamma v``). With the input ``b`` held over a
 communication step each is linear time-invariant, so every stepper here is an
-affine map ``z -> S z + d`` per substep and ``n`` substeps are the affine map
-raised to the ``n``-th power, computed by repeated squaring of the augmented
-matrix ``[[S, d], [0, 1]]``. This is the exact result of stepping ``n``
-times (up to round-off, ~``log2 n`` ulps), without numpy/scipy per-call
-overhead: plain Python floats, a few hundred nanoseconds per operation.
+affine map per substep and ``n`` substeps are that map's ``n``-th power:
+
+* first order, ``X -> a X + c b``: ``X_n = X* + a^n (X0 - X*)`` with the fixed
+  point ``X* = -b / lam`` (every consistent one-step method keeps the ODE's
+  equilibrium on a linear problem); ``a^n - 1`` is computed as
+  ``expm1(n log1p(a - 1))`` from an ``a - 1`` the stepper gives without
+  cancellation, so tiny ``h lam`` loses no digits;
+* second order, ``z -> S z + b e`` with ``z = (p, v)``: ``z_n = S^n z + b G_n``,
+  ``G_n = (I + S + ... + S^(n-1)) e``, by repeated squaring (exact up to
+  ~``log2 n`` ulps).
+
+The powered maps depend on the step, the substep count and the coefficients,
+not on the state or the input, so they are memoised (:func:`functools.lru_cache`,
+keys are exactly their arguments: nothing to invalidate): a run with unchanged
+parameters pays for the powers once. Plain Python floats throughout, no
+numpy/scipy per-call overhead.
 
 A dynamics object offers this path through ``decoupled_modes()``, returning
-``("first", [(lam, b), ...])`` (``X_i' = lam X_i + b``) or
-``("second", [(kappa, gamma, m, b), ...])`` (one entry per degree of freedom,
-``m = None`` for a pinned one); a stepper
-through ``first_order_map(h, lam, b)`` and ``second_order_map(h, kappa,
-gamma, m, b)``. :func:`advance_closed_form` combines them.
+``("first", rates, inputs)`` with tuples ``rates[i] = lam``, ``inputs[i] = b``
+(``X_i' = lam X_i + b``), or ``("second", coefficients, inputs)`` with
+``coefficients[i] = (kappa, gamma, m)`` (``m = None`` for a pinned dof) and
+``inputs[i] = b``; a stepper through ``first_order_map(h, lam) -> (a - 1, c)``
+and ``second_order_map(h, kappa, gamma, m) -> (S, e)``. The coefficient tuples
+are the cache keys, the inputs are not.
 """
 
 from __future__ import annotations
 
+import math
+from functools import lru_cache
+
 import numpy as np
 
-Matrix = tuple  # row-major tuple of tuples of floats
+#: Distinct (method, step, substeps, coefficients) combinations remembered.
+POWER_CACHE_SIZE = 512
 
 
-def _matmul(a: Matrix, b: Matrix) -> Matrix:
-    size = len(a)
-    return tuple(
-        tuple(sum(a[i][k] * b[k][j] for k in range(size)) for j in range(size)) for i in range(size)
-    )
+def _compose(first, second):
+    """Affine maps on R^2 as ``((s00, s01, s10, s11), (d0, d1))``: ``first`` after ``second``."""
+    (a00, a01, a10, a11), (p0, p1) = first
+    (b00, b01, b10, b11), (q0, q1) = second
+    return ((a00 * b00 + a01 * b10, a00 * b01 + a01 * b11, a10 * b00 + a11 * b10, a10 * b01 + a11 * b11),
+            (a00 * q0 + a01 * q1 + p0, a10 * q0 + a11 * q1 + p1))
 
 
-def affine_power(matrix: Matrix, offset: tuple, n: int) -> tuple[Matrix, tuple]:
-    """``(S^n, (I + S + ... + S^(n-1)) d)``: ``n`` applications of ``z -> S z + d`` at once.
+def affine_power(matrix, offset, n: int):
+    """``(S^n, (I + S + ... + S^(n-1)) d)``: ``n`` applications of ``z -> S z + d`` on R^2 at once.
 
     Parameters
     ----------
-    matrix : tuple of tuples, shape (m, m)
-    offset : tuple, shape (m,)
+    matrix : ((s00, s01), (s10, s11))
+    offset : (d0, d1)
     n : int, >= 1
     """
-    m = len(matrix)
-    augmented = tuple(tuple(matrix[i]) + (offset[i],) for i in range(m)) + (tuple([0.0] * m) + (1.0,),)
+    power = ((matrix[0][0], matrix[0][1], matrix[1][0], matrix[1][1]), (offset[0], offset[1]))
     result = None
-    power = augmented
     while n:
         if n & 1:
-            result = power if result is None else _matmul(result, power)
+            result = power if result is None else _compose(result, power)
         n >>= 1
         if n:
-            power = _matmul(power, power)
-    return tuple(row[:m] for row in result[:m]), tuple(row[m] for row in result[:m])
+            power = _compose(power, power)
+    (s00, s01, s10, s11), d = result
+    return ((s00, s01), (s10, s11)), d
 
 
-def advance_scalar(a: float, c: float, z: float, n: int) -> float:
-    """``n`` applications of ``z -> a z + c`` (first-order dof)."""
-    (an,), (cn,) = affine_power(((a,),), (c,), n)
-    return an[0] * z + cn
+def _first_order_power(step_map, dt, n, lam):
+    """``(a^n, a^n - 1, a - 1, c)`` of ``X -> a X + c b`` (OverflowError when ``a^n`` overflows).
+
+    Both ``a^n`` and ``a^n - 1`` are kept, each accurate to round-off: the
+    first for decay towards the fixed point, the second for slow change.
+    """
+    a_minus_1, c = step_map(dt, lam)
+    if a_minus_1 > -1.0:
+        exponent = n * math.log1p(a_minus_1)
+        power, growth = math.exp(exponent), math.expm1(exponent)
+    else:  # a <= 0: explicit Euler past h k = 1, oscillating
+        power = (1.0 + a_minus_1) ** n
+        growth = power - 1.0
+    return power, growth, a_minus_1, c
+
+
+@lru_cache(maxsize=POWER_CACHE_SIZE)
+def _first_order_powers(step_map, dt, n, rates):
+    return tuple(_first_order_power(step_map, dt, n, lam) for lam in rates)
+
+
+@lru_cache(maxsize=POWER_CACHE_SIZE)
+def _second_order_powers(step_map, dt, n, coefficients):
+    powers = []
+    for kappa, gamma, mass in coefficients:
+        if mass is None:  # a pinned dof does not move
+            powers.append(None)
+            continue
+        ((s00, s01), (s10, s11)), (g0, g1) = affine_power(*step_map(dt, kappa, gamma, mass), n)
+        powers.append((s00, s01, s10, s11, g0, g1))
+    return tuple(powers)
 
 
 def advance_closed_form(dynamics, state, stepper, dt: float, n: int):
-    """Advance a decoupled linear ``dynamics`` by ``n`` substeps of ``dt``; returns the new state.
+    """Advance a decoupled linear ``dynamics`` by ``n`` substeps of ``dt``.
 
-    Returns ``None`` when the dynamics or the stepper do not offer the path.
+    Returns the new state, ``None`` when the dynamics or the stepper do not
+    offer the path, or ``False`` when the result is not finite.
     """
     modes = getattr(dynamics, "decoupled_modes", None)
     found = modes() if modes is not None else None
     if found is None:
         return None
-    kind, coefficients = found
-    if kind == "first":
-        step_map = getattr(stepper, "first_order_map", None)
+    kind, coefficients, inputs = found
+    isfinite = math.isfinite
+    try:
+        if kind == "first":
+            step_map = getattr(stepper, "first_order_map", None)
+            if step_map is None:
+                return None
+            new = state.copy()  # cheaper than building an array from a list
+            for dof, (value, b, (power, growth, a_minus_1, c)) in enumerate(zip(
+                    state.tolist(), inputs, _first_order_powers(step_map, dt, n, coefficients))):
+                if a_minus_1 == 0.0:  # lam = 0: the rate is constant
+                    value += n * c * b
+                else:
+                    fixed_point = -c * b / a_minus_1
+                    if -0.5 < power < 0.5:  # mostly decayed: X* + a^n (X0 - X*)
+                        value = fixed_point + power * (value - fixed_point)
+                    else:  # mostly kept: X0 + (a^n - 1)(X0 - X*)
+                        value += growth * (value - fixed_point)
+                if not isfinite(value):
+                    return False
+                new[dof] = value
+            return new
+        step_map = getattr(stepper, "second_order_map", None)
         if step_map is None:
             return None
-        values = [float(v) for v in state]
-        return np.array([advance_scalar(*step_map(dt, lam, b), value, n) for value, (lam, b) in zip(values, coefficients)])
-    step_map = getattr(stepper, "second_order_map", None)
-    if step_map is None:
-        return None
-    positions, velocities = [float(p) for p in state.x], [float(v) for v in state.v]
-    for dof, (kappa, gamma, mass, b) in enumerate(coefficients):
-        if mass is None:  # a pinned dof does not move
-            continue
-        matrix, offset = step_map(dt, kappa, gamma, mass, b)
-        sn, dn = affine_power(matrix, offset, n)
-        p, v = positions[dof], velocities[dof]
-        positions[dof] = sn[0][0] * p + sn[0][1] * v + dn[0]
-        velocities[dof] = sn[1][0] * p + sn[1][1] * v + dn[1]
+        positions, velocities = state.x.tolist(), state.v.tolist()
+        for dof, (b, powered) in enumerate(zip(inputs, _second_order_powers(step_map, dt, n, coefficients))):
+            if powered is None:
+                continue
+            s00, s01, s10, s11, g0, g1 = powered
+            p, v = positions[dof], velocities[dof]
+            p, v = s00 * p + s01 * v + b * g0, s10 * p + s11 * v + b * g1
+            if not (isfinite(p) and isfinite(v)):
+                return False
+            positions[dof], velocities[dof] = p, v
+    except OverflowError:
+        return False
     return type(state)(np.array(positions), np.array(velocities))

@@ -7,12 +7,13 @@ These are the slides' examples. A first-order system is any object with
 * ``jacobian(X) -> scipy.sparse matrix, shape (size, size)``.
 
 Systems are immutable: an input (the dragging force) or a parameter change
-makes a new, cheap object.
+makes a new, cheap object (a NamedTuple: built in a fraction of a microsecond,
+which matters when an FMU builds one per communication step).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -29,8 +30,7 @@ def gershgorin_rate(jacobian) -> float:
     return float(row_sums.max()) if row_sums.size else 0.0
 
 
-@dataclass(frozen=True)
-class Decay:
+class Decay(NamedTuple):
     """Scalar decay ``x' = -k x`` (the slides' and Dahlquist's test equation).
 
     Exact solution ``x(t) = x0 exp(-k t)``.
@@ -48,14 +48,13 @@ class Decay:
 
     def decoupled_modes(self):
         """``X' = lam X + b`` per dof, for the closed-form path."""
-        return "first", [(-self.k, 0.0)]
+        return "first", (-self.k,), (0.0,)
 
     def exact(self, X0: np.ndarray, t: float) -> np.ndarray:
         return X0 * np.exp(-self.k * t)
 
 
-@dataclass(frozen=True)
-class ParticleOnLineFirstOrder:
+class ParticleOnLineFirstOrder(NamedTuple):
     """The slides' particle-on-line in first-order form, ``X = [x, y]``.
 
     ``X' = f(X) = [fx, fy - k y]``: the dragging force moves the particle
@@ -80,7 +79,7 @@ class ParticleOnLineFirstOrder:
 
     def decoupled_modes(self):
         """``X' = lam X + b`` per dof, for the closed-form path: two independent scalar equations."""
-        return "first", [(0.0, self.fx), (-self.k, self.fy)]
+        return "first", (0.0, -self.k), (self.fx, self.fy)
 
     def exact(self, X0: np.ndarray, t: float) -> np.ndarray:
         if self.k == 0:

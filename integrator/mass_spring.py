@@ -180,7 +180,7 @@ class MassSpringSystem:
         self.decoupled = self._decoupled_coefficients()
 
     def _decoupled_coefficients(self):
-        """Per-dof ``(kappa, gamma, constant force)`` when every dof evolves on its own, else None.
+        """``((kappa, gamma, m) per dof, constant force per dof)`` when every dof evolves on its own, else None.
 
         True without springs when each penalty line runs along a coordinate
         axis (its projector is diagonal): the force on a dof then depends only
@@ -204,8 +204,9 @@ class MassSpringSystem:
                 kappa[dofs] -= p.stiffness[line] * diagonal
                 constant[dofs] += p.stiffness[line] * diagonal * p.points[line]
         pinned = np.repeat(scene.pinned, scene.dim)
-        return [(float(kp), -scene.linear_damping, None if pin else float(m), float(c))
-                for kp, m, c, pin in zip(kappa, self.mass_per_dof, constant, pinned)]
+        coefficients = tuple((float(kp), -float(scene.linear_damping), None if pin else float(m))
+                             for kp, m, pin in zip(kappa, self.mass_per_dof, pinned))
+        return coefficients, tuple(constant.tolist())
 
     def initial_state(self, positions, velocities=None) -> SecondOrderState:
         shape = (self.scene.n_particles, self.scene.dim)
@@ -296,15 +297,19 @@ class BoundMassSpring:
         return self.system.evaluate(x, v, self.drag)
 
     def decoupled_modes(self):
-        """Per-dof ``(kappa, gamma, m, b)`` of ``m p'' = b + kappa p + gamma v`` for the closed-form path."""
-        coefficients = self.system.decoupled
-        if coefficients is None:
+        """Per-dof ``(kappa, gamma, m)`` and ``b`` of ``m p'' = b + kappa p + gamma v``, for the closed-form path."""
+        decoupled = self.system.decoupled
+        if decoupled is None:
             return None
+        coefficients, constant = decoupled
         scene = self.system.scene
-        drag = np.zeros(self.system.ndof)
-        if self.drag is not None and scene.handle is not None:
-            drag[scene.handle * scene.dim:(scene.handle + 1) * scene.dim] = self.drag
-        return "second", [(kappa, gamma, m, b + float(f)) for (kappa, gamma, m, b), f in zip(coefficients, drag)]
+        if self.drag is None or scene.handle is None:
+            return "second", coefficients, constant
+        inputs = list(constant)
+        first = scene.handle * scene.dim
+        for axis, force in enumerate(self.drag.tolist()):
+            inputs[first + axis] += force
+        return "second", coefficients, inputs
 
     def angular_rate(self, state: SecondOrderState) -> float:
         """Upper bound on the fastest angular frequency ``sqrt(|eig(M^-1 df/dx)|)``.

@@ -19,7 +19,7 @@ Contract of a stepper (what a subclass implements):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -34,8 +34,7 @@ NEWTON_MAXITER = 20
 NEWTON_TOL = 1e-10
 
 
-@dataclass(frozen=True)
-class StepStats:
+class StepStats(NamedTuple):
     """Work done by one step."""
 
     linear_iterations: int = 0
@@ -109,13 +108,14 @@ class ExplicitEuler(Stepper):
         return SecondOrderState(state.x + h * state.v, state.v + dv), StepStats()
 
     @staticmethod
-    def first_order_map(h, lam, b):
-        return 1.0 + h * lam, h * b
+    def first_order_map(h, lam):
+        # X1 = X0 + h (lam X0 + b) = a X0 + c b:  (a - 1, c)
+        return h * lam, h
 
     @staticmethod
-    def second_order_map(h, kappa, gamma, m, b):
+    def second_order_map(h, kappa, gamma, m):
         # p1 = p + h v;  v1 = v + h (b + kappa p + gamma v) / m
-        return ((1.0, h), (h * kappa / m, 1.0 + h * gamma / m)), (0.0, h * b / m)
+        return ((1.0, h), (h * kappa / m, 1.0 + h * gamma / m)), (0.0, h / m)
 
     def stable_step_limit(self, order, rate, damping_ratio=0.0):
         if rate == 0:
@@ -155,9 +155,9 @@ class SymplecticEuler(Stepper):
         return SecondOrderState(state.x + h * v1, v1), StepStats()
 
     @staticmethod
-    def second_order_map(h, kappa, gamma, m, b):
+    def second_order_map(h, kappa, gamma, m):
         # v1 = v + h (b + kappa p + gamma v) / m;  p1 = p + h v1
-        a_p, a_v, a_b = h * kappa / m, 1.0 + h * gamma / m, h * b / m
+        a_p, a_v, a_b = h * kappa / m, 1.0 + h * gamma / m, h / m
         return ((1.0 + h * a_p, h * a_v), (a_p, a_v)), (h * a_b, a_b)
 
     def stable_step_limit(self, order, rate, damping_ratio=0.0):
@@ -165,16 +165,16 @@ class SymplecticEuler(Stepper):
         return 2.0 / rate if rate > 0 else math.inf
 
 
-def _implicit_first_order_map(h, lam, b):
-    # X1 = X0 + h (lam X1 + b)
+def _implicit_first_order_map(h, lam):
+    # X1 = X0 + h (lam X1 + b) = a X0 + c b with a = 1 / (1 - h lam):  (a - 1, c), a - 1 without cancellation
     denominator = 1.0 - h * lam
-    return 1.0 / denominator, h * b / denominator
+    return h * lam / denominator, h / denominator
 
 
-def _implicit_second_order_map(h, kappa, gamma, m, b):
+def _implicit_second_order_map(h, kappa, gamma, m):
     # (m - h gamma - h^2 kappa) dv = h (b + kappa p + (gamma + h kappa) v); v1 = v + dv; p1 = p + h v1
     a = m - h * gamma - h * h * kappa
-    v_p, v_v, v_b = h * kappa / a, 1.0 + h * (gamma + h * kappa) / a, h * b / a
+    v_p, v_v, v_b = h * kappa / a, 1.0 + h * (gamma + h * kappa) / a, h / a
     return ((1.0 + h * v_p, h * v_v), (v_p, v_v)), (h * v_b, v_b)
 
 

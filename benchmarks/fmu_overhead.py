@@ -1,0 +1,130 @@
+"""Benchmarks of ParticleOnLine's cost, as ratios against baselines measured in the same run.
+
+1. FMU overhead: ParticleOnLine (implicit Euler, one substep per communication step)
+   against a no-op pythonfmu FMU with the same variables, both driven by
+   fmpy.simulate_fmu over 20 000 communication steps (goal: at most 1.3x).
+2. Substeps: 1000 substeps per communication step against one (goal: at most 2x).
+3. Closed-form path against the generic sparse path of the library on the particle
+   (goal: at least 100x).
+
+Timing: a warm-up run, then the median of repeated runs, alternating contestants.
+Writes JSON (default out/bench_fmu_overhead.json) and prints a table.
+
+Usage: python benchmarks/fmu_overhead.py [--repeats 5] [--steps 20000] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import build_fmu  # noqa: E402
+import integrator as lib  # noqa: E402
+
+
+def median_time(function, repeats: int) -> float:
+    function()  # warm-up
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def build(dest: Path) -> tuple[Path, Path]:
+    from pythonfmu import FmuBuilder
+
+    particle = build_fmu.build("ParticleOnLine", dest)
+    noop = FmuBuilder.build_FMU(ROOT / "benchmarks" / "noop_slave.py", dest=dest / "NoOpParticle.fmu")
+    return particle, noop
+
+
+def fmpy_run(fmu: Path, steps: int, **start_values):
+    from fmpy import simulate_fmu
+
+    interval = 1e-3
+    return lambda: simulate_fmu(str(fmu), stop_time=steps * interval, output_interval=interval,
+                                start_values=start_values)
+
+
+def machine() -> str:
+    import os
+
+    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--steps", type=int, default=20_000, help="communication steps per FMU run")
+    parser.add_argument("--out", type=Path, default=ROOT / "out" / "bench_fmu_overhead.json")
+    args = parser.parse_args(argv)
+
+    results = {"machine": machine(), "steps": args.steps, "repeats": args.repeats, "benchmarks": []}
+
+    def record(name, contestant, baseline, goal, *, higher_is_better=False):
+        ratio = contestant / baseline if not higher_is_better else baseline / contestant
+        met = ratio >= goal if higher_is_better else ratio <= goal
+        results["benchmarks"].append(dict(name=name, seconds=contestant, baseline_seconds=baseline, ratio=ratio,
+                                          goal=goal, goal_kind="at least" if higher_is_better else "at most", met=met))
+
+    with tempfile.TemporaryDirectory() as tmp:
+        particle, noop = build(Path(tmp))
+        one_substep = dict(k=1000.0, h=0.0, method="implicit_euler", fy=10.0)
+        # alternate the contestants so that drift of a shared machine hits both
+        t_noop, t_particle = [], []
+        for _ in range(args.repeats):
+            t_noop.append(median_time(fmpy_run(noop, args.steps), 1))
+            t_particle.append(median_time(fmpy_run(particle, args.steps, **one_substep), 1))
+        record("FMU overhead: ParticleOnLine vs no-op FMU (simulate_fmu, 1 substep/step)",
+               statistics.median(t_particle), statistics.median(t_noop), 1.3)
+
+        many = dict(one_substep, h=1e-6)  # 1000 substeps of a 1 ms communication step
+        t_many, t_one = [], []
+        for _ in range(args.repeats):
+            t_one.append(median_time(fmpy_run(particle, args.steps // 4, **one_substep), 1))
+            t_many.append(median_time(fmpy_run(particle, args.steps // 4, **many), 1))
+        record("Substeps: 1000 vs 1 substep per communication step (simulate_fmu)",
+               statistics.median(t_many), statistics.median(t_one), 2.0)
+
+    for order in (1, 2):
+        if order == 1:
+            dynamics, state = lib.ParticleOnLineFirstOrder(k=1e3, fy=10.0), np.array([0.0, 0.0])
+        else:
+            system = lib.MassSpringSystem(lib.particle_on_line_scene(k=1e3))
+            dynamics, state = system.bind((0.0, 10.0)), lib.SecondOrderState(np.zeros(2), np.zeros(2))
+        stepper = lib.LinearizedImplicitEuler()
+        for substeps in (1, 100):
+            closed = median_time(lambda: [lib.advance(dynamics, state, stepper, 1e-3, 1e-3 / substeps) for _ in range(200)],
+                                 args.repeats)
+            generic = median_time(
+                lambda: [lib.advance(dynamics, state, stepper, 1e-3, 1e-3 / substeps, closed_form=False) for _ in range(20)],
+                args.repeats) * 10
+            record(f"Closed form vs generic sparse path, order {order}, {substeps} substep(s) (library)",
+                   closed, generic, 100.0, higher_is_better=True)
+
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=2))
+    print(f"machine: {results['machine']}")
+    print(f"{'benchmark':<78} {'ratio':>9} {'goal':>12} {'met':>5}")
+    for b in results["benchmarks"]:
+        print(f"{b['name']:<78} {b['ratio']:>8.2f}x {b['goal_kind'] + ' ' + format(b['goal'], 'g') + 'x':>12} "
+              f"{'yes' if b['met'] else 'NO':>5}")
+    print(f"written to {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
