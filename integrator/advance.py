@@ -46,14 +46,16 @@ class AdvanceResult(NamedTuple):
     """A state after an interval, with the work it took and the path that ran.
 
     ``path`` is ``"closed_form"`` (decoupled linear dynamics: all substeps as
-    one affine map) or ``"stepwise"`` (one stepper call per substep).
+    one affine map) or, stepping substep by substep, the linear-solve path of
+    the last substep (:class:`~integrator.steppers.StepStats`: ``"explicit"``,
+    ``"dense"``, ``"sparse_lu"``, ``"cg"``, ``"factorized_once"``).
     """
 
     state: object
     substeps: int
     linear_iterations: int
     newton_iterations: int
-    path: str = "stepwise"
+    path: str = "explicit"
 
 
 def is_finite_state(state) -> bool:
@@ -94,6 +96,7 @@ def advance(dynamics, state, stepper, H: float, h: float, *, closed_form: bool =
         if jumped is not None:
             return AdvanceResult(jumped, n, 0, 0, "closed_form")
     linear_iterations = newton_iterations = 0
+    path = "explicit"
     current = state
     for substep in range(n):
         try:
@@ -109,13 +112,14 @@ def advance(dynamics, state, stepper, H: float, h: float, *, closed_form: bool =
             ) from None
         linear_iterations += stats.linear_iterations
         newton_iterations += stats.newton_iterations
+        path = stats.solver
         if not is_finite_state(current):
             raise StepFailure(
                 f"{stepper.name} produced a non-finite state at substep {substep + 1} of {n} (step {dt:g} s)",
                 linear_iterations=linear_iterations,
                 newton_iterations=newton_iterations,
             )
-    return AdvanceResult(current, n, linear_iterations, newton_iterations)
+    return AdvanceResult(current, n, linear_iterations, newton_iterations, path)
 
 
 def simulate(dynamics, state, stepper, *, t_end: float, interval: float, h: float):

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from . import forces as F
 from .first_order import gershgorin_rate
@@ -152,11 +153,61 @@ class SecondOrderState:
 
 @dataclass(frozen=True)
 class ForceEvaluation:
-    """``f`` (shape ``(ndof,)``) and the sparse Jacobians ``df/dx``, ``df/dv``."""
+    """``f`` (shape ``(ndof,)``) and the sparse Jacobians ``df/dx``, ``df/dv``.
+
+    ``dfdx_values`` and ``dfdv_values`` are the Jacobians' values on the
+    system's fixed sparsity pattern (:class:`SparsityPattern`), from which the
+    implicit system matrix is formed without sparse arithmetic.
+    """
 
     f: np.ndarray
     dfdx: sp.csr_matrix
     dfdv: sp.csr_matrix
+    dfdx_values: np.ndarray | None = None
+    dfdv_values: np.ndarray | None = None
+
+
+class SparsityPattern:
+    """The CSR structure shared by ``df/dx``, ``df/dv`` and the implicit system matrix.
+
+    Fixed by the topology (springs, penalty lines, damping), it is computed
+    once: every COO triplet the force kernels emit gets the index of its CSR
+    slot (``scatter``), so assembling a step's matrices is one ``bincount``
+    per matrix, with no COO-to-CSR conversion. The pattern includes the
+    diagonal (for the mass matrix) and a restriction to the free dofs.
+    """
+
+    def __init__(self, ndof: int, rows: np.ndarray, cols: np.ndarray, free_dofs: np.ndarray):
+        diagonal = np.arange(ndof)
+        keys = np.unique(np.concatenate([rows * ndof + cols, diagonal * ndof + diagonal]))
+        self.ndof = ndof
+        self.nnz = keys.size
+        pattern_rows, self.indices = np.divmod(keys, ndof)
+        self.indptr = np.searchsorted(pattern_rows, np.arange(ndof + 1))
+        self._keys = keys
+        self.diagonal = np.searchsorted(keys, diagonal * ndof + diagonal)
+        # restriction to the free dofs: which slots survive, and their new CSR structure
+        is_free = np.zeros(ndof, dtype=bool)
+        is_free[free_dofs] = True
+        new_index = np.full(ndof, -1)
+        new_index[free_dofs] = np.arange(free_dofs.size)
+        self.free_slots = np.flatnonzero(is_free[pattern_rows] & is_free[self.indices])
+        free_rows = new_index[pattern_rows[self.free_slots]]
+        self.free_indices = new_index[self.indices[self.free_slots]]
+        self.free_indptr = np.searchsorted(free_rows, np.arange(free_dofs.size + 1))
+        self.n_free = free_dofs.size
+
+    def scatter(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """CSR slot of each ``(row, col)`` triplet (all must lie in the pattern)."""
+        return np.searchsorted(self._keys, rows * self.ndof + cols)
+
+    def matrix(self, values: np.ndarray) -> sp.csr_matrix:
+        return sp.csr_matrix((values, self.indices, self.indptr), shape=(self.ndof, self.ndof))
+
+    def free_matrix(self, values: np.ndarray) -> sp.csr_matrix:
+        """The matrix with these full-pattern values, restricted to the free dofs."""
+        return sp.csr_matrix((values[self.free_slots], self.free_indices, self.free_indptr),
+                             shape=(self.n_free, self.n_free))
 
 
 class MassSpringSystem:
@@ -172,12 +223,42 @@ class MassSpringSystem:
     #: (a Python loop per dof: cheaper than numpy below this size).
     CLOSED_FORM_MAX_DOFS = 8
 
+    #: Factorizations of a constant system matrix kept per step size.
+    MAX_CACHED_FACTORIZATIONS = 8
+
     def __init__(self, scene: Scene):
+        # Everything derived from the scene is computed here: a changed
+        # stiffness, mass, step topology makes a new scene and so a new system,
+        # which is the one place the derived data are invalidated.
         self.scene = scene
         self.ndof = scene.n_particles * scene.dim
         self.mass_per_dof = np.repeat(scene.mass, scene.dim)
         self.free_dofs = np.flatnonzero(~np.repeat(scene.pinned, scene.dim))
         self.decoupled = self._decoupled_coefficients()
+        self.linear = self._has_constant_jacobians()
+        zeros = np.zeros(self.ndof)
+        terms = self.force_terms(zeros, zeros)
+        dfdx_parts = [t.dfdx for t in terms if t.dfdx is not None]
+        dfdv_parts = [t.dfdv for t in terms if t.dfdv is not None]
+        rows = np.concatenate([p.rows for p in dfdx_parts + dfdv_parts] or [np.empty(0, dtype=np.int64)])
+        cols = np.concatenate([p.cols for p in dfdx_parts + dfdv_parts] or [np.empty(0, dtype=np.int64)])
+        self.pattern = SparsityPattern(self.ndof, rows, cols, self.free_dofs)
+        self._dfdx_scatter = self._scatter(dfdx_parts)
+        self._dfdv_scatter = self._scatter(dfdv_parts)
+        self._mass_values = np.zeros(self.pattern.nnz)
+        self._mass_values[self.pattern.diagonal] = self.mass_per_dof
+        self._factorizations: dict[float, object] = {}
+
+    def _scatter(self, parts):
+        if not parts:
+            return None
+        return self.pattern.scatter(np.concatenate([p.rows for p in parts]), np.concatenate([p.cols for p in parts]))
+
+    def _has_constant_jacobians(self) -> bool:
+        """Linear forces only: zero-rest-length undamped springs, penalty lines, linear damping, gravity."""
+        springs = self.scene.springs
+        return springs is None or not springs.pairs.size or bool(
+            np.all(springs.rest_length == 0) and np.all(springs.damping == 0))
 
     def _decoupled_coefficients(self):
         """``((kappa, gamma, m) per dof, constant force per dof)`` when every dof evolves on its own, else None.
@@ -240,17 +321,33 @@ class MassSpringSystem:
         f = np.zeros(self.ndof)
         for term in terms:
             f += term.force.ravel()
-        return ForceEvaluation(f, self._assemble(t.dfdx for t in terms), self._assemble(t.dfdv for t in terms))
+        dfdx = self._values(self._dfdx_scatter, [t.dfdx for t in terms if t.dfdx is not None])
+        dfdv = self._values(self._dfdv_scatter, [t.dfdv for t in terms if t.dfdv is not None])
+        return ForceEvaluation(f, self.pattern.matrix(dfdx), self.pattern.matrix(dfdv), dfdx, dfdv)
 
-    def _assemble(self, parts) -> sp.csr_matrix:
-        parts = [p for p in parts if p is not None]
-        if not parts:
-            return sp.csr_matrix((self.ndof, self.ndof))
-        rows = np.concatenate([p.rows for p in parts])
-        cols = np.concatenate([p.cols for p in parts])
+    def _values(self, scatter, parts) -> np.ndarray:
+        """Sum the triplet values into the pattern's slots (duplicates add up: blocks overlap)."""
+        if scatter is None:
+            return np.zeros(self.pattern.nnz)
         values = np.concatenate([p.values for p in parts])
-        # COO -> CSR sums duplicate entries, which is how blocks add up.
-        return sp.csr_matrix((values, (rows, cols)), shape=(self.ndof, self.ndof))
+        return np.bincount(scatter, weights=values, minlength=self.pattern.nnz)
+
+    def system_values(self, evaluation: ForceEvaluation, h: float) -> np.ndarray:
+        """Values of ``M - h df/dv - h^2 df/dx`` on the pattern."""
+        return self._mass_values - h * evaluation.dfdv_values - (h * h) * evaluation.dfdx_values
+
+    def factorized_system(self, evaluation: ForceEvaluation, h: float):
+        """SuperLU factors of the (constant) free-dof system matrix for step ``h``, computed once.
+
+        Only for linear scenes, whose matrix does not depend on the state.
+        """
+        factors = self._factorizations.get(h)
+        if factors is None:
+            if len(self._factorizations) >= self.MAX_CACHED_FACTORIZATIONS:
+                self._factorizations.clear()
+            matrix = self.pattern.free_matrix(self.system_values(evaluation, h)).tocsc()
+            factors = self._factorizations[h] = spla.splu(matrix)
+        return factors
 
     def energy(self, state: SecondOrderState) -> tuple[float, float]:
         """Kinetic and potential energy (springs, penalty lines, gravity), J."""
@@ -295,6 +392,19 @@ class BoundMassSpring:
 
     def evaluate(self, x: np.ndarray, v: np.ndarray) -> ForceEvaluation:
         return self.system.evaluate(x, v, self.drag)
+
+    @property
+    def linear(self) -> bool:
+        return self.system.linear
+
+    def system_values(self, evaluation, h):
+        return self.system.system_values(evaluation, h)
+
+    def free_system_matrix(self, evaluation, h):
+        return self.system.pattern.free_matrix(self.system.system_values(evaluation, h))
+
+    def factorized_system(self, evaluation, h):
+        return self.system.factorized_system(evaluation, h)
 
     def decoupled_modes(self):
         """Per-dof ``(kappa, gamma, m)`` and ``b`` of ``m p'' = b + kappa p + gamma v``, for the closed-form path."""

@@ -25,7 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .errors import StepFailure
-from .linear_solvers import DirectSolver
+from .linear_solvers import DENSE_SIZE_LIMIT, DirectSolver
 from .mass_spring import SecondOrderState
 
 #: Maximum number of Newton iterations of the fully implicit Euler step.
@@ -35,10 +35,16 @@ NEWTON_TOL = 1e-10
 
 
 class StepStats(NamedTuple):
-    """Work done by one step."""
+    """Work done by one step, and the linear-solve path it took.
+
+    ``solver``: ``"explicit"`` (no solve), ``"dense"``, ``"sparse_lu"``,
+    ``"cg"``, or ``"factorized_once"`` (a linear scene's constant matrix,
+    factorized at its first step and reused).
+    """
 
     linear_iterations: int = 0
     newton_iterations: int = 0
+    solver: str = "explicit"
 
 
 class Stepper:
@@ -202,7 +208,7 @@ class LinearizedImplicitEuler(Stepper):
         jacobian = dynamics.jacobian(X)
         A = sp.identity(X.shape[0], format="csr") - h * jacobian
         result = _solve(self.solver, A, h * dynamics.rhs(X), "implicit Euler system (I - h df/dX)")
-        return X + result.x, StepStats(linear_iterations=result.iterations)
+        return X + result.x, StepStats(result.iterations, 0, result.method)
 
     def step_second_order(self, dynamics, state, h):
         evaluation = dynamics.evaluate(state.x, state.v)
@@ -220,17 +226,31 @@ class LinearizedImplicitEuler(Stepper):
 
 
 def _velocity_correction(solver, dynamics, evaluation, rhs, h, newton_iterations: int = 0):
-    """Solve ``(M - h df/dv - h^2 df/dx) dv = rhs`` on the free dofs."""
+    """Solve ``(M - h df/dv - h^2 df/dx) dv = rhs`` on the free dofs.
+
+    A linear scene's matrix does not change: with the direct solver it is
+    factorized once per step size and the factors are reused. Otherwise the
+    matrix is formed on the system's fixed sparsity pattern when it has one,
+    by sparse arithmetic when not.
+    """
     ndof = rhs.shape[0]
     free = dynamics.free_dofs
-    A = sp.diags(dynamics.mass_per_dof) - h * evaluation.dfdv - (h * h) * evaluation.dfdx
-    result = _solve(
-        solver, _restricted(A, free, ndof), rhs[free], "implicit Euler system (M - h df/dv - h^2 df/dx)",
-        newton_iterations=newton_iterations,
-    )
+    if getattr(dynamics, "linear", False) and isinstance(solver, DirectSolver) and free.size > DENSE_SIZE_LIMIT:
+        dv = np.zeros(ndof)
+        dv[free] = dynamics.factorized_system(evaluation, h).solve(rhs[free])
+        if not np.all(np.isfinite(dv)):
+            raise StepFailure("the factorized implicit Euler system gave a non-finite velocity change",
+                              newton_iterations=newton_iterations)
+        return dv, StepStats(0, newton_iterations, "factorized_once")
+    if getattr(evaluation, "dfdx_values", None) is not None:
+        A = dynamics.free_system_matrix(evaluation, h)
+    else:
+        A = _restricted(sp.diags(dynamics.mass_per_dof) - h * evaluation.dfdv - (h * h) * evaluation.dfdx, free, ndof)
+    result = _solve(solver, A, rhs[free], "implicit Euler system (M - h df/dv - h^2 df/dx)",
+                    newton_iterations=newton_iterations)
     dv = np.zeros(ndof)
     dv[free] = result.x
-    return dv, StepStats(linear_iterations=result.iterations, newton_iterations=newton_iterations)
+    return dv, StepStats(result.iterations, newton_iterations, result.method)
 
 
 class NewtonImplicitEuler(Stepper):
@@ -277,7 +297,7 @@ class NewtonImplicitEuler(Stepper):
             if not np.all(np.isfinite(X)):
                 break
             if self._converged(result.x, X):
-                return X, StepStats(linear_iterations, iteration)
+                return X, StepStats(linear_iterations, iteration, result.method)
         raise StepFailure(
             f"Newton iteration of implicit Euler did not converge in {self.max_iterations} iterations "
             f"(step h = {h:g}); reduce `h`.",
@@ -306,7 +326,7 @@ class NewtonImplicitEuler(Stepper):
             if not (np.all(np.isfinite(dv)) and np.all(np.isfinite(dx))):
                 break
             if self._converged(ddv, v0 + dv):
-                return SecondOrderState(x0 + dx, v0 + dv), StepStats(linear_iterations, iteration)
+                return SecondOrderState(x0 + dx, v0 + dv), StepStats(linear_iterations, iteration, stats.solver)
         raise StepFailure(
             f"Newton iteration of implicit Euler did not converge in {self.max_iterations} iterations "
             f"(step h = {h:g}); reduce `h`.",

@@ -40,7 +40,7 @@ def test_first_order_closed_form_equals_stepping(method, k, h, H):
     X0 = np.array([0.5, 0.25])
     fast = lib.advance(dynamics, X0, lib.make_stepper(method), H, h)
     slow = lib.advance(dynamics, X0, lib.make_stepper(method), H, h, closed_form=False)
-    assert (fast.path, slow.path, fast.substeps) == ("closed_form", "stepwise", slow.substeps)
+    assert fast.path == "closed_form" and slow.path != "closed_form" and fast.substeps == slow.substeps
     np.testing.assert_allclose(fast.state, slow.state, rtol=RTOL, atol=1e-15)
 
 
@@ -72,7 +72,7 @@ def test_coupled_scenes_take_the_stepwise_path():
                       springs=lib.Springs.create([[0, 1]], 10.0, 1.0), handle=1)
     system = lib.MassSpringSystem(scene)
     result = lib.advance(system.bind((0.0, 1.0)), system.initial_state(positions), lib.LinearizedImplicitEuler(), 0.1, 0.01)
-    assert result.path == "stepwise"
+    assert result.path == "dense"
 
 
 def test_a_slanted_penalty_line_couples_the_axes_and_takes_the_stepwise_path():
@@ -80,7 +80,7 @@ def test_a_slanted_penalty_line_couples_the_axes_and_takes_the_stepwise_path():
                       penalty_lines=lib.PenaltyLines.create([0], [[0.0, 0.0]], [[1.0, 1.0]], [100.0]))
     system = lib.MassSpringSystem(scene)
     result = lib.advance(system.bind((0.0, 1.0)), system.initial_state([[0.0, 1.0]]), lib.LinearizedImplicitEuler(), 0.1, 0.01)
-    assert result.path == "stepwise"
+    assert result.path == "dense"
 
 
 def test_closed_form_reports_an_explicit_blow_up():
