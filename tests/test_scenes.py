@@ -1,0 +1,168 @@
+"""Built-in scenes, the JSON scene format and its errors, and the solve paths large scenes take."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+import integrator as lib
+from integrator.scenes import SceneError, chain, cloth, load_scene, max_strain, scene_from_dict, with_spring_stiffness
+
+
+@pytest.mark.parametrize("width", [2, 3, 7])
+def test_cloth_has_structural_shear_and_bend_springs(width):
+    springs = cloth(width).scene.springs
+    expected = 2 * width * (width - 1) + 2 * (width - 1) ** 2 + 2 * width * max(width - 2, 0)
+    assert springs.pairs.shape == (expected, 2)
+    assert len({tuple(sorted(p)) for p in springs.pairs.tolist()}) == expected  # no duplicates
+
+
+@pytest.mark.parametrize("setup", [chain(5), cloth(4)], ids=["chain", "cloth"])
+def test_built_in_scenes_start_with_relaxed_springs(setup):
+    system = lib.MassSpringSystem(setup.scene)
+    x = setup.positions.ravel()
+    springs_only = [t for t in system.force_terms(x, np.zeros_like(x)) if t.dfdx is not None and t.dfdv is None]
+    assert max_strain(setup.scene, setup.positions) < 1e-15  # rest lengths are the initial distances
+    np.testing.assert_allclose(springs_only[0].force, 0.0, atol=1e-12)
+
+
+def test_cloth_pins_two_corners_and_drags_a_free_one():
+    setup = cloth(5)
+    assert setup.scene.pinned.sum() == 2 and not setup.scene.pinned[setup.scene.handle]
+
+
+@pytest.mark.parametrize("spec", ["chain:1", "chain:x", "cloth:0", "cloth:-3", "no_such_scene", ""])
+def test_bad_scene_spec_is_refused_by_name(spec):
+    with pytest.raises(SceneError, match="scene|chain|cloth"):
+        load_scene(spec)
+
+
+GOOD = {
+    "particles": {"position": [[0, 0, 0], [1, 0, 0], [2, 0, 0]], "mass": 0.5, "pinned": [0]},
+    "springs": {"pairs": [[0, 1], [1, 2]], "stiffness": [100, 200], "rest_length": None, "damping": 0.1},
+    "gravity": [0, 0, -9.81],
+    "handle": 2,
+}
+
+
+def test_json_scene_loads_with_defaults_and_scalars(tmp_path):
+    path = tmp_path / "scene.json"
+    path.write_text(json.dumps(GOOD))
+    setup = load_scene(str(path))
+    np.testing.assert_array_equal(setup.scene.mass, [0.5, 0.5, 0.5])
+    np.testing.assert_array_equal(setup.scene.springs.rest_length, [1.0, 1.0])  # null: initial distances
+    np.testing.assert_array_equal(setup.velocities, 0.0)
+    assert setup.scene.pinned.tolist() == [True, False, False] and setup.scene.handle == 2
+
+
+def broken(path, value):
+    data = json.loads(json.dumps(GOOD))
+    *parents, key = path
+    target = data
+    for parent in parents:
+        target = target[parent]
+    if value is KeyError:
+        del target[key]
+    else:
+        target[key] = value
+    return data
+
+
+@pytest.mark.parametrize("path, value, message", [
+    (("particles",), KeyError, "`scene.particles` is missing"),
+    (("particles", "position"), [[0, 0], [1, 0]], "`particles.position`"),
+    (("particles", "mass"), [1, 2], "`particles.mass` must have shape [3]"),
+    (("particles", "mass"), 0.0, "`particles.mass` must be positive"),
+    (("particles", "pinned"), [7], "`particles.pinned` must index particles 0..2"),
+    (("springs", "pairs"), [[0, 3]], "`springs.pairs` must index particles 0..2"),
+    (("springs", "pairs"), [[1, 1]], "two different particles"),
+    (("springs", "stiffness"), [-1, 1], "`springs.stiffness` must be non-negative"),
+    (("springs", "stiffness"), ["a", 1], "`springs.stiffness` must contain numbers"),
+    (("springs", "damping"), float("nan"), "`springs.damping` must be finite"),
+    (("gravity",), [0, 0], "`gravity` must have shape [3]"),
+    (("handle",), 5, "`handle` must be a particle index 0..2"),
+    (("extra",), 1, "unknown scene field(s): extra"),
+])
+def test_malformed_scene_names_the_field(path, value, message):
+    with pytest.raises(SceneError) as error:
+        scene_from_dict(broken(path, value))
+    assert message in str(error.value)
+
+
+def test_unreadable_scene_file_is_refused(tmp_path):
+    path = tmp_path / "bad.json"
+    path.write_text("{not json")
+    with pytest.raises(SceneError, match="not readable JSON"):
+        load_scene(str(path))
+
+
+def test_stiffness_override_keeps_topology_and_rest_lengths():
+    setup = chain(4)
+    changed = with_spring_stiffness(setup, 5e3, damping=0.2)
+    np.testing.assert_array_equal(changed.scene.springs.stiffness, 5e3)
+    np.testing.assert_array_equal(changed.scene.springs.damping, 0.2)
+    np.testing.assert_array_equal(changed.scene.springs.rest_length, setup.scene.springs.rest_length)
+    assert with_spring_stiffness(setup, 0.0) is setup
+
+
+# -- assembly and solve paths -----------------------------------------------
+def coo_jacobian(system, x, v, which):
+    """The Jacobian assembled the straightforward way: COO triplets to CSR, every call."""
+    parts = [getattr(t, which) for t in system.force_terms(x, v) if getattr(t, which) is not None]
+    rows = np.concatenate([p.rows for p in parts])
+    cols = np.concatenate([p.cols for p in parts])
+    values = np.concatenate([p.values for p in parts])
+    return sp.csr_matrix((values, (rows, cols)), shape=(system.ndof, system.ndof))
+
+
+def test_pattern_assembly_equals_coo_assembly_on_a_moving_damped_cloth():
+    setup = with_spring_stiffness(cloth(6), 0.0, damping=0.3)
+    system = lib.MassSpringSystem(setup.scene)
+    rng = np.random.default_rng(7)
+    x = setup.positions.ravel() + 0.01 * rng.normal(size=system.ndof)
+    v = rng.normal(size=system.ndof)
+    evaluation = system.evaluate(x, v)
+    for which in ("dfdx", "dfdv"):
+        reference = coo_jacobian(system, x, v, which)
+        assert abs(getattr(evaluation, which) - reference).max() <= 1e-14 * abs(reference).max()
+
+
+def zero_rest_length_chain(n=40):
+    setup = chain(n)
+    springs = setup.scene.springs
+    scene = lib.Scene(mass=setup.scene.mass, pinned=setup.scene.pinned, dim=3,
+                      springs=lib.Springs.create(springs.pairs, 500.0, 0.0), gravity=setup.scene.gravity,
+                      linear_damping=0.05, handle=setup.scene.handle)
+    return lib.MassSpringSystem(scene), setup
+
+
+def test_linear_scene_factorizes_once_and_matches_a_fresh_sparse_solve():
+    system, setup = zero_rest_length_chain()
+    assert system.linear
+    state = system.initial_state(setup.positions)
+    dynamics, h = system.bind((1.0, 0.0, 0.5)), 1e-2
+    result = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(), 5 * h, h)
+    assert result.path == "factorized_once" and len(system._factorizations) == 1
+    # the same five steps solved from scratch with scipy
+    x, v = state.x, state.v
+    free = system.free_dofs
+    for _ in range(5):
+        e = system.evaluate(x, v, dynamics.drag)
+        A = (sp.diags(system.mass_per_dof) - h * e.dfdv - h * h * e.dfdx).tocsr()[free][:, free]
+        dv = np.zeros_like(v)
+        dv[free] = spla.spsolve(A.tocsc(), (h * (e.f + h * (e.dfdx @ v)))[free])
+        v = v + dv
+        x = x + h * v
+    np.testing.assert_allclose(result.state.x, x, rtol=1e-12, atol=1e-14)
+
+
+def test_nonlinear_scene_is_not_treated_as_linear():
+    assert not lib.MassSpringSystem(chain(40).scene).linear
+    result = lib.advance(lib.MassSpringSystem(chain(40).scene).bind((0.0, 0.0, 0.0)),
+                         lib.MassSpringSystem(chain(40).scene).initial_state(chain(40).positions),
+                         lib.LinearizedImplicitEuler(), 1e-2, 1e-2)
+    assert result.path == "sparse_lu"
