@@ -39,6 +39,7 @@ PACKAGES = ("integrator", "fmu_src")
 FMUS = {
     "ParticleOnLine": ("particle_on_line", "ParticleOnLine"),
     "DragController": ("drag_controller", "DragController"),
+    "MassSpring": ("mass_spring", "MassSpring"),
 }
 
 #: SSP archives: name -> (system structure in pipelines/, FMUs it references).

@@ -30,8 +30,9 @@ import json
 
 STATE_FORMAT = "stiffspring-fmu-state"
 STATE_VERSION = 1
-#: A blob larger than this is refused before parsing (real states are < 10 kB).
-MAX_STATE_BYTES = 1 << 20
+#: A blob larger than this is refused before parsing (a ParticleOnLine state is
+#: under 1 kB; a MassSpring cloth of 10^5 particles about 15 MB).
+MAX_STATE_BYTES = 1 << 28
 
 
 class InvalidState(ValueError):

@@ -32,6 +32,7 @@ from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Intege
 from pythonfmu.enums import Fmi2Initial, Fmi2Status
 
 from integrator import StepFailure
+from integrator.scenes import SceneError
 
 from . import fmu_state
 
@@ -47,6 +48,7 @@ UNIT_DEFINITIONS = {
     "N/m": {"kg": 1, "s": -2},
     "N.s/m": {"kg": 1, "s": -1},
     "rad": {"rad": 1},
+    "J": {"kg": 1, "m": 2, "s": -2},
 }
 
 
@@ -307,7 +309,7 @@ def _plain(value):
 
 def describe(error: Exception) -> str:
     """The message of an expected error, or its type and message for an unexpected one."""
-    if isinstance(error, (ParameterError, StepFailure, fmu_state.InvalidState)):
+    if isinstance(error, (ParameterError, StepFailure, SceneError, fmu_state.InvalidState)):
         return str(error)
     return f"internal error {type(error).__name__}: {error}"
 

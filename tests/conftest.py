@@ -46,3 +46,12 @@ def drag_unzipped(drag_fmu, tmp_path_factory) -> Path:
     target = tmp_path_factory.mktemp("DragController")
     shutil.rmtree(target)
     return Path(extract(str(drag_fmu), unzipdir=str(target)))
+
+
+@pytest.fixture(scope="session")
+def mass_spring_unzipped(fmu_dir, tmp_path_factory) -> Path:
+    from fmpy import extract
+
+    target = tmp_path_factory.mktemp("MassSpring")
+    shutil.rmtree(target)
+    return Path(extract(str(fmu_dir / "MassSpring.fmu"), unzipdir=str(target)))

@@ -107,7 +107,7 @@ BAD_BLOBS = {
     "unknown variable": lambda b: edited(b, lambda s: s["variables"].update(z=1.0)),
     "short position array": lambda b: edited(b, lambda s: s["internal"]["state"].update(x=[0.0])),
     "bad order": lambda b: edited(b, lambda s: s["internal"].update(order=7)),
-    "oversized": lambda b: b" " * (2 << 20),
+    "oversized": lambda b: b" " * ((1 << 28) + 1),
 }
 
 

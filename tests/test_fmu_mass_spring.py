@@ -1,0 +1,150 @@
+"""The MassSpring FMU through fmpy: scenes, solve paths, agreement with the library, refusals."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from fmpy import read_model_description
+from fmpy.validation import validate_fmu
+
+import integrator as lib
+from integrator.scenes import load_scene
+from tests.fmu_driver import Driven
+
+OUTPUTS = ["x", "y", "z", "vx", "vy", "vz", "kinetic_energy", "potential_energy", "max_strain",
+           "substeps", "linear_iterations", "solver_path"]
+
+
+def test_fmpy_validate_finds_no_problem(fmu_dir):
+    assert validate_fmu(str(fmu_dir / "MassSpring.fmu")) == []
+
+
+def test_interface_names(fmu_dir):
+    variables = {v.name: v.causality for v in read_model_description(str(fmu_dir / "MassSpring.fmu")).modelVariables}
+    assert [n for n, c in variables.items() if c == "output"] == OUTPUTS
+    assert [n for n, c in variables.items() if c == "input"] == ["fx", "fy", "fz"]
+    assert [n for n, c in variables.items() if c == "parameter"] == ["scene", "k", "h", "method", "c"]
+
+
+@pytest.mark.parametrize("scene, h, path", [
+    ("particle_on_line", 1e-3, "closed_form"),
+    ("chain:10", 1e-3, "dense"),
+    ("chain:60", 1e-3, "sparse_lu"),
+    ("cloth:8", 1e-2, "sparse_lu"),
+])
+def test_each_scene_reports_its_solve_path(mass_spring_unzipped, scene, h, path):
+    fmu = Driven(mass_spring_unzipped, start_values=dict(scene=scene, h=h, fy=0.5))
+    try:
+        assert fmu.step(0.02), fmu.errors
+        assert fmu.get("solver_path") == path
+        assert fmu.get("substeps") == lib.substep_count(0.02, h)
+    finally:
+        fmu.close()
+
+
+def library_chain_run(n, sizes, *, h, drag):
+    setup = load_scene(f"chain:{n}")
+    system = lib.MassSpringSystem(setup.scene)
+    state = system.initial_state(setup.positions)
+    handle = setup.scene.handle
+    zs = []
+    for size in sizes:
+        state = lib.advance(system.bind(drag), state, lib.LinearizedImplicitEuler(), size, h).state
+        zs.append(state.x[3 * handle + 2])
+    return zs
+
+
+def test_fmu_chain_equals_the_library(mass_spring_unzipped):
+    sizes = [0.01, 0.02, 0.005, 0.01]
+    fmu = Driven(mass_spring_unzipped, start_values=dict(scene="chain:12", h=2e-3, fx=0.3, fz=-1.0))
+    try:
+        zs = [fmu.step(size) and fmu.get("z") for size in sizes]
+    finally:
+        fmu.close()
+    np.testing.assert_allclose(zs, library_chain_run(12, sizes, h=2e-3, drag=(0.3, 0.0, -1.0)), rtol=1e-13)
+
+
+def test_particle_scene_matches_particle_on_line_order_2(mass_spring_unzipped, particle_unzipped):
+    spring = Driven(mass_spring_unzipped, instance_name="ms", start_values=dict(scene="particle_on_line", h=1e-3, fy=3.0))
+    particle = Driven(particle_unzipped, instance_name="pol", start_values=dict(order=2, k=1000.0, h=1e-3, fy=3.0))
+    try:
+        for _ in range(5):
+            assert spring.step(0.01) and particle.step(0.01)
+            assert spring.get("y") == pytest.approx(particle.get("y"), rel=1e-14)
+    finally:
+        spring.close()
+        particle.close()
+
+
+def test_a_json_scene_file_runs(mass_spring_unzipped, tmp_path):
+    path = tmp_path / "pendulum.json"
+    path.write_text(json.dumps({"particles": {"position": [[0, 0, 0], [0, 0, -1]], "mass": [1, 2], "pinned": [0]},
+                                "springs": {"pairs": [[0, 1]], "stiffness": 1e4, "rest_length": None},
+                                "gravity": [0, 0, -9.81], "handle": 1}))
+    fmu = Driven(mass_spring_unzipped, start_values=dict(scene=str(path), h=1e-3))
+    try:
+        for _ in range(200):
+            assert fmu.step(0.01)
+        # hangs at the rest length stretched by its weight: 2 * 9.81 / 1e4 (kinetic energy damped out numerically)
+        assert fmu.get("z") == pytest.approx(-1.0 - 2 * 9.81 / 1e4, abs=5e-5)
+    finally:
+        fmu.close()
+
+
+def test_stiffness_parameter_overrides_the_scene(mass_spring_unzipped):
+    soft = Driven(mass_spring_unzipped, instance_name="soft", start_values=dict(scene="chain:5", k=0.0))
+    stiff = Driven(mass_spring_unzipped, instance_name="stiff", start_values=dict(scene="chain:5", k=1e5))
+    try:
+        assert soft.step(0.05) and stiff.step(0.05)
+        assert stiff.get("max_strain") < soft.get("max_strain") / 10
+    finally:
+        soft.close()
+        stiff.close()
+
+
+@pytest.mark.parametrize("start_values, expected", [
+    (dict(scene="cloth:1"), ["cloth:W needs 2 <= W"]),
+    (dict(scene="/no/such/scene.json"), ["neither a built-in scene", "nor a file"]),
+    (dict(k=-1.0), ["`k`", "-1.0"]),
+    (dict(method="leapfrog"), ["`method`", "'leapfrog'"]),
+    (dict(fz=float("nan")), ["`fz`", "nan"]),
+], ids=["bad cloth", "missing file", "negative k", "unknown method", "nan input"])
+def test_bad_input_is_refused(mass_spring_unzipped, start_values, expected):
+    fmu = Driven(mass_spring_unzipped, start_values=start_values)
+    try:
+        assert not fmu.step(0.01)
+        assert all(text in fmu.errors[-1] for text in expected), fmu.errors
+    finally:
+        fmu.close()
+
+
+def test_malformed_scene_file_is_refused_naming_the_field(mass_spring_unzipped, tmp_path):
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps({"particles": {"position": [[0, 0, 0]], "mass": -1}, "handle": 0}))
+    fmu = Driven(mass_spring_unzipped, start_values=dict(scene=str(path)))
+    try:
+        assert not fmu.step(0.01)
+        assert "`particles.mass` must be positive" in fmu.errors[-1]
+    finally:
+        fmu.close()
+
+
+def test_serialized_state_continues_bit_for_bit(mass_spring_unzipped):
+    original = Driven(mass_spring_unzipped, instance_name="a", start_values=dict(scene="cloth:5", h=1e-2, fx=1.0))
+    fresh = Driven(mass_spring_unzipped, instance_name="b", start_values=dict(scene="cloth:5"))
+    try:
+        original.run([0.02, 0.02])
+        original.set("k", 2000.0)
+        state = original.fmu.getFMUstate()
+        blob = original.fmu.serializeFMUstate(state)
+        original.fmu.freeFMUstate(state)
+        restored = fresh.fmu.deSerializeFMUstate(blob)
+        fresh.fmu.setFMUstate(restored)
+        fresh.fmu.freeFMUstate(restored)
+        fresh.time = original.time
+        assert fresh.run([0.02] * 3) == original.run([0.02] * 3)
+    finally:
+        original.close()
+        fresh.close()
