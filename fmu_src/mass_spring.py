@@ -13,7 +13,8 @@ import math
 import numpy as np
 from pythonfmu import Fmi2Causality, Fmi2Variability, Integer, Real, String
 
-from integrator import DEFAULT_METHOD, STEPPERS, MassSpringSystem, SecondOrderState, StepFailure, advance, make_stepper
+from integrator import DEFAULT_METHOD, STEPPERS, MassSpringSystem, SecondOrderState, advance, make_stepper
+from integrator.linear_solvers import AutoSolver
 from integrator.scenes import load_scene, max_strain, with_spring_stiffness
 
 from .fmu_state import InvalidState, check_value, float_list
@@ -74,10 +75,12 @@ class MassSpring(SafeSlave):
         add(Integer("linear_iterations", causality=O, variability=DISCRETE,
                     description="linear-solver iterations in the last communication step (0 for direct solves)"))
         add(String("solver_path", causality=O, variability=DISCRETE,
-                   description="solve path of the last step: closed_form, factorized_once, dense, sparse_lu, cg or explicit"))
+                   description="solve path of the last step: closed_form, factorized_once, dense, sparse_lu, cg, "
+                               "cg_then_sparse_lu or explicit"))
 
         self._setup = None            # the scene as loaded (fixed at initialization)
         self._state = None
+        self._solver = AutoSolver()   # keeps the last solution to warm-start CG
         # derived from (k, c): rebuilt in _system() when they change
         self._system_key = None
         self._cached_system = None
@@ -114,7 +117,7 @@ class MassSpring(SafeSlave):
     def advance(self, current_time, step_size):
         k, h, c, method, drag = self._checked()
         system = self._system(k, c)
-        result = advance(system.bind(drag), self._state, make_stepper(method), step_size, h)
+        result = advance(system.bind(drag), self._state, make_stepper(method, solver=self._solver), step_size, h)
         self._state = result.state
         self.substeps, self.linear_iterations, self.solver_path = result.substeps, result.linear_iterations, result.path
         self._publish(system, result.state)

@@ -13,18 +13,36 @@ spring.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 
-@dataclass
 class Triplets:
-    """COO triplets ``(rows, cols, values)`` of a sparse Jacobian contribution."""
+    """COO triplets ``(rows, cols, values)`` of a sparse Jacobian contribution.
 
-    rows: np.ndarray = field(default_factory=lambda: np.empty(0, dtype=np.int64))
-    cols: np.ndarray = field(default_factory=lambda: np.empty(0, dtype=np.int64))
-    values: np.ndarray = field(default_factory=lambda: np.empty(0))
+    Built from ``dim x dim`` blocks at particle pairs. The row and column
+    indices depend only on the topology, so they are computed on first use
+    only: a system with a fixed sparsity pattern reads them once, at set-up,
+    and afterwards uses nothing but ``values``.
+    """
+
+    def __init__(self, row_particles: np.ndarray, col_particles: np.ndarray, blocks: np.ndarray):
+        self.row_particles, self.col_particles = row_particles, col_particles
+        self.dim = blocks.shape[-1]
+        self.values = blocks.reshape(-1)
+
+    @property
+    def rows(self) -> np.ndarray:
+        axes = np.arange(self.dim)
+        return np.broadcast_to(self.row_particles[:, None, None] * self.dim + axes[None, :, None],
+                               (self.row_particles.size, self.dim, self.dim)).ravel()
+
+    @property
+    def cols(self) -> np.ndarray:
+        axes = np.arange(self.dim)
+        return np.broadcast_to(self.col_particles[:, None, None] * self.dim + axes[None, None, :],
+                               (self.col_particles.size, self.dim, self.dim)).ravel()
 
 
 @dataclass
@@ -44,17 +62,14 @@ class ForceTerms:
 
 
 def _block_triplets(row_particles, col_particles, blocks, dim: int) -> Triplets:
-    """Scatter ``dim x dim`` blocks at particle pairs into dof triplets.
+    """``dim x dim`` blocks (shape ``(b, dim, dim)``) at particle pairs ``(b,)``, as dof triplets."""
+    return Triplets(row_particles, col_particles, blocks)
 
-    Parameters
-    ----------
-    row_particles, col_particles : ndarray of int, shape (b,)
-    blocks : ndarray, shape (b, dim, dim)
-    """
-    axes = np.arange(dim)
-    rows = (row_particles[:, None, None] * dim + axes[None, :, None]) + 0 * axes[None, None, :]
-    cols = (col_particles[:, None, None] * dim + axes[None, None, :]) + 0 * axes[None, :, None]
-    return Triplets(rows.ravel(), cols.ravel(), blocks.ravel())
+
+def _accumulate(n: int, dim: int, particles: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Per-particle sums of ``values`` (shape ``(len(particles), dim)``): ``np.add.at``, but fast."""
+    flat = (particles[:, None] * dim + np.arange(dim)[None, :]).ravel()
+    return np.bincount(flat, weights=values.ravel(), minlength=n * dim).reshape(n, dim)
 
 
 def spring_forces(x, v, pairs, stiffness, rest_length, damping) -> ForceTerms:
@@ -87,37 +102,41 @@ def spring_forces(x, v, pairs, stiffness, rest_length, damping) -> ForceTerms:
     n, dim = x.shape
     i, j = pairs[:, 0], pairs[:, 1]
     d = x[i] - x[j]
-    length = np.linalg.norm(d, axis=1)
+    length = np.sqrt((d * d).sum(axis=1))
     has_length = length > 0
-    safe_length = np.where(has_length, length, 1.0)
-    u = d / safe_length[:, None] * has_length[:, None]
-    w = v[i] - v[j]
+    inverse_length = np.divide(1.0, length, out=np.zeros_like(length), where=has_length)
+    u = d * inverse_length[:, None]
     # (l - L) u = (1 - L/l) d, which stays finite at l -> 0.
-    ratio = np.where(has_length, rest_length / safe_length, 0.0)
-    closing_speed = np.einsum("sa,sa->s", u, w)
-    f_i = -(stiffness * (1.0 - ratio))[:, None] * d - (damping * closing_speed)[:, None] * u
+    ratio = rest_length * inverse_length
+    has_damping = bool(np.any(damping != 0))
+    if has_damping:
+        w = v[i] - v[j]
+        closing_speed = (u * w).sum(axis=1)
+        f_i = -(stiffness * (1.0 - ratio))[:, None] * d - (damping * closing_speed)[:, None] * u
+    else:
+        f_i = -(stiffness * (1.0 - ratio))[:, None] * d
+    force = _accumulate(n, dim, np.concatenate([i, j]), np.concatenate([f_i, -f_i]))
 
-    force = np.zeros((n, dim))
-    np.add.at(force, i, f_i)
-    np.add.at(force, j, -f_i)
-
-    eye = np.eye(dim)[None, :, :]
     uu = u[:, :, None] * u[:, None, :]
-    projector = eye - uu
-    k_block = -stiffness[:, None, None] * ((1.0 - ratio)[:, None, None] * eye + ratio[:, None, None] * uu)
-    damping_over_length = np.where(has_length, damping / safe_length, 0.0)
-    pw = np.einsum("sab,sb->sa", projector, w)
-    k_block -= damping_over_length[:, None, None] * (
-        closing_speed[:, None, None] * projector + u[:, :, None] * pw[:, None, :]
-    )
-    d_block = -damping[:, None, None] * uu
+    # -k [(1 - L/l) I + (L/l) u u^T], built in place on the u u^T array
+    k_block = uu * (-stiffness * ratio)[:, None, None]
+    diagonal = k_block.reshape(-1, dim * dim)[:, :: dim + 1]
+    diagonal -= (stiffness * (1.0 - ratio))[:, None]
+    if has_damping:
+        # -(c/l) [(u.w) P + u (P w)^T],  P = I - u u^T,  P w = w - (u.w) u
+        c_over_l = damping * inverse_length
+        pw = w - closing_speed[:, None] * u
+        k_block -= (c_over_l * closing_speed)[:, None, None] * -uu
+        k_block.reshape(-1, dim * dim)[:, :: dim + 1] -= (c_over_l * closing_speed)[:, None]
+        k_block -= c_over_l[:, None, None] * (u[:, :, None] * pw[:, None, :])
+        d_block = uu * -damping[:, None, None]
+
+    rows = np.concatenate([i, i, j, j])
+    cols = np.concatenate([i, j, i, j])
 
     def four_blocks(block):
-        rows = np.concatenate([i, i, j, j])
-        cols = np.concatenate([i, j, i, j])
         return _block_triplets(rows, cols, np.concatenate([block, -block, -block, block]), dim)
 
-    has_damping = bool(np.any(damping != 0))
     return ForceTerms(force, four_blocks(k_block), four_blocks(d_block) if has_damping else None)
 
 
@@ -139,8 +158,7 @@ def penalty_line_forces(x, particles, points, directions, stiffness) -> ForceTer
     projector = np.eye(dim)[None, :, :] - directions[:, :, None] * directions[:, None, :]
     offset = x[particles] - points
     f_p = -stiffness[:, None] * np.einsum("qab,qb->qa", projector, offset)
-    force = np.zeros((n, dim))
-    np.add.at(force, particles, f_p)
+    force = _accumulate(n, dim, particles, f_p)
     blocks = -stiffness[:, None, None] * projector
     return ForceTerms(force, _block_triplets(particles, particles, blocks, dim), None)
 
@@ -158,7 +176,8 @@ def viscous_forces(v, coefficient: float) -> ForceTerms:
     if coefficient == 0:
         return ForceTerms(np.zeros((n, dim)))
     dofs = np.arange(n * dim)
-    return ForceTerms(-coefficient * v, None, Triplets(dofs, dofs, np.full(n * dim, -coefficient)))
+    # 1 x 1 blocks on the dofs: the diagonal only
+    return ForceTerms(-coefficient * v, None, Triplets(dofs, dofs, np.full((n * dim, 1, 1), -coefficient)))
 
 
 def gravity_forces(mass, gravity) -> ForceTerms:

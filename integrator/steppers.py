@@ -235,7 +235,7 @@ def _velocity_correction(solver, dynamics, evaluation, rhs, h, newton_iterations
     """
     ndof = rhs.shape[0]
     free = dynamics.free_dofs
-    if getattr(dynamics, "linear", False) and isinstance(solver, DirectSolver) and free.size > DENSE_SIZE_LIMIT:
+    if getattr(dynamics, "linear", False) and getattr(solver, "reuses_factorizations", False) and free.size > DENSE_SIZE_LIMIT:
         dv = np.zeros(ndof)
         dv[free] = dynamics.factorized_system(evaluation, h).solve(rhs[free])
         if not np.all(np.isfinite(dv)):

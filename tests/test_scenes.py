@@ -166,3 +166,35 @@ def test_nonlinear_scene_is_not_treated_as_linear():
                          lib.MassSpringSystem(chain(40).scene).initial_state(chain(40).positions),
                          lib.LinearizedImplicitEuler(), 1e-2, 1e-2)
     assert result.path == "sparse_lu"
+
+
+def test_auto_solver_uses_cg_on_large_cloth_and_matches_the_direct_path():
+    setup = cloth(20)
+    system = lib.MassSpringSystem(setup.scene)
+    state = system.initial_state(setup.positions)
+    dynamics, h = system.bind((0.0, 0.0, 1.0)), 1 / 60
+    auto = lib.LinearizedImplicitEuler(lib.linear_solvers.AutoSolver(rtol=1e-12))
+    direct = lib.LinearizedImplicitEuler(lib.DirectSolver())
+    a = d = state
+    for _ in range(3):
+        result = lib.advance(dynamics, a, auto, h, h)
+        assert result.path == "cg"
+        a = result.state
+        d = lib.advance(dynamics, d, direct, h, h).state
+    # CG to rtol 1e-12 on a matrix of condition ~1e4: positions agree to 1e-9 m
+    np.testing.assert_allclose(a.x, d.x, rtol=0, atol=1e-9)
+
+
+def test_auto_solver_falls_back_to_lu_when_cg_fails():
+    n = 1500
+    # symmetric but indefinite: CG is not applicable, the direct fallback solves it
+    A = sp.diags([np.ones(n - 1), np.where(np.arange(n) % 2, 3.0, -3.0), np.ones(n - 1)], [-1, 0, 1], format="csr")
+    x_true = np.linspace(-1, 1, n)
+    result = lib.linear_solvers.AutoSolver().solve(A, A @ x_true)
+    assert result.converged and result.method == "cg_then_sparse_lu"
+    np.testing.assert_allclose(result.x, x_true, rtol=1e-10, atol=1e-12)
+
+
+def test_auto_solver_solves_small_systems_directly():
+    A = sp.identity(10, format="csr") * 2.0
+    assert lib.linear_solvers.AutoSolver().solve(A, np.ones(10)).method == "dense"
