@@ -13,7 +13,8 @@ build bundles it under another name.
 from .advance import AdvanceResult, advance, simulate, substep_count
 from .errors import IntegratorError, StepFailure
 from .first_order import Decay, ParticleOnLineFirstOrder
-from .linear_solvers import ConjugateGradient, DirectSolver, LinearSolveResult, make_solver
+from .linear_solvers import AutoSolver, ConjugateGradient, DirectSolver, LinearSolveResult, make_solver
+from .scenes import SceneError, SceneSetup, load_scene
 from .mass_spring import (
     MassSpringSystem,
     PenaltyLines,
@@ -37,7 +38,8 @@ __all__ = [
     "AdvanceResult", "advance", "simulate", "substep_count",
     "IntegratorError", "StepFailure",
     "Decay", "ParticleOnLineFirstOrder",
-    "ConjugateGradient", "DirectSolver", "LinearSolveResult", "make_solver",
+    "AutoSolver", "ConjugateGradient", "DirectSolver", "LinearSolveResult", "make_solver",
+    "SceneError", "SceneSetup", "load_scene",
     "MassSpringSystem", "PenaltyLines", "Scene", "SecondOrderState", "Springs", "particle_on_line_scene",
     "DEFAULT_METHOD", "STEPPERS", "ExplicitEuler", "LinearizedImplicitEuler", "NewtonImplicitEuler",
     "Stepper", "SymplecticEuler", "make_stepper",

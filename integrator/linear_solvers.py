@@ -177,10 +177,13 @@ class AutoSolver:
 
     #: Systems with more unknowns than this are solved by CG first.
     CG_MIN_SIZE = 1000
+    #: CG iterations before giving up on CG for this solve (the stiff 10^4-particle
+    #: cloth converges in about 500; an indefinite system may never converge).
+    CG_MAX_ITERATIONS = 2000
 
     def __init__(self, *, rtol: float = 1e-10):
         self.direct = DirectSolver()
-        self.cg = ConjugateGradient(rtol=rtol)
+        self.cg = ConjugateGradient(rtol=rtol, maxiter=self.CG_MAX_ITERATIONS)
         self._previous: np.ndarray | None = None
 
     def solve(self, A, b: np.ndarray, x0: np.ndarray | None = None) -> LinearSolveResult:
