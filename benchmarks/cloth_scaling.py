@@ -3,13 +3,14 @@
 For each cloth:W (W^2 particles) it times, after a warm-up step, the median of
 ``--steps`` steps of
 
-* this library's path (fixed sparsity pattern, values scattered by bincount,
+* this library's path as the MassSpring FMU runs large scenes (fixed sparsity
+  pattern, values scattered by bincount, the springs' definite Jacobian,
   AutoSolver: warm-started Jacobi-CG with LU fallback), split into assembly
   (forces, Jacobians, system-matrix values) and the linear solve, with one
   sparse matrix-vector product of the system matrix as the unit;
-* a straightforward vectorized scipy implementation of the same step: COO
-  triplets converted to CSR every step, the system matrix by sparse
-  arithmetic, Jacobi-preconditioned CG from zero.
+* a straightforward vectorized scipy implementation of the same step (same
+  kernels and Jacobian): COO triplets converted to CSR every step, the system
+  matrix by sparse arithmetic, Jacobi-preconditioned CG from zero.
 
 Goals (issue 4): time per step grows at most 1.5x faster than the particle
 count; assembly at most 3 matrix-vector products; the step at most 2x the
@@ -76,7 +77,8 @@ def straightforward_step(system, state, drag):
 
 def measure(width: int, steps: int) -> dict:
     setup = cloth(width)
-    system = lib.MassSpringSystem(setup.scene)
+    # as the MassSpring FMU does for large scenes: the definite Jacobian, so that CG applies
+    system = lib.MassSpringSystem(setup.scene, definite_jacobian=True)
     drag = np.array([0.0, 0.0, 0.5])
     dynamics = system.bind(drag)
     stepper = lib.LinearizedImplicitEuler(AutoSolver(rtol=RTOL))

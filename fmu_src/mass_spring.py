@@ -75,8 +75,8 @@ class MassSpring(SafeSlave):
         add(Integer("linear_iterations", causality=O, variability=DISCRETE,
                     description="linear-solver iterations in the last communication step (0 for direct solves)"))
         add(String("solver_path", causality=O, variability=DISCRETE,
-                   description="solve path of the last step: closed_form, factorized_once, dense, sparse_lu, cg, "
-                               "cg_then_sparse_lu or explicit"))
+                   description="solve path of the last step: closed_form, factorized_once, dense, sparse_lu, explicit; "
+                               "large scenes: cg_definite_jacobian (or cg_then_sparse_lu_definite_jacobian)"))
 
         self._setup = None            # the scene as loaded (fixed at initialization)
         self._state = None
@@ -99,7 +99,9 @@ class MassSpring(SafeSlave):
         """The system for these parameters; the one place its derived data are invalidated."""
         if (k, c) != self._system_key:
             setup = with_spring_stiffness(self._setup, k, damping=c if c > 0 else None)
-            self._cached_system = MassSpringSystem(setup.scene)
+            # Large scenes are solved by CG, which needs a positive definite system matrix.
+            free_dofs = 3 * int((~setup.scene.pinned).sum())
+            self._cached_system = MassSpringSystem(setup.scene, definite_jacobian=free_dofs >= AutoSolver.CG_MIN_SIZE)
             self._system_key = (k, c)
         return self._cached_system
 
@@ -119,7 +121,8 @@ class MassSpring(SafeSlave):
         system = self._system(k, c)
         result = advance(system.bind(drag), self._state, make_stepper(method, solver=self._solver), step_size, h)
         self._state = result.state
-        self.substeps, self.linear_iterations, self.solver_path = result.substeps, result.linear_iterations, result.path
+        self.substeps, self.linear_iterations = result.substeps, result.linear_iterations
+        self.solver_path = result.path + ("_definite_jacobian" if system.definite_jacobian else "")
         self._publish(system, result.state)
 
     def _publish(self, system, state):

@@ -72,7 +72,7 @@ def _accumulate(n: int, dim: int, particles: np.ndarray, values: np.ndarray) -> 
     return np.bincount(flat, weights=values.ravel(), minlength=n * dim).reshape(n, dim)
 
 
-def spring_forces(x, v, pairs, stiffness, rest_length, damping) -> ForceTerms:
+def spring_forces(x, v, pairs, stiffness, rest_length, damping, *, definite: bool = False) -> ForceTerms:
     """Linear springs with damping along the spring.
 
     For a spring between particles ``i`` and ``j`` with ``d = x_i - x_j``,
@@ -98,6 +98,15 @@ def spring_forces(x, v, pairs, stiffness, rest_length, damping) -> ForceTerms:
 
     A spring of zero length has no direction: it then pulls with ``-k d``
     (exact for zero rest length) and its damping is skipped.
+
+    ``definite=True`` returns a negative semi-definite, symmetric
+    approximation of ``df/dx`` instead of the exact one (the force is
+    unchanged): a compressed spring's transverse term ``(1 - L/l) < 0`` is
+    clamped to 0 (Choi and Ko, SIGGRAPH 2002) and the damping force's position
+    derivative is dropped (as Baraff and Witkin do). The implicit system
+    matrix ``M - h df/dv - h^2 df/dx`` is then symmetric positive definite,
+    which conjugate gradients need; the step stays first order and stable,
+    but is no longer exactly the linearized implicit Euler step.
     """
     n, dim = x.shape
     i, j = pairs[:, 0], pairs[:, 1]
@@ -118,17 +127,19 @@ def spring_forces(x, v, pairs, stiffness, rest_length, damping) -> ForceTerms:
     force = _accumulate(n, dim, np.concatenate([i, j]), np.concatenate([f_i, -f_i]))
 
     uu = u[:, :, None] * u[:, None, :]
+    jacobian_ratio = np.minimum(ratio, 1.0) if definite else ratio
     # -k [(1 - L/l) I + (L/l) u u^T], built in place on the u u^T array
-    k_block = uu * (-stiffness * ratio)[:, None, None]
+    k_block = uu * (-stiffness * jacobian_ratio)[:, None, None]
     diagonal = k_block.reshape(-1, dim * dim)[:, :: dim + 1]
-    diagonal -= (stiffness * (1.0 - ratio))[:, None]
-    if has_damping:
+    diagonal -= (stiffness * (1.0 - jacobian_ratio))[:, None]
+    if has_damping and not definite:
         # -(c/l) [(u.w) P + u (P w)^T],  P = I - u u^T,  P w = w - (u.w) u
         c_over_l = damping * inverse_length
         pw = w - closing_speed[:, None] * u
         k_block -= (c_over_l * closing_speed)[:, None, None] * -uu
         k_block.reshape(-1, dim * dim)[:, :: dim + 1] -= (c_over_l * closing_speed)[:, None]
         k_block -= c_over_l[:, None, None] * (u[:, :, None] * pw[:, None, :])
+    if has_damping:
         d_block = uu * -damping[:, None, None]
 
     rows = np.concatenate([i, i, j, j])

@@ -107,7 +107,7 @@ class DirectSolver:
 
 
 class ConjugateGradient:
-    """Jacobi-preconditioned conjugate gradients (scipy.sparse.linalg.cg).
+    """Preconditioned conjugate gradients (scipy.sparse.linalg.cg), Jacobi or multigrid.
 
     Valid for symmetric positive definite matrices, which the Baraff-Witkin
     system ``M - h df/dv - h^2 df/dx`` is for springs under tension with
@@ -120,15 +120,34 @@ class ConjugateGradient:
         Relative residual to reach.
     maxiter : int or None
         Iteration cap; ``None`` means ``10 n``.
+    preconditioner : {"jacobi", "amg"}
+        ``"amg"``: pyamg's smoothed aggregation, set up for every solve, with
+        the three translations as near-null space when ``n`` is a multiple of
+        3 (the dofs of 3-D particles).
     """
 
     name = "cg"
 
-    def __init__(self, *, rtol: float = 1e-10, maxiter: int | None = None):
+    def __init__(self, *, rtol: float = 1e-10, maxiter: int | None = None, preconditioner: str = "jacobi"):
         if not (np.isfinite(rtol) and rtol > 0):
             raise ValueError(f"`rtol` must be positive and finite, got {rtol!r}.")
+        if preconditioner not in ("jacobi", "amg"):
+            raise ValueError(f"`preconditioner` must be 'jacobi' or 'amg', got {preconditioner!r}.")
         self.rtol = rtol
         self.maxiter = maxiter
+        self.preconditioner = preconditioner
+        self.name = "cg" if preconditioner == "jacobi" else "cg_amg"
+
+    def _preconditioner(self, matrix, diagonal):
+        if self.preconditioner == "jacobi":
+            return sp.diags(1.0 / diagonal)
+        import pyamg  # only large scenes need it
+
+        n = matrix.shape[0]
+        near_null = np.kron(np.ones((n // 3, 1)), np.eye(3)) if n % 3 == 0 else None
+        hierarchy = pyamg.smoothed_aggregation_solver(matrix, B=near_null, strength=("symmetric", {"theta": 0.0}),
+                                                      max_coarse=500)
+        return hierarchy.aspreconditioner(cycle="V")
 
     def solve(self, A, b: np.ndarray, x0: np.ndarray | None = None) -> LinearSolveResult:
         n = b.shape[0]
@@ -137,7 +156,7 @@ class ConjugateGradient:
         if np.any(diagonal <= 0) or not np.all(np.isfinite(diagonal)):
             # Jacobi needs a positive diagonal; an SPD matrix always has one.
             return LinearSolveResult(np.full(n, np.nan), False, 0, float("inf"), self.name)
-        preconditioner = sp.diags(1.0 / diagonal)
+        preconditioner = self._preconditioner(matrix, diagonal)
         iterations = 0
 
         def count(_xk):
@@ -156,18 +175,23 @@ class ConjugateGradient:
 
 
 class AutoSolver:
-    """Direct solves for small systems, warm-started Jacobi-CG for large ones.
+    """Direct solves for small systems, warm-started CG for large ones: Jacobi, then multigrid.
 
-    Chosen by measurement on stiff cloth (``benchmarks/cloth_scaling.py``,
-    h = 1/60): at 3 000 unknowns Jacobi-CG to ``rtol = 1e-8`` took 35 ms
-    against 110 ms for SuperLU, at 30 000 unknowns 0.8 s against 3.4 s.
-    Jacobi beat both a 3x3 block-Jacobi (about the same iterations, more
-    setup) and pyamg's smoothed aggregation (4x fewer iterations, but each
-    V-cycle costs about 9 matrix-vector products, so 2x slower overall), so
-    no multigrid dependency is taken. The previous solution of the same size
-    warm-starts CG (successive steps solve for related velocity changes; on
-    the falling cloth the saving measured only 0-3% of the iterations, as the
-    acceleration changes from step to step). When CG does not converge (the exact Jacobian of moving damped
+    Chosen by measurement on the stiff cloth (h = 1/60, ``rtol = 1e-8``, with
+    the definite spring Jacobian; see the README): at 3 000 unknowns Jacobi-CG
+    took 35-45 ms against 110 ms for SuperLU and beat pyamg's smoothed
+    aggregation (setup 23 ms, then 44 iterations of 1.7 ms). But Jacobi's
+    iteration count grows as the cloth deforms and with its size (30 000
+    unknowns: 350 at the second step, 1 300 by the tenth; 300 000: ~750),
+    while smoothed aggregation with the three translations as near-null space
+    stays at 70-80 and 25 iterations: at 30 000 unknowns 1.9 s against 2.9 s
+    per solve, at 300 000 11 s against 21 s (SuperLU: 3.4 s and minutes).
+    The hierarchy is rebuilt for every solve: reused for the next step it
+    needed 5x the iterations. A 3x3 block-Jacobi did no better than Jacobi. The previous solution of the same size
+    warm-starts CG when its residual is smaller than that of zero (successive
+    steps solve for related velocity changes; on the falling cloth the saving
+    measured only 0-3% of the iterations, as the acceleration changes from
+    step to step). When CG does not converge (the exact Jacobian of moving damped
     springs is not symmetric) the solve falls back to SuperLU, so the step is
     never lost; the result says which solver produced it.
     """
@@ -177,6 +201,8 @@ class AutoSolver:
 
     #: Systems with more unknowns than this are solved by CG first.
     CG_MIN_SIZE = 1000
+    #: ... and from this size on with a multigrid preconditioner.
+    AMG_MIN_SIZE = 10_000
     #: CG iterations before giving up on CG for this solve (the stiff 10^4-particle
     #: cloth converges in about 500; an indefinite system may never converge).
     CG_MAX_ITERATIONS = 2000
@@ -184,6 +210,7 @@ class AutoSolver:
     def __init__(self, *, rtol: float = 1e-10):
         self.direct = DirectSolver()
         self.cg = ConjugateGradient(rtol=rtol, maxiter=self.CG_MAX_ITERATIONS)
+        self.cg_amg = ConjugateGradient(rtol=rtol, maxiter=self.CG_MAX_ITERATIONS, preconditioner="amg")
         self._previous: np.ndarray | None = None
 
     def solve(self, A, b: np.ndarray, x0: np.ndarray | None = None) -> LinearSolveResult:
@@ -191,12 +218,15 @@ class AutoSolver:
         if n < self.CG_MIN_SIZE:
             return self.direct.solve(A, b)
         if x0 is None and self._previous is not None and self._previous.shape == b.shape:
-            x0 = self._previous
-        result = self.cg.solve(A, b, x0)
+            # warm start only when it beats starting from zero (one extra product)
+            if np.linalg.norm(b - A @ self._previous) < np.linalg.norm(b):
+                x0 = self._previous
+        cg = self.cg_amg if n >= self.AMG_MIN_SIZE else self.cg
+        result = cg.solve(A, b, x0)
         if not result.converged:
             fallback = self.direct.solve(A, b)
             result = LinearSolveResult(fallback.x, fallback.converged, result.iterations, fallback.residual,
-                                       "cg_then_sparse_lu")
+                                       f"{cg.name}_then_sparse_lu")
         if result.converged:
             self._previous = result.x.copy()
         return result

@@ -226,7 +226,10 @@ class MassSpringSystem:
     #: Factorizations of a constant system matrix kept per step size.
     MAX_CACHED_FACTORIZATIONS = 8
 
-    def __init__(self, scene: Scene):
+    def __init__(self, scene: Scene, *, definite_jacobian: bool = False):
+        """``definite_jacobian``: use the springs' symmetric negative semi-definite
+        Jacobian approximation (see :func:`forces.spring_forces`), for CG."""
+        self.definite_jacobian = definite_jacobian
         # Everything derived from the scene is computed here: a changed
         # stiffness, mass, step topology makes a new scene and so a new system,
         # which is the one place the derived data are invalidated.
@@ -303,7 +306,8 @@ class MassSpringSystem:
         terms = []
         if scene.springs is not None and scene.springs.pairs.size:
             s = scene.springs
-            terms.append(F.spring_forces(xs, vs, s.pairs, s.stiffness, s.rest_length, s.damping))
+            terms.append(F.spring_forces(xs, vs, s.pairs, s.stiffness, s.rest_length, s.damping,
+                                         definite=self.definite_jacobian))
         if scene.penalty_lines is not None:
             p = scene.penalty_lines
             terms.append(F.penalty_line_forces(xs, p.particles, p.points, p.directions, p.stiffness))

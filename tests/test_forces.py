@@ -155,3 +155,21 @@ def test_potential_energy_gradient_is_minus_conservative_force():
         lambda z: np.array([system.energy(SecondOrderState(z, v))[1]]), x
     ).ravel()
     np.testing.assert_allclose(-gradient, system.evaluate(x, v).f, rtol=1e-6, atol=1e-6)
+
+
+def test_definite_spring_jacobian_is_symmetric_negative_semidefinite_and_keeps_the_force():
+    rng = np.random.default_rng(RNG_SEED + 70)
+    x, v, pairs, k, rest, c = random_springs(rng, 6, 10, 3)  # a mix of compressed and stretched springs
+    exact = F.spring_forces(x, v, pairs, k, rest, c)
+    definite = F.spring_forces(x, v, pairs, k, rest, c, definite=True)
+    K = dense(definite.dfdx, 18)
+    np.testing.assert_array_equal(definite.force, exact.force)
+    np.testing.assert_allclose(K, K.T, atol=1e-12)
+    assert np.linalg.eigvalsh(K).max() <= 1e-9
+    assert np.linalg.eigvalsh(dense(exact.dfdx, 18) + dense(exact.dfdx, 18).T).max() > 0  # the exact one is not
+
+
+def test_definite_jacobian_equals_the_exact_one_for_stretched_undamped_springs():
+    x = np.array([[0.0, 0.0, 0.0], [1.5, 0.2, 0.0], [3.0, 0.0, 0.1]])
+    args = (x, np.zeros_like(x), np.array([[0, 1], [1, 2]]), np.array([10.0, 20.0]), np.array([1.0, 1.0]), np.zeros(2))
+    np.testing.assert_allclose(dense(F.spring_forces(*args, definite=True).dfdx, 9), dense(F.spring_forces(*args).dfdx, 9))

@@ -198,3 +198,15 @@ def test_auto_solver_falls_back_to_lu_when_cg_fails():
 def test_auto_solver_solves_small_systems_directly():
     A = sp.identity(10, format="csr") * 2.0
     assert lib.linear_solvers.AutoSolver().solve(A, np.ones(10)).method == "dense"
+
+
+def test_amg_preconditioned_cg_matches_the_direct_solve_on_a_large_cloth():
+    setup = cloth(60)  # 10 794 unknowns: above AutoSolver.AMG_MIN_SIZE
+    system = lib.MassSpringSystem(setup.scene, definite_jacobian=True)
+    dynamics, h = system.bind((0.0, 0.0, 1.0)), 1 / 60
+    state = system.initial_state(setup.positions)
+    state = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(), h, h).state
+    auto = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(lib.AutoSolver(rtol=1e-12)), h, h)
+    direct = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(lib.DirectSolver()), h, h)
+    assert auto.path == "cg_amg" and auto.linear_iterations < 200
+    np.testing.assert_allclose(auto.state.x, direct.state.x, rtol=0, atol=1e-9)
