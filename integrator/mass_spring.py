@@ -327,18 +327,31 @@ class MassSpringSystem:
             f += term.force.ravel()
         dfdx = self._values(self._dfdx_scatter, [t.dfdx for t in terms if t.dfdx is not None])
         dfdv = self._values(self._dfdv_scatter, [t.dfdv for t in terms if t.dfdv is not None])
-        return ForceEvaluation(f, self.pattern.matrix(dfdx), self.pattern.matrix(dfdv), dfdx, dfdv)
+        return ForceEvaluation(f, self._matrix(dfdx), self._matrix(dfdv), dfdx, dfdv)
 
-    def _values(self, scatter, parts) -> np.ndarray:
-        """Sum the triplet values into the pattern's slots (duplicates add up: blocks overlap)."""
+    def _values(self, scatter, parts) -> np.ndarray | None:
+        """Sum the triplet values into the pattern's slots (duplicates add up: blocks overlap).
+
+        ``None`` when no force has this Jacobian (no damping: no damping Jacobian).
+        """
         if scatter is None:
-            return np.zeros(self.pattern.nnz)
+            return None
         values = np.concatenate([p.values for p in parts])
         return np.bincount(scatter, weights=values, minlength=self.pattern.nnz)
 
+    def _matrix(self, values) -> sp.csr_matrix:
+        if values is None:
+            return sp.csr_matrix((self.ndof, self.ndof))  # stores nothing: products cost nothing
+        return self.pattern.matrix(values)
+
     def system_values(self, evaluation: ForceEvaluation, h: float) -> np.ndarray:
-        """Values of ``M - h df/dv - h^2 df/dx`` on the pattern."""
-        return self._mass_values - h * evaluation.dfdv_values - (h * h) * evaluation.dfdx_values
+        """Values of ``M - h df/dv - h^2 df/dx`` on the pattern (absent Jacobians skipped)."""
+        values = self._mass_values
+        if evaluation.dfdv_values is not None:
+            values = values - h * evaluation.dfdv_values
+        if evaluation.dfdx_values is not None:
+            values = values - (h * h) * evaluation.dfdx_values
+        return values
 
     def factorized_system(self, evaluation: ForceEvaluation, h: float):
         """SuperLU factors of the (constant) free-dof system matrix for step ``h``, computed once.

@@ -38,8 +38,10 @@ class StepStats(NamedTuple):
     """Work done by one step, and the linear-solve path it took.
 
     ``solver``: ``"explicit"`` (no solve), ``"dense"``, ``"sparse_lu"``,
-    ``"cg"``, or ``"factorized_once"`` (a linear scene's constant matrix,
-    factorized at its first step and reused).
+    ``"cg"``, ``"cg_amg"``, ``"factorized_once"`` (a linear scene's constant
+    matrix, factorized at its first step and reused), or ``"at_rest"`` (the
+    right-hand side is exactly zero: a scene at rest in equilibrium, nothing
+    to solve).
     """
 
     linear_iterations: int = 0
@@ -235,6 +237,9 @@ def _velocity_correction(solver, dynamics, evaluation, rhs, h, newton_iterations
     """
     ndof = rhs.shape[0]
     free = dynamics.free_dofs
+    if not rhs[free].any():
+        # at rest in equilibrium with the input unchanged: the step is the identity
+        return np.zeros(ndof), StepStats(0, newton_iterations, "at_rest")
     if getattr(dynamics, "linear", False) and getattr(solver, "reuses_factorizations", False) and free.size > DENSE_SIZE_LIMIT:
         dv = np.zeros(ndof)
         dv[free] = dynamics.factorized_system(evaluation, h).solve(rhs[free])
@@ -242,7 +247,7 @@ def _velocity_correction(solver, dynamics, evaluation, rhs, h, newton_iterations
             raise StepFailure("the factorized implicit Euler system gave a non-finite velocity change",
                               newton_iterations=newton_iterations)
         return dv, StepStats(0, newton_iterations, "factorized_once")
-    if getattr(evaluation, "dfdx_values", None) is not None:
+    if hasattr(dynamics, "free_system_matrix"):
         A = dynamics.free_system_matrix(evaluation, h)
     else:
         A = _restricted(sp.diags(dynamics.mass_per_dof) - h * evaluation.dfdv - (h * h) * evaluation.dfdx, free, ndof)

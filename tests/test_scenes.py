@@ -210,3 +210,13 @@ def test_amg_preconditioned_cg_matches_the_direct_solve_on_a_large_cloth():
     direct = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(lib.DirectSolver()), h, h)
     assert auto.path == "cg_amg" and auto.linear_iterations < 200
     np.testing.assert_allclose(auto.state.x, direct.state.x, rtol=0, atol=1e-9)
+
+
+def test_exactly_zero_right_hand_side_takes_the_at_rest_path():
+    system = lib.MassSpringSystem(chain(4).scene)
+    state = lib.SecondOrderState(np.zeros(12), np.zeros(12))  # all particles at one point: no spring force
+    gravity_free = lib.MassSpringSystem(lib.Scene(mass=system.scene.mass, pinned=system.scene.pinned, dim=3,
+                                                  springs=system.scene.springs, handle=3))
+    result = lib.advance(gravity_free.bind((0.0, 0.0, 0.0)), state, lib.LinearizedImplicitEuler(), 0.01, 0.01)
+    assert result.path == "at_rest"
+    np.testing.assert_array_equal(result.state.x, state.x)
