@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import pytest
+from fmpy import extract
 
 import build_fmu
 
@@ -20,18 +20,14 @@ def fmu_dir(tmp_path_factory) -> Path:
     return dest
 
 
+def unzipped(fmu_dir: Path, name: str, tmp_path_factory) -> Path:
+    """The FMU ``name`` extracted once per session, for FMU2Slave-driven tests."""
+    return Path(extract(str(fmu_dir / f"{name}.fmu"), unzipdir=str(tmp_path_factory.mktemp(name) / "unzipped")))
+
+
 @pytest.fixture(scope="session")
 def particle_fmu(fmu_dir) -> Path:
     return fmu_dir / "ParticleOnLine.fmu"
-
-
-@pytest.fixture(scope="session")
-def particle_unzipped(particle_fmu, tmp_path_factory) -> Path:
-    from fmpy import extract
-
-    target = tmp_path_factory.mktemp("ParticleOnLine")
-    shutil.rmtree(target)
-    return Path(extract(str(particle_fmu), unzipdir=str(target)))
 
 
 @pytest.fixture(scope="session")
@@ -40,18 +36,15 @@ def drag_fmu(fmu_dir) -> Path:
 
 
 @pytest.fixture(scope="session")
-def drag_unzipped(drag_fmu, tmp_path_factory) -> Path:
-    from fmpy import extract
+def particle_unzipped(fmu_dir, tmp_path_factory) -> Path:
+    return unzipped(fmu_dir, "ParticleOnLine", tmp_path_factory)
 
-    target = tmp_path_factory.mktemp("DragController")
-    shutil.rmtree(target)
-    return Path(extract(str(drag_fmu), unzipdir=str(target)))
+
+@pytest.fixture(scope="session")
+def drag_unzipped(fmu_dir, tmp_path_factory) -> Path:
+    return unzipped(fmu_dir, "DragController", tmp_path_factory)
 
 
 @pytest.fixture(scope="session")
 def mass_spring_unzipped(fmu_dir, tmp_path_factory) -> Path:
-    from fmpy import extract
-
-    target = tmp_path_factory.mktemp("MassSpring")
-    shutil.rmtree(target)
-    return Path(extract(str(fmu_dir / "MassSpring.fmu"), unzipdir=str(target)))
+    return unzipped(fmu_dir, "MassSpring", tmp_path_factory)

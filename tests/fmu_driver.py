@@ -109,6 +109,20 @@ class Driven:
         self.time += size
         return True
 
+    def serialized_state(self) -> bytes:
+        """``fmi2GetFMUstate`` + ``fmi2SerializeFMUstate`` (the state itself is freed)."""
+        state = self.fmu.getFMUstate()
+        blob = bytes(self.fmu.serializeFMUstate(state))
+        self.fmu.freeFMUstate(state)
+        return blob
+
+    def restore_serialized(self, blob: bytes, time: float) -> None:
+        """``fmi2DeSerializeFMUstate`` + ``fmi2SetFMUstate``, continuing from ``time``."""
+        state = self.fmu.deSerializeFMUstate(blob)
+        self.fmu.setFMUstate(state)
+        self.fmu.freeFMUstate(state)
+        self.time = time
+
     def step_to(self, time) -> bool:
         """``fmi2DoStep`` from the current time to ``time`` (the step size is their difference)."""
         if not self.step(time - self.time):

@@ -69,13 +69,7 @@ def test_serialized_state_restores_the_start_time(drag_unzipped):
     target = Driven(drag_unzipped, instance_name="target", start_values=dict(path="circle"))
     try:
         source.step(0.5)
-        state = source.fmu.getFMUstate()
-        blob = source.fmu.serializeFMUstate(state)
-        source.fmu.freeFMUstate(state)
-        restored = target.fmu.deSerializeFMUstate(blob)
-        target.fmu.setFMUstate(restored)
-        target.fmu.freeFMUstate(restored)
-        target.time = source.time
+        target.restore_serialized(source.serialized_state(), source.time)
         assert source.run([0.25, 0.25]) == target.run([0.25, 0.25])
     finally:
         source.close()

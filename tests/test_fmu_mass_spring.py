@@ -138,13 +138,7 @@ def test_serialized_state_continues_bit_for_bit(mass_spring_unzipped):
     try:
         original.run([0.02, 0.02])
         original.set("k", 2000.0)
-        state = original.fmu.getFMUstate()
-        blob = original.fmu.serializeFMUstate(state)
-        original.fmu.freeFMUstate(state)
-        restored = fresh.fmu.deSerializeFMUstate(blob)
-        fresh.fmu.setFMUstate(restored)
-        fresh.fmu.freeFMUstate(restored)
-        fresh.time = original.time
+        fresh.restore_serialized(original.serialized_state(), original.time)
         assert fresh.run([0.02] * 3) == original.run([0.02] * 3)
     finally:
         original.close()

@@ -58,16 +58,10 @@ def test_serialized_state_continues_bit_for_bit_in_a_fresh_instance(particle_unz
     original = prepared(particle_unzipped, setup)
     fresh = Driven(particle_unzipped, instance_name="fresh")
     try:
-        state = original.fmu.getFMUstate()
-        blob = original.fmu.serializeFMUstate(state)
-        original.fmu.freeFMUstate(state)
-        t = original.time
+        blob, t = original.serialized_state(), original.time
         reference = original.run(STEPS)
 
-        restored = fresh.fmu.deSerializeFMUstate(blob)
-        fresh.fmu.setFMUstate(restored)
-        fresh.fmu.freeFMUstate(restored)
-        fresh.time = t
+        fresh.restore_serialized(blob, t)
         assert fresh.errors == []
         assert fresh.run(STEPS) == reference
     finally:
@@ -78,10 +72,7 @@ def test_serialized_state_continues_bit_for_bit_in_a_fresh_instance(particle_unz
 def serialized(unzipdir) -> bytes:
     fmu = prepared(unzipdir, "order2-implicit", name="source")
     try:
-        state = fmu.fmu.getFMUstate()
-        blob = bytes(fmu.fmu.serializeFMUstate(state))
-        fmu.fmu.freeFMUstate(state)
-        return blob
+        return fmu.serialized_state()
     finally:
         fmu.close()
 
@@ -119,9 +110,7 @@ def test_a_bad_blob_is_refused_and_leaves_the_instance_as_it_was(particle_unzipp
     try:
         target.run([0.01, 0.01])
         twin.run([0.01, 0.01])
-        state = target.fmu.deSerializeFMUstate(blob)
-        target.fmu.setFMUstate(state)
-        target.fmu.freeFMUstate(state)
+        target.restore_serialized(blob, target.time)
         target.get("y")  # pythonfmu 0.7.0 passes queued log messages on at the next get/set/step call
         assert any("FMU state not restored, the instance is unchanged" in e for e in target.errors), target.errors
         assert target.run(STEPS) == twin.run(STEPS)
