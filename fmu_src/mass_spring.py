@@ -8,7 +8,6 @@ which also picks the cheapest exact solve path (reported in ``solver_path``).
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 from pythonfmu import Fmi2Causality, Fmi2Variability, Integer, Real, String
@@ -17,7 +16,7 @@ from integrator import DEFAULT_METHOD, STEPPERS, MassSpringSystem, SecondOrderSt
 from integrator.linear_solvers import AutoSolver
 from integrator.scenes import load_scene, max_strain, with_spring_stiffness
 
-from .fmu_state import InvalidState, check_value, float_list
+from .fmu_state import InvalidState, float_list
 from .slave_support import ParameterError, SafeSlave, require_real
 
 P, I, O = Fmi2Causality.parameter, Fmi2Causality.input, Fmi2Causality.output

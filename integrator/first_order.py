@@ -19,17 +19,6 @@ import numpy as np
 import scipy.sparse as sp
 
 
-def gershgorin_rate(jacobian) -> float:
-    """Upper bound on the spectral radius of ``jacobian`` (Gershgorin discs).
-
-    Used to bound the largest stable explicit step. For a diagonal Jacobian
-    (the slides' examples) the bound is exact.
-    """
-    absolute = abs(sp.csr_matrix(jacobian))
-    row_sums = np.asarray(absolute.sum(axis=1)).ravel()
-    return float(row_sums.max()) if row_sums.size else 0.0
-
-
 class Decay(NamedTuple):
     """Scalar decay ``x' = -k x`` (the slides' and Dahlquist's test equation).
 

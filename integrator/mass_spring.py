@@ -23,7 +23,6 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from . import forces as F
-from .first_order import gershgorin_rate
 
 
 def _as_float_array(value, shape, name: str) -> np.ndarray:
@@ -438,16 +437,6 @@ class BoundMassSpring:
             inputs[first + axis] += force
         return "second", coefficients, inputs
 
-    def angular_rate(self, state: SecondOrderState) -> float:
-        """Upper bound on the fastest angular frequency ``sqrt(|eig(M^-1 df/dx)|)``.
-
-        From Gershgorin discs of ``M^-1 df/dx`` over the free dofs; exact for
-        a single particle on a penalty line (``sqrt(k/m)``).
-        """
-        free = self.free_dofs
-        stiffness = self.evaluate(state.x, state.v).dfdx[free][:, free]
-        scaled = sp.diags(1.0 / self.mass_per_dof[free]) @ stiffness
-        return float(np.sqrt(gershgorin_rate(scaled)))
 
 
 def particle_on_line_scene(*, k: float, m: float = 1.0, c: float = 0.0) -> Scene:
