@@ -134,11 +134,18 @@ class MassSpring(SafeSlave):
     # -- FMU state -----------------------------------------------------
     def internal_state(self) -> dict:
         state = None if self._state is None else {"x": self._state.x.tolist(), "v": self._state.v.tolist()}
-        return {"state": state}
+        # CG's warm start decides the next solution's round-off: part of the state
+        warm = self._solver.previous_solution
+        return {"state": state, "warm_start": None if warm is None else warm.tolist()}
 
     def check_internal_state(self, internal: dict):
-        if set(internal) != {"state"}:
-            raise InvalidState(f"MassSpring internal state fields must be state; got {sorted(internal)}")
+        if set(internal) != {"state", "warm_start"}:
+            raise InvalidState(f"MassSpring internal state fields must be state, warm_start; got {sorted(internal)}")
+        warm = internal["warm_start"]
+        if warm is not None:
+            if not isinstance(warm, list):
+                raise InvalidState(f"FMU state field 'warm_start' must be a list or null, got {type(warm).__name__}")
+            warm = np.array(float_list("warm_start", warm, len(warm)))
         arrays = internal["state"]
         if arrays is None:
             state = None
@@ -151,6 +158,7 @@ class MassSpring(SafeSlave):
 
         def apply():
             self._state = state
+            self._solver.previous_solution = warm
             self._system_key = self._cached_system = None  # derived: rebuilt at the next step
 
         return apply

@@ -1,9 +1,11 @@
 """Advancing a system over an interval ``H`` with internal step ``h``.
 
-``n = ceil(H / h)`` equal substeps of ``H / n`` are taken. The ratio is
-rounded with a small relative tolerance (:data:`SUBSTEP_RTOL`) first, because
+``n = ceil(H / h)`` equal substeps of ``H / n`` are taken. A ratio within
+:data:`SUBSTEP_SLACK` of a whole number counts as that number, because
 ``H / h`` carries round-off: ``1.0 / 0.1`` is ``10.000000000000002``, and a
-plain ``ceil`` would take 11 substeps instead of 10. ``h = 0`` or ``h >= H``
+plain ``ceil`` would take 11 substeps instead of 10. (The slack is absolute,
+in substeps: a relative tolerance would swallow whole substeps once the
+ratio is large -- ``1 / 1e-9`` would give 999 999 999.) ``h = 0`` or ``h >= H``
 means a single step of size ``H``.
 
 Times are computed from integer counters (``t0 + i * H / n``), never by
@@ -20,8 +22,13 @@ import numpy as np
 from .closed_form import advance_closed_form
 from .errors import StepFailure
 
-#: Relative tolerance on H / h before rounding up to a substep count.
-SUBSTEP_RTOL = 1e-9
+#: How far above a whole number H / h may be and still count as it, in substeps
+#: (far above the division's round-off, ~1e-16 H / h, up to H / h ~ 1e9).
+SUBSTEP_SLACK = 1e-6
+#: Most substeps one interval may take one by one (the closed-form path has no
+#: limit: its cost does not grow with the count). Beyond this a tiny ``h`` would
+#: keep the caller (an FMU inside a co-simulation) busy for minutes or hours.
+MAX_STEPWISE_SUBSTEPS = 10_000_000
 
 
 def substep_count(H: float, h: float) -> int:
@@ -39,7 +46,8 @@ def substep_count(H: float, h: float) -> int:
     if h == 0 or h >= H:
         return 1
     ratio = H / h
-    return max(1, math.ceil(ratio * (1.0 - SUBSTEP_RTOL)))
+    slack = max(SUBSTEP_SLACK, 4e-16 * ratio)  # the division's round-off for huge ratios
+    return max(1, math.ceil(ratio - slack))
 
 
 class AdvanceResult(NamedTuple):
@@ -95,6 +103,11 @@ def advance(dynamics, state, stepper, H: float, h: float, *, closed_form: bool =
             raise StepFailure(f"{stepper.name} produced a non-finite state within {n} substeps of {dt:g} s")
         if jumped is not None:
             return AdvanceResult(jumped, n, 0, 0, "closed_form")
+    if n > MAX_STEPWISE_SUBSTEPS:
+        raise StepFailure(
+            f"the interval {H:g} s with the step h = {h:g} s needs {n} substeps, more than the "
+            f"{MAX_STEPWISE_SUBSTEPS} this scene may take one by one; raise `h` or shorten the interval"
+        )
     linear_iterations = newton_iterations = 0
     path = "explicit"
     current = state

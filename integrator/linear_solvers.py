@@ -211,16 +211,18 @@ class AutoSolver:
         self.direct = DirectSolver()
         self.cg = ConjugateGradient(rtol=rtol, maxiter=self.CG_MAX_ITERATIONS)
         self.cg_amg = ConjugateGradient(rtol=rtol, maxiter=self.CG_MAX_ITERATIONS, preconditioner="amg")
-        self._previous: np.ndarray | None = None
+        #: The last converged solution, the next solve's warm start (public: it is
+        #: part of an FMU's state).
+        self.previous_solution: np.ndarray | None = None
 
     def solve(self, A, b: np.ndarray, x0: np.ndarray | None = None) -> LinearSolveResult:
         n = b.shape[0]
         if n < self.CG_MIN_SIZE:
             return self.direct.solve(A, b)
-        if x0 is None and self._previous is not None and self._previous.shape == b.shape:
+        if x0 is None and self.previous_solution is not None and self.previous_solution.shape == b.shape:
             # warm start only when it beats starting from zero (one extra product)
-            if np.linalg.norm(b - A @ self._previous) < np.linalg.norm(b):
-                x0 = self._previous
+            if np.linalg.norm(b - A @ self.previous_solution) < np.linalg.norm(b):
+                x0 = self.previous_solution
         cg = self.cg_amg if n >= self.AMG_MIN_SIZE else self.cg
         result = cg.solve(A, b, x0)
         if not result.converged:
@@ -228,7 +230,7 @@ class AutoSolver:
             result = LinearSolveResult(fallback.x, fallback.converged, result.iterations, fallback.residual,
                                        f"{cg.name}_then_sparse_lu")
         if result.converged:
-            self._previous = result.x.copy()
+            self.previous_solution = result.x.copy()
         return result
 
 

@@ -19,6 +19,9 @@ from integrator import Decay, ExplicitEuler, LinearizedImplicitEuler, StepFailur
         (0.1, 0.2, 1),       # h >= H
         (0.1, 0.1, 1),
         (10.0, 1e-6, 10_000_000),
+        (1.0, 1e-9, 1_000_000_000),  # 999999999.9999999: a relative tolerance would lose a substep
+        (1.0, 0.1 + 1e-12, 10),
+        (1.0, 0.1 - 1e-6, 11),       # h really is shorter than H / 10 (by 1e-5 of a substep)
     ],
 )
 def test_substep_count(H, h, expected):
@@ -50,3 +53,20 @@ def test_simulate_times_come_from_an_integer_counter():
     assert len(times) == 10001 and len(states) == 10001
     np.testing.assert_array_equal(times[:-1], np.arange(10000) * 0.1)
     assert times[-1] == 1000.0
+
+
+def test_too_many_stepwise_substeps_are_refused_not_attempted():
+    from integrator import MassSpringSystem
+    from integrator.scenes import chain
+
+    setup = chain(3)
+    system = MassSpringSystem(setup.scene)
+    with pytest.raises(StepFailure, match="needs 100000000 substeps"):
+        advance(system.bind((0.0, 0.0, 0.0)), system.initial_state(setup.positions), LinearizedImplicitEuler(), 1.0, 1e-8)
+
+
+def test_the_closed_form_path_takes_any_number_of_substeps():
+    result = advance(Decay(k=1.0), np.array([1.0]), LinearizedImplicitEuler(), 1.0, 1e-9)
+    assert result.substeps == 10**9 and result.path == "closed_form"
+    # (1 + h k)^-n, written without forming 1 + 1e-9 (whose rounding alone is a 1e-7 relative error here)
+    np.testing.assert_allclose(result.state, [math.exp(-(10**9) * math.log1p(1e-9))], rtol=1e-12)

@@ -143,3 +143,17 @@ def test_serialized_state_continues_bit_for_bit(mass_spring_unzipped):
     finally:
         original.close()
         fresh.close()
+
+
+def test_serialized_state_of_a_cg_scene_continues_bit_for_bit(mass_spring_unzipped):
+    # cloth:20 takes the CG path, whose warm start is part of the state
+    original = Driven(mass_spring_unzipped, instance_name="cg-a", start_values=dict(scene="cloth:20", h=1 / 60))
+    fresh = Driven(mass_spring_unzipped, instance_name="cg-b", start_values=dict(scene="cloth:20", h=1 / 60))
+    try:
+        original.run([1 / 60] * 2)
+        assert original.get("solver_path") == "cg_definite_jacobian"
+        fresh.restore_serialized(original.serialized_state(), original.time)
+        assert fresh.run([1 / 60] * 2) == original.run([1 / 60] * 2)
+    finally:
+        original.close()
+        fresh.close()
