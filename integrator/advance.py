@@ -19,7 +19,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .closed_form import advance_closed_form
+from .closed_form import advance_closed_form, advance_linear_coupled
 from .errors import StepFailure
 
 #: How far above a whole number H / h may be and still count as it, in substeps
@@ -54,7 +54,8 @@ class AdvanceResult(NamedTuple):
     """A state after an interval, with the work it took and the path that ran.
 
     ``path`` is ``"closed_form"`` (decoupled linear dynamics: all substeps as
-    one affine map) or, stepping substep by substep, the linear-solve path of
+    one affine map), ``"lti_power"`` (a small coupled linear scene: the same
+    with a dense matrix power) or, stepping substep by substep, the linear-solve path of
     the last substep (:class:`~integrator.steppers.StepStats`: ``"explicit"``,
     ``"dense"``, ``"sparse_lu"``, ``"cg"``, ``"factorized_once"``).
     """
@@ -99,10 +100,14 @@ def advance(dynamics, state, stepper, H: float, h: float, *, closed_form: bool =
     dt = H / n
     if closed_form:
         jumped = advance_closed_form(dynamics, state, stepper, dt, n)
+        path = "closed_form"
+        if jumped is None:
+            jumped = advance_linear_coupled(dynamics, state, stepper, dt, n)
+            path = "lti_power"
         if jumped is False:
             raise StepFailure(f"{stepper.name} produced a non-finite state within {n} substeps of {dt:g} s")
         if jumped is not None:
-            return AdvanceResult(jumped, n, 0, 0, "closed_form")
+            return AdvanceResult(jumped, n, 0, 0, path)
     if n > MAX_STEPWISE_SUBSTEPS:
         raise StepFailure(
             f"the interval {H:g} s with the step h = {h:g} s needs {n} substeps, more than the "

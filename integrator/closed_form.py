@@ -151,3 +151,72 @@ def advance_closed_form(dynamics, state, stepper, dt: float, n: int):
     except OverflowError:
         return False
     return type(state)(np.array(positions), np.array(velocities))
+
+
+#: Coupled linear scenes up to this many dofs advance by a dense matrix power;
+#: the augmented matrix has 2 ndof + 1 + dim rows, squared log2(n) times.
+LTI_MAX_DOFS = 64
+
+
+def _matrix_power(matrix: np.ndarray, n: int) -> np.ndarray:
+    result = None
+    power = matrix
+    while n:
+        if n & 1:
+            result = power if result is None else result @ power
+        n >>= 1
+        if n:
+            power = power @ power
+    return result
+
+
+def advance_linear_coupled(dynamics, state, stepper, dt: float, n: int):
+    """``n`` substeps of a small linear time-invariant mass-spring scene at once.
+
+    With constant Jacobians and the input held, any of the steppers is an
+    affine map of ``z = (x, v)``, affine in the dragging force ``b`` too:
+    ``z -> S z + d + G b``. It is measured once, by stepping the basis states
+    (``2 ndof + 1 + dim`` steps, on the scene's own solve path), raised to the
+    ``n``-th power by repeated squaring of the augmented matrix, and cached on
+    the system (a new scene makes a new system, so nothing goes stale). Each
+    call then costs one dense matrix-vector product, whatever ``n``.
+
+    Returns ``None`` when the scene is not linear, too large, or the dynamics
+    are not a mass-spring system.
+    """
+    system = getattr(dynamics, "system", None)
+    if system is None or not getattr(system, "linear", False) or system.ndof > LTI_MAX_DOFS:
+        return None
+    ndof, dim = system.ndof, system.scene.dim
+    key = (stepper.name, type(getattr(stepper, "solver", None)).__name__, dt, n)
+    powered = system.affine_powers.get(key)
+    if powered is None:
+        size = 2 * ndof
+        zero_input = system.bind(np.zeros(dim))
+
+        def step(z, dynamics_=zero_input):
+            new, _ = stepper.step(dynamics_, type(state)(z[:ndof].copy(), z[ndof:].copy()), dt)
+            return np.concatenate([new.x, new.v])
+
+        offset = step(np.zeros(size))
+        augmented = np.zeros((size + 1 + dim, size + 1 + dim))
+        for column in range(size):
+            basis = np.zeros(size)
+            basis[column] = 1.0
+            augmented[:size, column] = step(basis) - offset
+        augmented[:size, size] = offset
+        for axis in range(dim):
+            unit = np.zeros(dim)
+            unit[axis] = 1.0
+            augmented[:size, size + 1 + axis] = step(np.zeros(size), system.bind(unit)) - offset
+        augmented[size:, size:] = np.eye(1 + dim)
+        if len(system.affine_powers) >= 32:
+            system.affine_powers.clear()
+        with np.errstate(over="ignore", invalid="ignore"):  # an unstable method overflows: reported below
+            powered = system.affine_powers[key] = _matrix_power(augmented, n)[:size]
+    drag = np.zeros(dim) if dynamics.drag is None else dynamics.drag
+    with np.errstate(over="ignore", invalid="ignore"):
+        z = powered @ np.concatenate([state.x, state.v, [1.0], drag])
+    if not np.all(np.isfinite(z)):
+        return False
+    return type(state)(z[:ndof], z[ndof:])

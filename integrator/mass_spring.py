@@ -250,6 +250,8 @@ class MassSpringSystem:
         self._mass_values = np.zeros(self.pattern.nnz)
         self._mass_values[self.pattern.diagonal] = self.mass_per_dof
         self._factorizations: dict[float, object] = {}
+        #: Powered one-step maps of a small linear scene (see closed_form.advance_linear_coupled).
+        self.affine_powers: dict[tuple, np.ndarray] = {}
 
     def _scatter(self, parts):
         if not parts:

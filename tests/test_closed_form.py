@@ -75,14 +75,56 @@ def test_coupled_scenes_take_the_stepwise_path():
     assert result.path == "dense"
 
 
-def test_a_slanted_penalty_line_couples_the_axes_and_takes_the_stepwise_path():
+def test_a_slanted_penalty_line_couples_the_axes_into_the_matrix_power():
     scene = lib.Scene(mass=np.ones(1), pinned=np.array([False]), dim=2, handle=0,
                       penalty_lines=lib.PenaltyLines.create([0], [[0.0, 0.0]], [[1.0, 1.0]], [100.0]))
     system = lib.MassSpringSystem(scene)
-    result = lib.advance(system.bind((0.0, 1.0)), system.initial_state([[0.0, 1.0]]), lib.LinearizedImplicitEuler(), 0.1, 0.01)
-    assert result.path == "dense"
+    state = system.initial_state([[0.0, 1.0]])
+    fast = lib.advance(system.bind((0.0, 1.0)), state, lib.LinearizedImplicitEuler(), 0.1, 0.01)
+    slow = lib.advance(system.bind((0.0, 1.0)), state, lib.LinearizedImplicitEuler(), 0.1, 0.01, closed_form=False)
+    assert (fast.path, slow.path) == ("lti_power", "dense")
+    np.testing.assert_allclose(fast.state.x, slow.state.x, rtol=1e-12, atol=1e-14)
 
 
 def test_closed_form_reports_an_explicit_blow_up():
     with pytest.raises(lib.StepFailure, match="non-finite"):
         lib.advance(lib.Decay(k=1e4), np.array([1.0]), lib.ExplicitEuler(), 10.0, 1e-2)
+
+
+def small_linear_chain(n=6):
+    positions = np.zeros((n, 3))
+    positions[:, 2] = -0.1 * np.arange(n)
+    scene = lib.Scene(mass=np.full(n, 0.2), pinned=np.array([True] + [False] * (n - 1)), dim=3,
+                      springs=lib.Springs.create(np.stack([np.arange(n - 1), np.arange(1, n)], axis=1), 300.0, 0.0),
+                      gravity=np.array([0.0, 0.0, -9.81]), linear_damping=0.1, handle=n - 1)
+    system = lib.MassSpringSystem(scene)
+    return system, system.initial_state(positions, np.full((n, 3), 0.05))
+
+
+@pytest.mark.parametrize("method", SECOND_ORDER)
+def test_small_linear_coupled_scene_takes_the_matrix_power_and_equals_stepping(method):
+    system, state = small_linear_chain()
+    dynamics = system.bind((0.4, -0.2, 1.0))
+    fast = lib.advance(dynamics, state, lib.make_stepper(method), 0.05, 1e-3)
+    slow = lib.advance(dynamics, state, lib.make_stepper(method), 0.05, 1e-3, closed_form=False)
+    assert fast.path == "lti_power" and fast.substeps == 50
+    np.testing.assert_allclose(fast.state.x, slow.state.x, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(fast.state.v, slow.state.v, rtol=1e-10, atol=1e-11)
+
+
+def test_matrix_power_is_reused_for_a_new_input():
+    system, state = small_linear_chain()
+    stepper = lib.LinearizedImplicitEuler()
+    lib.advance(system.bind((0.0, 0.0, 0.0)), state, stepper, 0.05, 1e-3)
+    assert len(system.affine_powers) == 1
+    fast = lib.advance(system.bind((1.0, 2.0, 3.0)), state, stepper, 0.05, 1e-3)
+    slow = lib.advance(system.bind((1.0, 2.0, 3.0)), state, stepper, 0.05, 1e-3, closed_form=False)
+    assert len(system.affine_powers) == 1
+    np.testing.assert_allclose(fast.state.x, slow.state.x, rtol=1e-10, atol=1e-12)
+
+
+def test_nonlinear_scenes_do_not_take_the_matrix_power():
+    system = lib.MassSpringSystem(lib.scenes.chain(4).scene)
+    result = lib.advance(system.bind((0.0, 0.0, 0.0)), system.initial_state(lib.scenes.chain(4).positions),
+                         lib.LinearizedImplicitEuler(), 0.01, 1e-3)
+    assert result.path == "dense"
