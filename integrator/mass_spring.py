@@ -195,6 +195,11 @@ class SparsityPattern:
         self.free_indices = new_index[self.indices[self.free_slots]]
         self.free_indptr = np.searchsorted(free_rows, np.arange(free_dofs.size + 1))
         self.n_free = free_dofs.size
+        # scipy keeps CSR indices as int32 when they fit; handing it int64 arrays
+        # makes it convert (copy) them for every matrix built on the pattern.
+        if self.nnz < np.iinfo(np.int32).max:
+            self.indices, self.indptr = self.indices.astype(np.int32), self.indptr.astype(np.int32)
+            self.free_indices, self.free_indptr = self.free_indices.astype(np.int32), self.free_indptr.astype(np.int32)
 
     def scatter(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """CSR slot of each ``(row, col)`` triplet (all must lie in the pattern)."""
@@ -250,8 +255,27 @@ class MassSpringSystem:
         self._mass_values = np.zeros(self.pattern.nnz)
         self._mass_values[self.pattern.diagonal] = self.mass_per_dof
         self._factorizations: dict[float, object] = {}
+        self._compiled = self._compiled_spring_assembly(terms)
         #: Powered one-step maps of a small linear scene (see closed_form.advance_linear_coupled).
         self.affine_powers: dict[tuple, np.ndarray] = {}
+
+    #: Scenes with at least this many springs assemble them with the compiled
+    #: kernel (integrator.compiled); below, numpy is fast enough and nothing compiles.
+    COMPILED_MIN_SPRINGS = 5000
+
+    def _compiled_spring_assembly(self, terms):
+        """Slot indices for the compiled spring kernel, and the other forces' scatter, or None."""
+        springs = self.scene.springs
+        if springs is None or springs.pairs.shape[0] < self.COMPILED_MIN_SPRINGS or self.scene.dim != 3:
+            return None
+        spring_term, others = terms[0], terms[1:]
+        s = springs.pairs.shape[0]
+        slots = self.pattern.scatter(spring_term.dfdx.rows, spring_term.dfdx.cols)
+        slots = np.ascontiguousarray(slots.reshape(4, s, 9).transpose(1, 0, 2))
+        other_dfdx = [t.dfdx for t in others if t.dfdx is not None]
+        other_dfdv = [t.dfdv for t in others if t.dfdv is not None]
+        has_dfdv = bool(np.any(springs.damping != 0)) or bool(other_dfdv)
+        return slots, self._scatter(other_dfdx), self._scatter(other_dfdv), has_dfdv
 
     def _scatter(self, parts):
         if not parts:
@@ -299,13 +323,13 @@ class MassSpringSystem:
         v = np.zeros(self.ndof) if velocities is None else _as_float_array(velocities, shape, "velocities").ravel()
         return SecondOrderState(x, v)
 
-    def force_terms(self, x: np.ndarray, v: np.ndarray, drag=None) -> list[F.ForceTerms]:
-        """Every force acting, as kernel outputs (x, v flattened)."""
+    def force_terms(self, x: np.ndarray, v: np.ndarray, drag=None, *, springs: bool = True) -> list[F.ForceTerms]:
+        """Every force acting, as kernel outputs (x, v flattened); the springs' first."""
         scene = self.scene
         shape = (scene.n_particles, scene.dim)
         xs, vs = x.reshape(shape), v.reshape(shape)
         terms = []
-        if scene.springs is not None and scene.springs.pairs.size:
+        if springs and scene.springs is not None and scene.springs.pairs.size:
             s = scene.springs
             terms.append(F.spring_forces(xs, vs, s.pairs, s.stiffness, s.rest_length, s.damping,
                                          definite=self.definite_jacobian))
@@ -322,12 +346,40 @@ class MassSpringSystem:
 
     def evaluate(self, x: np.ndarray, v: np.ndarray, drag=None) -> ForceEvaluation:
         """Total force and Jacobians at ``(x, v)`` with dragging force ``drag``."""
+        if self._compiled is not None:
+            return self._evaluate_compiled(x, v, drag)
         terms = self.force_terms(x, v, drag)
         f = np.zeros(self.ndof)
         for term in terms:
             f += term.force.ravel()
         dfdx = self._values(self._dfdx_scatter, [t.dfdx for t in terms if t.dfdx is not None])
         dfdv = self._values(self._dfdv_scatter, [t.dfdv for t in terms if t.dfdv is not None])
+        return ForceEvaluation(f, self._matrix(dfdx), self._matrix(dfdv), dfdx, dfdv)
+
+    def _evaluate_compiled(self, x, v, drag) -> ForceEvaluation:
+        from .compiled import assemble_springs
+
+        slots, other_dfdx_scatter, other_dfdv_scatter, has_dfdv = self._compiled
+        scene, nnz = self.scene, self.pattern.nnz
+        springs = scene.springs
+        shape = (scene.n_particles, scene.dim)
+        force = np.zeros(shape)
+        dfdx = np.zeros(nnz)
+        dfdv = np.zeros(nnz) if has_dfdv else np.zeros(1)
+        assemble_springs(x.reshape(shape), v.reshape(shape), springs.pairs[:, 0], springs.pairs[:, 1],
+                         springs.stiffness, springs.rest_length, springs.damping, self.definite_jacobian,
+                         slots, force, dfdx, dfdv)
+        f = force.ravel()
+        others = self.force_terms(x, v, drag, springs=False)
+        for term in others:
+            f += term.force.ravel()
+        extra = self._values(other_dfdx_scatter, [t.dfdx for t in others if t.dfdx is not None])
+        if extra is not None:
+            dfdx += extra
+        extra = self._values(other_dfdv_scatter, [t.dfdv for t in others if t.dfdv is not None])
+        if extra is not None:
+            dfdv += extra
+        dfdv = dfdv if has_dfdv else None
         return ForceEvaluation(f, self._matrix(dfdx), self._matrix(dfdv), dfdx, dfdv)
 
     def _values(self, scatter, parts) -> np.ndarray | None:

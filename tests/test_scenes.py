@@ -220,3 +220,20 @@ def test_exactly_zero_right_hand_side_takes_the_at_rest_path():
     result = lib.advance(gravity_free.bind((0.0, 0.0, 0.0)), state, lib.LinearizedImplicitEuler(), 0.01, 0.01)
     assert result.path == "at_rest"
     np.testing.assert_array_equal(result.state.x, state.x)
+
+
+@pytest.mark.parametrize("definite", [False, True])
+def test_compiled_assembly_equals_the_numpy_kernels_on_a_moving_damped_cloth(definite):
+    setup = with_spring_stiffness(cloth(32), 0.0, damping=0.3)  # 5 766 springs: the compiled path
+    compiled = lib.MassSpringSystem(setup.scene, definite_jacobian=definite)
+    assert compiled._compiled is not None
+    rng = np.random.default_rng(11)
+    x = setup.positions.ravel() + 0.01 * rng.normal(size=compiled.ndof)
+    v = rng.normal(size=compiled.ndof)
+    fast = compiled.evaluate(x, v, np.array([0.1, 0.2, 0.3]))
+    compiled._compiled = None  # the same system, numpy kernels
+    slow = compiled.evaluate(x, v, np.array([0.1, 0.2, 0.3]))
+    np.testing.assert_allclose(fast.f, slow.f, rtol=1e-12, atol=1e-12)
+    for which in ("dfdx_values", "dfdv_values"):
+        reference = getattr(slow, which)
+        np.testing.assert_allclose(getattr(fast, which), reference, rtol=0, atol=1e-12 * np.abs(reference).max())
