@@ -92,13 +92,20 @@ def build(fmu_name: str, dest: Path) -> Path:
             "# instance; see hold_loader_reference.\n"
             "hold_loader_reference(globals())\n"
         )
-        return FmuBuilder.build_FMU(
-            script,
-            dest=dest / f"{fmu_name}.fmu",
-            project_files=[bundle],
-            canGetAndSetFMUstate=True,
-            canSerializeFMUstate=True,
-        )
+        try:
+            return FmuBuilder.build_FMU(
+                script,
+                dest=dest / f"{fmu_name}.fmu",
+                project_files=[bundle],
+                canGetAndSetFMUstate=True,
+                canSerializeFMUstate=True,
+            )
+        finally:
+            # The builder imported the staged modules from this temporary folder;
+            # left in sys.modules they would shadow the FMU's own copy in this
+            # process and look for submodules in a folder that is gone.
+            for name in [m for m in sys.modules if m.split(".")[0] in (bundle_name, script.stem)]:
+                del sys.modules[name]
 
 
 def build_ssp(ssp_name: str, dest: Path) -> Path:

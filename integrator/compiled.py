@@ -13,11 +13,31 @@ large scenes only, since the first call compiles (about a second).
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+
+_compiled_kernel = None
 
 
-@njit(cache=True, nogil=True)
-def assemble_springs(x, v, i, j, stiffness, rest_length, damping, definite, slots, force, dfdx, dfdv):
+def assemble_springs(*args):
+    """Add the springs' force and Jacobian values (see :func:`_assemble_springs`).
+
+    numba is imported and the kernel compiled at the first call, not when this
+    module is imported: this module is imported with the package (an FMU's
+    bundled package must import all of its modules up front, since fmpy may
+    delete the folder it was imported from), while only large scenes need
+    numba.
+    """
+    global _compiled_kernel
+    if _compiled_kernel is None:
+        from numba import njit
+
+        # No on-disk cache: it is keyed to this file's folder, which for an FMU is a
+        # temporary one that fmpy may already have deleted ("no locator available").
+        # Compiling once per process takes about a second.
+        _compiled_kernel = njit(cache=False, nogil=True)(_assemble_springs)
+    return _compiled_kernel(*args)
+
+
+def _assemble_springs(x, v, i, j, stiffness, rest_length, damping, definite, slots, force, dfdx, dfdv):
     """Add the springs' force and Jacobian values.
 
     Parameters

@@ -23,6 +23,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from . import forces as F
+from .compiled import assemble_springs
 
 
 def _as_float_array(value, shape, name: str) -> np.ndarray:
@@ -357,8 +358,6 @@ class MassSpringSystem:
         return ForceEvaluation(f, self._matrix(dfdx), self._matrix(dfdv), dfdx, dfdv)
 
     def _evaluate_compiled(self, x, v, drag) -> ForceEvaluation:
-        from .compiled import assemble_springs
-
         slots, other_dfdx_scatter, other_dfdv_scatter, has_dfdv = self._compiled
         scene, nnz = self.scene, self.pattern.nnz
         springs = scene.springs

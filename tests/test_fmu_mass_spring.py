@@ -34,6 +34,7 @@ def test_interface_names(fmu_dir):
     ("chain:60", 1e-3, "sparse_lu"),
     ("cloth:8", 1e-2, "sparse_lu"),
     ("cloth:20", 1 / 60, "cg_definite_jacobian"),
+    ("cloth:40", 1 / 60, "cg_definite_jacobian"),  # 9 202 springs: the compiled assembly, inside the FMU
 ])
 def test_each_scene_reports_its_solve_path(mass_spring_unzipped, scene, h, path):
     fmu = Driven(mass_spring_unzipped, start_values=dict(scene=scene, h=h, fy=0.5))

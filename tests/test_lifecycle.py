@@ -158,3 +158,18 @@ def test_a_normal_run_logs_only_ok_fmi_calls(particle_fmu):
     assert {name: set(found) for name, found in statuses.items() if found} == {
         name: {"OK"} for name, found in statuses.items() if found}
     assert not calls[0].endswith("-> 0x0")  # instantiation succeeded
+
+
+def test_a_later_run_in_one_process_needs_no_module_from_a_deleted_fmu_folder(fmu_dir):
+    # fmpy deletes each run's folder; the second run takes code paths (the compiled
+    # assembly) the first did not, so every bundled module must already be imported.
+    fmu = str(fmu_dir / "MassSpring.fmu")
+    completed = run_python(f"""
+        from fmpy import simulate_fmu
+        simulate_fmu({fmu!r}, stop_time=0.01, start_values={{"scene": "chain:5"}})
+        result = simulate_fmu({fmu!r}, stop_time=1 / 60, output_interval=1 / 60,
+                              start_values={{"scene": "cloth:40", "h": 1 / 60}})
+        assert result["time"][-1] > 0.016, result
+        print("ok")
+    """)
+    assert completed.returncode == 0 and completed.stdout.strip() == "ok", completed.stderr[-2000:]
