@@ -319,9 +319,12 @@ class MassSpringSystem:
         return coefficients, tuple(constant.tolist())
 
     def initial_state(self, positions, velocities=None) -> SecondOrderState:
+        """The state at these positions and velocities; pinned particles get zero velocity
+        (the steppers never change a pinned velocity, so a nonzero one would drag the pin along)."""
         shape = (self.scene.n_particles, self.scene.dim)
         x = _as_float_array(positions, shape, "positions").ravel()
         v = np.zeros(self.ndof) if velocities is None else _as_float_array(velocities, shape, "velocities").ravel()
+        v[np.repeat(self.scene.pinned, self.scene.dim)] = 0.0
         return SecondOrderState(x, v)
 
     def force_terms(self, x: np.ndarray, v: np.ndarray, drag=None, *, springs: bool = True) -> list[F.ForceTerms]:

@@ -237,3 +237,13 @@ def test_compiled_assembly_equals_the_numpy_kernels_on_a_moving_damped_cloth(def
     for which in ("dfdx_values", "dfdv_values"):
         reference = getattr(slow, which)
         np.testing.assert_allclose(getattr(fast, which), reference, rtol=0, atol=1e-12 * np.abs(reference).max())
+
+
+def test_a_pinned_particle_given_a_velocity_in_the_scene_file_stays_put():
+    data = json.loads(json.dumps(GOOD))
+    data["particles"]["velocity"] = [[1.0, 2.0, 3.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]]
+    setup = scene_from_dict(data)
+    system = lib.MassSpringSystem(setup.scene)
+    state = system.initial_state(setup.positions, setup.velocities)
+    final = lib.advance(system.bind((0.0, 0.0, 0.0)), state, lib.LinearizedImplicitEuler(), 0.1, 0.01).state
+    np.testing.assert_array_equal(final.x[:3], setup.positions[0])
