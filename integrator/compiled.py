@@ -103,3 +103,33 @@ def _assemble_springs(x, v, i, j, stiffness, rest_length, damping, definite, slo
                     dv = -c * u[r] * u[q]
                     for block in range(4):
                         dfdv[slots[s, block, entry]] += sign[block] * dv
+
+
+_compiled_gather = None
+
+
+def free_system_values(mass, dfdx, dfdv, slots, h, has_dfdv):
+    """Values of ``M - h df/dv - h^2 df/dx`` on the free-dof pattern, in one pass.
+
+    ``slots`` are the full-pattern slots of the free pattern's entries and
+    ``mass`` the mass matrix's values there; the numpy version forms the full
+    matrix's values and then gathers them, twice the memory traffic.
+    """
+    global _compiled_gather
+    if _compiled_gather is None:
+        from numba import njit
+
+        _compiled_gather = njit(cache=False, nogil=True)(_free_system_values)
+    return _compiled_gather(mass, dfdx, dfdv, slots, h, has_dfdv)
+
+
+def _free_system_values(mass, dfdx, dfdv, slots, h, has_dfdv):
+    out = np.empty(slots.shape[0])
+    h2 = h * h
+    for k in range(slots.shape[0]):
+        slot = slots[k]
+        value = mass[k] - h2 * dfdx[slot]
+        if has_dfdv:
+            value -= h * dfdv[slot]
+        out[k] = value
+    return out

@@ -23,7 +23,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from . import forces as F
-from .compiled import assemble_springs
+from .compiled import assemble_springs, free_system_values
 
 
 def _as_float_array(value, shape, name: str) -> np.ndarray:
@@ -257,6 +257,7 @@ class MassSpringSystem:
         self._mass_values[self.pattern.diagonal] = self.mass_per_dof
         self._factorizations: dict[float, object] = {}
         self._compiled = self._compiled_spring_assembly(terms)
+        self._free_mass_values = self._mass_values[self.pattern.free_slots]
         #: Powered one-step maps of a small linear scene (see closed_form.advance_linear_coupled).
         self.affine_powers: dict[tuple, np.ndarray] = {}
 
@@ -408,6 +409,17 @@ class MassSpringSystem:
             values = values - (h * h) * evaluation.dfdx_values
         return values
 
+    def free_system_matrix(self, evaluation: ForceEvaluation, h: float) -> sp.csr_matrix:
+        """``M - h df/dv - h^2 df/dx`` restricted to the free dofs."""
+        if self._compiled is not None and evaluation.dfdx_values is not None:
+            has_dfdv = evaluation.dfdv_values is not None
+            values = free_system_values(self._free_mass_values, evaluation.dfdx_values,
+                                        evaluation.dfdv_values if has_dfdv else evaluation.dfdx_values,
+                                        self.pattern.free_slots, h, has_dfdv)
+            return sp.csr_matrix((values, self.pattern.free_indices, self.pattern.free_indptr),
+                                 shape=(self.pattern.n_free, self.pattern.n_free))
+        return self.pattern.free_matrix(self.system_values(evaluation, h))
+
     def factorized_system(self, evaluation: ForceEvaluation, h: float):
         """SuperLU factors of the (constant) free-dof system matrix for step ``h``, computed once.
 
@@ -473,7 +485,7 @@ class BoundMassSpring:
         return self.system.system_values(evaluation, h)
 
     def free_system_matrix(self, evaluation, h):
-        return self.system.pattern.free_matrix(self.system.system_values(evaluation, h))
+        return self.system.free_system_matrix(evaluation, h)
 
     def factorized_system(self, evaluation, h):
         return self.system.factorized_system(evaluation, h)

@@ -247,3 +247,14 @@ def test_a_pinned_particle_given_a_velocity_in_the_scene_file_stays_put():
     state = system.initial_state(setup.positions, setup.velocities)
     final = lib.advance(system.bind((0.0, 0.0, 0.0)), state, lib.LinearizedImplicitEuler(), 0.1, 0.01).state
     np.testing.assert_array_equal(final.x[:3], setup.positions[0])
+
+
+def test_compiled_free_system_matrix_equals_the_numpy_one():
+    setup = with_spring_stiffness(cloth(32), 0.0, damping=0.2)
+    system = lib.MassSpringSystem(setup.scene)
+    x = setup.positions.ravel() + 0.01
+    v = np.full(system.ndof, 0.1)
+    evaluation = system.evaluate(x, v)
+    fast = system.free_system_matrix(evaluation, 1 / 60)
+    slow = system.pattern.free_matrix(system.system_values(evaluation, 1 / 60))
+    assert abs(fast - slow).max() <= 1e-14 * abs(slow).max()
