@@ -17,7 +17,7 @@ from integrator.linear_solvers import AutoSolver
 from integrator.scenes import load_scene, max_strain, with_spring_stiffness
 
 from .fmu_state import InvalidState, float_list
-from .slave_support import ParameterError, SafeSlave, require_real
+from .slave_support import SafeSlave, require_method, require_real
 
 P, I, O = Fmi2Causality.parameter, Fmi2Causality.input, Fmi2Causality.output
 FIXED, TUNABLE = Fmi2Variability.fixed, Fmi2Variability.tunable
@@ -89,10 +89,9 @@ class MassSpring(SafeSlave):
         k = require_real("k", self.k, minimum=0.0, what=" (spring stiffness, N/m; 0 keeps the scene's)")
         h = require_real("h", self.h, minimum=0.0, what=" (internal step, s)")
         c = require_real("c", self.c, minimum=0.0, what=" (spring damping, N s/m; 0 keeps the scene's)")
-        if not isinstance(self.method, str) or self.method not in STEPPERS:
-            raise ParameterError(f"`method` = {self.method!r} is not a known method; valid methods: {', '.join(STEPPERS)}.")
+        method = require_method(self.method)
         drag = [require_real(f"f{axis}", getattr(self, f"f{axis}"), what=" (dragging force input, N)") for axis in "xyz"]
-        return k, h, c, self.method, drag
+        return k, h, c, method, drag
 
     def _system(self, k, c):
         """The system for these parameters; the one place its derived data are invalidated."""

@@ -27,7 +27,7 @@ from integrator import (
 )
 
 from .fmu_state import InvalidState, check_value, float_list
-from .slave_support import ParameterError, SafeSlave, require_real
+from .slave_support import ParameterError, SafeSlave, require_method, require_real
 
 P, I, O = Fmi2Causality.parameter, Fmi2Causality.input, Fmi2Causality.output
 FIXED, TUNABLE = Fmi2Variability.fixed, Fmi2Variability.tunable
@@ -115,8 +115,7 @@ class ParticleOnLine(SafeSlave):
         """The tunable parameters, checked; raises ParameterError naming the culprit."""
         k = require_real("k", self.k, minimum=0.0, what=" (penalty stiffness, N/m)")
         h = require_real("h", self.h, minimum=0.0, what=" (internal step, s; 0 means one step per communication step)")
-        if not isinstance(self.method, str) or self.method not in STEPPERS:
-            raise ParameterError(f"`method` = {self.method!r} is not a known method; valid methods: {', '.join(STEPPERS)}.")
+        require_method(self.method)
         m = require_real("m", self.m, minimum=0.0, strict=self._order == 2, what=" (mass, kg)")
         c = require_real("c", self.c, minimum=0.0, what=" (damping, N s/m)")
         if self._order == 1 and self.method == "symplectic_euler":

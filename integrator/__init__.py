@@ -13,7 +13,7 @@ build bundles it under another name.
 from .advance import AdvanceResult, advance, simulate, substep_count
 from .errors import IntegratorError, StepFailure
 from .first_order import Decay, ParticleOnLineFirstOrder
-from .linear_solvers import AutoSolver, ConjugateGradient, DirectSolver, LinearSolveResult, make_solver
+from .linear_solvers import AutoSolver, ConjugateGradient, DirectSolver, LinearSolveResult
 from .scenes import SceneError, SceneSetup, load_scene
 from .mass_spring import (
     MassSpringSystem,
@@ -38,7 +38,7 @@ __all__ = [
     "AdvanceResult", "advance", "simulate", "substep_count",
     "IntegratorError", "StepFailure",
     "Decay", "ParticleOnLineFirstOrder",
-    "AutoSolver", "ConjugateGradient", "DirectSolver", "LinearSolveResult", "make_solver",
+    "AutoSolver", "ConjugateGradient", "DirectSolver", "LinearSolveResult",
     "SceneError", "SceneSetup", "load_scene",
     "MassSpringSystem", "PenaltyLines", "Scene", "SecondOrderState", "Springs", "particle_on_line_scene",
     "DEFAULT_METHOD", "STEPPERS", "ExplicitEuler", "LinearizedImplicitEuler", "NewtonImplicitEuler",

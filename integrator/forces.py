@@ -61,11 +61,6 @@ class ForceTerms:
     dfdv: Triplets | None = None
 
 
-def _block_triplets(row_particles, col_particles, blocks, dim: int) -> Triplets:
-    """``dim x dim`` blocks (shape ``(b, dim, dim)``) at particle pairs ``(b,)``, as dof triplets."""
-    return Triplets(row_particles, col_particles, blocks)
-
-
 def _accumulate(n: int, dim: int, particles: np.ndarray, values: np.ndarray) -> np.ndarray:
     """Per-particle sums of ``values`` (shape ``(len(particles), dim)``): ``np.add.at``, but fast."""
     flat = (particles[:, None] * dim + np.arange(dim)[None, :]).ravel()
@@ -146,7 +141,7 @@ def spring_forces(x, v, pairs, stiffness, rest_length, damping, *, definite: boo
     cols = np.concatenate([i, j, i, j])
 
     def four_blocks(block):
-        return _block_triplets(rows, cols, np.concatenate([block, -block, -block, block]), dim)
+        return Triplets(rows, cols, np.concatenate([block, -block, -block, block]))
 
     return ForceTerms(force, four_blocks(k_block), four_blocks(d_block) if has_damping else None)
 
@@ -171,7 +166,7 @@ def penalty_line_forces(x, particles, points, directions, stiffness) -> ForceTer
     f_p = -stiffness[:, None] * np.einsum("qab,qb->qa", projector, offset)
     force = _accumulate(n, dim, particles, f_p)
     blocks = -stiffness[:, None, None] * projector
-    return ForceTerms(force, _block_triplets(particles, particles, blocks, dim), None)
+    return ForceTerms(force, Triplets(particles, particles, blocks), None)
 
 
 def viscous_forces(v, coefficient: float) -> ForceTerms:

@@ -232,14 +232,3 @@ class AutoSolver:
         if result.converged:
             self.previous_solution = result.x.copy()
         return result
-
-
-SOLVERS = {"direct": DirectSolver, "cg": ConjugateGradient, "auto": AutoSolver}
-
-
-def make_solver(name: str):
-    """Return a solver instance by name (``"direct"`` or ``"cg"``)."""
-    try:
-        return SOLVERS[name]()
-    except KeyError:
-        raise ValueError(f"unknown linear solver {name!r}; valid names: {', '.join(SOLVERS)}") from None

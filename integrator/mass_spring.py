@@ -429,7 +429,7 @@ class MassSpringSystem:
         if factors is None:
             if len(self._factorizations) >= self.MAX_CACHED_FACTORIZATIONS:
                 self._factorizations.clear()
-            matrix = self.pattern.free_matrix(self.system_values(evaluation, h)).tocsc()
+            matrix = self.free_system_matrix(evaluation, h).tocsc()
             factors = self._factorizations[h] = spla.splu(matrix)
         return factors
 
@@ -480,9 +480,6 @@ class BoundMassSpring:
     @property
     def linear(self) -> bool:
         return self.system.linear
-
-    def system_values(self, evaluation, h):
-        return self.system.system_values(evaluation, h)
 
     def free_system_matrix(self, evaluation, h):
         return self.system.free_system_matrix(evaluation, h)
