@@ -6,7 +6,7 @@ Serialized, it is UTF-8 JSON in this documented, versioned format::
 
     {
       "format": "stiffspring-fmu-state",
-      "version": 1,
+      "version": 2,
       "model": "ParticleOnLine",
       "variables": {"k": 1000.0, "method": "implicit_euler", "order": 1, ...},
       "internal": {...}            # model-specific, e.g. {"X": [x, y]}
@@ -29,7 +29,7 @@ from __future__ import annotations
 import json
 
 STATE_FORMAT = "stiffspring-fmu-state"
-STATE_VERSION = 1
+STATE_VERSION = 2  # 2: the adaptive step hint and the `tolerance` parameter
 #: A blob larger than this is refused before parsing (a ParticleOnLine state is
 #: under 1 kB; a MassSpring cloth of 10^5 particles about 15 MB).
 MAX_STATE_BYTES = 1 << 28
@@ -95,3 +95,11 @@ def float_list(name: str, value, length: int) -> list[float]:
     if not isinstance(value, list) or len(value) != length:
         raise InvalidState(f"FMU state field {name!r} must be a list of {length} numbers, got {value!r}")
     return [check_value(f"{name}[{i}]", item, "Real") for i, item in enumerate(value)]
+
+
+def check_step_hint(value) -> float:
+    """The adaptive controller's proposed next step: a finite number >= 0 (0: none yet); raises InvalidState."""
+    hint = check_value("step_hint", value, "Real")
+    if not (hint >= 0 and hint < float("inf")):
+        raise InvalidState(f"FMU state field 'step_hint' must be a finite number >= 0, got {value!r}")
+    return hint

@@ -16,8 +16,8 @@ from integrator import DEFAULT_METHOD, STEPPERS, MassSpringSystem, SecondOrderSt
 from integrator.linear_solvers import AutoSolver
 from integrator.scenes import load_scene, max_strain, with_spring_stiffness
 
-from .fmu_state import InvalidState, float_list
-from .slave_support import SafeSlave, require_method, require_real
+from .fmu_state import InvalidState, check_step_hint, float_list
+from .slave_support import TOLERANCE_DESCRIPTION, SafeSlave, require_method, require_real, require_tolerance
 
 P, I, O = Fmi2Causality.parameter, Fmi2Causality.input, Fmi2Causality.output
 FIXED, TUNABLE = Fmi2Variability.fixed, Fmi2Variability.tunable
@@ -41,6 +41,7 @@ class MassSpring(SafeSlave):
         self.k = 0.0
         self.h = 1e-3
         self.method = DEFAULT_METHOD
+        self.tolerance = 0.0
         self.c = 0.0
         self.fx = self.fy = self.fz = 0.0
         self.x = self.y = self.z = self.vx = self.vy = self.vz = 0.0
@@ -56,6 +57,7 @@ class MassSpring(SafeSlave):
         add(Real("h", causality=P, variability=TUNABLE,
                  description="internal step size (0: one step per communication step)"), unit="s")
         add(String("method", causality=P, variability=TUNABLE, description="integration method: " + ", ".join(STEPPERS)))
+        add(Real("tolerance", causality=P, variability=TUNABLE, description=TOLERANCE_DESCRIPTION), unit="1")
         add(Real("c", causality=P, variability=TUNABLE,
                  description="damping of every spring, along the spring (0: each keeps the scene's own)"), unit="N.s/m")
         for axis in "xyz":
@@ -69,7 +71,7 @@ class MassSpring(SafeSlave):
         add(Real("potential_energy", causality=O, variability=CONTINUOUS,
                  description="potential energy of springs, penalty lines and gravity"), unit="J")
         add(Real("max_strain", causality=O, variability=CONTINUOUS,
-                 description="largest |length - rest length| / rest length over the springs"))
+                 description="largest |length - rest length| / rest length over the springs"), unit="1")
         add(Integer("substeps", causality=O, variability=DISCRETE, description="internal steps in the last communication step"))
         add(Integer("linear_iterations", causality=O, variability=DISCRETE,
                     description="linear-solver iterations in the last communication step (0 for direct solves)"))
@@ -83,6 +85,7 @@ class MassSpring(SafeSlave):
         # derived from (k, c): rebuilt in _system() when they change
         self._system_key = None
         self._cached_system = None
+        self._step_hint = 0.0          # adaptive stepping: the step proposed for the next interval
 
     # -- parameters ----------------------------------------------------
     def _checked(self):
@@ -90,8 +93,9 @@ class MassSpring(SafeSlave):
         h = require_real("h", self.h, minimum=0.0, what=" (internal step, s)")
         c = require_real("c", self.c, minimum=0.0, what=" (spring damping, N s/m; 0 keeps the scene's)")
         method = require_method(self.method)
+        tolerance = require_tolerance(self.tolerance, method)
         drag = [require_real(f"f{axis}", getattr(self, f"f{axis}"), what=" (dragging force input, N)") for axis in "xyz"]
-        return k, h, c, method, drag
+        return k, h, c, method, tolerance, drag
 
     def _system(self, k, c):
         """The system for these parameters; the one place its derived data are invalidated."""
@@ -107,18 +111,20 @@ class MassSpring(SafeSlave):
     def initialize(self):
         self._setup = load_scene(self.scene)
         self._system_key = self._cached_system = None
-        k, h, c, method, drag = self._checked()
+        k, h, c, method, tolerance, drag = self._checked()
         system = self._system(k, c)
         self._state = system.initial_state(self._setup.positions, self._setup.velocities)
+        self._step_hint = 0.0
         self.substeps = self.linear_iterations = 0
         self.solver_path = "none"
         self._publish(system, self._state)
 
     def advance(self, current_time, step_size):
-        k, h, c, method, drag = self._checked()
+        k, h, c, method, tolerance, drag = self._checked()
         system = self._system(k, c)
-        result = advance(system.bind(drag), self._state, make_stepper(method, solver=self._solver), step_size, h)
-        self._state = result.state
+        result = advance(system.bind(drag), self._state, make_stepper(method, solver=self._solver), step_size, h,
+                         tolerance=tolerance, first_step=self._step_hint)
+        self._state, self._step_hint = result.state, result.next_step
         self.substeps, self.linear_iterations = result.substeps, result.linear_iterations
         self.solver_path = result.path + ("_definite_jacobian" if system.definite_jacobian else "")
         self._publish(system, result.state)
@@ -135,11 +141,12 @@ class MassSpring(SafeSlave):
         state = None if self._state is None else {"x": self._state.x.tolist(), "v": self._state.v.tolist()}
         # CG's warm start decides the next solution's round-off: part of the state
         warm = self._solver.previous_solution
-        return {"state": state, "warm_start": None if warm is None else warm.tolist()}
+        return {"state": state, "warm_start": None if warm is None else warm.tolist(), "step_hint": self._step_hint}
 
     def check_internal_state(self, internal: dict):
-        if set(internal) != {"state", "warm_start"}:
-            raise InvalidState(f"MassSpring internal state fields must be state, warm_start; got {sorted(internal)}")
+        if set(internal) != {"state", "warm_start", "step_hint"}:
+            raise InvalidState(f"MassSpring internal state fields must be state, warm_start, step_hint; got {sorted(internal)}")
+        step_hint = check_step_hint(internal["step_hint"])
         warm = internal["warm_start"]
         if warm is not None:
             if not isinstance(warm, list):
@@ -156,7 +163,7 @@ class MassSpring(SafeSlave):
                                      np.array(float_list("v", arrays.get("v"), ndof)))
 
         def apply():
-            self._state = state
+            self._state, self._step_hint = state, step_hint
             self._solver.previous_solution = warm
             self._system_key = self._cached_system = None  # derived: rebuilt at the next step
 

@@ -26,8 +26,8 @@ from integrator import (
     substep_count,
 )
 
-from .fmu_state import InvalidState, check_value, float_list
-from .slave_support import ParameterError, SafeSlave, require_method, require_real
+from .fmu_state import InvalidState, check_step_hint, check_value, float_list
+from .slave_support import TOLERANCE_DESCRIPTION, ParameterError, SafeSlave, require_method, require_real, require_tolerance
 
 P, I, O = Fmi2Causality.parameter, Fmi2Causality.input, Fmi2Causality.output
 FIXED, TUNABLE = Fmi2Variability.fixed, Fmi2Variability.tunable
@@ -48,6 +48,7 @@ class ParticleOnLine(SafeSlave):
         self.k = 1000.0
         self.h = 1e-3
         self.method = DEFAULT_METHOD
+        self.tolerance = 0.0
         self.order = 1
         self.m = 1.0
         self.c = 0.0
@@ -67,6 +68,7 @@ class ParticleOnLine(SafeSlave):
                  description="internal step size (0: one step per communication step)"), unit="s")
         add(String("method", causality=P, variability=TUNABLE,
                    description="integration method: " + ", ".join(STEPPERS)))
+        add(Real("tolerance", causality=P, variability=TUNABLE, description=TOLERANCE_DESCRIPTION), unit="1")
         add(Integer("order", causality=P, variability=FIXED,
                     description="1: first-order form X' = f (the slides'); 2: Newtonian m x'' = f - c v"))
         add(Real("m", causality=P, variability=TUNABLE, description="particle mass (order 2)"), unit="kg")
@@ -96,16 +98,18 @@ class ParticleOnLine(SafeSlave):
         self._checked = None           # (k, h, m, c, stepper, explicit) for them
         self._system_cache = None      # (k, m, c) -> MassSpringSystem (order 2)
         self._warned_unstable = None
+        self._step_hint = 0.0          # adaptive stepping: the step proposed for the next interval
 
     # -- parameters ----------------------------------------------------
     def _checked_parameters(self):
-        """``(k, h, m, c, stepper, explicit)``, re-checked and rebuilt only when a parameter changed."""
-        raw = (self.k, self.h, self.method, self.m, self.c)
+        """``(k, h, m, c, stepper, explicit, tolerance)``, re-checked and rebuilt only when a parameter changed."""
+        raw = (self.k, self.h, self.method, self.m, self.c, self.tolerance)
         if raw != self._parameters_seen or self._checked is None:
             k, h, method, m, c = self._read_parameters()
+            tolerance = require_tolerance(self.tolerance, method)
             stepper = make_stepper(method)
             explicit = math.isfinite(stepper.stable_step_limit(self._order, 1.0))
-            self._checked = (k, h, m, c, stepper, explicit)
+            self._checked = (k, h, m, c, stepper, explicit, tolerance)
             self._parameters_seen = raw
             if self._order == 2 and (self._system_cache is None or self._system_cache[0] != (k, m, c)):
                 self._system_cache = ((k, m, c), MassSpringSystem(particle_on_line_scene(k=k, m=m, c=c)))
@@ -143,23 +147,26 @@ class ParticleOnLine(SafeSlave):
         else:
             self._state = SecondOrderState(np.array(start[:2]), np.array(start[2:]))
         self.substeps = 0
+        self._step_hint = 0.0
         self._publish(self._state, k, fx, fy)
 
     def advance(self, current_time, step_size):
-        k, h, m, c, stepper, explicit = self._checked_parameters()
+        k, h, m, c, stepper, explicit, tolerance = self._checked_parameters()
         fx, fy = self._read_inputs()
         if explicit:
             self._warn_if_unstable(stepper, k, h, m, c, step_size / substep_count(step_size, h))
         # order 1 inline: building the dynamics is most of this method's own cost
         dynamics = ParticleOnLineFirstOrder(k, fx, fy) if self._order == 1 else self._system_cache[1].bind((fx, fy))
         try:
-            result = advance(dynamics, self._state, stepper, step_size, h)
+            result = advance(dynamics, self._state, stepper, step_size, h,
+                             tolerance=tolerance, first_step=self._step_hint)
         except StepFailure as failure:
             substep = step_size / substep_count(step_size, h)
             raise StepFailure(f"{failure}{self._stability_note(stepper, k, m, c, substep)}") from None
         # Only now, with the step complete and finite, is the state replaced.
         self._state = result.state
         self.substeps = result.substeps
+        self._step_hint = result.next_step
         self._publish(result.state, k, fx, fy)
 
     def _publish(self, state, k, fx, fy):
@@ -179,13 +186,15 @@ class ParticleOnLine(SafeSlave):
             arrays = {"X": self._state.tolist()}
         else:
             arrays = {"x": self._state.x.tolist(), "v": self._state.v.tolist()}
-        return {"order": self._order, "state": arrays,
+        return {"order": self._order, "state": arrays, "step_hint": self._step_hint,
                 "warned_unstable": None if self._warned_unstable is None else list(self._warned_unstable)}
 
     def check_internal_state(self, internal: dict):
-        if set(internal) != {"order", "state", "warned_unstable"}:
-            raise InvalidState(f"ParticleOnLine internal state fields must be order, state, warned_unstable; got {sorted(internal)}")
+        if set(internal) != {"order", "state", "step_hint", "warned_unstable"}:
+            raise InvalidState("ParticleOnLine internal state fields must be order, state, step_hint, warned_unstable; "
+                               f"got {sorted(internal)}")
         order = check_value("order", internal["order"], "Integer")
+        step_hint = check_step_hint(internal["step_hint"])
         if order not in (1, 2):
             raise InvalidState(f"FMU state field 'order' must be 1 or 2, got {order!r}")
         arrays = internal["state"]
@@ -203,7 +212,7 @@ class ParticleOnLine(SafeSlave):
             raise InvalidState(f"FMU state field 'warned_unstable' must be null or a list of 5, got {warned!r}")
 
         def apply():
-            self._order, self._state = order, state
+            self._order, self._state, self._step_hint = order, state, step_hint
             self._warned_unstable = None if warned is None else tuple(warned)
             # derived from the parameters: rebuilt at the next step
             self._parameters_seen = self._checked = self._system_cache = None

@@ -31,7 +31,7 @@ from xml.etree.ElementTree import Element, SubElement
 from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
 from pythonfmu.enums import Fmi2Initial, Fmi2Status
 
-from integrator import STEPPERS, StepFailure
+from integrator import ADAPTIVE_METHODS, STEPPERS, StepFailure
 from integrator.scenes import SceneError
 
 from . import fmu_state
@@ -49,6 +49,7 @@ UNIT_DEFINITIONS = {
     "N.s/m": {"kg": 1, "s": -1},
     "rad": {"rad": 1},
     "J": {"kg": 1, "m": 2, "s": -2},
+    "1": {},  # dimensionless
 }
 
 
@@ -129,6 +130,23 @@ def require_method(value) -> str:
     if not isinstance(value, str) or value not in STEPPERS:
         raise ParameterError(f"`method` = {value!r} is not a known method; valid methods: {', '.join(STEPPERS)}.")
     return value
+
+
+def require_tolerance(value, method: str) -> float:
+    """``value`` as the adaptive-stepping tolerance for ``method`` (0: fixed steps), or ParameterError."""
+    tolerance = require_real("tolerance", value, minimum=0.0,
+                             what=" (error tolerance per internal step; 0 means fixed steps of `h`)")
+    if tolerance > 0 and method not in ADAPTIVE_METHODS:
+        raise ParameterError(
+            f"`tolerance` = {tolerance!r} asks for adaptive steps, but `method` = {method!r} has no error estimate; "
+            f"use `tolerance` = 0 or one of: {', '.join(ADAPTIVE_METHODS)}.")
+    return tolerance
+
+
+#: The FMU parameter ``tolerance``: its description, shared by the models.
+TOLERANCE_DESCRIPTION = ("error tolerance per internal step, absolute and relative on every position and velocity "
+                         "(0: fixed steps of h; above 0: adaptive steps, h the largest; methods: "
+                         + ", ".join(ADAPTIVE_METHODS) + ")")
 
 
 class SafeSlave(Fmi2Slave):

@@ -10,6 +10,10 @@ means a single step of size ``H``.
 
 Times are computed from integer counters (``t0 + i * H / n``), never by
 adding ``h`` repeatedly, so they do not drift over long runs.
+
+With a ``tolerance > 0`` the substeps are chosen adaptively instead
+(:func:`advance_adaptive`): ``h`` is then the largest step, and each step is
+accepted when its embedded error estimate is within the tolerance.
 """
 
 from __future__ import annotations
@@ -65,6 +69,9 @@ class AdvanceResult(NamedTuple):
     linear_iterations: int
     newton_iterations: int
     path: str = "explicit"
+    #: adaptive stepping only: steps tried and rejected, and the step the controller proposes next
+    rejected_steps: int = 0
+    next_step: float = 0.0
 
 
 def is_finite_state(state) -> bool:
@@ -73,7 +80,8 @@ def is_finite_state(state) -> bool:
     return state.is_finite()
 
 
-def advance(dynamics, state, stepper, H: float, h: float, *, closed_form: bool = True) -> AdvanceResult:
+def advance(dynamics, state, stepper, H: float, h: float, *, closed_form: bool = True,
+            tolerance: float = 0.0, first_step: float = 0.0) -> AdvanceResult:
     """Advance ``state`` of ``dynamics`` over ``H`` with substeps of at most ``h``.
 
     When the dynamics are decoupled and linear (``decoupled_modes``) and the
@@ -88,6 +96,10 @@ def advance(dynamics, state, stepper, H: float, h: float, *, closed_form: bool =
     stepper : Stepper
     H, h : float
         Interval and maximum internal step, s.
+    tolerance : float
+        0: ``ceil(H / h)`` equal substeps. Above 0: adaptive substeps of at
+        most ``h`` (see :func:`advance_adaptive`), starting with ``first_step``
+        (0: ``h``); only for steppers with an error estimate.
 
     Raises
     ------
@@ -96,9 +108,14 @@ def advance(dynamics, state, stepper, H: float, h: float, *, closed_form: bool =
         state. ``state`` itself is untouched, so the caller keeps the last good
         state.
     """
+    if not (math.isfinite(tolerance) and tolerance >= 0):
+        raise ValueError(f"the `tolerance` must be non-negative and finite (0 for fixed steps), got {tolerance!r}.")
+    if tolerance > 0:
+        return advance_adaptive(dynamics, state, stepper, H, h, tolerance, first_step)
     n = substep_count(H, h)
     dt = H / n
-    if closed_form:
+    multistep = getattr(stepper, "history_length", 0) > 0
+    if closed_form and not multistep:
         jumped = advance_closed_form(dynamics, state, stepper, dt, n)
         path = "closed_form"
         if jumped is None:
@@ -115,13 +132,16 @@ def advance(dynamics, state, stepper, H: float, h: float, *, closed_form: bool =
         )
     linear_iterations = newton_iterations = 0
     path = "explicit"
-    current = state
+    current, previous = state, None
     for substep in range(n):
         try:
             # An exploding explicit run overflows; that is detected and
             # reported below, so numpy's own overflow warnings are only noise.
             with np.errstate(over="ignore", invalid="ignore"):
-                current, stats = stepper.step(dynamics, current, dt)
+                if multistep:  # the previous substep of this interval (None at the first)
+                    previous, (current, stats) = current, stepper.step(dynamics, current, dt, previous)
+                else:
+                    current, stats = stepper.step(dynamics, current, dt)
         except StepFailure as failure:
             raise StepFailure(
                 f"substep {substep + 1} of {n}: {failure.message}",
@@ -140,8 +160,93 @@ def advance(dynamics, state, stepper, H: float, h: float, *, closed_form: bool =
     return AdvanceResult(current, n, linear_iterations, newton_iterations, path)
 
 
-def simulate(dynamics, state, stepper, *, t_end: float, interval: float, h: float):
+#: Step-size controller: safety factor and the bounds of the change per step.
+STEP_SAFETY, STEP_GROWTH_MAX, STEP_SHRINK_MAX = 0.9, 5.0, 0.2
+#: An adaptive step below this fraction of the interval ends the attempt.
+MIN_STEP_FRACTION = 1e-12
+
+
+def _flat(state) -> np.ndarray:
+    return state if isinstance(state, np.ndarray) else np.concatenate([state.x, state.v])
+
+
+def advance_adaptive(dynamics, state, stepper, H: float, h_max: float, tolerance: float,
+                     first_step: float = 0.0) -> AdvanceResult:
+    """Advance over ``H`` with steps of at most ``h_max`` (0: ``H``) chosen by error control.
+
+    A step is accepted when its embedded estimate ``e`` (``stepper.step_with_error``)
+    satisfies ``max_i |e_i| / (tol (1 + max(|y0_i|, |y1_i|))) <= 1`` (absolute and
+    relative tolerance both ``tol``, on every position and velocity), and the next
+    step is ``h * clip(0.9 err^(-1/2), 0.2, 5)`` (the estimates are of first-order
+    companions, local error ``O(h^2)``); no growth right after a rejection. A step
+    whose solve fails or whose result is not finite counts as rejected. The last
+    step is shortened to end exactly at ``H``; ``next_step`` is what the
+    controller proposes for the next interval.
+
+    Raises
+    ------
+    StepFailure
+        When the stepper has no error estimate, when the step falls below
+        ``1e-12 H``, or after :data:`MAX_STEPWISE_SUBSTEPS` trials.
+    """
+    step_with_error = getattr(stepper, "step_with_error", None)
+    if step_with_error is None:
+        raise StepFailure(f"method {stepper.name!r} has no error estimate, so it cannot step adaptively "
+                          f"(tolerance {tolerance:g}); use tolerance = 0 or an adaptive method")
+    h_max = H if h_max == 0 else min(h_max, H)
+    dt = min(first_step, h_max) if first_step > 0 else h_max
+    elapsed = 0.0
+    accepted = rejected = linear_iterations = 0
+    just_rejected = False
+    current = state
+    path = "explicit"
+    proposal = dt
+    while elapsed < H:
+        remaining = H - elapsed
+        last = dt >= remaining * (1.0 - 1e-12)
+        trial = remaining if last else dt
+        try:
+            with np.errstate(over="ignore", invalid="ignore"):
+                candidate, stats, error = step_with_error(dynamics, current, trial)
+            linear_iterations += stats.linear_iterations
+            y0, y1 = _flat(current), _flat(candidate)
+            with np.errstate(over="ignore", invalid="ignore"):
+                scale = tolerance * (1.0 + np.maximum(np.abs(y0), np.abs(y1)))
+                err = float(np.max(np.abs(error) / scale)) if error.size else 0.0
+            if not (math.isfinite(err) and is_finite_state(candidate)):
+                err = math.inf
+        except StepFailure as failure:
+            linear_iterations += failure.linear_iterations
+            err = math.inf
+        if err <= 1.0:
+            current, path = candidate, stats.solver
+            elapsed = H if last else elapsed + trial
+            accepted += 1
+            growth = STEP_GROWTH_MAX if err == 0 else min(STEP_GROWTH_MAX, STEP_SAFETY * err ** -0.5)
+            if just_rejected:
+                growth = min(growth, 1.0)
+            proposal = min(h_max, max(trial, dt if last else 0.0) * growth)
+            dt, just_rejected = proposal, False
+        else:
+            rejected += 1
+            shrink = STEP_SHRINK_MAX if not math.isfinite(err) else max(STEP_SHRINK_MAX, STEP_SAFETY * err ** -0.5)
+            dt, just_rejected = trial * shrink, True
+            if dt < MIN_STEP_FRACTION * H:
+                raise StepFailure(
+                    f"adaptive {stepper.name}: the step fell to {dt:g} s after {accepted} accepted and {rejected} "
+                    f"rejected steps, {elapsed:g} s into the interval of {H:g} s; the tolerance {tolerance:g} cannot be met",
+                    linear_iterations=linear_iterations)
+        if accepted + rejected > MAX_STEPWISE_SUBSTEPS:
+            raise StepFailure(f"adaptive {stepper.name}: more than {MAX_STEPWISE_SUBSTEPS} steps in one interval of "
+                              f"{H:g} s at tolerance {tolerance:g}; loosen the tolerance", linear_iterations=linear_iterations)
+    return AdvanceResult(current, accepted, linear_iterations, 0, path, rejected, proposal)
+
+
+def simulate(dynamics, state, stepper, *, t_end: float, interval: float, h: float, tolerance: float = 0.0):
     """Advance over ``[0, t_end]``, recording the state every ``interval``.
+
+    With ``tolerance > 0`` each interval steps adaptively (``h`` the largest
+    step), starting from the step the previous interval's controller proposed.
 
     Returns
     -------
@@ -154,7 +259,9 @@ def simulate(dynamics, state, stepper, *, t_end: float, interval: float, h: floa
     times = np.minimum(np.arange(n_intervals + 1) * interval, t_end)
     times[-1] = t_end
     states = [state]
+    first_step = 0.0
     for i in range(n_intervals):
-        state = advance(dynamics, state, stepper, times[i + 1] - times[i], h).state
+        result = advance(dynamics, state, stepper, times[i + 1] - times[i], h, tolerance=tolerance, first_step=first_step)
+        state, first_step = result.state, result.next_step
         states.append(state)
     return times, states

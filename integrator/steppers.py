@@ -223,6 +223,14 @@ class LinearizedImplicitEuler(Stepper):
     first_order_map = staticmethod(_implicit_first_order_map)
     second_order_map = staticmethod(_implicit_second_order_map)
 
+    def step_with_error(self, dynamics, state, h):
+        """The step with its embedded error estimate, for adaptive stepping (see :mod:`integrator.stiff_steppers`)."""
+        # stiff_steppers builds on this module; the package imports it eagerly, so this
+        # resolves from sys.modules (no file access, which matters inside an FMU).
+        from .stiff_steppers import implicit_euler_with_error
+
+        return implicit_euler_with_error(self.solver, dynamics, state, h)
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}(solver={type(self.solver).__name__})"
 
@@ -337,18 +345,3 @@ class NewtonImplicitEuler(Stepper):
             f"(step h = {h:g}); reduce `h`.",
             linear_iterations=linear_iterations, newton_iterations=self.max_iterations,
         )
-
-
-STEPPERS = {cls.name: cls for cls in (LinearizedImplicitEuler, ExplicitEuler, SymplecticEuler, NewtonImplicitEuler)}
-DEFAULT_METHOD = LinearizedImplicitEuler.name
-
-
-def make_stepper(name: str, *, solver=None) -> Stepper:
-    """Return the stepper called ``name``; the error lists the valid names."""
-    try:
-        cls = STEPPERS[name]
-    except (KeyError, TypeError):
-        raise ValueError(f"unknown method {name!r}; valid methods: {', '.join(STEPPERS)}") from None
-    if cls in (LinearizedImplicitEuler, NewtonImplicitEuler):
-        return cls(solver)
-    return cls()

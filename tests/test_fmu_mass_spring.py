@@ -25,7 +25,7 @@ def test_interface_names(fmu_dir):
     variables = {v.name: v.causality for v in read_model_description(str(fmu_dir / "MassSpring.fmu")).modelVariables}
     assert [n for n, c in variables.items() if c == "output"] == OUTPUTS
     assert [n for n, c in variables.items() if c == "input"] == ["fx", "fy", "fz"]
-    assert [n for n, c in variables.items() if c == "parameter"] == ["scene", "k", "h", "method", "c"]
+    assert [n for n, c in variables.items() if c == "parameter"] == ["scene", "k", "h", "method", "tolerance", "c"]
 
 
 @pytest.mark.parametrize("scene, h, path", [

@@ -23,6 +23,7 @@ INTERFACE = {
     "k": ("parameter", "tunable", "Real"),
     "h": ("parameter", "tunable", "Real"),
     "method": ("parameter", "tunable", "String"),
+    "tolerance": ("parameter", "tunable", "Real"),
     "order": ("parameter", "fixed", "Integer"),
     "m": ("parameter", "tunable", "Real"),
     "c": ("parameter", "tunable", "Real"),
