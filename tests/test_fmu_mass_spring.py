@@ -112,7 +112,10 @@ def test_stiffness_parameter_overrides_the_scene(mass_spring_unzipped):
     (dict(k=-1.0), ["`k`", "-1.0"]),
     (dict(method="leapfrog"), ["`method`", "'leapfrog'"]),
     (dict(fz=float("nan")), ["`fz`", "nan"]),
-], ids=["bad cloth", "missing file", "negative k", "unknown method", "nan input"])
+    (dict(method="bdf2", tolerance=1e-3), ["`tolerance`", "'bdf2'", "no error estimate"]),
+    (dict(tolerance=-1.0), ["`tolerance`", "-1.0"]),
+], ids=["bad cloth", "missing file", "negative k", "unknown method", "nan input", "tolerance without estimate",
+        "negative tolerance"])
 def test_bad_input_is_refused(mass_spring_unzipped, start_values, expected):
     fmu = Driven(mass_spring_unzipped, start_values=start_values)
     try:
@@ -158,3 +161,30 @@ def test_serialized_state_of_a_cg_scene_continues_bit_for_bit(mass_spring_unzipp
     finally:
         original.close()
         fresh.close()
+
+
+def library_chain_states(n, sizes, *, h, drag, method, tolerance=0.0):
+    setup = lib.load_scene(f"chain:{n}")
+    system = lib.MassSpringSystem(setup.scene)
+    state = system.initial_state(setup.positions, setup.velocities)
+    stepper = lib.make_stepper(method, solver=lib.AutoSolver())
+    zs, hint = [], 0.0
+    for size in sizes:
+        result = lib.advance(system.bind(drag), state, stepper, size, h, tolerance=tolerance, first_step=hint)
+        state, hint = result.state, result.next_step
+        zs.append(state.x[3 * setup.scene.handle + 2])
+    return zs
+
+
+@pytest.mark.parametrize("method, tolerance", [("trapezoidal", 0.0), ("sdirk2", 0.0), ("bdf2", 0.0),
+                                               ("sdirk2", 1e-6), ("implicit_euler", 1e-5)])
+def test_fmu_chain_equals_the_library_for_the_stiff_methods(mass_spring_unzipped, method, tolerance):
+    sizes = [0.01, 0.02, 0.005, 0.01]
+    fmu = Driven(mass_spring_unzipped, start_values=dict(scene="chain:12", h=2e-3, fx=0.3, fz=-1.0,
+                                                         method=method, tolerance=tolerance))
+    try:
+        zs = [fmu.step(size) and fmu.get("z") for size in sizes]
+    finally:
+        fmu.close()
+    np.testing.assert_allclose(zs, library_chain_states(12, sizes, h=2e-3, drag=(0.3, 0.0, -1.0), method=method,
+                                                        tolerance=tolerance), rtol=1e-13)

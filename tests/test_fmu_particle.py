@@ -150,14 +150,14 @@ def test_second_order_methods_converge_with_order_one(particle_fmu, method):
 
 # -- the FMU computes what the library computes -----------------------------
 def library_run(*, order, method, k, h, m=1.0, c=0.0, start=(0.1, 0.5, 0.2, -0.3), force=(2.0, 30.0),
-                t_end=0.5, interval=0.05):
+                t_end=0.5, interval=0.05, tolerance=0.0):
     stepper = lib.make_stepper(method)
     if order == 1:
         dynamics, state = lib.ParticleOnLineFirstOrder(k=k, fx=force[0], fy=force[1]), np.array(start[:2])
     else:
         system = lib.MassSpringSystem(lib.particle_on_line_scene(k=k, m=m, c=c))
         dynamics, state = system.bind(force), lib.SecondOrderState(np.array(start[:2]), np.array(start[2:]))
-    times, states = lib.simulate(dynamics, state, stepper, t_end=t_end, interval=interval, h=h)
+    times, states = lib.simulate(dynamics, state, stepper, t_end=t_end, interval=interval, h=h, tolerance=tolerance)
     if order == 1:
         return times, np.array([s[1] for s in states])
     return times, np.array([s.x[1] for s in states])
@@ -166,6 +166,7 @@ def library_run(*, order, method, k, h, m=1.0, c=0.0, start=(0.1, 0.5, 0.2, -0.3
 @pytest.mark.parametrize("order, method", [
     (1, "implicit_euler"), (1, "explicit_euler"), (1, "implicit_euler_newton"),
     (2, "implicit_euler"), (2, "explicit_euler"), (2, "symplectic_euler"), (2, "implicit_euler_newton"),
+    (1, "trapezoidal"), (1, "sdirk2"), (1, "bdf2"), (2, "trapezoidal"), (2, "sdirk2"), (2, "bdf2"),
 ])
 def test_fmu_results_equal_the_library_results(particle_fmu, order, method):
     params = dict(k=50.0, h=3e-3, m=2.0, c=0.5 if order == 2 else 0.0)
@@ -175,6 +176,27 @@ def test_fmu_results_equal_the_library_results(particle_fmu, order, method):
         input=np.array([(0.0, 2.0, 30.0)], dtype=[("time", float), ("fx", float), ("fy", float)]))
     np.testing.assert_allclose(result["time"], times, rtol=1e-12)
     np.testing.assert_allclose(result["y"], expected, rtol=1e-13, atol=1e-15)
+
+
+@pytest.mark.parametrize("order", [1, 2])
+@pytest.mark.parametrize("method", ["implicit_euler", "sdirk2"])
+def test_adaptive_fmu_results_equal_the_library_results(particle_fmu, order, method):
+    params = dict(k=1e4, h=0.02, m=2.0, c=0.5 if order == 2 else 0.0, tolerance=1e-6)
+    times, expected = library_run(order=order, method=method, **params)
+    result = simulate_fmu(str(particle_fmu), stop_time=0.5, output_interval=0.05, start_values=dict(
+        order=order, method=method, x0=0.1, y0=0.5, vx0=0.2, vy0=-0.3, **params),
+        input=np.array([(0.0, 2.0, 30.0)], dtype=[("time", float), ("fx", float), ("fy", float)]))
+    np.testing.assert_allclose(result["y"], expected, rtol=1e-13, atol=1e-15)
+    assert np.all(np.diff(result["y"][:3]) != 0)
+
+
+@pytest.mark.parametrize("method", ["trapezoidal", "sdirk2", "bdf2"])
+def test_second_order_methods_converge_with_order_two_through_the_fmu(particle_fmu, method):
+    k, m, y0 = 4.0, 1.0, 1.0
+    steps = np.array([1e-2, 5e-3, 2.5e-3, 1.25e-3])
+    errors = [abs(run(particle_fmu, interval=0.25, order=2, k=k, m=m, h=h, y0=y0, method=method)["y"][-1] - math.cos(2.0))
+              for h in steps]
+    assert fitted_order(steps, errors) == pytest.approx(2.0, abs=0.1)
 
 
 def test_order_one_velocity_outputs_are_the_rate_f_of_x(particle_fmu):
@@ -276,6 +298,8 @@ MID_RUN_REFUSALS = [
     ("h", -1.0, ["`h`", "-1.0"]),
     ("m", -1.0, ["`m`", "-1.0"]),
     ("method", "Implicit_Euler", ["`method`", "'Implicit_Euler'", "valid methods"]),
+    ("tolerance", -1e-3, ["`tolerance`", "-0.001"]),
+    ("tolerance", math.nan, ["`tolerance`", "nan"]),
     ("fx", math.inf, ["`fx`", "inf"]),
     ("fy", math.nan, ["`fy`", "nan"]),
 ]
@@ -333,3 +357,20 @@ def test_refusal_reaches_a_user_of_fmpy_simulate_without_debug_logging(particle_
     )
     assert completed.returncode == 0, completed.stderr
     assert "`k` must be >= 0, got -1.0" in completed.stderr
+
+
+@pytest.mark.parametrize("method", ["trapezoidal", "bdf2", "explicit_euler"])
+def test_tolerance_with_a_method_without_error_estimate_is_refused_naming_both(particle_unzipped, method):
+    fmu = Driven(particle_unzipped, start_values=dict(k=100.0, y0=1.0, method=method, h=1e-3))
+    try:
+        assert fmu.step(0.1)
+        y = fmu.get("y")
+        fmu.set("tolerance", 1e-4)
+        assert not fmu.step(0.1)
+        assert fmu.last_status == FMI_DISCARD
+        assert all(text in fmu.errors[-1] for text in ["`tolerance` = 0.0001", f"'{method}'", "no error estimate", "sdirk2"]), fmu.errors
+        assert fmu.get("y") == y
+        fmu.set("tolerance", 0.0)  # back to fixed steps: the instance goes on
+        assert fmu.step(0.1)
+    finally:
+        fmu.close()

@@ -19,6 +19,10 @@ SETUPS = {
     "order2-implicit": dict(order=2, k=300.0, m=0.5, c=0.2, h=2e-3, y0=0.4, vx0=1.0, fy=2.0),
     "order2-newton": dict(order=2, k=300.0, m=0.5, h=2e-3, y0=0.4, method="implicit_euler_newton"),
     "order2-symplectic": dict(order=2, k=300.0, h=2e-3, y0=0.4, method="symplectic_euler"),
+    # the adaptive controller's proposed step is part of the state
+    "order1-adaptive-sdirk2": dict(k=2e3, h=0.0, y0=1.0, fy=5.0, method="sdirk2", tolerance=1e-7),
+    "order2-adaptive-implicit": dict(order=2, k=300.0, m=0.5, h=0.0, y0=0.4, method="implicit_euler", tolerance=1e-6),
+    "order2-bdf2": dict(order=2, k=300.0, m=0.5, h=2e-3, y0=0.4, method="bdf2"),
 }
 
 
