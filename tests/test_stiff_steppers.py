@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -16,6 +17,7 @@ from integrator import (
     MassSpringSystem,
     ParticleOnLineFirstOrder,
     SecondOrderState,
+    Springs,
     StepFailure,
     Trapezoidal,
     advance,
@@ -123,9 +125,8 @@ def test_bdf2_does_not_take_the_one_step_closed_form():
 def test_linear_coupled_scene_power_equals_stepping(method):
     # a small linear scene (zero rest length springs): the lti_power path for one-step methods
     setup = load_scene("chain:4")
-    system = MassSpringSystem(setup.scene.__class__(**{**setup.scene.__dict__,
-                                                        "springs": setup.scene.springs.__class__.create(
-                                                            setup.scene.springs.pairs, 50.0, 0.0)}))
+    linear_springs = Springs.create(setup.scene.springs.pairs, 50.0, 0.0)
+    system = MassSpringSystem(dataclasses.replace(setup.scene, springs=linear_springs))
     state = system.initial_state(setup.positions, setup.velocities)
     stepper = make_stepper(method)
     dynamics = system.bind(np.array([0.5, 0.0, 0.0]))

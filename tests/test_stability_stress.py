@@ -1,0 +1,252 @@
+"""Stability stress tests: step-size sweeps over eleven decades, explicit thresholds found by bisection,
+invariants over random scenes (hypothesis), and long runs.
+
+The long runs are marked ``slow`` at full length (10^6 steps); CI runs the
+same tests at 10^4 steps.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from integrator import (
+    STEPPERS,
+    Decay,
+    MassSpringSystem,
+    NewtonImplicitEuler,
+    ParticleOnLineFirstOrder,
+    Scene,
+    SecondOrderState,
+    Springs,
+    StepFailure,
+    Trapezoidal,
+    LinearizedImplicitEuler,
+    advance,
+    make_stepper,
+    particle_on_line_scene,
+    simulate,
+)
+
+PRODUCT_SWEEP = np.logspace(-3, 8, 23)  # h k (first order) or h w (second order)
+FIRST_ORDER_METHODS = [name for name in STEPPERS if name != "symplectic_euler"]
+
+
+def amplitude_after(stepper, dynamics, state, h, steps, *, rate=1.0):
+    """The largest |position| or |velocity| / ``rate`` after ``steps`` steps of ``h`` (inf once non-finite)."""
+    try:
+        result = advance(dynamics, state, stepper, steps * h, h, closed_form=False)
+    except StepFailure:
+        return math.inf
+    final = result.state
+    values = final if isinstance(final, np.ndarray) else np.concatenate([final.x, final.v / rate])
+    return float(np.max(np.abs(values)))
+
+
+# -- sweeps over h k and h w --------------------------------------------------------
+
+@pytest.mark.parametrize("method", FIRST_ORDER_METHODS)
+def test_first_order_sweep_stays_finite_and_bounded_wherever_the_method_is_stable(method):
+    stepper = make_stepper(method)
+    limit = stepper.stable_step_limit(1, 1.0)  # k = 1, so h = h k
+    for hk in PRODUCT_SWEEP:
+        amplitude = amplitude_after(stepper, Decay(1.0), np.array([1.0]), hk, 200)
+        if hk <= limit:
+            assert amplitude <= 1.0, (method, hk, amplitude)
+        else:
+            assert amplitude > 1.0, (method, hk, amplitude)  # and where it is not, it grows
+
+
+@pytest.mark.parametrize("method", list(STEPPERS))
+@pytest.mark.parametrize("damping_ratio", [0.0, 0.1])
+def test_second_order_sweep_stays_finite_and_bounded_wherever_the_method_is_stable(method, damping_ratio):
+    stepper = make_stepper(method)
+    w = 1.0
+    system = MassSpringSystem(particle_on_line_scene(k=w * w, m=1.0, c=2.0 * damping_ratio * w))
+    state = SecondOrderState(np.array([0.0, 1.0]), np.array([0.0, 0.0]))
+    limit = stepper.stable_step_limit(2, w, damping_ratio)
+    checked = 0
+    for hw in PRODUCT_SWEEP:
+        if hw > limit:
+            continue
+        # symplectic Euler's modified energy allows amplitudes up to 1 / sqrt(1 - (h w / 2)^2)
+        bound = 1.0 / math.sqrt(max(1e-12, 1.0 - (hw / 2) ** 2)) if method == "symplectic_euler" else 1.0 + 1e-9
+        amplitude = amplitude_after(stepper, system.bind((0.0, 0.0)), state, hw / w, 400)
+        assert amplitude <= 1.01 * bound, (method, hw, amplitude)
+        checked += 1
+    assert checked >= (0 if limit == 0 else 3)
+
+
+def bisect_threshold(unstable, low, high, iterations=20):
+    """The boundary of ``unstable`` (False at ``low``, True at ``high``), by bisection in log space."""
+    assert not unstable(low) and unstable(high)
+    for _ in range(iterations):
+        middle = math.sqrt(low * high)
+        low, high = (low, middle) if unstable(middle) else (middle, high)
+    return math.sqrt(low * high)
+
+
+@pytest.mark.parametrize("k", [1.0, 1e3, 1e6])
+def test_explicit_euler_blow_up_threshold_found_by_bisection_is_two_over_k(k):
+    stepper = make_stepper("explicit_euler")
+
+    def grows(h):
+        return amplitude_after(stepper, Decay(k), np.array([1.0]), h, 300) > 1.0
+
+    assert bisect_threshold(grows, 0.5 / k, 8.0 / k) == pytest.approx(2.0 / k, rel=0.01)
+
+
+@pytest.mark.parametrize("w", [1.0, 1e3])
+def test_symplectic_euler_is_stable_up_to_h_w_equal_two(w):
+    stepper = make_stepper("symplectic_euler")
+    system = MassSpringSystem(particle_on_line_scene(k=w * w, m=1.0))
+    state = SecondOrderState(np.array([0.0, 1.0]), np.array([0.0, 0.0]))
+
+    def blows_up(h):  # inside the region the amplitude stays below ~1 / sqrt(1 - (h w / 2)^2)
+        return amplitude_after(stepper, system.bind((0.0, 0.0)), state, h, 600, rate=w) > 1e3
+
+    assert bisect_threshold(blows_up, 0.5 / w, 8.0 / w) * w == pytest.approx(2.0, rel=0.01)
+
+
+# -- invariants over random scenes ------------------------------------------------------
+
+@st.composite
+def random_scenes(draw, *, linear: bool):
+    """3-D scenes of 2-6 particles: masses over four decades, stiffness over eight, one particle maybe pinned.
+
+    ``linear``: zero rest lengths (the force is linear in the positions);
+    otherwise rest lengths from 0.3x (compressed) to 2x (stretched) the initial distances.
+    """
+    n = draw(st.integers(2, 6))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    pairs = np.array([(i, j) for i in range(n) for j in range(i + 1, n)])
+    pairs = pairs[rng.random(len(pairs)) < 0.7] if len(pairs) > 1 else pairs
+    if len(pairs) == 0:
+        pairs = np.array([(0, 1)])
+    positions = rng.uniform(-1.0, 1.0, (n, 3))
+    distances = np.linalg.norm(positions[pairs[:, 0]] - positions[pairs[:, 1]], axis=1)
+    rest = np.zeros(len(pairs)) if linear else distances * rng.uniform(0.3, 2.0, len(pairs))
+    stiffness = 10.0 ** rng.uniform(0.0, 8.0, len(pairs))
+    mass = 10.0 ** rng.uniform(-2.0, 2.0, n)
+    pinned = np.zeros(n, dtype=bool)
+    if draw(st.booleans()):
+        pinned[0] = True
+    velocities = rng.uniform(-1.0, 1.0, (n, 3))
+    velocities[pinned] = 0.0
+    scene = Scene(mass=mass, pinned=pinned, dim=3, springs=Springs.create(pairs, stiffness, rest))
+    h = 10.0 ** draw(st.floats(-4.0, 0.0))
+    return scene, positions.ravel(), velocities.ravel(), h
+
+
+FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+@FAST
+@given(random_scenes(linear=True))
+def test_implicit_euler_never_increases_the_energy_of_undamped_linear_springs(setup):
+    scene, x, v, h = setup
+    system = MassSpringSystem(scene)
+    state = SecondOrderState(x, v)
+    after, _ = LinearizedImplicitEuler().step(system.bind(), state, h)
+    before, new = sum(system.energy(state)), sum(system.energy(after))
+    assert new <= before * (1 + 1e-10) + 1e-300
+
+
+@FAST
+@given(random_scenes(linear=True))
+def test_trapezoidal_keeps_the_energy_of_undamped_linear_springs(setup):
+    scene, x, v, h = setup
+    system = MassSpringSystem(scene)
+    state = SecondOrderState(x, v)
+    after, _ = Trapezoidal().step(system.bind(), state, h)
+    # round-off of a solve whose matrix has condition up to h^2 k / m ~ 1e10
+    assert sum(system.energy(after)) == pytest.approx(sum(system.energy(state)), rel=1e-5)
+
+
+def newton_correction(system, x0, v0, state, h):
+    """The next Newton correction of the implicit Euler equations at ``state`` (zero at a solution)."""
+    evaluation = system.evaluate(state.x, state.v)
+    free = system.free_dofs
+    residual = system.mass_per_dof * (state.v - v0) - h * evaluation.f
+    matrix = (np.diag(system.mass_per_dof) - h * evaluation.dfdv.toarray() - h * h * evaluation.dfdx.toarray())
+    return np.linalg.solve(matrix[np.ix_(free, free)], -residual[free])
+
+
+@FAST
+@given(random_scenes(linear=False))
+def test_newton_implicit_euler_converges_or_reports_failure_never_a_wrong_state(setup):
+    scene, x, v, h = setup
+    system = MassSpringSystem(scene)
+    state = SecondOrderState(x, v)
+    try:
+        after, stats = NewtonImplicitEuler().step(system.bind(), state, h)
+    except StepFailure as failure:
+        assert "did not converge" in failure.message or "linear solve" in failure.message
+        return
+    assert after.is_finite()
+    np.testing.assert_allclose(after.x, x + h * after.v, rtol=1e-14, atol=1e-14)
+    correction = newton_correction(system, x, v, after, h)
+    assert np.max(np.abs(correction) / (1.0 + np.abs(after.v[system.free_dofs]))) < 1e-8
+
+
+@FAST
+@given(random_scenes(linear=False))
+def test_compressed_springs_get_a_positive_definite_system_with_the_definite_jacobian(setup):
+    # What CG needs: compression is clamped (no negative geometric stiffness), so
+    # M - h df/dv - h^2 df/dx is symmetric positive definite at any step.
+    scene, x, v, h = setup
+    system = MassSpringSystem(scene, definite_jacobian=True)
+    matrix = system.free_system_matrix(system.evaluate(x, v), h).toarray()
+    np.testing.assert_allclose(matrix, matrix.T, rtol=1e-12, atol=1e-12 * np.abs(matrix).max())
+    assert np.linalg.eigvalsh(matrix).min() > 0
+
+
+@FAST
+@given(random_scenes(linear=False))
+def test_compressed_springs_with_the_exact_jacobian_give_a_finite_step_or_a_failure(setup):
+    scene, x, v, h = setup
+    system = MassSpringSystem(scene)
+    try:
+        result = advance(system.bind(), SecondOrderState(x, v), LinearizedImplicitEuler(), h, h)
+    except StepFailure:
+        return
+    assert result.state.is_finite()
+
+
+# -- long runs ------------------------------------------------------------------------
+
+LONG_RUNS = [pytest.param(10_000, id="1e4"), pytest.param(1_000_000, id="1e6", marks=pytest.mark.slow)]
+
+
+@pytest.mark.parametrize("steps", LONG_RUNS)
+def test_long_stiff_run_stays_on_the_exact_discrete_solution(steps):
+    # h k = 1e6, stepped one by one: y_n = y* + (y0 - y*) / (1 + h k)^n, x_n = x0 + n h fx
+    k, h, fx, fy = 1e6, 1.0, 0.5, 3e6
+    dynamics = ParticleOnLineFirstOrder(k, fx, fy)
+    X = np.array([0.25, 1.0])
+    stepper = LinearizedImplicitEuler()
+    chunk = 1000
+    for done in range(0, steps, chunk):
+        X = advance(dynamics, X, stepper, chunk * h, h, closed_form=False).state
+        n = done + chunk
+        y_exact = fy / k + (1.0 - fy / k) * (1.0 + h * k) ** -float(n)
+        assert abs(X[1] - y_exact) <= 1e-12 * abs(y_exact)
+        assert abs(X[0] - (0.25 + n * h * fx)) <= 1e-12 * (0.25 + n * h * fx)
+
+
+@pytest.mark.parametrize("steps", LONG_RUNS)
+def test_long_run_times_come_from_the_step_counter_without_drift(steps):
+    interval = 0.1  # not a binary fraction: summing it would drift
+    times, states = simulate(Decay(1e6), np.array([1.0]), LinearizedImplicitEuler(),
+                             t_end=steps * interval, interval=interval, h=interval)
+    assert len(times) == steps + 1
+    np.testing.assert_array_equal(times[:-1], np.arange(steps) * interval)
+    assert times[-1] == steps * interval
+    accumulated = 0.0
+    for _ in range(steps):
+        accumulated += interval
+    assert accumulated != times[-1]  # what adding the interval step by step would have given
