@@ -76,7 +76,7 @@ class MassSpring(SafeSlave):
         add(Integer("linear_iterations", causality=O, variability=DISCRETE,
                     description="linear-solver iterations in the last communication step (0 for direct solves)"))
         add(String("solver_path", causality=O, variability=DISCRETE,
-                   description="solve path of the last step: closed_form, factorized_once, dense, sparse_lu, explicit; "
+                   description="solve path of the last step: closed_form, lti_power, factorized_once, dense, banded, sparse_lu, explicit, at_rest; "
                                "large scenes: cg_definite_jacobian, cg_amg_definite_jacobian (..._then_sparse_lu_... after a CG failure)"))
 
         self._setup = None            # the scene as loaded (fixed at initialization)

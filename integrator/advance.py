@@ -61,7 +61,7 @@ class AdvanceResult(NamedTuple):
     one affine map), ``"lti_power"`` (a small coupled linear scene: the same
     with a dense matrix power) or, stepping substep by substep, the linear-solve path of
     the last substep (:class:`~integrator.steppers.StepStats`: ``"explicit"``,
-    ``"dense"``, ``"sparse_lu"``, ``"cg"``, ``"factorized_once"``).
+    ``"dense"``, ``"banded"``, ``"sparse_lu"``, ``"cg"``, ``"factorized_once"``).
     """
 
     state: object

@@ -37,7 +37,7 @@ NEWTON_TOL = 1e-10
 class StepStats(NamedTuple):
     """Work done by one step, and the linear-solve path it took.
 
-    ``solver``: ``"explicit"`` (no solve), ``"dense"``, ``"sparse_lu"``,
+    ``solver``: ``"explicit"`` (no solve), ``"dense"``, ``"banded"``, ``"sparse_lu"``,
     ``"cg"``, ``"cg_amg"``, ``"factorized_once"`` (a linear scene's constant
     matrix, factorized at its first step and reused), or ``"at_rest"`` (the
     right-hand side is exactly zero: a scene at rest in equilibrium, nothing

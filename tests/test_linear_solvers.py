@@ -13,18 +13,24 @@ def laplacian_spd(n, shift=0.1):
     return sp.diags([-np.ones(n - 1), (2 + shift) * np.ones(n), -np.ones(n - 1)], [-1, 0, 1], format="csr")
 
 
-@pytest.mark.parametrize("n, method", [(5, "dense"), (DENSE_SIZE_LIMIT + 50, "sparse_lu")])
-def test_direct_solver_recovers_the_solution(n, method):
-    A = laplacian_spd(n)
+def wide_band(n, width):
+    """The Laplacian plus couplings ``width`` apart: a band too wide for the banded solver."""
+    return (laplacian_spd(n) + sp.diags([-0.1 * np.ones(n - width), -0.1 * np.ones(n - width)], [-width, width])).tocsr()
+
+
+@pytest.mark.parametrize("n, width, method", [(5, 1, "dense"), (DENSE_SIZE_LIMIT + 50, 1, "banded"),
+                                              (DENSE_SIZE_LIMIT + 150, 100, "sparse_lu")])
+def test_direct_solver_recovers_the_solution(n, width, method):
+    A = laplacian_spd(n) if width == 1 else wide_band(n, width)
     x_true = np.sin(np.arange(n))
     result = DirectSolver().solve(A, A @ x_true)
     assert result.converged and result.method == method
     np.testing.assert_allclose(result.x, x_true, rtol=1e-10, atol=1e-12)
 
 
-@pytest.mark.parametrize("n", [5, 200])
+@pytest.mark.parametrize("n", [5, 200, 400])
 def test_direct_solver_reports_a_singular_matrix(n):
-    A = laplacian_spd(n, shift=0.0).tolil()
+    A = (laplacian_spd(n, shift=0.0) if n < 400 else wide_band(n, 100)).tolil()
     A[0, :] = 0.0
     result = DirectSolver().solve(A.tocsr(), np.ones(n))
     assert not result.converged

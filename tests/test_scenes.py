@@ -165,7 +165,7 @@ def test_nonlinear_scene_is_not_treated_as_linear():
     result = lib.advance(lib.MassSpringSystem(chain(40).scene).bind((0.0, 0.0, 0.0)),
                          lib.MassSpringSystem(chain(40).scene).initial_state(chain(40).positions),
                          lib.LinearizedImplicitEuler(), 1e-2, 1e-2)
-    assert result.path == "sparse_lu"
+    assert result.path == "banded"
 
 
 def test_auto_solver_uses_cg_on_large_cloth_and_matches_the_direct_path():
