@@ -160,7 +160,7 @@ def scene_problem(spec, *, t_end, outputs, drag=(1.0, 0.0, 0.0)):
 def problems(quick: bool) -> list[Problem]:
     if quick:
         return [first_order("decay, k=1e4", lib.Decay(1e4), [1.0], 1.0, 10),
-                first_order("particle, 1st order, k=1e6", lib.ParticleOnLineFirstOrder(1e6, 1.0, 10.0), [0.0, 0.1], 1.0, 10),
+                first_order(f"particle, 1st order, k={1e6:g}", lib.ParticleOnLineFirstOrder(1e6, 1.0, 10.0), [0.0, 0.1], 1.0, 10),
                 particle_second_order(1e6, t_end=0.05, outputs=10),
                 scene_problem("chain:10", t_end=0.1, outputs=10)]
     found = [first_order(f"decay, k={k:g}", lib.Decay(k), [1.0], 1.0, 20) for k in (1.0, 1e4, 1e8)]
@@ -344,7 +344,7 @@ def plot(problems_: list[Problem], path: Path) -> None:
 
     columns = min(4, len(problems_))
     rows = math.ceil(len(problems_) / columns)
-    figure, axes = plt.subplots(rows, columns, figsize=(4.2 * columns, 3.4 * rows), squeeze=False)
+    figure, axes = plt.subplots(rows, columns, figsize=(4.4 * columns, 3.6 * rows + 1.0), squeeze=False)
     for axis, problem in zip(axes.flat, problems_):
         contestants = list(dict.fromkeys(p["contestant"] for p in problem.points))
         for contestant in contestants:

@@ -39,3 +39,29 @@ def test_cloth_benchmark_runs_and_reports_every_column(tmp_path):
     for key in ("step_seconds", "assembly_seconds", "spmv_seconds", "solve_seconds", "baseline_step_seconds"):
         assert all(math.isfinite(r[key]) and r[key] > 0 for r in rows), key
     assert "growth_vs_particle_ratio" in rows[1]
+
+
+def test_work_precision_benchmark_runs_and_reports_every_scene_and_goal(tmp_path):
+    stdout = run("work_precision.py", "--quick", "--repeats", "1", "--budget", "0.2", "--out-dir", str(tmp_path))
+    result = json.loads((tmp_path / "work_precision.json").read_text())
+    assert (tmp_path / "work_precision.png").stat().st_size > 10_000
+    assert len(result["scenes"]) == 4 and result["machine"]
+    for scene in result["scenes"]:
+        contestants = {p["contestant"] for p in scene["points"]}
+        assert {"scipy Radau", "scipy BDF", "scipy LSODA", "sdirk2", "sdirk2/adaptive", "bdf2"} <= contestants
+        finished = [p for p in scene["points"] if "seconds" in p]
+        assert finished and all(p["seconds"] > 0 and p["max_error"] >= p["final_error"] >= 0 for p in finished)
+    # the numerical reference agrees with its check far below the smallest error level
+    assert all(s["reference_vs_dop853"] < 1e-8 for s in result["scenes"] if s["reference_vs_dop853"] is not None)
+    assert {g["scene"] for g in result["goals"]} >= {"chain:10", "particle, 1st order, k=1e+06"}
+    assert "## goals" in stdout
+
+
+def test_stability_map_benchmark_writes_a_map_for_every_method(tmp_path):
+    run("stability_map.py", "--points", "6", "--steps", "30", "--out-dir", str(tmp_path))
+    result = json.loads((tmp_path / "stability_map.json").read_text())
+    assert (tmp_path / "stability_map.png").stat().st_size > 10_000
+    methods = {(m["method"], m["order"]) for m in result["maps"]}
+    assert ("trapezoidal", 2) in methods and ("symplectic_euler", 2) in methods and ("symplectic_euler", 1) not in methods
+    by_method = {(m["method"], m["order"]): m["blow_ups"] for m in result["maps"]}
+    assert by_method[("implicit_euler", 2)] == 0 and by_method[("explicit_euler", 1)] > 0
