@@ -1,0 +1,77 @@
+"""The ``stiffspring`` command: ``stiffspring study run|status|export|plot``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from .spec import SpecError
+from .store import StudyMismatch
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="stiffspring", description="stiffspring tools")
+    commands = parser.add_subparsers(dest="command", required=True)
+    study = commands.add_parser("study", help="parameter studies over an FMU")
+    actions = study.add_subparsers(dest="action", required=True)
+
+    run = actions.add_parser("run", help="run (or resume) a study; results go into the SQLite database")
+    run.add_argument("spec", help="the study spec (TOML)")
+    run.add_argument("--db", required=True, help="the results database (SQLite; created if missing)")
+    run.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per core)")
+    run.add_argument("--scheduler", default=None, help="address of a Dask distributed scheduler (tcp://host:port)")
+    run.add_argument("--retry-failed", action="store_true", help="also re-run points that failed before")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    status = actions.add_parser("status", help="what a study database holds")
+    status.add_argument("--db", required=True)
+
+    export = actions.add_parser("export", help="one row per parameter point, as CSV")
+    export.add_argument("--db", required=True)
+    export.add_argument("--csv", required=True, help="the CSV file to write")
+
+    plot = actions.add_parser("plot", help="heat map of a summary over two swept parameters (PNG)")
+    plot.add_argument("--db", required=True)
+    plot.add_argument("--x", required=True, help="swept parameter on the x axis (e.g. h)")
+    plot.add_argument("--y", required=True, help="swept parameter on the y axis (e.g. k)")
+    plot.add_argument("--value", required=True, help="summary column (e.g. constraint_error_max)")
+    plot.add_argument("--facet", default=None, help="one panel per value of this swept parameter (e.g. method)")
+    plot.add_argument("--linear", action="store_true", help="linear colour scale (default: logarithmic)")
+    plot.add_argument("--out", required=True, help="the PNG to write")
+    return parser
+
+
+def main(argv=None) -> int:
+    args = _parser().parse_args(argv)
+    from . import study
+
+    try:
+        if args.action == "run":
+            report = study.run_study(args.spec, args.db, workers=args.workers, scheduler=args.scheduler,
+                                     progress=not args.no_progress, retry_failed=args.retry_failed)
+            state = "interrupted" if report.interrupted else "finished"
+            print(f"study {state}: {report.computed} runs now ({report.failed} failed), {report.already_done} "
+                  f"stored before, {report.remaining} remaining of {report.total}; {report.seconds:.1f} s")
+            if report.interrupted:
+                print("run the same command again to resume: finished points are kept", file=sys.stderr)
+                return 130
+            return 0
+        if args.action == "status":
+            print(json.dumps(study.study_status(args.db), indent=2))
+            return 0
+        if args.action == "export":
+            rows = study.export_csv(args.db, args.csv)
+            print(f"{rows} rows written to {args.csv}")
+            return 0
+        out = study.plot_heatmap(args.db, x=args.x, y=args.y, value=args.value, out=args.out, facet=args.facet,
+                                 log=not args.linear)
+        print(f"written: {out}")
+        return 0
+    except (SpecError, StudyMismatch, FileNotFoundError, ValueError) as error:
+        print(f"stiffspring: error: {error}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,174 @@
+"""Where the runs execute: local worker processes (default) or a Dask distributed cluster.
+
+Both take ``tasks`` (a list of ``(key, point)``) and call ``on_result(key,
+point, result)`` in the coordinating process as each run ends, so that the
+result is stored before anything else happens.
+
+Local workers are long-lived processes (``spawn``: a clean interpreter, no
+forked FMU state), each given one run at a time through its own pipe, so
+the coordinator always knows which point a worker holds: a worker that dies
+(a crashing FMU, a kill) has that point recorded as ``crashed`` and is
+replaced; one that overruns the per-run timeout (plus a grace period for the
+run's own cooperative check) is killed, recorded as ``timeout`` and replaced.
+
+On Dask the FMU's bytes are scattered to every worker once (no shared file
+system needed); a worker that dies takes its task to another worker up to
+the scheduler's ``allowed-failures``, then the point is recorded as
+``crashed`` (KilledWorker). Workers should run one thread each
+(``nthreads=1``): the GIL serialises pythonfmu instances anyway.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+import time
+from multiprocessing.connection import wait
+
+from .runner import run_point
+
+#: Seconds a local worker may overrun the per-run timeout before it is killed.
+TIMEOUT_GRACE = 5.0
+
+
+def _worker_main(connection) -> None:
+    """A local worker: run what arrives on ``connection`` until told to stop (None)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the coordinator's to handle
+    while True:
+        try:
+            task = connection.recv()
+        except EOFError:
+            return
+        if task is None:
+            return
+        key, digest, fmu_path, point, config = task
+        connection.send((key, run_point(digest, point, config, fmu_path=fmu_path)))
+
+
+def _exit_reason(exitcode) -> str:
+    if exitcode is not None and exitcode < 0:
+        try:
+            return f"killed by signal {signal.Signals(-exitcode).name}"
+        except ValueError:
+            return f"killed by signal {-exitcode}"
+    return f"exited with code {exitcode}"
+
+
+class _Worker:
+    def __init__(self, context):
+        self.connection, child = context.Pipe()
+        self.process = context.Process(target=_worker_main, args=(child,), daemon=True)
+        self.process.start()
+        child.close()
+        self.task = None      # (key, point) being run
+        self.started = 0.0
+
+    def stop(self, *, kill: bool = False):
+        if kill:
+            self.process.kill()
+        else:
+            try:
+                self.connection.send(None)
+            except (BrokenPipeError, OSError):
+                pass
+        self.process.join(timeout=10)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join()
+        self.connection.close()
+
+
+def run_local(tasks, digest, fmu_path, config, on_result, *, workers: int | None = None) -> None:
+    """Run ``tasks`` on ``workers`` local processes (default: one per core)."""
+    workers = max(1, min(workers or os.cpu_count() or 1, len(tasks)))
+    if not tasks:
+        return
+    context = multiprocessing.get_context("spawn")
+    pending = list(reversed(tasks))
+    pool = [_Worker(context) for _ in range(workers)]
+    limit = config["timeout"] + TIMEOUT_GRACE
+    try:
+        while pending or any(w.task for w in pool):
+            for index, worker in enumerate(pool):
+                if worker.task is None and pending:
+                    key, point = pending.pop()
+                    try:
+                        worker.connection.send((key, digest, fmu_path, point, config))
+                    except (BrokenPipeError, OSError):  # it died while idle: nothing lost, replace it
+                        pending.append((key, point))
+                        worker.stop(kill=True)
+                        pool[index] = _Worker(context)
+                        continue
+                    worker.task, worker.started = (key, point), time.perf_counter()
+            busy = [w for w in pool if w.task]
+            ready = wait([w.connection for w in busy] + [w.process.sentinel for w in busy], timeout=0.5)
+            for index, worker in enumerate(pool):
+                if worker.task is None:
+                    continue
+                key, point = worker.task
+                if worker.connection in ready:
+                    try:
+                        _, result = worker.connection.recv()
+                    except (EOFError, OSError):
+                        result = None
+                    if result is not None:
+                        worker.task = None
+                        on_result(key, point, result)
+                        continue
+                elapsed = time.perf_counter() - worker.started
+                if worker.process.sentinel in ready or not worker.process.is_alive():
+                    worker.process.join(timeout=1)
+                    result = {"status": "crashed", "run_time": elapsed, "summaries": {},
+                              "message": f"the worker process running this point {_exit_reason(worker.process.exitcode)}"}
+                elif elapsed > limit:
+                    result = {"status": "timeout", "run_time": elapsed, "summaries": {},
+                              "message": f"killed after {elapsed:.1f} s (timeout {config['timeout']:g} s per run)"}
+                else:
+                    continue
+                worker.stop(kill=True)
+                worker.task = None
+                on_result(key, point, result)
+                pool[index] = _Worker(context)
+    finally:
+        for worker in pool:
+            worker.stop(kill=worker.task is not None)
+
+
+def _dask_run(fmu_bytes, digest, point, config):
+    """The Dask task: runs on a worker, the FMU unzipped there once per process."""
+    from stiffspring.runner import run_point as run
+
+    return run(digest, point, config, fmu_bytes=fmu_bytes)
+
+
+def run_dask(tasks, digest, fmu_path, config, on_result, *, scheduler: str) -> None:
+    """Run ``tasks`` on the Dask distributed cluster at ``scheduler`` (an address, e.g. tcp://host:8786)."""
+    from distributed import Client, as_completed
+    from distributed.client import FutureCancelledError
+    from distributed.scheduler import KilledWorker
+
+    if not tasks:
+        return
+    with Client(scheduler, timeout=30) as client:
+        fmu_bytes = client.scatter(open(fmu_path, "rb").read(), broadcast=True)
+        futures = {}
+        for key, point in tasks:
+            future = client.submit(_dask_run, fmu_bytes, digest, point, config, pure=False,
+                                   key=f"stiffspring-run-{digest[:12]}-{len(futures)}-{time.monotonic_ns()}")
+            futures[future] = (key, point)
+        try:
+            for future in as_completed(futures):
+                key, point = futures[future]
+                try:
+                    result = future.result()
+                except KilledWorker as error:
+                    result = {"status": "crashed", "summaries": {},
+                              "message": f"the Dask workers running this point died ({error})"}
+                except FutureCancelledError:
+                    continue
+                except Exception as error:  # a task error is that run's result
+                    result = {"status": "error", "summaries": {}, "message": f"{type(error).__name__}: {error}"}
+                on_result(key, point, result)
+        finally:
+            client.cancel([f for f in futures if not f.done()])

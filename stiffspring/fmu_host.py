@@ -1,0 +1,106 @@
+"""Hosting an FMU through fmpy's FMU2Slave: name-based get/set, each instance's FMI log recorded.
+
+fmpy's native logger proxy (which formats the variadic message) keeps ONE
+Python logger for the whole process: the last one installed receives every
+instance's messages. So one router is installed per process and dispatches
+by instance name; every hosted instance gets a unique name.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+from ctypes import byref
+
+from fmpy import calloc, free, read_model_description
+from fmpy.fmi1 import FMICallException
+from fmpy.fmi2 import (
+    FMU2Slave,
+    fmi2CallbackAllocateMemoryTYPE,
+    fmi2CallbackFreeMemoryTYPE,
+    fmi2CallbackFunctions,
+    fmi2CallbackLoggerTYPE,
+)
+from fmpy.logging import addLoggerProxy
+
+#: FMI 2.0 status codes.
+FMI_OK, FMI_WARNING, FMI_DISCARD, FMI_ERROR, FMI_FATAL = 0, 1, 2, 3, 4
+
+RECORDERS: dict[str, list] = {}
+_instance_counter = itertools.count()
+
+
+def _route(environment, instance_name, status, category, message):
+    recorder = RECORDERS.get(instance_name.decode())
+    if recorder is not None:
+        recorder.append((status, message.decode(errors="replace")))
+
+
+CALLBACKS = fmi2CallbackFunctions()
+CALLBACKS.logger = fmi2CallbackLoggerTYPE(_route)
+CALLBACKS.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+CALLBACKS.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+addLoggerProxy(byref(CALLBACKS))
+
+
+class HostedFMU:
+    """One co-simulation instance of an unzipped FMU, its log messages in ``messages``."""
+
+    def __init__(self, unzipdir, *, instance_name="instance", description=None):
+        self.description = description or read_model_description(str(unzipdir))
+        self.variables = {v.name: v for v in self.description.modelVariables}
+        self.instance_name = f"{instance_name}#{os.getpid()}.{next(_instance_counter)}"
+        self.messages: list[tuple[int, str]] = []
+        RECORDERS[self.instance_name] = self.messages
+        self.last_status = FMI_OK
+        self.time = 0.0
+        self.fmu = FMU2Slave(guid=self.description.guid, unzipDirectory=str(unzipdir),
+                             modelIdentifier=self.description.coSimulation.modelIdentifier,
+                             instanceName=self.instance_name)
+        self.fmu.instantiate(callbacks=CALLBACKS, loggingOn=True)
+
+    @property
+    def errors(self) -> list[str]:
+        return [text for status, text in self.messages if status >= FMI_DISCARD]
+
+    @property
+    def warnings(self) -> list[str]:
+        return [text for status, text in self.messages if status == FMI_WARNING]
+
+    def initialize(self, start_values=None, start_time=0.0):
+        self.fmu.setupExperiment(startTime=start_time)
+        self.fmu.enterInitializationMode()
+        for name, value in (start_values or {}).items():
+            self.set(name, value)
+        self.fmu.exitInitializationMode()
+        self.time = start_time
+
+    def set(self, name, value):
+        variable = self.variables[name]
+        setter = {"Real": self.fmu.setReal, "Integer": self.fmu.setInteger, "String": self.fmu.setString,
+                  "Boolean": self.fmu.setBoolean}[variable.type]
+        setter([variable.valueReference], [value])
+
+    def get(self, name):
+        variable = self.variables[name]
+        getter = {"Real": self.fmu.getReal, "Integer": self.fmu.getInteger, "String": self.fmu.getString,
+                  "Boolean": self.fmu.getBoolean}[variable.type]
+        value = getter([variable.valueReference])[0]
+        return value.decode() if isinstance(value, bytes) else value
+
+    def step(self, size) -> bool:
+        """``fmi2DoStep`` from the current time; True on OK, False (status kept in ``last_status``) otherwise."""
+        try:
+            self.fmu.doStep(currentCommunicationPoint=self.time, communicationStepSize=size)
+        except FMICallException as error:
+            self.last_status = error.status
+            return False
+        self.time += size
+        return True
+
+    def close(self):
+        try:
+            self.fmu.terminate()
+        finally:
+            self.fmu.freeInstance()
+            RECORDERS.pop(self.instance_name, None)

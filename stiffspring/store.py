@@ -1,0 +1,107 @@
+"""The study's results in SQLite: one row per parameter point, written in one transaction as each run ends.
+
+Tables: ``meta`` (the spec's hash and text, the point keys, the FMU's hash)
+and ``results`` (``point_key`` primary key: a point is stored at most once).
+A database belongs to one spec: opening it for another is refused.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import time
+from pathlib import Path
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS results (
+    point_key TEXT PRIMARY KEY,
+    params TEXT NOT NULL,
+    status TEXT NOT NULL,
+    message TEXT NOT NULL,
+    run_time REAL,
+    stopped_at REAL,
+    summaries TEXT NOT NULL,
+    finished_at REAL NOT NULL
+);
+"""
+
+
+class StudyMismatch(ValueError):
+    """The database was made by a different spec."""
+
+
+class ResultStore:
+    def __init__(self, path, *, create: bool = True):
+        self.path = Path(path)
+        if not create and not self.path.is_file():
+            raise FileNotFoundError(f"no study database at {self.path}")
+        self.connection = sqlite3.connect(str(self.path), timeout=30.0)
+        with self.connection:
+            self.connection.executescript(SCHEMA)
+
+    def close(self):
+        self.connection.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # -- meta ---------------------------------------------------------------
+    def meta(self) -> dict:
+        return dict(self.connection.execute("SELECT key, value FROM meta"))
+
+    def bind_spec(self, spec, fmu_digest: str) -> None:
+        """Claim an empty database for ``spec``, or check that it already belongs to it."""
+        meta = self.meta()
+        digest = spec.digest()
+        if "spec_hash" in meta:
+            if meta["spec_hash"] != digest:
+                raise StudyMismatch(
+                    f"the database {self.path} holds results of another spec ({meta.get('spec_path')}, hash "
+                    f"{meta['spec_hash'][:12]}); this spec ({spec.path}) has hash {digest[:12]}. "
+                    "Use a new --db for a changed spec.")
+            return
+        from .spec import point_key
+
+        entries = {"spec_hash": digest, "spec_path": str(spec.path), "spec_text": spec.path.read_text(),
+                   "fmu": str(spec.fmu), "fmu_sha256": fmu_digest, "created": repr(time.time()),
+                   "points": json.dumps([point_key(p) for p in spec.points]), "swept": json.dumps(spec.swept),
+                   "summary_columns": json.dumps(spec.summary_columns)}
+        with self.connection:
+            self.connection.executemany("INSERT INTO meta (key, value) VALUES (?, ?)", entries.items())
+
+    # -- results --------------------------------------------------------------
+    def finished(self) -> dict[str, str]:
+        """point key -> status of every stored result."""
+        return dict(self.connection.execute("SELECT point_key, status FROM results"))
+
+    def record(self, key: str, point: dict, result: dict, *, replace: bool = False) -> None:
+        """Store one result in its own transaction (committed when this returns)."""
+        verb = "INSERT OR REPLACE" if replace else "INSERT"
+        with self.connection:
+            self.connection.execute(
+                f"{verb} INTO results (point_key, params, status, message, run_time, stopped_at, summaries, "
+                "finished_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (key, json.dumps(point), result["status"], result["message"], result.get("run_time"),
+                 result.get("stopped_at"), json.dumps(result.get("summaries", {})), time.time()))
+
+    def rows(self) -> list[dict]:
+        """Every result as a flat record: the swept parameters, the summaries, status, message, run_time."""
+        meta = self.meta()
+        swept = json.loads(meta.get("swept", "[]"))
+        columns = json.loads(meta.get("summary_columns", "[]"))
+        order = {key: i for i, key in enumerate(json.loads(meta.get("points", "[]")))}
+        records = []
+        for key, params, status, message, run_time, stopped_at, summaries, finished_at in self.connection.execute(
+                "SELECT point_key, params, status, message, run_time, stopped_at, summaries, finished_at FROM results"):
+            params, summaries = json.loads(params), json.loads(summaries)
+            record = {name: params.get(name) for name in swept}
+            record.update({column: summaries.get(column) for column in columns})
+            record.update(status=status, message=message, run_time=run_time, stopped_at=stopped_at,
+                          finished_at=finished_at, point_key=key)
+            records.append(record)
+        records.sort(key=lambda r: order.get(r["point_key"], len(order)))
+        return records

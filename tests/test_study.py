@@ -1,0 +1,419 @@
+"""Parameter studies end to end: specs, sweeps, local workers, SQLite resume, crashes, timeouts, Dask, CLI."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from stiffspring import study
+from stiffspring.runner import file_digest, run_point
+from stiffspring.spec import SpecError, load_spec, sweep_points
+
+ISSUE_LAYOUT = """
+fmu = "{fmu}"
+stop_time = 1.0
+step = 0.01
+[start_values]
+order = 1
+[sweep.grid]
+k = [1e2, 1e4, 1e6]
+method = ["implicit_euler", "explicit_euler"]
+[input]
+fy = 1000.0
+[summary]
+constraint_error = ["max", "final"]
+"""
+
+
+def write_spec(tmp_path, text, name="spec.toml", **fields) -> Path:
+    path = tmp_path / name
+    for field, value in fields.items():  # not str.format: TOML inline tables have braces
+        text = text.replace("{" + field + "}", str(value))
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture
+def issue_spec(tmp_path, particle_fmu):
+    return write_spec(tmp_path, ISSUE_LAYOUT, fmu=particle_fmu)
+
+
+def cli(*args, timeout=300, **kwargs):
+    return subprocess.run([sys.executable, "-m", "stiffspring.cli", *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, **kwargs)
+
+
+def read_csv(path):
+    with open(path, newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+# -- the issue's layout, end to end ---------------------------------------------------
+
+@pytest.fixture(scope="module")
+def issue_study(tmp_path_factory, fmu_dir):
+    tmp = tmp_path_factory.mktemp("study")
+    spec = write_spec(tmp, ISSUE_LAYOUT, fmu=fmu_dir / "ParticleOnLine.fmu")
+    db = tmp / "results.sqlite"
+    report = study.run_study(spec, db, workers=2, progress=False)
+    return spec, db, report
+
+
+def test_the_issue_layout_runs_every_point_once(issue_study):
+    spec, db, report = issue_study
+    assert (report.total, report.computed, report.remaining) == (6, 6, 0)
+    assert len(study.results(db)) == 6
+
+
+def test_export_has_one_row_per_point_with_the_documented_columns(issue_study, tmp_path):
+    _, db, _ = issue_study
+    out = tmp_path / "out.csv"
+    assert study.export_csv(db, out) == 6
+    rows = read_csv(out)
+    assert list(rows[0]) == ["k", "method", "constraint_error_max", "constraint_error_final", "status", "message",
+                             "run_time"]
+    assert {(float(r["k"]), r["method"]) for r in rows} == {(k, m) for k in (1e2, 1e4, 1e6)
+                                                             for m in ("implicit_euler", "explicit_euler")}
+
+
+def test_implicit_runs_settle_at_the_equilibrium_y_equals_fy_over_k(issue_study):
+    _, db, _ = issue_study
+    for record in study.results(db):
+        if record["method"] == "implicit_euler":
+            assert record["status"] == "ok"
+            assert record["constraint_error_final"] == pytest.approx(1000.0 / record["k"], rel=1e-9)
+
+
+def test_an_explicit_blow_up_is_recorded_with_the_fmus_message_and_the_study_goes_on(issue_study):
+    _, db, _ = issue_study
+    by_point = {(r["k"], r["method"]): r for r in study.results(db)}
+    blown = by_point[(1e6, "explicit_euler")]  # h k = 1e6 * 1e-3 = 1000 > 2
+    assert blown["status"] == "failed"
+    assert "non-finite" in blown["message"] and "h*k = 1000" in blown["message"]
+    assert by_point[(1e2, "explicit_euler")]["status"] == "ok"  # h k = 0.1
+
+
+def test_summaries_equal_a_run_in_this_process(issue_study):
+    spec_path, db, _ = issue_study
+    spec = load_spec(spec_path)
+    point = {"k": 1e4, "method": "implicit_euler"}
+    direct = run_point(file_digest(spec.fmu), point, spec.run_config(), fmu_path=str(spec.fmu))
+    stored = next(r for r in study.results(db) if (r["k"], r["method"]) == (1e4, "implicit_euler"))
+    assert direct["status"] == "ok"
+    assert direct["summaries"] == {c: stored[c] for c in spec.summary_columns}
+
+
+def test_status_counts_by_status(issue_study):
+    _, db, _ = issue_study
+    status = study.study_status(db)
+    assert status["total"] == 6 and status["done"] == 6 and status["remaining"] == 0
+    assert status["by_status"] == {"ok": 4, "failed": 2}  # explicit at h k = 10 and 1000
+
+
+def test_running_again_computes_nothing(issue_study):
+    spec, db, _ = issue_study
+    before = {r["point_key"]: r["finished_at"] for r in study.results(db)}
+    report = study.run_study(spec, db, workers=2, progress=False)
+    assert (report.computed, report.already_done) == (0, 6)
+    assert {r["point_key"]: r["finished_at"] for r in study.results(db)} == before
+
+
+def test_retry_failed_reruns_only_the_failed_points_without_duplicates(issue_study):
+    spec, db, _ = issue_study
+    before = {r["point_key"]: r["finished_at"] for r in study.results(db)}
+    report = study.run_study(spec, db, workers=1, progress=False, retry_failed=True)
+    after = {r["point_key"]: r["finished_at"] for r in study.results(db)}
+    assert report.computed == 2 and len(after) == 6
+    assert sum(before[k] != after[k] for k in before) == 2
+
+
+def test_a_database_of_another_spec_is_refused(issue_study, tmp_path, particle_fmu):
+    _, db, _ = issue_study
+    other = write_spec(tmp_path, ISSUE_LAYOUT.replace("k = [1e2, 1e4, 1e6]", "k = [1e3]"), fmu=particle_fmu)
+    completed = cli("study", "run", other, "--db", db, "--no-progress")
+    assert completed.returncode == 2
+    assert "holds results of another spec" in completed.stderr and "--db" in completed.stderr
+
+
+def test_plot_writes_a_heat_map(issue_study, tmp_path):
+    _, db, _ = issue_study
+    out = study.plot_heatmap(db, x="method", y="k", value="constraint_error_max", out=tmp_path / "map.png")
+    assert out.stat().st_size > 10_000
+
+
+def test_results_frame_is_a_dataframe_when_pandas_is_there(issue_study):
+    _, db, _ = issue_study
+    try:
+        import pandas  # noqa: F401
+    except ImportError:
+        with pytest.raises(ImportError, match="pip install pandas"):
+            study.results_frame(db)
+        return
+    frame = study.results_frame(db)
+    assert len(frame) == 6 and "constraint_error_max" in frame.columns
+
+
+# -- sweeps ----------------------------------------------------------------------------
+
+def test_grid_is_the_full_product_in_spec_order():
+    points = sweep_points({"grid": {"k": [1, 2, 3], "method": ["a", "b"]}})
+    assert points == [{"k": k, "method": m} for k in (1, 2, 3) for m in ("a", "b")]
+
+
+def test_list_zips_and_combines_with_the_grid():
+    points = sweep_points({"grid": {"k": [1, 2]}, "list": {"h": [0.1, 0.2, 0.3], "c": [0, 1, 2]}})
+    assert len(points) == 6 and points[1] == {"k": 1, "h": 0.2, "c": 1}
+
+
+def test_random_samples_are_reproducible_and_inside_their_ranges():
+    sweep = {"random": {"samples": 50, "seed": 3, "k": {"min": 1.0, "max": 1e6, "log": True}, "method": ["a", "b"]}}
+    first, second = sweep_points(sweep), sweep_points(sweep)
+    assert first == second and len(first) == 50
+    assert all(1.0 <= p["k"] <= 1e6 for p in first) and {p["method"] for p in first} == {"a", "b"}
+    assert first != sweep_points({"random": {**sweep["random"], "seed": 4}})
+
+
+def test_latin_hypercube_puts_one_sample_in_every_stratum_of_every_parameter():
+    n = 40
+    points = sweep_points({"latin_hypercube": {"samples": n, "seed": 7, "a": {"min": 0.0, "max": 1.0},
+                                               "b": {"min": 10.0, "max": 20.0}}})
+    assert sorted(int(p["a"] * n) for p in points) == list(range(n))
+    assert sorted(int((p["b"] - 10.0) / 10.0 * n) for p in points) == list(range(n))
+
+
+# -- bad specs ----------------------------------------------------------------------------
+
+BAD_SPECS = [
+    ("colour = 1\n", "unknown field(s) ['colour']"),
+    ("[sweep.grid]\nspeed = [1]\n", "'speed' is not a variable"),
+    ("[sweep.grid]\nx = [1]\n", "'x' is a output"),
+    ("[sweep.list]\nk = [1, 2]\nh = [1]\n", "equal lengths"),
+    ("[sweep.grid]\nk = []\n", "`sweep.grid.k` must be a non-empty list"),
+    ("[sweep.random]\nsamples = 0\nk = {min = 1, max = 2}\n", "`sweep.random.samples`"),
+    ("[sweep.grid]\norder = [1, 2]\n", "both swept and fixed"),
+]
+
+
+@pytest.mark.parametrize("extra, expected", BAD_SPECS, ids=[e for _, e in BAD_SPECS])
+def test_a_bad_spec_is_refused_naming_the_field(tmp_path, particle_fmu, extra, expected):
+    text = ISSUE_LAYOUT
+    if extra.startswith("[sweep"):
+        text = text.replace('[sweep.grid]\nk = [1e2, 1e4, 1e6]\nmethod = ["implicit_euler", "explicit_euler"]\n', "")
+        text = text.replace("[input]", extra + "[input]")
+    else:
+        text = extra + text
+    with pytest.raises(SpecError) as caught:
+        load_spec(write_spec(tmp_path, text, fmu=particle_fmu))
+    assert expected in str(caught.value)
+
+
+@pytest.mark.parametrize("replace, expected", [
+    (('stop_time = 1.0', 'stop_time = -1.0'), "`stop_time` must be > 0"),
+    (('step = 0.01', 'step = 2.0'), "`step` = 2.0 is longer"),
+    (('constraint_error = ["max", "final"]', 'constraint_error = ["median"]'), "`summary.constraint_error`"),
+    (('fy = 1000.0', 'fy = {step_time = 0.5}'), "`input.fy`"),
+])
+def test_bad_values_are_refused_naming_the_field(tmp_path, particle_fmu, replace, expected):
+    with pytest.raises(SpecError, match=expected.replace("[", r"\[").replace("(", r"\(")):
+        load_spec(write_spec(tmp_path, ISSUE_LAYOUT.replace(*replace), fmu=particle_fmu))
+
+
+def test_a_missing_fmu_names_the_path_relative_to_the_spec(tmp_path):
+    with pytest.raises(SpecError, match="relative to the spec file"):
+        load_spec(write_spec(tmp_path, ISSUE_LAYOUT, fmu="../nowhere/Model.fmu"))
+
+
+# -- inputs ---------------------------------------------------------------------------------
+
+def test_step_and_table_inputs_reach_the_fmu(tmp_path, particle_fmu):
+    table = tmp_path / "force.csv"
+    table.write_text("time,fx\n0,0\n1,10\n")
+    text = ISSUE_LAYOUT.replace('fy = 1000.0', 'fy = {step_time = 0.5, before = 0.0, after = 100.0}\n'
+                                               'fx = {csv = "force.csv", column = "fx"}')
+    text = text.replace('constraint_error = ["max", "final"]', 'y = ["final", "min"]\nx = ["final"]')
+    spec = load_spec(write_spec(tmp_path, text, fmu=particle_fmu))
+    result = run_point(file_digest(spec.fmu), {"k": 1e2, "method": "implicit_euler"}, spec.run_config(),
+                       fmu_path=str(spec.fmu))
+    assert result["status"] == "ok"
+    assert result["summaries"]["y_min"] == 0.0           # fy = 0 before t = 0.5
+    assert result["summaries"]["y_final"] == pytest.approx(1.0, rel=1e-6)  # 100 / k after
+    # x' = fx(t) held over each step of 0.01 at its value at the step's start: sum of 10 t_i * 0.01
+    expected_x = sum(10.0 * (i * 0.01) * 0.01 for i in range(100))
+    assert result["summaries"]["x_final"] == pytest.approx(expected_x, rel=1e-9)
+
+
+def test_a_refused_parameter_is_a_failed_run_with_the_fmus_message(tmp_path, particle_fmu):
+    spec = load_spec(write_spec(tmp_path, ISSUE_LAYOUT, fmu=particle_fmu))
+    result = run_point(file_digest(spec.fmu), {"k": -1.0, "method": "implicit_euler"}, spec.run_config(),
+                       fmu_path=str(spec.fmu))
+    assert result["status"] == "failed" and "`k`" in result["message"] and "-1.0" in result["message"]
+
+
+# -- interruptions, crashes, timeouts ----------------------------------------------------------
+
+SLOW_LAYOUT = """
+fmu = "{fmu}"
+stop_time = {stop_time}
+step = 0.001
+timeout = {timeout}
+[sweep.grid]
+k = [{ks}]
+[input]
+fy = 1.0
+[summary]
+y = ["final"]
+"""
+
+
+def slow_spec(tmp_path, fmu, *, points=12, stop_time=2.0, timeout=600.0):
+    ks = ", ".join(f"{1000.0 + i:.1f}" for i in range(points))
+    return write_spec(tmp_path, SLOW_LAYOUT, fmu=fmu, stop_time=stop_time, timeout=timeout, ks=ks)
+
+
+def stored_count(db) -> int:
+    if not Path(db).exists():
+        return 0
+    try:
+        with sqlite3.connect(str(db)) as connection:
+            return connection.execute("SELECT COUNT(*) FROM results").fetchone()[0]
+    except sqlite3.OperationalError:
+        return 0
+
+
+def wait_for(condition, timeout=120.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def worker_processes(pid: int) -> list[int]:
+    """The study's worker processes among the children of ``pid`` (not multiprocessing's resource tracker)."""
+    found = []
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        for child in (task / "children").read_text().split():
+            command = Path(f"/proc/{child}/cmdline").read_bytes().replace(b"\0", b" ")
+            if b"spawn_main" in command:
+                found.append(int(child))
+    return found
+
+
+def start_cli(*args):
+    return subprocess.Popen([sys.executable, "-m", "stiffspring.cli", *map(str, args)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+@pytest.mark.parametrize("how", ["SIGINT", "SIGKILL"])
+def test_an_interrupted_study_resumes_computing_only_what_is_missing(tmp_path, particle_fmu, how):
+    spec = slow_spec(tmp_path, particle_fmu)
+    db = tmp_path / "resume.sqlite"
+    process = start_cli("study", "run", spec, "--db", db, "--workers", "1", "--no-progress")
+    assert wait_for(lambda: stored_count(db) >= 3)
+    process.send_signal(getattr(signal, how))
+    _, stderr = process.communicate(timeout=60)
+    if how == "SIGINT":
+        assert process.returncode == 130 and "resume" in stderr
+    first = {r["point_key"]: r["finished_at"] for r in study.results(db)}
+    assert 3 <= len(first) < 12
+    report = study.run_study(spec, db, workers=2, progress=False)
+    final = {r["point_key"]: r["finished_at"] for r in study.results(db)}
+    assert report.computed == 12 - len(first) and len(final) == 12
+    assert all(final[k] == t for k, t in first.items())  # finished points were not recomputed
+    assert all(r["status"] == "ok" for r in study.results(db))
+
+
+def test_a_killed_worker_is_recorded_as_crashed_and_the_study_goes_on(tmp_path, particle_fmu):
+    spec = slow_spec(tmp_path, particle_fmu, points=6)
+    db = tmp_path / "crash.sqlite"
+    process = start_cli("study", "run", spec, "--db", db, "--workers", "1", "--no-progress")
+    assert wait_for(lambda: stored_count(db) >= 1)
+    assert wait_for(lambda: worker_processes(process.pid))
+    os.kill(worker_processes(process.pid)[0], signal.SIGKILL)
+    process.communicate(timeout=120)
+    assert process.returncode == 0
+    records = study.results(db)
+    assert len(records) == 6
+    crashed = [r for r in records if r["status"] == "crashed"]
+    assert len(crashed) == 1 and "SIGKILL" in crashed[0]["message"]
+    assert sum(r["status"] == "ok" for r in records) == 5
+
+
+def test_a_run_over_its_timeout_is_stopped_and_recorded(tmp_path, particle_fmu):
+    spec = slow_spec(tmp_path, particle_fmu, points=2, stop_time=1000.0, timeout=0.5)
+    db = tmp_path / "timeout.sqlite"
+    report = study.run_study(spec, db, workers=2, progress=False)
+    assert report.computed == 2
+    for record in study.results(db):
+        assert record["status"] == "timeout" and "timeout 0.5 s" in record["message"]
+        assert 0 < record["stopped_at"] < 1000.0
+
+
+# -- the command line --------------------------------------------------------------------------
+
+def test_cli_run_shows_progress_and_export_writes_the_csv(tmp_path, particle_fmu):
+    spec = write_spec(tmp_path, ISSUE_LAYOUT, fmu=particle_fmu)
+    db, out = tmp_path / "cli.sqlite", tmp_path / "cli.csv"
+    completed = cli("study", "run", spec, "--db", db, "--workers", "2")
+    assert completed.returncode == 0, completed.stderr
+    assert "done 6, failed 2, remaining 0" in completed.stderr
+    assert "6 runs now (2 failed)" in completed.stdout
+    status = json.loads(cli("study", "status", "--db", db).stdout)
+    assert status["done"] == 6
+    assert cli("study", "export", "--db", db, "--csv", out).returncode == 0
+    assert len(read_csv(out)) == 6
+    plot = cli("study", "plot", "--db", db, "--x", "method", "--y", "k", "--value", "constraint_error_max",
+               "--out", tmp_path / "cli.png")
+    assert plot.returncode == 0 and (tmp_path / "cli.png").stat().st_size > 10_000
+
+
+def test_cli_errors_are_one_clear_line(tmp_path):
+    completed = cli("study", "status", "--db", tmp_path / "none.sqlite")
+    assert completed.returncode == 2 and "no study database" in completed.stderr
+    assert "Traceback" not in completed.stderr
+
+
+# -- Dask ------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def dask_cluster():
+    distributed = pytest.importorskip("distributed")
+    cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
+    try:
+        yield cluster
+    finally:
+        cluster.close()
+
+
+def test_a_study_on_a_dask_cluster_gives_the_local_results(dask_cluster, issue_study, tmp_path):
+    spec, local_db, _ = issue_study
+    db = tmp_path / "dask.sqlite"
+    report = study.run_study(spec, db, scheduler=dask_cluster.scheduler_address, progress=False)
+    assert report.computed == 6
+
+    def comparable(records):
+        return {r["point_key"]: (r["status"], r["constraint_error_max"], r["constraint_error_final"]) for r in records}
+
+    assert comparable(study.results(db)) == comparable(study.results(local_db))
+
+
+def test_the_cli_runs_on_a_dask_scheduler_and_resumes_there(dask_cluster, tmp_path, particle_fmu):
+    spec = slow_spec(tmp_path, particle_fmu, points=4, stop_time=0.2)
+    db = tmp_path / "dask-cli.sqlite"
+    completed = cli("study", "run", spec, "--db", db, "--scheduler", dask_cluster.scheduler_address, "--no-progress")
+    assert completed.returncode == 0, completed.stderr
+    assert stored_count(db) == 4
+    again = cli("study", "run", spec, "--db", db, "--scheduler", dask_cluster.scheduler_address, "--no-progress")
+    assert again.returncode == 0 and "0 runs now" in again.stdout
+    assert all(math.isfinite(r["y_final"]) for r in study.results(db))
