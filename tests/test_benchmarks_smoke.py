@@ -65,3 +65,13 @@ def test_stability_map_benchmark_writes_a_map_for_every_method(tmp_path):
     assert ("trapezoidal", 2) in methods and ("symplectic_euler", 2) in methods and ("symplectic_euler", 1) not in methods
     by_method = {(m["method"], m["order"]): m["blow_ups"] for m in result["maps"]}
     assert by_method[("implicit_euler", 2)] == 0 and by_method[("explicit_euler", 1)] > 0
+
+
+def test_study_benchmark_runs_and_reports_both_ratios(tmp_path, particle_fmu):
+    out = tmp_path / "study.json"
+    stdout = run("study_scaling.py", "--runs", "6", "--run-seconds", "0.02", "--overhead-runs", "2",
+                 "--fmu", str(particle_fmu), "--out", str(out))
+    result = json.loads(out.read_text())
+    assert result["parallel"]["runs"] == 6 and result["parallel"]["ratio"] > 0
+    assert math.isfinite(result["overhead"]["ratio"]) and result["overhead"]["run_seconds_in_process"] > 0
+    assert "goal <= 0.6" in stdout and "goal <= 20%" in stdout

@@ -1,0 +1,140 @@
+"""Parameter-study machinery: parallel speed-up with local workers, and the per-run overhead.
+
+1. ``--runs`` short ParticleOnLine runs (different k) as a study with 2 local
+   workers, against the same runs one after another in this process (the FMU
+   unzipped once, each run instantiated afresh, as a worker does). Goal
+   (issue 6): the study takes at most 0.6x the sequential time on 2 cores.
+2. The per-run overhead of the study machinery (scheduling, the pipe to the
+   worker, the SQLite transaction, the progress bar) for runs of about 0.1 s:
+   the slope of the study's wall time over the number of runs (1 worker;
+   ``N`` and ``2N`` runs, so that the workers' start-up cancels) minus the
+   in-process time of one run. Goal: at most 20% of the run.
+
+Both include everything a user waits for (worker start-up in 1, not in 2's slope).
+
+Usage: python benchmarks/study_scaling.py [--runs 200] [--overhead-runs 20] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from stiffspring import study  # noqa: E402
+from stiffspring.runner import file_digest, run_point  # noqa: E402
+from stiffspring.spec import load_spec  # noqa: E402
+
+SPEC = """
+fmu = "{fmu}"
+stop_time = {stop_time}
+step = 0.001
+[start_values]
+order = 2
+method = "sdirk2"
+h = 0.0
+[sweep.grid]
+k = [{ks}]
+[input]
+fy = 1.0
+[summary]
+y = ["final", "max"]
+"""
+
+
+def write_spec(directory: Path, fmu: Path, runs: int, stop_time: float, name: str) -> Path:
+    path = directory / f"{name}.toml"
+    ks = ", ".join(f"{100.0 + i:.1f}" for i in range(runs))
+    path.write_text(SPEC.replace("{fmu}", str(fmu)).replace("{stop_time}", repr(stop_time)).replace("{ks}", ks))
+    return path
+
+
+def sequential(spec_path: Path) -> float:
+    spec = load_spec(spec_path)
+    digest, config = file_digest(spec.fmu), spec.run_config()
+    run_point(digest, spec.points[0], config, fmu_path=str(spec.fmu))  # warm-up: unzip, first load
+    start = time.perf_counter()
+    for point in spec.points:
+        result = run_point(digest, point, config, fmu_path=str(spec.fmu))
+        assert result["status"] == "ok", result["message"]
+    return time.perf_counter() - start
+
+
+def in_study(spec_path: Path, directory: Path, workers: int) -> float:
+    db = directory / f"{spec_path.stem}-{workers}-{time.monotonic_ns()}.sqlite"
+    start = time.perf_counter()
+    report = study.run_study(spec_path, db, workers=workers, progress=True)
+    elapsed = time.perf_counter() - start
+    assert report.computed == report.total and report.failed == 0
+    return elapsed
+
+
+def calibrate(directory: Path, fmu: Path, target: float) -> tuple[float, float]:
+    """The stop time whose in-process run takes about ``target`` seconds, and that run's median time."""
+    stop_time = 0.1
+    for _ in range(6):
+        spec = load_spec(write_spec(directory, fmu, 5, stop_time, "calibrate"))
+        digest, config = file_digest(spec.fmu), spec.run_config()
+        run_point(digest, spec.points[0], config, fmu_path=str(spec.fmu))
+        seconds = statistics.median(run_point(digest, p, config, fmu_path=str(spec.fmu))["run_time"]
+                                    for p in spec.points)
+        if abs(seconds / target - 1.0) < 0.15:
+            break
+        stop_time *= target / seconds
+    return stop_time, seconds
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=200)
+    parser.add_argument("--run-seconds", type=float, default=0.1, help="length of each short run in part 1, s")
+    parser.add_argument("--overhead-runs", type=int, default=20)
+    parser.add_argument("--fmu", type=Path, default=ROOT / "dist" / "ParticleOnLine.fmu")
+    parser.add_argument("--out", type=Path, default=ROOT / "out" / "bench_study.json")
+    args = parser.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="stiffspring-bench-") as scratch:
+        directory = Path(scratch)
+        short_stop, short_seconds = calibrate(directory, args.fmu, args.run_seconds)
+        spec = write_spec(directory, args.fmu, args.runs, short_stop, "parallel")
+        one_by_one = sequential(spec)
+        parallel = in_study(spec, directory, workers=2)
+
+        long_stop, run_seconds = calibrate(directory, args.fmu, 0.1)
+        half = write_spec(directory, args.fmu, args.overhead_runs, long_stop, "overhead-n")
+        full = write_spec(directory, args.fmu, 2 * args.overhead_runs, long_stop, "overhead-2n")
+        t_half, t_full = in_study(half, directory, workers=1), in_study(full, directory, workers=1)
+    slope = (t_full - t_half) / args.overhead_runs
+    overhead = slope - run_seconds
+    result = {
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
+        "parallel": {"runs": args.runs, "run_seconds": short_seconds, "sequential_seconds": one_by_one,
+                     "study_2_workers_seconds": parallel, "ratio": parallel / one_by_one, "goal": 0.6},
+        "overhead": {"runs": [args.overhead_runs, 2 * args.overhead_runs], "study_seconds": [t_half, t_full],
+                     "run_seconds_in_process": run_seconds, "seconds_per_run_in_study": slope,
+                     "overhead_seconds_per_run": overhead, "ratio": overhead / run_seconds, "goal": 0.2,
+                     "fixed_startup_seconds": t_half - args.overhead_runs * slope},
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2))
+    p, o = result["parallel"], result["overhead"]
+    print(f"machine: {result['machine']}")
+    print(f"{p['runs']} runs of {p['run_seconds'] * 1e3:.0f} ms: one by one {p['sequential_seconds']:.2f} s, "
+          f"study with 2 workers {p['study_2_workers_seconds']:.2f} s: ratio {p['ratio']:.2f} (goal <= 0.6)")
+    print(f"runs of {o['run_seconds_in_process'] * 1e3:.0f} ms: {o['seconds_per_run_in_study'] * 1e3:.1f} ms each in "
+          f"the study, overhead {o['overhead_seconds_per_run'] * 1e3:.1f} ms = {o['ratio']:.1%} (goal <= 20%); "
+          f"fixed start-up {o['fixed_startup_seconds']:.2f} s")
+    print(f"written to {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
