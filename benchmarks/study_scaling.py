@@ -69,6 +69,21 @@ def sequential(spec_path: Path) -> float:
     return time.perf_counter() - start
 
 
+def two_plain_processes(spec_path: Path) -> float:
+    """The machine's own parallel scaling: two processes each running half the runs one after another,
+    no study machinery (start-up included, as in the study)."""
+    import subprocess
+
+    code = ("import sys; from stiffspring.spec import load_spec; from stiffspring.runner import file_digest, run_point; "
+            "s = load_spec(sys.argv[1]); d = file_digest(s.fmu); c = s.run_config(); part = int(sys.argv[2]); "
+            "[run_point(d, p, c, fmu_path=str(s.fmu)) for p in s.points[part::2]]")
+    start = time.perf_counter()
+    processes = [subprocess.Popen([sys.executable, "-c", code, str(spec_path), str(part)]) for part in (0, 1)]
+    for process in processes:
+        process.wait()
+    return time.perf_counter() - start
+
+
 def in_study(spec_path: Path, directory: Path, workers: int) -> float:
     db = directory / f"{spec_path.stem}-{workers}-{time.monotonic_ns()}.sqlite"
     start = time.perf_counter()
@@ -107,6 +122,7 @@ def main(argv=None) -> int:
         spec = write_spec(directory, args.fmu, args.runs, short_stop, "parallel")
         one_by_one = sequential(spec)
         parallel = in_study(spec, directory, workers=2)
+        plain = two_plain_processes(spec)
 
         long_stop, run_seconds = calibrate(directory, args.fmu, 0.1)
         half = write_spec(directory, args.fmu, args.overhead_runs, long_stop, "overhead-n")
@@ -117,7 +133,8 @@ def main(argv=None) -> int:
     result = {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
         "parallel": {"runs": args.runs, "run_seconds": short_seconds, "sequential_seconds": one_by_one,
-                     "study_2_workers_seconds": parallel, "ratio": parallel / one_by_one, "goal": 0.6},
+                     "study_2_workers_seconds": parallel, "ratio": parallel / one_by_one, "goal": 0.6,
+                     "two_plain_processes_seconds": plain, "machine_ratio": plain / one_by_one},
         "overhead": {"runs": [args.overhead_runs, 2 * args.overhead_runs], "study_seconds": [t_half, t_full],
                      "run_seconds_in_process": run_seconds, "seconds_per_run_in_study": slope,
                      "overhead_seconds_per_run": overhead, "ratio": overhead / run_seconds, "goal": 0.2,
@@ -128,7 +145,8 @@ def main(argv=None) -> int:
     p, o = result["parallel"], result["overhead"]
     print(f"machine: {result['machine']}")
     print(f"{p['runs']} runs of {p['run_seconds'] * 1e3:.0f} ms: one by one {p['sequential_seconds']:.2f} s, "
-          f"study with 2 workers {p['study_2_workers_seconds']:.2f} s: ratio {p['ratio']:.2f} (goal <= 0.6)")
+          f"study with 2 workers {p['study_2_workers_seconds']:.2f} s: ratio {p['ratio']:.2f} (goal <= 0.6); "
+          f"two plain processes without the study: {p['two_plain_processes_seconds']:.2f} s, ratio {p['machine_ratio']:.2f}")
     print(f"runs of {o['run_seconds_in_process'] * 1e3:.0f} ms: {o['seconds_per_run_in_study'] * 1e3:.1f} ms each in "
           f"the study, overhead {o['overhead_seconds_per_run'] * 1e3:.1f} ms = {o['ratio']:.1%} (goal <= 20%); "
           f"fixed start-up {o['fixed_startup_seconds']:.2f} s")

@@ -69,6 +69,7 @@ LEVELS = (1e-2, 1e-4, 1e-6)
 SCIPY_METHODS = ("Radau", "BDF", "LSODA")
 ADAPTIVE = ("implicit_euler", "sdirk2")
 SMALLEST_ERROR = 1e-10
+ERROR_FLOOR = 1e-12  # the plot's lowest error
 
 
 @dataclass
@@ -345,15 +346,20 @@ def plot(problems_: list[Problem], path: Path) -> None:
     columns = min(4, len(problems_))
     rows = math.ceil(len(problems_) / columns)
     figure, axes = plt.subplots(rows, columns, figsize=(4.4 * columns, 3.6 * rows + 1.0), squeeze=False)
+    everyone = list(dict.fromkeys(p["contestant"] for problem in problems_ for p in problem.points))
+    colours = {name: plt.get_cmap("tab20")(i % 20) for i, name in enumerate(everyone)}
     for axis, problem in zip(axes.flat, problems_):
         contestants = list(dict.fromkeys(p["contestant"] for p in problem.points))
         for contestant in contestants:
-            pts = sorted((p["seconds"], p["max_error"]) for p in problem.points
-                         if p["contestant"] == contestant and "seconds" in p and 0 < p["max_error"] < 1e3)
+            # errors below 1e-12 are round-off (exact discrete solutions): drawn at the floor
+            pts = sorted((p["seconds"], max(p["max_error"], ERROR_FLOOR)) for p in problem.points
+                         if p["contestant"] == contestant and "seconds" in p and p["max_error"] < 1e3)
             if not pts:
                 continue
             style = "--" if contestant.startswith("scipy") else ("-." if "/stepwise" in contestant else "-")
-            axis.loglog([s for s, _ in pts], [e for _, e in pts], style, marker=".", label=contestant, linewidth=1)
+            axis.loglog([s for s, _ in pts], [e for _, e in pts], style, marker=".", label=contestant, linewidth=1,
+                        color=colours[contestant])
+        axis.set_ylim(ERROR_FLOOR / 3, 1e2)
         axis.set_title(problem.name, fontsize=9)
         axis.set_xlabel("run time [s]", fontsize=8)
         axis.set_ylabel("max error over the grid", fontsize=8)
@@ -381,7 +387,15 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--budget", type=float, default=1.0, help="stop a sweep after a run longer than this, s")
     parser.add_argument("--out-dir", type=Path, default=ROOT / "out")
+    parser.add_argument("--replot", type=Path, default=None, help="only redraw the PNG from this JSON")
     args = parser.parse_args(argv)
+    if args.replot is not None:
+        from types import SimpleNamespace
+
+        saved = json.loads(args.replot.read_text())
+        plot([SimpleNamespace(name=s["name"], points=s["points"]) for s in saved["scenes"]],
+             args.out_dir / "work_precision.png")
+        return 0
     found = problems(args.quick)
     for problem in found:
         started = time.perf_counter()

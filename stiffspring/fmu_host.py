@@ -61,7 +61,7 @@ class HostedFMU:
 
     @property
     def errors(self) -> list[str]:
-        return [text for status, text in self.messages if status >= FMI_DISCARD]
+        return [text for status, text in self.messages if status >= FMI_ERROR]
 
     @property
     def warnings(self) -> list[str]:

@@ -184,7 +184,9 @@ def plot_heatmap(db, *, x: str, y: str, value: str, out, facet: str | None = Non
     finite = [r[value] for r in records if r["status"] == "ok" and isinstance(r[value], (int, float))
               and math.isfinite(r[value]) and (r[value] > 0 or not log)]
     low, high = (min(finite), max(finite)) if finite else (1e-300, 1.0)
-    norm = matplotlib.colors.LogNorm(low, max(high, low * 10)) if log and finite else None
+    if log:  # at most 12 decades: a blown-up run (1e100) would flatten every other colour
+        high = min(max(high, low * 10), low * 1e12)
+    norm = matplotlib.colors.LogNorm(low, high, clip=True) if log and finite else None
     image = None
     for axis, level in zip(axes[0], facets):
         grid = np.full((len(ys), len(xs)), np.nan)
@@ -208,7 +210,8 @@ def plot_heatmap(db, *, x: str, y: str, value: str, out, facet: str | None = Non
         axis.set_xlabel(x)
         axis.set_ylabel(y)
         axis.set_title(f"{facet} = {level}" if facet else value, fontsize=9)
-    figure.colorbar(image, ax=axes.ravel().tolist(), label=f"{value} (x: run failed, e.g. blow-up)")
+    figure.colorbar(image, ax=axes.ravel().tolist(), extend="max" if log else "neither",
+                    label=f"{value} (x: run failed, e.g. blow-up)")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(out, dpi=110)

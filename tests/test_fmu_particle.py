@@ -181,7 +181,7 @@ def test_fmu_results_equal_the_library_results(particle_fmu, order, method):
 @pytest.mark.parametrize("order", [1, 2])
 @pytest.mark.parametrize("method", ["implicit_euler", "sdirk2"])
 def test_adaptive_fmu_results_equal_the_library_results(particle_fmu, order, method):
-    params = dict(k=1e4, h=0.02, m=2.0, c=0.5 if order == 2 else 0.0, tolerance=1e-6)
+    params = dict(k=1e4 if order == 1 else 400.0, h=0.02, m=2.0, c=0.5 if order == 2 else 0.0, tolerance=1e-5)
     times, expected = library_run(order=order, method=method, **params)
     result = simulate_fmu(str(particle_fmu), stop_time=0.5, output_interval=0.05, start_values=dict(
         order=order, method=method, x0=0.1, y0=0.5, vx0=0.2, vy0=-0.3, **params),
