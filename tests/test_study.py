@@ -417,3 +417,20 @@ def test_the_cli_runs_on_a_dask_scheduler_and_resumes_there(dask_cluster, tmp_pa
     again = cli("study", "run", spec, "--db", db, "--scheduler", dask_cluster.scheduler_address, "--no-progress")
     assert again.returncode == 0 and "0 runs now" in again.stdout
     assert all(math.isfinite(r["y_final"]) for r in study.results(db))
+
+
+def test_an_interrupted_dask_study_resumes_computing_only_what_is_missing(dask_cluster, tmp_path, particle_fmu):
+    spec = slow_spec(tmp_path, particle_fmu, points=10)
+    db = tmp_path / "dask-resume.sqlite"
+    process = start_cli("study", "run", spec, "--db", db, "--scheduler", dask_cluster.scheduler_address,
+                        "--no-progress")
+    assert wait_for(lambda: stored_count(db) >= 2)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130, stderr
+    first = {r["point_key"]: r["finished_at"] for r in study.results(db)}
+    assert 2 <= len(first) < 10
+    report = study.run_study(spec, db, scheduler=dask_cluster.scheduler_address, progress=False)
+    final = {r["point_key"]: r["finished_at"] for r in study.results(db)}
+    assert report.computed == 10 - len(first) and len(final) == 10
+    assert all(final[k] == t for k, t in first.items())
