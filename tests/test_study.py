@@ -290,9 +290,9 @@ def stored_count(db) -> int:
         return 0
 
 
-def wait_for(condition, timeout=120.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
+def wait_for(condition, polls=2400):
+    """Poll ``condition`` every 50 ms, at most ``polls`` times (2 minutes)."""
+    for _ in range(polls):
         if condition():
             return True
         time.sleep(0.05)
@@ -388,7 +388,8 @@ def test_cli_errors_are_one_clear_line(tmp_path):
 
 @pytest.fixture(scope="module")
 def dask_cluster():
-    distributed = pytest.importorskip("distributed")
+    import distributed  # in the test extra: CI runs these
+
     cluster = distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None)
     try:
         yield cluster
