@@ -108,13 +108,13 @@ def advance(dynamics, state, stepper, H: float, h: float, *, closed_form: bool =
         state. ``state`` itself is untouched, so the caller keeps the last good
         state.
     """
-    if not (math.isfinite(tolerance) and tolerance >= 0):
-        raise ValueError(f"the `tolerance` must be non-negative and finite (0 for fixed steps), got {tolerance!r}.")
-    if tolerance > 0:
+    if tolerance != 0.0:
+        if not (math.isfinite(tolerance) and tolerance > 0):
+            raise ValueError(f"the `tolerance` must be non-negative and finite (0 for fixed steps), got {tolerance!r}.")
         return advance_adaptive(dynamics, state, stepper, H, h, tolerance, first_step)
     n = substep_count(H, h)
     dt = H / n
-    multistep = getattr(stepper, "history_length", 0) > 0
+    multistep = stepper.history_length > 0
     if closed_form and not multistep:
         jumped = advance_closed_form(dynamics, state, stepper, dt, n)
         path = "closed_form"

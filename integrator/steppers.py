@@ -14,6 +14,11 @@ Contract of a stepper (what a subclass implements):
    ``x' = -k x`` for first order; ``w`` in ``x'' = -w^2 x - 2 zeta w x'`` for
    second order, ``zeta`` the damping ratio); ``inf`` for unconditionally
    stable methods.
+
+Optional: ``step_with_error(dynamics, state, h) -> (state_new, StepStats, error)``
+(an embedded error estimate: the method can step adaptively), and
+``history_length > 0`` with ``step(dynamics, state, h, previous)`` for
+multistep methods. :mod:`integrator.stiff_steppers` has the second-order ones.
 """
 
 from __future__ import annotations
@@ -55,6 +60,8 @@ class Stepper:
     name: str = ""
     order: int = 0
     stability: str = ""
+    #: Earlier states a step needs (multistep methods; ``advance`` passes them as ``previous``).
+    history_length: int = 0
 
     def step(self, dynamics, state, h: float):
         if dynamics.order == 1:

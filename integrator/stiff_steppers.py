@@ -279,7 +279,6 @@ class BDF2(Stepper):
     name = "bdf2"
     order = 2
     stability = "A- and L-stable (constant step)"
-    #: Number of earlier states a step needs (advance passes them as ``previous``).
     history_length = 1
 
     def __init__(self, solver=None):
