@@ -13,10 +13,11 @@ class NoOpParticle(Fmi2Slave):
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
         self.k, self.h, self.method, self.order, self.m, self.c = 1000.0, 1e-3, "implicit_euler", 1, 1.0, 0.0
+        self.tolerance = 0.0
         self.x0 = self.y0 = self.vx0 = self.vy0 = self.fx = self.fy = 0.0
         self.x = self.y = self.vx = self.vy = self.constraint_error = 0.0
         self.substeps = 0
-        for name in ("k", "h", "m", "c"):
+        for name in ("k", "h", "tolerance", "m", "c"):
             self.register_variable(Real(name, causality=P, variability=TUNABLE))
         self.register_variable(String("method", causality=P, variability=TUNABLE))
         self.register_variable(Integer("order", causality=P, variability=FIXED))
