@@ -210,10 +210,10 @@ def ours(problem: Problem, method: str, h: float, tolerance: float, closed_form:
 
 
 def scipy_run(problem: Problem, method: str, tolerance: float) -> np.ndarray:
-    jacobian = problem.jacobian
-    if method == "LSODA":
-        def jacobian(t, y):  # noqa: E306 - LSODA takes dense Jacobians only
-            return problem.jacobian(t, y).toarray()
+    if method == "LSODA":  # LSODA takes dense Jacobians only
+        jacobian = lambda t, y: problem.jacobian(t, y).toarray()  # noqa: E731
+    else:
+        jacobian = problem.jacobian
     solution = solve_ivp(problem.rhs, (0.0, problem.t_end), problem.flat(problem.state), method=method,
                          t_eval=problem.grid, rtol=tolerance, atol=tolerance, jac=jacobian)
     if not solution.success or solution.y.shape[1] != problem.grid.size:
@@ -367,7 +367,7 @@ def plot(problems_: list[Problem], path: Path) -> None:
         axis.grid(True, which="major", alpha=0.3)
     for axis in list(axes.flat)[len(problems_):]:
         axis.axis("off")
-    handles, labels = {}, {}
+    handles = {}
     for axis in axes.flat:
         for handle, label in zip(*axis.get_legend_handles_labels()):
             handles.setdefault(label, handle)

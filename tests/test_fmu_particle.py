@@ -139,13 +139,14 @@ def test_first_order_methods_converge_with_order_one(particle_fmu, method):
     assert fitted_order(steps, errors) == pytest.approx(1.0, abs=0.05)
 
 
-@pytest.mark.parametrize("method", ["explicit_euler", "symplectic_euler", "implicit_euler"])
-def test_second_order_methods_converge_with_order_one(particle_fmu, method):
+@pytest.mark.parametrize("method, order", [("explicit_euler", 1), ("symplectic_euler", 1), ("implicit_euler", 1),
+                                           ("trapezoidal", 2), ("sdirk2", 2), ("bdf2", 2)])
+def test_second_order_form_converges_with_each_methods_order(particle_fmu, method, order):
     k, m, y0 = 4.0, 1.0, 1.0
     steps = np.array([1e-2, 5e-3, 2.5e-3, 1.25e-3])
     errors = [abs(run(particle_fmu, interval=0.25, order=2, k=k, m=m, h=h, y0=y0, method=method)["y"][-1] - math.cos(2.0))
               for h in steps]
-    assert fitted_order(steps, errors) == pytest.approx(1.0, abs=0.1)
+    assert fitted_order(steps, errors) == pytest.approx(order, abs=0.1)
 
 
 # -- the FMU computes what the library computes -----------------------------
@@ -188,15 +189,6 @@ def test_adaptive_fmu_results_equal_the_library_results(particle_fmu, order, met
         input=np.array([(0.0, 2.0, 30.0)], dtype=[("time", float), ("fx", float), ("fy", float)]))
     np.testing.assert_allclose(result["y"], expected, rtol=1e-13, atol=1e-15)
     assert np.all(np.diff(result["y"][:3]) != 0)
-
-
-@pytest.mark.parametrize("method", ["trapezoidal", "sdirk2", "bdf2"])
-def test_second_order_methods_converge_with_order_two_through_the_fmu(particle_fmu, method):
-    k, m, y0 = 4.0, 1.0, 1.0
-    steps = np.array([1e-2, 5e-3, 2.5e-3, 1.25e-3])
-    errors = [abs(run(particle_fmu, interval=0.25, order=2, k=k, m=m, h=h, y0=y0, method=method)["y"][-1] - math.cos(2.0))
-              for h in steps]
-    assert fitted_order(steps, errors) == pytest.approx(2.0, abs=0.1)
 
 
 def test_order_one_velocity_outputs_are_the_rate_f_of_x(particle_fmu):
