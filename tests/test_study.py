@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import importlib.util
 import json
 import math
 import os
@@ -153,9 +154,7 @@ def test_plot_writes_a_heat_map(issue_study, tmp_path):
 
 def test_results_frame_is_a_dataframe_when_pandas_is_there(issue_study):
     _, db, _ = issue_study
-    try:
-        import pandas  # noqa: F401 - whether results_frame can give a DataFrame here
-    except ImportError:
+    if importlib.util.find_spec("pandas") is None:
         with pytest.raises(ImportError, match="pip install pandas"):
             study.results_frame(db)
         return
