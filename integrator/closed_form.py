@@ -156,6 +156,15 @@ def advance_closed_form(dynamics, state, stepper, dt: float, n: int):
 #: Coupled linear scenes up to this many dofs advance by a dense matrix power;
 #: the augmented matrix has 2 ndof + 1 + dim rows, squared log2(n) times.
 LTI_MAX_DOFS = 64
+#: Up to this many dofs they do so when a communication step has at least
+#: LTI_MIN_SUBSTEPS substeps: building the power (2 ndof + 1 + dim probing steps
+#: and about 2 log2(n) dense products of a 2 ndof + 4 matrix) then costs a few
+#: communication steps of stepping, and every later one a single matrix-vector
+#: product instead of n factorized solves (see the README for the measurement).
+LTI_LARGE_MAX_DOFS = 384
+LTI_MIN_SUBSTEPS = 32
+#: Powered maps kept per system: (2 ndof + 4)^2 doubles each (4.8 MB at 384 dofs).
+LTI_CACHE_ENTRIES = 32
 
 
 def _matrix_power(matrix: np.ndarray, n: int) -> np.ndarray:
@@ -171,7 +180,7 @@ def _matrix_power(matrix: np.ndarray, n: int) -> np.ndarray:
 
 
 def advance_linear_coupled(dynamics, state, stepper, dt: float, n: int):
-    """``n`` substeps of a small linear time-invariant mass-spring scene at once.
+    """``n`` substeps of a linear time-invariant mass-spring scene at once (small, or mid-size with many substeps).
 
     With constant Jacobians and the input held, any of the steppers is an
     affine map of ``z = (x, v)``, affine in the dragging force ``b`` too:
@@ -181,15 +190,21 @@ def advance_linear_coupled(dynamics, state, stepper, dt: float, n: int):
     the system (a new scene makes a new system, so nothing goes stale). Each
     call then costs one dense matrix-vector product, whatever ``n``.
 
-    Returns ``None`` when the scene is not linear, too large, or the dynamics
-    are not a mass-spring system.
+    Returns ``None`` when the scene is not linear, too large for ``n`` substeps
+    (see :data:`LTI_LARGE_MAX_DOFS`), or the dynamics are not a mass-spring system.
     """
     system = getattr(dynamics, "system", None)
-    if system is None or not getattr(system, "linear", False) or system.ndof > LTI_MAX_DOFS:
+    if system is None or not getattr(system, "linear", False):
+        return None
+    if system.ndof > LTI_MAX_DOFS and not (system.ndof <= LTI_LARGE_MAX_DOFS and n >= LTI_MIN_SUBSTEPS):
         return None
     ndof, dim = system.ndof, system.scene.dim
     key = (stepper.name, type(getattr(stepper, "solver", None)).__name__, dt, n)
     powered = system.affine_powers.get(key)
+    if powered is None and ndof > LTI_MAX_DOFS and key not in system.affine_powers:
+        # mid-size: built at the second interval with this (dt, n), so a host that varies its step never pays
+        system.affine_powers[key] = None
+        return None
     if powered is None:
         size = 2 * ndof
         zero_input = system.bind(np.zeros(dim))
@@ -210,7 +225,7 @@ def advance_linear_coupled(dynamics, state, stepper, dt: float, n: int):
             unit[axis] = 1.0
             augmented[:size, size + 1 + axis] = step(np.zeros(size), system.bind(unit)) - offset
         augmented[size:, size:] = np.eye(1 + dim)
-        if len(system.affine_powers) >= 32:
+        if len(system.affine_powers) >= (LTI_CACHE_ENTRIES if ndof <= LTI_MAX_DOFS else LTI_CACHE_ENTRIES // 8):
             system.affine_powers.clear()
         with np.errstate(over="ignore", invalid="ignore"):  # an unstable method overflows: reported below
             powered = system.affine_powers[key] = _matrix_power(augmented, n)[:size]

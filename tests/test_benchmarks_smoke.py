@@ -75,3 +75,11 @@ def test_study_benchmark_runs_and_reports_both_ratios(tmp_path, particle_fmu):
     assert result["parallel"]["runs"] == 6 and result["parallel"]["ratio"] > 0
     assert math.isfinite(result["overhead"]["ratio"]) and result["overhead"]["run_seconds_in_process"] > 0
     assert "goal <= 0.6" in stdout and "goal <= 20%" in stdout
+
+
+def test_lti_power_benchmark_reports_every_scene(tmp_path):
+    out = tmp_path / "lti.json"
+    run("lti_power.py", "--particles", "10", "30", "--substeps", "40", "--out", str(out))
+    rows = json.loads(out.read_text())["rows"]
+    assert [r["path"] for r in rows] == ["lti_power", "lti_power"]
+    assert all(r["max_difference"] < 1e-9 and r["ratio"] > 0 for r in rows)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import integrator as lib
-from integrator.closed_form import affine_power
+from integrator.closed_form import LTI_MAX_DOFS, affine_power
 
 #: Tolerance of the comparison: repeated squaring rounds differently from
 #: stepping, by a few ulps per squaring (log2 of the substep count).
@@ -128,3 +128,16 @@ def test_nonlinear_scenes_do_not_take_the_matrix_power():
     result = lib.advance(system.bind((0.0, 0.0, 0.0)), system.initial_state(lib.scenes.chain(4).positions),
                          lib.LinearizedImplicitEuler(), 0.01, 1e-3)
     assert result.path == "dense"
+
+
+def test_a_mid_size_linear_scene_takes_the_matrix_power_from_its_second_interval_with_many_substeps():
+    system, state = small_linear_chain(n=40)  # 120 dofs: above the small-scene limit
+    assert system.ndof > LTI_MAX_DOFS
+    dynamics = system.bind((0.4, -0.2, 1.0))
+    stepper = lib.LinearizedImplicitEuler()
+    first = lib.advance(dynamics, state, stepper, 0.05, 1e-3)    # 50 substeps: stepped, the (dt, n) remembered
+    second = lib.advance(dynamics, state, stepper, 0.05, 1e-3)   # the same interval again: the power
+    few = lib.advance(dynamics, state, stepper, 0.01, 1e-3)      # 10 substeps: stepping is cheaper
+    assert (first.path, second.path, few.path) == ("factorized_once", "lti_power", "factorized_once")
+    np.testing.assert_allclose(second.state.x, first.state.x, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(second.state.v, first.state.v, rtol=1e-10, atol=1e-11)
