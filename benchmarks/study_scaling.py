@@ -1,16 +1,19 @@
 """Parameter-study machinery: parallel speed-up with local workers, and the per-run overhead.
 
 1. ``--runs`` short ParticleOnLine runs (different k) as a study with 2 local
-   workers, against the same runs one after another in this process (the FMU
-   unzipped once, each run instantiated afresh, as a worker does). Goal
-   (issue 6): the study takes at most 0.6x the sequential time on 2 cores.
+   workers (``stiffspring study run``), against the same runs one after another
+   in one fresh process (the FMU unzipped once, each run instantiated afresh, as
+   a worker does), and against two such processes sharing the runs without the
+   study machinery (what this machine's two cores give). All three are timed as
+   fresh processes, start-up included. Goal (issue 6): the study takes at most
+   0.6x the sequential time on 2 cores.
 2. The per-run overhead of the study machinery (scheduling, the pipe to the
    worker, the SQLite transaction, the progress bar) for runs of about 0.1 s:
    the slope of the study's wall time over the number of runs (1 worker;
    ``N`` and ``2N`` runs, so that the workers' start-up cancels) minus the
    in-process time of one run. Goal: at most 20% of the run.
 
-Both include everything a user waits for (worker start-up in 1, not in 2's slope).
+Both include everything a user waits for (start-up in 1, not in 2's slope).
 
 Usage: python benchmarks/study_scaling.py [--runs 200] [--overhead-runs 20] [--out FILE]
 """
@@ -58,38 +61,44 @@ def write_spec(directory: Path, fmu: Path, runs: int, stop_time: float, name: st
     return path
 
 
-def sequential(spec_path: Path) -> float:
-    spec = load_spec(spec_path)
-    digest, config = file_digest(spec.fmu), spec.run_config()
-    run_point(digest, spec.points[0], config, fmu_path=str(spec.fmu))  # warm-up: unzip, first load
-    start = time.perf_counter()
-    for point in spec.points:
-        result = run_point(digest, point, config, fmu_path=str(spec.fmu))
-        assert result["status"] == "ok", result["message"]
-    return time.perf_counter() - start
+#: A fresh interpreter running every ``processes``-th run of a spec, from run ``part`` on, one after another.
+PLAIN_RUNS = ("import sys; from stiffspring.spec import load_spec; from stiffspring.runner import file_digest, run_point; "
+              "s = load_spec(sys.argv[1]); d = file_digest(s.fmu); c = s.run_config(); "
+              "part, processes = int(sys.argv[2]), int(sys.argv[3]); "
+              "results = [run_point(d, p, c, fmu_path=str(s.fmu)) for p in s.points[part::processes]]; "
+              "assert all(r['status'] == 'ok' for r in results)")
 
 
-def two_plain_processes(spec_path: Path) -> float:
-    """The machine's own parallel scaling: two processes each running half the runs one after another,
-    no study machinery (start-up included, as in the study)."""
+def plain_processes(spec_path: Path, processes: int) -> float:
+    """Wall time of ``processes`` fresh processes sharing the runs, no study machinery, start-up included.
+
+    One process is the sequential baseline; two are the machine's own parallel scaling.
+    """
     import subprocess
 
-    code = ("import sys; from stiffspring.spec import load_spec; from stiffspring.runner import file_digest, run_point; "
-            "s = load_spec(sys.argv[1]); d = file_digest(s.fmu); c = s.run_config(); part = int(sys.argv[2]); "
-            "[run_point(d, p, c, fmu_path=str(s.fmu)) for p in s.points[part::2]]")
     start = time.perf_counter()
-    processes = [subprocess.Popen([sys.executable, "-c", code, str(spec_path), str(part)]) for part in (0, 1)]
-    for process in processes:
-        process.wait()
+    running = [subprocess.Popen([sys.executable, "-c", PLAIN_RUNS, str(spec_path), str(part), str(processes)])
+               for part in range(processes)]
+    if any(process.wait() != 0 for process in running):
+        raise RuntimeError("a plain run failed")
     return time.perf_counter() - start
 
 
-def in_study(spec_path: Path, directory: Path, workers: int) -> float:
+def in_study(spec_path: Path, directory: Path, workers: int, *, command: bool = False) -> float:
+    """Wall time of the study: through the API in this process, or as the ``stiffspring`` command
+    (a fresh process, start-up included, like :func:`plain_processes`)."""
+    import subprocess
+
     db = directory / f"{spec_path.stem}-{workers}-{time.monotonic_ns()}.sqlite"
     start = time.perf_counter()
-    report = study.run_study(spec_path, db, workers=workers, progress=True)
+    if command:
+        subprocess.run([sys.executable, "-m", "stiffspring.cli", "study", "run", str(spec_path), "--db", str(db),
+                        "--workers", str(workers), "--no-progress"], check=True, stdout=subprocess.DEVNULL)
+    else:
+        study.run_study(spec_path, db, workers=workers, progress=False)
     elapsed = time.perf_counter() - start
-    assert report.computed == report.total and report.failed == 0
+    status = study.study_status(db)
+    assert status["done"] == status["total"] and status["by_status"] == {"ok": status["total"]}
     return elapsed
 
 
@@ -120,9 +129,9 @@ def main(argv=None) -> int:
         directory = Path(scratch)
         short_stop, short_seconds = calibrate(directory, args.fmu, args.run_seconds)
         spec = write_spec(directory, args.fmu, args.runs, short_stop, "parallel")
-        one_by_one = sequential(spec)
-        parallel = in_study(spec, directory, workers=2)
-        plain = two_plain_processes(spec)
+        one_by_one = plain_processes(spec, 1)
+        parallel = in_study(spec, directory, workers=2, command=True)
+        plain = plain_processes(spec, 2)
 
         long_stop, run_seconds = calibrate(directory, args.fmu, 0.1)
         half = write_spec(directory, args.fmu, args.overhead_runs, long_stop, "overhead-n")
