@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 
+from .executors import WorkerStartupError
 from .spec import SpecError
 from .store import StudyMismatch
 
@@ -68,7 +69,7 @@ def main(argv=None) -> int:
                                  log=not args.linear)
         print(f"written: {out}")
         return 0
-    except (SpecError, StudyMismatch, FileNotFoundError, ValueError) as error:
+    except (SpecError, StudyMismatch, WorkerStartupError, FileNotFoundError, ValueError) as error:
         print(f"stiffspring: error: {error}", file=sys.stderr)
         return 2
 

@@ -32,9 +32,14 @@ from .runner import run_point
 TIMEOUT_GRACE = 5.0
 
 
+class WorkerStartupError(RuntimeError):
+    """Local worker processes die before they can take a run: nothing was run or stored."""
+
+
 def _worker_main(connection) -> None:
-    """A local worker: run what arrives on ``connection`` until told to stop (None)."""
+    """A local worker: say it is ready, then run what arrives on ``connection`` until told to stop (None)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the coordinator's to handle
+    connection.send("ready")
     while True:
         try:
             task = connection.recv()
@@ -64,6 +69,22 @@ class _Worker:
         self.task = None      # (key, point) being run
         self.started = 0.0
 
+    def wait_ready(self, timeout: float = 300.0) -> "_Worker":
+        """Block until the worker has started; a worker that dies first is a start-up failure, not a crash
+        of any run (typically a script that calls run_study without the ``__main__`` guard)."""
+        if self.connection.poll(timeout):
+            try:
+                if self.connection.recv() == "ready":
+                    return self
+            except (EOFError, OSError):
+                pass
+        self.process.join(timeout=5)
+        reason = _exit_reason(self.process.exitcode) if self.process.exitcode is not None else "did not start in time"
+        self.stop(kill=True)
+        raise WorkerStartupError(
+            f"a local worker process {reason} before taking a run; nothing was run. If a script calls run_study, "
+            "guard its entry with `if __name__ == \"__main__\":` (workers are spawned processes that import it)")
+
     def stop(self, *, kill: bool = False):
         if kill:
             self.process.kill()
@@ -86,7 +107,14 @@ def run_local(tasks, digest, fmu_path, config, on_result, *, workers: int | None
         return
     context = multiprocessing.get_context("spawn")
     pending = list(reversed(tasks))
-    pool = [_Worker(context) for _ in range(workers)]
+    pool = [_Worker(context) for _ in range(workers)]  # started together, then waited for
+    try:
+        for worker in pool:
+            worker.wait_ready()
+    except WorkerStartupError:
+        for worker in pool:
+            worker.stop(kill=True)
+        raise
     limit = config["timeout"] + TIMEOUT_GRACE
     try:
         while pending or any(w.task for w in pool):
@@ -98,7 +126,7 @@ def run_local(tasks, digest, fmu_path, config, on_result, *, workers: int | None
                     except (BrokenPipeError, OSError):  # it died while idle: nothing lost, replace it
                         pending.append((key, point))
                         worker.stop(kill=True)
-                        pool[index] = _Worker(context)
+                        pool[index] = _Worker(context).wait_ready()
                         continue
                     worker.task, worker.started = (key, point), time.perf_counter()
             busy = [w for w in pool if w.task]
@@ -129,7 +157,7 @@ def run_local(tasks, digest, fmu_path, config, on_result, *, workers: int | None
                 worker.stop(kill=True)
                 worker.task = None
                 on_result(key, point, result)
-                pool[index] = _Worker(context)
+                pool[index] = _Worker(context).wait_ready()
     finally:
         for worker in pool:
             worker.stop(kill=worker.task is not None)

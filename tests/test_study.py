@@ -434,3 +434,14 @@ def test_an_interrupted_dask_study_resumes_computing_only_what_is_missing(dask_c
     final = {r["point_key"]: r["finished_at"] for r in study.results(db)}
     assert report.computed == 10 - len(first) and len(final) == 10
     assert all(final[k] == t for k, t in first.items())
+
+
+def test_a_script_without_the_main_guard_gets_a_clear_error_and_nothing_stored(tmp_path, particle_fmu):
+    spec = write_spec(tmp_path, ISSUE_LAYOUT, fmu=particle_fmu)
+    db = tmp_path / "unguarded.sqlite"
+    script = tmp_path / "unguarded.py"
+    script.write_text(f"from stiffspring import study\nstudy.run_study({str(spec)!r}, {str(db)!r}, workers=2, progress=False)\n")
+    completed = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert completed.returncode != 0
+    assert "WorkerStartupError" in completed.stderr and "__main__" in completed.stderr
+    assert stored_count(db) == 0
