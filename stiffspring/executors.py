@@ -25,6 +25,7 @@ import os
 import signal
 import time
 from multiprocessing.connection import wait
+from pathlib import Path
 
 from .runner import run_point
 
@@ -179,7 +180,7 @@ def run_dask(tasks, digest, fmu_path, config, on_result, *, scheduler: str) -> N
     if not tasks:
         return
     with Client(scheduler, timeout=30) as client:
-        fmu_bytes = client.scatter(open(fmu_path, "rb").read(), broadcast=True)
+        fmu_bytes = client.scatter(Path(fmu_path).read_bytes(), broadcast=True)
         futures = {}
         for key, point in tasks:
             future = client.submit(_dask_run, fmu_bytes, digest, point, config, pure=False,
