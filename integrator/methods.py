@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .steppers import ExplicitEuler, LinearizedImplicitEuler, NewtonImplicitEuler, Stepper, SymplecticEuler
+from .steppers import ExplicitEuler, ImplicitStepper, LinearizedImplicitEuler, NewtonImplicitEuler, Stepper, SymplecticEuler
 from .stiff_steppers import BDF2, SDIRK2, Trapezoidal
 
 STEPPERS = {cls.name: cls for cls in (LinearizedImplicitEuler, ExplicitEuler, SymplecticEuler, NewtonImplicitEuler,
@@ -10,8 +10,6 @@ STEPPERS = {cls.name: cls for cls in (LinearizedImplicitEuler, ExplicitEuler, Sy
 DEFAULT_METHOD = LinearizedImplicitEuler.name
 #: Methods with an embedded error estimate (``step_with_error``): the ones that can step adaptively.
 ADAPTIVE_METHODS = tuple(name for name, cls in STEPPERS.items() if hasattr(cls, "step_with_error"))
-#: Methods that solve linear systems (and so take a ``solver``).
-_IMPLICIT = (LinearizedImplicitEuler, NewtonImplicitEuler, BDF2, SDIRK2, Trapezoidal)
 
 
 def make_stepper(name: str, *, solver=None) -> Stepper:
@@ -20,6 +18,6 @@ def make_stepper(name: str, *, solver=None) -> Stepper:
         cls = STEPPERS[name]
     except (KeyError, TypeError):
         raise ValueError(f"unknown method {name!r}; valid methods: {', '.join(STEPPERS)}") from None
-    if cls in _IMPLICIT:
+    if issubclass(cls, ImplicitStepper):  # it solves linear systems
         return cls(solver)
     return cls()

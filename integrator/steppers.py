@@ -99,6 +99,16 @@ def _restricted(matrix, free: np.ndarray, ndof: int):
     return matrix[free][:, free]
 
 
+class ImplicitStepper(Stepper):
+    """A stepper that solves linear systems: it takes a linear solver (default :class:`DirectSolver`)."""
+
+    def __init__(self, solver=None):
+        self.solver = solver if solver is not None else DirectSolver()
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(solver={type(self.solver).__name__})"
+
+
 class ExplicitEuler(Stepper):
     """Forward Euler, ``X1 = X0 + h f(X0)``; second order: ``x1 = x0 + h v0``,
     ``v1 = v0 + h M^-1 f(x0, v0)``.
@@ -193,7 +203,7 @@ def _implicit_second_order_map(h, kappa, gamma, m):
     return ((1.0 + h * v_p, h * v_v), (v_p, v_v)), (h * v_b, v_b)
 
 
-class LinearizedImplicitEuler(Stepper):
+class LinearizedImplicitEuler(ImplicitStepper):
     """Linearized implicit Euler (the slides' method; Baraff-Witkin for second order).
 
     First order: ``(I - h df/dX) dX = h f(X0)``, ``X1 = X0 + dX``.
@@ -209,9 +219,6 @@ class LinearizedImplicitEuler(Stepper):
     name = "implicit_euler"
     order = 1
     stability = "unconditionally stable (A- and L-stable on linear problems)"
-
-    def __init__(self, solver=None):
-        self.solver = solver if solver is not None else DirectSolver()
 
     def step_first_order(self, dynamics, X, h):
         jacobian = dynamics.jacobian(X)
@@ -237,9 +244,6 @@ class LinearizedImplicitEuler(Stepper):
         from .stiff_steppers import implicit_euler_with_error
 
         return implicit_euler_with_error(self.solver, dynamics, state, h)
-
-    def __repr__(self) -> str:
-        return f"{type(self).__name__}(solver={type(self.solver).__name__})"
 
 
 def _velocity_correction(solver, dynamics, evaluation, rhs, h, newton_iterations: int = 0):
@@ -273,7 +277,7 @@ def _velocity_correction(solver, dynamics, evaluation, rhs, h, newton_iterations
     return dv, StepStats(result.iterations, newton_iterations, result.method)
 
 
-class NewtonImplicitEuler(Stepper):
+class NewtonImplicitEuler(ImplicitStepper):
     """Implicit Euler solved to a tolerance by Newton's method.
 
     First order: ``X1 = X0 + h f(X1)``. Second order: ``x1 = x0 + h v1``,
@@ -292,7 +296,7 @@ class NewtonImplicitEuler(Stepper):
     stability = "unconditionally stable (A- and L-stable); fails loudly if Newton does not converge"
 
     def __init__(self, solver=None, *, tol: float = NEWTON_TOL, max_iterations: int = NEWTON_MAXITER):
-        self.solver = solver if solver is not None else DirectSolver()
+        super().__init__(solver)
         self.tol = tol
         self.max_iterations = max_iterations
 

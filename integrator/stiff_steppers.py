@@ -47,11 +47,10 @@ import math
 import numpy as np
 import scipy.sparse as sp
 
-from .linear_solvers import DirectSolver
 from .mass_spring import SecondOrderState
 from .steppers import (
+    ImplicitStepper,
     StepStats,
-    Stepper,
     _solve,
     _velocity_correction,
 )
@@ -181,7 +180,7 @@ def _linear_map_2x2(h, kappa, gamma, m, tau, coupling):
     return S, (p01 / m, p11 / m)
 
 
-class Trapezoidal(Stepper):
+class Trapezoidal(ImplicitStepper):
     """The trapezoidal rule, linearized: ``(I - h/2 J) K = f(y0)``, ``y1 = y0 + h K``.
 
     Order 2. A-stable, not L-stable; ``|R(i w h)| = 1``, so undamped linear
@@ -193,9 +192,6 @@ class Trapezoidal(Stepper):
     name = "trapezoidal"
     order = 2
     stability = "A-stable (|R| = 1 on the imaginary axis: no numerical damping), not L-stable"
-
-    def __init__(self, solver=None):
-        self.solver = solver if solver is not None else DirectSolver()
 
     def step(self, dynamics, state, h):
         stages = stages_for(self.solver, dynamics, state)
@@ -212,7 +208,7 @@ class Trapezoidal(Stepper):
         return _linear_map_2x2(h, kappa, gamma, m, 0.5 * h, 0.0)
 
 
-class SDIRK2(Stepper):
+class SDIRK2(ImplicitStepper):
     """Alexander's L-stable two-stage SDIRK, ``gamma = 1 - 1/sqrt(2)``, stages linearized at ``y0``.
 
     ``(I - gamma h J) K1 = f(y0)``; ``(I - gamma h J) K2 = f(y0 + (1 - gamma) h K1)``;
@@ -227,9 +223,6 @@ class SDIRK2(Stepper):
     name = "sdirk2"
     order = 2
     stability = "L-stable (A-stable, R(z) -> 0 as z -> -inf)"
-
-    def __init__(self, solver=None):
-        self.solver = solver if solver is not None else DirectSolver()
 
     def _stages(self, dynamics, state, h):
         g = SDIRK2_GAMMA
@@ -265,7 +258,7 @@ class SDIRK2(Stepper):
         return _linear_map_2x2(h, kappa, gamma, m, g * h, g * (1.0 - g))
 
 
-class BDF2(Stepper):
+class BDF2(ImplicitStepper):
     """Two-step BDF, linearized at ``y_n``: ``3/2 y_{n+1} - 2 y_n + 1/2 y_{n-1} = h f(y_{n+1})``.
 
     With ``y_{n+1} = y_n + (2h/3) K``: ``(I - 2h/3 J) K = f(y_n) + (y_n - y_{n-1}) / (2h)``.
@@ -282,7 +275,7 @@ class BDF2(Stepper):
     history_length = 1
 
     def __init__(self, solver=None):
-        self.solver = solver if solver is not None else DirectSolver()
+        super().__init__(solver)
         self._startup = SDIRK2(self.solver)
 
     def step(self, dynamics, state, h, previous=None):
