@@ -107,22 +107,12 @@ class Problem:
     def rhs(self, t, y):
         if not self.second_order:
             return self.dynamics.rhs(y)
-        n = self.ndof
-        free, mass = self.dynamics.free_dofs, self.dynamics.mass_per_dof
-        acceleration = np.zeros(n)
-        acceleration[free] = self.dynamics.evaluate(y[:n], y[n:]).f[free] / mass[free]
-        return np.concatenate([y[n:], acceleration])
+        return self.dynamics.first_order_rhs(t, y)
 
     def jacobian(self, t, y):
         if not self.second_order:
             return sp.csc_matrix(self.dynamics.jacobian(y))
-        n = self.ndof
-        evaluation = self.dynamics.evaluate(y[:n], y[n:])
-        keep = np.zeros(n)
-        keep[self.dynamics.free_dofs] = 1.0 / self.dynamics.mass_per_dof[self.dynamics.free_dofs]
-        inverse_mass = sp.diags(keep)
-        return sp.bmat([[None, sp.identity(n)], [inverse_mass @ evaluation.dfdx, inverse_mass @ evaluation.dfdv]],
-                       format="csc")
+        return self.dynamics.first_order_jacobian(t, y)
 
 
 def first_order(name, dynamics, X0, t_end, outputs):

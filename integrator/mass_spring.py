@@ -487,6 +487,25 @@ class BoundMassSpring:
     def factorized_system(self, evaluation, h):
         return self.system.factorized_system(evaluation, h)
 
+    def _free_inverse_mass(self) -> np.ndarray:
+        inverse = np.zeros(self.system.ndof)
+        free = self.system.free_dofs
+        inverse[free] = 1.0 / self.system.mass_per_dof[free]
+        return inverse
+
+    def first_order_rhs(self, t, y: np.ndarray) -> np.ndarray:
+        """``y' = (v, M^-1 f(x, v))`` for ``y = (x, v)``, pinned dofs at rest: scipy's ``fun(t, y)``."""
+        n = self.system.ndof
+        return np.concatenate([y[n:], self._free_inverse_mass() * self.evaluate(y[:n], y[n:]).f])
+
+    def first_order_jacobian(self, t, y: np.ndarray) -> sp.csc_matrix:
+        """``[[0, I], [M^-1 df/dx, M^-1 df/dv]]`` (pinned rows zero), sparse: scipy's ``jac(t, y)``."""
+        n = self.system.ndof
+        evaluation = self.evaluate(y[:n], y[n:])
+        inverse_mass = sp.diags(self._free_inverse_mass())
+        return sp.bmat([[None, sp.identity(n)], [inverse_mass @ evaluation.dfdx, inverse_mass @ evaluation.dfdv]],
+                       format="csc")
+
     def decoupled_modes(self):
         """Per-dof ``(kappa, gamma, m)`` and ``b`` of ``m p'' = b + kappa p + gamma v``, for the closed-form path."""
         decoupled = self.system.decoupled

@@ -21,24 +21,11 @@ def fitted_order(step_sizes, errors) -> float:
     return float(slope)
 
 
-def second_order_rhs(dynamics):
-    """``y' = (v, M^-1 f(x, v))`` of a bound mass-spring system, for scipy's integrators (pinned dofs stay)."""
-    free, mass = dynamics.free_dofs, dynamics.mass_per_dof
-
-    def rhs(t, y):
-        n = y.shape[0] // 2
-        acceleration = np.zeros(n)
-        acceleration[free] = dynamics.evaluate(y[:n], y[n:]).f[free] / mass[free]
-        return np.concatenate([y[n:], acceleration])
-
-    return rhs
-
-
 def reference_second_order(dynamics, state, t_end: float):
     """The state at ``t_end`` from scipy's DOP853 at rtol = atol = 1e-13 (flat ``(x, v)``)."""
     from scipy.integrate import solve_ivp
 
     y0 = np.concatenate([state.x, state.v])
-    solution = solve_ivp(second_order_rhs(dynamics), (0.0, t_end), y0, method="DOP853", rtol=1e-13, atol=1e-13)
+    solution = solve_ivp(dynamics.first_order_rhs, (0.0, t_end), y0, method="DOP853", rtol=1e-13, atol=1e-13)
     assert solution.success, solution.message
     return solution.y[:, -1]

@@ -173,3 +173,19 @@ def test_definite_jacobian_equals_the_exact_one_for_stretched_undamped_springs()
     x = np.array([[0.0, 0.0, 0.0], [1.5, 0.2, 0.0], [3.0, 0.0, 0.1]])
     args = (x, np.zeros_like(x), np.array([[0, 1], [1, 2]]), np.array([10.0, 20.0]), np.array([1.0, 1.0]), np.zeros(2))
     np.testing.assert_allclose(dense(F.spring_forces(*args, definite=True).dfdx, 9), dense(F.spring_forces(*args).dfdx, 9))
+
+
+def test_first_order_form_jacobian_matches_finite_differences_of_its_rhs():
+    from integrator.scenes import chain
+
+    setup = chain(4)
+    system = MassSpringSystem(setup.scene)
+    dynamics = system.bind((0.3, 0.0, -1.0))
+    rng = np.random.default_rng(5)
+    state = system.initial_state(setup.positions + 0.01 * rng.standard_normal(setup.positions.shape),
+                                 0.1 * rng.standard_normal(setup.positions.shape))
+    y = np.concatenate([state.x, state.v])
+    numeric = finite_difference_jacobian(lambda z: dynamics.first_order_rhs(0.0, z), y)
+    np.testing.assert_allclose(dynamics.first_order_jacobian(0.0, y).toarray(), numeric, rtol=1e-6, atol=1e-5)
+    pinned = np.concatenate([system.scene.pinned.repeat(3)] * 2)
+    assert not dynamics.first_order_rhs(0.0, y)[pinned].any()  # pinned dofs stay at rest
