@@ -70,26 +70,12 @@ def summarise(samples: dict[str, list[float]], summary: dict[str, list[str]]) ->
     return values
 
 
-def _input_signals(config):
-    from .spec import InputSignal
-
-    signals = []
-    for name, kind, described in config["inputs"]:
-        if kind == "constant":
-            signals.append(InputSignal(name, kind, value=described["constant"]))
-        elif kind == "step":
-            signals.append(InputSignal(name, kind, **described))
-        else:
-            times, values = described["table"]
-            signals.append(InputSignal(name, kind, times=tuple(times), values=tuple(values)))
-    return signals
-
-
 def run_point(digest: str, point: dict, config: dict, *, fmu_path: str | None = None,
               fmu_bytes: bytes | None = None) -> dict:
     """Run one parameter point; never raises. Returns ``status`` (ok, failed, timeout, error), ``message``,
     ``run_time`` (s), ``stopped_at`` (s) and ``summaries``."""
     from .fmu_host import HostedFMU
+    from .spec import InputSignal
 
     started = time.perf_counter()
     samples: dict[str, list[float]] = {output: [] for output in config["summary"]}
@@ -97,7 +83,7 @@ def run_point(digest: str, point: dict, config: dict, *, fmu_path: str | None = 
     fmu = None
     try:
         fmu = HostedFMU(_unzipped(digest, fmu_path, fmu_bytes), instance_name="study")
-        signals = _input_signals(config)
+        signals = [InputSignal(**fields) for fields in config["inputs"]]
         start_values = {**config["start_values"], **point}
         start_values.update({s.name: s.at(0.0) for s in signals})
         fmu.initialize(start_values)

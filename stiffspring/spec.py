@@ -39,6 +39,7 @@ error is a :class:`SpecError` naming the field and the value.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import hashlib
 import itertools
 import json
@@ -86,13 +87,6 @@ class InputSignal:
             return self.after if t >= self.step_time else self.before
         return float(np.interp(t, self.times, self.values))
 
-    def describe(self) -> dict:
-        if self.kind == "constant":
-            return {"constant": self.value}
-        if self.kind == "step":
-            return {"step_time": self.step_time, "before": self.before, "after": self.after}
-        return {"table": [list(self.times), list(self.values)]}
-
 
 @dataclass(frozen=True)
 class StudySpec:
@@ -124,7 +118,7 @@ class StudySpec:
     def run_config(self) -> dict:
         """What a worker needs besides the point: plain data, picklable and JSON-able."""
         return {"stop_time": self.stop_time, "step": self.step, "timeout": self.timeout,
-                "start_values": dict(self.start_values), "inputs": [(s.name, s.kind, s.describe()) for s in self.inputs],
+                "start_values": dict(self.start_values), "inputs": [dataclasses.asdict(s) for s in self.inputs],
                 "summary": {k: list(v) for k, v in self.summary.items()}}
 
     def digest(self) -> str:
