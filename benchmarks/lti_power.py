@@ -25,16 +25,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import integrator as lib  # noqa: E402
+from integrator.scenes import chain  # noqa: E402
 
 
 def linear_chain(n: int):
-    positions = np.zeros((n, 3))
-    positions[:, 2] = -0.1 * np.arange(n)
-    scene = lib.Scene(mass=np.full(n, 0.2), pinned=np.array([True] + [False] * (n - 1)), dim=3,
-                      springs=lib.Springs.create(np.stack([np.arange(n - 1), np.arange(1, n)], axis=1), 300.0, 0.0),
-                      gravity=np.array([0.0, 0.0, -9.81]), linear_damping=0.1, handle=n - 1)
-    system = lib.MassSpringSystem(scene)
-    return system, system.initial_state(positions, np.full((n, 3), 0.05))
+    setup = chain(n, stiffness=300.0, total_mass=0.2 * n, rest_length=0.0, linear_damping=0.1)
+    system = lib.MassSpringSystem(setup.scene)
+    return system, system.initial_state(setup.positions, np.full((n, 3), 0.05))
 
 
 def timed(function):

@@ -62,8 +62,13 @@ def particle_on_line(stiffness: float = DEFAULT_STIFFNESS) -> SceneSetup:
     return SceneSetup(scene, np.zeros((1, 3)), np.zeros((1, 3)), "particle_on_line")
 
 
-def chain(n: int, *, stiffness: float = DEFAULT_STIFFNESS, spacing: float = 0.1, total_mass: float = 1.0) -> SceneSetup:
-    """``n`` masses hanging from a pinned end (particle 0) along -z, dragged at the free end."""
+def chain(n: int, *, stiffness: float = DEFAULT_STIFFNESS, spacing: float = 0.1, total_mass: float = 1.0,
+          rest_length: float | None = None, linear_damping: float = 0.0) -> SceneSetup:
+    """``n`` masses hanging from a pinned end (particle 0) along -z, dragged at the free end.
+
+    ``rest_length`` defaults to the spacing; 0 makes every spring linear in the
+    positions (with ``linear_damping``, a linear time-invariant scene).
+    """
     if not 2 <= n <= MAX_CHAIN:
         raise SceneError(f"chain:N needs 2 <= N <= {MAX_CHAIN}, got N = {n}")
     positions = np.zeros((n, 3))
@@ -73,7 +78,8 @@ def chain(n: int, *, stiffness: float = DEFAULT_STIFFNESS, spacing: float = 0.1,
     pinned[0] = True
     scene = Scene(
         mass=np.full(n, total_mass / n), pinned=pinned, dim=3,
-        springs=Springs.create(pairs, stiffness, spacing), gravity=np.array(GRAVITY), handle=n - 1,
+        springs=Springs.create(pairs, stiffness, spacing if rest_length is None else rest_length),
+        gravity=np.array(GRAVITY), linear_damping=linear_damping, handle=n - 1,
     )
     return SceneSetup(scene, positions, np.zeros((n, 3)), f"chain:{n}")
 

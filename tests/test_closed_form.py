@@ -7,6 +7,7 @@ import pytest
 
 import integrator as lib
 from integrator.closed_form import LTI_MAX_DOFS, affine_power
+from integrator.scenes import chain
 
 #: Tolerance of the comparison: repeated squaring rounds differently from
 #: stepping, by a few ulps per squaring (log2 of the substep count).
@@ -92,13 +93,9 @@ def test_closed_form_reports_an_explicit_blow_up():
 
 
 def small_linear_chain(n=6):
-    positions = np.zeros((n, 3))
-    positions[:, 2] = -0.1 * np.arange(n)
-    scene = lib.Scene(mass=np.full(n, 0.2), pinned=np.array([True] + [False] * (n - 1)), dim=3,
-                      springs=lib.Springs.create(np.stack([np.arange(n - 1), np.arange(1, n)], axis=1), 300.0, 0.0),
-                      gravity=np.array([0.0, 0.0, -9.81]), linear_damping=0.1, handle=n - 1)
-    system = lib.MassSpringSystem(scene)
-    return system, system.initial_state(positions, np.full((n, 3), 0.05))
+    setup = chain(n, stiffness=300.0, total_mass=0.2 * n, rest_length=0.0, linear_damping=0.1)
+    system = lib.MassSpringSystem(setup.scene)
+    return system, system.initial_state(setup.positions, np.full((n, 3), 0.05))
 
 
 @pytest.mark.parametrize("method", SECOND_ORDER)

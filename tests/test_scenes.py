@@ -132,12 +132,8 @@ def test_pattern_assembly_equals_coo_assembly_on_a_moving_damped_cloth():
 
 
 def zero_rest_length_chain(n=40):
-    setup = chain(n)
-    springs = setup.scene.springs
-    scene = lib.Scene(mass=setup.scene.mass, pinned=setup.scene.pinned, dim=3,
-                      springs=lib.Springs.create(springs.pairs, 500.0, 0.0), gravity=setup.scene.gravity,
-                      linear_damping=0.05, handle=setup.scene.handle)
-    return lib.MassSpringSystem(scene), setup
+    setup = chain(n, stiffness=500.0, rest_length=0.0, linear_damping=0.05)
+    return lib.MassSpringSystem(setup.scene), setup
 
 
 def test_linear_scene_factorizes_once_and_matches_a_fresh_sparse_solve():

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -17,7 +16,6 @@ from integrator import (
     MassSpringSystem,
     ParticleOnLineFirstOrder,
     SecondOrderState,
-    Springs,
     StepFailure,
     Trapezoidal,
     advance,
@@ -26,6 +24,7 @@ from integrator import (
     particle_on_line_scene,
     simulate,
 )
+from integrator.scenes import chain
 from integrator.steppers import _implicit_second_order_map
 from integrator.stiff_steppers import SDIRK2_GAMMA, _linear_map_2x2
 
@@ -124,9 +123,8 @@ def test_bdf2_does_not_take_the_one_step_closed_form():
 @pytest.mark.parametrize("method", SECOND_ORDER_METHODS)
 def test_linear_coupled_scene_power_equals_stepping(method):
     # a small linear scene (zero rest length springs): the lti_power path for one-step methods
-    setup = load_scene("chain:4")
-    linear_springs = Springs.create(setup.scene.springs.pairs, 50.0, 0.0)
-    system = MassSpringSystem(dataclasses.replace(setup.scene, springs=linear_springs))
+    setup = chain(4, stiffness=50.0, rest_length=0.0)
+    system = MassSpringSystem(setup.scene)
     state = system.initial_state(setup.positions, setup.velocities)
     stepper = make_stepper(method)
     dynamics = system.bind(np.array([0.5, 0.0, 0.0]))
