@@ -22,9 +22,7 @@ Usage: python benchmarks/cloth_scaling.py [--widths 32 100 316] [--steps 3] [--o
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import platform
 import statistics
 import sys
 import time
@@ -38,6 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import integrator as lib  # noqa: E402
+from benchmarks.common import machine, write_json  # noqa: E402
 from integrator.linear_solvers import AutoSolver  # noqa: E402
 from integrator.scenes import cloth  # noqa: E402
 
@@ -111,16 +110,14 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "bench_cloth.json")
     args = parser.parse_args(argv)
-    import os
 
     rows = [measure(w, args.steps) for w in args.widths]
     for previous, row in zip(rows, rows[1:]):
         growth = row["step_seconds"] / previous["step_seconds"]
         row["growth_vs_particle_ratio"] = growth / (row["particles"] / previous["particles"])
-    result = {"machine": f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
+    result = {"machine": machine(),
               "h": H, "cg_rtol": RTOL, "rows": rows}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
+    write_json(args.out, result)
     print(f"machine: {result['machine']}; implicit Euler, h = 1/60, CG rtol {RTOL:g}")
     header = (f"{'particles':>9} {'step [ms]':>10} {'CG its':>7} {'assembly/spmv':>14} {'step/solve':>11} "
               f"{'baseline/ours':>14} {'growth/particles':>17}")

@@ -16,8 +16,6 @@ Usage: python benchmarks/fmu_overhead.py [--repeats 5] [--steps 20000] [--out FI
 from __future__ import annotations
 
 import argparse
-import json
-import platform
 import statistics
 import sys
 import tempfile
@@ -31,6 +29,7 @@ sys.path.insert(0, str(ROOT))
 
 import build_fmu  # noqa: E402
 import integrator as lib  # noqa: E402
+from benchmarks.common import machine, write_json  # noqa: E402
 
 
 def median_time(function, repeats: int) -> float:
@@ -57,12 +56,6 @@ def fmpy_run(fmu: Path, steps: int, **start_values):
     interval = 1e-3
     return lambda: simulate_fmu(str(fmu), stop_time=steps * interval, output_interval=interval,
                                 start_values=start_values)
-
-
-def machine() -> str:
-    import os
-
-    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
 def main(argv=None) -> int:
@@ -115,8 +108,7 @@ def main(argv=None) -> int:
             record(f"Closed form vs generic sparse path, order {order}, {substeps} substep(s) (library)",
                    closed, generic, 100.0, higher_is_better=True)
 
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=2))
+    write_json(args.out, results)
     print(f"machine: {results['machine']}")
     print(f"{'benchmark':<78} {'ratio':>9} {'goal':>12} {'met':>5}")
     for b in results["benchmarks"]:

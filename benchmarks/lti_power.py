@@ -12,9 +12,6 @@ Usage: python benchmarks/lti_power.py [--particles 22 40 100 128] [--substeps 10
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -25,6 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import integrator as lib  # noqa: E402
+from benchmarks.common import machine, write_json  # noqa: E402
 from integrator.scenes import chain  # noqa: E402
 
 
@@ -61,10 +59,8 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "bench_lti_power.json")
     args = parser.parse_args(argv)
     rows = [measure(n, args.substeps) for n in args.particles]
-    result = {"machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-                         f"Python {platform.python_version()}", "rows": rows}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
+    result = {"machine": machine(), "rows": rows}
+    write_json(args.out, result)
     print(f"machine: {result['machine']}; implicit Euler, {args.substeps} substeps per communication step")
     print(f"{'dofs':>5} {'path':>16} {'stepping [ms]':>14} {'1st [ms]':>9} {'2nd [ms]':>9} {'later [ms]':>11} "
           f"{'stepping/later':>15} {'max |dx|':>9}")

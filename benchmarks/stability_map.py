@@ -19,7 +19,6 @@ Usage: python benchmarks/stability_map.py [--points 23] [--steps 100] [--out-dir
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
@@ -30,6 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import integrator as lib  # noqa: E402
+from benchmarks.common import write_json  # noqa: E402
 
 BLOW_UP_RATIO = 1e6
 
@@ -114,8 +114,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out-dir", type=Path, default=ROOT / "out")
     args = parser.parse_args(argv)
     result = stability_map(args.points, args.steps)
-    args.out_dir.mkdir(parents=True, exist_ok=True)
-    (args.out_dir / "stability_map.json").write_text(json.dumps(result))
+    write_json(args.out_dir / "stability_map.json", result)
     plot(result, args.out_dir / "stability_map.png")
     print(f"{'method':<24}{'order':>6}{'blow-ups':>10}  stated stability")
     for entry in result["maps"]:

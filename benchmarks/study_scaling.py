@@ -21,9 +21,6 @@ Usage: python benchmarks/study_scaling.py [--runs 200] [--overhead-runs 20] [--o
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import statistics
 import sys
 import tempfile
@@ -33,6 +30,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.common import machine, write_json  # noqa: E402
 from stiffspring import study  # noqa: E402
 from stiffspring.runner import file_digest, run_point  # noqa: E402
 from stiffspring.spec import load_spec  # noqa: E402
@@ -140,7 +138,7 @@ def main(argv=None) -> int:
     slope = (t_full - t_half) / args.overhead_runs
     overhead = slope - run_seconds
     result = {
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}",
+        "machine": machine(),
         "parallel": {"runs": args.runs, "run_seconds": short_seconds, "sequential_seconds": one_by_one,
                      "study_2_workers_seconds": parallel, "ratio": parallel / one_by_one, "goal": 0.6,
                      "two_plain_processes_seconds": plain, "machine_ratio": plain / one_by_one},
@@ -149,8 +147,7 @@ def main(argv=None) -> int:
                      "overhead_seconds_per_run": overhead, "ratio": overhead / run_seconds, "goal": 0.2,
                      "fixed_startup_seconds": t_half - args.overhead_runs * slope},
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
+    write_json(args.out, result)
     p, o = result["parallel"], result["overhead"]
     print(f"machine: {result['machine']}")
     print(f"{p['runs']} runs of {p['run_seconds'] * 1e3:.0f} ms: one by one {p['sequential_seconds']:.2f} s, "

@@ -47,7 +47,6 @@ for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
-import platform  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -63,6 +62,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import integrator as lib  # noqa: E402
+from benchmarks.common import machine, write_json  # noqa: E402
 from integrator.linear_solvers import AutoSolver  # noqa: E402
 
 LEVELS = (1e-2, 1e-4, 1e-6)
@@ -367,10 +367,6 @@ def plot(problems_: list[Problem], path: Path) -> None:
     plt.close(figure)
 
 
-def machine() -> str:
-    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="a short but real run (4 small scenes, coarse sweeps)")
@@ -399,7 +395,7 @@ def main(argv=None) -> int:
               "scenes": [dict(name=p.name, t_end=p.t_end, outputs=p.outputs,
                               reference="analytic" if p.exact is not None else "scipy Radau rtol=atol=1e-12",
                               reference_vs_dop853=p.reference_check, table=p.table, points=p.points) for p in found]}
-    (args.out_dir / "work_precision.json").write_text(json.dumps(result, indent=1))
+    write_json(args.out_dir / "work_precision.json", result)
     plot(found, args.out_dir / "work_precision.png")
 
     print(f"machine: {result['machine']}, single-threaded BLAS; time [ms] to reach max error over the output grid")
