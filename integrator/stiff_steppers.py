@@ -225,23 +225,22 @@ class SDIRK2(ImplicitStepper):
     stability = "L-stable (A-stable, R(z) -> 0 as z -> -inf)"
 
     def _stages(self, dynamics, state, h):
+        """The stage solver, both stages and the new state ``y1`` (flat)."""
         g = SDIRK2_GAMMA
         stages = stages_for(self.solver, dynamics, state)
         y0 = stages.pack(state)
         K1 = stages.solve(stages.rate_at_start(), g * h)
         K2 = stages.solve(stages.rate(y0 + (1.0 - g) * h * K1), g * h)
-        return stages, y0, K1, K2
+        return stages, K1, K2, y0 + h * ((1.0 - g) * K1 + g * K2)
 
     def step(self, dynamics, state, h):
-        g = SDIRK2_GAMMA
-        stages, y0, K1, K2 = self._stages(dynamics, state, h)
-        return stages.unpack(y0 + h * ((1.0 - g) * K1 + g * K2)), stages.stats()
+        stages, _, _, y1 = self._stages(dynamics, state, h)
+        return stages.unpack(y1), stages.stats()
 
     def step_with_error(self, dynamics, state, h):
         """``(new_state, stats, error)``: the step and its filtered local error estimate (flat, like ``pack``)."""
+        stages, K1, K2, y1 = self._stages(dynamics, state, h)
         g = SDIRK2_GAMMA
-        stages, y0, K1, K2 = self._stages(dynamics, state, h)
-        y1 = y0 + h * ((1.0 - g) * K1 + g * K2)
         error = stages.solve(stages.weight(g * h * (K2 - K1)), g * h)
         return stages.unpack(y1), stages.stats(), error
 
