@@ -37,7 +37,7 @@ sys.path.insert(0, str(ROOT))
 
 import integrator as lib  # noqa: E402
 from benchmarks.common import machine, write_json  # noqa: E402
-from integrator.linear_solvers import AutoSolver  # noqa: E402
+from integrator.planner import CG_MAX_ITERATIONS, AutoSolver  # noqa: E402
 from integrator.scenes import cloth  # noqa: E402
 
 H = 1 / 60
@@ -67,7 +67,7 @@ def straightforward_step(system, state, drag):
     free = system.free_dofs
     A = (sp.diags(system.mass_per_dof) - H * D - H * H * K).tocsr()[free][:, free]
     b = (H * (f + H * (K @ state.v)))[free]
-    x, info = spla.cg(A, b, rtol=RTOL, maxiter=AutoSolver.CG_MAX_ITERATIONS, M=sp.diags(1.0 / A.diagonal()))
+    x, info = spla.cg(A, b, rtol=RTOL, maxiter=CG_MAX_ITERATIONS, M=sp.diags(1.0 / A.diagonal()))
     dv = np.zeros(system.ndof)
     dv[free] = x
     v = state.v + dv
@@ -80,18 +80,18 @@ def measure(width: int, steps: int) -> dict:
     system = lib.MassSpringSystem(setup.scene, definite_jacobian=True)
     drag = np.array([0.0, 0.0, 0.5])
     dynamics = system.bind(drag)
-    stepper = lib.LinearizedImplicitEuler(AutoSolver(rtol=RTOL))
+    solver, method = AutoSolver(rtol=RTOL), lib.LinearizedImplicitEuler()
     ours_state = baseline_state = system.initial_state(setup.positions)
-    ours_state = lib.advance(dynamics, ours_state, stepper, H, H).state  # warm-up
+    ours_state = lib.advance(dynamics, ours_state, method, H, H, solver=solver).state  # warm-up
     baseline_state = straightforward_step(system, baseline_state, drag)
     step_times, assembly_times, spmv_times, baseline_times, iterations = [], [], [], [], []
     for _ in range(steps):
         assembly, evaluation = timed(lambda: dynamics.evaluate(ours_state.x, ours_state.v))
-        matrix_time, A = timed(lambda: dynamics.free_system_matrix(evaluation, H))
+        matrix_time, A = timed(lambda: system.free_system_matrix(evaluation, H))
         vector = np.ones(A.shape[0])
         spmv_times.append(min(timed(lambda: A @ vector)[0] for _ in range(5)))
         assembly_times.append(assembly + matrix_time)
-        step_time, result = timed(lambda: lib.advance(dynamics, ours_state, stepper, H, H))
+        step_time, result = timed(lambda: lib.advance(dynamics, ours_state, method, H, H, solver=solver))
         step_times.append(step_time)
         iterations.append(result.linear_iterations)
         ours_state = result.state

@@ -103,7 +103,7 @@ def main(argv=None) -> int:
             closed = median_time(lambda: [lib.advance(dynamics, state, stepper, 1e-3, 1e-3 / substeps) for _ in range(200)],
                                  args.repeats)
             generic = median_time(
-                lambda: [lib.advance(dynamics, state, stepper, 1e-3, 1e-3 / substeps, closed_form=False) for _ in range(20)],
+                lambda: [lib.advance(dynamics, state, stepper, 1e-3, 1e-3 / substeps, stepwise=True) for _ in range(20)],
                 args.repeats) * 10
             record(f"Closed form vs generic sparse path, order {order}, {substeps} substep(s) (library)",
                    closed, generic, 100.0, higher_is_better=True)

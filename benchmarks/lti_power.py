@@ -42,8 +42,8 @@ def measure(n: int, substeps: int) -> dict:
     system, state = linear_chain(n)
     dynamics, stepper, H = system.bind((0.4, -0.2, 1.0)), lib.LinearizedImplicitEuler(), 0.1
     h = H / substeps
-    lib.advance(dynamics, state, stepper, H, h, closed_form=False)  # factorize once
-    stepping, stepped = timed(lambda: lib.advance(dynamics, state, stepper, H, h, closed_form=False))
+    lib.advance(dynamics, state, stepper, H, h, stepwise=True)  # factorize once
+    stepping, stepped = timed(lambda: lib.advance(dynamics, state, stepper, H, h, stepwise=True))
     first, _ = timed(lambda: lib.advance(dynamics, state, stepper, H, h))
     second, _ = timed(lambda: lib.advance(dynamics, state, stepper, H, h))
     later, powered = timed(lambda: lib.advance(dynamics, state, stepper, H, h))

@@ -35,7 +35,7 @@ BLOW_UP_RATIO = 1e6
 
 
 def energy_ratio(method: str, order: int, h: float, k: float, steps: int) -> float:
-    stepper = lib.make_stepper(method)
+    stepper = lib.make_method(method)
     try:
         with np.errstate(all="ignore"):
             if order == 1:
@@ -54,11 +54,11 @@ def stability_map(points: int, steps: int) -> dict:
     stiffness = np.logspace(0, 8, max(3, points * 2 // 3))
     maps = []
     for order in (1, 2):
-        for method in lib.STEPPERS:
+        for method in lib.METHODS:
             if order == 1 and method == "symplectic_euler":
                 continue
             ratios = [[energy_ratio(method, order, h, k, steps) for h in steps_h] for k in stiffness]
-            stepper = lib.make_stepper(method)
+            stepper = lib.make_method(method)
             maps.append(dict(method=method, order=order, stability=stepper.stability,
                              bound_h_times_rate=stepper.stable_step_limit(order, 1.0),
                              energy_ratio=ratios,

@@ -63,11 +63,11 @@ sys.path.insert(0, str(ROOT))
 
 import integrator as lib  # noqa: E402
 from benchmarks.common import machine, write_json  # noqa: E402
-from integrator.linear_solvers import AutoSolver  # noqa: E402
+from integrator.planner import AutoSolver  # noqa: E402
 
 LEVELS = (1e-2, 1e-4, 1e-6)
 SCIPY_METHODS = ("Radau", "BDF", "LSODA")
-ADAPTIVE = ("implicit_euler", "sdirk2")
+ADAPTIVE = lib.ADAPTIVE_METHODS
 SMALLEST_ERROR = 1e-10
 ERROR_FLOOR = 1e-12  # the plot's lowest error
 
@@ -187,14 +187,14 @@ def errors_of(problem: Problem, trajectory: np.ndarray) -> tuple[float, float]:
 
 def ours(problem: Problem, method: str, h: float, tolerance: float, closed_form: bool) -> np.ndarray:
     solver = AutoSolver() if problem.second_order else None
-    stepper = lib.make_stepper(method, solver=solver)
+    scheme = lib.make_method(method)
     grid = problem.grid
-    state, hint = problem.state, 0.0
+    state, proposal = problem.state, lib.StepProposal()
     trajectory = [problem.flat(state)]
     for start, end in zip(grid[:-1], grid[1:]):
-        result = lib.advance(problem.dynamics, state, stepper, end - start, h, closed_form=closed_form,
-                             tolerance=tolerance, first_step=hint)
-        state, hint = result.state, result.next_step
+        result = lib.advance(problem.dynamics, state, scheme, end - start, h, stepwise=not closed_form, solver=solver,
+                             tolerance=tolerance, proposal=proposal)
+        state, proposal = result.state, result.proposal
         trajectory.append(problem.flat(state))
     return np.array(trajectory)
 
@@ -243,7 +243,7 @@ def sweep(problem: Problem, contestant: str, family: str, settings, run, repeats
 
 def measure(problem: Problem, repeats: int, budget: float, quick: bool) -> None:
     set_reference(problem)
-    methods = [m for m in lib.STEPPERS if problem.second_order or m != "symplectic_euler"]
+    methods = [m for m in lib.METHODS if problem.second_order or m != "symplectic_euler"]
     counts = [int(round(10 ** e)) for e in np.arange(1.0, 6.01 if not quick else 4.01, 0.5)]
     steps = [problem.t_end / n for n in counts]
     tolerances = [10.0 ** -e for e in range(2, 11 if not quick else 8)]

@@ -6,7 +6,7 @@ Serialized, it is UTF-8 JSON in this documented, versioned format::
 
     {
       "format": "stiffspring-fmu-state",
-      "version": 2,
+      "version": 3,
       "model": "ParticleOnLine",
       "variables": {"k": 1000.0, "method": "implicit_euler", "order": 1, ...},
       "internal": {...}            # model-specific, e.g. {"X": [x, y]}
@@ -29,7 +29,9 @@ from __future__ import annotations
 import json
 
 STATE_FORMAT = "stiffspring-fmu-state"
-STATE_VERSION = 2  # 2: the adaptive step hint and the `tolerance` parameter
+#: 2: the adaptive step hint and the `tolerance` parameter; 3: the hint became the
+#: controller's whole proposal (step, order, error), for the PI and extrapolation controllers.
+STATE_VERSION = 3
 #: A blob larger than this is refused before parsing (a ParticleOnLine state is
 #: under 1 kB; a MassSpring cloth of 10^5 particles about 15 MB).
 MAX_STATE_BYTES = 1 << 28
@@ -97,9 +99,26 @@ def float_list(name: str, value, length: int) -> list[float]:
     return [check_value(f"{name}[{i}]", item, "Real") for i, item in enumerate(value)]
 
 
-def check_step_hint(value) -> float:
-    """The adaptive controller's proposed next step: a finite number >= 0 (0: none yet); raises InvalidState."""
-    hint = check_value("step_hint", value, "Real")
-    if not (hint >= 0 and hint < float("inf")):
-        raise InvalidState(f"FMU state field 'step_hint' must be a finite number >= 0, got {value!r}")
-    return hint
+def proposal_fields(proposal) -> dict:
+    """The adaptive controller's proposal (:class:`integrator.StepProposal`) as JSON fields."""
+    return {"step": proposal.step, "order": proposal.order, "error": proposal.error}
+
+
+def check_proposal(value) -> tuple[float, int, float]:
+    """``(step, order, error)`` of a serialized proposal, checked; raises InvalidState.
+
+    ``step``: the next step, s, finite and >= 0 (0: none yet); ``order``: the next
+    order, 0..32 (0: a single-order method); ``error``: the last accepted scaled
+    error, finite and >= 0.
+    """
+    if not isinstance(value, dict) or set(value) != {"step", "order", "error"}:
+        raise InvalidState(f"FMU state field 'proposal' must be an object with step, order, error; got {value!r}")
+    step = check_value("proposal.step", value["step"], "Real")
+    order = check_value("proposal.order", value["order"], "Integer")
+    error = check_value("proposal.error", value["error"], "Real")
+    for name, number in (("step", step), ("error", error)):
+        if not (number >= 0 and number < float("inf")):
+            raise InvalidState(f"FMU state field 'proposal.{name}' must be a finite number >= 0, got {number!r}")
+    if not 0 <= order <= 32:
+        raise InvalidState(f"FMU state field 'proposal.order' must be 0..32, got {order!r}")
+    return step, order, error

@@ -12,11 +12,19 @@ from __future__ import annotations
 import numpy as np
 from pythonfmu import Fmi2Causality, Fmi2Variability, Integer, Real, String
 
-from integrator import DEFAULT_METHOD, STEPPERS, MassSpringSystem, SecondOrderState, advance, make_stepper
-from integrator.linear_solvers import AutoSolver
+from integrator import (
+    DEFAULT_METHOD,
+    METHODS,
+    AutoSolver,
+    MassSpringSystem,
+    SecondOrderState,
+    StepProposal,
+    advance,
+    make_method,
+)
 from integrator.scenes import load_scene, max_strain, with_spring_stiffness
 
-from .fmu_state import InvalidState, check_step_hint, float_list
+from .fmu_state import InvalidState, check_proposal, float_list, proposal_fields
 from .slave_support import TOLERANCE_DESCRIPTION, SafeSlave, require_method, require_real, require_tolerance
 
 P, I, O = Fmi2Causality.parameter, Fmi2Causality.input, Fmi2Causality.output
@@ -56,7 +64,7 @@ class MassSpring(SafeSlave):
                  description="stiffness of every spring and penalty line (0: each keeps the scene's own)"), unit="N/m")
         add(Real("h", causality=P, variability=TUNABLE,
                  description="internal step size (0: one step per communication step)"), unit="s")
-        add(String("method", causality=P, variability=TUNABLE, description="integration method: " + ", ".join(STEPPERS)))
+        add(String("method", causality=P, variability=TUNABLE, description="integration method: " + ", ".join(METHODS)))
         add(Real("tolerance", causality=P, variability=TUNABLE, description=TOLERANCE_DESCRIPTION), unit="1")
         add(Real("c", causality=P, variability=TUNABLE,
                  description="damping of every spring, along the spring (0: each keeps the scene's own)"), unit="N.s/m")
@@ -76,16 +84,17 @@ class MassSpring(SafeSlave):
         add(Integer("linear_iterations", causality=O, variability=DISCRETE,
                     description="linear-solver iterations in the last communication step (0 for direct solves)"))
         add(String("solver_path", causality=O, variability=DISCRETE,
-                   description="solve path of the last step: closed_form, lti_power, factorized_once, dense, banded, sparse_lu, explicit, at_rest; "
+                   description="solve path of the last step: closed_form, lti_power, factorized_once, dense, banded, "
+                               "sparse_lu, explicit, at_rest; "
                                "large scenes: cg_definite_jacobian, cg_amg_definite_jacobian (..._then_sparse_lu_... after a CG failure)"))
 
         self._setup = None            # the scene as loaded (fixed at initialization)
         self._state = None
-        self._solver = AutoSolver()   # keeps the last solution to warm-start CG
+        self._solver = AutoSolver()   # the planner's default policy, with CG's warm start (part of the state)
         # derived from (k, c): rebuilt in _system() when they change
         self._system_key = None
         self._cached_system = None
-        self._step_hint = 0.0          # adaptive stepping: the step proposed for the next interval
+        self._proposal = StepProposal()  # adaptive stepping: where the controller left off
 
     # -- parameters ----------------------------------------------------
     def _checked(self):
@@ -101,9 +110,9 @@ class MassSpring(SafeSlave):
         """The system for these parameters; the one place its derived data are invalidated."""
         if (k, c) != self._system_key:
             setup = with_spring_stiffness(self._setup, k, damping=c if c > 0 else None)
-            # Large scenes are solved by CG, which needs a positive definite system matrix.
-            free_dofs = 3 * int((~setup.scene.pinned).sum())
-            self._cached_system = MassSpringSystem(setup.scene, definite_jacobian=free_dofs >= AutoSolver.CG_MIN_SIZE)
+            # the planner decides the solve path, and with it whether the springs
+            # need the definite Jacobian (CG's positive definite matrix)
+            self._cached_system = MassSpringSystem(setup.scene)
             self._system_key = (k, c)
         return self._cached_system
 
@@ -114,7 +123,7 @@ class MassSpring(SafeSlave):
         k, h, c, method, tolerance, drag = self._checked()
         system = self._system(k, c)
         self._state = system.initial_state(self._setup.positions, self._setup.velocities)
-        self._step_hint = 0.0
+        self._proposal = StepProposal()
         self.substeps = self.linear_iterations = 0
         self.solver_path = "none"
         self._publish(system, self._state)
@@ -122,9 +131,9 @@ class MassSpring(SafeSlave):
     def advance(self, current_time, step_size):
         k, h, c, method, tolerance, drag = self._checked()
         system = self._system(k, c)
-        result = advance(system.bind(drag), self._state, make_stepper(method, solver=self._solver), step_size, h,
-                         tolerance=tolerance, first_step=self._step_hint)
-        self._state, self._step_hint = result.state, result.next_step
+        result = advance(system.bind(drag), self._state, make_method(method), step_size, h, solver=self._solver,
+                         tolerance=tolerance, proposal=self._proposal)
+        self._state, self._proposal = result.state, result.proposal
         self.substeps, self.linear_iterations = result.substeps, result.linear_iterations
         self.solver_path = result.path + ("_definite_jacobian" if system.definite_jacobian else "")
         self._publish(system, result.state)
@@ -141,12 +150,13 @@ class MassSpring(SafeSlave):
         state = None if self._state is None else {"x": self._state.x.tolist(), "v": self._state.v.tolist()}
         # CG's warm start decides the next solution's round-off: part of the state
         warm = self._solver.previous_solution
-        return {"state": state, "warm_start": None if warm is None else warm.tolist(), "step_hint": self._step_hint}
+        return {"state": state, "warm_start": None if warm is None else warm.tolist(),
+                "proposal": proposal_fields(self._proposal)}
 
     def check_internal_state(self, internal: dict):
-        if set(internal) != {"state", "warm_start", "step_hint"}:
-            raise InvalidState(f"MassSpring internal state fields must be state, warm_start, step_hint; got {sorted(internal)}")
-        step_hint = check_step_hint(internal["step_hint"])
+        if set(internal) != {"state", "warm_start", "proposal"}:
+            raise InvalidState(f"MassSpring internal state fields must be state, warm_start, proposal; got {sorted(internal)}")
+        proposal = StepProposal(*check_proposal(internal["proposal"]))
         warm = internal["warm_start"]
         if warm is not None:
             if not isinstance(warm, list):
@@ -163,7 +173,7 @@ class MassSpring(SafeSlave):
                                      np.array(float_list("v", arrays.get("v"), ndof)))
 
         def apply():
-            self._state, self._step_hint = state, step_hint
+            self._state, self._proposal = state, proposal
             self._solver.previous_solution = warm
             self._system_key = self._cached_system = None  # derived: rebuilt at the next step
 

@@ -15,18 +15,19 @@ from pythonfmu import Fmi2Causality, Fmi2Variability, Integer, Real, String
 
 from integrator import (
     DEFAULT_METHOD,
-    STEPPERS,
+    METHODS,
     StepFailure,
     MassSpringSystem,
     ParticleOnLineFirstOrder,
     SecondOrderState,
     advance,
-    make_stepper,
+    StepProposal,
+    make_method,
     particle_on_line_scene,
     substep_count,
 )
 
-from .fmu_state import InvalidState, check_step_hint, check_value, float_list
+from .fmu_state import InvalidState, check_proposal, check_value, float_list, proposal_fields
 from .slave_support import TOLERANCE_DESCRIPTION, ParameterError, SafeSlave, require_method, require_real, require_tolerance
 
 P, I, O = Fmi2Causality.parameter, Fmi2Causality.input, Fmi2Causality.output
@@ -67,7 +68,7 @@ class ParticleOnLine(SafeSlave):
         add(Real("h", causality=P, variability=TUNABLE,
                  description="internal step size (0: one step per communication step)"), unit="s")
         add(String("method", causality=P, variability=TUNABLE,
-                   description="integration method: " + ", ".join(STEPPERS)))
+                   description="integration method: " + ", ".join(METHODS)))
         add(Real("tolerance", causality=P, variability=TUNABLE, description=TOLERANCE_DESCRIPTION), unit="1")
         add(Integer("order", causality=P, variability=FIXED,
                     description="1: first-order form X' = f (the slides'); 2: Newtonian m x'' = f - c v"))
@@ -95,21 +96,21 @@ class ParticleOnLine(SafeSlave):
         # Derived from the tunable parameters, rebuilt in _checked_parameters when
         # any of them changes (the one place that invalidates them).
         self._parameters_seen = None   # the raw (k, h, method, m, c) last checked
-        self._checked = None           # (k, h, m, c, stepper, explicit) for them
+        self._checked = None           # (k, h, m, c, scheme, explicit) for them
         self._system_cache = None      # (k, m, c) -> MassSpringSystem (order 2)
         self._warned_unstable = None
-        self._step_hint = 0.0          # adaptive stepping: the step proposed for the next interval
+        self._proposal = StepProposal()  # adaptive stepping: where the controller left off
 
     # -- parameters ----------------------------------------------------
     def _checked_parameters(self):
-        """``(k, h, m, c, stepper, explicit, tolerance)``, re-checked and rebuilt only when a parameter changed."""
+        """``(k, h, m, c, scheme, explicit, tolerance)``, re-checked and rebuilt only when a parameter changed."""
         raw = (self.k, self.h, self.method, self.m, self.c, self.tolerance)
         if raw != self._parameters_seen or self._checked is None:
             k, h, method, m, c = self._read_parameters()
             tolerance = require_tolerance(self.tolerance, method)
-            stepper = make_stepper(method)
-            explicit = math.isfinite(stepper.stable_step_limit(self._order, 1.0))
-            self._checked = (k, h, m, c, stepper, explicit, tolerance)
+            scheme = make_method(method)
+            explicit = scheme.explicit
+            self._checked = (k, h, m, c, scheme, explicit, tolerance)
             self._parameters_seen = raw
             if self._order == 2 and (self._system_cache is None or self._system_cache[0] != (k, m, c)):
                 self._system_cache = ((k, m, c), MassSpringSystem(particle_on_line_scene(k=k, m=m, c=c)))
@@ -147,26 +148,26 @@ class ParticleOnLine(SafeSlave):
         else:
             self._state = SecondOrderState(np.array(start[:2]), np.array(start[2:]))
         self.substeps = 0
-        self._step_hint = 0.0
+        self._proposal = StepProposal()
         self._publish(self._state, k, fx, fy)
 
     def advance(self, current_time, step_size):
-        k, h, m, c, stepper, explicit, tolerance = self._checked_parameters()
+        k, h, m, c, scheme, explicit, tolerance = self._checked_parameters()
         fx, fy = self._read_inputs()
         if explicit:
-            self._warn_if_unstable(stepper, k, h, m, c, step_size / substep_count(step_size, h))
+            self._warn_if_unstable(scheme, k, h, m, c, step_size / substep_count(step_size, h))
         # order 1 inline: building the dynamics is most of this method's own cost
         dynamics = ParticleOnLineFirstOrder(k, fx, fy) if self._order == 1 else self._system_cache[1].bind((fx, fy))
         try:
-            result = advance(dynamics, self._state, stepper, step_size, h,
-                             tolerance=tolerance, first_step=self._step_hint)
+            result = advance(dynamics, self._state, scheme, step_size, h,
+                             tolerance=tolerance, proposal=self._proposal)
         except StepFailure as failure:
             substep = step_size / substep_count(step_size, h)
-            raise StepFailure(f"{failure}{self._stability_note(stepper, k, m, c, substep)}") from None
+            raise StepFailure(f"{failure}{self._stability_note(scheme, k, m, c, substep)}") from None
         # Only now, with the step complete and finite, is the state replaced.
         self._state = result.state
         self.substeps = result.substeps
-        self._step_hint = result.next_step
+        self._proposal = result.proposal
         self._publish(result.state, k, fx, fy)
 
     def _publish(self, state, k, fx, fy):
@@ -186,15 +187,15 @@ class ParticleOnLine(SafeSlave):
             arrays = {"X": self._state.tolist()}
         else:
             arrays = {"x": self._state.x.tolist(), "v": self._state.v.tolist()}
-        return {"order": self._order, "state": arrays, "step_hint": self._step_hint,
+        return {"order": self._order, "state": arrays, "proposal": proposal_fields(self._proposal),
                 "warned_unstable": None if self._warned_unstable is None else list(self._warned_unstable)}
 
     def check_internal_state(self, internal: dict):
-        if set(internal) != {"order", "state", "step_hint", "warned_unstable"}:
-            raise InvalidState("ParticleOnLine internal state fields must be order, state, step_hint, warned_unstable; "
+        if set(internal) != {"order", "state", "proposal", "warned_unstable"}:
+            raise InvalidState("ParticleOnLine internal state fields must be order, state, proposal, warned_unstable; "
                                f"got {sorted(internal)}")
         order = check_value("order", internal["order"], "Integer")
-        step_hint = check_step_hint(internal["step_hint"])
+        proposal = StepProposal(*check_proposal(internal["proposal"]))
         if order not in (1, 2):
             raise InvalidState(f"FMU state field 'order' must be 1 or 2, got {order!r}")
         arrays = internal["state"]
@@ -212,7 +213,7 @@ class ParticleOnLine(SafeSlave):
             raise InvalidState(f"FMU state field 'warned_unstable' must be null or a list of 5, got {warned!r}")
 
         def apply():
-            self._order, self._state, self._step_hint = order, state, step_hint
+            self._order, self._state, self._proposal = order, state, proposal
             self._warned_unstable = None if warned is None else tuple(warned)
             # derived from the parameters: rebuilt at the next step
             self._parameters_seen = self._checked = self._system_cache = None
@@ -220,7 +221,7 @@ class ParticleOnLine(SafeSlave):
         return apply
 
     # -- stability diagnostics -----------------------------------------
-    def _stability_note(self, stepper, k, m, c, substep) -> str:
+    def _stability_note(self, scheme, k, m, c, substep) -> str:
         """Where ``substep`` stands against the method's stability bound ('' when inside it)."""
         if self._order == 1:
             rate, damping_ratio, product = k, 0.0, "h*k"
@@ -228,24 +229,24 @@ class ParticleOnLine(SafeSlave):
             rate = math.sqrt(k / m)
             damping_ratio = c / (2.0 * math.sqrt(k * m)) if k > 0 else math.inf
             product = "h*sqrt(k/m)"
-        limit = stepper.stable_step_limit(self._order, rate, damping_ratio)
+        limit = scheme.stable_step_limit(self._order, rate, damping_ratio)
         if math.isinf(limit) or substep <= limit:
             return ""
         if limit == 0:
-            return (f"; {product} = {substep * rate:g}: {stepper.name} is unstable for an undamped "
+            return (f"; {product} = {substep * rate:g}: {scheme.name} is unstable for an undamped "
                     f"oscillator at any step; use method 'implicit_euler' or 'symplectic_euler'")
-        return (f"; {product} = {substep * rate:g} exceeds {stepper.name}'s stability bound "
+        return (f"; {product} = {substep * rate:g} exceeds {scheme.name}'s stability bound "
                 f"{product} <= {limit * rate:g}: use h < {limit:g} s or method 'implicit_euler'")
 
-    def _warn_if_unstable(self, stepper, k, h, m, c, substep):
+    def _warn_if_unstable(self, scheme, k, h, m, c, substep):
         """Warn once per parameter setting when a method runs past its stability bound."""
         # Keyed on the parameters, not on the substep itself, which varies by
         # round-off with the host's communication step.
-        key = (stepper.name, k, h, m, c)
+        key = (scheme.name, k, h, m, c)
         if key == self._warned_unstable:
             return
         self._warned_unstable = key
-        note = self._stability_note(stepper, k, m, c, substep)
+        note = self._stability_note(scheme, k, m, c, substep)
         if note:
-            self.warn(f"the internal step {substep:g} s is outside {stepper.name}'s stability region{note}")
+            self.warn(f"the internal step {substep:g} s is outside {scheme.name}'s stability region{note}")
 

@@ -31,7 +31,7 @@ from xml.etree.ElementTree import Element, SubElement
 from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
 from pythonfmu.enums import Fmi2Initial, Fmi2Status
 
-from integrator import ADAPTIVE_METHODS, STEPPERS, StepFailure
+from integrator import ADAPTIVE_METHODS, METHODS, StepFailure
 from integrator.scenes import SceneError
 
 from . import fmu_state
@@ -127,8 +127,8 @@ def require_real(name: str, value, *, minimum: float | None = None, strict: bool
 
 def require_method(value) -> str:
     """``value`` as a known integration method, or ParameterError listing the valid names."""
-    if not isinstance(value, str) or value not in STEPPERS:
-        raise ParameterError(f"`method` = {value!r} is not a known method; valid methods: {', '.join(STEPPERS)}.")
+    if not isinstance(value, str) or value not in METHODS:
+        raise ParameterError(f"`method` = {value!r} is not a known method; valid methods: {', '.join(METHODS)}.")
     return value
 
 

@@ -2,19 +2,24 @@
 
 Implements David Baraff's linearized implicit Euler (SIGGRAPH 2001 course
 notes) for first-order systems ``X' = f(X)`` and, in Baraff-Witkin's velocity
-form, for mass-spring systems ``M x'' = f(x, v)``; with explicit and
-symplectic Euler to compare against, a Newton-solved implicit Euler for
-nonlinear springs, second-order stiff methods (trapezoidal, SDIRK2, BDF2)
-and adaptive step-size control. Knows nothing of FMI.
+form, for mass-spring systems ``M x'' = f(x, v)``, as the one-stage member of
+a family of linearly implicit methods over one core
+(:mod:`integrator.linear_implicit`): Rosenbrock tableaus (trapezoidal,
+SDIRK2, RODAS4), BDF2, extrapolated linearly implicit Euler of orders 1-8,
+a Newton-solved implicit Euler, with explicit and symplectic Euler to
+compare against, adaptive step-size (and order) control, and one planner
+for the solve path (:mod:`integrator.planner`). Knows nothing of FMI.
 
 All internal imports are relative, so the package also works when the FMU
 build bundles it under another name.
 """
 
 from .advance import AdvanceResult, advance, simulate, substep_count
+from .control import ErrorNorm, PIController, StepProposal
 from .errors import IntegratorError, StepFailure
 from .first_order import Decay, ParticleOnLineFirstOrder
-from .linear_solvers import AutoSolver, ConjugateGradient, DirectSolver, LinearSolveResult
+from .linear_algebra import LinearSolveResult
+from .planner import AutoSolver, ConjugateGradient, DirectSolver, SolvePath, plan
 from .scenes import SceneError, SceneSetup, load_scene
 from .mass_spring import (
     MassSpringSystem,
@@ -24,18 +29,34 @@ from .mass_spring import (
     Springs,
     particle_on_line_scene,
 )
-from .steppers import ExplicitEuler, LinearizedImplicitEuler, NewtonImplicitEuler, Stepper, SymplecticEuler
-from .stiff_steppers import BDF2, SDIRK2, Trapezoidal
-from .methods import ADAPTIVE_METHODS, DEFAULT_METHOD, STEPPERS, make_stepper
+from .methods import (
+    ADAPTIVE_METHODS,
+    BDF2,
+    DEFAULT_METHOD,
+    METHODS,
+    SDIRK2,
+    ExplicitEuler,
+    ExtrapolatedEuler,
+    LinearizedImplicitEuler,
+    Method,
+    NewtonImplicitEuler,
+    Rodas4,
+    StepResult,
+    StepStats,
+    SymplecticEuler,
+    Trapezoidal,
+    make_method,
+)
 
 __all__ = [
     "AdvanceResult", "advance", "simulate", "substep_count",
+    "ErrorNorm", "PIController", "StepProposal",
     "IntegratorError", "StepFailure",
     "Decay", "ParticleOnLineFirstOrder",
-    "AutoSolver", "ConjugateGradient", "DirectSolver", "LinearSolveResult",
+    "AutoSolver", "ConjugateGradient", "DirectSolver", "LinearSolveResult", "SolvePath", "plan",
     "SceneError", "SceneSetup", "load_scene",
     "MassSpringSystem", "PenaltyLines", "Scene", "SecondOrderState", "Springs", "particle_on_line_scene",
-    "ADAPTIVE_METHODS", "BDF2", "SDIRK2", "Trapezoidal",
-    "DEFAULT_METHOD", "STEPPERS", "ExplicitEuler", "LinearizedImplicitEuler", "NewtonImplicitEuler",
-    "Stepper", "SymplecticEuler", "make_stepper",
+    "ADAPTIVE_METHODS", "BDF2", "DEFAULT_METHOD", "METHODS", "SDIRK2", "ExplicitEuler", "ExtrapolatedEuler",
+    "LinearizedImplicitEuler", "Method", "NewtonImplicitEuler", "Rodas4", "StepResult", "StepStats",
+    "SymplecticEuler", "Trapezoidal", "make_method",
 ]

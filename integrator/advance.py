@@ -11,9 +11,11 @@ means a single step of size ``H``.
 Times are computed from integer counters (``t0 + i * H / n``), never by
 adding ``h`` repeatedly, so they do not drift over long runs.
 
-With a ``tolerance > 0`` the substeps are chosen adaptively instead
-(:func:`advance_adaptive`): ``h`` is then the largest step, and each step is
-accepted when its embedded error estimate is within the tolerance.
+How the substeps are taken (all at once in closed form, by a matrix power,
+or one by one on a linear-solve path) is the planner's choice
+(:func:`integrator.planner.plan`). With a ``tolerance > 0`` the substeps are
+chosen adaptively instead (:func:`advance_adaptive`): ``h`` is then the
+largest step, and each step is accepted by the method's controller.
 """
 
 from __future__ import annotations
@@ -24,7 +26,11 @@ from typing import NamedTuple
 import numpy as np
 
 from .closed_form import advance_closed_form, advance_linear_coupled
+from .control import Decision, ErrorNorm, StepProposal, STEP_SHRINK_MAX
 from .errors import StepFailure
+from .linear_implicit import flat
+from .methods.base import free_acceleration
+from .planner import SolvePath, plan
 
 #: How far above a whole number H / h may be and still count as it, in substeps
 #: (far above the division's round-off, ~1e-16 H / h, up to H / h ~ 1e9).
@@ -33,6 +39,8 @@ SUBSTEP_SLACK = 1e-6
 #: limit: its cost does not grow with the count). Beyond this a tiny ``h`` would
 #: keep the caller (an FMU inside a co-simulation) busy for minutes or hours.
 MAX_STEPWISE_SUBSTEPS = 10_000_000
+#: An adaptive step below this fraction of the interval ends the attempt.
+MIN_STEP_FRACTION = 1e-12
 
 
 def substep_count(H: float, h: float) -> int:
@@ -57,11 +65,12 @@ def substep_count(H: float, h: float) -> int:
 class AdvanceResult(NamedTuple):
     """A state after an interval, with the work it took and the path that ran.
 
-    ``path`` is ``"closed_form"`` (decoupled linear dynamics: all substeps as
-    one affine map), ``"lti_power"`` (a small coupled linear scene: the same
-    with a dense matrix power) or, stepping substep by substep, the linear-solve path of
-    the last substep (:class:`~integrator.steppers.StepStats`: ``"explicit"``,
-    ``"dense"``, ``"banded"``, ``"sparse_lu"``, ``"cg"``, ``"factorized_once"``).
+    ``path`` is a :class:`~integrator.planner.SolvePath` value: ``"closed_form"``,
+    ``"lti_power"`` or, stepping substep by substep, the linear-solve path of
+    the last substep. ``rejected_steps``: adaptive steps tried and rejected,
+    or fixed steps a method redid in pieces. ``proposal``: what the
+    adaptive controller proposes for the next interval (its step, order and
+    memory); pass it back as ``proposal=`` to continue seamlessly.
     """
 
     state: object
@@ -69,9 +78,8 @@ class AdvanceResult(NamedTuple):
     linear_iterations: int
     newton_iterations: int
     path: str = "explicit"
-    #: adaptive stepping only: steps tried and rejected, and the step the controller proposes next
     rejected_steps: int = 0
-    next_step: float = 0.0
+    proposal: StepProposal = StepProposal()
 
 
 def is_finite_state(state) -> bool:
@@ -80,26 +88,26 @@ def is_finite_state(state) -> bool:
     return state.is_finite()
 
 
-def advance(dynamics, state, stepper, H: float, h: float, *, closed_form: bool = True,
-            tolerance: float = 0.0, first_step: float = 0.0) -> AdvanceResult:
+def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwise: bool = False,
+            tolerance: float = 0.0, proposal: StepProposal | None = None) -> AdvanceResult:
     """Advance ``state`` of ``dynamics`` over ``H`` with substeps of at most ``h``.
-
-    When the dynamics are decoupled and linear (``decoupled_modes``) and the
-    stepper offers its per-step affine map, the ``n`` substeps are applied at
-    once (:mod:`integrator.closed_form`): same result up to round-off, cost
-    independent of ``n``. ``closed_form=False`` forces the stepwise path.
 
     Parameters
     ----------
     dynamics : first- or second-order dynamics (input held fixed)
     state : ndarray, shape (n,) for first order, or SecondOrderState
-    stepper : Stepper
+    method : Method
     H, h : float
         Interval and maximum internal step, s.
+    solver : linear-solver policy (:mod:`integrator.planner`), default auto
+    stepwise : bool
+        Take the substeps one by one even where the planner has a closed form
+        or a matrix power (they agree up to round-off; for tests and benchmarks).
     tolerance : float
         0: ``ceil(H / h)`` equal substeps. Above 0: adaptive substeps of at
-        most ``h`` (see :func:`advance_adaptive`), starting with ``first_step``
-        (0: ``h``); only for steppers with an error estimate.
+        most ``h`` (see :func:`advance_adaptive`), only for adaptive methods.
+    proposal : StepProposal
+        Adaptive stepping: where the previous interval's controller left off.
 
     Raises
     ------
@@ -111,142 +119,157 @@ def advance(dynamics, state, stepper, H: float, h: float, *, closed_form: bool =
     if tolerance != 0.0:
         if not (math.isfinite(tolerance) and tolerance > 0):
             raise ValueError(f"the `tolerance` must be non-negative and finite (0 for fixed steps), got {tolerance!r}.")
-        return advance_adaptive(dynamics, state, stepper, H, h, tolerance, first_step)
+        return advance_adaptive(dynamics, state, method, H, h, tolerance, proposal, solver)
     n = substep_count(H, h)
     dt = H / n
-    multistep = stepper.history_length > 0
-    if closed_form and not multistep:
-        jumped = advance_closed_form(dynamics, state, stepper, dt, n)
-        path = "closed_form"
-        if jumped is None:
-            jumped = advance_linear_coupled(dynamics, state, stepper, dt, n)
-            path = "lti_power"
+    path = plan(dynamics, state, method, step=dt, substeps=n, stepwise=stepwise, solver=solver)
+    if path in (SolvePath.CLOSED_FORM, SolvePath.LTI_POWER):
+        with np.errstate(over="ignore", invalid="ignore"):
+            if path is SolvePath.CLOSED_FORM:
+                jumped = advance_closed_form(dynamics, state, method, dt, n)
+            else:
+                jumped = advance_linear_coupled(dynamics, state, method, dt, n, solver)
         if jumped is False:
-            raise StepFailure(f"{stepper.name} produced a non-finite state within {n} substeps of {dt:g} s")
-        if jumped is not None:
-            return AdvanceResult(jumped, n, 0, 0, path)
+            raise StepFailure(f"{method.name} produced a non-finite state within {n} substeps of {dt:g} s")
+        return AdvanceResult(jumped, n, 0, 0, path.value)
     if n > MAX_STEPWISE_SUBSTEPS:
         raise StepFailure(
             f"the interval {H:g} s with the step h = {h:g} s needs {n} substeps, more than the "
             f"{MAX_STEPWISE_SUBSTEPS} this scene may take one by one; raise `h` or shorten the interval"
         )
-    linear_iterations = newton_iterations = 0
-    path = "explicit"
-    current, previous = state, None
+    linear_iterations = newton_iterations = rejected = 0
+    path_taken = path.value
+    current, memory = state, None  # memory: a multistep method's history within this interval
     for substep in range(n):
         try:
             # An exploding explicit run overflows; that is detected and
             # reported below, so numpy's own overflow warnings are only noise.
             with np.errstate(over="ignore", invalid="ignore"):
-                if multistep:  # the previous substep of this interval (None at the first)
-                    previous, (current, stats) = current, stepper.step(dynamics, current, dt, previous)
-                else:
-                    current, stats = stepper.step(dynamics, current, dt)
+                result = method.step(dynamics, current, dt, memory, solver=solver)
         except StepFailure as failure:
             raise StepFailure(
                 f"substep {substep + 1} of {n}: {failure.message}",
                 linear_iterations=linear_iterations + failure.linear_iterations,
                 newton_iterations=newton_iterations + failure.newton_iterations,
             ) from None
+        current, memory, stats = result.state, result.memory, result.stats
         linear_iterations += stats.linear_iterations
         newton_iterations += stats.newton_iterations
-        path = stats.solver
+        rejected += stats.rejected
+        path_taken = stats.solver
         if not is_finite_state(current):
             raise StepFailure(
-                f"{stepper.name} produced a non-finite state at substep {substep + 1} of {n} (step {dt:g} s)",
+                f"{method.name} produced a non-finite state at substep {substep + 1} of {n} (step {dt:g} s)",
                 linear_iterations=linear_iterations,
                 newton_iterations=newton_iterations,
             )
-    return AdvanceResult(current, n, linear_iterations, newton_iterations, path)
+    return AdvanceResult(current, n, linear_iterations, newton_iterations, path_taken, rejected)
 
 
-#: Step-size controller: safety factor and the bounds of the change per step.
-STEP_SAFETY, STEP_GROWTH_MAX, STEP_SHRINK_MAX = 0.9, 5.0, 0.2
-#: An adaptive step below this fraction of the interval ends the attempt.
-MIN_STEP_FRACTION = 1e-12
+def advance_adaptive(dynamics, state, method, H: float, h_max: float, tolerance: float,
+                     proposal: StepProposal | None = None, solver=None) -> AdvanceResult:
+    """Advance over ``H`` with steps of at most ``h_max`` (0: ``H``) chosen by the method's controller.
 
-
-def _flat(state) -> np.ndarray:
-    return state if isinstance(state, np.ndarray) else np.concatenate([state.x, state.v])
-
-
-def advance_adaptive(dynamics, state, stepper, H: float, h_max: float, tolerance: float,
-                     first_step: float = 0.0) -> AdvanceResult:
-    """Advance over ``H`` with steps of at most ``h_max`` (0: ``H``) chosen by error control.
-
-    A step is accepted when its embedded estimate ``e`` (``stepper.step_with_error``)
-    satisfies ``max_i |e_i| / (tol (1 + max(|y0_i|, |y1_i|))) <= 1`` (absolute and
-    relative tolerance both ``tol``, on every position and velocity), and the next
-    step is ``h * clip(0.9 err^(-1/2), 0.2, 5)`` (the estimates are of first-order
-    companions, local error ``O(h^2)``); no growth right after a rejection. A step
-    whose solve fails or whose result is not finite counts as rejected. The last
-    step is shortened to end exactly at ``H``; ``next_step`` is what the
-    controller proposes for the next interval.
+    Each step's embedded estimate is measured by :class:`~integrator.control.ErrorNorm`
+    (absolute and relative tolerance both ``tol``, on every position and
+    velocity); the controller (:attr:`Method.controller`: PI control with the
+    method's error order, or the extrapolation's order-and-step control)
+    accepts or rejects it and proposes the next step. A step whose solve
+    fails or whose result is not finite is rejected. The last step is
+    shortened to end exactly at ``H``; ``proposal`` starts where the previous
+    interval's controller left off (without one, the first step is
+    :func:`initial_step`), and the result's is what it proposes next.
 
     Raises
     ------
     StepFailure
-        When the stepper has no error estimate, when the step falls below
+        When the method has no error estimate, when the step falls below
         ``1e-12 H``, or after :data:`MAX_STEPWISE_SUBSTEPS` trials.
     """
-    step_with_error = getattr(stepper, "step_with_error", None)
-    if step_with_error is None:
-        raise StepFailure(f"method {stepper.name!r} has no error estimate, so it cannot step adaptively "
+    if not method.adaptive:
+        raise StepFailure(f"method {method.name!r} has no error estimate, so it cannot step adaptively "
                           f"(tolerance {tolerance:g}); use tolerance = 0 or an adaptive method")
+    controller = method.controller
+    error_norm = ErrorNorm(tolerance)
     h_max = H if h_max == 0 else min(h_max, H)
-    dt = min(first_step, h_max) if first_step > 0 else h_max
+    previous = proposal if proposal is not None else StepProposal()
+    dt = min(previous.step, h_max) if previous.step > 0 else initial_step(dynamics, state, h_max)
     elapsed = 0.0
     accepted = rejected = linear_iterations = 0
-    just_rejected = False
+    after_rejection = False
     current = state
-    path = "explicit"
-    proposal = dt
+    path = SolvePath.EXPLICIT.value
     while elapsed < H:
         remaining = H - elapsed
         last = dt >= remaining * (1.0 - 1e-12)
         trial = remaining if last else dt
         try:
             with np.errstate(over="ignore", invalid="ignore"):
-                candidate, stats, error = step_with_error(dynamics, current, trial)
-            linear_iterations += stats.linear_iterations
-            y0, y1 = _flat(current), _flat(candidate)
-            with np.errstate(over="ignore", invalid="ignore"):
-                scale = tolerance * (1.0 + np.maximum(np.abs(y0), np.abs(y1)))
-                err = float(np.max(np.abs(error) / scale)) if error.size else 0.0
-            if not (math.isfinite(err) and is_finite_state(candidate)):
-                err = math.inf
+                result = method.step(dynamics, current, trial, previous.order or None, solver=solver,
+                                     error_norm=error_norm)
+            linear_iterations += result.stats.linear_iterations
+            decision = controller.decide(trial, result, previous, after_rejection)
         except StepFailure as failure:
             linear_iterations += failure.linear_iterations
-            err = math.inf
-        if err <= 1.0:
-            current, path = candidate, stats.solver
+            decision = Decision(False, previous._replace(step=trial * STEP_SHRINK_MAX))
+        if decision.accept:
+            current, path = result.state, result.stats.solver
             elapsed = H if last else elapsed + trial
             accepted += 1
-            growth = STEP_GROWTH_MAX if err == 0 else min(STEP_GROWTH_MAX, STEP_SAFETY * err ** -0.5)
-            if just_rejected:
-                growth = min(growth, 1.0)
-            proposal = min(h_max, max(trial, dt if last else 0.0) * growth)
-            dt, just_rejected = proposal, False
+            # a last step shortened to end at H says nothing about the step the
+            # controller would take: grow from the step it had planned
+            growth = decision.proposal.step / trial
+            step = min(h_max, max(trial, dt if last else 0.0) * growth)
+            previous = decision.proposal._replace(step=step)
+            dt, after_rejection = step, False
         else:
             rejected += 1
-            shrink = STEP_SHRINK_MAX if not math.isfinite(err) else max(STEP_SHRINK_MAX, STEP_SAFETY * err ** -0.5)
-            dt, just_rejected = trial * shrink, True
+            dt = decision.proposal.step
+            previous = decision.proposal._replace(step=dt)
+            after_rejection = True
             if dt < MIN_STEP_FRACTION * H:
                 raise StepFailure(
-                    f"adaptive {stepper.name}: the step fell to {dt:g} s after {accepted} accepted and {rejected} "
+                    f"adaptive {method.name}: the step fell to {dt:g} s after {accepted} accepted and {rejected} "
                     f"rejected steps, {elapsed:g} s into the interval of {H:g} s; the tolerance {tolerance:g} cannot be met",
                     linear_iterations=linear_iterations)
         if accepted + rejected > MAX_STEPWISE_SUBSTEPS:
-            raise StepFailure(f"adaptive {stepper.name}: more than {MAX_STEPWISE_SUBSTEPS} steps in one interval of "
+            raise StepFailure(f"adaptive {method.name}: more than {MAX_STEPWISE_SUBSTEPS} steps in one interval of "
                               f"{H:g} s at tolerance {tolerance:g}; loosen the tolerance", linear_iterations=linear_iterations)
-    return AdvanceResult(current, accepted, linear_iterations, 0, path, rejected, proposal)
+    return AdvanceResult(current, accepted, linear_iterations, 0, path, rejected, previous)
 
 
-def simulate(dynamics, state, stepper, *, t_end: float, interval: float, h: float, tolerance: float = 0.0):
+#: The first adaptive step, without a proposal, changes no component by more
+#: than this fraction of its scale ``1 + |y|`` at the initial rate (as Hairer,
+#: Norsett and Wanner I, II.4: ``0.01 ||y|| / ||f||``).
+INITIAL_STEP_FRACTION = 0.01
+
+
+def initial_step(dynamics, state, h_max: float) -> float:
+    """The first adaptive step: ``0.01 / max_i (|f_i| / (1 + |y_i|))`` at the initial state, at most ``h_max``.
+
+    Starting with the largest step instead lets a method accept a first step
+    whose estimate is not yet in its asymptotic range (the extrapolated Euler
+    on ``x' = -5 x`` over one second took a step of ``h k = 5`` and ended with
+    6x the tolerance). The controller grows the step by up to 5x per step.
+    """
+    y0 = flat(state)
+    if dynamics.order == 1:
+        rate = dynamics.rhs(state)
+    else:
+        rate = np.concatenate([state.v, free_acceleration(dynamics, dynamics.forces(state.x, state.v))])
+    with np.errstate(over="ignore", invalid="ignore"):
+        speed = float(np.max(np.abs(rate) / (1.0 + np.abs(y0)))) if rate.size else 0.0
+    if not (math.isfinite(speed) and speed > 0.0):
+        return h_max
+    return min(h_max, INITIAL_STEP_FRACTION / speed)
+
+
+def simulate(dynamics, state, method, *, t_end: float, interval: float, h: float, tolerance: float = 0.0,
+             solver=None):
     """Advance over ``[0, t_end]``, recording the state every ``interval``.
 
     With ``tolerance > 0`` each interval steps adaptively (``h`` the largest
-    step), starting from the step the previous interval's controller proposed.
+    step), starting from where the previous interval's controller left off.
 
     Returns
     -------
@@ -259,9 +282,10 @@ def simulate(dynamics, state, stepper, *, t_end: float, interval: float, h: floa
     times = np.minimum(np.arange(n_intervals + 1) * interval, t_end)
     times[-1] = t_end
     states = [state]
-    first_step = 0.0
+    proposal = StepProposal()
     for i in range(n_intervals):
-        result = advance(dynamics, state, stepper, times[i + 1] - times[i], h, tolerance=tolerance, first_step=first_step)
-        state, first_step = result.state, result.next_step
+        result = advance(dynamics, state, method, times[i + 1] - times[i], h, tolerance=tolerance,
+                         proposal=proposal, solver=solver)
+        state, proposal = result.state, result.proposal
         states.append(state)
     return times, states

@@ -3,31 +3,34 @@
 The particle on a line is two independent scalar equations (first order,
 ``X' = [fx, fy - k y]``) or two independent 2x2 systems (second order, one
 per axis, ``m p'' = b + kappa p + gamma v``). With the input ``b`` held over a
-communication step each is linear time-invariant, so every stepper here is an
-affine map per substep and ``n`` substeps are that map's ``n``-th power:
+communication step each is linear time-invariant, so every one-step method is an
+affine map per substep and ``n`` substeps are that map's ``n``-th power. The
+map is derived from the method itself, from its
+:meth:`~integrator.methods.base.Method.linear_increment` (its stage
+structure on ``y' = A y + w``), never written a second time by hand:
 
 * first order, ``X -> a X + c b``: ``X_n = X* + a^n (X0 - X*)`` with the fixed
   point ``X* = -b / lam`` (every consistent one-step method keeps the ODE's
   equilibrium on a linear problem); ``a^n - 1`` is computed as
   ``expm1(n log1p(a - 1))`` from an ``a - 1`` the stepper gives without
-  cancellation, so tiny ``h lam`` loses no digits;
+  cancellation (``a - 1 = Psi lam``), so tiny ``h lam`` loses no digits;
 * second order, ``z -> S z + b e`` with ``z = (p, v)``: ``z_n = S^n z + b G_n``,
   ``G_n = (I + S + ... + S^(n-1)) e``, by repeated squaring (exact up to
   ~``log2 n`` ulps).
 
-The powered maps depend on the step, the substep count and the coefficients,
-not on the state or the input, so they are memoised (:func:`functools.lru_cache`,
-keys are exactly their arguments: nothing to invalidate): a run with unchanged
-parameters pays for the powers once. Plain Python floats throughout, no
-numpy/scipy per-call overhead.
+The powered maps depend on the method, the step, the substep count and the
+coefficients, not on the state or the input, so they are memoised
+(:func:`functools.lru_cache`, keys are exactly their arguments: nothing to
+invalidate): a run with unchanged parameters pays for the powers once, and
+then plain Python floats, no numpy/scipy per-call overhead.
 
 A dynamics object offers this path through ``decoupled_modes()``, returning
 ``("first", rates, inputs)`` with tuples ``rates[i] = lam``, ``inputs[i] = b``
 (``X_i' = lam X_i + b``), or ``("second", coefficients, inputs)`` with
 ``coefficients[i] = (kappa, gamma, m)`` (``m = None`` for a pinned dof) and
-``inputs[i] = b``; a stepper through ``first_order_map(h, lam) -> (a - 1, c)``
-and ``second_order_map(h, kappa, gamma, m) -> (S, e)``. The coefficient tuples
-are the cache keys, the inputs are not.
+``inputs[i] = b``; None when the dynamics are coupled. The coefficient tuples
+are the cache keys, the inputs are not. Whether the path is taken is decided
+by :func:`integrator.planner.plan`.
 """
 
 from __future__ import annotations
@@ -36,6 +39,8 @@ import math
 from functools import lru_cache
 
 import numpy as np
+
+from .planner import LTI_MAX_DOFS, lti_key, solve_cache
 
 #: Distinct (method, step, substeps, coefficients) combinations remembered.
 POWER_CACHE_SIZE = 512
@@ -70,13 +75,32 @@ def affine_power(matrix, offset, n: int):
     return ((s00, s01), (s10, s11)), d
 
 
-def _first_order_power(step_map, dt, n, lam):
+def first_order_map(method, h: float, lam: float) -> tuple[float, float]:
+    """``(a - 1, c)`` of one step ``X -> a X + c b`` on ``X' = lam X + b``: ``a - 1 = Psi lam``, ``c = Psi``."""
+    increment = float(method.linear_increment(h, np.array([[lam]]))[0, 0])
+    return increment * lam, increment
+
+
+def second_order_map(method, h: float, kappa: float, gamma: float, m: float):
+    """``(S, e)`` of one step ``z -> S z + e b`` on ``m p'' = b + kappa p + gamma v``, ``z = (p, v)``.
+
+    With ``A = [[0, 1], [kappa/m, gamma/m]]`` and ``w = (0, b/m)``:
+    ``S = I + Psi A``, ``e = Psi (0, 1/m)``.
+    """
+    A = np.array([[0.0, 1.0], [kappa / m, gamma / m]])
+    increment = method.linear_increment(h, A)
+    S = np.eye(2) + increment @ A
+    e = increment @ np.array([0.0, 1.0 / m])
+    return ((float(S[0, 0]), float(S[0, 1])), (float(S[1, 0]), float(S[1, 1]))), (float(e[0]), float(e[1]))
+
+
+def _first_order_power(method, dt, n, lam):
     """``(a^n, a^n - 1, a - 1, c)`` of ``X -> a X + c b`` (OverflowError when ``a^n`` overflows).
 
     Both ``a^n`` and ``a^n - 1`` are kept, each accurate to round-off: the
     first for decay towards the fixed point, the second for slow change.
     """
-    a_minus_1, c = step_map(dt, lam)
+    a_minus_1, c = first_order_map(method, dt, lam)
     if a_minus_1 > -1.0:
         exponent = n * math.log1p(a_minus_1)
         power, growth = math.exp(exponent), math.expm1(exponent)
@@ -87,42 +111,34 @@ def _first_order_power(step_map, dt, n, lam):
 
 
 @lru_cache(maxsize=POWER_CACHE_SIZE)
-def _first_order_powers(step_map, dt, n, rates):
-    return tuple(_first_order_power(step_map, dt, n, lam) for lam in rates)
+def _first_order_powers(method, dt, n, rates):
+    return tuple(_first_order_power(method, dt, n, lam) for lam in rates)
 
 
 @lru_cache(maxsize=POWER_CACHE_SIZE)
-def _second_order_powers(step_map, dt, n, coefficients):
+def _second_order_powers(method, dt, n, coefficients):
     powers = []
     for kappa, gamma, mass in coefficients:
         if mass is None:  # a pinned dof does not move
             powers.append(None)
             continue
-        ((s00, s01), (s10, s11)), (g0, g1) = affine_power(*step_map(dt, kappa, gamma, mass), n)
+        ((s00, s01), (s10, s11)), (g0, g1) = affine_power(*second_order_map(method, dt, kappa, gamma, mass), n)
         powers.append((s00, s01, s10, s11, g0, g1))
     return tuple(powers)
 
 
-def advance_closed_form(dynamics, state, stepper, dt: float, n: int):
-    """Advance a decoupled linear ``dynamics`` by ``n`` substeps of ``dt``.
+def advance_closed_form(dynamics, state, method, dt: float, n: int):
+    """Advance a decoupled linear ``dynamics`` by ``n`` substeps of ``dt`` of ``method``.
 
-    Returns the new state, ``None`` when the dynamics or the stepper do not
-    offer the path, or ``False`` when the result is not finite.
+    Returns the new state, or ``False`` when the result is not finite.
     """
-    modes = getattr(dynamics, "decoupled_modes", None)
-    found = modes() if modes is not None else None
-    if found is None:
-        return None
-    kind, coefficients, inputs = found
+    kind, coefficients, inputs = dynamics.decoupled_modes()
     isfinite = math.isfinite
     try:
         if kind == "first":
-            step_map = getattr(stepper, "first_order_map", None)
-            if step_map is None:
-                return None
             new = state.copy()  # cheaper than building an array from a list
             for dof, (value, b, (power, growth, a_minus_1, c)) in enumerate(zip(
-                    state.tolist(), inputs, _first_order_powers(step_map, dt, n, coefficients))):
+                    state.tolist(), inputs, _first_order_powers(method, dt, n, coefficients))):
                 if a_minus_1 == 0.0:  # lam = 0: the rate is constant
                     value += n * c * b
                 else:
@@ -135,11 +151,8 @@ def advance_closed_form(dynamics, state, stepper, dt: float, n: int):
                     return False
                 new[dof] = value
             return new
-        step_map = getattr(stepper, "second_order_map", None)
-        if step_map is None:
-            return None
         positions, velocities = state.x.tolist(), state.v.tolist()
-        for dof, (b, powered) in enumerate(zip(inputs, _second_order_powers(step_map, dt, n, coefficients))):
+        for dof, (b, powered) in enumerate(zip(inputs, _second_order_powers(method, dt, n, coefficients))):
             if powered is None:
                 continue
             s00, s01, s10, s11, g0, g1 = powered
@@ -151,20 +164,6 @@ def advance_closed_form(dynamics, state, stepper, dt: float, n: int):
     except OverflowError:
         return False
     return type(state)(np.array(positions), np.array(velocities))
-
-
-#: Coupled linear scenes up to this many dofs advance by a dense matrix power;
-#: the augmented matrix has 2 ndof + 1 + dim rows, squared log2(n) times.
-LTI_MAX_DOFS = 64
-#: Up to this many dofs they do so when a communication step has at least
-#: LTI_MIN_SUBSTEPS substeps: building the power (2 ndof + 1 + dim probing steps
-#: and about 2 log2(n) dense products of a 2 ndof + 4 matrix) then costs a few
-#: communication steps of stepping, and every later one a single matrix-vector
-#: product instead of n factorized solves (see the README for the measurement).
-LTI_LARGE_MAX_DOFS = 384
-LTI_MIN_SUBSTEPS = 32
-#: Powered maps kept per system: (2 ndof + 4)^2 doubles each (4.8 MB at 384 dofs).
-LTI_CACHE_ENTRIES = 32
 
 
 def _matrix_power(matrix: np.ndarray, n: int) -> np.ndarray:
@@ -179,38 +178,29 @@ def _matrix_power(matrix: np.ndarray, n: int) -> np.ndarray:
     return result
 
 
-def advance_linear_coupled(dynamics, state, stepper, dt: float, n: int):
-    """``n`` substeps of a linear time-invariant mass-spring scene at once (small, or mid-size with many substeps).
+def advance_linear_coupled(dynamics, state, method, dt: float, n: int, solver=None):
+    """``n`` substeps of a linear time-invariant mass-spring scene at once (the planner's ``LTI_POWER``).
 
-    With constant Jacobians and the input held, any of the steppers is an
+    With constant Jacobians and the input held, a one-step method is an
     affine map of ``z = (x, v)``, affine in the dragging force ``b`` too:
     ``z -> S z + d + G b``. It is measured once, by stepping the basis states
     (``2 ndof + 1 + dim`` steps, on the scene's own solve path), raised to the
-    ``n``-th power by repeated squaring of the augmented matrix, and cached on
-    the system (a new scene makes a new system, so nothing goes stale). Each
-    call then costs one dense matrix-vector product, whatever ``n``.
-
-    Returns ``None`` when the scene is not linear, too large for ``n`` substeps
-    (see :data:`LTI_LARGE_MAX_DOFS`), or the dynamics are not a mass-spring system.
+    ``n``-th power by repeated squaring of the augmented matrix, and kept in
+    the system's solve cache. Each call then costs one dense matrix-vector
+    product, whatever ``n``. Returns the new state, or ``False`` when it is
+    not finite.
     """
-    system = getattr(dynamics, "system", None)
-    if system is None or not getattr(system, "linear", False):
-        return None
-    if system.ndof > LTI_MAX_DOFS and not (system.ndof <= LTI_LARGE_MAX_DOFS and n >= LTI_MIN_SUBSTEPS):
-        return None
+    system = dynamics.system
     ndof, dim = system.ndof, system.scene.dim
-    key = (stepper.name, type(getattr(stepper, "solver", None)).__name__, dt, n)
-    powered = system.affine_powers.get(key)
-    if powered is None and ndof > LTI_MAX_DOFS and key not in system.affine_powers:
-        # mid-size: built at the second interval with this (dt, n), so a host that varies its step never pays
-        system.affine_powers[key] = None
-        return None
+    cache = solve_cache(system)
+    key = lti_key(method, solver, dt, n)
+    powered = cache.affine_powers.get(key)
     if powered is None:
         size = 2 * ndof
         zero_input = system.bind(np.zeros(dim))
 
         def step(z, dynamics_=zero_input):
-            new, _ = stepper.step(dynamics_, type(state)(z[:ndof].copy(), z[ndof:].copy()), dt)
+            new = method.step(dynamics_, type(state)(z[:ndof].copy(), z[ndof:].copy()), dt, solver=solver).state
             return np.concatenate([new.x, new.v])
 
         offset = step(np.zeros(size))
@@ -225,10 +215,9 @@ def advance_linear_coupled(dynamics, state, stepper, dt: float, n: int):
             unit[axis] = 1.0
             augmented[:size, size + 1 + axis] = step(np.zeros(size), system.bind(unit)) - offset
         augmented[size:, size:] = np.eye(1 + dim)
-        if len(system.affine_powers) >= (LTI_CACHE_ENTRIES if ndof <= LTI_MAX_DOFS else LTI_CACHE_ENTRIES // 8):
-            system.affine_powers.clear()
         with np.errstate(over="ignore", invalid="ignore"):  # an unstable method overflows: reported below
-            powered = system.affine_powers[key] = _matrix_power(augmented, n)[:size]
+            powered = _matrix_power(augmented, n)[:size]
+        cache.remember_power(key, powered, small=ndof <= LTI_MAX_DOFS)
     drag = np.zeros(dim) if dynamics.drag is None else dynamics.drag
     with np.errstate(over="ignore", invalid="ignore"):
         z = powered @ np.concatenate([state.x, state.v, [1.0], drag])

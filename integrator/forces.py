@@ -146,6 +146,25 @@ def spring_forces(x, v, pairs, stiffness, rest_length, damping, *, definite: boo
     return ForceTerms(force, four_blocks(k_block), four_blocks(d_block) if has_damping else None)
 
 
+def spring_force(x, v, pairs, stiffness, rest_length, damping) -> np.ndarray:
+    """The force of :func:`spring_forces` alone, shape (n, dim): what the stages between Jacobians need.
+
+    Same formula, without the ``(s, dim, dim)`` Jacobian blocks (about half the cost).
+    """
+    n, dim = x.shape
+    i, j = pairs[:, 0], pairs[:, 1]
+    d = x[i] - x[j]
+    length = np.sqrt((d * d).sum(axis=1))
+    inverse_length = np.divide(1.0, length, out=np.zeros_like(length), where=length > 0)
+    scale = stiffness * (1.0 - rest_length * inverse_length)
+    if np.any(damping != 0):
+        w = v[i] - v[j]
+        # -c (u.w) u = -(c (d.w) / l^2) d
+        scale = scale + damping * (d * w).sum(axis=1) * inverse_length * inverse_length
+    f_i = -scale[:, None] * d
+    return _accumulate(n, dim, np.concatenate([i, j]), np.concatenate([f_i, -f_i]))
+
+
 def penalty_line_forces(x, particles, points, directions, stiffness) -> ForceTerms:
     """Penalty forces pulling particles onto lines (the slides' ``[0, -k y]``).
 

@@ -20,10 +20,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from . import forces as F
 from .compiled import assemble_springs, free_system_values
+from .planner import CLOSED_FORM_MAX_DOFS, solve_cache, wants_definite_jacobian
 
 
 def _as_float_array(value, shape, name: str) -> np.ndarray:
@@ -151,20 +151,40 @@ class SecondOrderState:
         return bool(np.all(np.isfinite(self.x)) and np.all(np.isfinite(self.v)))
 
 
-@dataclass(frozen=True)
 class ForceEvaluation:
-    """``f`` (shape ``(ndof,)``) and the sparse Jacobians ``df/dx``, ``df/dv``.
+    """``f`` (shape ``(ndof,)``) and the Jacobians ``df/dx``, ``df/dv`` at one state.
 
-    ``dfdx_values`` and ``dfdv_values`` are the Jacobians' values on the
-    system's fixed sparsity pattern (:class:`SparsityPattern`), from which the
-    implicit system matrix is formed without sparse arithmetic.
+    The Jacobians are held as their values on the system's fixed sparsity
+    pattern (:class:`SparsityPattern`; ``None``: identically zero), from which
+    the implicit system matrix is formed without sparse arithmetic and
+    products are taken without building a matrix object; ``dfdx`` and
+    ``dfdv`` build the scipy matrices on first use.
     """
 
-    f: np.ndarray
-    dfdx: sp.csr_matrix
-    dfdv: sp.csr_matrix
-    dfdx_values: np.ndarray | None = None
-    dfdv_values: np.ndarray | None = None
+    __slots__ = ("f", "dfdx_values", "dfdv_values", "pattern", "_dfdx", "_dfdv")
+
+    def __init__(self, f: np.ndarray, pattern: "SparsityPattern", dfdx_values, dfdv_values):
+        self.f, self.pattern = f, pattern
+        self.dfdx_values, self.dfdv_values = dfdx_values, dfdv_values
+        self._dfdx = self._dfdv = None
+
+    @property
+    def dfdx(self) -> sp.csr_matrix:
+        if self._dfdx is None:
+            self._dfdx = self.pattern.matrix(self.dfdx_values)
+        return self._dfdx
+
+    @property
+    def dfdv(self) -> sp.csr_matrix:
+        if self._dfdv is None:
+            self._dfdv = self.pattern.matrix(self.dfdv_values)
+        return self._dfdv
+
+    def dfdx_times(self, u: np.ndarray) -> np.ndarray:
+        """``df/dx @ u``, shape (ndof,)."""
+        if self.dfdx_values is None:
+            return np.zeros_like(u)
+        return self.pattern.times(self.dfdx_values, u)
 
 
 class SparsityPattern:
@@ -206,8 +226,19 @@ class SparsityPattern:
         """CSR slot of each ``(row, col)`` triplet (all must lie in the pattern)."""
         return np.searchsorted(self._keys, rows * self.ndof + cols)
 
-    def matrix(self, values: np.ndarray) -> sp.csr_matrix:
+    def matrix(self, values: np.ndarray | None) -> sp.csr_matrix:
+        """The matrix with these values (``None``: the zero matrix, which stores nothing)."""
+        if values is None:
+            return sp.csr_matrix((self.ndof, self.ndof))
         return sp.csr_matrix((values, self.indices, self.indptr), shape=(self.ndof, self.ndof))
+
+    def times(self, values: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """``A @ u`` for the matrix with these values, without building it (every row stores its diagonal)."""
+        return np.add.reduceat(values * u[self.indices], self.indptr[:-1])
+
+    def free_times(self, free_values: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The same on the free-dof pattern, for values of :meth:`free_matrix`'s layout."""
+        return np.add.reduceat(free_values * u[self.free_indices], self.free_indptr[:-1])
 
     def free_matrix(self, values: np.ndarray) -> sp.csr_matrix:
         """The matrix with these full-pattern values, restricted to the free dofs."""
@@ -224,26 +255,23 @@ class MassSpringSystem:
 
     order = 2
 
-    #: Decoupled scenes with at most this many dofs take the closed-form path
-    #: (a Python loop per dof: cheaper than numpy below this size).
-    CLOSED_FORM_MAX_DOFS = 8
-
-    #: Factorizations of a constant system matrix kept per step size.
-    MAX_CACHED_FACTORIZATIONS = 8
-
-    def __init__(self, scene: Scene, *, definite_jacobian: bool = False):
+    def __init__(self, scene: Scene, *, definite_jacobian: bool | None = None):
         """``definite_jacobian``: use the springs' symmetric negative semi-definite
-        Jacobian approximation (see :func:`forces.spring_forces`), for CG."""
-        self.definite_jacobian = definite_jacobian
+        Jacobian approximation (see :func:`forces.spring_forces`), which CG
+        needs; ``None`` (the default) leaves it to the planner
+        (:func:`integrator.planner.wants_definite_jacobian`: when the scene
+        is solved by CG)."""
         # Everything derived from the scene is computed here: a changed
         # stiffness, mass, step topology makes a new scene and so a new system,
-        # which is the one place the derived data are invalidated.
+        # which is the one place the derived data are invalidated (the solve
+        # paths' caches, integrator.planner.solve_cache, go with the system).
         self.scene = scene
         self.ndof = scene.n_particles * scene.dim
         self.mass_per_dof = np.repeat(scene.mass, scene.dim)
         self.free_dofs = np.flatnonzero(~np.repeat(scene.pinned, scene.dim))
         self.decoupled = self._decoupled_coefficients()
         self.linear = self._has_constant_jacobians()
+        self.definite_jacobian = False  # the pattern does not depend on it
         zeros = np.zeros(self.ndof)
         terms = self.force_terms(zeros, zeros)
         dfdx_parts = [t.dfdx for t in terms if t.dfdx is not None]
@@ -251,15 +279,19 @@ class MassSpringSystem:
         rows = np.concatenate([p.rows for p in dfdx_parts + dfdv_parts] or [np.empty(0, dtype=np.int64)])
         cols = np.concatenate([p.cols for p in dfdx_parts + dfdv_parts] or [np.empty(0, dtype=np.int64)])
         self.pattern = SparsityPattern(self.ndof, rows, cols, self.free_dofs)
+        if definite_jacobian is None:
+            band = solve_cache(self).free_band_layout(self).width
+            definite_jacobian = wants_definite_jacobian(self.pattern.n_free, band)
+        self.definite_jacobian = bool(definite_jacobian)
         self._dfdx_scatter = self._scatter(dfdx_parts)
         self._dfdv_scatter = self._scatter(dfdv_parts)
         self._mass_values = np.zeros(self.pattern.nnz)
         self._mass_values[self.pattern.diagonal] = self.mass_per_dof
-        self._factorizations: dict[float, object] = {}
         self._compiled = self._compiled_spring_assembly(terms)
         self._free_mass_values = self._mass_values[self.pattern.free_slots]
-        #: Powered one-step maps of a small linear scene (see closed_form.advance_linear_coupled).
-        self.affine_powers: dict[tuple, np.ndarray] = {}
+        # f = constant + (linear and spring terms): gravity never changes
+        self._gravity_force = (None if scene.gravity is None
+                               else (scene.mass[:, None] * scene.gravity[None, :]).ravel())
 
     #: Scenes with at least this many springs assemble them with the compiled
     #: kernel (integrator.compiled); below, numpy is fast enough and nothing compiles.
@@ -298,7 +330,7 @@ class MassSpringSystem:
         on that dof's position and velocity, linearly.
         """
         scene = self.scene
-        if scene.springs is not None and scene.springs.pairs.size or self.ndof > self.CLOSED_FORM_MAX_DOFS:
+        if scene.springs is not None and scene.springs.pairs.size or self.ndof > CLOSED_FORM_MAX_DOFS:
             return None
         kappa = np.zeros(self.ndof)
         constant = np.zeros(self.ndof)
@@ -359,7 +391,29 @@ class MassSpringSystem:
             f += term.force.ravel()
         dfdx = self._values(self._dfdx_scatter, [t.dfdx for t in terms if t.dfdx is not None])
         dfdv = self._values(self._dfdv_scatter, [t.dfdv for t in terms if t.dfdv is not None])
-        return ForceEvaluation(f, self._matrix(dfdx), self._matrix(dfdv), dfdx, dfdv)
+        return ForceEvaluation(f, self.pattern, dfdx, dfdv)
+
+    def forces(self, x: np.ndarray, v: np.ndarray, drag=None) -> np.ndarray:
+        """The total force alone at ``(x, v)``, shape (ndof,): no Jacobians (the stages between them need only this)."""
+        scene = self.scene
+        shape = (scene.n_particles, scene.dim)
+        xs = x.reshape(shape)
+        if scene.springs is not None and scene.springs.pairs.size:
+            s = scene.springs
+            f = F.spring_force(xs, v.reshape(shape), s.pairs, s.stiffness, s.rest_length, s.damping).ravel()
+        else:
+            f = np.zeros(self.ndof)
+        if scene.penalty_lines is not None:
+            p = scene.penalty_lines
+            f += F.penalty_line_forces(xs, p.particles, p.points, p.directions, p.stiffness).force.ravel()
+        if scene.linear_damping:
+            f -= scene.linear_damping * v
+        if self._gravity_force is not None:
+            f += self._gravity_force
+        if drag is not None and scene.handle is not None:
+            first = scene.handle * scene.dim
+            f[first:first + scene.dim] += drag
+        return f
 
     def _evaluate_compiled(self, x, v, drag) -> ForceEvaluation:
         slots, other_dfdx_scatter, other_dfdv_scatter, has_dfdv = self._compiled
@@ -382,8 +436,7 @@ class MassSpringSystem:
         extra = self._values(other_dfdv_scatter, [t.dfdv for t in others if t.dfdv is not None])
         if extra is not None:
             dfdv += extra
-        dfdv = dfdv if has_dfdv else None
-        return ForceEvaluation(f, self._matrix(dfdx), self._matrix(dfdv), dfdx, dfdv)
+        return ForceEvaluation(f, self.pattern, dfdx, dfdv if has_dfdv else None)
 
     def _values(self, scatter, parts) -> np.ndarray | None:
         """Sum the triplet values into the pattern's slots (duplicates add up: blocks overlap).
@@ -395,11 +448,6 @@ class MassSpringSystem:
         values = np.concatenate([p.values for p in parts])
         return np.bincount(scatter, weights=values, minlength=self.pattern.nnz)
 
-    def _matrix(self, values) -> sp.csr_matrix:
-        if values is None:
-            return sp.csr_matrix((self.ndof, self.ndof))  # stores nothing: products cost nothing
-        return self.pattern.matrix(values)
-
     def system_values(self, evaluation: ForceEvaluation, h: float) -> np.ndarray:
         """Values of ``M - h df/dv - h^2 df/dx`` on the pattern (absent Jacobians skipped)."""
         values = self._mass_values
@@ -409,29 +457,20 @@ class MassSpringSystem:
             values = values - (h * h) * evaluation.dfdx_values
         return values
 
-    def free_system_matrix(self, evaluation: ForceEvaluation, h: float) -> sp.csr_matrix:
-        """``M - h df/dv - h^2 df/dx`` restricted to the free dofs."""
+    def free_system_values(self, evaluation: ForceEvaluation, h: float) -> np.ndarray:
+        """Values of ``M - h df/dv - h^2 df/dx`` restricted to the free dofs (the free pattern's layout)."""
         if self._compiled is not None and evaluation.dfdx_values is not None:
             has_dfdv = evaluation.dfdv_values is not None
-            values = free_system_values(self._free_mass_values, evaluation.dfdx_values,
-                                        evaluation.dfdv_values if has_dfdv else evaluation.dfdx_values,
-                                        self.pattern.free_slots, h, has_dfdv)
-            return sp.csr_matrix((values, self.pattern.free_indices, self.pattern.free_indptr),
-                                 shape=(self.pattern.n_free, self.pattern.n_free))
-        return self.pattern.free_matrix(self.system_values(evaluation, h))
+            return free_system_values(self._free_mass_values, evaluation.dfdx_values,
+                                      evaluation.dfdv_values if has_dfdv else evaluation.dfdx_values,
+                                      self.pattern.free_slots, h, has_dfdv)
+        return self.system_values(evaluation, h)[self.pattern.free_slots]
 
-    def factorized_system(self, evaluation: ForceEvaluation, h: float):
-        """SuperLU factors of the (constant) free-dof system matrix for step ``h``, computed once.
-
-        Only for linear scenes, whose matrix does not depend on the state.
-        """
-        factors = self._factorizations.get(h)
-        if factors is None:
-            if len(self._factorizations) >= self.MAX_CACHED_FACTORIZATIONS:
-                self._factorizations.clear()
-            matrix = self.free_system_matrix(evaluation, h).tocsc()
-            factors = self._factorizations[h] = spla.splu(matrix)
-        return factors
+    def free_system_matrix(self, evaluation: ForceEvaluation, h: float) -> sp.csr_matrix:
+        """``M - h df/dv - h^2 df/dx`` restricted to the free dofs."""
+        pattern = self.pattern
+        return sp.csr_matrix((self.free_system_values(evaluation, h), pattern.free_indices, pattern.free_indptr),
+                             shape=(pattern.n_free, pattern.n_free))
 
     def energy(self, state: SecondOrderState) -> tuple[float, float]:
         """Kinetic and potential energy (springs, penalty lines, gravity), J."""
@@ -460,7 +499,12 @@ class MassSpringSystem:
 
 @dataclass(frozen=True)
 class BoundMassSpring:
-    """A mass-spring system with its input held fixed: what a stepper integrates."""
+    """A mass-spring system with its input held fixed: what a method integrates.
+
+    The second-order dynamics contract: ``order = 2``, ``system`` (the
+    :class:`MassSpringSystem`), ``evaluate(x, v)`` (force and Jacobians),
+    ``forces(x, v)`` (force alone) and ``decoupled_modes()``.
+    """
 
     system: MassSpringSystem
     drag: np.ndarray | None = field(default=None)
@@ -477,15 +521,8 @@ class BoundMassSpring:
     def evaluate(self, x: np.ndarray, v: np.ndarray) -> ForceEvaluation:
         return self.system.evaluate(x, v, self.drag)
 
-    @property
-    def linear(self) -> bool:
-        return self.system.linear
-
-    def free_system_matrix(self, evaluation, h):
-        return self.system.free_system_matrix(evaluation, h)
-
-    def factorized_system(self, evaluation, h):
-        return self.system.factorized_system(evaluation, h)
+    def forces(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        return self.system.forces(x, v, self.drag)
 
     def _free_inverse_mass(self) -> np.ndarray:
         inverse = np.zeros(self.system.ndof)
@@ -494,9 +531,12 @@ class BoundMassSpring:
         return inverse
 
     def first_order_rhs(self, t, y: np.ndarray) -> np.ndarray:
-        """``y' = (v, M^-1 f(x, v))`` for ``y = (x, v)``, pinned dofs at rest: scipy's ``fun(t, y)``."""
+        """``y' = (v, M^-1 f(x, v))`` for ``y = (x, v)``, pinned dofs at rest: scipy's ``fun(t, y)``.
+
+        Forces only (no Jacobian is assembled), as a fair right-hand side for the peers.
+        """
         n = self.system.ndof
-        return np.concatenate([y[n:], self._free_inverse_mass() * self.evaluate(y[:n], y[n:]).f])
+        return np.concatenate([y[n:], self._free_inverse_mass() * self.forces(y[:n], y[n:])])
 
     def first_order_jacobian(self, t, y: np.ndarray) -> sp.csc_matrix:
         """``[[0, I], [M^-1 df/dx, M^-1 df/dv]]`` (pinned rows zero), sparse: scipy's ``jac(t, y)``."""
@@ -507,7 +547,7 @@ class BoundMassSpring:
                        format="csc")
 
     def decoupled_modes(self):
-        """Per-dof ``(kappa, gamma, m)`` and ``b`` of ``m p'' = b + kappa p + gamma v``, for the closed-form path."""
+        """Per-dof ``(kappa, gamma, m)`` and ``b`` of ``m p'' = b + kappa p + gamma v``, for the closed form; None when coupled."""
         decoupled = self.system.decoupled
         if decoupled is None:
             return None
@@ -520,7 +560,6 @@ class BoundMassSpring:
         for axis, force in enumerate(self.drag.tolist()):
             inputs[first + axis] += force
         return "second", coefficients, inputs
-
 
 
 def particle_on_line_scene(*, k: float, m: float = 1.0, c: float = 0.0) -> Scene:

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 import integrator as lib
-from integrator.closed_form import LTI_MAX_DOFS, affine_power
+from integrator.closed_form import affine_power
+from integrator.planner import LTI_MAX_DOFS, solve_cache
 from integrator.scenes import chain
 
 #: Tolerance of the comparison: repeated squaring rounds differently from
@@ -24,8 +25,9 @@ def test_affine_power_is_n_applications():
     np.testing.assert_allclose(np.array(power) @ z + np.array(accumulated), stepped, rtol=1e-13)
 
 
-FIRST_ORDER = ["explicit_euler", "implicit_euler", "implicit_euler_newton"]
-SECOND_ORDER = FIRST_ORDER + ["symplectic_euler"]
+#: Every one-step method: the closed form is derived from each one's linear map.
+SECOND_ORDER = [name for name, cls in lib.METHODS.items() if cls.linear_map_available]
+FIRST_ORDER = [name for name in SECOND_ORDER if 1 in lib.METHODS[name].systems]
 
 
 FIRST_ORDER_CASES = [(1e3, 1e-4, 0.01), (1.0, 0.1, 1.0), (1e6, 1e-2, 1.0), (0.0, 1e-3, 0.05), (40.0, 0.0, 0.3)]
@@ -39,8 +41,8 @@ FIRST_ORDER_CASES = [(1e3, 1e-4, 0.01), (1.0, 0.1, 1.0), (1e6, 1e-2, 1.0), (0.0,
 def test_first_order_closed_form_equals_stepping(method, k, h, H):
     dynamics = lib.ParticleOnLineFirstOrder(k=k, fx=2.0, fy=-3.0)
     X0 = np.array([0.5, 0.25])
-    fast = lib.advance(dynamics, X0, lib.make_stepper(method), H, h)
-    slow = lib.advance(dynamics, X0, lib.make_stepper(method), H, h, closed_form=False)
+    fast = lib.advance(dynamics, X0, lib.make_method(method), H, h)
+    slow = lib.advance(dynamics, X0, lib.make_method(method), H, h, stepwise=True)
     assert fast.path == "closed_form" and slow.path != "closed_form" and fast.substeps == slow.substeps
     np.testing.assert_allclose(fast.state, slow.state, rtol=RTOL, atol=1e-15)
 
@@ -52,8 +54,8 @@ def test_second_order_closed_form_equals_stepping(method, k, m, c, h, H):
     system = lib.MassSpringSystem(lib.particle_on_line_scene(k=k, m=m, c=c))
     state = lib.SecondOrderState(np.array([0.1, 0.3]), np.array([-0.5, 1.0]))
     dynamics = system.bind((1.5, -2.0))
-    fast = lib.advance(dynamics, state, lib.make_stepper(method), H, h)
-    slow = lib.advance(dynamics, state, lib.make_stepper(method), H, h, closed_form=False)
+    fast = lib.advance(dynamics, state, lib.make_method(method), H, h)
+    slow = lib.advance(dynamics, state, lib.make_method(method), H, h, stepwise=True)
     assert fast.path == "closed_form"
     np.testing.assert_allclose(fast.state.x, slow.state.x, rtol=RTOL, atol=1e-14)
     np.testing.assert_allclose(fast.state.v, slow.state.v, rtol=RTOL, atol=1e-14)
@@ -62,7 +64,7 @@ def test_second_order_closed_form_equals_stepping(method, k, m, c, h, H):
 def test_a_thousand_substeps_in_closed_form_match_stepping():
     dynamics = lib.ParticleOnLineFirstOrder(k=1e3, fy=10.0)
     fast = lib.advance(dynamics, np.array([0.0, 1.0]), lib.LinearizedImplicitEuler(), 1.0, 1e-3)
-    slow = lib.advance(dynamics, np.array([0.0, 1.0]), lib.LinearizedImplicitEuler(), 1.0, 1e-3, closed_form=False)
+    slow = lib.advance(dynamics, np.array([0.0, 1.0]), lib.LinearizedImplicitEuler(), 1.0, 1e-3, stepwise=True)
     assert fast.substeps == 1000
     np.testing.assert_allclose(fast.state, slow.state, rtol=RTOL)
 
@@ -82,7 +84,7 @@ def test_a_slanted_penalty_line_couples_the_axes_into_the_matrix_power():
     system = lib.MassSpringSystem(scene)
     state = system.initial_state([[0.0, 1.0]])
     fast = lib.advance(system.bind((0.0, 1.0)), state, lib.LinearizedImplicitEuler(), 0.1, 0.01)
-    slow = lib.advance(system.bind((0.0, 1.0)), state, lib.LinearizedImplicitEuler(), 0.1, 0.01, closed_form=False)
+    slow = lib.advance(system.bind((0.0, 1.0)), state, lib.LinearizedImplicitEuler(), 0.1, 0.01, stepwise=True)
     assert (fast.path, slow.path) == ("lti_power", "dense")
     np.testing.assert_allclose(fast.state.x, slow.state.x, rtol=1e-12, atol=1e-14)
 
@@ -102,8 +104,8 @@ def small_linear_chain(n=6):
 def test_small_linear_coupled_scene_takes_the_matrix_power_and_equals_stepping(method):
     system, state = small_linear_chain()
     dynamics = system.bind((0.4, -0.2, 1.0))
-    fast = lib.advance(dynamics, state, lib.make_stepper(method), 0.05, 1e-3)
-    slow = lib.advance(dynamics, state, lib.make_stepper(method), 0.05, 1e-3, closed_form=False)
+    fast = lib.advance(dynamics, state, lib.make_method(method), 0.05, 1e-3)
+    slow = lib.advance(dynamics, state, lib.make_method(method), 0.05, 1e-3, stepwise=True)
     assert fast.path == "lti_power" and fast.substeps == 50
     np.testing.assert_allclose(fast.state.x, slow.state.x, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(fast.state.v, slow.state.v, rtol=1e-10, atol=1e-11)
@@ -113,10 +115,10 @@ def test_matrix_power_is_reused_for_a_new_input():
     system, state = small_linear_chain()
     stepper = lib.LinearizedImplicitEuler()
     lib.advance(system.bind((0.0, 0.0, 0.0)), state, stepper, 0.05, 1e-3)
-    assert len(system.affine_powers) == 1
+    assert len(solve_cache(system).affine_powers) == 1
     fast = lib.advance(system.bind((1.0, 2.0, 3.0)), state, stepper, 0.05, 1e-3)
-    slow = lib.advance(system.bind((1.0, 2.0, 3.0)), state, stepper, 0.05, 1e-3, closed_form=False)
-    assert len(system.affine_powers) == 1
+    slow = lib.advance(system.bind((1.0, 2.0, 3.0)), state, stepper, 0.05, 1e-3, stepwise=True)
+    assert len(solve_cache(system).affine_powers) == 1
     np.testing.assert_allclose(fast.state.x, slow.state.x, rtol=1e-10, atol=1e-12)
 
 

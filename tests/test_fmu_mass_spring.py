@@ -168,17 +168,20 @@ def library_chain_states(n, sizes, *, h, drag, method, tolerance=0.0):
     setup = lib.load_scene(f"chain:{n}")
     system = lib.MassSpringSystem(setup.scene)
     state = system.initial_state(setup.positions, setup.velocities)
-    stepper = lib.make_stepper(method, solver=lib.AutoSolver())
-    zs, hint = [], 0.0
+    solver, proposal = lib.AutoSolver(), lib.StepProposal()
+    zs = []
     for size in sizes:
-        result = lib.advance(system.bind(drag), state, stepper, size, h, tolerance=tolerance, first_step=hint)
-        state, hint = result.state, result.next_step
+        result = lib.advance(system.bind(drag), state, lib.make_method(method), size, h, solver=solver,
+                             tolerance=tolerance, proposal=proposal)
+        state, proposal = result.state, result.proposal
         zs.append(state.x[3 * setup.scene.handle + 2])
     return zs
 
 
 @pytest.mark.parametrize("method, tolerance", [("trapezoidal", 0.0), ("sdirk2", 0.0), ("bdf2", 0.0),
-                                               ("sdirk2", 1e-6), ("implicit_euler", 1e-5)])
+                                               ("sdirk2", 1e-6), ("implicit_euler", 1e-5),
+                                               ("extrapolated_euler", 0.0), ("extrapolated_euler", 1e-7),
+                                               ("rosenbrock", 0.0), ("rosenbrock", 1e-7)])
 def test_fmu_chain_equals_the_library_for_the_stiff_methods(mass_spring_unzipped, method, tolerance):
     sizes = [0.01, 0.02, 0.005, 0.01]
     fmu = Driven(mass_spring_unzipped, start_values=dict(scene="chain:12", h=2e-3, fx=0.3, fz=-1.0,

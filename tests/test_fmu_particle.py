@@ -152,7 +152,7 @@ def test_second_order_form_converges_with_each_methods_order(particle_fmu, metho
 # -- the FMU computes what the library computes -----------------------------
 def library_run(*, order, method, k, h, m=1.0, c=0.0, start=(0.1, 0.5, 0.2, -0.3), force=(2.0, 30.0),
                 t_end=0.5, interval=0.05, tolerance=0.0):
-    stepper = lib.make_stepper(method)
+    stepper = lib.make_method(method)
     if order == 1:
         dynamics, state = lib.ParticleOnLineFirstOrder(k=k, fx=force[0], fy=force[1]), np.array(start[:2])
     else:
@@ -201,7 +201,7 @@ def test_order_one_velocity_outputs_are_the_rate_f_of_x(particle_fmu):
 # -- tunable parameters and communication steps, by hand --------------------
 def one_step_library(state, *, k, h, method, H, force=(0.0, 0.0)):
     dynamics = lib.ParticleOnLineFirstOrder(k=k, fx=force[0], fy=force[1])
-    return lib.advance(dynamics, state, lib.make_stepper(method), H, h).state
+    return lib.advance(dynamics, state, lib.make_method(method), H, h).state
 
 
 @pytest.mark.parametrize("name, value", [("k", 5e4), ("h", 1e-4), ("method", "explicit_euler")])

@@ -23,7 +23,7 @@ def solo_particle(params, sizes):
     state = lib.SecondOrderState(np.array([0.0, params["y0"]]), np.zeros(2))
     ys = []
     for size in sizes:
-        state = lib.advance(system.bind((params["fx"], 0.0)), state, lib.make_stepper(params["method"]), size, params["h"]).state
+        state = lib.advance(system.bind((params["fx"], 0.0)), state, lib.make_method(params["method"]), size, params["h"]).state
         ys.append(state.x[1])
     return ys
 

@@ -11,6 +11,7 @@ import scipy.sparse.linalg as spla
 
 import integrator as lib
 from integrator.scenes import SceneError, chain, cloth, load_scene, max_strain, scene_from_dict, with_spring_stiffness
+from integrator.planner import solve_cache
 
 
 @pytest.mark.parametrize("width", [2, 3, 7])
@@ -142,7 +143,7 @@ def test_linear_scene_factorizes_once_and_matches_a_fresh_sparse_solve():
     state = system.initial_state(setup.positions)
     dynamics, h = system.bind((1.0, 0.0, 0.5)), 1e-2
     result = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(), 5 * h, h)
-    assert result.path == "factorized_once" and len(system._factorizations) == 1
+    assert result.path == "factorized_once" and len(solve_cache(system).factorizations) == 1
     # the same five steps solved from scratch with scipy
     x, v = state.x, state.v
     free = system.free_dofs
@@ -169,41 +170,42 @@ def test_auto_solver_uses_cg_on_large_cloth_and_matches_the_direct_path():
     system = lib.MassSpringSystem(setup.scene)
     state = system.initial_state(setup.positions)
     dynamics, h = system.bind((0.0, 0.0, 1.0)), 1 / 60
-    auto = lib.LinearizedImplicitEuler(lib.linear_solvers.AutoSolver(rtol=1e-12))
-    direct = lib.LinearizedImplicitEuler(lib.DirectSolver())
+    auto, direct, method = lib.AutoSolver(rtol=1e-12), lib.DirectSolver(), lib.LinearizedImplicitEuler()
     a = d = state
     for _ in range(3):
-        result = lib.advance(dynamics, a, auto, h, h)
+        result = lib.advance(dynamics, a, method, h, h, solver=auto)
         assert result.path == "cg"
         a = result.state
-        d = lib.advance(dynamics, d, direct, h, h).state
+        d = lib.advance(dynamics, d, method, h, h, solver=direct).state
     # CG to rtol 1e-12 on a matrix of condition ~1e4: positions agree to 1e-9 m
     np.testing.assert_allclose(a.x, d.x, rtol=0, atol=1e-9)
 
 
 def test_auto_solver_falls_back_to_lu_when_cg_fails():
     n = 1500
-    # symmetric but indefinite: CG is not applicable, the direct fallback solves it
-    A = sp.diags([np.ones(n - 1), np.where(np.arange(n) % 2, 3.0, -3.0), np.ones(n - 1)], [-1, 0, 1], format="csr")
+    # symmetric but indefinite, and too wide a band for banded LU: the auto policy tries CG,
+    # which is not applicable, and the direct fallback solves it
+    A = sp.diags([0.5 * np.ones(n - 200), np.ones(n - 1), np.where(np.arange(n) % 2, 3.0, -3.0), np.ones(n - 1),
+                  0.5 * np.ones(n - 200)], [-200, -1, 0, 1, 200], format="csr")
     x_true = np.linspace(-1, 1, n)
-    result = lib.linear_solvers.AutoSolver().solve(A, A @ x_true)
+    result = lib.AutoSolver().solve(A, A @ x_true)
     assert result.converged and result.method == "cg_then_sparse_lu"
     np.testing.assert_allclose(result.x, x_true, rtol=1e-10, atol=1e-12)
 
 
 def test_auto_solver_solves_small_systems_directly():
     A = sp.identity(10, format="csr") * 2.0
-    assert lib.linear_solvers.AutoSolver().solve(A, np.ones(10)).method == "dense"
+    assert lib.AutoSolver().solve(A, np.ones(10)).method == "dense"
 
 
 def test_amg_preconditioned_cg_matches_the_direct_solve_on_a_large_cloth():
-    setup = cloth(60)  # 10 794 unknowns: above AutoSolver.AMG_MIN_SIZE
+    setup = cloth(60)  # 10 794 unknowns: above the planner's AMG_MIN_SIZE
     system = lib.MassSpringSystem(setup.scene, definite_jacobian=True)
     dynamics, h = system.bind((0.0, 0.0, 1.0)), 1 / 60
     state = system.initial_state(setup.positions)
     state = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(), h, h).state
-    auto = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(lib.AutoSolver(rtol=1e-12)), h, h)
-    direct = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(lib.DirectSolver()), h, h)
+    auto = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(), h, h, solver=lib.AutoSolver(rtol=1e-12))
+    direct = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(), h, h, solver=lib.DirectSolver())
     assert auto.path == "cg_amg" and auto.linear_iterations < 200
     np.testing.assert_allclose(auto.state.x, direct.state.x, rtol=0, atol=1e-9)
 

@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from integrator import (
-    STEPPERS,
+    METHODS,
     Decay,
     MassSpringSystem,
     NewtonImplicitEuler,
@@ -27,19 +27,19 @@ from integrator import (
     Trapezoidal,
     LinearizedImplicitEuler,
     advance,
-    make_stepper,
+    make_method,
     particle_on_line_scene,
     simulate,
 )
 
 PRODUCT_SWEEP = np.logspace(-3, 8, 23)  # h k (first order) or h w (second order)
-FIRST_ORDER_METHODS = [name for name in STEPPERS if name != "symplectic_euler"]
+FIRST_ORDER_METHODS = [name for name in METHODS if name != "symplectic_euler"]
 
 
 def amplitude_after(stepper, dynamics, state, h, steps, *, rate=1.0):
     """The largest |position| or |velocity| / ``rate`` after ``steps`` steps of ``h`` (inf once non-finite)."""
     try:
-        result = advance(dynamics, state, stepper, steps * h, h, closed_form=False)
+        result = advance(dynamics, state, stepper, steps * h, h, stepwise=True)
     except StepFailure:
         return math.inf
     final = result.state
@@ -51,7 +51,7 @@ def amplitude_after(stepper, dynamics, state, h, steps, *, rate=1.0):
 
 @pytest.mark.parametrize("method", FIRST_ORDER_METHODS)
 def test_first_order_sweep_stays_finite_and_bounded_wherever_the_method_is_stable(method):
-    stepper = make_stepper(method)
+    stepper = make_method(method)
     limit = stepper.stable_step_limit(1, 1.0)  # k = 1, so h = h k
     for hk in PRODUCT_SWEEP:
         amplitude = amplitude_after(stepper, Decay(1.0), np.array([1.0]), hk, 200)
@@ -61,10 +61,10 @@ def test_first_order_sweep_stays_finite_and_bounded_wherever_the_method_is_stabl
             assert amplitude > 1.0, (method, hk, amplitude)  # and where it is not, it grows
 
 
-@pytest.mark.parametrize("method", list(STEPPERS))
+@pytest.mark.parametrize("method", list(METHODS))
 @pytest.mark.parametrize("damping_ratio", [0.0, 0.1])
 def test_second_order_sweep_stays_finite_and_bounded_wherever_the_method_is_stable(method, damping_ratio):
-    stepper = make_stepper(method)
+    stepper = make_method(method)
     w = 1.0
     system = MassSpringSystem(particle_on_line_scene(k=w * w, m=1.0, c=2.0 * damping_ratio * w))
     state = SecondOrderState(np.array([0.0, 1.0]), np.array([0.0, 0.0]))
@@ -92,7 +92,7 @@ def bisect_threshold(unstable, low, high, iterations=20):
 
 @pytest.mark.parametrize("k", [1.0, 1e3, 1e6])
 def test_explicit_euler_blow_up_threshold_found_by_bisection_is_two_over_k(k):
-    stepper = make_stepper("explicit_euler")
+    stepper = make_method("explicit_euler")
 
     def grows(h):
         return amplitude_after(stepper, Decay(k), np.array([1.0]), h, 300) > 1.0
@@ -102,7 +102,7 @@ def test_explicit_euler_blow_up_threshold_found_by_bisection_is_two_over_k(k):
 
 @pytest.mark.parametrize("w", [1.0, 1e3])
 def test_symplectic_euler_is_stable_up_to_h_w_equal_two(w):
-    stepper = make_stepper("symplectic_euler")
+    stepper = make_method("symplectic_euler")
     system = MassSpringSystem(particle_on_line_scene(k=w * w, m=1.0))
     state = SecondOrderState(np.array([0.0, 1.0]), np.array([0.0, 0.0]))
 
@@ -151,7 +151,7 @@ def test_implicit_euler_never_increases_the_energy_of_undamped_linear_springs(se
     scene, x, v, h = setup
     system = MassSpringSystem(scene)
     state = SecondOrderState(x, v)
-    after, _ = LinearizedImplicitEuler().step(system.bind(), state, h)
+    after = LinearizedImplicitEuler().step(system.bind(), state, h).state
     before, new = sum(system.energy(state)), sum(system.energy(after))
     assert new <= before * (1 + 1e-10) + 1e-300
 
@@ -162,7 +162,7 @@ def test_trapezoidal_keeps_the_energy_of_undamped_linear_springs(setup):
     scene, x, v, h = setup
     system = MassSpringSystem(scene)
     state = SecondOrderState(x, v)
-    after, _ = Trapezoidal().step(system.bind(), state, h)
+    after = Trapezoidal().step(system.bind(), state, h).state
     # round-off of a solve whose matrix has condition up to h^2 k / m ~ 1e10
     assert sum(system.energy(after)) == pytest.approx(sum(system.energy(state)), rel=1e-5)
 
@@ -183,7 +183,7 @@ def test_newton_implicit_euler_converges_or_reports_failure_never_a_wrong_state(
     system = MassSpringSystem(scene)
     state = SecondOrderState(x, v)
     try:
-        after, stats = NewtonImplicitEuler().step(system.bind(), state, h)
+        after, stats = NewtonImplicitEuler().step(system.bind(), state, h)[:2]
     except StepFailure as failure:
         assert "did not converge" in failure.message or "linear solve" in failure.message
         return
@@ -231,7 +231,7 @@ def test_long_stiff_run_stays_on_the_exact_discrete_solution(steps):
     stepper = LinearizedImplicitEuler()
     chunk = 1000
     for done in range(0, steps, chunk):
-        X = advance(dynamics, X, stepper, chunk * h, h, closed_form=False).state
+        X = advance(dynamics, X, stepper, chunk * h, h, stepwise=True).state
         n = done + chunk
         y_exact = fy / k + (1.0 - fy / k) * (1.0 + h * k) ** -float(n)
         assert abs(X[1] - y_exact) <= 1e-12 * abs(y_exact)

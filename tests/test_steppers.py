@@ -62,8 +62,8 @@ def test_newton_first_iteration_is_the_linearized_step():
     # so Newton must return it (to round-off) and stop after the check iteration.
     dynamics = ParticleOnLineFirstOrder(k=3e3, fx=1.0, fy=-2.0)
     X0 = np.array([0.1, 0.4])
-    linearized, _ = LinearizedImplicitEuler().step(dynamics, X0, 1e-2)
-    newton, stats = NewtonImplicitEuler().step(dynamics, X0, 1e-2)
+    linearized = LinearizedImplicitEuler().step(dynamics, X0, 1e-2).state
+    newton, stats = NewtonImplicitEuler().step(dynamics, X0, 1e-2)[:2]
     np.testing.assert_allclose(newton, linearized, rtol=1e-14)
     assert stats.newton_iterations == 2
 
@@ -86,7 +86,7 @@ def test_implicit_euler_energy_factor_on_undamped_oscillator_is_one_over_1_plus_
     h = hw / w
     state = SecondOrderState(np.array([0.0, 0.3]), np.array([0.0, -1.0]))
     before = sum(system.energy(state))
-    after_state, _ = stepper().step(system.bind((0.0, 0.0)), state, h)
+    after_state = stepper().step(system.bind((0.0, 0.0)), state, h).state
     np.testing.assert_allclose(sum(system.energy(after_state)) / before, 1.0 / (1.0 + hw**2), rtol=1e-10)
 
 
@@ -94,7 +94,7 @@ def test_explicit_euler_energy_factor_on_undamped_oscillator_is_1_plus_h2w2():
     system = oscillator()
     h = 0.01
     state = SecondOrderState(np.array([0.0, 0.3]), np.array([0.0, -1.0]))
-    after, _ = ExplicitEuler().step(system.bind(), state, h)
+    after = ExplicitEuler().step(system.bind(), state, h).state
     np.testing.assert_allclose(sum(system.energy(after)) / sum(system.energy(state)), 1 + h * h * 400.0, rtol=1e-12)
 
 
@@ -151,7 +151,7 @@ def test_conjugate_gradient_path_matches_the_direct_path():
     system, state = chain(n=30)
     dynamics = system.bind((0.0, 5.0))
     direct = advance(dynamics, state, LinearizedImplicitEuler(), 0.1, 1e-2).state
-    cg = advance(dynamics, state, LinearizedImplicitEuler(ConjugateGradient(rtol=1e-13)), 0.1, 1e-2)
+    cg = advance(dynamics, state, LinearizedImplicitEuler(), 0.1, 1e-2, solver=ConjugateGradient(rtol=1e-13))
     assert cg.linear_iterations > 0
     np.testing.assert_allclose(cg.state.x, direct.x, rtol=1e-9, atol=1e-12)
 
@@ -160,8 +160,8 @@ def test_newton_solves_the_implicit_equations_of_nonlinear_springs():
     system, state = chain(damping=0.5)
     state = SecondOrderState(state.x, np.r_[0.0, 0.0, np.ones(state.v.shape[0] - 2) * 3.0])
     dynamics, h = system.bind((5.0, 2.0)), 1e-2
-    newton, _ = NewtonImplicitEuler(tol=1e-12).step(dynamics, state, h)
-    linearized, _ = LinearizedImplicitEuler().step(dynamics, state, h)
+    newton = NewtonImplicitEuler(tol=1e-12).step(dynamics, state, h).state
+    linearized = LinearizedImplicitEuler().step(dynamics, state, h).state
 
     def residual(s):
         f = dynamics.evaluate(state.x + h * s.v, s.v).f
@@ -211,5 +211,5 @@ def test_implicit_euler_never_increases_energy_of_undamped_linear_springs(case):
     system, x, v, h = case
     state = SecondOrderState(x, v)
     before = sum(system.energy(state))
-    after, _ = LinearizedImplicitEuler().step(system.bind(), state, h)
+    after = LinearizedImplicitEuler().step(system.bind(), state, h).state
     assert sum(system.energy(after)) <= before * (1 + 1e-12) + 1e-300

@@ -1,0 +1,285 @@
+"""Factorizations of the implicit systems' matrices: the mechanics, without the choice.
+
+Which factorization a matrix gets is decided in one place,
+:func:`integrator.planner.plan`; this module only carries it out. Every
+factorization is made once and then solves any number of right-hand sides:
+a Rosenbrock step solves all its stages with one matrix, an extrapolation row
+all its substeps, and a linear scene's constant matrix is factorized once per
+step size for the whole run.
+
+* :class:`DenseLU` -- LAPACK ``getrf``/``getrs``, for small systems;
+* :class:`BandedLU` -- LAPACK ``gbtrf``/``gbtrs`` on the band, for chains and
+  narrow cloth (the band is ``lower + upper + 1`` diagonals wide);
+* :class:`SparseLU` -- SuperLU;
+* :class:`ConjugateGradientSolve` -- preconditioned CG (Jacobi or pyamg's
+  smoothed aggregation, the hierarchy built once per matrix), with a
+  SuperLU fallback when CG does not converge.
+
+Each solve returns a :class:`LinearSolveResult`. The first solve with a new
+factorization checks the *true* relative residual ``|b - A x| / |b|``: a
+singular or badly conditioned matrix is reported there, as a flag and never
+as a silently wrong answer; later solves with the same factors check that
+the answer is finite (the residual of a backward-stable solve with good
+factors stays at round-off, and recomputing it would cost as much as the
+solve). CG's residual is recomputed at every solve: its own recursive
+residual can drift from the true one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.linalg import lapack
+
+#: Relative residual above which a direct solve is reported as failed
+#: (a singular or badly conditioned matrix; round-off alone stays far below).
+DIRECT_RESIDUAL_LIMIT = 1e-8
+
+
+@dataclass(frozen=True)
+class LinearSolveResult:
+    """Outcome of one linear solve.
+
+    Attributes
+    ----------
+    x : ndarray, shape (n,)
+        The solution (meaningless when ``converged`` is false).
+    converged : bool
+        Whether the solve met its tolerance.
+    iterations : int
+        Iterations taken (0 for direct solves).
+    residual : float
+        True relative residual ``|b - A x|_2 / |b|_2`` when it was computed,
+        0 otherwise (later solves with checked factors).
+    method : str
+        Which path ran (a :class:`~integrator.planner.SolvePath` value).
+    """
+
+    x: np.ndarray
+    converged: bool
+    iterations: int
+    residual: float
+    method: str
+
+    def describe(self) -> str:
+        return (
+            f"{self.method} solve {'converged' if self.converged else 'did not converge'}: "
+            f"{self.iterations} iterations, relative residual {self.residual:.3e}"
+        )
+
+
+def relative_residual(A, x: np.ndarray, b: np.ndarray) -> float:
+    """Return ``|b - A x|_2 / |b|_2``, or ``|A x|_2`` when ``b`` is zero."""
+    r = b - A @ x
+    b_norm = np.linalg.norm(b)
+    r_norm = np.linalg.norm(r)
+    if not np.isfinite(r_norm):
+        return float("inf")
+    return float(r_norm / b_norm) if b_norm > 0 else float(r_norm)
+
+
+def _failed(n: int, method: str) -> LinearSolveResult:
+    return LinearSolveResult(np.full(n, np.nan), False, 0, float("inf"), method)
+
+
+class _Direct:
+    """Shared solve logic of the direct factorizations: residual check on the first solve."""
+
+    method = ""
+
+    def __init__(self, matrix, n: int, singular: bool):
+        self.matrix, self.n, self.singular = matrix, n, singular
+        self._checked = False
+
+    def _substitute(self, b: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def solve(self, b: np.ndarray) -> LinearSolveResult:
+        if self.singular:
+            return _failed(self.n, self.method)
+        x = self._substitute(b)
+        if not np.all(np.isfinite(x)):
+            return LinearSolveResult(x, False, 0, float("inf"), self.method)
+        if self._checked:
+            return LinearSolveResult(x, True, 0, 0.0, self.method)
+        residual = relative_residual(self.matrix, x, b)
+        converged = residual <= DIRECT_RESIDUAL_LIMIT
+        # An ill-conditioned matrix fails here and every later solve would too: remember it.
+        self._checked, self.singular = converged, not converged
+        return LinearSolveResult(x, converged, 0, residual, self.method)
+
+
+class DenseLU(_Direct):
+    """LU with partial pivoting of a dense matrix (LAPACK ``dgetrf``)."""
+
+    method = "dense"
+
+    def __init__(self, matrix: np.ndarray):
+        dense = np.array(matrix, dtype=float, order="F")
+        self.lu, self.pivots, info = lapack.dgetrf(dense)
+        super().__init__(dense, dense.shape[0], info != 0)
+
+    def _substitute(self, b):
+        x, _ = lapack.dgetrs(self.lu, self.pivots, b)
+        return x
+
+
+class BandedLU(_Direct):
+    """LU with partial pivoting of a band matrix (LAPACK ``dgbtrf``).
+
+    Parameters
+    ----------
+    bands : ndarray, shape (2 lower + upper + 1, n)
+        LAPACK's factorization storage: row ``lower + upper + i - j`` of
+        column ``j`` holds ``A[i, j]``, the first ``lower`` rows are room for
+        the fill-in of pivoting (see :class:`BandLayout`).
+    matrix : the same matrix in a form with ``@`` (for the residual check)
+    """
+
+    method = "banded"
+
+    def __init__(self, bands: np.ndarray, lower: int, upper: int, matrix):
+        self.lower, self.upper = lower, upper
+        self.lu, self.pivots, info = lapack.dgbtrf(bands, lower, upper, overwrite_ab=1)
+        super().__init__(matrix, bands.shape[1], info != 0)
+
+    def _substitute(self, b):
+        x, _ = lapack.dgbtrs(self.lu, self.lower, self.upper, b, self.pivots)
+        return x
+
+
+class SparseLU(_Direct):
+    """SuperLU factors of a sparse matrix."""
+
+    method = "sparse_lu"
+
+    def __init__(self, matrix):
+        csc = sp.csc_matrix(matrix)
+        try:
+            self.factors = spla.splu(csc)
+            singular = False
+        except RuntimeError:  # SuperLU: "Factor is exactly singular"
+            self.factors, singular = None, True
+        super().__init__(csc, csc.shape[0], singular)
+
+    def _substitute(self, b):
+        return self.factors.solve(b)
+
+
+class BandLayout:
+    """Where each stored entry of a fixed CSR structure goes in LAPACK's band storage.
+
+    Computed once per sparsity pattern, so a step turns the matrix values
+    into the band with one indexed store instead of a sparse-to-dense
+    conversion.
+    """
+
+    def __init__(self, indptr: np.ndarray, indices: np.ndarray, n: int):
+        rows = np.repeat(np.arange(n), np.diff(indptr))
+        offsets = rows - indices  # > 0 below the diagonal
+        self.n = n
+        self.lower = max(int(offsets.max()), 0) if offsets.size else 0
+        self.upper = max(int(-offsets.min()), 0) if offsets.size else 0
+        self.rows = 2 * self.lower + self.upper + 1
+        # LAPACK reads the band column by column (Fortran order): entry (i, j)
+        # sits at row lower + upper + i - j of column j.
+        self.flat_index = indices * self.rows + (self.lower + self.upper + offsets)
+
+    @property
+    def width(self) -> int:
+        """Diagonals in the band, ``lower + upper + 1``."""
+        return self.lower + self.upper + 1
+
+    def bands(self, values: np.ndarray) -> np.ndarray:
+        """The band storage (with fill-in room) of the matrix with these CSR values, Fortran-ordered."""
+        bands = np.zeros((self.rows, self.n), order="F")
+        bands.T.reshape(-1)[self.flat_index] = values  # .T of a Fortran array is C-contiguous: a view
+        return bands
+
+
+def band_layout_of(matrix) -> BandLayout | None:
+    """The band layout of a CSR matrix in canonical form (sorted, no duplicates), else None."""
+    if not sp.issparse(matrix) or matrix.format != "csr":
+        return None
+    if not matrix.has_canonical_format:
+        matrix.sum_duplicates()
+    return BandLayout(matrix.indptr, matrix.indices, matrix.shape[0])
+
+
+class ConjugateGradientSolve:
+    """Preconditioned conjugate gradients on one matrix, with an optional SuperLU fallback.
+
+    The Jacobi diagonal or the multigrid hierarchy is built once, when the
+    matrix is, and serves every solve with it (the stages of a step, the
+    substeps of an extrapolation row): rebuilt from the next step's matrix,
+    not reused across steps, where a stale hierarchy measured 5x the
+    iterations. ``warm_start(b)`` gives an initial guess or None.
+
+    Valid for symmetric positive definite matrices, which the Baraff-Witkin
+    system ``M - h df/dv - h^2 df/dx`` is for springs under tension with
+    symmetric damping (and always with the definite spring Jacobian). On
+    other matrices CG may fail; the failure is reported through the flag and
+    the true residual, or, with ``fallback``, the solve is finished by SuperLU
+    and the result says so (``<method>_then_sparse_lu``).
+    """
+
+    def __init__(self, matrix, *, rtol: float, maxiter: int, multigrid: bool, fallback: bool, warm_start=None):
+        self.matrix = sp.csr_matrix(matrix)
+        self.n = self.matrix.shape[0]
+        self.rtol, self.maxiter, self.fallback = rtol, maxiter, fallback
+        self.method = "cg_amg" if multigrid else "cg"
+        self.warm_start = warm_start
+        diagonal = self.matrix.diagonal()
+        # Jacobi needs a positive diagonal; an SPD matrix always has one.
+        self.definite_diagonal = bool(np.all(diagonal > 0) and np.all(np.isfinite(diagonal)))
+        self.preconditioner = None
+        if self.definite_diagonal:
+            self.preconditioner = _multigrid(self.matrix) if multigrid else sp.diags(1.0 / diagonal)
+        self._lu = None
+
+    def solve(self, b: np.ndarray) -> LinearSolveResult:
+        result = self._cg(b)
+        if result.converged or not self.fallback:
+            return result
+        if self._lu is None:
+            self._lu = SparseLU(self.matrix)
+        direct = self._lu.solve(b)
+        return LinearSolveResult(direct.x, direct.converged, result.iterations, direct.residual,
+                                 f"{self.method}_then_sparse_lu")
+
+    def _cg(self, b: np.ndarray) -> LinearSolveResult:
+        if not self.definite_diagonal:
+            return _failed(self.n, self.method)
+        x0 = self.warm_start(self.matrix, b) if self.warm_start is not None else None
+        iterations = 0
+
+        def count(_xk):
+            nonlocal iterations
+            iterations += 1
+
+        x, info = spla.cg(self.matrix, b, x0=x0, rtol=self.rtol, atol=0.0, maxiter=self.maxiter,
+                          M=self.preconditioner, callback=count)
+        residual = relative_residual(self.matrix, x, b)
+        # A little slack over rtol: the recursive residual CG stops on and the
+        # true residual differ by round-off.
+        converged = bool(info == 0 and np.all(np.isfinite(x)) and residual <= 10 * self.rtol)
+        return LinearSolveResult(x, converged, iterations, residual, self.method)
+
+
+def _multigrid(matrix):
+    """pyamg's smoothed aggregation as a V-cycle preconditioner, the three translations as near-null space.
+
+    The translations are the near-null space of a 3-D particle system's
+    stiffness (when ``n`` is a multiple of 3); without them the coarse
+    levels cannot represent rigid motions and the iteration count grows.
+    """
+    import pyamg  # only large scenes need it, and it takes 0.3 s to import
+
+    n = matrix.shape[0]
+    near_null = np.kron(np.ones((n // 3, 1)), np.eye(3)) if n % 3 == 0 else None
+    hierarchy = pyamg.smoothed_aggregation_solver(matrix, B=near_null, strength=("symmetric", {"theta": 0.0}),
+                                                  max_coarse=500)
+    return hierarchy.aspreconditioner(cycle="V")

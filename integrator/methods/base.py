@@ -1,0 +1,138 @@
+"""What an integration method is: the contract, the step result, and the linear-map helpers.
+
+Contract of a method (what a subclass states and implements):
+
+1. Class attributes: ``name`` (the FMUs' ``method`` value), ``order`` (global
+   order of accuracy), ``error_order`` (order of the companion solution its
+   embedded error estimate compares with; ``None``: no estimate, so it cannot
+   step adaptively), ``stability`` (one line), ``a_stable`` and ``l_stable``,
+   ``explicit`` (no linear solve), ``history`` (a step needs the previous
+   step of the same interval through ``memory``: multistep methods),
+   ``systems`` (the system orders it integrates: 1 for ``X' = f(X)``, 2 for
+   ``M x'' = f(x, v)``).
+2. ``step(dynamics, state, h, memory=None, *, solver=None, error_norm=None)
+   -> StepResult``. It never modifies ``state``; a failure raises
+   :class:`~integrator.errors.StepFailure`. ``memory`` is what the previous
+   step returned (``None`` at an interval's start); ``solver`` the
+   linear-solver policy for :mod:`integrator.planner`; with an ``error_norm``
+   (adaptive stepping) the result's ``error`` is the scaled error norm of its
+   embedded estimate (at most 1: acceptable).
+3. One-step methods whose effect on a linear problem is known give
+   ``linear_increment(h, A)``: on ``y' = A y + w`` (``A`` constant, shape
+   ``(d, d)``) one step is ``y1 = y0 + linear_increment(h, A) @ (A y0 + w)``.
+   The closed form and the stability function are derived from it
+   (``linear_map_available`` says whether it exists).
+4. ``stable_step_limit(order, rate, damping_ratio)``: the largest stable step
+   on the linear test problem (``inf`` for unconditionally stable methods).
+5. ``controller``: the step-size controller of an adaptive method
+   (:class:`~integrator.control.PIController` from ``error_order`` unless the
+   method brings its own).
+
+Methods are configuration (they hold no state between steps: what a step
+passes on travels in ``memory``), compare equal when their type and
+parameters are equal, and can be cache keys.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+
+from ..control import PIController
+from ..errors import StepFailure
+
+
+class StepStats(NamedTuple):
+    """Work done by one step, and the linear-solve path it took (a :class:`~integrator.planner.SolvePath` value).
+
+    ``rejected`` counts pieces of the step the method redid smaller on its
+    own (the extrapolated Euler splits a macro step that diverges).
+    """
+
+    linear_iterations: int = 0
+    newton_iterations: int = 0
+    solver: str = "explicit"
+    rejected: int = 0
+
+
+class StepResult(NamedTuple):
+    """What :meth:`Method.step` returns.
+
+    ``error`` is the scaled error norm when an ``error_norm`` was given
+    (``None`` otherwise); ``memory`` is what the next step of the same
+    interval needs (``None``: nothing).
+    """
+
+    state: object
+    stats: StepStats
+    error: float | None = None
+    memory: object = None
+
+
+class Method:
+    """Base class of the integration methods; see the module docstring for the contract."""
+
+    name: str = ""
+    order: int = 0
+    error_order: int | None = None
+    stability: str = ""
+    a_stable: bool = True
+    l_stable: bool = False
+    explicit: bool = False
+    history: bool = False
+    systems: tuple[int, ...] = (1, 2)
+    linear_map_available: bool = True
+
+    # -- the contract ----------------------------------------------------------
+    def step(self, dynamics, state, h: float, memory=None, *, solver=None, error_norm=None) -> StepResult:
+        raise NotImplementedError  # pragma: no cover - abstract
+
+    def linear_increment(self, h: float, A: np.ndarray) -> np.ndarray:
+        raise NotImplementedError  # pragma: no cover - abstract
+
+    def stable_step_limit(self, order: int, rate: float, damping_ratio: float = 0.0) -> float:
+        return math.inf
+
+    @property
+    def adaptive(self) -> bool:
+        """Whether the method has an embedded error estimate, and so can step adaptively."""
+        return self.error_order is not None
+
+    @property
+    def controller(self):
+        return PIController(self.error_order)
+
+    # -- derived -------------------------------------------------------------------
+    def stability_function(self, z: complex) -> complex:
+        """``R(z)`` of one step on ``y' = lambda y``, ``z = h lambda``: derived from :meth:`linear_increment`."""
+        A = np.array([[z]], dtype=complex)
+        return complex(1.0 + self.linear_increment(1.0, A)[0, 0] * z)
+
+    def check_system(self, dynamics) -> None:
+        if dynamics.order not in self.systems:
+            kind = "second-order systems (order = 2)" if self.systems == (2,) else "first-order systems (order = 1)"
+            raise StepFailure(f"method {self.name!r} is only defined for {kind}.")
+
+    # -- configuration semantics -----------------------------------------------------
+    def parameters(self) -> tuple:
+        """The configuration that distinguishes two instances (none by default)."""
+        return ()
+
+    def __eq__(self, other) -> bool:
+        return type(self) is type(other) and self.parameters() == other.parameters()
+
+    def __hash__(self) -> int:
+        return hash((type(self).__name__, self.parameters()))
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({', '.join(map(repr, self.parameters()))})"
+
+
+def free_acceleration(dynamics, f: np.ndarray) -> np.ndarray:
+    """``M^-1 f`` with zero acceleration on pinned dofs."""
+    acceleration = np.zeros_like(f)
+    free = dynamics.free_dofs
+    acceleration[free] = f[free] / dynamics.mass_per_dof[free]
+    return acceleration

@@ -1,0 +1,142 @@
+"""Rosenbrock (linearly implicit Runge-Kutta) methods: one class over the core, methods as tableaus.
+
+A method is a :class:`RosenbrockTableau` in Hairer and Wanner's transformed
+form (Solving ODEs II, IV.7, eq. 7.25-7.27), which needs no products with
+the Jacobian: with ``tau = gamma h`` and the Jacobian ``J`` of the step's
+start, stage ``i`` solves
+
+    (I - tau J) U_i = tau (f(Y_i) + sum_{j<i} (c_ij / h) U_j),   Y_i = y0 + sum_{j<i} a_ij U_j,
+
+and ``y1 = y0 + sum_i m_i U_i``; the error estimate is ``sum_i e_i U_i``. All
+stages share one matrix: one factorization per step
+(:mod:`integrator.linear_implicit`). The autonomous form suffices here: the
+input is held over a communication step.
+
+Baraff's linearized implicit Euler is the one-stage member (``gamma = 1``,
+``m = 1``). Stages after the first ``len(m)`` feed only the error estimate
+and are computed only when one is asked for; with ``filter_error`` the
+estimate is passed through ``(I - tau J)^-1`` once more (Shampine's filter,
+as in RADAU5), which keeps it bounded on very stiff components that the
+method damps correctly.
+
+On a linear problem ``y' = A y + w`` every stage is a matrix function of
+``h A`` applied to ``A y0 + w``, so :meth:`RosenbrockMethod.linear_increment`
+follows from the tableau alone, and with it the stability function and the
+closed forms.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..linear_implicit import linearize
+from .base import Method, StepResult, StepStats
+
+
+@dataclass(frozen=True)
+class RosenbrockTableau:
+    """Coefficients of a Rosenbrock method in transformed form.
+
+    Attributes
+    ----------
+    gamma : float
+        The diagonal: every stage solves with ``I - gamma h J``.
+    a, c : tuple of tuples
+        Row ``i`` holds ``a_ij`` / ``c_ij`` for ``j < i`` (row 0 is empty).
+    m : tuple
+        Weights of the solution over the first ``len(m)`` stages.
+    e : tuple or None
+        Weights of the error estimate over all stages (``None``: no estimate).
+    new_rate : tuple of bool or None
+        Whether stage ``i`` evaluates ``f(Y_i)``; ``False`` reuses stage ``i - 1``'s
+        (``None``: every stage after the first does).
+    filter_error : bool
+        Pass the estimate through ``(I - gamma h J)^-1`` once more.
+    """
+
+    gamma: float
+    a: tuple
+    c: tuple
+    m: tuple
+    e: tuple | None = None
+    new_rate: tuple | None = None
+    filter_error: bool = False
+
+    @property
+    def stages(self) -> int:
+        return len(self.a)
+
+    @property
+    def solution_stages(self) -> int:
+        return len(self.m)
+
+    def evaluates_rate(self, i: int) -> bool:
+        return i > 0 and (self.new_rate is None or self.new_rate[i])
+
+
+class RosenbrockMethod(Method):
+    """A Rosenbrock method given by its class attribute ``tableau`` (and ``order``, ``error_order``, ...)."""
+
+    tableau: RosenbrockTableau
+
+    def step(self, dynamics, state, h, memory=None, *, solver=None, error_norm=None) -> StepResult:
+        self.check_system(dynamics)
+        t = self.tableau
+        lin = linearize(dynamics, state, solver)
+        tau = t.gamma * h
+        y0 = lin.y0
+        with_error = error_norm is not None and t.e is not None
+        stages = t.stages if with_error else t.solution_stages
+        U = []
+        rate = lin.rate0
+        for i in range(stages):
+            if t.evaluates_rate(i):
+                rate = lin.rate(_combine(y0, t.a[i], U))
+            coupling = _combine(None, t.c[i], U, scale=1.0 / h)
+            rhs = rate if coupling is None else rate + lin.weight(coupling)
+            U.append(lin.solve(tau * rhs, tau))
+        y1 = _combine(y0, t.m, U)
+        error = None
+        if with_error:
+            estimate = _combine(None, t.e, U)
+            if t.filter_error:
+                estimate = lin.solve(lin.weight(estimate), tau)
+            error = error_norm(estimate, y0, y1)
+        return StepResult(lin.unpack(y1), StepStats(lin.linear_iterations, 0, lin.path.value), error)
+
+    def linear_increment(self, h, A):
+        """``Psi`` with ``y1 = y0 + Psi (A y0 + w)`` on ``y' = A y + w``, stage by stage from the tableau.
+
+        Stage ``i`` is ``U_i = Ubar_i (A y0 + w)`` with
+        ``(I / (gamma h) - A) Ubar_i = R_i + sum_j (c_ij / h) Ubar_j``, where the
+        rate part ``R_i = I + A sum_j a_ij Ubar_j`` (or stage ``i - 1``'s when the
+        stage reuses its rate); ``Psi = sum_i m_i Ubar_i``.
+        """
+        t = self.tableau
+        A = np.asarray(A)
+        d = A.shape[0]
+        identity = np.eye(d, dtype=A.dtype)
+        matrix = identity / (t.gamma * h) - A
+        stages, rate = [], identity
+        for i in range(t.solution_stages):
+            if t.evaluates_rate(i):
+                combined = _combine(None, t.a[i], stages)
+                rate = identity if combined is None else identity + A @ combined
+            coupling = _combine(None, t.c[i], stages, scale=1.0 / h)
+            stages.append(np.linalg.solve(matrix, rate if coupling is None else rate + coupling))
+        return _combine(None, t.m, stages)
+
+    def parameters(self):
+        return ()
+
+
+def _combine(base, weights, vectors, *, scale: float = 1.0):
+    """``base + scale * sum_j weights[j] vectors[j]`` over the nonzero weights (``None`` when empty and no base)."""
+    total = base
+    for weight, vector in zip(weights, vectors):
+        if weight:
+            term = (scale * weight) * vector
+            total = term if total is None else total + term
+    return total

@@ -1,0 +1,408 @@
+"""One planner for the solve path: each scene pays only for what it needs.
+
+:func:`plan` is the one place that chooses how an interval is advanced and
+how its linear systems are solved; it returns a :class:`SolvePath`, whose
+values are the strings the FMUs report in ``solver_path``. The thresholds
+sit here, each with the measurement that chose it. The planner also owns the
+caches those paths use (:class:`SolveCache`, one per system, dropped with
+the system: a new scene or parameter makes a new system, the one place
+derived data are invalidated).
+
+The linear-solver *policies* a caller may pass (:class:`DirectSolver`,
+:class:`ConjugateGradient`, :class:`AutoSolver`, the default) are options
+for the planner, not solvers with their own choices: the factorizations
+themselves are in :mod:`integrator.linear_algebra`.
+"""
+
+from __future__ import annotations
+
+import enum
+import weakref
+
+import numpy as np
+import scipy.sparse as sp
+
+from .linear_algebra import (
+    BandedLU,
+    BandLayout,
+    ConjugateGradientSolve,
+    DenseLU,
+    LinearSolveResult,
+    SparseLU,
+    band_layout_of,
+)
+
+
+class SolvePath(str, enum.Enum):
+    """How an interval was advanced, or how its linear systems were solved (``solver_path``)."""
+
+    #: decoupled linear dynamics: all substeps as one affine map per dof (Python floats)
+    CLOSED_FORM = "closed_form"
+    #: a small coupled linear scene: the method's affine one-step map raised to the n-th power
+    LTI_POWER = "lti_power"
+    #: no linear solve (explicit methods)
+    EXPLICIT = "explicit"
+    #: the right-hand side was exactly zero (at rest in equilibrium): nothing solved
+    AT_REST = "at_rest"
+    DENSE = "dense"
+    BANDED = "banded"
+    SPARSE_LU = "sparse_lu"
+    #: a linear scene's constant matrix, factorized once per step size and reused
+    FACTORIZED_ONCE = "factorized_once"
+    CG = "cg"
+    CG_AMG = "cg_amg"
+    CG_THEN_SPARSE_LU = "cg_then_sparse_lu"
+    CG_AMG_THEN_SPARSE_LU = "cg_amg_then_sparse_lu"
+
+    def __str__(self) -> str:
+        return self.value
+
+    __format__ = str.__format__
+
+
+# -- thresholds -------------------------------------------------------------------
+
+#: Decoupled scenes with at most this many dofs take the closed form (a Python
+#: loop per dof: cheaper than numpy below this size).
+CLOSED_FORM_MAX_DOFS = 8
+#: Coupled linear scenes up to this many dofs advance by a dense matrix power;
+#: the augmented matrix has 2 ndof + 1 + dim rows, squared log2(n) times.
+LTI_MAX_DOFS = 64
+#: Up to this many dofs they do so when a communication step has at least
+#: LTI_MIN_SUBSTEPS substeps, from the second interval with the same (step,
+#: substeps): building the power (2 ndof + 1 + dim probing steps and about
+#: 2 log2(n) dense products) then costs a few communication steps of
+#: stepping, and every later one a single matrix-vector product instead of n
+#: factorized solves (benchmarks/lti_power.py: 880x-7500x at 66-384 dofs).
+LTI_LARGE_MAX_DOFS = 384
+LTI_MIN_SUBSTEPS = 32
+#: Powered maps kept per system: (2 ndof + 4)^2 doubles each (4.8 MB at 384 dofs).
+LTI_CACHE_ENTRIES = 32
+#: Systems with at most this many unknowns are solved densely: LAPACK's dense
+#: LU is then cheaper than building a band or SuperLU's data structures.
+DENSE_SIZE_LIMIT = 64
+#: Matrices whose band (lower + upper + 1 diagonals) is at most this wide are
+#: solved by banded LU: measured 2.7x faster than SuperLU on chain:50 (band 11,
+#: 147 unknowns: 0.13 against 0.36 ms) and cloth:6 (band 77, 102 unknowns), and
+#: slower from cloth:20 (band 245) on. A chain's band stays 11 at any length,
+#: so long chains stay banded (and exact) instead of going to CG.
+BANDED_WIDTH_LIMIT = 96
+#: Wider systems with more unknowns than this are solved by CG first (auto policy) ...
+CG_MIN_SIZE = 1000
+#: ... and from this size on with a multigrid preconditioner. Measured on the
+#: stiff cloth (h = 1/60, rtol = 1e-8, definite spring Jacobian): at 3 000
+#: unknowns Jacobi-CG took 35-45 ms against 110 ms for SuperLU and beat pyamg's
+#: smoothed aggregation (setup 23 ms, then 44 iterations of 1.7 ms); Jacobi's
+#: iteration count grows with the size and as the cloth deforms (30 000
+#: unknowns: 350 at the second step, 1 300 by the tenth) while smoothed
+#: aggregation stays at 70-80 (1.9 s against 2.9 s per solve; at 300 000
+#: unknowns 11 s against 21 s, SuperLU minutes). A 3x3 block-Jacobi did no
+#: better than Jacobi.
+AMG_MIN_SIZE = 10_000
+#: CG iterations before the auto policy gives up on CG for a solve (the stiff
+#: 10^4-particle cloth converges in about 500; an indefinite system may never).
+CG_MAX_ITERATIONS = 2000
+#: Factorizations of a linear scene's constant matrix kept per system (one per step size).
+MAX_CACHED_FACTORIZATIONS = 8
+
+
+# -- linear-solver policies -------------------------------------------------------
+
+class DirectSolver:
+    """Policy: direct solves only (dense, banded or sparse LU, by the planner)."""
+
+    kind = "direct"
+
+    def cg_options(self, n: int):  # pragma: no cover - the planner never gives this policy a CG path
+        raise ValueError("the direct policy has no CG options")
+
+    def remember(self, result: LinearSolveResult) -> None:
+        """Nothing to remember: direct solves need no warm start."""
+
+    def solve(self, A, b: np.ndarray) -> LinearSolveResult:
+        """Solve ``A x = b`` once, on the path the planner gives this matrix."""
+        return solve_linear(A, b, self)
+
+
+class ConjugateGradient:
+    """Policy: preconditioned conjugate gradients (Jacobi or multigrid) for every solve.
+
+    Parameters
+    ----------
+    rtol : float
+        Relative residual to reach.
+    maxiter : int or None
+        Iteration cap; ``None`` means ``10 n``.
+    preconditioner : {"jacobi", "amg"}
+        ``"amg"``: pyamg's smoothed aggregation (see
+        :func:`integrator.linear_algebra._multigrid`).
+    """
+
+    kind = "cg"
+
+    def __init__(self, *, rtol: float = 1e-10, maxiter: int | None = None, preconditioner: str = "jacobi"):
+        if not (np.isfinite(rtol) and rtol > 0):
+            raise ValueError(f"`rtol` must be positive and finite, got {rtol!r}.")
+        if preconditioner not in ("jacobi", "amg"):
+            raise ValueError(f"`preconditioner` must be 'jacobi' or 'amg', got {preconditioner!r}.")
+        self.rtol, self.maxiter, self.preconditioner = rtol, maxiter, preconditioner
+
+    def cg_options(self, n: int) -> dict:
+        return dict(rtol=self.rtol, maxiter=self.maxiter if self.maxiter is not None else 10 * n,
+                    multigrid=self.preconditioner == "amg", fallback=False, warm_start=None)
+
+    def remember(self, result: LinearSolveResult) -> None:
+        """Nothing to remember: this policy starts CG from zero."""
+
+    def solve(self, A, b: np.ndarray) -> LinearSolveResult:
+        return solve_linear(A, b, self)
+
+
+class AutoSolver:
+    """Policy (the default): direct solves where they are cheap, warm-started CG for large wide systems.
+
+    Dense, banded or sparse LU below :data:`CG_MIN_SIZE` unknowns or within
+    :data:`BANDED_WIDTH_LIMIT`; above, CG (Jacobi, and multigrid from
+    :data:`AMG_MIN_SIZE`), falling back to SuperLU when CG does not converge
+    (the exact Jacobian of moving damped springs is not symmetric), so the
+    step is never lost; the result says which solver produced it.
+
+    The previous solution of the same size warm-starts CG when its residual
+    is smaller than that of zero (successive steps solve for related
+    velocity changes; on the falling cloth this saved 0-3% of the
+    iterations). It decides the next solution's round-off, so it is part of
+    an FMU's state (:attr:`previous_solution`).
+    """
+
+    kind = "auto"
+
+    def __init__(self, *, rtol: float = 1e-10, warm_start: bool = True):
+        if not (np.isfinite(rtol) and rtol > 0):
+            raise ValueError(f"`rtol` must be positive and finite, got {rtol!r}.")
+        self.rtol = rtol
+        #: False for the shared default policy: a warm start remembered across
+        #: unrelated callers would make a run's round-off depend on what ran before.
+        self.keeps_warm_start = warm_start
+        self.previous_solution: np.ndarray | None = None
+
+    def warm_start(self, A, b: np.ndarray):
+        previous = self.previous_solution
+        if previous is not None and previous.shape == b.shape and np.linalg.norm(b - A @ previous) < np.linalg.norm(b):
+            return previous
+        return None
+
+    def cg_options(self, n: int) -> dict:
+        return dict(rtol=self.rtol, maxiter=CG_MAX_ITERATIONS, multigrid=n >= AMG_MIN_SIZE, fallback=True,
+                    warm_start=self.warm_start)
+
+    def remember(self, result: LinearSolveResult) -> None:
+        if self.keeps_warm_start and result.converged and result.iterations:
+            self.previous_solution = result.x.copy()
+
+    def solve(self, A, b: np.ndarray) -> LinearSolveResult:
+        return solve_linear(A, b, self)
+
+
+#: The policy when the caller names none: auto, without a warm start (stateless).
+_DEFAULT_POLICY = AutoSolver(warm_start=False)
+
+
+# -- the plan ---------------------------------------------------------------------
+
+def plan(dynamics, state, method, *, step: float, substeps: int, stepwise: bool = False, solver=None) -> SolvePath:
+    """How to advance ``dynamics`` by ``substeps`` steps of ``step`` with ``method``.
+
+    In order: ``CLOSED_FORM`` when the dynamics are decoupled and linear and
+    the method has a linear one-step map; ``LTI_POWER`` for small (or
+    mid-size, with many substeps, from the second such interval) linear
+    coupled mass-spring scenes; otherwise stepwise, and the linear-solve path
+    of every step (:func:`linear_path`). ``stepwise=True`` skips the first
+    two (the closed forms equal stepping up to round-off; the tests compare).
+    """
+    one_step = method.linear_map_available
+    if not stepwise and one_step:
+        if dynamics.decoupled_modes() is not None:
+            return SolvePath.CLOSED_FORM
+        if dynamics.order == 2 and _lti_power_pays(dynamics.system, method, step, substeps, solver):
+            return SolvePath.LTI_POWER
+    if method.explicit:
+        return SolvePath.EXPLICIT
+    if dynamics.order == 1:
+        return matrix_path(dynamics.jacobian(state), solver)
+    return linear_path(dynamics.system, solver)
+
+
+def _lti_power_pays(system, method, step, substeps, solver) -> bool:
+    if not system.linear or system.ndof > LTI_LARGE_MAX_DOFS:
+        return False
+    if system.ndof <= LTI_MAX_DOFS:
+        return True
+    if substeps < LTI_MIN_SUBSTEPS:
+        return False
+    # mid-size: built at the second interval with this (step, substeps), so a host
+    # that varies its step never pays for a power it uses once
+    cache = solve_cache(system)
+    key = lti_key(method, solver, step, substeps)
+    if key in cache.affine_powers:
+        return True
+    if key in cache.lti_seen:
+        return True
+    cache.lti_seen.add(key)
+    return False
+
+
+def lti_key(method, solver, step: float, substeps: int) -> tuple:
+    return (method, policy_of(solver).kind, step, substeps)
+
+
+def linear_path(system, solver=None) -> SolvePath:
+    """The linear-solve path of a mass-spring ``system``'s implicit systems under the policy ``solver``.
+
+    Decided once per system from its structure (free dofs, band of the
+    free-dof pattern, constant Jacobians) and cached. A linear scene's
+    constant matrix is factorized once per step and reused
+    (``FACTORIZED_ONCE``) unless it is tiny or solved by CG.
+    """
+    return _linear_paths(system, solver)[0]
+
+
+def factorization_path(system, solver=None) -> SolvePath:
+    """The factorization behind :func:`linear_path` (``FACTORIZED_ONCE`` is banded or sparse LU)."""
+    return _linear_paths(system, solver)[1]
+
+
+def _linear_paths(system, solver) -> tuple[SolvePath, SolvePath]:
+    policy = policy_of(solver)
+    cache = solve_cache(system)
+    paths = cache.linear_paths.get(policy.kind)
+    if paths is None:
+        size, width = system.pattern.n_free, cache.free_band_layout(system).width
+        mechanics = _structure_path(size, width, policy.kind)
+        reported = mechanics
+        if system.linear and size > DENSE_SIZE_LIMIT and mechanics in (SolvePath.BANDED, SolvePath.SPARSE_LU):
+            reported = SolvePath.FACTORIZED_ONCE
+        paths = cache.linear_paths[policy.kind] = (reported, mechanics)
+    return paths
+
+
+def _structure_path(size: int, band_width: int, kind: str) -> SolvePath:
+    if kind == "cg":
+        return SolvePath.CG
+    if size <= DENSE_SIZE_LIMIT:
+        return SolvePath.DENSE
+    if band_width <= BANDED_WIDTH_LIMIT:
+        return SolvePath.BANDED
+    if kind == "auto" and size >= CG_MIN_SIZE:
+        return SolvePath.CG_AMG if size >= AMG_MIN_SIZE else SolvePath.CG
+    return SolvePath.SPARSE_LU
+
+
+def matrix_path(A, solver=None) -> SolvePath:
+    """The path for one given matrix (first-order systems, standalone solves)."""
+    policy = policy_of(solver)
+    n = A.shape[0]
+    if policy.kind == "cg":
+        return SolvePath.CG
+    if n <= DENSE_SIZE_LIMIT:
+        return SolvePath.DENSE
+    layout = band_layout_of(sp.csr_matrix(A)) if sp.issparse(A) else None
+    width = layout.width if layout is not None else n
+    return _structure_path(n, width, policy.kind)
+
+
+def wants_definite_jacobian(n_free: int, band_width: int) -> bool:
+    """Whether a scene's springs should use the definite Jacobian: when the default policy solves it by CG.
+
+    CG needs a symmetric positive definite matrix, and the exact Jacobian of
+    compressed springs (transverse term ``1 - L/l < 0``) or of moving damped
+    springs (position derivative of the damping) is not one.
+    """
+    return _structure_path(n_free, band_width, "auto") in (SolvePath.CG, SolvePath.CG_AMG)
+
+
+def policy_of(solver):
+    """The policy ``solver`` stands for (``None``: auto, stateless)."""
+    return _DEFAULT_POLICY if solver is None else solver
+
+
+# -- factorizations ---------------------------------------------------------------
+
+def factorize(path: SolvePath, A, solver=None, *, layout: BandLayout | None = None):
+    """A factorization of the matrix ``A`` (CSR or dense) on ``path``; its ``solve(b)`` gives a result.
+
+    ``layout`` is the band layout of ``A``'s CSR structure when the caller
+    has it cached (banded path).
+    """
+    policy = policy_of(solver)
+    if path is SolvePath.DENSE:
+        return DenseLU(A.toarray() if sp.issparse(A) else A)
+    if path is SolvePath.BANDED:
+        csr = sp.csr_matrix(A)
+        layout = layout if layout is not None else band_layout_of(csr)
+        return BandedLU(layout.bands(csr.data), layout.lower, layout.upper, csr)
+    if path in (SolvePath.SPARSE_LU, SolvePath.FACTORIZED_ONCE):
+        return SparseLU(A)
+    if path in (SolvePath.CG, SolvePath.CG_AMG):
+        return ConjugateGradientSolve(A, **policy.cg_options(A.shape[0]))
+    raise ValueError(f"no factorization for the solve path {path!r}")
+
+
+def solve_linear(A, b: np.ndarray, solver=None) -> LinearSolveResult:
+    """Solve ``A x = b`` once on the path the planner gives ``A``."""
+    path = matrix_path(A, solver)
+    result = factorize(path, A, solver).solve(b)
+    policy_of(solver).remember(result)
+    return result
+
+
+# -- caches -----------------------------------------------------------------------
+
+class SolveCache:
+    """What the solve paths of one system keep between steps.
+
+    * ``linear_paths``: the planned path (as reported, and its factorization) per policy kind;
+    * ``factorizations``: a linear scene's constant free-dof matrix,
+      factorized once per step ``tau`` (at most :data:`MAX_CACHED_FACTORIZATIONS`);
+    * ``affine_powers``: powered one-step maps of small linear scenes
+      (see :func:`integrator.closed_form.advance_linear_coupled`), and
+      ``lti_seen``, the mid-size (step, substeps) keys seen once;
+    * the band layout of the free-dof pattern.
+    """
+
+    def __init__(self):
+        self.linear_paths: dict[str, tuple[SolvePath, SolvePath]] = {}
+        self.factorizations: dict[float, object] = {}
+        self.affine_powers: dict[tuple, np.ndarray] = {}
+        self.lti_seen: set[tuple] = set()
+        self._band_layout: BandLayout | None = None
+
+    def free_band_layout(self, system) -> BandLayout:
+        if self._band_layout is None:
+            pattern = system.pattern
+            self._band_layout = BandLayout(pattern.free_indptr, pattern.free_indices, pattern.n_free)
+        return self._band_layout
+
+    def remember_power(self, key: tuple, powered: np.ndarray, small: bool) -> None:
+        if len(self.affine_powers) >= (LTI_CACHE_ENTRIES if small else LTI_CACHE_ENTRIES // 8):
+            self.affine_powers.clear()
+        self.affine_powers[key] = powered
+
+    def constant_factorization(self, tau: float, build):
+        """The factorization for ``tau`` of a linear scene, built by ``build()`` at first use."""
+        factors = self.factorizations.get(tau)
+        if factors is None:
+            if len(self.factorizations) >= MAX_CACHED_FACTORIZATIONS:
+                self.factorizations.clear()
+            factors = self.factorizations[tau] = build()
+        return factors
+
+
+_CACHES: "weakref.WeakKeyDictionary[object, SolveCache]" = weakref.WeakKeyDictionary()
+
+
+def solve_cache(system) -> SolveCache:
+    """The :class:`SolveCache` of ``system`` (made at first use, dropped with the system)."""
+    cache = _CACHES.get(system)
+    if cache is None:
+        cache = _CACHES[system] = SolveCache()
+    return cache
