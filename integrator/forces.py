@@ -146,23 +146,38 @@ def spring_forces(x, v, pairs, stiffness, rest_length, damping, *, definite: boo
     return ForceTerms(force, four_blocks(k_block), four_blocks(d_block) if has_damping else None)
 
 
-def spring_force(x, v, pairs, stiffness, rest_length, damping) -> np.ndarray:
-    """The force of :func:`spring_forces` alone, shape (n, dim): what the stages between Jacobians need.
+def spring_scatter(pairs: np.ndarray, dim: int) -> np.ndarray:
+    """Where :func:`spring_force` adds each spring end's force components: flat dofs, shape (2 s dim,)."""
+    ends = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    return (ends[:, None] * dim + np.arange(dim)[None, :]).ravel()
 
-    Same formula, without the ``(s, dim, dim)`` Jacobian blocks (about half the cost).
+
+def spring_force(x, v, pairs, stiffness, rest_length, damping, *, scatter=None, damped=None) -> np.ndarray:
+    """The force of :func:`spring_forces` alone, flat, shape (n dim,): what the stages between Jacobians need.
+
+    Same formula, without the ``(s, dim, dim)`` Jacobian blocks. ``scatter``
+    (:func:`spring_scatter`) and ``damped`` (any nonzero damping) depend only
+    on the scene; a caller that steps often passes them precomputed.
     """
     n, dim = x.shape
+    if scatter is None:
+        scatter = spring_scatter(pairs, dim)
+    if damped is None:
+        damped = bool(np.any(damping != 0))
     i, j = pairs[:, 0], pairs[:, 1]
     d = x[i] - x[j]
     length = np.sqrt((d * d).sum(axis=1))
-    inverse_length = np.divide(1.0, length, out=np.zeros_like(length), where=length > 0)
+    if length.size and length.min() > 0:
+        inverse_length = 1.0 / length
+    else:  # a spring of zero length pulls with -k d (exact for zero rest length), no damping
+        inverse_length = np.divide(1.0, length, out=np.zeros_like(length), where=length > 0)
     scale = stiffness * (1.0 - rest_length * inverse_length)
-    if np.any(damping != 0):
+    if damped:
         w = v[i] - v[j]
         # -c (u.w) u = -(c (d.w) / l^2) d
-        scale = scale + damping * (d * w).sum(axis=1) * inverse_length * inverse_length
-    f_i = -scale[:, None] * d
-    return _accumulate(n, dim, np.concatenate([i, j]), np.concatenate([f_i, -f_i]))
+        scale = scale + damping * (d * w).sum(axis=1) * (inverse_length * inverse_length)
+    f_i = scale[:, None] * d
+    return np.bincount(scatter, weights=np.concatenate([-f_i, f_i]).ravel(), minlength=n * dim)
 
 
 def penalty_line_forces(x, particles, points, directions, stiffness) -> ForceTerms:

@@ -27,7 +27,7 @@ residual can drift from the true one.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -39,8 +39,7 @@ from scipy.linalg import lapack
 DIRECT_RESIDUAL_LIMIT = 1e-8
 
 
-@dataclass(frozen=True)
-class LinearSolveResult:
+class LinearSolveResult(NamedTuple):
     """Outcome of one linear solve.
 
     Attributes

@@ -59,8 +59,8 @@ class Linearization:
         The weighted rate at ``y0``.
     linear_iterations : int
         CG iterations so far (0 for direct solves).
-    path : SolvePath
-        The path of the last solve.
+    path : str
+        The path of the last solve (a :class:`SolvePath` value).
     """
 
     order = 0
@@ -90,13 +90,13 @@ class Linearization:
         raise NotImplementedError
 
     # -- shared ------------------------------------------------------------------
-    def _solved(self, factors, b: np.ndarray, what: str) -> np.ndarray:
+    def _solved(self, factors, b: np.ndarray, what: str, tau: float) -> np.ndarray:
         result = factors.solve(b)
         self.linear_iterations += result.iterations
         self.solves += 1
-        self.path = self.planned if self.planned is SolvePath.FACTORIZED_ONCE else SolvePath(result.method)
+        self.path = self.reported if self.reported is not None else result.method
         if not result.converged:
-            raise StepFailure(f"linear solve of the {what} failed: {result.describe()}",
+            raise StepFailure(f"linear solve of the {what} at tau = {tau:g} failed: {result.describe()}",
                               linear_iterations=self.linear_iterations)
         self.policy.remember(result)
         return result.x
@@ -115,7 +115,7 @@ class FirstOrderLinearization(Linearization):
         self.jacobian = sp.csr_matrix(dynamics.jacobian(X0) if jacobian is None else jacobian)
         self._identity = sp.identity(X0.shape[0], format="csr")
         self.planned = matrix_path(self._identity - self.jacobian, solver)
-        self.path = self.planned
+        self.path, self.reported = self.planned.value, None
 
     def rate(self, y):
         return self.dynamics.rhs(y)
@@ -130,7 +130,7 @@ class FirstOrderLinearization(Linearization):
         factors = self._factors.get(tau)
         if factors is None:
             factors = self._factors[tau] = factorize(self.planned, self._identity - tau * self.jacobian, self.solver)
-        return self._solved(factors, W, f"stage system (I - {tau:g} df/dX)")
+        return self._solved(factors, W, "stage system (I - tau df/dX)", tau)
 
 
 class SecondOrderLinearization(Linearization):
@@ -149,7 +149,10 @@ class SecondOrderLinearization(Linearization):
         self.y0 = np.concatenate([state.x, state.v])
         self.rate0 = np.concatenate([state.v, self.evaluation.f])
         self.planned = linear_path(system, solver)
-        self.path = self.planned
+        self.path = self.planned.value
+        # a linear scene's reused factors report as such, whatever factorization they are
+        self.reported = self.path if self.planned is SolvePath.FACTORIZED_ONCE else None
+        self._partial = self.free.size != self.n
 
     def rate(self, y):
         n = self.n
@@ -170,15 +173,16 @@ class SecondOrderLinearization(Linearization):
 
     def velocity_solve(self, rhs: np.ndarray, tau: float) -> np.ndarray:
         """``K_v`` with ``(M - tau df/dv - tau^2 df/dx) K_v = rhs`` on the free dofs, zero on pinned ones."""
-        free = self.free
-        b = rhs[free]
-        Kv = np.zeros(self.n)
+        b = rhs[self.free] if self._partial else rhs
         if not b.any():
             # at rest in equilibrium with the input unchanged: nothing to solve
-            self.path = SolvePath.AT_REST
-            return Kv
-        Kv[free] = self._solved(self._factorization(tau), b,
-                                f"implicit system (M - {tau:g} df/dv - {tau:g}^2 df/dx)")
+            self.path = SolvePath.AT_REST.value
+            return np.zeros(self.n)
+        solution = self._solved(self._factorization(tau), b, "implicit system (M - tau df/dv - tau^2 df/dx)", tau)
+        if not self._partial:
+            return solution
+        Kv = np.zeros(self.n)
+        Kv[self.free] = solution
         return Kv
 
     def _factorization(self, tau: float):

@@ -289,9 +289,13 @@ class MassSpringSystem:
         self._mass_values[self.pattern.diagonal] = self.mass_per_dof
         self._compiled = self._compiled_spring_assembly(terms)
         self._free_mass_values = self._mass_values[self.pattern.free_slots]
-        # f = constant + (linear and spring terms): gravity never changes
+        # what the force-only evaluation needs of the scene, computed once
         self._gravity_force = (None if scene.gravity is None
                                else (scene.mass[:, None] * scene.gravity[None, :]).ravel())
+        springs = scene.springs
+        self._spring_scatter = (None if springs is None or not springs.pairs.size
+                                else F.spring_scatter(springs.pairs, scene.dim))
+        self._springs_damped = springs is not None and bool(np.any(springs.damping != 0))
 
     #: Scenes with at least this many springs assemble them with the compiled
     #: kernel (integrator.compiled); below, numpy is fast enough and nothing compiles.
@@ -398,9 +402,10 @@ class MassSpringSystem:
         scene = self.scene
         shape = (scene.n_particles, scene.dim)
         xs = x.reshape(shape)
-        if scene.springs is not None and scene.springs.pairs.size:
+        if self._spring_scatter is not None:
             s = scene.springs
-            f = F.spring_force(xs, v.reshape(shape), s.pairs, s.stiffness, s.rest_length, s.damping).ravel()
+            f = F.spring_force(xs, v.reshape(shape), s.pairs, s.stiffness, s.rest_length, s.damping,
+                               scatter=self._spring_scatter, damped=self._springs_damped)
         else:
             f = np.zeros(self.ndof)
         if scene.penalty_lines is not None:

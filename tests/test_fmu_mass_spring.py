@@ -164,6 +164,21 @@ def test_serialized_state_of_a_cg_scene_continues_bit_for_bit(mass_spring_unzipp
         fresh.close()
 
 
+@pytest.mark.parametrize("method", ["extrapolated_euler", "rosenbrock"])
+def test_serialized_state_of_an_adaptive_run_continues_bit_for_bit(mass_spring_unzipped, method):
+    # the controller's proposal (step, order, error memory) travels in the state
+    start = dict(scene="chain:8", h=0.01, fx=0.5, method=method, tolerance=1e-7)
+    original = Driven(mass_spring_unzipped, instance_name=f"{method}-a", start_values=start)
+    fresh = Driven(mass_spring_unzipped, instance_name=f"{method}-b", start_values=start)
+    try:
+        original.run([0.01] * 3)
+        fresh.restore_serialized(original.serialized_state(), original.time)
+        assert fresh.run([0.01] * 3) == original.run([0.01] * 3)
+    finally:
+        original.close()
+        fresh.close()
+
+
 def library_chain_states(n, sizes, *, h, drag, method, tolerance=0.0):
     setup = lib.load_scene(f"chain:{n}")
     system = lib.MassSpringSystem(setup.scene)

@@ -23,6 +23,13 @@ SETUPS = {
     "order1-adaptive-sdirk2": dict(k=2e3, h=0.0, y0=1.0, fy=5.0, method="sdirk2", tolerance=1e-7),
     "order2-adaptive-implicit": dict(order=2, k=300.0, m=0.5, h=0.0, y0=0.4, method="implicit_euler", tolerance=1e-6),
     "order2-bdf2": dict(order=2, k=300.0, m=0.5, h=2e-3, y0=0.4, method="bdf2"),
+    # the extrapolation's proposed order and the PI controller's error memory are part of it too
+    "order1-adaptive-extrapolated": dict(k=2e3, h=0.0, y0=1.0, fy=5.0, method="extrapolated_euler", tolerance=1e-8),
+    "order2-adaptive-extrapolated": dict(order=2, k=300.0, m=0.5, h=0.0, y0=0.4, method="extrapolated_euler",
+                                         tolerance=1e-7),
+    "order2-adaptive-rosenbrock": dict(order=2, k=300.0, m=0.5, c=0.2, h=0.0, y0=0.4, method="rosenbrock",
+                                       tolerance=1e-6),
+    "order2-extrapolated": dict(order=2, k=300.0, m=0.5, h=2e-3, y0=0.4, method="extrapolated_euler"),
 }
 
 

@@ -36,4 +36,4 @@ class BDF2(Method):
         rate = lin.rate0 + lin.weight((y_n - memory) / (2.0 * h))
         tau = 2.0 * h / 3.0
         y1 = y_n + tau * lin.solve(rate, tau)
-        return StepResult(lin.unpack(y1), StepStats(lin.linear_iterations, 0, lin.path.value), None, y_n)
+        return StepResult(lin.unpack(y1), StepStats(lin.linear_iterations, 0, lin.path), None, y_n)

@@ -184,7 +184,7 @@ class ExtrapolatedEuler(Method):
                 change = float(np.max(np.abs(table[-1] - y0) / scale))
             diverged = not (math.isfinite(correction) and math.isfinite(change) and correction <= change)
         if not diverged:
-            return StepResult(lin.unpack(table[-1]), StepStats(lin.linear_iterations, 0, lin.path.value))
+            return StepResult(lin.unpack(table[-1]), StepStats(lin.linear_iterations, 0, lin.path))
         if halvings >= MAX_HALVINGS:
             raise StepFailure(
                 f"extrapolated Euler (order {self.order}) diverges even at the macro step {h:g} s "
@@ -214,7 +214,7 @@ class ExtrapolatedEuler(Method):
                 continue
             if err <= 1.0:
                 outcome = ExtrapolationOutcome(target, j, tuple(errors))
-                return StepResult(lin.unpack(table[-1]), StepStats(lin.linear_iterations, 0, lin.path.value),
+                return StepResult(lin.unpack(table[-1]), StepStats(lin.linear_iterations, 0, lin.path),
                                   err, outcome)
             # convergence monitor: the estimate falls by about n_{j+1} per column, so an
             # estimate this far above the tolerance will not converge by the last row
@@ -227,7 +227,7 @@ class ExtrapolatedEuler(Method):
     @staticmethod
     def _rejected(state, lin, target, errors, *, unstable=False) -> StepResult:
         outcome = ExtrapolationOutcome(target, 0, tuple(errors), unstable)
-        return StepResult(state, StepStats(lin.linear_iterations, 0, lin.path.value), math.inf, outcome)
+        return StepResult(state, StepStats(lin.linear_iterations, 0, lin.path), math.inf, outcome)
 
     # -- linear problems -------------------------------------------------------------
     def linear_increment(self, h, A):

@@ -71,7 +71,7 @@ class NewtonImplicitEuler(LinearizedImplicitEuler):
             if not np.all(np.isfinite(X)):
                 break
             if self._converged(correction, X):
-                return StepResult(X, StepStats(linear_iterations, iteration, lin.path.value))
+                return StepResult(X, StepStats(linear_iterations, iteration, lin.path))
         raise self._not_converged(h, linear_iterations)
 
     def _second_order(self, dynamics, state, h, solver):
@@ -100,5 +100,5 @@ class NewtonImplicitEuler(LinearizedImplicitEuler):
                 break
             if self._converged(ddv, v0 + dv):
                 return StepResult(SecondOrderState(x0 + dx, v0 + dv),
-                                  StepStats(linear_iterations, iteration, lin.path.value))
+                                  StepStats(linear_iterations, iteration, lin.path))
         raise self._not_converged(h, linear_iterations)

@@ -75,6 +75,17 @@ class RosenbrockTableau:
     def evaluates_rate(self, i: int) -> bool:
         return i > 0 and (self.new_rate is None or self.new_rate[i])
 
+    def __post_init__(self):
+        # the coefficients as arrays (a and c square, zero above the diagonal), built once:
+        # a step then forms every stage combination with one product
+        s = self.stages
+        a, c = np.zeros((s, s)), np.zeros((s, s))
+        for i in range(s):
+            a[i, :i], c[i, :i] = self.a[i], self.c[i]
+        e = np.zeros(s) if self.e is None else np.array(self.e, dtype=float)
+        object.__setattr__(self, "arrays", (a, c, np.array(self.m, dtype=float), e))
+        object.__setattr__(self, "coupled", tuple(any(row) for row in self.c))
+
 
 class RosenbrockMethod(Method):
     """A Rosenbrock method given by its class attribute ``tableau`` (and ``order``, ``error_order``, ...)."""
@@ -84,27 +95,30 @@ class RosenbrockMethod(Method):
     def step(self, dynamics, state, h, memory=None, *, solver=None, error_norm=None) -> StepResult:
         self.check_system(dynamics)
         t = self.tableau
+        a, c, m, e = t.arrays
         lin = linearize(dynamics, state, solver)
         tau = t.gamma * h
         y0 = lin.y0
         with_error = error_norm is not None and t.e is not None
         stages = t.stages if with_error else t.solution_stages
-        U = []
+        U = np.empty((stages, y0.shape[0]))  # stage i in row i: every combination is one product
         rate = lin.rate0
         for i in range(stages):
-            if t.evaluates_rate(i):
-                rate = lin.rate(_combine(y0, t.a[i], U))
-            coupling = _combine(None, t.c[i], U, scale=1.0 / h)
-            rhs = rate if coupling is None else rate + lin.weight(coupling)
-            U.append(lin.solve(tau * rhs, tau))
-        y1 = _combine(y0, t.m, U)
+            if i:
+                if t.evaluates_rate(i):
+                    rate = lin.rate(y0 + a[i, :i] @ U[:i])
+                rhs = rate + lin.weight((c[i, :i] / h) @ U[:i]) if t.coupled[i] else rate
+            else:
+                rhs = rate
+            U[i] = lin.solve(tau * rhs, tau)
+        y1 = y0 + m @ U[:t.solution_stages]
         error = None
         if with_error:
-            estimate = _combine(None, t.e, U)
+            estimate = e @ U
             if t.filter_error:
                 estimate = lin.solve(lin.weight(estimate), tau)
             error = error_norm(estimate, y0, y1)
-        return StepResult(lin.unpack(y1), StepStats(lin.linear_iterations, 0, lin.path.value), error)
+        return StepResult(lin.unpack(y1), StepStats(lin.linear_iterations, 0, lin.path), error)
 
     def linear_increment(self, h, A):
         """``Psi`` with ``y1 = y0 + Psi (A y0 + w)`` on ``y' = A y + w``, stage by stage from the tableau.
