@@ -26,11 +26,15 @@ from typing import NamedTuple
 import numpy as np
 
 from .closed_form import advance_closed_form, advance_linear_coupled
+from .compiled_stepping import advance_compiled, advance_compiled_adaptive
 from .control import Decision, ErrorNorm, StepProposal, STEP_SHRINK_MAX
 from .errors import StepFailure
 from .linear_implicit import flat
 from .methods.base import free_acceleration
-from .planner import SolvePath, plan
+from .planner import SolvePath, compiled_path, plan
+
+#: The planner's paths that run a whole interval in one kernel call.
+COMPILED_PATHS = (SolvePath.COMPILED_DENSE, SolvePath.COMPILED_BANDED, SolvePath.COMPILED_EXPLICIT)
 
 #: How far above a whole number H / h may be and still count as it, in substeps
 #: (far above the division's round-off, ~1e-16 H / h, up to H / h ~ 1e9).
@@ -89,7 +93,7 @@ def is_finite_state(state) -> bool:
 
 
 def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwise: bool = False,
-            tolerance: float = 0.0, proposal: StepProposal | None = None) -> AdvanceResult:
+            tolerance: float = 0.0, proposal: StepProposal | None = None, compiled: bool | None = None) -> AdvanceResult:
     """Advance ``state`` of ``dynamics`` over ``H`` with substeps of at most ``h``.
 
     Parameters
@@ -108,6 +112,9 @@ def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwis
         most ``h`` (see :func:`advance_adaptive`), only for adaptive methods.
     proposal : StepProposal
         Adaptive stepping: where the previous interval's controller left off.
+    compiled : bool or None
+        ``False``: step in Python (the numpy reference of the kernels);
+        ``None``: the compiled interval where the planner has one.
 
     Raises
     ------
@@ -119,10 +126,10 @@ def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwis
     if tolerance != 0.0:
         if not (math.isfinite(tolerance) and tolerance > 0):
             raise ValueError(f"the `tolerance` must be non-negative and finite (0 for fixed steps), got {tolerance!r}.")
-        return advance_adaptive(dynamics, state, method, H, h, tolerance, proposal, solver)
+        return advance_adaptive(dynamics, state, method, H, h, tolerance, proposal, solver, compiled=compiled)
     n = substep_count(H, h)
     dt = H / n
-    path = plan(dynamics, state, method, step=dt, substeps=n, stepwise=stepwise, solver=solver)
+    path = plan(dynamics, state, method, step=dt, substeps=n, stepwise=stepwise, solver=solver, compiled=compiled)
     if path in (SolvePath.CLOSED_FORM, SolvePath.LTI_POWER):
         with np.errstate(over="ignore", invalid="ignore"):
             if path is SolvePath.CLOSED_FORM:
@@ -137,6 +144,9 @@ def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwis
             f"the interval {H:g} s with the step h = {h:g} s needs {n} substeps, more than the "
             f"{MAX_STEPWISE_SUBSTEPS} this scene may take one by one; raise `h` or shorten the interval"
         )
+    if path in COMPILED_PATHS:
+        new_state, rejected, reported = advance_compiled(dynamics, state, method, dt, n, path)
+        return AdvanceResult(new_state, n, 0, 0, reported, rejected)
     linear_iterations = newton_iterations = rejected = 0
     path_taken = path.value
     current, memory = state, None  # memory: a multistep method's history within this interval
@@ -167,7 +177,7 @@ def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwis
 
 
 def advance_adaptive(dynamics, state, method, H: float, h_max: float, tolerance: float,
-                     proposal: StepProposal | None = None, solver=None) -> AdvanceResult:
+                     proposal: StepProposal | None = None, solver=None, *, compiled: bool | None = None) -> AdvanceResult:
     """Advance over ``H`` with steps of at most ``h_max`` (0: ``H``) chosen by the method's controller.
 
     Each step's embedded estimate is measured by :class:`~integrator.control.ErrorNorm`
@@ -178,7 +188,9 @@ def advance_adaptive(dynamics, state, method, H: float, h_max: float, tolerance:
     fails or whose result is not finite is rejected. The last step is
     shortened to end exactly at ``H``; ``proposal`` starts where the previous
     interval's controller left off (without one, the first step is
-    :func:`initial_step`), and the result's is what it proposes next.
+    :func:`initial_step`), and the result's is what it proposes next. Where
+    the planner has a compiled path the whole interval is one kernel call,
+    decision for decision the same.
 
     Raises
     ------
@@ -194,6 +206,12 @@ def advance_adaptive(dynamics, state, method, H: float, h_max: float, tolerance:
     h_max = H if h_max == 0 else min(h_max, H)
     previous = proposal if proposal is not None else StepProposal()
     dt = min(previous.step, h_max) if previous.step > 0 else initial_step(dynamics, state, h_max)
+    kernel = compiled_path(dynamics, method, solver, compiled)
+    if kernel is not None:
+        new_state, accepted, rejected, next_proposal = advance_compiled_adaptive(
+            dynamics, state, method, H, h_max, tolerance, dt, previous, kernel,
+            min_step_fraction=MIN_STEP_FRACTION, max_trials=MAX_STEPWISE_SUBSTEPS)
+        return AdvanceResult(new_state, accepted, 0, 0, kernel.value, rejected, next_proposal)
     elapsed = 0.0
     accepted = rejected = linear_iterations = 0
     after_rejection = False
@@ -265,7 +283,7 @@ def initial_step(dynamics, state, h_max: float) -> float:
 
 
 def simulate(dynamics, state, method, *, t_end: float, interval: float, h: float, tolerance: float = 0.0,
-             solver=None):
+             solver=None, compiled: bool | None = None):
     """Advance over ``[0, t_end]``, recording the state every ``interval``.
 
     With ``tolerance > 0`` each interval steps adaptively (``h`` the largest
@@ -285,7 +303,7 @@ def simulate(dynamics, state, method, *, t_end: float, interval: float, h: float
     proposal = StepProposal()
     for i in range(n_intervals):
         result = advance(dynamics, state, method, times[i + 1] - times[i], h, tolerance=tolerance,
-                         proposal=proposal, solver=solver)
+                         proposal=proposal, solver=solver, compiled=compiled)
         state, proposal = result.state, result.proposal
         states.append(state)
     return times, states

@@ -17,6 +17,7 @@ themselves are in :mod:`integrator.linear_algebra`.
 from __future__ import annotations
 
 import enum
+import importlib.util
 import weakref
 
 import numpy as np
@@ -53,6 +54,10 @@ class SolvePath(str, enum.Enum):
     CG_AMG = "cg_amg"
     CG_THEN_SPARSE_LU = "cg_then_sparse_lu"
     CG_AMG_THEN_SPARSE_LU = "cg_amg_then_sparse_lu"
+    #: the whole interval in one compiled call (integrator.kernels), dense or banded LU inside
+    COMPILED_DENSE = "compiled_dense"
+    COMPILED_BANDED = "compiled_banded"
+    COMPILED_EXPLICIT = "compiled_explicit"
 
     def __str__(self) -> str:
         return self.value
@@ -209,27 +214,68 @@ _DEFAULT_POLICY = AutoSolver(warm_start=False)
 
 # -- the plan ---------------------------------------------------------------------
 
-def plan(dynamics, state, method, *, step: float, substeps: int, stepwise: bool = False, solver=None) -> SolvePath:
+def plan(dynamics, state, method, *, step: float, substeps: int, stepwise: bool = False, solver=None,
+         compiled: bool | None = None) -> SolvePath:
     """How to advance ``dynamics`` by ``substeps`` steps of ``step`` with ``method``.
 
     In order: ``CLOSED_FORM`` when the dynamics are decoupled and linear and
     the method has a linear one-step map; ``LTI_POWER`` for small (or
     mid-size, with many substeps, from the second such interval) linear
-    coupled mass-spring scenes; otherwise stepwise, and the linear-solve path
-    of every step (:func:`linear_path`). ``stepwise=True`` skips the first
-    two (the closed forms equal stepping up to round-off; the tests compare).
+    coupled mass-spring scenes; the compiled interval (``COMPILED_DENSE``,
+    ``COMPILED_BANDED``, ``COMPILED_EXPLICIT``) for mass-spring scenes whose
+    matrix is dense or banded, with a method that has a kernel; otherwise
+    stepping in Python, and the linear-solve path of every step
+    (:func:`linear_path`). ``stepwise=True`` skips the closed form and the
+    matrix power (they equal stepping up to round-off; the tests compare);
+    ``compiled=False`` skips the kernels (the numpy reference they are tested
+    against), ``None`` uses them when numba is installed.
     """
-    one_step = method.linear_map_available
-    if not stepwise and one_step:
+    if not stepwise and method.linear_map_available:
         if dynamics.decoupled_modes() is not None:
             return SolvePath.CLOSED_FORM
         if dynamics.order == 2 and _lti_power_pays(dynamics.system, method, step, substeps, solver):
             return SolvePath.LTI_POWER
+    kernel = compiled_path(dynamics, method, solver, compiled)
+    if kernel is not None:
+        return kernel
     if method.explicit:
         return SolvePath.EXPLICIT
     if dynamics.order == 1:
         return matrix_path(dynamics.jacobian(state), solver)
     return linear_path(dynamics.system, solver)
+
+
+def compiled_path(dynamics, method, solver=None, compiled: bool | None = None) -> SolvePath | None:
+    """The compiled path for a whole interval, or None (see :func:`plan`).
+
+    Mass-spring scenes only (first-order systems are Python objects), methods
+    that declare a kernel, and matrices the kernels factorize themselves
+    (dense, banded): wide-band scenes keep SuperLU and CG (with pyamg's
+    multigrid) on the numpy path. A CG policy keeps the numpy path too.
+    """
+    if compiled is False or dynamics.order != 2 or not method.compiled or policy_of(solver).kind == "cg":
+        return None
+    if compiled is None and not compiled_available():
+        return None
+    if method.explicit:
+        return SolvePath.COMPILED_EXPLICIT
+    mechanics = factorization_path(dynamics.system, solver)
+    if mechanics is SolvePath.DENSE:
+        return SolvePath.COMPILED_DENSE
+    if mechanics is SolvePath.BANDED:
+        return SolvePath.COMPILED_BANDED
+    return None
+
+
+def compiled_available() -> bool:
+    """Whether numba is installed (it is a dependency; a stripped environment falls back to numpy)."""
+    global _COMPILED_AVAILABLE
+    if _COMPILED_AVAILABLE is None:
+        _COMPILED_AVAILABLE = importlib.util.find_spec("numba") is not None
+    return _COMPILED_AVAILABLE
+
+
+_COMPILED_AVAILABLE: bool | None = None
 
 
 def _lti_power_pays(system, method, step, substeps, solver) -> bool:
@@ -366,6 +412,7 @@ class SolveCache:
     * ``affine_powers``: powered one-step maps of small linear scenes
       (see :func:`integrator.closed_form.advance_linear_coupled`), and
       ``lti_seen``, the mid-size (step, substeps) keys seen once;
+    * ``compiled``: the kernels' view of the system (integrator.compiled_stepping);
     * the band layout of the free-dof pattern.
     """
 
@@ -374,6 +421,8 @@ class SolveCache:
         self.factorizations: dict[float, object] = {}
         self.affine_powers: dict[tuple, np.ndarray] = {}
         self.lti_seen: set[tuple] = set()
+        #: the compiled kernels' arrays of the system, per compiled path
+        self.compiled: dict[tuple, tuple] = {}
         self._band_layout: BandLayout | None = None
 
     def free_band_layout(self, system) -> BandLayout:

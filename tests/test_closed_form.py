@@ -74,8 +74,10 @@ def test_coupled_scenes_take_the_stepwise_path():
     scene = lib.Scene(mass=np.ones(2), pinned=np.array([True, False]), dim=2,
                       springs=lib.Springs.create([[0, 1]], 10.0, 1.0), handle=1)
     system = lib.MassSpringSystem(scene)
-    result = lib.advance(system.bind((0.0, 1.0)), system.initial_state(positions), lib.LinearizedImplicitEuler(), 0.1, 0.01)
-    assert result.path == "dense"
+    state = system.initial_state(positions)
+    result = lib.advance(system.bind((0.0, 1.0)), state, lib.LinearizedImplicitEuler(), 0.1, 0.01)
+    in_python = lib.advance(system.bind((0.0, 1.0)), state, lib.LinearizedImplicitEuler(), 0.1, 0.01, compiled=False)
+    assert (result.path, in_python.path) == ("compiled_dense", "dense")
 
 
 def test_a_slanted_penalty_line_couples_the_axes_into_the_matrix_power():
@@ -85,7 +87,7 @@ def test_a_slanted_penalty_line_couples_the_axes_into_the_matrix_power():
     state = system.initial_state([[0.0, 1.0]])
     fast = lib.advance(system.bind((0.0, 1.0)), state, lib.LinearizedImplicitEuler(), 0.1, 0.01)
     slow = lib.advance(system.bind((0.0, 1.0)), state, lib.LinearizedImplicitEuler(), 0.1, 0.01, stepwise=True)
-    assert (fast.path, slow.path) == ("lti_power", "dense")
+    assert (fast.path, slow.path) == ("lti_power", "compiled_dense")
     np.testing.assert_allclose(fast.state.x, slow.state.x, rtol=1e-12, atol=1e-14)
 
 
@@ -126,7 +128,7 @@ def test_nonlinear_scenes_do_not_take_the_matrix_power():
     system = lib.MassSpringSystem(lib.scenes.chain(4).scene)
     result = lib.advance(system.bind((0.0, 0.0, 0.0)), system.initial_state(lib.scenes.chain(4).positions),
                          lib.LinearizedImplicitEuler(), 0.01, 1e-3)
-    assert result.path == "dense"
+    assert result.path == "compiled_dense"
 
 
 def test_a_mid_size_linear_scene_takes_the_matrix_power_from_its_second_interval_with_many_substeps():
@@ -137,6 +139,6 @@ def test_a_mid_size_linear_scene_takes_the_matrix_power_from_its_second_interval
     first = lib.advance(dynamics, state, stepper, 0.05, 1e-3)    # 50 substeps: stepped, the (dt, n) remembered
     second = lib.advance(dynamics, state, stepper, 0.05, 1e-3)   # the same interval again: the power
     few = lib.advance(dynamics, state, stepper, 0.01, 1e-3)      # 10 substeps: stepping is cheaper
-    assert (first.path, second.path, few.path) == ("factorized_once", "lti_power", "factorized_once")
+    assert (first.path, second.path, few.path) == ("compiled_banded", "lti_power", "compiled_banded")
     np.testing.assert_allclose(second.state.x, first.state.x, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(second.state.v, first.state.v, rtol=1e-10, atol=1e-11)

@@ -30,9 +30,9 @@ def test_interface_names(fmu_dir):
 
 @pytest.mark.parametrize("scene, h, path", [
     ("particle_on_line", 1e-3, "closed_form"),
-    ("chain:10", 1e-3, "dense"),
-    ("chain:60", 1e-3, "banded"),
-    ("cloth:6", 1e-2, "banded"),
+    ("chain:10", 1e-3, "compiled_dense"),
+    ("chain:60", 1e-3, "compiled_banded"),
+    ("cloth:6", 1e-2, "compiled_banded"),
     ("cloth:8", 1e-2, "sparse_lu"),
     ("cloth:20", 1 / 60, "cg_definite_jacobian"),
     ("cloth:40", 1 / 60, "cg_definite_jacobian"),  # 9 202 springs: the compiled assembly, inside the FMU

@@ -113,7 +113,7 @@ def test_extrapolated_euler_local_error_has_order_plus_one_in_exact_arithmetic(o
     for z in zs:
         table = []
         for j in range(1, order + 1):
-            table = method._extrapolate(table, (1 - z / j) ** -j, j)
+            table = method.extrapolate(table, (1 - z / j) ** -j, j)
         errors.append(float(abs(table[-1] - exp_exact(z))))
     assert fitted_order([float(-z) for z in zs], errors) == pytest.approx(order + 1, abs=0.1)
 

@@ -142,7 +142,8 @@ def test_linear_scene_factorizes_once_and_matches_a_fresh_sparse_solve():
     assert system.linear
     state = system.initial_state(setup.positions)
     dynamics, h = system.bind((1.0, 0.0, 0.5)), 1e-2
-    result = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(), 5 * h, h)
+    # the numpy path (the kernels factorize every step: cheaper there than a cache)
+    result = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(), 5 * h, h, compiled=False)
     assert result.path == "factorized_once" and len(solve_cache(system).factorizations) == 1
     # the same five steps solved from scratch with scipy
     x, v = state.x, state.v
@@ -158,11 +159,13 @@ def test_linear_scene_factorizes_once_and_matches_a_fresh_sparse_solve():
 
 
 def test_nonlinear_scene_is_not_treated_as_linear():
-    assert not lib.MassSpringSystem(chain(40).scene).linear
-    result = lib.advance(lib.MassSpringSystem(chain(40).scene).bind((0.0, 0.0, 0.0)),
-                         lib.MassSpringSystem(chain(40).scene).initial_state(chain(40).positions),
-                         lib.LinearizedImplicitEuler(), 1e-2, 1e-2)
-    assert result.path == "banded"
+    system = lib.MassSpringSystem(chain(40).scene)
+    assert not system.linear
+    state = system.initial_state(chain(40).positions)
+    result = lib.advance(system.bind((0.0, 0.0, 0.0)), state, lib.LinearizedImplicitEuler(), 1e-2, 1e-2)
+    in_python = lib.advance(system.bind((0.0, 0.0, 0.0)), state, lib.LinearizedImplicitEuler(), 1e-2, 1e-2,
+                            compiled=False)
+    assert (result.path, in_python.path) == ("compiled_banded", "banded")
 
 
 def test_auto_solver_uses_cg_on_large_cloth_and_matches_the_direct_path():

@@ -27,6 +27,11 @@ Contract of a method (what a subclass states and implements):
 5. ``controller``: the step-size controller of an adaptive method
    (:class:`~integrator.control.PIController` from ``error_order`` unless the
    method brings its own).
+6. Methods with ``compiled = True`` give ``run_compiled(kernels, y, steps, h,
+   drag, scene, layout) -> (status, steps done, rejected, at rest)`` and, if
+   adaptive, ``run_compiled_adaptive(...) -> (status, accepted, rejected,
+   proposal)``: the same steps as ``step``, a whole interval in one call of
+   :mod:`integrator.kernels` (tested against ``step``).
 
 Methods are configuration (they hold no state between steps: what a step
 passes on travels in ``memory``), compare equal when their type and
@@ -84,6 +89,8 @@ class Method:
     history: bool = False
     systems: tuple[int, ...] = (1, 2)
     linear_map_available: bool = True
+    #: whether the method has a compiled form for mass-spring scenes (``run_compiled``)
+    compiled: bool = False
 
     # -- the contract ----------------------------------------------------------
     def step(self, dynamics, state, h: float, memory=None, *, solver=None, error_norm=None) -> StepResult:

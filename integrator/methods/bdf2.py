@@ -26,6 +26,14 @@ class BDF2(Method):
     history = True
     linear_map_available = False
     stability = "A- and L-stable (constant step)"
+    compiled = True
+
+    def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
+        t = _STARTUP.tableau
+        a, c, m, _ = t.arrays
+        status, done, at_rest = kernels.bdf2_fixed(y, steps, h, drag, scene, layout, a, c, m, t.gamma, t.rate_flags,
+                                                   t.coupled_flags, t.solution_stages)
+        return status, done, 0, at_rest
 
     def step(self, dynamics, state, h, memory=None, *, solver=None, error_norm=None) -> StepResult:
         if memory is None:

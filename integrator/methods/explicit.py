@@ -26,6 +26,11 @@ class ExplicitEuler(Method):
     explicit = True
     a_stable = False
     stability = "h k <= 2 (first order); unstable for undamped oscillators"
+    compiled = True
+
+    def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
+        status, done, _ = kernels.explicit_fixed(y, steps, h, drag, scene, False)
+        return status, done, 0, False
 
     def step(self, dynamics, state, h, memory=None, *, solver=None, error_norm=None) -> StepResult:
         if dynamics.order == 1:
@@ -62,6 +67,11 @@ class SymplecticEuler(Method):
     a_stable = False
     systems = (2,)
     stability = "h w <= 2 for x'' = -w^2 x (second-order systems only)"
+    compiled = True
+
+    def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
+        status, done, _ = kernels.explicit_fixed(y, steps, h, drag, scene, True)
+        return status, done, 0, False
 
     def step(self, dynamics, state, h, memory=None, *, solver=None, error_norm=None) -> StepResult:
         self.check_system(dynamics)

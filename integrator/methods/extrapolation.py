@@ -71,6 +71,8 @@ MAX_HALVINGS = 10
 #: Jacobian evaluation, each row's factorization, each substep (a force
 #: evaluation and a solve), measured on chain:50 in Python.
 JACOBIAN_WORK, FACTORIZATION_WORK, SUBSTEP_WORK = 3.0, 1.5, 2.0
+#: The same for the kernels.
+WORK = np.array([JACOBIAN_WORK, FACTORIZATION_WORK, SUBSTEP_WORK])
 
 
 def substeps_of_row(j: int) -> int:
@@ -120,6 +122,19 @@ class ExtrapolatedEuler(Method):
     def controller(self):
         return ExtrapolationController()
 
+    compiled = True
+
+    def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
+        status, done, rejected = kernels.extrapolation_fixed(y, steps, h, self.order, drag, scene, layout, MAX_HALVINGS)
+        return status, done, rejected, False
+
+    def run_compiled_adaptive(self, kernels, y, H, h_max, first_step, proposal, tolerance, drag, scene, layout,
+                              min_step_fraction, max_trials):
+        status, accepted, rejected, step, order = kernels.extrapolation_adaptive(
+            y, H, h_max, first_step, proposal.order, tolerance, drag, scene, layout, MAX_ORDER, FIRST_COLUMN,
+            min_step_fraction, max_trials, WORK)
+        return status, accepted, rejected, StepProposal(step, order, 0.0)
+
     # -- one row of the table ------------------------------------------------------
     def _row(self, lin, H: float, j: int, norm_scale: np.ndarray | None):
         """``T_j1``: ``n_j`` substeps of ``H / n_j``; None when the stability check fails.
@@ -146,7 +161,7 @@ class ExtrapolatedEuler(Method):
         return y
 
     @staticmethod
-    def _extrapolate(previous: list, row: np.ndarray, j: int) -> list:
+    def extrapolate(previous: list, row: np.ndarray, j: int) -> list:
         """Row ``j`` of the Aitken-Neville table from row ``j - 1`` and ``T_j1``."""
         current = [row]
         for column in range(1, j):
@@ -174,7 +189,7 @@ class ExtrapolatedEuler(Method):
             if row is None:
                 diverged = True
                 break
-            table = self._extrapolate(table, row, j)
+            table = self.extrapolate(table, row, j)
         if not diverged and self.order >= 2:
             # the table's last correction larger than the whole step's change: the rows
             # disagree more than they move, outside any asymptotic range (on a linear
@@ -205,7 +220,7 @@ class ExtrapolatedEuler(Method):
             row = self._row(lin, H, j, 1.0 + np.abs(y0) if j == 2 else None)
             if row is None:
                 return self._rejected(state, lin, target, errors, unstable=True)
-            table = self._extrapolate(table, row, j)
+            table = self.extrapolate(table, row, j)
             if j < 2:
                 continue
             err = error_norm(table[-1] - table[-2], y0, table[-1])
@@ -244,7 +259,7 @@ class ExtrapolatedEuler(Method):
             for _ in range(n):
                 power = power @ inverse
                 row = row + dt * power
-            table = self._extrapolate(table, row, j)
+            table = self.extrapolate(table, row, j)
         return table[-1]
 
 

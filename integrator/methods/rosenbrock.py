@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..control import StepProposal
 from ..linear_implicit import linearize
 from .base import Method, StepResult, StepStats
 
@@ -85,6 +86,9 @@ class RosenbrockTableau:
         e = np.zeros(s) if self.e is None else np.array(self.e, dtype=float)
         object.__setattr__(self, "arrays", (a, c, np.array(self.m, dtype=float), e))
         object.__setattr__(self, "coupled", tuple(any(row) for row in self.c))
+        # the same as flags for the kernels
+        object.__setattr__(self, "rate_flags", np.array([self.evaluates_rate(i) for i in range(s)]))
+        object.__setattr__(self, "coupled_flags", np.array(self.coupled))
 
 
 class RosenbrockMethod(Method):
@@ -144,6 +148,25 @@ class RosenbrockMethod(Method):
 
     def parameters(self):
         return ()
+
+    compiled = True
+
+    def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
+        t = self.tableau
+        a, c, m, _ = t.arrays
+        status, done, at_rest = kernels.rosenbrock_fixed(y, steps, h, drag, scene, layout, a, c, m, t.gamma,
+                                                         t.rate_flags, t.coupled_flags, t.solution_stages)
+        return status, done, 0, at_rest
+
+    def run_compiled_adaptive(self, kernels, y, H, h_max, first_step, proposal, tolerance, drag, scene, layout,
+                              min_step_fraction, max_trials):
+        t = self.tableau
+        a, c, m, e = t.arrays
+        status, accepted, rejected, step, error = kernels.rosenbrock_adaptive(
+            y, H, h_max, first_step, proposal.error, tolerance, drag, scene, layout, a, c, m, e, t.gamma,
+            t.rate_flags, t.coupled_flags, t.stages, t.solution_stages, t.filter_error, self.error_order,
+            min_step_fraction, max_trials)
+        return status, accepted, rejected, StepProposal(step, 0, error)
 
 
 def _combine(base, weights, vectors, *, scale: float = 1.0):

@@ -1,0 +1,148 @@
+"""Compiled stepping: a whole interval of a mass-spring scene in one kernel call (the planner's compiled paths).
+
+The Python side of :mod:`integrator.kernels`: it packs a system into the
+kernels' plain arrays once (:func:`scene_arrays`, kept in the system's solve
+cache), hands the state over once per interval, reads it back once, and
+turns a kernel's status into the same :class:`~integrator.errors.StepFailure`
+the numpy path raises. Which methods have a compiled form is declared by the
+method (``compiled``); the method calls its own kernel
+(``run_compiled`` / ``run_compiled_adaptive``). The numpy path stays the
+readable reference: the tests compare every kernel with it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .compiled import kernels
+from .errors import StepFailure
+from .mass_spring import SecondOrderState
+from .planner import SolvePath, solve_cache
+
+#: Layout kinds of the kernels' matrix storage (integrator.kernels.DENSE, BANDED).
+DENSE_STORAGE, BANDED_STORAGE = 0, 1
+
+
+def scene_arrays(system, path: SolvePath):
+    """``(scene, layout)``: the kernels' view of ``system`` for the compiled ``path``, built once per system.
+
+    ``scene`` is the tuple :mod:`integrator.kernels` unpacks; ``layout`` is
+    ``[kind, n_free, lower, upper, storage size]``: where the free dofs'
+    matrix ``M - tau df/dv - tau^2 df/dx`` lives (dense row-major, or LAPACK's
+    band storage), with the index of every Jacobian entry in it precomputed.
+    """
+    cache = solve_cache(system)
+    key = ("compiled", path)
+    found = cache.compiled.get(key)
+    if found is None:
+        found = cache.compiled[key] = _build(system, path, cache)
+    return found
+
+
+def _build(system, path: SolvePath, cache):
+    scene = system.scene
+    dim, ndof = scene.dim, system.ndof
+    free = system.free_dofs
+    n_free = free.size
+    free_index = np.full(ndof, -1, dtype=np.int64)
+    free_index[free] = np.arange(n_free)
+    band = cache.free_band_layout(system)
+    lower, upper = band.lower, band.upper
+    if path is SolvePath.COMPILED_BANDED:
+        kind, rows = BANDED_STORAGE, 2 * lower + upper + 1
+        size = rows * n_free
+
+        def slot(r, c):
+            return np.where((r >= 0) & (c >= 0), c * rows + lower + upper + r - c, -1)
+    else:
+        kind, size = DENSE_STORAGE, n_free * n_free
+
+        def slot(r, c):
+            return np.where((r >= 0) & (c >= 0), r * n_free + c, -1)
+
+    axes = np.arange(dim)
+    springs = scene.springs
+    if springs is not None and springs.pairs.size:
+        pairs = springs.pairs.astype(np.int64)
+        spring = np.stack([springs.stiffness, springs.rest_length, springs.damping], axis=1)
+    else:
+        pairs, spring = np.zeros((0, 2), dtype=np.int64), np.zeros((0, 3))
+    ends = [(pairs[:, 0], pairs[:, 0]), (pairs[:, 0], pairs[:, 1]), (pairs[:, 1], pairs[:, 0]), (pairs[:, 1], pairs[:, 1])]
+    slots = np.full((pairs.shape[0], 4, dim * dim), -1, dtype=np.int64)
+    for block, (a, b) in enumerate(ends):
+        rows_ = free_index[a[:, None, None] * dim + axes[None, :, None]]
+        cols_ = free_index[b[:, None, None] * dim + axes[None, None, :]]
+        slots[:, block, :] = slot(*np.broadcast_arrays(rows_, cols_)).reshape(pairs.shape[0], dim * dim)
+    lines = scene.penalty_lines
+    if lines is not None:
+        line_particles = lines.particles.astype(np.int64)
+        line_data = np.concatenate([lines.points, lines.directions, lines.stiffness[:, None]], axis=1)
+        rows_ = free_index[line_particles[:, None, None] * dim + axes[None, :, None]]
+        cols_ = free_index[line_particles[:, None, None] * dim + axes[None, None, :]]
+        line_slots = slot(*np.broadcast_arrays(rows_, cols_)).reshape(-1, dim * dim).astype(np.int64)
+    else:
+        line_particles, line_data = np.zeros(0, dtype=np.int64), np.zeros((0, 2 * dim + 1))
+        line_slots = np.zeros((0, dim * dim), dtype=np.int64)
+    diagonal = slot(free_index, free_index).astype(np.int64)
+    gravity = (np.zeros(ndof) if scene.gravity is None
+               else (scene.mass[:, None] * scene.gravity[None, :]).ravel())
+    is_free = free_index >= 0
+    handle = -1 if scene.handle is None else int(scene.handle)
+    arrays = (pairs, np.ascontiguousarray(spring), line_particles, np.ascontiguousarray(line_data),
+              system.mass_per_dof.astype(float), gravity, is_free, free_index, int(dim), handle,
+              float(scene.linear_damping), bool(system.definite_jacobian), slots, diagonal, line_slots)
+    layout = np.array([kind, n_free, lower, upper, size], dtype=np.int64)
+    return arrays, layout
+
+
+#: Kernel statuses (integrator.kernels) -> what went wrong, for the StepFailure message.
+_STATUS = {1: "the implicit matrix is singular", 2: "a non-finite state", 5: "a diverging macro step"}
+
+
+def _drag(dynamics) -> np.ndarray:
+    dim = dynamics.system.scene.dim
+    return np.zeros(dim) if dynamics.drag is None else np.asarray(dynamics.drag, dtype=float)
+
+
+def advance_compiled(dynamics, state, method, dt: float, n: int, path: SolvePath):
+    """``n`` substeps of ``dt`` in one kernel call; returns ``(state, rejected, path value)``.
+
+    Raises
+    ------
+    StepFailure
+        With the substep and the reason, as the numpy path; ``state`` is untouched.
+    """
+    scene, layout = scene_arrays(dynamics.system, path)
+    y = np.concatenate([state.x, state.v])
+    status, done, rejected, at_rest = method.run_compiled(kernels(), y, n, dt, _drag(dynamics), scene, layout)
+    if status != 0:
+        if status == 2:
+            raise StepFailure(f"{method.name} produced a non-finite state at substep {done + 1} of {n} (step {dt:g} s)")
+        raise StepFailure(f"substep {done + 1} of {n}: {_STATUS.get(status, f'kernel status {status}')} "
+                          f"({method.name}, step {dt:g} s); reduce `h`")
+    ndof = state.x.shape[0]
+    reported = SolvePath.AT_REST.value if at_rest and path is not SolvePath.COMPILED_EXPLICIT else path.value
+    return SecondOrderState(y[:ndof], y[ndof:]), rejected, reported
+
+
+def advance_compiled_adaptive(dynamics, state, method, H: float, h_max: float, tolerance: float, first_step: float,
+                              proposal, path: SolvePath, *, min_step_fraction: float, max_trials: int):
+    """An adaptive interval in one kernel call; returns ``(state, accepted, rejected, proposal)``.
+
+    Raises StepFailure with the numpy path's messages when the step falls
+    below ``min_step_fraction * H`` or more than ``max_trials`` steps are tried.
+    """
+    scene, layout = scene_arrays(dynamics.system, path)
+    y = np.concatenate([state.x, state.v])
+    status, accepted, rejected, next_proposal = method.run_compiled_adaptive(
+        kernels(), y, H, h_max, first_step, proposal, tolerance, _drag(dynamics), scene, layout,
+        min_step_fraction, max_trials)
+    if status == 3:
+        raise StepFailure(
+            f"adaptive {method.name}: the step fell to {next_proposal.step:g} s after {accepted} accepted and "
+            f"{rejected} rejected steps in the interval of {H:g} s; the tolerance {tolerance:g} cannot be met")
+    if status == 4:
+        raise StepFailure(f"adaptive {method.name}: more than {max_trials} steps in one interval of {H:g} s at "
+                          f"tolerance {tolerance:g}; loosen the tolerance")
+    ndof = state.x.shape[0]
+    return SecondOrderState(y[:ndof], y[ndof:]), accepted, rejected, next_proposal

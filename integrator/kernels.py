@@ -1,0 +1,951 @@
+"""Compiled kernels: a whole communication step of a mass-spring scene in one call.
+
+This module is the compiled twin of the numpy path (:mod:`integrator.forces`,
+:mod:`integrator.linear_implicit`, :mod:`integrator.methods`), written as
+plain loops for numba and tested against it. It imports only numpy and math,
+and no other module of the package: :mod:`integrator.compiled` loads this
+file from a stable per-user folder so that numba's on-disk cache survives an
+FMU's temporary folder (see there); here every function is undecorated.
+
+Conventions
+-----------
+A scene travels as a :data:`Scene` tuple of plain arrays (built by
+:func:`integrator.compiled.scene_arrays`); a state as ``y = (x, v)``, flat,
+``2 ndof``; a weighted rate ``W = (F_x, M F_v)`` as in the core. The implicit
+matrix ``M - tau df/dv - tau^2 df/dx`` of the free dofs lives in one flat
+``storage`` array whose layout the scene's index maps give: dense
+(row-major, ``n_free^2``) or banded (LAPACK's factorization storage,
+Fortran order, ``2 kl + ku + 1`` rows). Nothing allocates per substep but
+small work arrays made once per call.
+
+Statuses (the return code of the interval drivers): :data:`OK`, or the
+first failure, with which the Python side raises its ``StepFailure``.
+"""
+
+import math
+
+import numpy as np
+
+OK = 0
+#: a zero pivot: the implicit matrix is singular
+SINGULAR = 1
+#: the state became non-finite
+NOT_FINITE = 2
+#: adaptive stepping: the step fell below the minimum
+STEP_TOO_SMALL = 3
+#: adaptive stepping: more trials than allowed
+TOO_MANY_STEPS = 4
+#: fixed extrapolation: the macro step still diverges after the last halving
+DIVERGED = 5
+
+DENSE, BANDED = 0, 1
+
+
+# -- forces and Jacobian blocks ---------------------------------------------------------
+
+def add_forces(x, v, drag, scene, f):
+    """``f`` (ndof) = the total force at ``(x, v)`` with the dragging force ``drag`` (dim)."""
+    (pairs, spring, lines, line_data, mass, gravity, is_free, free_index, dim, handle, linear_damping,
+     definite, slots, diagonal_slots, line_slots) = scene
+    ndof = f.shape[0]
+    for k in range(ndof):
+        f[k] = gravity[k] - linear_damping * v[k]
+    for s in range(pairs.shape[0]):
+        a = pairs[s, 0] * dim
+        b = pairs[s, 1] * dim
+        stiffness, rest, damping = spring[s, 0], spring[s, 1], spring[s, 2]
+        length2 = 0.0
+        closing = 0.0
+        for r in range(dim):
+            d = x[a + r] - x[b + r]
+            length2 += d * d
+            closing += d * (v[a + r] - v[b + r])
+        length = math.sqrt(length2)
+        if length > 0.0:
+            inverse = 1.0 / length
+            scale = stiffness * (1.0 - rest * inverse) + damping * closing * inverse * inverse
+        else:  # no direction: -k d (exact for zero rest length), no damping
+            scale = stiffness
+        for r in range(dim):
+            force = scale * (x[a + r] - x[b + r])
+            f[a + r] -= force
+            f[b + r] += force
+    for q in range(lines.shape[0]):
+        p = lines[q] * dim
+        stiffness = line_data[q, 2 * dim]
+        along = 0.0
+        for r in range(dim):
+            along += (x[p + r] - line_data[q, r]) * line_data[q, dim + r]
+        for r in range(dim):
+            offset = x[p + r] - line_data[q, r] - along * line_data[q, dim + r]
+            f[p + r] -= stiffness * offset
+    if handle >= 0:
+        for r in range(dim):
+            f[handle * dim + r] += drag[r]
+
+
+def spring_blocks(x, v, scene, K, D):
+    """The springs' Jacobian blocks at ``(x, v)``: ``K[s] = df_i/dx_i``, ``D[s] = df_i/dv_i`` (dim x dim).
+
+    The blocks at (i, j) and (j, i) are ``-K[s]``, at (j, j) ``K[s]``. Exact,
+    or with ``definite`` the symmetric negative semi-definite approximation
+    (compression clamped, the damping's position derivative dropped), as
+    :func:`integrator.forces.spring_forces`.
+    """
+    (pairs, spring, lines, line_data, mass, gravity, is_free, free_index, dim, handle, linear_damping,
+     definite, slots, diagonal_slots, line_slots) = scene
+    u = np.empty(dim)
+    pw = np.empty(dim)
+    for s in range(pairs.shape[0]):
+        a = pairs[s, 0] * dim
+        b = pairs[s, 1] * dim
+        stiffness, rest, damping = spring[s, 0], spring[s, 1], spring[s, 2]
+        length2 = 0.0
+        for r in range(dim):
+            d = x[a + r] - x[b + r]
+            length2 += d * d
+        length = math.sqrt(length2)
+        inverse = 1.0 / length if length > 0.0 else 0.0
+        closing = 0.0
+        for r in range(dim):
+            u[r] = (x[a + r] - x[b + r]) * inverse
+            closing += u[r] * (v[a + r] - v[b + r])
+        for r in range(dim):
+            pw[r] = (v[a + r] - v[b + r]) - closing * u[r]
+        ratio = rest * inverse
+        jacobian_ratio = min(ratio, 1.0) if definite else ratio
+        transverse = -stiffness * (1.0 - jacobian_ratio)
+        along = -stiffness * jacobian_ratio
+        damp_x = (not definite) and damping != 0.0
+        c_over_l = damping * inverse
+        for r in range(dim):
+            for q in range(dim):
+                value = along * u[r] * u[q]
+                if r == q:
+                    value += transverse
+                if damp_x:
+                    projector = (1.0 if r == q else 0.0) - u[r] * u[q]
+                    value -= c_over_l * (closing * projector + u[r] * pw[q])
+                K[s, r, q] = value
+                D[s, r, q] = -damping * u[r] * u[q]
+
+
+def dfdx_times(w, scene, K, out):
+    """``out`` (ndof) = ``df/dx @ w`` from the spring blocks ``K`` and the penalty lines."""
+    (pairs, spring, lines, line_data, mass, gravity, is_free, free_index, dim, handle, linear_damping,
+     definite, slots, diagonal_slots, line_slots) = scene
+    out[:] = 0.0
+    for s in range(pairs.shape[0]):
+        a = pairs[s, 0] * dim
+        b = pairs[s, 1] * dim
+        for r in range(dim):
+            total = 0.0
+            for q in range(dim):
+                total += K[s, r, q] * (w[a + q] - w[b + q])
+            out[a + r] += total
+            out[b + r] -= total
+    for q in range(lines.shape[0]):
+        p = lines[q] * dim
+        stiffness = line_data[q, 2 * dim]
+        along = 0.0
+        for r in range(dim):
+            along += w[p + r] * line_data[q, dim + r]
+        for r in range(dim):
+            out[p + r] -= stiffness * (w[p + r] - along * line_data[q, dim + r])
+
+
+def assemble(K, D, tau, scene, storage):
+    """``storage`` = ``M - tau df/dv - tau^2 df/dx`` of the free dofs, in the scene's layout."""
+    (pairs, spring, lines, line_data, mass, gravity, is_free, free_index, dim, handle, linear_damping,
+     definite, slots, diagonal_slots, line_slots) = scene
+    storage[:] = 0.0
+    tau2 = tau * tau
+    ndof = mass.shape[0]
+    for k in range(ndof):
+        slot = diagonal_slots[k]
+        if slot >= 0:
+            storage[slot] += mass[k] + tau * linear_damping
+    sign = (1.0, -1.0, -1.0, 1.0)
+    for s in range(pairs.shape[0]):
+        for block in range(4):
+            for r in range(dim):
+                for q in range(dim):
+                    slot = slots[s, block, r * dim + q]
+                    if slot >= 0:
+                        storage[slot] -= sign[block] * (tau * D[s, r, q] + tau2 * K[s, r, q])
+    for q in range(lines.shape[0]):
+        stiffness = line_data[q, 2 * dim]
+        for r in range(dim):
+            for c in range(dim):
+                slot = line_slots[q, r * dim + c]
+                if slot >= 0:
+                    projector = (1.0 if r == c else 0.0) - line_data[q, dim + r] * line_data[q, dim + c]
+                    storage[slot] += tau2 * stiffness * projector
+
+
+# -- LU factorizations with partial pivoting ------------------------------------------------
+
+def band_factor(storage, n, kl, ku, pivots):
+    """LU of a band matrix in LAPACK's factorization storage (as ``dgbtf2``); returns :data:`OK` or SINGULAR.
+
+    ``A[r, c]`` is ``storage[c * ldab + kl + ku + r - c]``, ``ldab = 2 kl + ku + 1``;
+    the first ``kl`` rows of each column take the fill-in of the row interchanges.
+    """
+    ldab = 2 * kl + ku + 1
+    offset = kl + ku
+    last = 0  # the last column touched by an interchange so far
+    for j in range(n):
+        bottom = min(n - 1, j + kl)
+        pivot_row = j
+        best = abs(storage[j * ldab + offset])
+        for r in range(j + 1, bottom + 1):
+            value = abs(storage[j * ldab + offset + r - j])
+            if value > best:
+                best, pivot_row = value, r
+        pivots[j] = pivot_row
+        if best == 0.0:
+            return SINGULAR
+        last = max(last, min(n - 1, pivot_row + ku))
+        if pivot_row != j:
+            for c in range(j, last + 1):
+                top = c * ldab + offset - c
+                storage[top + j], storage[top + pivot_row] = storage[top + pivot_row], storage[top + j]
+        diagonal = storage[j * ldab + offset]
+        for r in range(j + 1, bottom + 1):
+            index = j * ldab + offset + r - j
+            multiplier = storage[index] / diagonal
+            storage[index] = multiplier
+            if multiplier != 0.0:
+                for c in range(j + 1, last + 1):
+                    top = c * ldab + offset - c
+                    storage[top + r] -= multiplier * storage[top + j]
+    return OK
+
+
+def band_solve(storage, n, kl, ku, pivots, b):
+    """Solve with the factors of :func:`band_factor`, in place on ``b`` (n)."""
+    ldab = 2 * kl + ku + 1
+    offset = kl + ku
+    for j in range(n):
+        p = pivots[j]
+        if p != j:
+            b[j], b[p] = b[p], b[j]
+        bottom = min(n - 1, j + kl)
+        for r in range(j + 1, bottom + 1):
+            b[r] -= storage[j * ldab + offset + r - j] * b[j]
+    for j in range(n - 1, -1, -1):
+        top = j * ldab + offset - j
+        b[j] /= storage[top + j]
+        for r in range(max(0, j - kl - ku), j):
+            b[r] -= storage[top + r] * b[j]
+
+
+def dense_factor(storage, n, pivots):
+    """LU with partial pivoting of a dense row-major ``n x n`` matrix, in place; OK or SINGULAR."""
+    for j in range(n):
+        pivot_row = j
+        best = abs(storage[j * n + j])
+        for r in range(j + 1, n):
+            value = abs(storage[r * n + j])
+            if value > best:
+                best, pivot_row = value, r
+        pivots[j] = pivot_row
+        if best == 0.0:
+            return SINGULAR
+        if pivot_row != j:
+            for c in range(n):
+                storage[j * n + c], storage[pivot_row * n + c] = storage[pivot_row * n + c], storage[j * n + c]
+        diagonal = storage[j * n + j]
+        for r in range(j + 1, n):
+            multiplier = storage[r * n + j] / diagonal
+            storage[r * n + j] = multiplier
+            if multiplier != 0.0:
+                for c in range(j + 1, n):
+                    storage[r * n + c] -= multiplier * storage[j * n + c]
+    return OK
+
+
+def dense_solve(storage, n, pivots, b):
+    """Solve with the factors of :func:`dense_factor`, in place on ``b``."""
+    for j in range(n):
+        p = pivots[j]
+        if p != j:
+            b[j], b[p] = b[p], b[j]
+    for r in range(n):
+        total = b[r]
+        for c in range(r):
+            total -= storage[r * n + c] * b[c]
+        b[r] = total
+    for r in range(n - 1, -1, -1):
+        total = b[r]
+        for c in range(r + 1, n):
+            total -= storage[r * n + c] * b[c]
+        b[r] = total / storage[r * n + r]
+
+
+def factor(storage, layout, pivots):
+    """Factorize ``storage`` in its ``layout = (kind, n, kl, ku)``."""
+    kind, n, kl, ku = layout[0], layout[1], layout[2], layout[3]
+    if kind == BANDED:
+        return band_factor(storage, n, kl, ku, pivots)
+    return dense_factor(storage, n, pivots)
+
+
+def substitute(storage, layout, pivots, b):
+    kind, n, kl, ku = layout[0], layout[1], layout[2], layout[3]
+    if kind == BANDED:
+        band_solve(storage, n, kl, ku, pivots, b)
+    else:
+        dense_solve(storage, n, pivots, b)
+
+
+# -- the core: a linearization and its stage solves --------------------------------------
+
+def weighted_rate(y, drag, scene, f, rate):
+    """``rate`` (2 ndof) = ``(v, f(x, v))`` at ``y``; ``f`` is work space (ndof)."""
+    n = f.shape[0]
+    add_forces(y[:n], y[n:], drag, scene, f)
+    for k in range(n):
+        rate[k] = y[n + k]
+        rate[n + k] = f[k]
+
+
+def stage_solve(W, tau, storage, layout, pivots, scene, K, full, free, out):
+    """``out`` = ``K`` with ``(I - tau J) K = F`` for the weighted ``W``; returns whether anything was solved.
+
+    ``K_v`` from ``(M - tau df/dv - tau^2 df/dx) K_v = W_v + tau df/dx W_x`` on the
+    free dofs (zero on pinned ones), ``K_x = W_x + tau K_v``. An exactly zero
+    right-hand side (at rest in equilibrium) solves nothing.
+    """
+    free_index = scene[7]
+    n = full.shape[0]
+    dfdx_times(W[:n], scene, K, full)
+    nonzero = False
+    for k in range(n):
+        i = free_index[k]
+        if i >= 0:
+            value = W[n + k] + tau * full[k]
+            free[i] = value
+            if value != 0.0:
+                nonzero = True
+    if nonzero:
+        substitute(storage, layout, pivots, free)
+    for k in range(n):
+        i = free_index[k]
+        kv = free[i] if (i >= 0 and nonzero) else 0.0
+        out[n + k] = kv
+        out[k] = W[k] + tau * kv
+    return nonzero
+
+
+def weight_into(dy, mass, out):
+    """``out`` = ``(dy_x, M dy_v)``: an increment in the weighted form of a rate."""
+    n = mass.shape[0]
+    for k in range(n):
+        out[k] = dy[k]
+        out[n + k] = mass[k] * dy[n + k]
+
+
+def finite(y):
+    for k in range(y.shape[0]):
+        if not math.isfinite(y[k]):
+            return False
+    return True
+
+
+def rosenbrock_stages(y, h, stages, drag, scene, layout, a, c, gamma, new_rate, coupled, K, storage, pivots,
+                      f, U, rate, point, rhs, coupling, weighted, full, free):
+    """The first ``stages`` stages ``U`` of a Rosenbrock step from ``y`` (its Jacobian blocks and factors given).
+
+    Returns whether any stage solved something (else the step was at rest).
+    """
+    n2 = y.shape[0]
+    n = n2 // 2
+    mass = scene[4]
+    tau = gamma * h
+    solved = False
+    weighted_rate(y, drag, scene, f, rate)
+    for i in range(stages):
+        if i > 0 and new_rate[i]:
+            for k in range(n2):
+                total = y[k]
+                for j in range(i):
+                    total += a[i, j] * U[j, k]
+                point[k] = total
+            weighted_rate(point, drag, scene, f, rate)
+        if coupled[i]:
+            for k in range(n2):
+                total = 0.0
+                for j in range(i):
+                    total += c[i, j] * U[j, k]
+                coupling[k] = total / h
+            weight_into(coupling, mass, weighted)
+            for k in range(n2):
+                rhs[k] = tau * (rate[k] + weighted[k])
+        else:
+            for k in range(n2):
+                rhs[k] = tau * rate[k]
+        if stage_solve(rhs, tau, storage, layout, pivots, scene, K, full, free, U[i]):
+            solved = True
+    return solved
+
+
+def rosenbrock_fixed(y, steps, h, drag, scene, layout, a, c, m, gamma, new_rate, coupled, solution_stages):
+    """``steps`` Rosenbrock steps of ``h`` from ``y`` (2 ndof), in place; returns ``(status, steps done, at rest)``.
+
+    The tableau in transformed form as arrays (:class:`integrator.methods.rosenbrock.RosenbrockTableau`);
+    only the first ``solution_stages`` stages are taken.
+    """
+    n2 = y.shape[0]
+    n = n2 // 2
+    springs, dim = scene[0].shape[0], scene[8]
+    f = np.empty(n)
+    K, D = np.empty((springs, dim, dim)), np.empty((springs, dim, dim))
+    U = np.empty((solution_stages, n2))
+    rate, point, rhs, coupling, weighted = np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2)
+    full, free = np.empty(n), np.empty(layout[1])
+    storage = np.empty(layout[4])
+    pivots = np.empty(layout[1], dtype=np.int64)
+    solved = False
+    for step in range(steps):
+        spring_blocks(y[:n], y[n:], scene, K, D)
+        assemble(K, D, gamma * h, scene, storage)
+        if factor(storage, layout, pivots) != OK:
+            return SINGULAR, step, not solved
+        if rosenbrock_stages(y, h, solution_stages, drag, scene, layout, a, c, gamma, new_rate, coupled, K, storage,
+                             pivots, f, U, rate, point, rhs, coupling, weighted, full, free):
+            solved = True
+        for k in range(n2):
+            total = y[k]
+            for i in range(solution_stages):
+                total += m[i] * U[i, k]
+            y[k] = total
+        if not finite(y):
+            return NOT_FINITE, step, not solved
+    return OK, steps, not solved
+
+
+def rosenbrock_adaptive(y, interval, h_max, first_step, previous_error, tolerance, drag, scene, layout, a, c, m, e,
+                        gamma, new_rate, coupled, stages, solution_stages, filter_error, error_order,
+                        min_step_fraction, max_trials):
+    """Adaptive Rosenbrock stepping over ``interval`` with PI control, in place.
+
+    The kernel twin of :func:`integrator.advance.advance_adaptive` with
+    :class:`~integrator.control.PIController`, decision for decision.
+    Returns ``(status, accepted, rejected, next step, last error)``.
+    """
+    n2 = y.shape[0]
+    n = n2 // 2
+    mass = scene[4]
+    springs, dim = scene[0].shape[0], scene[8]
+    f = np.empty(n)
+    K, D = np.empty((springs, dim, dim)), np.empty((springs, dim, dim))
+    U = np.empty((stages, n2))
+    rate, point, rhs, coupling, weighted = np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2)
+    y1, estimate, filtered = np.empty(n2), np.empty(n2), np.empty(n2)
+    full, free = np.empty(n), np.empty(layout[1])
+    storage = np.empty(layout[4])
+    pivots = np.empty(layout[1], dtype=np.int64)
+    exponent = 1.0 / (error_order + 1)
+    dt = min(first_step, h_max)
+    memory = previous_error
+    elapsed = 0.0
+    accepted = rejected = 0
+    after_rejection = False
+    while elapsed < interval:
+        remaining = interval - elapsed
+        last = dt >= remaining * (1.0 - 1e-12)
+        trial = remaining if last else dt
+        spring_blocks(y[:n], y[n:], scene, K, D)
+        assemble(K, D, gamma * trial, scene, storage)
+        if factor(storage, layout, pivots) != OK:
+            accept, next_step = False, trial * 0.2
+        else:
+            rosenbrock_stages(y, trial, stages, drag, scene, layout, a, c, gamma, new_rate, coupled, K, storage,
+                              pivots, f, U, rate, point, rhs, coupling, weighted, full, free)
+            for k in range(n2):
+                total = y[k]
+                for i in range(solution_stages):
+                    total += m[i] * U[i, k]
+                y1[k] = total
+                total = 0.0
+                for i in range(stages):
+                    total += e[i] * U[i, k]
+                estimate[k] = total
+            if filter_error:
+                weight_into(estimate, mass, weighted)
+                stage_solve(weighted, gamma * trial, storage, layout, pivots, scene, K, full, free, filtered)
+                err = scaled_error(filtered, y, y1, tolerance)
+            else:
+                err = scaled_error(estimate, y, y1, tolerance)
+            accept = err <= 1.0
+            if accept:
+                if err == 0.0:
+                    growth = 5.0
+                elif memory > 0.0 and not after_rejection:
+                    growth = 0.9 * err ** (-0.7 * exponent) * memory ** (0.4 * exponent)
+                else:
+                    growth = 0.9 * err ** -exponent
+                growth = min(5.0, max(0.2, growth))
+                if after_rejection:
+                    growth = min(growth, 1.0)
+                next_step = trial * growth
+                next_error = max(err, 1e-10)
+            else:
+                shrink = 0.2 if not math.isfinite(err) else max(0.2, 0.9 * err ** -exponent)
+                next_step = trial * shrink
+        if accept:
+            for k in range(n2):
+                y[k] = y1[k]
+            elapsed = interval if last else elapsed + trial
+            accepted += 1
+            growth = next_step / trial
+            dt = min(h_max, max(trial, dt if last else 0.0) * growth)
+            memory = next_error
+            after_rejection = False
+        else:
+            rejected += 1
+            dt = next_step
+            after_rejection = True
+            if dt < min_step_fraction * interval:
+                return STEP_TOO_SMALL, accepted, rejected, dt, memory
+        if accepted + rejected > max_trials:
+            return TOO_MANY_STEPS, accepted, rejected, dt, memory
+    return OK, accepted, rejected, dt, memory
+
+
+def bdf2_fixed(y, steps, h, drag, scene, layout, a, c, m, gamma, new_rate, coupled, startup_stages):
+    """BDF2 over ``steps`` steps of ``h``, in place, the first an SDIRK2 step (its tableau given); ``(status, done, at rest)``."""
+    n2 = y.shape[0]
+    n = n2 // 2
+    mass = scene[4]
+    springs, dim = scene[0].shape[0], scene[8]
+    before = y.copy()
+    status, done, at_rest = rosenbrock_fixed(y, 1, h, drag, scene, layout, a, c, m, gamma, new_rate, coupled,
+                                             startup_stages)
+    if status != OK or steps == 1:
+        return status, done, at_rest
+    f = np.empty(n)
+    K, D = np.empty((springs, dim, dim)), np.empty((springs, dim, dim))
+    rate, difference, weighted, stage = np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2)
+    full, free = np.empty(n), np.empty(layout[1])
+    storage = np.empty(layout[4])
+    pivots = np.empty(layout[1], dtype=np.int64)
+    tau = 2.0 * h / 3.0
+    solved = not at_rest
+    for step in range(1, steps):
+        weighted_rate(y, drag, scene, f, rate)
+        spring_blocks(y[:n], y[n:], scene, K, D)
+        assemble(K, D, tau, scene, storage)
+        if factor(storage, layout, pivots) != OK:
+            return SINGULAR, step, not solved
+        for k in range(n2):
+            difference[k] = (y[k] - before[k]) / (2.0 * h)
+        weight_into(difference, mass, weighted)
+        for k in range(n2):
+            weighted[k] = rate[k] + weighted[k]
+        if stage_solve(weighted, tau, storage, layout, pivots, scene, K, full, free, stage):
+            solved = True
+        for k in range(n2):
+            before[k] = y[k]
+            y[k] = y[k] + tau * stage[k]
+        if not finite(y):
+            return NOT_FINITE, step, not solved
+    return OK, steps, not solved
+
+
+def explicit_fixed(y, steps, h, drag, scene, symplectic):
+    """Explicit (``x += h v0``, ``v += h a0``) or symplectic Euler (``v += h a0``, ``x += h v1``), in place."""
+    n2 = y.shape[0]
+    n = n2 // 2
+    mass, free_index = scene[4], scene[7]
+    f = np.empty(n)
+    for step in range(steps):
+        add_forces(y[:n], y[n:], drag, scene, f)
+        for k in range(n):
+            dv = f[k] / mass[k] * h if free_index[k] >= 0 else 0.0
+            if symplectic:
+                y[n + k] += dv
+                y[k] += h * y[n + k]
+            else:
+                y[k] += h * y[n + k]
+                y[n + k] += dv
+        if not finite(y):
+            return NOT_FINITE, step, False
+    return OK, steps, False
+
+
+# -- the extrapolated Euler ----------------------------------------------------------------
+
+def extrapolation_row(j, y0, rate0, H, drag, scene, layout, K, D, storage, pivots, f, rate, y, delta, first,
+                      correction, weighted, full, free, check_stability, scale):
+    """``T_j1`` into ``y``: ``j`` linearly implicit Euler substeps of ``H / j``; returns a status.
+
+    Factorizes ``(M - tau D - tau^2 K)`` for ``tau = H / j`` into ``storage``. With
+    ``check_stability`` the simplified-Newton correction of the first substep must
+    not exceed it (in ``scale``): else DIVERGED (the frozen Jacobian fails).
+    """
+    n2 = y0.shape[0]
+    mass = scene[4]
+    dt = H / j
+    assemble(K, D, dt, scene, storage)
+    if factor(storage, layout, pivots) != OK:
+        return SINGULAR
+    for k in range(n2):
+        y[k] = y0[k]
+    for i in range(j):
+        if i:
+            weighted_rate(y, drag, scene, f, rate)
+            for k in range(n2):
+                weighted[k] = dt * rate[k]
+        else:
+            for k in range(n2):
+                weighted[k] = dt * rate0[k]
+        stage_solve(weighted, dt, storage, layout, pivots, scene, K, full, free, delta)
+        if i == 0:
+            for k in range(n2):
+                first[k] = delta[k]
+        elif i == 1 and check_stability:
+            weight_into(first, mass, weighted)
+            stage_solve(weighted, dt, storage, layout, pivots, scene, K, full, free, correction)
+            size = 0.0
+            corrected = 0.0
+            for k in range(n2):
+                size = max(size, abs(first[k]) / scale[k])
+                corrected = max(corrected, abs(delta[k] - correction[k]) / scale[k])
+            if size > 0.0 and corrected > size:
+                return DIVERGED
+        for k in range(n2):
+            y[k] += delta[k]
+    return OK
+
+
+def extrapolate_row(previous, current, j):
+    """Aitken-Neville in h: ``current[l] = current[l-1] + (current[l-1] - previous[l-1]) n_{j-l} / (n_j - n_{j-l})``
+    for ``l = 1..j-1``; ``current[0]`` holds ``T_j1`` (harmonic sequence ``n_j = j``)."""
+    n2 = current.shape[1]
+    for column in range(1, j):
+        lower = j - column
+        for k in range(n2):
+            current[column, k] = (current[column - 1, k]
+                                  + (current[column - 1, k] - previous[column - 1, k]) * lower / (j - lower))
+
+
+
+def extrapolation_piece(y, H, order, drag, scene, layout, K, D, storages, pivots, f, rate0, rate, previous, current,
+                        delta, first, correction, weighted, full, free, scale):
+    """One fixed-order macro step ``T_KK`` from ``y``, in place when it succeeds; returns a status.
+
+    DIVERGED (``y`` untouched) when the stability check fails or the table's last
+    correction exceeds the step's whole change, as the numpy version.
+    """
+    n2 = y.shape[0]
+    n = n2 // 2
+    weighted_rate(y, drag, scene, f, rate0)
+    spring_blocks(y[:n], y[n:], scene, K, D)
+    for k in range(n2):
+        scale[k] = 1.0 + abs(y[k])
+    for j in range(1, order + 1):
+        status = extrapolation_row(j, y, rate0, H, drag, scene, layout, K, D, storages[j - 1], pivots[j - 1], f,
+                                   rate, current[0], delta, first, correction, weighted, full, free, j == 2, scale)
+        if status != OK:
+            return status
+        extrapolate_row(previous, current, j)
+        previous, current = current, previous
+    if order >= 2:
+        size_correction = 0.0
+        size_change = 0.0
+        for k in range(n2):
+            size_correction = max(size_correction, abs(previous[order - 1, k] - previous[order - 2, k]) / scale[k])
+            size_change = max(size_change, abs(previous[order - 1, k] - y[k]) / scale[k])
+        if not (math.isfinite(size_correction) and math.isfinite(size_change) and size_correction <= size_change):
+            return DIVERGED
+    for k in range(n2):
+        y[k] = previous[order - 1, k]
+    return OK
+
+
+def extrapolation_fixed(y, steps, h, order, drag, scene, layout, max_halvings):
+    """``steps`` fixed macro steps of ``h`` at ``order``, in place; returns ``(status, steps done, rejected)``.
+
+    A diverging piece is replaced by its two halves, depth first (the numpy
+    version's recursion, as a stack), at most ``max_halvings`` deep.
+    """
+    n2 = y.shape[0]
+    n = n2 // 2
+    springs, dim = scene[0].shape[0], scene[8]
+    f = np.empty(n)
+    K = np.empty((springs, dim, dim))
+    D = np.empty((springs, dim, dim))
+    storages = np.empty((order, layout[4]))
+    pivots = np.empty((order, layout[1]), dtype=np.int64)
+    rate0, rate = np.empty(n2), np.empty(n2)
+    previous, current = np.empty((order, n2)), np.empty((order, n2))
+    delta, first, correction, weighted, scale = np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2)
+    full, free = np.empty(n), np.empty(layout[1])
+    sizes = np.empty(max_halvings + 2)
+    depths = np.empty(max_halvings + 2, dtype=np.int64)
+    rejected = 0
+    for step in range(steps):
+        top = 0
+        sizes[0], depths[0] = h, 0
+        while top >= 0:
+            piece, depth = sizes[top], depths[top]
+            status = extrapolation_piece(y, piece, order, drag, scene, layout, K, D, storages, pivots, f, rate0, rate,
+                                         previous, current, delta, first, correction, weighted, full, free, scale)
+            if status == OK:
+                top -= 1
+            elif status == DIVERGED and depth < max_halvings:
+                rejected += 1
+                sizes[top], depths[top] = 0.5 * piece, depth + 1  # the second half, run after the first
+                top += 1
+                sizes[top], depths[top] = 0.5 * piece, depth + 1
+            else:
+                return status, step, rejected
+        if not finite(y):
+            return NOT_FINITE, step, rejected
+    return OK, steps, rejected
+
+
+def scaled_error(error, y0, y1, tolerance):
+    """:class:`integrator.control.ErrorNorm`: ``max |e| / (tol (1 + max(|y0|, |y1|)))``, inf when not finite."""
+    value = 0.0
+    for k in range(error.shape[0]):
+        scale = tolerance * (1.0 + max(abs(y0[k]), abs(y1[k])))
+        value = max(value, abs(error[k]) / scale)
+        if not math.isfinite(y1[k]):
+            return math.inf
+    return value if math.isfinite(value) else math.inf
+
+
+def extrapolation_work(column, jacobian_work, factorization_work, substep_work):
+    total = jacobian_work
+    for j in range(1, column + 1):
+        total += factorization_work + j * substep_work
+    return total
+
+
+def extrapolation_adaptive(y, interval, h_max, first_step, previous_order, tolerance, drag, scene, layout,
+                           max_order, first_column, min_step_fraction, max_trials, work):
+    """Adaptive extrapolation over ``interval`` (SEULEX order and step control), in place.
+
+    The kernel twin of :func:`integrator.advance.advance_adaptive` with
+    :class:`~integrator.methods.extrapolation.ExtrapolatedEuler` and its
+    controller, decision for decision. ``work`` = (Jacobian, factorization,
+    substep) work. Returns ``(status, accepted, rejected, next step, next order)``.
+    """
+    n2 = y.shape[0]
+    n = n2 // 2
+    springs, dim = scene[0].shape[0], scene[8]
+    rows = max_order
+    f = np.empty(n)
+    K = np.empty((springs, dim, dim))
+    D = np.empty((springs, dim, dim))
+    storages = np.empty((rows, layout[4]))
+    pivots = np.empty((rows, layout[1]), dtype=np.int64)
+    rate0, rate = np.empty(n2), np.empty(n2)
+    previous, current = np.empty((rows, n2)), np.empty((rows, n2))
+    delta, first, correction, weighted, scale = np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2)
+    estimate = np.empty(n2)
+    full, free = np.empty(n), np.empty(layout[1])
+    errors = np.empty(rows)
+    steps = np.empty(rows + 1)
+    per_time = np.empty(rows + 1)
+    dt = min(first_step, h_max)
+    proposal_order = previous_order
+    elapsed = 0.0
+    accepted = rejected = 0
+    after_rejection = False
+    while elapsed < interval:
+        remaining = interval - elapsed
+        last = dt >= remaining * (1.0 - 1e-12)
+        trial = remaining if last else dt
+        target = first_column if proposal_order == 0 else proposal_order
+        target = max(2, min(max_order, target))
+        # -- the step: rows until convergence, as ExtrapolatedEuler._adaptive
+        weighted_rate(y, drag, scene, f, rate0)
+        spring_blocks(y[:n], y[n:], scene, K, D)
+        for k in range(n2):
+            scale[k] = 1.0 + abs(y[k])
+        last_row = min(target + 1, max_order)
+        count = 0          # estimates so far (columns 2..)
+        column = 0         # accepted column, 0: rejected
+        unstable = False
+        singular = False
+        err = math.inf
+        for j in range(1, last_row + 1):
+            status = extrapolation_row(j, y, rate0, trial, drag, scene, layout, K, D, storages[j - 1], pivots[j - 1],
+                                       f, rate, current[0], delta, first, correction, weighted, full, free, j == 2,
+                                       scale)
+            if status == DIVERGED:
+                unstable = True
+                break
+            if status != OK:
+                singular = True
+                break
+            extrapolate_row(previous, current, j)
+            previous, current = current, previous
+            if j < 2:
+                continue
+            for k in range(n2):
+                estimate[k] = previous[j - 1, k] - previous[j - 2, k]
+            err = scaled_error(estimate, y, previous[j - 1], tolerance)
+            errors[count] = err
+            count += 1
+            if j < target - 1:
+                continue
+            if err <= 1.0:
+                column = j
+                break
+            if j == target - 1 and err > target * (target + 1):
+                break
+            if j == target and err > target + 1:
+                break
+        # -- the decision, as ExtrapolationController.decide
+        if singular:
+            accept = False
+            next_step, next_order = trial * 0.2, proposal_order
+        elif unstable or count == 0:
+            accept = False
+            next_step, next_order = 0.5 * trial, target
+        else:
+            for index in range(count):
+                c = index + 2
+                e = errors[index]
+                if e == 0.0:
+                    factor_ = 4.0
+                elif not math.isfinite(e):
+                    factor_ = 0.2
+                else:
+                    factor_ = min(4.0, max(0.2, 0.9 * e ** (-1.0 / c)))
+                steps[c] = trial * factor_
+                per_time[c] = extrapolation_work(c, work[0], work[1], work[2]) / steps[c]
+            highest = count + 1
+            accept = column > 0
+            chosen = column if accept else min(target, highest)
+            grow = False
+            if chosen - 1 >= 2 and per_time[chosen - 1] < 0.8 * per_time[chosen]:
+                chosen -= 1
+            elif (accept and not after_rejection and chosen + 1 <= max_order
+                  and (chosen - 1 < 2 or per_time[chosen] < 0.9 * per_time[chosen - 1])):
+                grow = True
+            if grow:
+                next_step = (steps[chosen] * extrapolation_work(chosen + 1, work[0], work[1], work[2])
+                             / extrapolation_work(chosen, work[0], work[1], work[2]))
+                next_order = chosen + 1
+            else:
+                next_step = steps[chosen]
+                if after_rejection or not accept:
+                    next_step = min(next_step, trial)
+                    chosen = min(chosen, target)
+                next_order = max(2, chosen)
+        # -- the driver, as advance_adaptive
+        if accept:
+            for k in range(n2):
+                y[k] = previous[column - 1, k]
+            elapsed = interval if last else elapsed + trial
+            accepted += 1
+            growth = next_step / trial
+            dt = min(h_max, max(trial, dt if last else 0.0) * growth)
+            proposal_order = next_order
+            after_rejection = False
+        else:
+            rejected += 1
+            dt = next_step
+            proposal_order = next_order
+            after_rejection = True
+            if dt < min_step_fraction * interval:
+                return STEP_TOO_SMALL, accepted, rejected, dt, proposal_order
+        if accepted + rejected > max_trials:
+            return TOO_MANY_STEPS, accepted, rejected, dt, proposal_order
+    return OK, accepted, rejected, dt, proposal_order
+
+
+# -- assembly of large scenes' Jacobians into CSR slots (the numpy path's helpers) ----------------
+#
+# The numpy kernel in integrator.forces builds (s, 3, 3) block arrays, four signed
+# copies of them and a bincount over 36 s triplets: about 50 sparse matrix-vector
+# products' worth of time per evaluation on a cloth. These make one pass over the
+# springs and add each block's nine values into the CSR slots of the system's fixed
+# pattern; the tests compare them with integrator.forces.spring_forces.
+
+def assemble_springs(x, v, i, j, stiffness, rest_length, damping, definite, slots, force, dfdx, dfdv):
+    """Add the springs' force and Jacobian values.
+
+    Parameters
+    ----------
+    x, v : ndarray, shape (n, 3)
+    i, j : ndarray of int, shape (s,)
+    stiffness, rest_length, damping : ndarray, shape (s,)
+    definite : bool
+        Clamp compression and drop the damping's position derivative
+        (see :func:`integrator.forces.spring_forces`).
+    slots : ndarray of int, shape (s, 4, 9)
+        CSR slot of each entry of the blocks (ii, ij, ji, jj), row-major.
+    force : ndarray, shape (n, 3)
+        Accumulated into.
+    dfdx, dfdv : ndarray, shape (nnz,)
+        Pattern values, accumulated into.
+    """
+    sign = (1.0, -1.0, -1.0, 1.0)
+    for s in range(i.shape[0]):
+        a, b = i[s], j[s]
+        d0 = x[a, 0] - x[b, 0]
+        d1 = x[a, 1] - x[b, 1]
+        d2 = x[a, 2] - x[b, 2]
+        length = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        inverse = 1.0 / length if length > 0.0 else 0.0
+        u0, u1, u2 = d0 * inverse, d1 * inverse, d2 * inverse
+        ratio = rest_length[s] * inverse
+        k, c = stiffness[s], damping[s]
+        w0 = v[a, 0] - v[b, 0]
+        w1 = v[a, 1] - v[b, 1]
+        w2 = v[a, 2] - v[b, 2]
+        closing = u0 * w0 + u1 * w1 + u2 * w2
+        pull = k * (1.0 - ratio)
+        f0 = -pull * d0 - c * closing * u0
+        f1 = -pull * d1 - c * closing * u1
+        f2 = -pull * d2 - c * closing * u2
+        force[a, 0] += f0
+        force[a, 1] += f1
+        force[a, 2] += f2
+        force[b, 0] -= f0
+        force[b, 1] -= f1
+        force[b, 2] -= f2
+
+        u = (u0, u1, u2)
+        pw = (w0 - closing * u0, w1 - closing * u1, w2 - closing * u2)
+        jacobian_ratio = min(ratio, 1.0) if definite else ratio
+        transverse = -k * (1.0 - jacobian_ratio)
+        along = -k * jacobian_ratio
+        damp_x = (not definite) and c != 0.0
+        c_over_l = c * inverse
+        for r in range(3):
+            for q in range(3):
+                value = along * u[r] * u[q]
+                if r == q:
+                    value += transverse
+                if damp_x:
+                    projector = (1.0 if r == q else 0.0) - u[r] * u[q]
+                    value -= c_over_l * (closing * projector + u[r] * pw[q])
+                entry = 3 * r + q
+                for block in range(4):
+                    dfdx[slots[s, block, entry]] += sign[block] * value
+                if c != 0.0:
+                    dv = -c * u[r] * u[q]
+                    for block in range(4):
+                        dfdv[slots[s, block, entry]] += sign[block] * dv
+
+
+def free_system_values(mass, dfdx, dfdv, slots, h, has_dfdv):
+    """Values of ``M - h df/dv - h^2 df/dx`` on the free-dof pattern, in one pass (``slots``: the full
+    pattern's slot of each free entry, ``mass`` the mass matrix's values there)."""
+    out = np.empty(slots.shape[0])
+    h2 = h * h
+    for k in range(slots.shape[0]):
+        slot = slots[k]
+        value = mass[k] - h2 * dfdx[slot]
+        if has_dfdv:
+            value -= h * dfdv[slot]
+        out[k] = value
+    return out

@@ -1,0 +1,169 @@
+"""The compiled kernels against the numpy path: every method with a kernel, fixed and adaptive, on chains,
+cloth, a scene file, pinned particles, damping, penalty lines and the definite Jacobian.
+
+The numpy path (``compiled=False``) is the readable reference; a fixed-step kernel must give the same
+state to 1e-12 of the state's size. Where round-off is amplified it can only agree to what the
+amplification leaves: adaptive stepping divides by an error estimate that is itself a difference of
+nearly equal states (a relative 1e-16 becomes about 1e-9 of the next step size), and a high-order
+extrapolation weights its rows by coefficients in the hundreds; there the kernel must take the same
+accepted and rejected steps and orders and agree to 1e-9.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import integrator as lib
+from integrator.compiled import KERNEL_DIGEST, cache_folder
+from integrator.scenes import chain, cloth, load_scene, with_spring_stiffness
+
+KERNEL_METHODS = [name for name, cls in lib.METHODS.items() if cls.compiled]
+ADAPTIVE_KERNEL_METHODS = [name for name in KERNEL_METHODS if name in lib.ADAPTIVE_METHODS]
+#: agreement asked of a kernel, relative to the largest position or velocity
+AGREEMENT = 1e-12
+#: ... where round-off is amplified (see the module docstring)
+AMPLIFIED_AGREEMENT = 1e-9
+
+
+def damped_scene_with_penalty_lines():
+    """Springs with damping along them, linear damping, two slanted penalty lines, one pinned particle, 2-D."""
+    positions = np.array([[0.0, 0.0], [0.11, -0.02], [0.2, 0.01], [0.32, 0.0]])
+    scene = lib.Scene(
+        mass=np.array([1.0, 0.3, 0.4, 0.5]), pinned=np.array([True, False, False, False]), dim=2,
+        springs=lib.Springs.create([[0, 1], [1, 2], [2, 3], [1, 3]], [800.0, 600.0, 700.0, 50.0], 0.1, [0.5, 0.3, 0.0, 0.1]),
+        penalty_lines=lib.PenaltyLines.create([2, 3], [[0.0, 0.0], [0.3, -0.1]], [[1.0, 0.2], [0.3, 1.0]], [200.0, 80.0]),
+        gravity=np.array([0.0, -9.81]), linear_damping=0.05, handle=3)
+    system = lib.MassSpringSystem(scene)
+    return system, system.initial_state(positions, np.full((4, 2), 0.1))
+
+
+def scene_file(tmp_path_factory):
+    data = {"particles": {"position": [[0, 0, 0], [0.1, 0, -0.05], [0.2, 0.02, -0.1], [0.3, 0.0, -0.12]],
+                          "velocity": [[0, 0, 0], [0.2, 0, 0], [0, 0.3, 0], [0, 0, 0]],
+                          "mass": [1, 0.2, 0.3, 0.25], "pinned": [0]},
+            "springs": {"pairs": [[0, 1], [1, 2], [2, 3], [0, 2]], "stiffness": 2000.0, "rest_length": None,
+                        "damping": 0.4},
+            "gravity": [0, 0, -9.81], "handle": 3}
+    path = tmp_path_factory.mktemp("scene") / "scene.json"
+    path.write_text(json.dumps(data))
+    return load_scene(str(path))
+
+
+def from_setup(setup, **options):
+    system = lib.MassSpringSystem(setup.scene, **options)
+    return system, system.initial_state(setup.positions, setup.velocities)
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory):
+    return {
+        "chain:12 (dense)": from_setup(chain(12)),
+        "chain:30 (banded)": from_setup(chain(30)),
+        "cloth:5 (banded)": from_setup(cloth(5)),
+        "cloth:5 damped, definite Jacobian": from_setup(with_spring_stiffness(cloth(5), 0.0, damping=0.2),
+                                                        definite_jacobian=True),
+        "scene file": from_setup(scene_file(tmp_path_factory)),
+        "2-D, damping and penalty lines": damped_scene_with_penalty_lines(),
+    }
+
+
+SCENES = ["chain:12 (dense)", "chain:30 (banded)", "cloth:5 (banded)", "cloth:5 damped, definite Jacobian",
+          "scene file", "2-D, damping and penalty lines"]
+
+
+def drag_for(system):
+    return np.linspace(0.3, -0.2, system.scene.dim)
+
+
+def assert_same_state(compiled, reference, agreement=AGREEMENT):
+    scale = max(np.max(np.abs(reference.x)), np.max(np.abs(reference.v)), 1.0)
+    np.testing.assert_allclose(compiled.x, reference.x, rtol=0, atol=agreement * scale)
+    np.testing.assert_allclose(compiled.v, reference.v, rtol=0, atol=agreement * scale)
+
+
+@pytest.mark.parametrize("scene", SCENES)
+@pytest.mark.parametrize("method", KERNEL_METHODS)
+def test_a_fixed_step_kernel_equals_the_numpy_path(scenes, scene, method):
+    system, state = scenes[scene]
+    dynamics = system.bind(drag_for(system))
+    compiled = lib.advance(dynamics, state, lib.make_method(method), 0.01, 2e-3, stepwise=True)
+    reference = lib.advance(dynamics, state, lib.make_method(method), 0.01, 2e-3, stepwise=True, compiled=False)
+    assert compiled.path.startswith("compiled_") and not reference.path.startswith("compiled_")
+    assert (compiled.substeps, compiled.rejected_steps) == (reference.substeps, reference.rejected_steps)
+    assert_same_state(compiled.state, reference.state)
+
+
+@pytest.mark.parametrize("scene", SCENES)
+@pytest.mark.parametrize("method", ADAPTIVE_KERNEL_METHODS)
+def test_an_adaptive_kernel_takes_the_numpy_paths_steps(scenes, scene, method):
+    system, state = scenes[scene]
+    dynamics = system.bind(drag_for(system))
+    compiled = lib.advance(dynamics, state, lib.make_method(method), 0.02, 0.01, tolerance=1e-6)
+    reference = lib.advance(dynamics, state, lib.make_method(method), 0.02, 0.01, tolerance=1e-6, compiled=False)
+    assert (compiled.substeps, compiled.rejected_steps) == (reference.substeps, reference.rejected_steps)
+    assert compiled.proposal.order == reference.proposal.order
+    # the next step is 0.9 err^(-1/k) h, and err a tolerance-sized difference of extrapolated states
+    # whose round-off (1e-13 of them) is 1e-6 of it: the proposals agree to what is left of that
+    assert compiled.proposal.step == pytest.approx(reference.proposal.step, rel=1e-4)
+    assert_same_state(compiled.state, reference.state, AMPLIFIED_AGREEMENT)
+
+
+@pytest.mark.parametrize("method", ADAPTIVE_KERNEL_METHODS)
+def test_an_adaptive_kernel_continues_from_the_numpy_paths_proposal(scenes, method):
+    # the proposal is the same object on both paths: a run may switch between them
+    system, state = scenes["chain:30 (banded)"]
+    dynamics = system.bind(drag_for(system))
+    first = lib.advance(dynamics, state, lib.make_method(method), 0.01, 0.01, tolerance=1e-7, compiled=False)
+    compiled = lib.advance(dynamics, first.state, lib.make_method(method), 0.01, 0.01, tolerance=1e-7,
+                           proposal=first.proposal)
+    reference = lib.advance(dynamics, first.state, lib.make_method(method), 0.01, 0.01, tolerance=1e-7,
+                            proposal=first.proposal, compiled=False)
+    assert (compiled.substeps, compiled.proposal.order) == (reference.substeps, reference.proposal.order)
+    assert_same_state(compiled.state, reference.state, AMPLIFIED_AGREEMENT)
+
+
+def test_the_extrapolation_kernel_splits_a_diverging_macro_step_as_the_numpy_path():
+    setup = load_scene("chain:200")
+    system, state = from_setup(setup)
+    dynamics = system.bind(np.array([1.0, 0.0, 0.0]))
+    compiled = lib.advance(dynamics, state, lib.ExtrapolatedEuler(6), 0.025, 0.025)
+    reference = lib.advance(dynamics, state, lib.ExtrapolatedEuler(6), 0.025, 0.025, compiled=False)
+    assert compiled.rejected_steps == reference.rejected_steps > 0
+    assert_same_state(compiled.state, reference.state, AMPLIFIED_AGREEMENT)
+
+
+def test_a_kernel_reports_an_explicit_blow_up_as_the_numpy_path():
+    system, state = from_setup(chain(12))
+    dynamics = system.bind(np.zeros(3))
+    with pytest.raises(lib.StepFailure, match="non-finite state at substep"):
+        lib.advance(dynamics, state, lib.ExplicitEuler(), 10.0, 0.01)  # h w = 2.2: grows 5.8x per step
+    with pytest.raises(lib.StepFailure, match="non-finite state at substep"):
+        lib.advance(dynamics, state, lib.ExplicitEuler(), 10.0, 0.01, compiled=False)
+
+
+def test_at_rest_the_kernel_solves_nothing_and_says_so():
+    system, _ = from_setup(chain(4))
+    state = lib.SecondOrderState(np.zeros(12), np.zeros(12))  # all particles at one point: no spring force
+    gravity_free = lib.MassSpringSystem(lib.Scene(mass=system.scene.mass, pinned=system.scene.pinned, dim=3,
+                                                  springs=system.scene.springs, handle=3))
+    result = lib.advance(gravity_free.bind((0.0, 0.0, 0.0)), state, lib.LinearizedImplicitEuler(), 0.01, 0.01)
+    assert result.path == "at_rest"
+    np.testing.assert_array_equal(result.state.x, state.x)
+
+
+def test_pinned_particles_stay_put_in_the_kernel():
+    system, state = from_setup(cloth(5))
+    result = lib.advance(system.bind(np.array([0.0, 0.0, 1.0])), state, lib.Rodas4(), 0.05, 0.01)
+    pinned = np.repeat(system.scene.pinned, 3)
+    np.testing.assert_array_equal(result.state.x[pinned], state.x[pinned])
+    np.testing.assert_array_equal(result.state.v[pinned], 0.0)
+
+
+def test_kernels_are_cached_in_a_per_user_folder_keyed_by_their_source():
+    folder = cache_folder()
+    assert KERNEL_DIGEST in folder.name
+    assert (folder / f"stiffspring_kernels_{KERNEL_DIGEST}.py").exists()
+    assert any((folder / "__pycache__").glob("*.nbi"))  # numba's index files: the compiled code is on disk
