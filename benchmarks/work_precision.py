@@ -1,40 +1,81 @@
-"""Work-precision: run time against error for every stepper of ours and scipy's Radau, BDF and LSODA.
+"""Work-precision: run time against error for every method of ours, for SUNDIALS CVODE and scipy, and for CVODE on a compiled right-hand side.
 
-Scenes: decay ``x' = -k x``, the particle-on-line in first-order form and as a
-mass on the penalty line (second order), with a constant dragging force,
-``chain:50`` and a small cloth. Errors against a reference: the analytic
-solution where there is one, otherwise scipy Radau at rtol = atol = 1e-12,
-itself checked against DOP853 at 1e-12 (the discrepancy is in the JSON).
-Two errors per run: at the final time, and the maximum over the output grid
-(the table uses the latter). First-order scenes measure the whole state,
-second-order ones the positions.
+Scenes (``--scenes`` picks some by key or name): ``decay`` (``x' = -k x``,
+k = 1e4), ``particle1`` (the particle-on-line in first-order form, k = 1e6),
+``particle2`` (the particle as a mass on the penalty line, second order,
+k = 1e6, damping ratio 0.1, over about 8 periods), each with its analytic
+solution; ``chain:50``, ``chain:500`` and ``cloth:10`` (0.5 s, 20 outputs,
+dragged at the handle by (1, 0, 0) N) against scipy Radau at rtol = atol =
+1e-12 with the analytic Jacobian, checked against DOP853 at 1e-12 (the
+discrepancy is in the JSON; chain:500's reference takes about 12 s, which is
+why it runs over the same 0.5 s as chain:50). ``--quick`` runs chain:10 and
+cloth:4 over 0.1 s instead. Errors are the maximum over the output grid (and
+at the final time, in the JSON), of the whole state for first-order scenes
+and of the positions for second-order ones.
 
-Contestants, all on the same right-hand side and Jacobian:
+Contestants, all on the same forces-only right-hand side
+(``dynamics.rhs``, ``dynamics.first_order_rhs``) and, where they take one,
+the library's analytic Jacobian (``dynamics.first_order_jacobian``):
 
-* ours, at a sweep of fixed steps ``h = T / n``: every method through
-  :func:`integrator.advance`, which takes the closed-form path where the scene
-  is decoupled and linear (decay, particle), as the FMUs do; on those scenes
-  also ``<method>/stepwise``, forced substep by substep;
-* ours, adaptive (``implicit_euler`` and ``sdirk2`` at a sweep of tolerances);
-* scipy ``solve_ivp`` with Radau, BDF (analytic sparse Jacobian) and LSODA
-  (analytic Jacobian, dense: LSODA takes no sparse one) at a sweep of
-  tolerances, ``rtol = atol``.
+* ours (family "ours"), through :func:`integrator.advance` per output
+  interval with :class:`integrator.AutoSolver`: every method of
+  ``lib.METHODS`` and ``extrapolated_euler/order4``, ``/order6`` at a sweep
+  of fixed steps ``h = T / n`` (on the scenes with a closed form also
+  ``<method>/stepwise``, forced substep by substep), and every adaptive method
+  (``<method>/adaptive``) at a sweep of tolerances, carrying
+  ``result.proposal`` from interval to interval;
+* Python-side peers (family "peer") at rtol = atol = 1e-2 .. 1e-10:
+  CVODE (scikit-sundae) ``cvode BDF band`` and ``cvode Adams band`` with
+  CVODE's own difference-quotient band Jacobian, ``cvode BDF dense`` with the
+  analytic Jacobian (only up to :data:`DENSE_MAX_STATES` states); scipy
+  ``solve_ivp`` Radau and BDF (analytic sparse Jacobian), LSODA (analytic,
+  dense: it takes no sparse one) and DOP853 (explicit). CVODE sees the state
+  interleaved per particle, ``[x_p, v_p]``, so that the band stays narrow
+  (chain: lband 11, uband 5, computed from the permuted Jacobian's sparsity
+  at a random state). Which Jacobian each CVODE variant gets was measured
+  (median of 3, chain:50 and chain:500, rtol 1e-2 .. 1e-8): with the band
+  solver CVODE's difference quotients (lband + uband + 1 right-hand sides)
+  beat the analytic Jacobian, which costs about as much in Python and must be
+  scattered into the N x N buffer scikit-sundae hands ``jacfn`` (BDF, chain:50
+  at 1e-2: 9.9 against 17.6 ms; chain:500 at 1e-6: 319 against 333 ms; Adams
+  alike); with the dense solver the difference quotients cost N right-hand
+  sides and the analytic Jacobian wins (chain:50 at 1e-6: 38 against 81 ms);
+* compiled peers (family "compiled peer"), the strongest peer:
+  ``compiled cvode BDF band`` and ``compiled cvode Adams band``, CVODE on a
+  numba-compiled right-hand side of the scene written here (one loop over
+  springs and penalty lines; for the first-order scenes ``X' = lam X + b``),
+  with CVODE's difference-quotient band Jacobian, and
+  ``compiled cvode BDF band, analytic J`` with a compiled banded analytic
+  Jacobian, which helps where Jacobians are frequent and the N x N buffer
+  small (chain:50 at 1e-8: 14 against 22 ms) and not on chain:500 (at 1e-6:
+  213 against 191 ms; 72 MB of buffer, few Jacobians); the analytic Jacobian
+  did not help Adams (chain:50 at 1e-6: 7.3 against 7.3 ms), so that variant
+  is left out. The kernels are checked against the library's right-hand side
+  and Jacobian to 1e-12 at start-up, and the run aborts otherwise.
 
 Timing: single-threaded BLAS (set before numpy loads), one warm-up run, then
-the median of ``--repeats`` runs, all in one process; a sweep stops once a
-run exceeds ``--budget`` seconds or the error is below 1e-10.
+the median of ``--repeats`` runs, all in one process (a warm-up longer than
+``--budget`` is the point's time by itself). A sweep goes coarse to fine and
+stops once a run exceeds ``--budget`` seconds or the error is below 1e-10; a
+run is abandoned after :data:`RUN_LIMIT_FACTOR` budgets (recorded as failed).
 
 Output: ``out/work_precision.json`` (every point), ``out/work_precision.png``
-(log-log error against time, one panel per scene) and a printed table of
-the time each contestant needs to reach errors 1e-2, 1e-4, 1e-6 (log-log
-interpolation between its points), with the ratio best scipy / ours.
+(log-log error against time, one panel per scene; ours solid, Python-side
+peers dashed, compiled peers dotted, each family's contestants that are its
+best at some error level) and printed tables: per contestant the time to
+reach errors 1e-2, 1e-4, 1e-6 (log-log interpolation between its points,
+from one at most 100x above the level: not from a blown-up run), and per
+scene and level the best of each family with the ratios best Python-side
+peer / best of ours and best compiled peer / best of ours (above 1: ours is
+faster).
 
-Goals (issue 5): on the stiff particle (k = 1e6) and ``chain:50`` our best
-method reaches each error level at least 3x faster than the best of
-Radau/BDF/LSODA; stepwise implicit Euler reaches 1e-3 at least 100x faster
-than stepwise explicit Euler on the stiff particle.
+Goals (issues): on chain:50 and chain:500 (chain:10 in --quick), at 1e-2,
+1e-4 and 1e-6, (a) the best of ours at least as fast as the best Python-side
+peer (ratio >= 1); (b) the best of ours in at most half the time of the best
+compiled peer (ratio >= 2).
 
-Usage: python benchmarks/work_precision.py [--quick] [--repeats 3] [--budget 1.0] [--out-dir out]
+Usage: python benchmarks/work_precision.py [--quick] [--scenes KEY ...] [--repeats 3] [--budget 1.0] [--out-dir out]
+       python benchmarks/work_precision.py --replot out/work_precision.json
 """
 
 from __future__ import annotations
@@ -63,18 +104,48 @@ sys.path.insert(0, str(ROOT))
 
 import integrator as lib  # noqa: E402
 from benchmarks.common import machine, write_json  # noqa: E402
-from integrator.planner import AutoSolver  # noqa: E402
 
-LEVELS = (1e-2, 1e-4, 1e-6)
-SCIPY_METHODS = ("Radau", "BDF", "LSODA")
-ADAPTIVE = lib.ADAPTIVE_METHODS
-SMALLEST_ERROR = 1e-10
+LEVELS = (1e-2, 1e-4, 1e-6)  # the error levels of the tables and goals
+TOLERANCES = tuple(10.0 ** -e for e in range(2, 11))  # rtol = atol of the peers and of our adaptive runs
+QUICK_TOLERANCES = (1e-2, 1e-4, 1e-6)
+STEP_COUNTS = tuple(int(round(10 ** e)) for e in np.arange(1.0, 6.01, 0.5))  # our fixed steps: h = T / n
+QUICK_STEP_COUNTS = tuple(int(round(10 ** e)) for e in np.arange(1.0, 3.01, 0.5))
+EXTRAPOLATION_ORDERS = (4, 6)  # fixed orders of the extrapolated Euler, besides its default
+SMALLEST_ERROR = 1e-10  # a sweep stops below this error
+INTERPOLATION_SPAN = 100.0  # the time to reach a level interpolates from a point at most this far above it
 ERROR_FLOOR = 1e-12  # the plot's lowest error
+RUN_LIMIT_FACTOR = 10.0  # a run taking this many budgets is abandoned (checked per output or right-hand side)
+CVODE_MAX_STEPS = 100_000  # CVODE's max_num_steps per output interval (the run limit usually stops it first)
+DENSE_MAX_STATES = 600  # cvode BDF dense only up to this many states (an N^3 / 3 factorization per Jacobian)
+REFERENCE_TOLERANCE = 1e-12  # rtol = atol of the numerical reference and its check
+KERNEL_TOLERANCE = 1e-12  # compiled kernels must match the library to this, relative to the largest entry
+DRAG = (1.0, 0.0, 0.0)  # the dragging force on the mass-spring scenes' handle, N
+PEER_GOAL, COMPILED_GOAL = 1.0, 2.0  # goals: best peer / best ours and best compiled peer / best ours
+FAMILIES = ("ours", "ours, numpy", "peer", "compiled peer")
+
+
+class RunLimit(Exception):
+    """A run exceeded :data:`RUN_LIMIT_FACTOR` budgets and was abandoned."""
+
+
+class Deadline:
+    """The wall-clock time the current run must end by (set before each run)."""
+
+    at = math.inf
+
+    @classmethod
+    def check(cls) -> None:
+        if time.perf_counter() > cls.at:
+            raise RunLimit(f"abandoned after {RUN_LIMIT_FACTOR:g} budgets")
 
 
 @dataclass
 class Problem:
-    """A scene as a first-order ODE for scipy and as dynamics + state for us."""
+    """A scene: dynamics + state for us, a first-order ODE for the peers, and what the errors are measured against.
+
+    ``order`` interleaves the first-order state per particle for CVODE
+    (``interleaved = flat[order]``, ``flat = interleaved[back]``).
+    """
 
     name: str
     dynamics: object
@@ -83,11 +154,17 @@ class Problem:
     outputs: int
     closed_form: bool           # whether advance() has a closed-form path here
     exact: Callable | None = None
-    reference: np.ndarray | None = None   # errors are measured against this, shape (outputs + 1, m)
+    ndof: int = 0               # positions measured (second order)
+    reference: np.ndarray | None = None   # shape (outputs + 1, measured)
     reference_check: float | None = None  # |Radau - DOP853| when the reference is numerical
-    ndof: int = 0
+    order: np.ndarray | None = None
+    back: np.ndarray | None = None
+    band: tuple[int, int] = (0, 0)       # (lband, uband) of the interleaved Jacobian
+    pattern: tuple | None = None          # (rows, cols) of the interleaved Jacobian's structure
+    compiled: CompiledScene | None = None
     points: list = field(default_factory=list)
     table: list = field(default_factory=list)
+    comparison: list = field(default_factory=list)
 
     @property
     def second_order(self) -> bool:
@@ -96,6 +173,14 @@ class Problem:
     @property
     def grid(self) -> np.ndarray:
         return np.linspace(0.0, self.t_end, self.outputs + 1)
+
+    @property
+    def size(self) -> int:
+        return self.y0.size
+
+    @property
+    def y0(self) -> np.ndarray:
+        return self.flat(self.state)
 
     def flat(self, state) -> np.ndarray:
         return state if isinstance(state, np.ndarray) else np.concatenate([state.x, state.v])
@@ -113,6 +198,9 @@ class Problem:
         if not self.second_order:
             return sp.csc_matrix(self.dynamics.jacobian(y))
         return self.dynamics.first_order_jacobian(t, y)
+
+
+# -- scenes -------------------------------------------------------------------------
 
 
 def first_order(name, dynamics, X0, t_end, outputs):
@@ -136,30 +224,52 @@ def particle_second_order(k, *, t_end, outputs, m=1.0, c=None, y0=0.1, fx=1.0, f
         y = fy / k + math.exp(-zeta * w0 * t) * a * (math.cos(wd * t) + zeta * w0 / wd * math.sin(wd * t))
         return np.array([x, y])
 
-    problem = Problem(f"particle, 2nd order, k={k:g}", system.bind((fx, fy)), state, t_end, outputs, True, ndof=2)
+    problem = Problem(f"particle, 2nd order, k={k:.0e}".replace("e+0", "e"), system.bind((fx, fy)), state, t_end,
+                      outputs, True, ndof=2)
     problem.exact = lambda t: np.concatenate([exact(t), [0.0, 0.0]])
     return problem
 
 
-def scene_problem(spec, *, t_end, outputs, drag=(1.0, 0.0, 0.0)):
+def scene_problem(spec, *, t_end, outputs):
     setup = lib.load_scene(spec)
     system = lib.MassSpringSystem(setup.scene)
     state = system.initial_state(setup.positions, setup.velocities)
-    return Problem(spec, system.bind(np.array(drag)), state, t_end, outputs, False, ndof=state.x.size)
+    drag = np.array(DRAG[:setup.scene.dim])
+    return Problem(spec, system.bind(drag), state, t_end, outputs, False, ndof=state.x.size)
 
 
-def problems(quick: bool) -> list[Problem]:
-    if quick:
-        return [first_order("decay, k=1e4", lib.Decay(1e4), [1.0], 1.0, 10),
-                first_order(f"particle, 1st order, k={1e6:g}", lib.ParticleOnLineFirstOrder(1e6, 1.0, 10.0), [0.0, 0.1], 1.0, 10),
-                particle_second_order(1e6, t_end=0.05, outputs=10),
-                scene_problem("chain:10", t_end=0.1, outputs=10)]
-    found = [first_order(f"decay, k={k:g}", lib.Decay(k), [1.0], 1.0, 20) for k in (1.0, 1e4, 1e8)]
-    found += [first_order(f"particle, 1st order, k={k:g}", lib.ParticleOnLineFirstOrder(k, 1.0, 10.0), [0.0, 0.1], 1.0, 20)
-              for k in (1e2, 1e4, 1e6, 1e8)]
-    # second order: resolve a window of the damped oscillation (about 8 of its periods)
-    found += [particle_second_order(k, t_end=min(1.0, 50.0 / math.sqrt(k)), outputs=20) for k in (1e2, 1e4, 1e6, 1e8)]
-    found += [scene_problem("chain:50", t_end=0.5, outputs=20), scene_problem("cloth:6", t_end=0.5, outputs=20)]
+def catalogue(quick: bool) -> dict[str, Callable[[], Problem]]:
+    """The default scenes by key, in order: name -> factory."""
+    outputs = 10 if quick else 20
+    scenes = {
+        "decay": lambda: first_order("decay, k=1e4", lib.Decay(1e4), [1.0], 1.0, outputs),
+        "particle1": lambda: first_order("particle, 1st order, k=1e6", lib.ParticleOnLineFirstOrder(1e6, 1.0, 10.0),
+                                         [0.0, 0.1], 1.0, outputs),
+        # second order: resolve a window of the damped oscillation (about 8 of its periods)
+        "particle2": lambda: particle_second_order(1e6, t_end=50.0 / math.sqrt(1e6), outputs=outputs),
+    }
+    for spec in (("chain:10", "cloth:4") if quick else ("chain:50", "chain:500", "cloth:10")):
+        scenes[spec] = lambda spec=spec: scene_problem(spec, t_end=0.1 if quick else 0.5, outputs=outputs)
+    return scenes
+
+
+def select(keys: list[str] | None, quick: bool) -> list[Problem]:
+    """The scenes named by key (``decay``, ``particle1``, ``particle2``), full name, or any ``chain:N`` / ``cloth:W``."""
+    scenes = catalogue(quick)
+    if not keys:
+        return [make() for make in scenes.values()]
+    found = []
+    for key in keys:
+        if key in scenes:
+            found.append(scenes[key]())
+        elif key.startswith(("chain:", "cloth:")):
+            found.append(scene_problem(key, t_end=0.1 if quick else 0.5, outputs=10 if quick else 20))
+        else:
+            by_name = {problem.name: problem for problem in (make() for make in scenes.values())}
+            if key not in by_name:
+                raise SystemExit(f"unknown scene {key!r}; valid: {', '.join(scenes)}, chain:N, cloth:W, "
+                                 f"or a full name ({', '.join(by_name)})")
+            found.append(by_name[key])
     return found
 
 
@@ -168,14 +278,42 @@ def set_reference(problem: Problem) -> None:
     if problem.exact is not None:
         problem.reference = problem.measured(np.array([problem.exact(t) for t in grid]))
         return
-    y0 = problem.flat(problem.state)
-    radau = solve_ivp(problem.rhs, (0.0, problem.t_end), y0, method="Radau", t_eval=grid, rtol=1e-12, atol=1e-12,
-                      jac=problem.jacobian)
-    dop = solve_ivp(problem.rhs, (0.0, problem.t_end), y0, method="DOP853", t_eval=grid, rtol=1e-12, atol=1e-12)
+    y0 = problem.y0
+    radau = solve_ivp(problem.rhs, (0.0, problem.t_end), y0, method="Radau", t_eval=grid, rtol=REFERENCE_TOLERANCE,
+                      atol=REFERENCE_TOLERANCE, jac=problem.jacobian)
+    dop = solve_ivp(problem.rhs, (0.0, problem.t_end), y0, method="DOP853", t_eval=grid, rtol=REFERENCE_TOLERANCE,
+                    atol=REFERENCE_TOLERANCE)
     if not (radau.success and dop.success):
         raise RuntimeError(f"{problem.name}: reference failed: {radau.message} / {dop.message}")
     problem.reference = problem.measured(radau.y.T)
     problem.reference_check = float(np.max(np.abs(problem.measured(radau.y.T) - problem.measured(dop.y.T))))
+
+
+def set_layout(problem: Problem) -> None:
+    """The per-particle interleaving and the band of the interleaved Jacobian (from its sparsity at a random state)."""
+    size = problem.size
+    if problem.second_order:
+        scene = problem.dynamics.system.scene
+        dim, n = scene.dim, scene.n_particles
+        p, a = np.arange(n)[:, None] * dim, np.arange(dim)[None, :]
+        problem.order = np.concatenate([p + a, problem.ndof + p + a], axis=1).ravel()
+    else:
+        problem.order = np.arange(size)
+    problem.back = np.argsort(problem.order)
+    jacobian = problem.jacobian(0.0, random_state(problem)).tocoo()
+    rows, cols = problem.back[jacobian.row], problem.back[jacobian.col]
+    problem.pattern = (rows, cols)
+    problem.band = (int(max(0, np.max(rows - cols, initial=0))), int(max(0, np.max(cols - rows, initial=0))))
+
+
+def random_state(problem: Problem) -> np.ndarray:
+    """A generic state near the initial one (no accidental zeros in the Jacobian), pinned particles at rest."""
+    generator = np.random.default_rng(1)
+    y = problem.y0 + 0.01 * generator.standard_normal(problem.size)
+    if problem.second_order:
+        pinned = np.repeat(problem.dynamics.system.scene.pinned, problem.dynamics.system.scene.dim)
+        y[problem.ndof:][pinned] = 0.0
+    return y
 
 
 def errors_of(problem: Problem, trajectory: np.ndarray) -> tuple[float, float]:
@@ -185,44 +323,331 @@ def errors_of(problem: Problem, trajectory: np.ndarray) -> tuple[float, float]:
     return float(np.max(difference[-1])), float(np.max(difference))
 
 
-def ours(problem: Problem, method: str, h: float, tolerance: float, closed_form: bool) -> np.ndarray:
-    solver = AutoSolver() if problem.second_order else None
-    scheme = lib.make_method(method)
+# -- the compiled right-hand side (numba) -------------------------------------------
+
+
+def _mass_spring_rhs(y, yp, dim, first, second, stiffness, rest_length, damping, line_particles, line_points,
+                     line_directions, line_stiffness, linear_damping, weight, inverse_mass, handle, drag):
+    """``yp = (v, M^-1 f(x, v))`` per particle, the state interleaved ``[x_p, v_p]``; pinned particles (zero inverse mass) at rest.
+
+    Springs with rest length and damping along the spring, penalty lines,
+    linear damping, gravity (``weight``: ``m g`` per dof) and the drag on the
+    handle (``handle < 0``: none). One loop over springs, nothing vectorised.
+    """
+    stride = 2 * dim
+    for p in range(inverse_mass.shape[0]):
+        base = stride * p
+        for a in range(dim):
+            yp[base + a] = y[base + dim + a]
+            yp[base + dim + a] = weight[p * dim + a] - linear_damping * y[base + dim + a]
+    for s in range(first.shape[0]):
+        i, j = stride * first[s], stride * second[s]
+        squared = 0.0
+        dot = 0.0
+        for a in range(dim):
+            d = y[i + a] - y[j + a]
+            squared += d * d
+            dot += d * (y[i + dim + a] - y[j + dim + a])
+        length = math.sqrt(squared)
+        inverse = 1.0 / length if length > 0.0 else 0.0
+        # f_i = -k (1 - L/l) d - c (u.w) u = -(k (1 - L/l) + c (d.w) / l^2) d
+        scale = stiffness[s] * (1.0 - rest_length[s] * inverse) + damping[s] * dot * inverse * inverse
+        for a in range(dim):
+            f = -scale * (y[i + a] - y[j + a])
+            yp[i + dim + a] += f
+            yp[j + dim + a] -= f
+    for q in range(line_particles.shape[0]):
+        base = stride * line_particles[q]
+        along = 0.0
+        for a in range(dim):
+            along += (y[base + a] - line_points[q, a]) * line_directions[q, a]
+        for a in range(dim):
+            offset = y[base + a] - line_points[q, a]
+            yp[base + dim + a] -= line_stiffness[q] * (offset - along * line_directions[q, a])
+    if handle >= 0:
+        for a in range(dim):
+            yp[stride * handle + dim + a] += drag[a]
+    for p in range(inverse_mass.shape[0]):
+        for a in range(dim):
+            yp[stride * p + dim + a] *= inverse_mass[p]
+
+
+def _mass_spring_jacobian(y, JJ, dim, lband, uband, first, second, stiffness, rest_length, damping, line_particles,
+                          line_directions, line_stiffness, linear_damping, inverse_mass):
+    """The exact Jacobian of :func:`_mass_spring_rhs` into the band of the dense ``JJ`` (outside it is left alone)."""
+    size = y.shape[0]
+    for r in range(size):
+        for c in range(max(0, r - lband), min(size, r + uband + 1)):
+            JJ[r, c] = 0.0
+    stride = 2 * dim
+    for p in range(inverse_mass.shape[0]):
+        for a in range(dim):
+            JJ[stride * p + a, stride * p + dim + a] = 1.0
+            JJ[stride * p + dim + a, stride * p + dim + a] -= inverse_mass[p] * linear_damping
+    for q in range(line_particles.shape[0]):
+        p = line_particles[q]
+        k = line_stiffness[q] * inverse_mass[p]
+        for a in range(dim):
+            for b in range(dim):
+                projector = (1.0 if a == b else 0.0) - line_directions[q, a] * line_directions[q, b]
+                JJ[stride * p + dim + a, stride * p + b] -= k * projector
+    for s in range(first.shape[0]):
+        i, j = first[s], second[s]
+        xi, xj = stride * i, stride * j
+        d0 = y[xi] - y[xj]
+        d1 = y[xi + 1] - y[xj + 1]
+        d2 = y[xi + 2] - y[xj + 2] if dim == 3 else 0.0
+        w0 = y[xi + dim] - y[xj + dim]
+        w1 = y[xi + dim + 1] - y[xj + dim + 1]
+        w2 = y[xi + dim + 2] - y[xj + dim + 2] if dim == 3 else 0.0
+        length = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        inverse = 1.0 / length if length > 0.0 else 0.0
+        u = (d0 * inverse, d1 * inverse, d2 * inverse)
+        closing = u[0] * w0 + u[1] * w1 + u[2] * w2
+        pw = (w0 - closing * u[0], w1 - closing * u[1], w2 - closing * u[2])
+        k, c = stiffness[s], damping[s]
+        ratio = rest_length[s] * inverse
+        c_over_l = c * inverse
+        mi, mj = inverse_mass[i], inverse_mass[j]
+        for r in range(dim):
+            for q in range(dim):
+                # df_i/dx_i = -k [(1 - L/l) I + (L/l) u u^T] - (c/l) [(u.w) P + u (P w)^T],  df_i/dv_i = -c u u^T
+                delta = 1.0 if r == q else 0.0
+                value = -k * ratio * u[r] * u[q] - k * (1.0 - ratio) * delta
+                value -= c_over_l * (closing * (delta - u[r] * u[q]) + u[r] * pw[q])
+                velocity = -c * u[r] * u[q]
+                JJ[xi + dim + r, xi + q] += mi * value
+                JJ[xi + dim + r, xj + q] -= mi * value
+                JJ[xj + dim + r, xi + q] -= mj * value
+                JJ[xj + dim + r, xj + q] += mj * value
+                JJ[xi + dim + r, xi + dim + q] += mi * velocity
+                JJ[xi + dim + r, xj + dim + q] -= mi * velocity
+                JJ[xj + dim + r, xi + dim + q] -= mj * velocity
+                JJ[xj + dim + r, xj + dim + q] += mj * velocity
+
+
+def _linear_rhs(y, yp, lam, b):
+    """``yp = lam y + b`` per component: the decoupled first-order scenes."""
+    for i in range(y.shape[0]):
+        yp[i] = lam[i] * y[i] + b[i]
+
+
+def _linear_jacobian(JJ, lam):
+    for i in range(lam.shape[0]):
+        JJ[i, i] = lam[i]
+
+
+_KERNELS = {}
+
+
+def kernels():
+    """The four kernels, compiled once per process (numba is imported here, not with the module)."""
+    if not _KERNELS:
+        from numba import njit
+
+        for function in (_mass_spring_rhs, _mass_spring_jacobian, _linear_rhs, _linear_jacobian):
+            _KERNELS[function.__name__.lstrip("_")] = njit(cache=False, nogil=True)(function)
+    return _KERNELS
+
+
+@dataclass
+class CompiledScene:
+    """CVODE's ``rhsfn`` and ``jacfn`` for a scene, compiled: numba closures over the scene's arrays.
+
+    The closures take only ``(t, y, yp[, JJ])``: numba's dispatch of the
+    kernels' 17 array arguments costs about 2 us per call, the closures' 0.5 us.
+    """
+
+    rhsfn: Callable
+    jacfn: Callable
+    rhs_discrepancy: float
+    jacobian_discrepancy: float
+    compile_seconds: float
+
+
+def compile_scene(problem: Problem) -> CompiledScene:
+    """Compile the scene's right-hand side and Jacobian and check them against the library's; SystemExit if they differ."""
+    from numba import njit
+
+    started = time.perf_counter()
+    compiled = kernels()
+    lband, uband = problem.band
+    if problem.second_order:
+        scene, drag = problem.dynamics.system.scene, problem.dynamics.drag
+        dim, n = scene.dim, scene.n_particles
+        springs, lines = scene.springs, scene.penalty_lines
+        empty_int, empty = np.zeros(0, dtype=np.int64), np.zeros(0)
+        first = springs.pairs[:, 0].copy() if springs is not None else empty_int
+        second = springs.pairs[:, 1].copy() if springs is not None else empty_int
+        stiffness = springs.stiffness if springs is not None else empty
+        rest_length = springs.rest_length if springs is not None else empty
+        damping = springs.damping if springs is not None else empty
+        line_particles = lines.particles if lines is not None else empty_int
+        line_points = lines.points if lines is not None else np.zeros((0, dim))
+        line_directions = lines.directions if lines is not None else np.zeros((0, dim))
+        line_stiffness = lines.stiffness if lines is not None else empty
+        linear_damping = float(scene.linear_damping)
+        weight = (np.zeros(n * dim) if scene.gravity is None
+                  else (scene.mass[:, None] * scene.gravity[None, :]).ravel())
+        inverse_mass = np.where(scene.pinned, 0.0, 1.0 / scene.mass)
+        handle = -1 if (drag is None or scene.handle is None) else int(scene.handle)
+        drag = np.zeros(dim) if drag is None else np.asarray(drag, dtype=float)
+        rhs_kernel, jacobian_kernel = compiled["mass_spring_rhs"], compiled["mass_spring_jacobian"]
+
+        def rhsfn(t, y, yp):
+            rhs_kernel(y, yp, dim, first, second, stiffness, rest_length, damping, line_particles, line_points,
+                       line_directions, line_stiffness, linear_damping, weight, inverse_mass, handle, drag)
+
+        def jacfn(t, y, yp, JJ):
+            jacobian_kernel(y, JJ, dim, lband, uband, first, second, stiffness, rest_length, damping, line_particles,
+                            line_directions, line_stiffness, linear_damping, inverse_mass)
+    else:
+        _kind, lam, b = problem.dynamics.decoupled_modes()
+        lam, b = np.array(lam, dtype=float), np.array(b, dtype=float)
+        rhs_kernel, jacobian_kernel = compiled["linear_rhs"], compiled["linear_jacobian"]
+
+        def rhsfn(t, y, yp):
+            rhs_kernel(y, yp, lam, b)
+
+        def jacfn(t, y, yp, JJ):
+            jacobian_kernel(JJ, lam)
+
+    rhsfn, jacfn = njit(cache=False)(rhsfn), njit(cache=False)(jacfn)
+    y = random_state(problem)
+    interleaved = y[problem.order]
+    interleaved.setflags(write=False)  # as CVODE passes y (and yp to jacfn): compiled for read-only arrays here
+    yp = np.empty_like(interleaved)
+    rhsfn(0.0, interleaved, yp)
+    yp.setflags(write=False)
+    expected = problem.rhs(0.0, y)[problem.order]
+    rhs_discrepancy = float(np.max(np.abs(yp - expected)) / max(1.0, np.max(np.abs(expected))))
+    JJ = np.full((problem.size, problem.size), np.nan)  # the kernel must write the whole band and nothing else
+    jacfn(0.0, interleaved, yp, JJ)
+    size = problem.size
+    band = np.tri(size, size, uband, dtype=bool) & ~np.tri(size, size, -lband - 1, dtype=bool)
+    expected_jacobian = problem.jacobian(0.0, y).toarray()[np.ix_(problem.order, problem.order)]
+    jacobian_discrepancy = float(np.max(np.abs(np.where(band, JJ, 0.0) - expected_jacobian), initial=0.0)
+                                 / max(1.0, np.max(np.abs(expected_jacobian))))
+    if not np.all(np.isfinite(JJ[band])):
+        jacobian_discrepancy = math.inf
+    outside = bool(np.any(expected_jacobian[~band] != 0) or np.any(np.isfinite(JJ[~band])))
+    if not (rhs_discrepancy <= KERNEL_TOLERANCE and jacobian_discrepancy <= KERNEL_TOLERANCE) or outside:
+        raise SystemExit(f"{problem.name}: the compiled right-hand side or Jacobian does not match the library's "
+                         f"(relative discrepancy {rhs_discrepancy:.1e} / {jacobian_discrepancy:.1e}, allowed "
+                         f"{KERNEL_TOLERANCE:g}; entries outside the band {problem.band}: {outside}); "
+                         f"fix the kernels in benchmarks/work_precision.py before comparing against them")
+    return CompiledScene(rhsfn, jacfn, rhs_discrepancy, jacobian_discrepancy, time.perf_counter() - started)
+
+
+# -- the runs -----------------------------------------------------------------------
+
+
+def ours(problem: Problem, make_method: Callable, h: float, tolerance: float, stepwise: bool,
+         compiled: bool | None = None) -> np.ndarray:
+    """Our method over the output grid, interval by interval, carrying the controller's proposal.
+
+    ``compiled=False``: the numpy path (family "ours, numpy"), where a scene would otherwise step compiled.
+    """
+    scheme = make_method()
+    solver = lib.AutoSolver()
     grid = problem.grid
     state, proposal = problem.state, lib.StepProposal()
     trajectory = [problem.flat(state)]
     for start, end in zip(grid[:-1], grid[1:]):
-        result = lib.advance(problem.dynamics, state, scheme, end - start, h, stepwise=not closed_form, solver=solver,
-                             tolerance=tolerance, proposal=proposal)
+        result = lib.advance(problem.dynamics, state, scheme, end - start, h, solver=solver, stepwise=stepwise,
+                             tolerance=tolerance, proposal=proposal, compiled=compiled)
         state, proposal = result.state, result.proposal
         trajectory.append(problem.flat(state))
+        Deadline.check()
     return np.array(trajectory)
 
 
 def scipy_run(problem: Problem, method: str, tolerance: float) -> np.ndarray:
-    if method == "LSODA":  # LSODA takes dense Jacobians only
+    if method == "DOP853":
+        jacobian = None
+    elif method == "LSODA":  # LSODA takes dense Jacobians only
         jacobian = lambda t, y: problem.jacobian(t, y).toarray()  # noqa: E731
     else:
         jacobian = problem.jacobian
-    solution = solve_ivp(problem.rhs, (0.0, problem.t_end), problem.flat(problem.state), method=method,
-                         t_eval=problem.grid, rtol=tolerance, atol=tolerance, jac=jacobian)
+
+    def fun(t, y):
+        Deadline.check()
+        return problem.rhs(t, y)
+
+    options = {} if jacobian is None else {"jac": jacobian}
+    solution = solve_ivp(fun, (0.0, problem.t_end), problem.y0, method=method, t_eval=problem.grid, rtol=tolerance,
+                         atol=tolerance, **options)
     if not solution.success or solution.y.shape[1] != problem.grid.size:
         raise lib.StepFailure(f"scipy {method}: {solution.message}")
     return solution.y.T
 
 
-def timed_median(run, repeats: int) -> tuple[float, np.ndarray]:
-    start = time.perf_counter()
-    result = run()  # warm-up (caches, first-call costs); also the result
-    first = time.perf_counter() - start
-    times = [first]
-    if repeats > 1:
-        times = []
-        for _ in range(repeats):
-            start = time.perf_counter()
-            run()
-            times.append(time.perf_counter() - start)
-    return statistics.median(times), result
+def python_rhsfn(problem: Problem) -> Callable:
+    """CVODE's ``rhsfn`` on the library's right-hand side, in the interleaved order."""
+    order, back, rhs = problem.order, problem.back, problem.rhs
+
+    def rhsfn(t, y, yp):
+        Deadline.check()
+        yp[:] = rhs(t, y[back])[order]
+
+    return rhsfn
+
+
+def python_jacfn(problem: Problem) -> Callable:
+    """CVODE's ``jacfn`` from the library's analytic Jacobian: its entries scattered into the dense buffer."""
+    back, jacobian = problem.back, problem.jacobian
+    rows, cols = problem.pattern
+
+    def jacfn(t, y, yp, JJ):
+        coo = jacobian(t, y[back]).tocoo()
+        JJ[rows, cols] = 0.0  # an entry that is zero now may be missing from this matrix
+        JJ[back[coo.row], back[coo.col]] = coo.data
+
+    return jacfn
+
+
+def cvode_run(problem: Problem, rhsfn: Callable, tolerance: float, method: str, linsolver: str,
+              jacfn: Callable | None) -> np.ndarray:
+    """CVODE (scikit-sundae) over the output grid, output by output; the trajectory in the library's order."""
+    from sksundae.cvode import CVODE
+
+    options = dict(method=method, rtol=tolerance, atol=tolerance, linsolver=linsolver, jacfn=jacfn,
+                   max_num_steps=CVODE_MAX_STEPS)
+    if linsolver == "band":
+        options.update(lband=problem.band[0], uband=problem.band[1])
+    solver = CVODE(rhsfn, **options)
+    grid = problem.grid
+    y0 = problem.y0[problem.order]
+    solver.init_step(0.0, y0)
+    trajectory = [y0]
+    for t in grid[1:]:
+        result = solver.step(t, tstop=problem.t_end)
+        if not result.success:
+            raise lib.StepFailure(f"cvode {method} {linsolver}: {result.message}")
+        trajectory.append(np.array(result.y, dtype=float))
+        Deadline.check()
+    return np.array(trajectory)[:, problem.back]
+
+
+def timed_median(run, repeats: int, budget: float) -> tuple[float, np.ndarray, int]:
+    """``(median seconds, result, runs timed)``: a warm-up, then ``repeats`` runs (the warm-up alone when over budget)."""
+    def once():
+        start = time.perf_counter()
+        Deadline.at = start + RUN_LIMIT_FACTOR * budget
+        try:
+            value = run()
+        finally:
+            Deadline.at = math.inf
+        return time.perf_counter() - start, value
+
+    first, result = once()  # warm-up (caches, first-call costs); also the result
+    if repeats <= 1 or first > budget:
+        return first, result, 1
+    times = [once()[0] for _ in range(repeats)]
+    return statistics.median(times), result, repeats
+
+
+FAILURES = (lib.StepFailure, ValueError, np.linalg.LinAlgError, RuntimeError, ZeroDivisionError, OverflowError)
 
 
 def sweep(problem: Problem, contestant: str, family: str, settings, run, repeats: int, budget: float) -> None:
@@ -230,34 +655,85 @@ def sweep(problem: Problem, contestant: str, family: str, settings, run, repeats
     for setting in settings:
         try:
             with np.errstate(all="ignore"):
-                seconds, trajectory = timed_median(lambda: run(setting), repeats)
+                seconds, trajectory, runs = timed_median(lambda: run(setting), repeats, budget)
             final, maximum = errors_of(problem, trajectory)
-        except (lib.StepFailure, ValueError, np.linalg.LinAlgError) as failure:
-            problem.points.append(dict(contestant=contestant, family=family, setting=setting, failed=str(failure)[:200]))
+        except RunLimit as limit:
+            problem.points.append(dict(contestant=contestant, family=family, setting=setting, failed=str(limit)))
+            break
+        except FAILURES as failure:
+            problem.points.append(dict(contestant=contestant, family=family, setting=setting,
+                                       failed=f"{type(failure).__name__}: {failure}"[:200]))
             continue
         problem.points.append(dict(contestant=contestant, family=family, setting=setting, seconds=seconds,
-                                   final_error=final, max_error=maximum))
+                                   final_error=final, max_error=maximum, runs=runs))
         if seconds > budget or maximum < SMALLEST_ERROR:
             break
 
 
+def our_contestants(problem: Problem) -> list[tuple[str, Callable]]:
+    """Fixed-step contestants of ours: ``(label, method factory)``."""
+    found = [(name, lambda name=name: lib.make_method(name)) for name in lib.METHODS
+             if problem.second_order or name != "symplectic_euler"]
+    found += [(f"extrapolated_euler/order{k}", lambda k=k: lib.ExtrapolatedEuler(k)) for k in EXTRAPOLATION_ORDERS]
+    return found
+
+
+def numpy_contestants() -> list[tuple[str, Callable]]:
+    """Fixed-step contestants of the numpy path: the implicit one-step methods (the explicit ones are cheap anywhere)."""
+    found = [(name, lambda name=name: lib.make_method(name)) for name in ("trapezoidal", "sdirk2", "rosenbrock")]
+    found += [(f"extrapolated_euler/order{k}", lambda k=k: lib.ExtrapolatedEuler(k)) for k in EXTRAPOLATION_ORDERS]
+    return found
+
+
+def peer_contestants(problem: Problem) -> list[tuple[str, str, Callable]]:
+    """``(label, family, run(tolerance))`` of every peer on this scene."""
+    rhsfn = python_rhsfn(problem)
+    found = [
+        ("cvode BDF band", "peer", lambda tol: cvode_run(problem, rhsfn, tol, "BDF", "band", None)),
+        ("cvode Adams band", "peer", lambda tol: cvode_run(problem, rhsfn, tol, "Adams", "band", None)),
+    ]
+    if problem.size <= DENSE_MAX_STATES:
+        jacfn = python_jacfn(problem)
+        found.append(("cvode BDF dense", "peer", lambda tol: cvode_run(problem, rhsfn, tol, "BDF", "dense", jacfn)))
+    found += [(f"scipy {method}", "peer", lambda tol, m=method: scipy_run(problem, m, tol))
+              for method in ("Radau", "BDF", "LSODA", "DOP853")]
+    compiled = problem.compiled
+    found += [
+        ("compiled cvode BDF band", "compiled peer",
+         lambda tol: cvode_run(problem, compiled.rhsfn, tol, "BDF", "band", None)),
+        ("compiled cvode Adams band", "compiled peer",
+         lambda tol: cvode_run(problem, compiled.rhsfn, tol, "Adams", "band", None)),
+        ("compiled cvode BDF band, analytic J", "compiled peer",
+         lambda tol: cvode_run(problem, compiled.rhsfn, tol, "BDF", "band", compiled.jacfn)),
+    ]
+    return found
+
+
 def measure(problem: Problem, repeats: int, budget: float, quick: bool) -> None:
-    set_reference(problem)
-    methods = [m for m in lib.METHODS if problem.second_order or m != "symplectic_euler"]
-    counts = [int(round(10 ** e)) for e in np.arange(1.0, 6.01 if not quick else 4.01, 0.5)]
-    steps = [problem.t_end / n for n in counts]
-    tolerances = [10.0 ** -e for e in range(2, 11 if not quick else 8)]
-    for method in methods:
-        sweep(problem, method, "ours", steps, lambda h, m=method: ours(problem, m, h, 0.0, True), repeats, budget)
+    steps = [problem.t_end / n for n in (QUICK_STEP_COUNTS if quick else STEP_COUNTS)]
+    tolerances = QUICK_TOLERANCES if quick else TOLERANCES
+    for label, make in our_contestants(problem):
+        sweep(problem, label, "ours", steps, lambda h, make=make: ours(problem, make, h, 0.0, False), repeats, budget)
         if problem.closed_form:
-            sweep(problem, f"{method}/stepwise", "ours", steps,
-                  lambda h, m=method: ours(problem, m, h, 0.0, False), repeats, budget)
-    for method in ADAPTIVE:
-        sweep(problem, f"{method}/adaptive", "ours", tolerances,
-              lambda tol, m=method: ours(problem, m, 0.0, tol, False), repeats, budget)
-    for method in SCIPY_METHODS:
-        sweep(problem, f"scipy {method}", "scipy", tolerances, lambda tol, m=method: scipy_run(problem, m, tol),
-              repeats, budget)
+            sweep(problem, f"{label}/stepwise", "ours", steps,
+                  lambda h, make=make: ours(problem, make, h, 0.0, True), repeats, budget)
+    for name in lib.ADAPTIVE_METHODS:
+        sweep(problem, f"{name}/adaptive", "ours", tolerances,
+              lambda tol, name=name: ours(problem, lambda: lib.make_method(name), 0.0, tol, False), repeats, budget)
+    if problem.second_order and not problem.closed_form:
+        # the numpy path where the scene steps compiled: issue "Method core"'s goal is for it
+        for label, make in numpy_contestants():
+            sweep(problem, f"{label}/numpy", "ours, numpy", steps,
+                  lambda h, make=make: ours(problem, make, h, 0.0, False, compiled=False), repeats, budget)
+        for name in lib.ADAPTIVE_METHODS:
+            sweep(problem, f"{name}/adaptive/numpy", "ours, numpy", tolerances,
+                  lambda tol, name=name: ours(problem, lambda: lib.make_method(name), 0.0, tol, False, compiled=False),
+                  repeats, budget)
+    for label, family, run in peer_contestants(problem):
+        sweep(problem, label, family, tolerances, run, repeats, budget)
+
+
+# -- tables and goals ---------------------------------------------------------------
 
 
 def time_to_reach(points, level: float) -> float | None:
@@ -268,10 +744,11 @@ def time_to_reach(points, level: float) -> float | None:
     if not reached:
         return None
     fastest_reaching = min(s for e, s in reached)
-    above = [(e, s) for e, s in good if e > level]
+    # interpolate from the cheapest point above the level but within INTERPOLATION_SPAN of it (not from a
+    # blown-up run, whose error says nothing about the cost of the level) to the cheapest point at or below it
+    above = [(e, s) for e, s in good if level < e <= INTERPOLATION_SPAN * level]
     if not above:
         return fastest_reaching
-    # interpolate between the cheapest point above and the cheapest point at or below the level
     e_hi, s_hi = min(above, key=lambda p: p[1])
     e_lo, s_lo = min(reached, key=lambda p: p[1])
     if e_lo <= 0 or s_lo <= s_hi:
@@ -280,96 +757,167 @@ def time_to_reach(points, level: float) -> float | None:
     return min(fastest_reaching, math.exp(math.log(s_hi) + fraction * (math.log(s_lo) - math.log(s_hi))))
 
 
-def table(problem: Problem) -> list[dict]:
-    contestants = list(dict.fromkeys(p["contestant"] for p in problem.points))
+def table(points: list[dict], levels=LEVELS) -> list[dict]:
+    """Per contestant: its family and the time to reach each level."""
     rows = []
-    for contestant in contestants:
-        points = [p for p in problem.points if p["contestant"] == contestant]
-        rows.append(dict(contestant=contestant, family=points[0]["family"],
-                         times={f"{level:g}": time_to_reach(points, level) for level in LEVELS}))
+    for contestant in dict.fromkeys(p["contestant"] for p in points):
+        mine = [p for p in points if p["contestant"] == contestant]
+        rows.append(dict(contestant=contestant, family=mine[0]["family"],
+                         times={f"{level:g}": time_to_reach(mine, level) for level in levels}))
+    return rows
+
+
+def best_of(rows: list[dict], family: str, key: str) -> dict | None:
+    reaching = [r for r in rows if r["family"] == family and r["times"][key] is not None]
+    return min(reaching, key=lambda r: r["times"][key], default=None)
+
+
+def ratio(slower: dict | None, faster: dict | None, key: str) -> float | None:
+    """``slower / faster`` time at ``key`` (None unless both reach the level)."""
+    if slower is None or faster is None:
+        return None
+    return slower["times"][key] / faster["times"][key]
+
+
+def compare(problem: Problem) -> list[dict]:
+    """Per error level: the best of each family and the ratios of the best peers' times to ours.
+
+    ``peer_over_ours``, ``compiled_over_ours``: best Python-side / compiled peer against the best of
+    ours; ``peer_over_numpy``: the best Python-side peer against the best of our numpy path.
+    """
+    rows = []
     for level in LEVELS:
         key = f"{level:g}"
-        scipy_best = min((r["times"][key] for r in rows if r["family"] == "scipy" and r["times"][key]), default=None)
-        for row in rows:
+        best = {family: best_of(problem.table, family, key) for family in FAMILIES}
+        row = dict(scene=problem.name, level=level)
+        for family, prefix in zip(FAMILIES, ("ours", "numpy", "peer", "compiled")):
+            row[f"best_{prefix}"] = best[family]["contestant"] if best[family] else None
+            row[f"{prefix}_seconds"] = best[family]["times"][key] if best[family] else None
+        row["peer_over_ours"] = ratio(best["peer"], best["ours"], key)
+        row["compiled_over_ours"] = ratio(best["compiled peer"], best["ours"], key)
+        row["peer_over_numpy"] = ratio(best["peer"], best["ours, numpy"], key)
+        rows.append(row)
+    for row in problem.table:
+        for key in row["times"]:
             t = row["times"][key]
-            row.setdefault("speedup_vs_best_scipy", {})[key] = (scipy_best / t) if (scipy_best and t) else None
+            comparison = next(c for c in rows if f"{c['level']:g}" == key)
+            for name, seconds in (("peer_over_this", comparison["peer_seconds"]),
+                                  ("compiled_over_this", comparison["compiled_seconds"])):
+                row.setdefault(name, {})[key] = seconds / t if (seconds and t) else None
     return rows
 
 
 def is_goal_scene(name: str) -> bool:
-    """The stiff particle (k = 1e6, both forms) and the chain (chain:50; chain:10 in --quick)."""
-    return (name.startswith("particle") and name.endswith("k=1e+06")) or name.startswith("chain")
+    """The chains: chain:50 and chain:500 (chain:10 in --quick)."""
+    return name.startswith("chain:")
 
 
-def summary(problems_: list[Problem]) -> list[dict]:
-    """The issue's goals, measured."""
-    goals = []
+def goals(problems_: list[Problem]) -> list[dict]:
+    """The issues' two goals, measured on every chain and level."""
+    found = []
     for problem in problems_:
         if not is_goal_scene(problem.name):
             continue
-        rows = problem.table
-        for level in LEVELS:
-            key = f"{level:g}"
-            ours_rows = [r for r in rows if r["family"] == "ours" and r["times"][key]]
-            best = min(ours_rows, key=lambda r: r["times"][key], default=None)
-            speedup = best["speedup_vs_best_scipy"][key] if best else None
-            goals.append(dict(scene=problem.name, goal=f"best of ours >= 3x faster than best scipy at {key}",
-                              best=best["contestant"] if best else None, ratio=speedup,
-                              met=bool(speedup is not None and speedup >= 3.0)))
-    for problem in problems_:
-        if problem.name.startswith("particle, 1st order") and "1e+06" in problem.name:
-            points = {c: [p for p in problem.points if p["contestant"] == c]
-                      for c in ("implicit_euler/stepwise", "explicit_euler/stepwise")}
-            implicit, explicit = (time_to_reach(points[c], 1e-3) for c in points)
-            ratio = explicit / implicit if implicit and explicit else None
-            goals.append(dict(scene=problem.name, goal="stepwise implicit Euler >= 100x faster than explicit at 1e-3",
-                              ratio=ratio, met=bool(ratio is not None and ratio >= 100), best="implicit_euler/stepwise"))
-    return goals
+        for row in problem.comparison:
+            key = f"{row['level']:g}"
+            for goal, value, target, mine, other in (
+                    (f"(a) numpy path >= best Python-side peer at {key}", row["peer_over_numpy"], PEER_GOAL, "numpy",
+                     "peer"),
+                    (f"(b) best of ours >= 2x best compiled peer at {key}", row["compiled_over_ours"], COMPILED_GOAL,
+                     "ours", "compiled")):
+                # ours reaching a level no peer reaches within its budget meets the goal
+                met = (value >= target) if value is not None else (row[f"best_{mine}"] is not None
+                                                                   and row[f"best_{other}"] is None)
+                found.append(dict(scene=problem.name, goal=goal, best=row[f"best_{mine}"], against=row[f"best_{other}"],
+                                  ratio=value, target=target, met=bool(met)))
+    return found
 
 
-def plot(problems_: list[Problem], path: Path) -> None:
+# -- plot ---------------------------------------------------------------------------
+
+
+STYLES = {"ours": "-", "ours, numpy": "-.", "peer": "--", "compiled peer": ":"}  # line style per family
+
+
+PLOTTED_LEVELS = (1e-2, 1e-4, 1e-6, 1e-8)  # a contestant is drawn if it is its family's best at one of these
+
+
+def plotted(points: list[dict]) -> list[str]:
+    """Each family's contestants that are its best at some level of :data:`PLOTTED_LEVELS`, or its most accurate if none reaches one."""
+    levels = PLOTTED_LEVELS
+    rows = table(points, levels)
+    chosen = []
+    for family in FAMILIES:
+        mine = [r for r in rows if r["family"] == family]
+        best = [best_of(mine, family, f"{level:g}") for level in levels]
+        names = [b["contestant"] for b in best if b is not None]
+        if not names and mine:
+            finished = [p for p in points if p["family"] == family and "seconds" in p]
+            if finished:
+                names = [min(finished, key=lambda p: p["max_error"])["contestant"]]
+        chosen += list(dict.fromkeys(names))
+    return chosen
+
+
+def plot(problems_: list, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    columns = min(4, len(problems_))
+    columns = min(3, len(problems_))
     rows = math.ceil(len(problems_) / columns)
-    figure, axes = plt.subplots(rows, columns, figsize=(4.4 * columns, 3.6 * rows + 1.0), squeeze=False)
-    everyone = list(dict.fromkeys(p["contestant"] for problem in problems_ for p in problem.points))
-    colours = {name: plt.get_cmap("tab20")(i % 20) for i, name in enumerate(everyone)}
+    figure, axes = plt.subplots(rows, columns, figsize=(5.2 * columns, 4.2 * rows), squeeze=False)
+    palette = plt.get_cmap("tab10")  # per panel (each has its legend): no two curves of a panel share a colour
     for axis, problem in zip(axes.flat, problems_):
-        contestants = list(dict.fromkeys(p["contestant"] for p in problem.points))
-        for contestant in contestants:
+        for index, contestant in enumerate(plotted(problem.points)):
+            mine = [p for p in problem.points if p["contestant"] == contestant]
             # errors below 1e-12 are round-off (exact discrete solutions): drawn at the floor
-            pts = sorted((p["seconds"], max(p["max_error"], ERROR_FLOOR)) for p in problem.points
-                         if p["contestant"] == contestant and "seconds" in p and p["max_error"] < 1e3)
-            if not pts:
-                continue
-            style = "--" if contestant.startswith("scipy") else ("-." if "/stepwise" in contestant else "-")
-            axis.loglog([s for s, _ in pts], [e for _, e in pts], style, marker=".", label=contestant, linewidth=1,
-                        color=colours[contestant])
+            pts = sorted((p["seconds"], max(p["max_error"], ERROR_FLOOR)) for p in mine
+                         if "seconds" in p and p["max_error"] < 1e3)
+            if pts:
+                axis.loglog([s for s, _ in pts], [e for _, e in pts], STYLES[mine[0]["family"]], marker=".",
+                            label=contestant, linewidth=1.2, color=palette(index % 10))
         axis.set_ylim(ERROR_FLOOR / 3, 1e2)
         axis.set_title(problem.name, fontsize=9)
         axis.set_xlabel("run time [s]", fontsize=8)
         axis.set_ylabel("max error over the grid", fontsize=8)
         axis.tick_params(labelsize=7)
         axis.grid(True, which="major", alpha=0.3)
+        axis.legend(fontsize=6, loc="best", framealpha=0.7)
     for axis in list(axes.flat)[len(problems_):]:
         axis.axis("off")
-    handles = {}
-    for axis in axes.flat:
-        for handle, label in zip(*axis.get_legend_handles_labels()):
-            handles.setdefault(label, handle)
-    figure.legend(list(handles.values()), list(handles.keys()), loc="lower center", ncol=6, fontsize=7)
-    figure.tight_layout(rect=(0, 0.08, 1, 1))
+    figure.suptitle("solid: ours; dash-dotted: ours, numpy path; dashed: Python-side peers; dotted: compiled peers "
+                    "(each family's best somewhere)",
+                    fontsize=9)
+    figure.tight_layout(rect=(0, 0, 1, 0.97))
     figure.savefig(path, dpi=110)
     plt.close(figure)
 
 
+# -- main ---------------------------------------------------------------------------
+
+
+def milliseconds(seconds: float | None) -> str:
+    return "-" if seconds is None else format(seconds * 1e3, ".3g")
+
+
+def times(value: float | None) -> str:
+    return "-" if value is None else format(value, ".3g")
+
+
+def versions() -> dict:
+    from importlib import metadata
+
+    return {name: metadata.version(name) for name in ("numpy", "scipy", "numba", "scikit-sundae")}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="a short but real run (4 small scenes, coarse sweeps)")
+    parser.add_argument("--quick", action="store_true",
+                        help="a short but real run (small scenes, coarse sweeps, every family)")
+    parser.add_argument("--scenes", nargs="+", default=None,
+                        help="scene keys (decay particle1 particle2), names, or chain:N / cloth:W")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--budget", type=float, default=1.0, help="stop a sweep after a run longer than this, s")
     parser.add_argument("--out-dir", type=Path, default=ROOT / "out")
@@ -379,43 +927,72 @@ def main(argv=None) -> int:
         from types import SimpleNamespace
 
         saved = json.loads(args.replot.read_text())
+        args.out_dir.mkdir(parents=True, exist_ok=True)
         plot([SimpleNamespace(name=s["name"], points=s["points"]) for s in saved["scenes"]],
              args.out_dir / "work_precision.png")
         return 0
-    found = problems(args.quick)
+    started_all = time.perf_counter()
+    found = select(args.scenes, args.quick)
     for problem in found:
         started = time.perf_counter()
+        set_reference(problem)
+        set_layout(problem)
+        problem.compiled = compile_scene(problem)
+        prepared = time.perf_counter() - started
         measure(problem, args.repeats, args.budget, args.quick)
-        problem.table = table(problem)
-        print(f"[{problem.name}: {len(problem.points)} runs in {time.perf_counter() - started:.1f} s]", file=sys.stderr)
-    goals = summary(found)
+        problem.table = table(problem.points)
+        problem.comparison = compare(problem)
+        print(f"[{problem.name}: reference, layout and compilation {prepared:.1f} s, {len(problem.points)} runs in "
+              f"{time.perf_counter() - started:.1f} s]", file=sys.stderr, flush=True)
+    measured_goals = goals(found)
+    total = time.perf_counter() - started_all
     args.out_dir.mkdir(parents=True, exist_ok=True)
-    result = {"machine": machine(), "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS"), "repeats": args.repeats,
-              "levels": list(LEVELS), "goals": goals,
-              "scenes": [dict(name=p.name, t_end=p.t_end, outputs=p.outputs,
+    result = {"machine": machine(), "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS"), "versions": versions(),
+              "repeats": args.repeats, "budget": args.budget, "quick": args.quick, "levels": list(LEVELS),
+              "total_seconds": total, "goals": measured_goals,
+              "comparison": [row for p in found for row in p.comparison],
+              "scenes": [dict(name=p.name, t_end=p.t_end, outputs=p.outputs, states=p.size, band=list(p.band),
                               reference="analytic" if p.exact is not None else "scipy Radau rtol=atol=1e-12",
-                              reference_vs_dop853=p.reference_check, table=p.table, points=p.points) for p in found]}
+                              reference_vs_dop853=p.reference_check,
+                              compiled_check=dict(rhs=p.compiled.rhs_discrepancy,
+                                                  jacobian=p.compiled.jacobian_discrepancy,
+                                                  compile_seconds=p.compiled.compile_seconds),
+                              comparison=p.comparison, table=p.table, points=p.points) for p in found]}
     write_json(args.out_dir / "work_precision.json", result)
     plot(found, args.out_dir / "work_precision.png")
 
-    print(f"machine: {result['machine']}, single-threaded BLAS; time [ms] to reach max error over the output grid")
+    print(f"machine: {result['machine']}, single-threaded BLAS; time [ms] to reach the max error over the output grid")
     for problem in found:
-        note = "" if problem.reference_check is None else f" (reference: Radau 1e-12, |Radau - DOP853| = {problem.reference_check:.1e})"
-        print(f"\n## {problem.name}, t_end = {problem.t_end:g} s{note}")
-        print(f"{'contestant':<30}" + "".join(f"{'@' + format(level, 'g'):>11}{'best scipy/x':>13}" for level in LEVELS))
+        note = ("" if problem.reference_check is None
+                else f" (reference: Radau 1e-12, |Radau - DOP853| = {problem.reference_check:.1e})")
+        print(f"\n## {problem.name}, t_end = {problem.t_end:g} s, {problem.size} states, band {problem.band}{note}")
+        print(f"{'contestant':<38}{'family':<15}" + "".join(
+            f"{'@' + format(level, 'g'):>9}{'peer/x':>9}{'comp/x':>9}" for level in LEVELS))
         for row in problem.table:
             cells = ""
             for level in LEVELS:
                 key = f"{level:g}"
-                t, s = row["times"][key], row["speedup_vs_best_scipy"][key]
-                cells += f"{'-' if t is None else format(t * 1e3, '.3g'):>11}{'-' if s is None else format(s, '.3g'):>13}"
-            print(f"{row['contestant']:<30}{cells}")
+                cells += (f"{milliseconds(row['times'][key]):>9}{times(row['peer_over_this'][key]):>9}"
+                          f"{times(row['compiled_over_this'][key]):>9}")
+            print(f"{row['contestant']:<38}{row['family']:<15}{cells}")
+    print("\n## comparison: best of each family, time [ms]; ratios: the peer's time / ours (above 1: ours is faster)")
+    print(f"{'scene':<28}{'level':>6}  {'best of ours':<30}{'ms':>8}  {'best of ours, numpy':<34}{'ms':>8}  "
+          f"{'best Python-side peer':<22}{'ms':>8}  {'best compiled peer':<36}{'ms':>8}"
+          f"{'peer/ours':>11}{'comp/ours':>11}{'peer/numpy':>12}")
+    for problem in found:
+        for row in problem.comparison:
+            print(f"{problem.name:<28}{row['level']:>6g}  {row['best_ours'] or '-':<30}"
+                  f"{milliseconds(row['ours_seconds']):>8}  {row['best_numpy'] or '-':<34}"
+                  f"{milliseconds(row['numpy_seconds']):>8}  {row['best_peer'] or '-':<22}"
+                  f"{milliseconds(row['peer_seconds']):>8}  {row['best_compiled'] or '-':<36}"
+                  f"{milliseconds(row['compiled_seconds']):>8}{times(row['peer_over_ours']):>11}"
+                  f"{times(row['compiled_over_ours']):>11}{times(row['peer_over_numpy']):>12}")
     print("\n## goals")
-    for goal in goals:
-        ratio = "-" if goal["ratio"] is None else f"{goal['ratio']:.3g}"
-        print(f"{goal['scene']:<32} {goal['goal']:<60} {goal['best'] or '-':<26} ratio {ratio:>8}  "
-              f"{'met' if goal['met'] else 'NOT met'}")
-    print(f"\nwritten: {args.out_dir / 'work_precision.json'}, {args.out_dir / 'work_precision.png'}")
+    for goal in measured_goals:
+        print(f"{goal['scene']:<12} {goal['goal']:<52} {goal['best'] or '-':<30} ratio {times(goal['ratio']):>7} "
+              f"(>= {goal['target']:g})  {'met' if goal['met'] else 'NOT met'}")
+    print(f"\ntotal {total:.0f} s; written: {args.out_dir / 'work_precision.json'}, "
+          f"{args.out_dir / 'work_precision.png'}")
     return 0
 
 

@@ -84,7 +84,8 @@ class MassSpring(SafeSlave):
         add(Integer("linear_iterations", causality=O, variability=DISCRETE,
                     description="linear-solver iterations in the last communication step (0 for direct solves)"))
         add(String("solver_path", causality=O, variability=DISCRETE,
-                   description="solve path of the last step: closed_form, lti_power, factorized_once, dense, banded, "
+                   description="solve path of the last step: closed_form, lti_power, compiled_dense, compiled_banded, "
+                               "compiled_explicit (a whole interval in one compiled call), factorized_once, dense, banded, "
                                "sparse_lu, explicit, at_rest; "
                                "large scenes: cg_definite_jacobian, cg_amg_definite_jacobian (..._then_sparse_lu_... after a CG failure)"))
 

@@ -106,28 +106,37 @@ def spring_blocks(x, v, scene, K, D):
             length2 += d * d
         length = math.sqrt(length2)
         inverse = 1.0 / length if length > 0.0 else 0.0
-        closing = 0.0
         for r in range(dim):
             u[r] = (x[a + r] - x[b + r]) * inverse
-            closing += u[r] * (v[a + r] - v[b + r])
-        for r in range(dim):
-            pw[r] = (v[a + r] - v[b + r]) - closing * u[r]
         ratio = rest * inverse
         jacobian_ratio = min(ratio, 1.0) if definite else ratio
         transverse = -stiffness * (1.0 - jacobian_ratio)
         along = -stiffness * jacobian_ratio
-        damp_x = (not definite) and damping != 0.0
+        if damping == 0.0:
+            for r in range(dim):
+                for q in range(dim):
+                    K[s, r, q] = (u[r] * u[q]) * along
+                    D[s, r, q] = 0.0
+                K[s, r, r] += transverse
+            continue
+        closing = 0.0
+        for r in range(dim):
+            closing += u[r] * (v[a + r] - v[b + r])
+        for r in range(dim):
+            pw[r] = (v[a + r] - v[b + r]) - closing * u[r]
+        damp_x = not definite
         c_over_l = damping * inverse
         for r in range(dim):
             for q in range(dim):
-                value = along * u[r] * u[q]
+                uu = u[r] * u[q]
+                value = uu * along
                 if r == q:
                     value += transverse
                 if damp_x:
-                    projector = (1.0 if r == q else 0.0) - u[r] * u[q]
+                    projector = (1.0 if r == q else 0.0) - uu
                     value -= c_over_l * (closing * projector + u[r] * pw[q])
                 K[s, r, q] = value
-                D[s, r, q] = -damping * u[r] * u[q]
+                D[s, r, q] = -damping * uu
 
 
 def dfdx_times(w, scene, K, out):
@@ -165,14 +174,24 @@ def assemble(K, D, tau, scene, storage):
         slot = diagonal_slots[k]
         if slot >= 0:
             storage[slot] += mass[k] + tau * linear_damping
-    sign = (1.0, -1.0, -1.0, 1.0)
     for s in range(pairs.shape[0]):
-        for block in range(4):
-            for r in range(dim):
-                for q in range(dim):
-                    slot = slots[s, block, r * dim + q]
-                    if slot >= 0:
-                        storage[slot] -= sign[block] * (tau * D[s, r, q] + tau2 * K[s, r, q])
+        for r in range(dim):
+            for q in range(dim):
+                # the (i, i) and (j, j) blocks get -value, (i, j) and (j, i) +value
+                value = tau * D[s, r, q] + tau2 * K[s, r, q]
+                entry = r * dim + q
+                slot = slots[s, 0, entry]
+                if slot >= 0:
+                    storage[slot] -= value
+                slot = slots[s, 1, entry]
+                if slot >= 0:
+                    storage[slot] += value
+                slot = slots[s, 2, entry]
+                if slot >= 0:
+                    storage[slot] += value
+                slot = slots[s, 3, entry]
+                if slot >= 0:
+                    storage[slot] -= value
     for q in range(lines.shape[0]):
         stiffness = line_data[q, 2 * dim]
         for r in range(dim):
@@ -190,10 +209,14 @@ def band_factor(storage, n, kl, ku, pivots):
 
     ``A[r, c]`` is ``storage[c * ldab + kl + ku + r - c]``, ``ldab = 2 kl + ku + 1``;
     the first ``kl`` rows of each column take the fill-in of the row interchanges.
+    ``pivots`` has ``n + 1`` entries: the last says whether any rows were
+    interchanged (without, ``U`` keeps the upper bandwidth ``ku``, and the solve
+    skips the ``kl`` fill-in diagonals).
     """
     ldab = 2 * kl + ku + 1
     offset = kl + ku
     last = 0  # the last column touched by an interchange so far
+    pivots[n] = 0
     for j in range(n):
         bottom = min(n - 1, j + kl)
         pivot_row = j
@@ -207,41 +230,58 @@ def band_factor(storage, n, kl, ku, pivots):
             return SINGULAR
         last = max(last, min(n - 1, pivot_row + ku))
         if pivot_row != j:
+            pivots[n] = 1
             for c in range(j, last + 1):
                 top = c * ldab + offset - c
                 storage[top + j], storage[top + pivot_row] = storage[top + pivot_row], storage[top + j]
-        diagonal = storage[j * ldab + offset]
+        # the multipliers (column j below the diagonal, contiguous), then the update column by
+        # column: each column's rows are contiguous in the storage, so the inner loop streams
+        column_j = j * ldab + offset - j
+        diagonal = storage[column_j + j]
         for r in range(j + 1, bottom + 1):
-            index = j * ldab + offset + r - j
-            multiplier = storage[index] / diagonal
-            storage[index] = multiplier
-            if multiplier != 0.0:
-                for c in range(j + 1, last + 1):
-                    top = c * ldab + offset - c
-                    storage[top + r] -= multiplier * storage[top + j]
+            storage[column_j + r] /= diagonal
+        for c in range(j + 1, last + 1):
+            top = c * ldab + offset - c
+            pivot_value = storage[top + j]
+            if pivot_value != 0.0:
+                for r in range(j + 1, bottom + 1):
+                    storage[top + r] -= storage[column_j + r] * pivot_value
     return OK
 
 
 def band_solve(storage, n, kl, ku, pivots, b):
-    """Solve with the factors of :func:`band_factor`, in place on ``b`` (n)."""
+    """Solve with the factors of :func:`band_factor`, in place on ``b`` (n).
+
+    (The loop-invariant ``b[j]`` is held in a local: written as ``b[r] -= a * b[j]``
+    the compiler must assume ``b[r]`` may be ``b[j]`` and reloads it, 4x slower.)
+    """
     ldab = 2 * kl + ku + 1
     offset = kl + ku
+    swapped = pivots[n] != 0
     for j in range(n):
-        p = pivots[j]
-        if p != j:
-            b[j], b[p] = b[p], b[j]
-        bottom = min(n - 1, j + kl)
-        for r in range(j + 1, bottom + 1):
-            b[r] -= storage[j * ldab + offset + r - j] * b[j]
+        if swapped:
+            p = pivots[j]
+            if p != j:
+                held = b[j]
+                b[j] = b[p]
+                b[p] = held
+        value = b[j]
+        if value != 0.0:
+            base = j * ldab + offset - j
+            for r in range(j + 1, min(n - 1, j + kl) + 1):
+                b[r] -= storage[base + r] * value
+    upper = kl + ku if swapped else ku
     for j in range(n - 1, -1, -1):
-        top = j * ldab + offset - j
-        b[j] /= storage[top + j]
-        for r in range(max(0, j - kl - ku), j):
-            b[r] -= storage[top + r] * b[j]
+        base = j * ldab + offset - j
+        value = b[j] / storage[base + j]
+        b[j] = value
+        if value != 0.0:
+            for r in range(max(0, j - upper), j):
+                b[r] -= storage[base + r] * value
 
 
 def dense_factor(storage, n, pivots):
-    """LU with partial pivoting of a dense row-major ``n x n`` matrix, in place; OK or SINGULAR."""
+    """LU with partial pivoting of a dense row-major ``n x n`` matrix, in place; OK or SINGULAR (``pivots``: n + 1)."""
     for j in range(n):
         pivot_row = j
         best = abs(storage[j * n + j])
@@ -270,17 +310,21 @@ def dense_solve(storage, n, pivots, b):
     for j in range(n):
         p = pivots[j]
         if p != j:
-            b[j], b[p] = b[p], b[j]
+            held = b[j]
+            b[j] = b[p]
+            b[p] = held
     for r in range(n):
         total = b[r]
+        row = r * n
         for c in range(r):
-            total -= storage[r * n + c] * b[c]
+            total -= storage[row + c] * b[c]
         b[r] = total
     for r in range(n - 1, -1, -1):
         total = b[r]
+        row = r * n
         for c in range(r + 1, n):
-            total -= storage[r * n + c] * b[c]
-        b[r] = total / storage[r * n + r]
+            total -= storage[row + c] * b[c]
+        b[r] = total / storage[row + r]
 
 
 def factor(storage, layout, pivots):
@@ -405,7 +449,7 @@ def rosenbrock_fixed(y, steps, h, drag, scene, layout, a, c, m, gamma, new_rate,
     rate, point, rhs, coupling, weighted = np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2)
     full, free = np.empty(n), np.empty(layout[1])
     storage = np.empty(layout[4])
-    pivots = np.empty(layout[1], dtype=np.int64)
+    pivots = np.empty(layout[1] + 1, dtype=np.int64)
     solved = False
     for step in range(steps):
         spring_blocks(y[:n], y[n:], scene, K, D)
@@ -445,7 +489,7 @@ def rosenbrock_adaptive(y, interval, h_max, first_step, previous_error, toleranc
     y1, estimate, filtered = np.empty(n2), np.empty(n2), np.empty(n2)
     full, free = np.empty(n), np.empty(layout[1])
     storage = np.empty(layout[4])
-    pivots = np.empty(layout[1], dtype=np.int64)
+    pivots = np.empty(layout[1] + 1, dtype=np.int64)
     exponent = 1.0 / (error_order + 1)
     dt = min(first_step, h_max)
     memory = previous_error
@@ -530,7 +574,7 @@ def bdf2_fixed(y, steps, h, drag, scene, layout, a, c, m, gamma, new_rate, coupl
     rate, difference, weighted, stage = np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2)
     full, free = np.empty(n), np.empty(layout[1])
     storage = np.empty(layout[4])
-    pivots = np.empty(layout[1], dtype=np.int64)
+    pivots = np.empty(layout[1] + 1, dtype=np.int64)
     tau = 2.0 * h / 3.0
     solved = not at_rest
     for step in range(1, steps):
@@ -678,7 +722,7 @@ def extrapolation_fixed(y, steps, h, order, drag, scene, layout, max_halvings):
     K = np.empty((springs, dim, dim))
     D = np.empty((springs, dim, dim))
     storages = np.empty((order, layout[4]))
-    pivots = np.empty((order, layout[1]), dtype=np.int64)
+    pivots = np.empty((order, layout[1] + 1), dtype=np.int64)
     rate0, rate = np.empty(n2), np.empty(n2)
     previous, current = np.empty((order, n2)), np.empty((order, n2))
     delta, first, correction, weighted, scale = np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2)
@@ -742,7 +786,7 @@ def extrapolation_adaptive(y, interval, h_max, first_step, previous_order, toler
     K = np.empty((springs, dim, dim))
     D = np.empty((springs, dim, dim))
     storages = np.empty((rows, layout[4]))
-    pivots = np.empty((rows, layout[1]), dtype=np.int64)
+    pivots = np.empty((rows, layout[1] + 1), dtype=np.int64)
     rate0, rate = np.empty(n2), np.empty(n2)
     previous, current = np.empty((rows, n2)), np.empty((rows, n2))
     delta, first, correction, weighted, scale = np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2)

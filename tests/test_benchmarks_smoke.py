@@ -45,16 +45,36 @@ def test_work_precision_benchmark_runs_and_reports_every_scene_and_goal(tmp_path
     stdout = run("work_precision.py", "--quick", "--repeats", "1", "--budget", "0.2", "--out-dir", str(tmp_path))
     result = json.loads((tmp_path / "work_precision.json").read_text())
     assert (tmp_path / "work_precision.png").stat().st_size > 10_000
-    assert len(result["scenes"]) == 4 and result["machine"]
-    for scene in result["scenes"]:
+    scenes = {s["name"]: s for s in result["scenes"]}
+    assert len(scenes) == 5 and "chain:10" in scenes and result["machine"]
+    for scene in scenes.values():
+        families = {p["family"] for p in scene["points"]}
+        # the numpy path as a family of its own where the scene would step compiled (mass-spring scenes)
+        compiled_scene = scene["name"].startswith(("chain", "cloth"))
+        expected = {"ours", "peer", "compiled peer"} | ({"ours, numpy"} if compiled_scene else set())
+        assert families == expected, scene["name"]
         contestants = {p["contestant"] for p in scene["points"]}
-        assert {"scipy Radau", "scipy BDF", "scipy LSODA", "sdirk2", "sdirk2/adaptive", "bdf2"} <= contestants
+        assert {"cvode BDF band", "cvode Adams band", "scipy Radau", "scipy BDF", "scipy LSODA", "scipy DOP853",
+                "compiled cvode BDF band", "compiled cvode Adams band", "sdirk2", "sdirk2/adaptive", "bdf2",
+                "extrapolated_euler/order4", "extrapolated_euler/order6"} <= contestants, scene["name"]
+        # every family finished at least one run, with sane errors
         finished = [p for p in scene["points"] if "seconds" in p]
-        assert finished and all(p["seconds"] > 0 and p["max_error"] >= p["final_error"] >= 0 for p in finished)
+        assert {p["family"] for p in finished} == expected, scene["name"]
+        assert all(p["seconds"] > 0 and p["max_error"] >= p["final_error"] >= 0 for p in finished)
+        # the compiled kernels were checked against the library
+        assert scene["compiled_check"]["rhs"] <= 1e-12 and scene["compiled_check"]["jacobian"] <= 1e-12
+        # one comparison row per error level, naming the best of each family where one reached it
+        assert [row["level"] for row in scene["comparison"]] == [1e-2, 1e-4, 1e-6]
+        for row in scene["comparison"]:
+            assert {"best_ours", "best_numpy", "best_peer", "best_compiled", "peer_over_ours", "compiled_over_ours",
+                    "peer_over_numpy"} <= set(row)
     # the numerical reference agrees with its check far below the smallest error level
-    assert all(s["reference_vs_dop853"] < 1e-8 for s in result["scenes"] if s["reference_vs_dop853"] is not None)
-    assert {g["scene"] for g in result["goals"]} >= {"chain:10", "particle, 1st order, k=1e+06"}
-    assert "## goals" in stdout
+    assert all(s["reference_vs_dop853"] < 1e-8 for s in scenes.values() if s["reference_vs_dop853"] is not None)
+    goals = {(g["scene"], g["goal"]) for g in result["goals"]}
+    for level in ("0.01", "0.0001", "1e-06"):
+        assert ("chain:10", f"(a) numpy path >= best Python-side peer at {level}") in goals
+        assert ("chain:10", f"(b) best of ours >= 2x best compiled peer at {level}") in goals
+    assert "## comparison" in stdout and "## goals" in stdout and "peer/ours" in stdout
 
 
 def test_stability_map_benchmark_writes_a_map_for_every_method(tmp_path):

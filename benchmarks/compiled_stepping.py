@@ -1,0 +1,273 @@
+"""Compiled stepping: the cost of a substep against a minimal compiled kernel, and the start-up of a fresh process.
+
+1. Per substep, implicit Euler on a stiff hanging chain of 200 particles (``chain:200``,
+   k = 1e5 N/m, h = 1e-4 s, 100 substeps per communication step of 0.01 s), measured
+   (a) with a minimal one-call compiled kernel of the same step written for this chain
+       only (forces, 3x3 spring blocks, block-tridiagonal elimination; numba, no
+       generality, no checks), checked against the library's result;
+   (b) through the library, compiled (``integrator.advance``) and in numpy (``compiled=False``);
+   (c) through ``MassSpring.fmu`` in fmpy's ``FMU2Slave`` (``fmi2DoStep``).
+   Goal: (c) / (a) at most 3.
+2. Start-up: a fresh process loads ``MassSpring.fmu`` (``chain:200``) and takes its
+   first ``fmi2DoStep``; time from before ``import fmpy`` to the end of that step, with
+   the kernels' cache warm (goal: at most 1 s) and cold (a new, empty cache folder:
+   every kernel compiles).
+
+Timing: a warm-up, then the median of ``--repeats``. Writes JSON (default
+out/bench_compiled.json) and prints a table.
+
+Usage: python benchmarks/compiled_stepping.py [--repeats 5] [--particles 200] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import os
+
+for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_variable, "1")  # single-threaded BLAS: must precede the numpy import
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import statistics  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+from numba import njit  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import build_fmu  # noqa: E402
+import integrator as lib  # noqa: E402
+from benchmarks.common import machine, write_json  # noqa: E402
+from integrator.scenes import chain, with_spring_stiffness  # noqa: E402
+
+STIFFNESS = 1e5   # N/m: h w = 2 sqrt(k / m) h = 0.9 at h = 1e-4 for chain:200 (m = 5 g)
+INTERVAL, SUBSTEP = 0.01, 1e-4
+START_UP_GOAL = 1.0  # s, first fmi2DoStep of a fresh process with a warm cache
+
+
+@njit(cache=True)
+def _inverse3(a, out):
+    det = (a[0, 0] * (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]) - a[0, 1] * (a[1, 0] * a[2, 2] - a[1, 2] * a[2, 0])
+           + a[0, 2] * (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]))
+    out[0, 0] = (a[1, 1] * a[2, 2] - a[1, 2] * a[2, 1]) / det
+    out[0, 1] = (a[0, 2] * a[2, 1] - a[0, 1] * a[2, 2]) / det
+    out[0, 2] = (a[0, 1] * a[1, 2] - a[0, 2] * a[1, 1]) / det
+    out[1, 0] = (a[1, 2] * a[2, 0] - a[1, 0] * a[2, 2]) / det
+    out[1, 1] = (a[0, 0] * a[2, 2] - a[0, 2] * a[2, 0]) / det
+    out[1, 2] = (a[0, 2] * a[1, 0] - a[0, 0] * a[1, 2]) / det
+    out[2, 0] = (a[1, 0] * a[2, 1] - a[1, 1] * a[2, 0]) / det
+    out[2, 1] = (a[0, 1] * a[2, 0] - a[0, 0] * a[2, 1]) / det
+    out[2, 2] = (a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]) / det
+
+
+@njit(cache=True)
+def minimal_chain_implicit_euler(x, v, mass, stiffness, rest, gravity, drag, h, steps):
+    """``steps`` Baraff-Witkin implicit Euler steps of a chain pinned at particle 0, in place (x, v: (n, 3))."""
+    n = x.shape[0]
+    K = np.empty((n - 1, 3, 3))
+    f = np.empty((n, 3))
+    rhs = np.empty((n, 3))
+    diagonal = np.empty((n, 3, 3))
+    inverse = np.empty((n, 3, 3))
+    dv = np.zeros((n, 3))
+    u = np.empty(3)
+    h2 = h * h
+    for _ in range(steps):
+        for i in range(n):
+            for r in range(3):
+                f[i, r] = mass * gravity[r]
+        for r in range(3):
+            f[n - 1, r] += drag[r]
+        for s in range(n - 1):
+            length = 0.0
+            for r in range(3):
+                u[r] = x[s, r] - x[s + 1, r]
+                length += u[r] * u[r]
+            length = np.sqrt(length)
+            for r in range(3):
+                u[r] /= length
+            pull = -stiffness * (length - rest)
+            for r in range(3):
+                f[s, r] += pull * u[r]
+                f[s + 1, r] -= pull * u[r]
+            ratio = rest / length
+            for r in range(3):
+                for q in range(3):
+                    K[s, r, q] = -stiffness * ((1.0 - ratio) * (1.0 if r == q else 0.0) + ratio * u[r] * u[q])
+        # (M - h^2 K) dv = h (f + h K v) over the free particles 1..n-1, block tridiagonal
+        for i in range(1, n):
+            for r in range(3):
+                total = f[i, r]
+                for q in range(3):
+                    kv = K[i - 1, r, q] * (v[i, q] - v[i - 1, q])
+                    if i < n - 1:
+                        kv += K[i, r, q] * (v[i, q] - v[i + 1, q])
+                    total += h * kv
+                rhs[i, r] = h * total
+                for q in range(3):
+                    value = -h2 * K[i - 1, r, q]
+                    if i < n - 1:
+                        value -= h2 * K[i, r, q]
+                    diagonal[i, r, q] = value + (mass if r == q else 0.0)
+        # forward elimination: D'_i = D_i - h^4 K_{i-1} D'^-1_{i-1} K_{i-1}, b'_i = b_i - h^2 K_{i-1} D'^-1_{i-1} b'_{i-1}
+        _inverse3(diagonal[1], inverse[1])
+        for i in range(2, n):
+            for r in range(3):
+                for q in range(3):
+                    product = 0.0
+                    for p in range(3):
+                        for t in range(3):
+                            product += K[i - 1, r, p] * inverse[i - 1, p, t] * K[i - 1, t, q]
+                    diagonal[i, r, q] -= h2 * h2 * product
+                total = 0.0
+                for p in range(3):
+                    for t in range(3):
+                        total += K[i - 1, r, p] * inverse[i - 1, p, t] * rhs[i - 1, t]
+                rhs[i, r] -= h2 * total
+            _inverse3(diagonal[i], inverse[i])
+        # back substitution: dv_i = D'^-1_i (b'_i - h^2 K_i dv_{i+1})
+        for i in range(n - 1, 0, -1):
+            for r in range(3):
+                total = rhs[i, r]
+                if i < n - 1:
+                    for q in range(3):
+                        total -= h2 * K[i, r, q] * dv[i + 1, q]
+                u[r] = total
+            for r in range(3):
+                value = 0.0
+                for q in range(3):
+                    value += inverse[i, r, q] * u[q]
+                dv[i, r] = value
+        for i in range(1, n):
+            for r in range(3):
+                v[i, r] += dv[i, r]
+                x[i, r] += h * v[i, r]
+
+
+def median(function, repeats):
+    function()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        function()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+START_UP_SCRIPT = """
+import sys, time
+start = time.perf_counter()
+sys.path.insert(0, {root!r})
+from stiffspring.fmu_host import HostedFMU
+fmu = HostedFMU({unzipped!r}, instance_name="start-up")
+fmu.initialize({{"scene": "chain:{n}", "k": {k}, "h": {h}}})
+assert fmu.step({interval}), fmu.errors
+print(time.perf_counter() - start, fmu.get("solver_path"))
+fmu.close()
+"""
+
+
+def start_up(unzipped: Path, particles: int, cache: str | None) -> tuple[float, str]:
+    environment = dict(os.environ)
+    if cache is not None:
+        environment["STIFFSPRING_CACHE_DIR"] = cache
+    script = START_UP_SCRIPT.format(root=str(ROOT), unzipped=str(unzipped), n=particles, k=STIFFNESS, h=SUBSTEP,
+                                    interval=INTERVAL)
+    completed = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=environment,
+                               timeout=900)
+    if completed.returncode != 0:
+        raise RuntimeError(completed.stderr[-2000:])
+    seconds, path = completed.stdout.split()
+    return float(seconds), path
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--particles", type=int, default=200)
+    parser.add_argument("--skip-cold", action="store_true", help="do not measure the cold compile")
+    parser.add_argument("--out", type=Path, default=ROOT / "out" / "bench_compiled.json")
+    args = parser.parse_args(argv)
+    n = args.particles
+    substeps = round(INTERVAL / SUBSTEP)
+
+    setup = with_spring_stiffness(chain(n), STIFFNESS)
+    system = lib.MassSpringSystem(setup.scene)
+    state = system.initial_state(setup.positions)
+    drag = np.zeros(3)
+    dynamics = system.bind(drag)
+    method = lib.LinearizedImplicitEuler()
+
+    # (a) the minimal kernel, checked against the library
+    mass = float(setup.scene.mass[0])
+    gravity = np.array(setup.scene.gravity)
+    rest = float(setup.scene.springs.rest_length[0])
+
+    def minimal():
+        x, v = setup.positions.copy(), np.zeros((n, 3))
+        minimal_chain_implicit_euler(x, v, mass, STIFFNESS, rest, gravity, drag, SUBSTEP, substeps)
+        return x
+
+    library = lib.advance(dynamics, state, method, INTERVAL, SUBSTEP)
+    difference = float(np.max(np.abs(minimal().ravel() - library.state.x)))
+    minimal_seconds = median(minimal, args.repeats) / substeps
+    compiled_seconds = median(lambda: lib.advance(dynamics, state, method, INTERVAL, SUBSTEP), args.repeats) / substeps
+    numpy_seconds = median(lambda: lib.advance(dynamics, state, method, INTERVAL, SUBSTEP, compiled=False),
+                           max(1, args.repeats // 2)) / substeps
+
+    # (c) through the FMU
+    with tempfile.TemporaryDirectory() as tmp:
+        fmu_path = build_fmu.build("MassSpring", Path(tmp))
+        from fmpy import extract
+
+        unzipped = Path(extract(str(fmu_path), unzipdir=str(Path(tmp) / "unzipped")))
+        from stiffspring.fmu_host import HostedFMU
+
+        hosted = HostedFMU(unzipped, instance_name="bench")
+        hosted.initialize({"scene": f"chain:{n}", "k": STIFFNESS, "h": SUBSTEP})
+        assert hosted.step(INTERVAL), hosted.errors
+        fmu_path_taken = hosted.get("solver_path")
+        fmu_seconds = median(lambda: hosted.step(INTERVAL), args.repeats) / substeps
+        hosted.close()
+        warm, warm_path = start_up(unzipped, n, None)
+        cold = None
+        if not args.skip_cold:
+            with tempfile.TemporaryDirectory() as empty_cache:
+                cold, _ = start_up(unzipped, n, empty_cache)
+
+    rows = [
+        ("minimal one-call kernel of this chain", minimal_seconds),
+        ("library, compiled (integrator.advance)", compiled_seconds),
+        ("library, numpy (compiled=False)", numpy_seconds),
+        (f"MassSpring.fmu, fmi2DoStep ({fmu_path_taken})", fmu_seconds),
+    ]
+    result = {
+        "machine": machine(), "particles": n, "stiffness": STIFFNESS, "substep": SUBSTEP, "substeps": substeps,
+        "minimal_vs_library_max_difference": difference,
+        "per_substep_seconds": {name: seconds for name, seconds in rows},
+        "fmu_over_minimal": fmu_seconds / minimal_seconds,
+        "start_up": {"warm_seconds": warm, "warm_path": warm_path, "cold_seconds": cold, "goal_seconds": START_UP_GOAL},
+    }
+    write_json(args.out, result)
+    print(f"machine: {result['machine']}; chain:{n}, k = {STIFFNESS:g} N/m, implicit Euler, h = {SUBSTEP:g} s, "
+          f"{substeps} substeps per fmi2DoStep; minimal kernel vs library: max |dx| = {difference:.1e} m")
+    print(f"{'per substep':<48}{'us':>10}{'/ minimal':>12}")
+    for name, seconds in rows:
+        print(f"{name:<48}{seconds * 1e6:>10.2f}{seconds / minimal_seconds:>12.2f}")
+    ratio = result["fmu_over_minimal"]
+    print(f"\ngoal: MassSpring.fmu per substep <= 3x the minimal kernel: {ratio:.2f}x, {'met' if ratio <= 3 else 'NOT met'}")
+    print(f"start-up, fresh process to the end of the first fmi2DoStep: warm cache {warm:.2f} s "
+          f"(goal <= {START_UP_GOAL:g} s: {'met' if warm <= START_UP_GOAL else 'NOT met'}), "
+          + ("cold cache not measured" if cold is None else f"cold cache (every kernel compiles) {cold:.1f} s"))
+    print(f"written: {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
