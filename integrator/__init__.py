@@ -34,6 +34,7 @@ from .methods import (
     BDF2,
     DEFAULT_METHOD,
     METHODS,
+    Dopri5,
     SDIRK2,
     ExplicitEuler,
     ExtrapolatedEuler,
@@ -56,7 +57,7 @@ __all__ = [
     "AutoSolver", "ConjugateGradient", "DirectSolver", "LinearSolveResult", "SolvePath", "plan",
     "SceneError", "SceneSetup", "load_scene",
     "MassSpringSystem", "PenaltyLines", "Scene", "SecondOrderState", "Springs", "particle_on_line_scene",
-    "ADAPTIVE_METHODS", "BDF2", "DEFAULT_METHOD", "METHODS", "SDIRK2", "ExplicitEuler", "ExtrapolatedEuler",
+    "ADAPTIVE_METHODS", "BDF2", "DEFAULT_METHOD", "METHODS", "SDIRK2", "Dopri5", "ExplicitEuler", "ExtrapolatedEuler",
     "LinearizedImplicitEuler", "Method", "NewtonImplicitEuler", "Rodas4", "StepResult", "StepStats",
     "SymplecticEuler", "Trapezoidal", "make_method",
 ]

@@ -993,3 +993,118 @@ def free_system_values(mass, dfdx, dfdv, slots, h, has_dfdv):
             value -= h * dfdv[slot]
         out[k] = value
     return out
+
+
+# -- explicit Runge-Kutta ----------------------------------------------------------------------
+
+def unweighted_rate(y, drag, scene, f, rate):
+    """``rate`` = ``(v, M^-1 f(x, v))`` at ``y``, pinned dofs at rest; ``f`` is work space (ndof)."""
+    n = f.shape[0]
+    mass, free_index = scene[4], scene[7]
+    add_forces(y[:n], y[n:], drag, scene, f)
+    for k in range(n):
+        rate[k] = y[n + k]
+        rate[n + k] = f[k] / mass[k] if free_index[k] >= 0 else 0.0
+
+
+def explicit_rk_step(y, h, drag, scene, a, b, stages, f, point, y1):
+    """One explicit Runge-Kutta step from ``y`` into ``y1``; ``stages[0]`` must hold ``f(y)``.
+
+    The last stage is taken at ``y1`` itself when the tableau is first-same-as-last
+    (its last row of ``a`` is ``b``), so that it is the next step's first.
+    """
+    n2 = y.shape[0]
+    count = b.shape[0]
+    for i in range(1, count):
+        for k in range(n2):
+            total = 0.0
+            for j in range(i):
+                total += a[i, j] * stages[j, k]
+            point[k] = y[k] + h * total
+        unweighted_rate(point, drag, scene, f, stages[i])
+    for k in range(n2):
+        total = 0.0
+        for i in range(count):
+            total += b[i] * stages[i, k]
+        y1[k] = y[k] + h * total
+
+
+def explicit_rk_fixed(y, steps, h, drag, scene, a, b):
+    """``steps`` explicit Runge-Kutta steps of ``h``, in place; returns ``(status, steps done)``."""
+    n2 = y.shape[0]
+    n = n2 // 2
+    count = b.shape[0]
+    stages = np.empty((count, n2))
+    f = np.empty(n)
+    point, y1 = np.empty(n2), np.empty(n2)
+    unweighted_rate(y, drag, scene, f, stages[0])
+    for step in range(steps):
+        explicit_rk_step(y, h, drag, scene, a, b, stages, f, point, y1)
+        for k in range(n2):
+            y[k] = y1[k]
+        if not finite(y):
+            return NOT_FINITE, step
+        unweighted_rate(y, drag, scene, f, stages[0])
+    return OK, steps
+
+
+def explicit_rk_adaptive(y, interval, h_max, first_step, previous_error, tolerance, drag, scene, a, b, e,
+                         error_order, min_step_fraction, max_trials):
+    """Adaptive explicit Runge-Kutta over ``interval`` with PI control, in place (as ``rosenbrock_adaptive``).
+
+    Returns ``(status, accepted, rejected, next step, last error)``.
+    """
+    n2 = y.shape[0]
+    n = n2 // 2
+    count = b.shape[0]
+    stages = np.empty((count, n2))
+    f = np.empty(n)
+    point, y1, estimate = np.empty(n2), np.empty(n2), np.empty(n2)
+    exponent = 1.0 / (error_order + 1)
+    dt = min(first_step, h_max)
+    memory = previous_error
+    elapsed = 0.0
+    accepted = rejected = 0
+    after_rejection = False
+    unweighted_rate(y, drag, scene, f, stages[0])
+    while elapsed < interval:
+        remaining = interval - elapsed
+        last = dt >= remaining * (1.0 - 1e-12)
+        trial = remaining if last else dt
+        explicit_rk_step(y, trial, drag, scene, a, b, stages, f, point, y1)
+        for k in range(n2):
+            total = 0.0
+            for i in range(count):
+                total += e[i] * stages[i, k]
+            estimate[k] = trial * total
+        err = scaled_error(estimate, y, y1, tolerance)
+        if err <= 1.0:
+            if err == 0.0:
+                growth = 5.0
+            elif memory > 0.0 and not after_rejection:
+                growth = 0.9 * err ** (-0.7 * exponent) * memory ** (0.4 * exponent)
+            else:
+                growth = 0.9 * err ** -exponent
+            growth = min(5.0, max(0.2, growth))
+            if after_rejection:
+                growth = min(growth, 1.0)
+            next_step = trial * growth
+            for k in range(n2):
+                y[k] = y1[k]
+            elapsed = interval if last else elapsed + trial
+            accepted += 1
+            growth = next_step / trial
+            dt = min(h_max, max(trial, dt if last else 0.0) * growth)
+            memory = max(err, 1e-10)
+            after_rejection = False
+            unweighted_rate(y, drag, scene, f, stages[0])
+        else:
+            shrink = 0.2 if not math.isfinite(err) else max(0.2, 0.9 * err ** -exponent)
+            rejected += 1
+            dt = trial * shrink
+            after_rejection = True
+            if dt < min_step_fraction * interval:
+                return STEP_TOO_SMALL, accepted, rejected, dt, memory
+        if accepted + rejected > max_trials:
+            return TOO_MANY_STEPS, accepted, rejected, dt, memory
+    return OK, accepted, rejected, dt, memory

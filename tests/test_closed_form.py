@@ -35,8 +35,8 @@ FIRST_ORDER_CASES = [(1e3, 1e-4, 0.01), (1.0, 0.1, 1.0), (1e6, 1e-2, 1.0), (0.0,
 
 @pytest.mark.parametrize("method, k, h, H", [
     (method, *case) for method in FIRST_ORDER for case in FIRST_ORDER_CASES
-    # explicit Euler past h k = 2 diverges; its blow-up is tested on its own
-    if not (method == "explicit_euler" and case[1] * case[0] > 2)
+    # an explicit method past its stability bound diverges; the blow-up is tested on its own
+    if not case[1] * case[0] > lib.make_method(method).stable_step_limit(1, 1.0)
 ])
 def test_first_order_closed_form_equals_stepping(method, k, h, H):
     dynamics = lib.ParticleOnLineFirstOrder(k=k, fx=2.0, fy=-3.0)

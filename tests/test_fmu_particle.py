@@ -169,6 +169,7 @@ def library_run(*, order, method, k, h, m=1.0, c=0.0, start=(0.1, 0.5, 0.2, -0.3
     (2, "implicit_euler"), (2, "explicit_euler"), (2, "symplectic_euler"), (2, "implicit_euler_newton"),
     (1, "trapezoidal"), (1, "sdirk2"), (1, "bdf2"), (2, "trapezoidal"), (2, "sdirk2"), (2, "bdf2"),
     (1, "extrapolated_euler"), (2, "extrapolated_euler"), (1, "rosenbrock"), (2, "rosenbrock"),
+    (1, "dopri5"), (2, "dopri5"),
 ])
 def test_fmu_results_equal_the_library_results(particle_fmu, order, method):
     params = dict(k=50.0, h=3e-3, m=2.0, c=0.5 if order == 2 else 0.0)
@@ -181,7 +182,7 @@ def test_fmu_results_equal_the_library_results(particle_fmu, order, method):
 
 
 @pytest.mark.parametrize("order", [1, 2])
-@pytest.mark.parametrize("method", ["implicit_euler", "sdirk2", "extrapolated_euler", "rosenbrock"])
+@pytest.mark.parametrize("method", ["implicit_euler", "sdirk2", "extrapolated_euler", "rosenbrock", "dopri5"])
 def test_adaptive_fmu_results_equal_the_library_results(particle_fmu, order, method):
     params = dict(k=1e4 if order == 1 else 400.0, h=0.02, m=2.0, c=0.5 if order == 2 else 0.0, tolerance=1e-5)
     times, expected = library_run(order=order, method=method, **params)

@@ -229,7 +229,7 @@ def test_a_step_returns_a_result_and_leaves_its_input_alone(method):
 def test_capabilities_are_declared_consistently(method):
     scheme = make_method(method)
     assert scheme.adaptive == (method in ADAPTIVE_METHODS) == (scheme.error_order is not None)
-    assert scheme.explicit == (method in ("explicit_euler", "symplectic_euler"))
+    assert scheme.explicit == (method in ("explicit_euler", "symplectic_euler", "dopri5"))
     assert not (scheme.history and scheme.linear_map_available)
     assert make_method(method) == scheme and hash(make_method(method)) == hash(scheme)
 
@@ -269,7 +269,7 @@ def test_pi_controller_rejects_and_shrinks_an_error_above_one():
 # -- adaptive stepping ------------------------------------------------------------------------
 
 def test_the_adaptive_methods_are_those_with_an_embedded_estimate():
-    assert set(ADAPTIVE_METHODS) == {"implicit_euler", "sdirk2", "extrapolated_euler", "rosenbrock"}
+    assert set(ADAPTIVE_METHODS) == {"implicit_euler", "sdirk2", "extrapolated_euler", "rosenbrock", "dopri5"}
 
 
 def tolerance_exponent(scheme) -> float:
@@ -319,7 +319,10 @@ def test_adaptive_steps_never_exceed_h_and_end_exactly_at_the_interval(method):
     assert result.state[0] == pytest.approx(0.7, rel=1e-14)
 
 
-@pytest.mark.parametrize("method", ADAPTIVE_METHODS)
+IMPLICIT_ADAPTIVE = [name for name in ADAPTIVE_METHODS if not METHODS[name].explicit]
+
+
+@pytest.mark.parametrize("method", IMPLICIT_ADAPTIVE)
 def test_adaptive_stiff_particle_is_not_held_to_the_explicit_stability_limit(method):
     # k = 1e6: explicit stepping needs h < 2e-6, i.e. 500 000 steps for one second
     dynamics = ParticleOnLineFirstOrder(1e6, 1.0, 1000.0)
@@ -327,6 +330,16 @@ def test_adaptive_stiff_particle_is_not_held_to_the_explicit_stability_limit(met
     result = advance(dynamics, X0, make_method(method), 1.0, 0.0, tolerance=1e-3)
     assert result.substeps < 500
     np.testing.assert_allclose(result.state, dynamics.exact(X0, 1.0), atol=1e-5)
+
+
+def test_the_controller_holds_an_explicit_method_inside_its_stability_region():
+    # k = 1e4: DOPRI5 is stable for h k <= 3.3; asked for 1e-3 it takes steps near that bound
+    # (at least 1 / 3.3e-4 of them for one second) and stays on the solution instead of blowing up
+    dynamics = ParticleOnLineFirstOrder(1e4, 1.0, 10.0)
+    X0 = np.array([0.0, 1.0])
+    result = advance(dynamics, X0, make_method("dopri5"), 1.0, 0.0, tolerance=1e-3)
+    assert result.substeps >= 1.0 / (make_method("dopri5").stable_step_limit(1, 1e4)) * 0.9
+    np.testing.assert_allclose(result.state, dynamics.exact(X0, 1.0), atol=1e-3)
 
 
 @pytest.mark.parametrize("method", ADAPTIVE_METHODS)
