@@ -34,7 +34,8 @@ from .methods.base import free_acceleration
 from .planner import SolvePath, compiled_path, plan
 
 #: The planner's paths that run a whole interval in one kernel call.
-COMPILED_PATHS = (SolvePath.COMPILED_DENSE, SolvePath.COMPILED_BANDED, SolvePath.COMPILED_EXPLICIT)
+COMPILED_PATHS = (SolvePath.COMPILED_DENSE, SolvePath.COMPILED_BANDED, SolvePath.COMPILED_BLOCK_TRIDIAGONAL,
+                  SolvePath.COMPILED_EXPLICIT)
 
 #: How far above a whole number H / h may be and still count as it, in substeps
 #: (far above the division's round-off, ~1e-16 H / h, up to H / h ~ 1e9).

@@ -19,8 +19,8 @@ from .errors import StepFailure
 from .mass_spring import SecondOrderState
 from .planner import SolvePath, solve_cache
 
-#: Layout kinds of the kernels' matrix storage (integrator.kernels.DENSE, BANDED).
-DENSE_STORAGE, BANDED_STORAGE = 0, 1
+#: Layout kinds of the kernels' matrix storage (integrator.kernels.DENSE, BANDED, BLOCK_TRIDIAGONAL).
+DENSE_STORAGE, BANDED_STORAGE, BLOCK_STORAGE = 0, 1, 2
 
 
 def scene_arrays(system, path: SolvePath):
@@ -48,12 +48,23 @@ def _build(system, path: SolvePath, cache):
     free_index[free] = np.arange(n_free)
     band = cache.free_band_layout(system)
     lower, upper = band.lower, band.upper
+    block_size = 0
     if path is SolvePath.COMPILED_BANDED:
         kind, rows = BANDED_STORAGE, 2 * lower + upper + 1
         size = rows * n_free
 
         def slot(r, c):
             return np.where((r >= 0) & (c >= 0), c * rows + lower + upper + r - c, -1)
+    elif path is SolvePath.COMPILED_BLOCK_TRIDIAGONAL:
+        kind = BLOCK_STORAGE
+        lower = upper = 2 * dim - 1  # the fallback band holds every entry of three block diagonals
+        block_size = 3 * n_free * dim  # (n_free / dim) block rows of three dim x dim blocks
+        size = 2 * block_size + (2 * lower + upper + 1) * n_free  # the blocks, their copy, the fallback band
+
+        def slot(r, c):
+            which = c // dim - r // dim + 1
+            index = ((r // dim * 3 + which) * dim + r % dim) * dim + c % dim
+            return np.where((r >= 0) & (c >= 0), index, -1)
     else:
         kind, size = DENSE_STORAGE, n_free * n_free
 
@@ -91,7 +102,7 @@ def _build(system, path: SolvePath, cache):
     arrays = (pairs, np.ascontiguousarray(spring), line_particles, np.ascontiguousarray(line_data),
               system.mass_per_dof.astype(float), gravity, is_free, free_index, int(dim), handle,
               float(scene.linear_damping), bool(system.definite_jacobian), slots, diagonal, line_slots)
-    layout = np.array([kind, n_free, lower, upper, size], dtype=np.int64)
+    layout = np.array([kind, n_free, lower, upper, size, block_size, dim], dtype=np.int64)
     return arrays, layout
 
 

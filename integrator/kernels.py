@@ -14,8 +14,9 @@ A scene travels as a :data:`Scene` tuple of plain arrays (built by
 ``2 ndof``; a weighted rate ``W = (F_x, M F_v)`` as in the core. The implicit
 matrix ``M - tau df/dv - tau^2 df/dx`` of the free dofs lives in one flat
 ``storage`` array whose layout the scene's index maps give: dense
-(row-major, ``n_free^2``) or banded (LAPACK's factorization storage,
-Fortran order, ``2 kl + ku + 1`` rows). Nothing allocates per substep but
+(row-major, ``n_free^2``), banded (LAPACK's factorization storage,
+Fortran order, ``2 kl + ku + 1`` rows) or block tridiagonal (chains: the
+particles' ``dim x dim`` blocks, see :func:`block_factor`). Nothing allocates per substep but
 small work arrays made once per call.
 
 Statuses (the return code of the interval drivers): :data:`OK`, or the
@@ -38,7 +39,7 @@ TOO_MANY_STEPS = 4
 #: fixed extrapolation: the macro step still diverges after the last halving
 DIVERGED = 5
 
-DENSE, BANDED = 0, 1
+DENSE, BANDED, BLOCK_TRIDIAGONAL = 0, 1, 2
 
 
 # -- forces and Jacobian blocks ---------------------------------------------------------
@@ -163,11 +164,13 @@ def dfdx_times(w, scene, K, out):
             out[p + r] -= stiffness * (w[p + r] - along * line_data[q, dim + r])
 
 
-def assemble(K, D, tau, scene, storage):
+def assemble(K, D, tau, scene, layout, storage):
     """``storage`` = ``M - tau df/dv - tau^2 df/dx`` of the free dofs, in the scene's layout."""
     (pairs, spring, lines, line_data, mass, gravity, is_free, free_index, dim, handle, linear_damping,
      definite, slots, diagonal_slots, line_slots) = scene
-    storage[:] = 0.0
+    used = layout[5] if layout[0] == BLOCK_TRIDIAGONAL else layout[4]  # (not the fallback copy and band)
+    for k in range(used):
+        storage[k] = 0.0
     tau2 = tau * tau
     ndof = mass.shape[0]
     for k in range(ndof):
@@ -327,11 +330,227 @@ def dense_solve(storage, n, pivots, b):
         b[r] = total / storage[row + r]
 
 
+def invert_block(storage, start, dim, work):
+    """Invert the ``dim x dim`` row-major block at ``storage[start:]`` in place.
+
+    2x2 and 3x3 by the adjugate (no branches, the common blocks of 2-D and 3-D
+    particles), larger by Gauss-Jordan with partial pivoting. Returns False
+    when the block is nearly singular (its determinant below
+    :data:`BLOCK_PIVOT_LIMIT` of the product of its row norms, or a pivot below
+    that fraction of the largest entry): the caller falls back to banded LU.
+    """
+    if dim == 3:
+        a00, a01, a02 = storage[start], storage[start + 1], storage[start + 2]
+        a10, a11, a12 = storage[start + 3], storage[start + 4], storage[start + 5]
+        a20, a21, a22 = storage[start + 6], storage[start + 7], storage[start + 8]
+        c00 = a11 * a22 - a12 * a21
+        c01 = a12 * a20 - a10 * a22
+        c02 = a10 * a21 - a11 * a20
+        det = a00 * c00 + a01 * c01 + a02 * c02
+        scale = (math.sqrt(a00 * a00 + a01 * a01 + a02 * a02) * math.sqrt(a10 * a10 + a11 * a11 + a12 * a12)
+                 * math.sqrt(a20 * a20 + a21 * a21 + a22 * a22))
+        if not abs(det) > BLOCK_PIVOT_LIMIT * scale:
+            return False
+        inverse = 1.0 / det
+        storage[start] = c00 * inverse
+        storage[start + 1] = (a02 * a21 - a01 * a22) * inverse
+        storage[start + 2] = (a01 * a12 - a02 * a11) * inverse
+        storage[start + 3] = c01 * inverse
+        storage[start + 4] = (a00 * a22 - a02 * a20) * inverse
+        storage[start + 5] = (a02 * a10 - a00 * a12) * inverse
+        storage[start + 6] = c02 * inverse
+        storage[start + 7] = (a01 * a20 - a00 * a21) * inverse
+        storage[start + 8] = (a00 * a11 - a01 * a10) * inverse
+        return True
+    if dim == 2:
+        a00, a01, a10, a11 = storage[start], storage[start + 1], storage[start + 2], storage[start + 3]
+        det = a00 * a11 - a01 * a10
+        scale = math.sqrt(a00 * a00 + a01 * a01) * math.sqrt(a10 * a10 + a11 * a11)
+        if not abs(det) > BLOCK_PIVOT_LIMIT * scale:
+            return False
+        inverse = 1.0 / det
+        storage[start] = a11 * inverse
+        storage[start + 1] = -a01 * inverse
+        storage[start + 2] = -a10 * inverse
+        storage[start + 3] = a00 * inverse
+        return True
+    largest = 0.0
+    for r in range(dim):
+        for c in range(dim):
+            value = storage[start + r * dim + c]
+            work[r, c] = value
+            work[r, dim + c] = 1.0 if r == c else 0.0
+            largest = max(largest, abs(value))
+    for j in range(dim):
+        pivot_row = j
+        best = abs(work[j, j])
+        for r in range(j + 1, dim):
+            if abs(work[r, j]) > best:
+                best, pivot_row = abs(work[r, j]), r
+        if not best > BLOCK_PIVOT_LIMIT * largest:
+            return False
+        if pivot_row != j:
+            for c in range(2 * dim):
+                held = work[j, c]
+                work[j, c] = work[pivot_row, c]
+                work[pivot_row, c] = held
+        pivot = work[j, j]
+        for c in range(2 * dim):
+            work[j, c] /= pivot
+        for r in range(dim):
+            if r != j:
+                factor_ = work[r, j]
+                if factor_ != 0.0:
+                    for c in range(2 * dim):
+                        work[r, c] -= factor_ * work[j, c]
+    for r in range(dim):
+        for c in range(dim):
+            storage[start + r * dim + c] = work[r, dim + c]
+    return True
+
+
+#: A pivot block this close to singular (relative determinant, or pivot) makes the
+#: block LU give up: the matrix is factorized as a band, with partial pivoting.
+BLOCK_PIVOT_LIMIT = 1e-10
+
+
+def block_factor(storage, blocks, dim):
+    """Block LU of a block-tridiagonal matrix (no interchanges between blocks); OK or SINGULAR.
+
+    Block ``(i, i-1)``, ``(i, i)``, ``(i, i+1)`` is at ``((i * 3 + w) * dim + r) * dim + c`` for
+    ``w = 0, 1, 2``. Afterwards the sub-diagonal blocks hold ``L_i = A_{i,i-1} D_{i-1}^-1`` and
+    the diagonal ones ``D_i^-1`` of the Schur complements: each block row of a solve then
+    depends on the previous one through ``dim`` independent dot products, where a
+    pointwise band LU chains every row to the last (the substitution is latency-bound).
+    """
+    work = np.empty((dim, 2 * dim))
+    product = np.empty((dim, dim))
+    size = dim * dim
+    for i in range(blocks):
+        diagonal = (i * 3 + 1) * size
+        if i > 0:
+            sub = (i * 3) * size
+            inverse = ((i - 1) * 3 + 1) * size
+            upper = ((i - 1) * 3 + 2) * size
+            if dim == 3:
+                _schur3(storage, sub, inverse, upper, diagonal)
+            else:
+                for r in range(dim):
+                    for c in range(dim):
+                        total = 0.0
+                        for t in range(dim):
+                            total += storage[sub + r * dim + t] * storage[inverse + t * dim + c]
+                        product[r, c] = total
+                for r in range(dim):
+                    for c in range(dim):
+                        storage[sub + r * dim + c] = product[r, c]
+                        total = 0.0
+                        for t in range(dim):
+                            total += product[r, t] * storage[upper + t * dim + c]
+                        storage[diagonal + r * dim + c] -= total
+        if not invert_block(storage, diagonal, dim, work):
+            return SINGULAR
+    return OK
+
+
+def _schur3(storage, sub, inverse, upper, diagonal):
+    """3x3 blocks: ``L = S D^-1`` into ``S``'s place and ``D_next -= L U``, unrolled (the common case)."""
+    s00, s01, s02 = storage[sub], storage[sub + 1], storage[sub + 2]
+    s10, s11, s12 = storage[sub + 3], storage[sub + 4], storage[sub + 5]
+    s20, s21, s22 = storage[sub + 6], storage[sub + 7], storage[sub + 8]
+    d00, d01, d02 = storage[inverse], storage[inverse + 1], storage[inverse + 2]
+    d10, d11, d12 = storage[inverse + 3], storage[inverse + 4], storage[inverse + 5]
+    d20, d21, d22 = storage[inverse + 6], storage[inverse + 7], storage[inverse + 8]
+    l00 = s00 * d00 + s01 * d10 + s02 * d20
+    l01 = s00 * d01 + s01 * d11 + s02 * d21
+    l02 = s00 * d02 + s01 * d12 + s02 * d22
+    l10 = s10 * d00 + s11 * d10 + s12 * d20
+    l11 = s10 * d01 + s11 * d11 + s12 * d21
+    l12 = s10 * d02 + s11 * d12 + s12 * d22
+    l20 = s20 * d00 + s21 * d10 + s22 * d20
+    l21 = s20 * d01 + s21 * d11 + s22 * d21
+    l22 = s20 * d02 + s21 * d12 + s22 * d22
+    storage[sub], storage[sub + 1], storage[sub + 2] = l00, l01, l02
+    storage[sub + 3], storage[sub + 4], storage[sub + 5] = l10, l11, l12
+    storage[sub + 6], storage[sub + 7], storage[sub + 8] = l20, l21, l22
+    u00, u01, u02 = storage[upper], storage[upper + 1], storage[upper + 2]
+    u10, u11, u12 = storage[upper + 3], storage[upper + 4], storage[upper + 5]
+    u20, u21, u22 = storage[upper + 6], storage[upper + 7], storage[upper + 8]
+    storage[diagonal] -= l00 * u00 + l01 * u10 + l02 * u20
+    storage[diagonal + 1] -= l00 * u01 + l01 * u11 + l02 * u21
+    storage[diagonal + 2] -= l00 * u02 + l01 * u12 + l02 * u22
+    storage[diagonal + 3] -= l10 * u00 + l11 * u10 + l12 * u20
+    storage[diagonal + 4] -= l10 * u01 + l11 * u11 + l12 * u21
+    storage[diagonal + 5] -= l10 * u02 + l11 * u12 + l12 * u22
+    storage[diagonal + 6] -= l20 * u00 + l21 * u10 + l22 * u20
+    storage[diagonal + 7] -= l20 * u01 + l21 * u11 + l22 * u21
+    storage[diagonal + 8] -= l20 * u02 + l21 * u12 + l22 * u22
+
+
+def block_solve(storage, blocks, dim, b):
+    """Solve with the factors of :func:`block_factor`, in place on ``b``."""
+    size = dim * dim
+    temporary = np.empty(dim)
+    for i in range(1, blocks):
+        sub = (i * 3) * size
+        previous = (i - 1) * dim
+        for r in range(dim):
+            total = b[i * dim + r]
+            for c in range(dim):
+                total -= storage[sub + r * dim + c] * b[previous + c]
+            b[i * dim + r] = total
+    for i in range(blocks - 1, -1, -1):
+        inverse = (i * 3 + 1) * size
+        for r in range(dim):
+            total = b[i * dim + r]
+            if i < blocks - 1:
+                upper = (i * 3 + 2) * size
+                for c in range(dim):
+                    total -= storage[upper + r * dim + c] * b[(i + 1) * dim + c]
+            temporary[r] = total
+        for r in range(dim):
+            total = 0.0
+            for c in range(dim):
+                total += storage[inverse + r * dim + c] * temporary[c]
+            b[i * dim + r] = total
+
+
 def factor(storage, layout, pivots):
-    """Factorize ``storage`` in its ``layout = (kind, n, kl, ku)``."""
+    """Factorize ``storage`` in its ``layout = (kind, n, kl, ku, size, block size, dim)``.
+
+    Block-tridiagonal storage is ``[blocks | their copy | a band]``: when the
+    block LU meets a nearly singular pivot block (possible with the exact
+    Jacobian of compressed springs), the copy is laid out as a band and
+    factorized with partial pivoting, and ``pivots[n + 1]`` says so.
+    """
     kind, n, kl, ku = layout[0], layout[1], layout[2], layout[3]
     if kind == BANDED:
         return band_factor(storage, n, kl, ku, pivots)
+    if kind == BLOCK_TRIDIAGONAL:
+        block_size, dim = layout[5], layout[6]
+        blocks = n // dim
+        for k in range(block_size):
+            storage[block_size + k] = storage[k]
+        pivots[n + 1] = 0
+        if block_factor(storage, blocks, dim) == OK:
+            return OK
+        pivots[n + 1] = 1
+        band = 2 * block_size
+        ldab = 2 * kl + ku + 1
+        for k in range(band, storage.shape[0]):
+            storage[k] = 0.0
+        size = dim * dim
+        for i in range(blocks):
+            for w in range(3):
+                j = i + w - 1
+                if j < 0 or j >= blocks:
+                    continue
+                for r in range(dim):
+                    for c in range(dim):
+                        row, column = i * dim + r, j * dim + c
+                        storage[band + column * ldab + kl + ku + row - column] = \
+                            storage[block_size + (i * 3 + w) * size + r * dim + c]
+        return band_factor(storage[band:], n, kl, ku, pivots)
     return dense_factor(storage, n, pivots)
 
 
@@ -339,6 +558,11 @@ def substitute(storage, layout, pivots, b):
     kind, n, kl, ku = layout[0], layout[1], layout[2], layout[3]
     if kind == BANDED:
         band_solve(storage, n, kl, ku, pivots, b)
+    elif kind == BLOCK_TRIDIAGONAL:
+        if pivots[n + 1]:
+            band_solve(storage[2 * layout[5]:], n, kl, ku, pivots, b)
+        else:
+            block_solve(storage, n // layout[6], layout[6], b)
     else:
         dense_solve(storage, n, pivots, b)
 
@@ -449,11 +673,11 @@ def rosenbrock_fixed(y, steps, h, drag, scene, layout, a, c, m, gamma, new_rate,
     rate, point, rhs, coupling, weighted = np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2)
     full, free = np.empty(n), np.empty(layout[1])
     storage = np.empty(layout[4])
-    pivots = np.empty(layout[1] + 1, dtype=np.int64)
+    pivots = np.empty(layout[1] + 2, dtype=np.int64)
     solved = False
     for step in range(steps):
         spring_blocks(y[:n], y[n:], scene, K, D)
-        assemble(K, D, gamma * h, scene, storage)
+        assemble(K, D, gamma * h, scene, layout, storage)
         if factor(storage, layout, pivots) != OK:
             return SINGULAR, step, not solved
         if rosenbrock_stages(y, h, solution_stages, drag, scene, layout, a, c, gamma, new_rate, coupled, K, storage,
@@ -489,7 +713,7 @@ def rosenbrock_adaptive(y, interval, h_max, first_step, previous_error, toleranc
     y1, estimate, filtered = np.empty(n2), np.empty(n2), np.empty(n2)
     full, free = np.empty(n), np.empty(layout[1])
     storage = np.empty(layout[4])
-    pivots = np.empty(layout[1] + 1, dtype=np.int64)
+    pivots = np.empty(layout[1] + 2, dtype=np.int64)
     exponent = 1.0 / (error_order + 1)
     dt = min(first_step, h_max)
     memory = previous_error
@@ -501,7 +725,7 @@ def rosenbrock_adaptive(y, interval, h_max, first_step, previous_error, toleranc
         last = dt >= remaining * (1.0 - 1e-12)
         trial = remaining if last else dt
         spring_blocks(y[:n], y[n:], scene, K, D)
-        assemble(K, D, gamma * trial, scene, storage)
+        assemble(K, D, gamma * trial, scene, layout, storage)
         if factor(storage, layout, pivots) != OK:
             accept, next_step = False, trial * 0.2
         else:
@@ -574,13 +798,13 @@ def bdf2_fixed(y, steps, h, drag, scene, layout, a, c, m, gamma, new_rate, coupl
     rate, difference, weighted, stage = np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2)
     full, free = np.empty(n), np.empty(layout[1])
     storage = np.empty(layout[4])
-    pivots = np.empty(layout[1] + 1, dtype=np.int64)
+    pivots = np.empty(layout[1] + 2, dtype=np.int64)
     tau = 2.0 * h / 3.0
     solved = not at_rest
     for step in range(1, steps):
         weighted_rate(y, drag, scene, f, rate)
         spring_blocks(y[:n], y[n:], scene, K, D)
-        assemble(K, D, tau, scene, storage)
+        assemble(K, D, tau, scene, layout, storage)
         if factor(storage, layout, pivots) != OK:
             return SINGULAR, step, not solved
         for k in range(n2):
@@ -632,7 +856,7 @@ def extrapolation_row(j, y0, rate0, H, drag, scene, layout, K, D, storage, pivot
     n2 = y0.shape[0]
     mass = scene[4]
     dt = H / j
-    assemble(K, D, dt, scene, storage)
+    assemble(K, D, dt, scene, layout, storage)
     if factor(storage, layout, pivots) != OK:
         return SINGULAR
     for k in range(n2):
@@ -722,7 +946,7 @@ def extrapolation_fixed(y, steps, h, order, drag, scene, layout, max_halvings):
     K = np.empty((springs, dim, dim))
     D = np.empty((springs, dim, dim))
     storages = np.empty((order, layout[4]))
-    pivots = np.empty((order, layout[1] + 1), dtype=np.int64)
+    pivots = np.empty((order, layout[1] + 2), dtype=np.int64)
     rate0, rate = np.empty(n2), np.empty(n2)
     previous, current = np.empty((order, n2)), np.empty((order, n2))
     delta, first, correction, weighted, scale = np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2)
@@ -786,7 +1010,7 @@ def extrapolation_adaptive(y, interval, h_max, first_step, previous_order, toler
     K = np.empty((springs, dim, dim))
     D = np.empty((springs, dim, dim))
     storages = np.empty((rows, layout[4]))
-    pivots = np.empty((rows, layout[1] + 1), dtype=np.int64)
+    pivots = np.empty((rows, layout[1] + 2), dtype=np.int64)
     rate0, rate = np.empty(n2), np.empty(n2)
     previous, current = np.empty((rows, n2)), np.empty((rows, n2))
     delta, first, correction, weighted, scale = np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2)

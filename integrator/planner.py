@@ -57,6 +57,8 @@ class SolvePath(str, enum.Enum):
     #: the whole interval in one compiled call (integrator.kernels), dense or banded LU inside
     COMPILED_DENSE = "compiled_dense"
     COMPILED_BANDED = "compiled_banded"
+    #: banded with dim x dim particle blocks on three diagonals (chains): block LU inside
+    COMPILED_BLOCK_TRIDIAGONAL = "compiled_block_tridiagonal"
     COMPILED_EXPLICIT = "compiled_explicit"
 
     def __str__(self) -> str:
@@ -263,6 +265,8 @@ def compiled_path(dynamics, method, solver=None, compiled: bool | None = None) -
     if mechanics is SolvePath.DENSE:
         return SolvePath.COMPILED_DENSE
     if mechanics is SolvePath.BANDED:
+        if solve_cache(dynamics.system).free_blocks_tridiagonal(dynamics.system):
+            return SolvePath.COMPILED_BLOCK_TRIDIAGONAL
         return SolvePath.COMPILED_BANDED
     return None
 
@@ -424,6 +428,21 @@ class SolveCache:
         #: the compiled kernels' arrays of the system, per compiled path
         self.compiled: dict[tuple, tuple] = {}
         self._band_layout: BandLayout | None = None
+        self._block_tridiagonal: bool | None = None
+
+    def free_blocks_tridiagonal(self, system) -> bool:
+        """Whether the free-dof matrix couples each particle only with its neighbours in the free numbering.
+
+        Then its ``dim x dim`` particle blocks lie on three diagonals (a chain):
+        the kernels' block LU, measured 2x faster than the pointwise band LU
+        on ``chain:200``, applies.
+        """
+        if self._block_tridiagonal is None:
+            pattern, dim = system.pattern, system.scene.dim
+            rows = np.repeat(np.arange(pattern.n_free), np.diff(pattern.free_indptr))
+            self._block_tridiagonal = bool(pattern.n_free > 0 and np.all(
+                np.abs(rows // dim - pattern.free_indices // dim) <= 1))
+        return self._block_tridiagonal
 
     def free_band_layout(self, system) -> BandLayout:
         if self._band_layout is None:

@@ -139,6 +139,6 @@ def test_a_mid_size_linear_scene_takes_the_matrix_power_from_its_second_interval
     first = lib.advance(dynamics, state, stepper, 0.05, 1e-3)    # 50 substeps: stepped, the (dt, n) remembered
     second = lib.advance(dynamics, state, stepper, 0.05, 1e-3)   # the same interval again: the power
     few = lib.advance(dynamics, state, stepper, 0.01, 1e-3)      # 10 substeps: stepping is cheaper
-    assert (first.path, second.path, few.path) == ("compiled_banded", "lti_power", "compiled_banded")
+    assert (first.path, second.path, few.path) == ("compiled_block_tridiagonal", "lti_power", "compiled_block_tridiagonal")
     np.testing.assert_allclose(second.state.x, first.state.x, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(second.state.v, first.state.v, rtol=1e-10, atol=1e-11)

@@ -61,7 +61,7 @@ def from_setup(setup, **options):
 def scenes(tmp_path_factory):
     return {
         "chain:12 (dense)": from_setup(chain(12)),
-        "chain:30 (banded)": from_setup(chain(30)),
+        "chain:30 (block tridiagonal)": from_setup(chain(30)),
         "cloth:5 (banded)": from_setup(cloth(5)),
         "cloth:5 damped, definite Jacobian": from_setup(with_spring_stiffness(cloth(5), 0.0, damping=0.2),
                                                         definite_jacobian=True),
@@ -70,7 +70,7 @@ def scenes(tmp_path_factory):
     }
 
 
-SCENES = ["chain:12 (dense)", "chain:30 (banded)", "cloth:5 (banded)", "cloth:5 damped, definite Jacobian",
+SCENES = ["chain:12 (dense)", "chain:30 (block tridiagonal)", "cloth:5 (banded)", "cloth:5 damped, definite Jacobian",
           "scene file", "2-D, damping and penalty lines"]
 
 
@@ -114,7 +114,7 @@ def test_an_adaptive_kernel_takes_the_numpy_paths_steps(scenes, scene, method):
 @pytest.mark.parametrize("method", ADAPTIVE_KERNEL_METHODS)
 def test_an_adaptive_kernel_continues_from_the_numpy_paths_proposal(scenes, method):
     # the proposal is the same object on both paths: a run may switch between them
-    system, state = scenes["chain:30 (banded)"]
+    system, state = scenes["chain:30 (block tridiagonal)"]
     dynamics = system.bind(drag_for(system))
     first = lib.advance(dynamics, state, lib.make_method(method), 0.01, 0.01, tolerance=1e-7, compiled=False)
     compiled = lib.advance(dynamics, first.state, lib.make_method(method), 0.01, 0.01, tolerance=1e-7,
@@ -167,3 +167,42 @@ def test_kernels_are_cached_in_a_per_user_folder_keyed_by_their_source():
     assert KERNEL_DIGEST in folder.name
     assert (folder / f"stiffspring_kernels_{KERNEL_DIGEST}.py").exists()
     assert any((folder / "__pycache__").glob("*.nbi"))  # numba's index files: the compiled code is on disk
+
+
+def test_chains_factorize_by_blocks_and_cloth_by_the_band(scenes):
+    paths = {name: lib.plan(system.bind(drag_for(system)), state, lib.Rodas4(), step=1e-3, substeps=1).value
+             for name, (system, state) in scenes.items()}
+    assert paths["chain:30 (block tridiagonal)"] == "compiled_block_tridiagonal"
+    assert paths["cloth:5 (banded)"] == "compiled_banded"
+    assert paths["chain:12 (dense)"] == "compiled_dense"
+
+
+def block_storage(blocks):
+    """The kernels' block-tridiagonal storage of ``blocks[(i, j)]`` (3x3 each) and its layout, 2 block rows."""
+    n, dim, lower = 6, 3, 5
+    block_size = 3 * n * dim
+    layout = np.array([2, n, lower, lower, 2 * block_size + (3 * lower + 1) * n, block_size, dim], dtype=np.int64)
+    storage = np.zeros(layout[4])
+    dense = np.zeros((n, n))
+    for (i, j), block in blocks.items():
+        start = (i * 3 + (j - i + 1)) * 9
+        storage[start:start + 9] = np.ravel(block)
+        dense[3 * i:3 * i + 3, 3 * j:3 * j + 3] = block
+    return storage, layout, dense
+
+
+@pytest.mark.parametrize("first_block", [np.diag([0.0, 1.0, 1.0]), np.diag([4.0, 3.0, 5.0])])
+def test_block_lu_falls_back_to_pivoted_band_lu_on_a_singular_pivot_block(first_block):
+    # [[D0, I], [I, 2 I]] is regular even when D0 is singular: the block LU cannot
+    # start there, the band LU with row interchanges can
+    from integrator.compiled import kernels
+
+    storage, layout, dense = block_storage({(0, 0): first_block, (0, 1): np.eye(3), (1, 0): np.eye(3),
+                                            (1, 1): 2.0 * np.eye(3)})
+    pivots = np.zeros(layout[1] + 2, dtype=np.int64)
+    assert kernels().factor(storage, layout, pivots) == 0
+    b = np.arange(1.0, 7.0)
+    expected = np.linalg.solve(dense, b)
+    kernels().substitute(storage, layout, pivots, b)
+    assert pivots[-1] == (1 if first_block[0, 0] == 0 else 0)
+    np.testing.assert_allclose(b, expected, rtol=1e-13, atol=1e-13)

@@ -165,7 +165,7 @@ def test_nonlinear_scene_is_not_treated_as_linear():
     result = lib.advance(system.bind((0.0, 0.0, 0.0)), state, lib.LinearizedImplicitEuler(), 1e-2, 1e-2)
     in_python = lib.advance(system.bind((0.0, 0.0, 0.0)), state, lib.LinearizedImplicitEuler(), 1e-2, 1e-2,
                             compiled=False)
-    assert (result.path, in_python.path) == ("compiled_banded", "banded")
+    assert (result.path, in_python.path) == ("compiled_block_tridiagonal", "banded")
 
 
 def test_auto_solver_uses_cg_on_large_cloth_and_matches_the_direct_path():
