@@ -1,22 +1,29 @@
 """Cloth at 10^3, 10^4, 10^5 particles: implicit Euler at h = 1/60, ratios measured in one process.
 
-For each cloth:W (W^2 particles) it times, after a warm-up step, the median of
-``--steps`` steps of
+For each cloth:W (W^2 particles, the falling cloth dragged at a corner) it
+times, after a warm-up step, the median of ``--steps`` steps of
 
-* this library's path as the MassSpring FMU runs large scenes (fixed sparsity
-  pattern, values scattered by bincount, the springs' definite Jacobian,
-  AutoSolver: warm-started Jacobi-CG with LU fallback), split into assembly
-  (forces, Jacobians, system-matrix values) and the linear solve, with one
-  sparse matrix-vector product of the system matrix as the unit;
-* a straightforward vectorized scipy implementation of the same step (same
+* this library's step as the MassSpring FMU takes it (the planner's path:
+  the definite spring Jacobian, and a compiled interval with Jacobi-CG inside
+  on the matrix the kernel assembles, or multigrid-preconditioned CG from
+  Python where that measured faster), at two CG tolerances: the one of the
+  baseline (``--rtol``, default 1e-5, scipy's own) and the library's default
+  policy (``AutoSolver``, rtol 1e-10);
+* a straightforward vectorized scipy step of the same mathematics (same force
   kernels and Jacobian): COO triplets converted to CSR every step, the system
-  matrix by sparse arithmetic, Jacobi-preconditioned CG from zero.
+  matrix by sparse arithmetic, Jacobi-preconditioned CG from zero at scipy's
+  default tolerance (rtol 1e-5);
 
-Goals (issue 4): time per step grows at most 1.5x faster than the particle
-count; assembly at most 3 matrix-vector products; the step at most 2x the
-solve; at least 5x faster than the straightforward version at 10^4 and 10^5.
+and, inside the step, its assembly: the compiled kernels' forces, spring
+Jacobian blocks and free-dof CSR values of ``M - h df/dv - h^2 df/dx`` (the
+same calls the compiled interval makes), in units of one sparse
+matrix-vector product of that matrix (scipy's).
 
-Usage: python benchmarks/cloth_scaling.py [--widths 32 100 316] [--steps 3] [--out FILE]
+Goals (issue "Compiled stepping"): assembly at most 3 products; the step time
+grows at most 1.5x faster than the particle count from 10^3 to 10^5; at least
+5x faster than the straightforward step at 10^4 and 10^5.
+
+Usage: python benchmarks/cloth_scaling.py [--widths 32 100 316] [--steps 3] [--rtol 1e-5] [--out FILE]
 """
 
 from __future__ import annotations
@@ -37,11 +44,14 @@ sys.path.insert(0, str(ROOT))
 
 import integrator as lib  # noqa: E402
 from benchmarks.common import machine, write_json  # noqa: E402
-from integrator.planner import CG_MAX_ITERATIONS, AutoSolver  # noqa: E402
+from integrator.compiled import kernels  # noqa: E402
+from integrator.compiled_stepping import scene_arrays  # noqa: E402
+from integrator.planner import CG_MAX_ITERATIONS, AutoSolver, SolvePath  # noqa: E402
 from integrator.scenes import cloth  # noqa: E402
 
 H = 1 / 60
-RTOL = 1e-8  # CG tolerance of both contestants
+SCIPY_DEFAULT_RTOL = 1e-5  # scipy.sparse.linalg.cg's own default
+LIBRARY_RTOL = AutoSolver().rtol  # the FMU's policy
 
 
 def timed(function):
@@ -51,7 +61,7 @@ def timed(function):
 
 
 def straightforward_step(system, state, drag):
-    """The baseline: COO -> CSR every step, sparse arithmetic, Jacobi-CG from zero."""
+    """The baseline: COO -> CSR every step, sparse arithmetic, Jacobi-CG from zero at scipy's default tolerance."""
     terms = system.force_terms(state.x, state.v, drag)
     f = sum(t.force.ravel() for t in terms)
 
@@ -67,70 +77,105 @@ def straightforward_step(system, state, drag):
     free = system.free_dofs
     A = (sp.diags(system.mass_per_dof) - H * D - H * H * K).tocsr()[free][:, free]
     b = (H * (f + H * (K @ state.v)))[free]
-    x, info = spla.cg(A, b, rtol=RTOL, maxiter=CG_MAX_ITERATIONS, M=sp.diags(1.0 / A.diagonal()))
+    x, info = spla.cg(A, b, rtol=SCIPY_DEFAULT_RTOL, maxiter=CG_MAX_ITERATIONS, M=sp.diags(1.0 / A.diagonal()))
     dv = np.zeros(system.ndof)
     dv[free] = x
     v = state.v + dv
     return lib.SecondOrderState(state.x + H * v, v)
 
 
-def measure(width: int, steps: int) -> dict:
+def assembly_and_product(system, state, drag):
+    """Seconds of the compiled assembly (forces, blocks, CSR values) and of one scipy product of that matrix."""
+    scene, layout = scene_arrays(system, SolvePath.COMPILED_CG, AutoSolver())
+    k = kernels()
+    n = system.ndof
+    springs = scene[0].shape[0]
+    f, K, D = np.empty(n), np.empty((springs, 3, 3)), np.empty((springs, 3, 3))
+    storage = np.empty(layout[4])
+
+    def assemble():
+        k.add_forces(state.x, state.v, drag, scene, f)
+        k.spring_blocks(state.x, state.v, scene, K, D)
+        k.assemble(K, D, H, scene, layout, storage)
+
+    assemble()
+    pattern = system.pattern
+    matrix = sp.csr_matrix((storage[:layout[5]], pattern.free_indices, pattern.free_indptr),
+                           shape=(pattern.n_free, pattern.n_free))
+    vector = np.ones(pattern.n_free)
+    product = min(timed(lambda: matrix @ vector)[0] for _ in range(7))
+    assembly = statistics.median(timed(assemble)[0] for _ in range(5))
+    return assembly, product
+
+
+def measure(width: int, steps: int, rtol: float) -> dict:
     setup = cloth(width)
-    # as the MassSpring FMU does for large scenes: the definite Jacobian, so that CG applies
-    system = lib.MassSpringSystem(setup.scene, definite_jacobian=True)
+    system = lib.MassSpringSystem(setup.scene)  # the planner gives large cloth the definite Jacobian
     drag = np.array([0.0, 0.0, 0.5])
     dynamics = system.bind(drag)
-    solver, method = AutoSolver(rtol=RTOL), lib.LinearizedImplicitEuler()
-    ours_state = baseline_state = system.initial_state(setup.positions)
-    ours_state = lib.advance(dynamics, ours_state, method, H, H, solver=solver).state  # warm-up
-    baseline_state = straightforward_step(system, baseline_state, drag)
-    step_times, assembly_times, spmv_times, baseline_times, iterations = [], [], [], [], []
-    for _ in range(steps):
-        assembly, evaluation = timed(lambda: dynamics.evaluate(ours_state.x, ours_state.v))
-        matrix_time, A = timed(lambda: system.free_system_matrix(evaluation, H))
-        vector = np.ones(A.shape[0])
-        spmv_times.append(min(timed(lambda: A @ vector)[0] for _ in range(5)))
-        assembly_times.append(assembly + matrix_time)
-        step_time, result = timed(lambda: lib.advance(dynamics, ours_state, method, H, H, solver=solver))
-        step_times.append(step_time)
-        iterations.append(result.linear_iterations)
-        ours_state = result.state
-        baseline_time, baseline_state = timed(lambda: straightforward_step(system, baseline_state, drag))
-        baseline_times.append(baseline_time)
-    step, assembly, spmv = statistics.median(step_times), statistics.median(assembly_times), statistics.median(spmv_times)
-    return dict(width=width, particles=width * width, unknowns=int(system.free_dofs.size), step_seconds=step,
-                assembly_seconds=assembly, spmv_seconds=spmv, solve_seconds=max(step - assembly, 1e-12),
-                cg_iterations=int(statistics.median(iterations)), baseline_step_seconds=statistics.median(baseline_times),
-                path=result.path)
+    method = lib.LinearizedImplicitEuler()
+    row = dict(width=width, particles=width * width, unknowns=int(system.free_dofs.size))
+    for label, tolerance in (("equal", rtol), ("default", LIBRARY_RTOL)):
+        solver = AutoSolver(rtol=tolerance)
+        state = system.initial_state(setup.positions)
+        state = lib.advance(dynamics, state, method, H, H, solver=solver).state  # warm-up (and compilation)
+        times, iterations = [], []
+        for _ in range(steps):
+            seconds, result = timed(lambda: lib.advance(dynamics, state, method, H, H, solver=solver))
+            times.append(seconds)
+            iterations.append(result.linear_iterations)
+            state = result.state
+        row[f"step_seconds_{label}"] = statistics.median(times)
+        row[f"cg_iterations_{label}"] = int(statistics.median(iterations))
+        row[f"path_{label}"] = result.path
+        row[f"rtol_{label}"] = tolerance
+        if label == "equal":
+            row["assembly_seconds"], row["spmv_seconds"] = assembly_and_product(system, state, drag)
+    baseline = system.initial_state(setup.positions)
+    baseline = straightforward_step(system, baseline, drag)
+    row["baseline_step_seconds"] = statistics.median(
+        timed(lambda: straightforward_step(system, baseline, drag))[0] for _ in range(steps))
+    return row
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--widths", type=int, nargs="+", default=[32, 100, 316])
     parser.add_argument("--steps", type=int, default=3)
+    parser.add_argument("--rtol", type=float, default=SCIPY_DEFAULT_RTOL, help="our CG tolerance in the 'equal' run")
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "bench_cloth.json")
     args = parser.parse_args(argv)
 
-    rows = [measure(w, args.steps) for w in args.widths]
+    rows = [measure(w, args.steps, args.rtol) for w in args.widths]
     for previous, row in zip(rows, rows[1:]):
-        growth = row["step_seconds"] / previous["step_seconds"]
+        growth = row["step_seconds_equal"] / previous["step_seconds_equal"]
         row["growth_vs_particle_ratio"] = growth / (row["particles"] / previous["particles"])
-    result = {"machine": machine(),
-              "h": H, "cg_rtol": RTOL, "rows": rows}
+    if len(rows) >= 2:
+        first, last = rows[0], rows[-1]
+        growth = last["step_seconds_equal"] / first["step_seconds_equal"]
+        last["growth_vs_particle_ratio_overall"] = growth / (last["particles"] / first["particles"])
+    result = {"machine": machine(), "h": H, "baseline_rtol": SCIPY_DEFAULT_RTOL, "rows": rows}
     write_json(args.out, result)
-    print(f"machine: {result['machine']}; implicit Euler, h = 1/60, CG rtol {RTOL:g}")
-    header = (f"{'particles':>9} {'step [ms]':>10} {'CG its':>7} {'assembly/spmv':>14} {'step/solve':>11} "
-              f"{'baseline/ours':>14} {'growth/particles':>17}")
+    print(f"machine: {result['machine']}; implicit Euler, h = 1/60; baseline: COO + Jacobi-CG at rtol "
+          f"{SCIPY_DEFAULT_RTOL:g}; ours at rtol {args.rtol:g} (equal) and {LIBRARY_RTOL:g} (the library's default)")
+    header = (f"{'particles':>9} {'path (equal)':>16} {'step [ms]':>10} {'CG its':>7} {'assembly/spmv':>14} "
+              f"{'baseline/ours':>14} {'growth/particles':>17} | {'default rtol: path':>22} {'step [ms]':>10} "
+              f"{'CG its':>7} {'baseline/ours':>14}")
     print(header)
     for row in rows:
         growth = row.get("growth_vs_particle_ratio")
-        print(f"{row['particles']:>9} {row['step_seconds'] * 1e3:>10.1f} {row['cg_iterations']:>7} "
-              f"{row['assembly_seconds'] / row['spmv_seconds']:>14.1f} {row['step_seconds'] / row['solve_seconds']:>11.2f} "
-              f"{row['baseline_step_seconds'] / row['step_seconds']:>14.2f} "
-              f"{'' if growth is None else format(growth, '.2f'):>17}")
-    print("goals: assembly/spmv <= 3, step/solve <= 2, baseline/ours >= 5 (10^4, 10^5), growth/particles <= 1.5")
+        print(f"{row['particles']:>9} {row['path_equal']:>16} {row['step_seconds_equal'] * 1e3:>10.1f} "
+              f"{row['cg_iterations_equal']:>7} {row['assembly_seconds'] / row['spmv_seconds']:>14.1f} "
+              f"{row['baseline_step_seconds'] / row['step_seconds_equal']:>14.2f} "
+              f"{'' if growth is None else format(growth, '.2f'):>17} | {row['path_default']:>22} "
+              f"{row['step_seconds_default'] * 1e3:>10.1f} {row['cg_iterations_default']:>7} "
+              f"{row['baseline_step_seconds'] / row['step_seconds_default']:>14.2f}")
+    if len(rows) >= 2:
+        print(f"growth of the step time / growth of the particle count, first to last: "
+              f"{rows[-1]['growth_vs_particle_ratio_overall']:.2f}")
+    print("goals: assembly/spmv <= 3, baseline/ours >= 5 (10^4, 10^5), growth/particles <= 1.5")
     print(f"written to {args.out}")
-    return 0 if all(math.isfinite(r["step_seconds"]) for r in rows) else 1
+    return 0 if all(math.isfinite(r["step_seconds_equal"]) for r in rows) else 1
 
 
 if __name__ == "__main__":

@@ -26,7 +26,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .closed_form import advance_closed_form, advance_linear_coupled
-from .compiled_stepping import advance_compiled, advance_compiled_adaptive
+from .compiled_stepping import CompiledSolveFailure, advance_compiled, advance_compiled_adaptive
 from .control import Decision, ErrorNorm, StepProposal, STEP_SHRINK_MAX
 from .errors import StepFailure
 from .linear_implicit import flat
@@ -35,7 +35,7 @@ from .planner import SolvePath, compiled_path, plan
 
 #: The planner's paths that run a whole interval in one kernel call.
 COMPILED_PATHS = (SolvePath.COMPILED_DENSE, SolvePath.COMPILED_BANDED, SolvePath.COMPILED_BLOCK_TRIDIAGONAL,
-                  SolvePath.COMPILED_EXPLICIT)
+                  SolvePath.COMPILED_CG, SolvePath.COMPILED_EXPLICIT)
 
 #: How far above a whole number H / h may be and still count as it, in substeps
 #: (far above the division's round-off, ~1e-16 H / h, up to H / h ~ 1e9).
@@ -146,8 +146,12 @@ def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwis
             f"{MAX_STEPWISE_SUBSTEPS} this scene may take one by one; raise `h` or shorten the interval"
         )
     if path in COMPILED_PATHS:
-        new_state, rejected, reported = advance_compiled(dynamics, state, method, dt, n, path)
-        return AdvanceResult(new_state, n, 0, 0, reported, rejected)
+        try:
+            new_state, rejected, reported, iterations = advance_compiled(dynamics, state, method, dt, n, path, solver)
+            return AdvanceResult(new_state, n, iterations, 0, reported, rejected)
+        except CompiledSolveFailure:
+            # the kernels' CG gave up (an indefinite matrix): the numpy path, whose CG falls back to SuperLU
+            return advance(dynamics, state, method, H, h, solver=solver, stepwise=stepwise, compiled=False)
     linear_iterations = newton_iterations = rejected = 0
     path_taken = path.value
     current, memory = state, None  # memory: a multistep method's history within this interval
@@ -209,10 +213,13 @@ def advance_adaptive(dynamics, state, method, H: float, h_max: float, tolerance:
     dt = min(previous.step, h_max) if previous.step > 0 else initial_step(dynamics, state, h_max)
     kernel = compiled_path(dynamics, method, solver, compiled)
     if kernel is not None:
-        new_state, accepted, rejected, next_proposal = advance_compiled_adaptive(
-            dynamics, state, method, H, h_max, tolerance, dt, previous, kernel,
-            min_step_fraction=MIN_STEP_FRACTION, max_trials=MAX_STEPWISE_SUBSTEPS)
-        return AdvanceResult(new_state, accepted, 0, 0, kernel.value, rejected, next_proposal)
+        try:
+            new_state, accepted, rejected, next_proposal, iterations = advance_compiled_adaptive(
+                dynamics, state, method, H, h_max, tolerance, dt, previous, kernel,
+                min_step_fraction=MIN_STEP_FRACTION, max_trials=MAX_STEPWISE_SUBSTEPS, solver=solver)
+            return AdvanceResult(new_state, accepted, iterations, 0, kernel.value, rejected, next_proposal)
+        except CompiledSolveFailure:
+            return advance_adaptive(dynamics, state, method, H, h_max, tolerance, proposal, solver, compiled=False)
     elapsed = 0.0
     accepted = rejected = linear_iterations = 0
     after_rejection = False

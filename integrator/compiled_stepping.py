@@ -17,13 +17,13 @@ import numpy as np
 from .compiled import kernels
 from .errors import StepFailure
 from .mass_spring import SecondOrderState
-from .planner import SolvePath, solve_cache
+from .planner import CG_MAX_ITERATIONS, SolvePath, policy_of, solve_cache
 
-#: Layout kinds of the kernels' matrix storage (integrator.kernels.DENSE, BANDED, BLOCK_TRIDIAGONAL).
-DENSE_STORAGE, BANDED_STORAGE, BLOCK_STORAGE = 0, 1, 2
+#: Layout kinds of the kernels' matrix storage (integrator.kernels.DENSE, BANDED, BLOCK_TRIDIAGONAL, CSR).
+DENSE_STORAGE, BANDED_STORAGE, BLOCK_STORAGE, CSR_STORAGE = 0, 1, 2, 3
 
 
-def scene_arrays(system, path: SolvePath):
+def scene_arrays(system, path: SolvePath, solver=None):
     """``(scene, layout)``: the kernels' view of ``system`` for the compiled ``path``, built once per system.
 
     ``scene`` is the tuple :mod:`integrator.kernels` unpacks; ``layout`` is
@@ -32,14 +32,15 @@ def scene_arrays(system, path: SolvePath):
     band storage), with the index of every Jacobian entry in it precomputed.
     """
     cache = solve_cache(system)
-    key = ("compiled", path)
+    cg = compiled_cg_settings(system, solver) if path is SolvePath.COMPILED_CG else (0.0, 0)
+    key = ("compiled", path, cg)
     found = cache.compiled.get(key)
     if found is None:
-        found = cache.compiled[key] = _build(system, path, cache)
+        found = cache.compiled[key] = _build(system, path, cache, cg)
     return found
 
 
-def _build(system, path: SolvePath, cache):
+def _build(system, path: SolvePath, cache, cg):
     scene = system.scene
     dim, ndof = scene.dim, system.ndof
     free = system.free_dofs
@@ -65,6 +66,14 @@ def _build(system, path: SolvePath, cache):
             which = c // dim - r // dim + 1
             index = ((r // dim * 3 + which) * dim + r % dim) * dim + c % dim
             return np.where((r >= 0) & (c >= 0), index, -1)
+    elif path is SolvePath.COMPILED_CG:
+        pattern = system.pattern
+        kind, block_size = CSR_STORAGE, int(pattern.free_indices.size)
+        size = block_size + 6 * n_free  # the values, then CG's inverse diagonal and work vectors
+        keys = np.repeat(np.arange(n_free), np.diff(pattern.free_indptr)) * n_free + pattern.free_indices
+
+        def slot(r, c):
+            return np.where((r >= 0) & (c >= 0), np.searchsorted(keys, r * n_free + c), -1)
     else:
         kind, size = DENSE_STORAGE, n_free * n_free
 
@@ -99,11 +108,22 @@ def _build(system, path: SolvePath, cache):
                else (scene.mass[:, None] * scene.gravity[None, :]).ravel())
     is_free = free_index >= 0
     handle = -1 if scene.handle is None else int(scene.handle)
+    if kind == CSR_STORAGE:
+        indptr, indices = system.pattern.free_indptr.astype(np.int64), system.pattern.free_indices.astype(np.int64)
+    else:
+        indptr, indices = np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64)
     arrays = (pairs, np.ascontiguousarray(spring), line_particles, np.ascontiguousarray(line_data),
               system.mass_per_dof.astype(float), gravity, is_free, free_index, int(dim), handle,
-              float(scene.linear_damping), bool(system.definite_jacobian), slots, diagonal, line_slots)
+              float(scene.linear_damping), bool(system.definite_jacobian), slots, diagonal, line_slots,
+              indptr, indices, np.array([cg[0], float(cg[1])]), np.zeros(2, dtype=np.int64))
     layout = np.array([kind, n_free, lower, upper, size, block_size, dim], dtype=np.int64)
     return arrays, layout
+
+
+def compiled_cg_settings(system, solver) -> tuple[float, int]:
+    """``(rtol, maxiter)`` of the kernels' Jacobi-CG: the policy's tolerance, the planner's iteration cap."""
+    policy = policy_of(solver)
+    return float(policy.rtol), int(CG_MAX_ITERATIONS)
 
 
 #: Kernel statuses (integrator.kernels) -> what went wrong, for the StepFailure message.
@@ -115,39 +135,58 @@ def _drag(dynamics) -> np.ndarray:
     return np.zeros(dim) if dynamics.drag is None else np.asarray(dynamics.drag, dtype=float)
 
 
-def advance_compiled(dynamics, state, method, dt: float, n: int, path: SolvePath):
-    """``n`` substeps of ``dt`` in one kernel call; returns ``(state, rejected, path value)``.
+class CompiledSolveFailure(StepFailure):
+    """The kernels' CG did not converge: the caller steps the interval again on the numpy path (SuperLU fallback)."""
+
+
+def _run(call, dynamics, path, solver):
+    scene, layout = scene_arrays(dynamics.system, path, solver)
+    counters = scene[18]
+    counters[:] = 0
+    outcome = call(scene, layout)
+    return outcome, int(counters[0]), int(counters[1])
+
+
+def advance_compiled(dynamics, state, method, dt: float, n: int, path: SolvePath, solver=None):
+    """``n`` substeps of ``dt`` in one kernel call; returns ``(state, rejected, path value, CG iterations)``.
 
     Raises
     ------
     StepFailure
         With the substep and the reason, as the numpy path; ``state`` is untouched.
+        :class:`CompiledSolveFailure` when the kernels' CG failed.
     """
-    scene, layout = scene_arrays(dynamics.system, path)
     y = np.concatenate([state.x, state.v])
-    status, done, rejected, at_rest = method.run_compiled(kernels(), y, n, dt, _drag(dynamics), scene, layout)
+    (status, done, rejected, at_rest), iterations, cg_failures = _run(
+        lambda scene, layout: method.run_compiled(kernels(), y, n, dt, _drag(dynamics), scene, layout),
+        dynamics, path, solver)
     if status != 0:
+        if path is SolvePath.COMPILED_CG and (cg_failures or status == 1):
+            raise CompiledSolveFailure(f"compiled CG failed at substep {done + 1} of {n}")
         if status == 2:
             raise StepFailure(f"{method.name} produced a non-finite state at substep {done + 1} of {n} (step {dt:g} s)")
         raise StepFailure(f"substep {done + 1} of {n}: {_STATUS.get(status, f'kernel status {status}')} "
                           f"({method.name}, step {dt:g} s); reduce `h`")
     ndof = state.x.shape[0]
     reported = SolvePath.AT_REST.value if at_rest and path is not SolvePath.COMPILED_EXPLICIT else path.value
-    return SecondOrderState(y[:ndof], y[ndof:]), rejected, reported
+    return SecondOrderState(y[:ndof], y[ndof:]), rejected, reported, iterations
 
 
 def advance_compiled_adaptive(dynamics, state, method, H: float, h_max: float, tolerance: float, first_step: float,
-                              proposal, path: SolvePath, *, min_step_fraction: float, max_trials: int):
-    """An adaptive interval in one kernel call; returns ``(state, accepted, rejected, proposal)``.
+                              proposal, path: SolvePath, *, min_step_fraction: float, max_trials: int, solver=None):
+    """An adaptive interval in one kernel call; returns ``(state, accepted, rejected, proposal, CG iterations)``.
 
     Raises StepFailure with the numpy path's messages when the step falls
-    below ``min_step_fraction * H`` or more than ``max_trials`` steps are tried.
+    below ``min_step_fraction * H`` or more than ``max_trials`` steps are tried
+    (:class:`CompiledSolveFailure` when the kernels' CG failed on the way).
     """
-    scene, layout = scene_arrays(dynamics.system, path)
     y = np.concatenate([state.x, state.v])
-    status, accepted, rejected, next_proposal = method.run_compiled_adaptive(
-        kernels(), y, H, h_max, first_step, proposal, tolerance, _drag(dynamics), scene, layout,
-        min_step_fraction, max_trials)
+    (status, accepted, rejected, next_proposal), iterations, cg_failures = _run(
+        lambda scene, layout: method.run_compiled_adaptive(
+            kernels(), y, H, h_max, first_step, proposal, tolerance, _drag(dynamics), scene, layout,
+            min_step_fraction, max_trials), dynamics, path, solver)
+    if status != 0 and path is SolvePath.COMPILED_CG and cg_failures:
+        raise CompiledSolveFailure(f"compiled CG failed {cg_failures} times in an adaptive interval")
     if status == 3:
         raise StepFailure(
             f"adaptive {method.name}: the step fell to {next_proposal.step:g} s after {accepted} accepted and "
@@ -156,4 +195,4 @@ def advance_compiled_adaptive(dynamics, state, method, H: float, h_max: float, t
         raise StepFailure(f"adaptive {method.name}: more than {max_trials} steps in one interval of {H:g} s at "
                           f"tolerance {tolerance:g}; loosen the tolerance")
     ndof = state.x.shape[0]
-    return SecondOrderState(y[:ndof], y[ndof:]), accepted, rejected, next_proposal
+    return SecondOrderState(y[:ndof], y[ndof:]), accepted, rejected, next_proposal, iterations

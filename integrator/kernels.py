@@ -38,8 +38,10 @@ STEP_TOO_SMALL = 3
 TOO_MANY_STEPS = 4
 #: fixed extrapolation: the macro step still diverges after the last halving
 DIVERGED = 5
+#: conjugate gradients did not reach their tolerance (or the diagonal is not positive)
+CG_FAILED = 6
 
-DENSE, BANDED, BLOCK_TRIDIAGONAL = 0, 1, 2
+DENSE, BANDED, BLOCK_TRIDIAGONAL, CSR = 0, 1, 2, 3
 
 
 # -- forces and Jacobian blocks ---------------------------------------------------------
@@ -47,7 +49,7 @@ DENSE, BANDED, BLOCK_TRIDIAGONAL = 0, 1, 2
 def add_forces(x, v, drag, scene, f):
     """``f`` (ndof) = the total force at ``(x, v)`` with the dragging force ``drag`` (dim)."""
     (pairs, spring, lines, line_data, mass, gravity, is_free, free_index, dim, handle, linear_damping,
-     definite, slots, diagonal_slots, line_slots) = scene
+     definite, slots, diagonal_slots, line_slots, csr_indptr, csr_indices, cg_settings, counters) = scene
     ndof = f.shape[0]
     for k in range(ndof):
         f[k] = gravity[k] - linear_damping * v[k]
@@ -94,7 +96,7 @@ def spring_blocks(x, v, scene, K, D):
     :func:`integrator.forces.spring_forces`.
     """
     (pairs, spring, lines, line_data, mass, gravity, is_free, free_index, dim, handle, linear_damping,
-     definite, slots, diagonal_slots, line_slots) = scene
+     definite, slots, diagonal_slots, line_slots, csr_indptr, csr_indices, cg_settings, counters) = scene
     u = np.empty(dim)
     pw = np.empty(dim)
     for s in range(pairs.shape[0]):
@@ -143,7 +145,7 @@ def spring_blocks(x, v, scene, K, D):
 def dfdx_times(w, scene, K, out):
     """``out`` (ndof) = ``df/dx @ w`` from the spring blocks ``K`` and the penalty lines."""
     (pairs, spring, lines, line_data, mass, gravity, is_free, free_index, dim, handle, linear_damping,
-     definite, slots, diagonal_slots, line_slots) = scene
+     definite, slots, diagonal_slots, line_slots, csr_indptr, csr_indices, cg_settings, counters) = scene
     out[:] = 0.0
     for s in range(pairs.shape[0]):
         a = pairs[s, 0] * dim
@@ -167,7 +169,7 @@ def dfdx_times(w, scene, K, out):
 def assemble(K, D, tau, scene, layout, storage):
     """``storage`` = ``M - tau df/dv - tau^2 df/dx`` of the free dofs, in the scene's layout."""
     (pairs, spring, lines, line_data, mass, gravity, is_free, free_index, dim, handle, linear_damping,
-     definite, slots, diagonal_slots, line_slots) = scene
+     definite, slots, diagonal_slots, line_slots, csr_indptr, csr_indices, cg_settings, counters) = scene
     used = layout[5] if layout[0] == BLOCK_TRIDIAGONAL else layout[4]  # (not the fallback copy and band)
     for k in range(used):
         storage[k] = 0.0
@@ -515,7 +517,82 @@ def block_solve(storage, blocks, dim, b):
             b[i * dim + r] = total
 
 
-def factor(storage, layout, pivots):
+def csr_times(storage, indptr, indices, vector, offset, out, out_offset, n):
+    """``out[out_offset + i] = sum_k A[i, k] vector[offset + k]`` for the CSR matrix ``storage[:nnz]``."""
+    for i in range(n):
+        total = 0.0
+        for k in range(indptr[i], indptr[i + 1]):
+            total += storage[k] * vector[offset + indices[k]]
+        out[out_offset + i] = total
+
+
+def jacobi_cg(storage, n, nnz, scene, b):
+    """Jacobi-preconditioned CG on the CSR matrix ``storage[:nnz]``, in place on ``b``: OK or CG_FAILED.
+
+    Work space after the values: the inverse diagonal (made by :func:`factor`),
+    then ``r``, ``z``, ``p``, ``q`` and a copy of ``b``. Starts from zero; stops
+    when the recursive residual is below ``rtol |b|`` (the scene's CG
+    settings), then checks the true residual, which can drift from the
+    recursive one, to ``10 rtol``. Adds its iterations to the scene's counters.
+    """
+    indptr, indices, settings, counters = scene[15], scene[16], scene[17], scene[18]
+    rtol, maxiter = settings[0], int(settings[1])
+    inverse = nnz
+    r, z, p, q, original = nnz + n, nnz + 2 * n, nnz + 3 * n, nnz + 4 * n, nnz + 5 * n
+    norm_b = 0.0
+    for i in range(n):
+        value = b[i]
+        norm_b += value * value
+        storage[r + i] = value
+        storage[original + i] = value
+        b[i] = 0.0
+    norm_b = math.sqrt(norm_b)
+    if norm_b == 0.0:
+        return OK
+    rz = 0.0
+    for i in range(n):
+        value = storage[inverse + i] * storage[r + i]
+        storage[z + i] = value
+        storage[p + i] = value
+        rz += storage[r + i] * value
+    target = rtol * norm_b
+    for iteration in range(maxiter):
+        csr_times(storage, indptr, indices, storage, p, storage, q, n)
+        pq = 0.0
+        for i in range(n):
+            pq += storage[p + i] * storage[q + i]
+        if not pq > 0.0:  # not positive definite (or a breakdown): CG does not apply
+            counters[0] += iteration + 1
+            return CG_FAILED
+        alpha = rz / pq
+        norm_r = 0.0
+        for i in range(n):
+            b[i] += alpha * storage[p + i]
+            value = storage[r + i] - alpha * storage[q + i]
+            storage[r + i] = value
+            norm_r += value * value
+        if math.sqrt(norm_r) <= target:
+            counters[0] += iteration + 1
+            csr_times(storage, indptr, indices, b, 0, storage, q, n)
+            true = 0.0
+            for i in range(n):
+                difference = storage[original + i] - storage[q + i]
+                true += difference * difference
+            return OK if math.sqrt(true) <= 10.0 * target else CG_FAILED
+        rz_new = 0.0
+        for i in range(n):
+            value = storage[inverse + i] * storage[r + i]
+            storage[z + i] = value
+            rz_new += storage[r + i] * value
+        beta = rz_new / rz
+        rz = rz_new
+        for i in range(n):
+            storage[p + i] = storage[z + i] + beta * storage[p + i]
+    counters[0] += maxiter
+    return CG_FAILED
+
+
+def factor(storage, layout, pivots, scene):
     """Factorize ``storage`` in its ``layout = (kind, n, kl, ku, size, block size, dim)``.
 
     Block-tridiagonal storage is ``[blocks | their copy | a band]``: when the
@@ -526,6 +603,19 @@ def factor(storage, layout, pivots):
     kind, n, kl, ku = layout[0], layout[1], layout[2], layout[3]
     if kind == BANDED:
         return band_factor(storage, n, kl, ku, pivots)
+    if kind == CSR:
+        # the Jacobi preconditioner: the inverse diagonal (positive for an SPD matrix)
+        nnz = layout[5]
+        indptr, indices = scene[15], scene[16]
+        for i in range(n):
+            diagonal = 0.0
+            for k in range(indptr[i], indptr[i + 1]):
+                if indices[k] == i:
+                    diagonal = storage[k]
+            if not diagonal > 0.0:
+                return CG_FAILED
+            storage[nnz + i] = 1.0 / diagonal
+        return OK
     if kind == BLOCK_TRIDIAGONAL:
         block_size, dim = layout[5], layout[6]
         blocks = n // dim
@@ -554,7 +644,8 @@ def factor(storage, layout, pivots):
     return dense_factor(storage, n, pivots)
 
 
-def substitute(storage, layout, pivots, b):
+def substitute(storage, layout, pivots, scene, b):
+    """Solve with the factorization of :func:`factor`, in place on ``b``; OK, or CG_FAILED for CG."""
     kind, n, kl, ku = layout[0], layout[1], layout[2], layout[3]
     if kind == BANDED:
         band_solve(storage, n, kl, ku, pivots, b)
@@ -563,8 +654,11 @@ def substitute(storage, layout, pivots, b):
             band_solve(storage[2 * layout[5]:], n, kl, ku, pivots, b)
         else:
             block_solve(storage, n // layout[6], layout[6], b)
+    elif kind == CSR:
+        return jacobi_cg(storage, n, layout[5], scene, b)
     else:
         dense_solve(storage, n, pivots, b)
+    return OK
 
 
 # -- the core: a linearization and its stage solves --------------------------------------
@@ -596,8 +690,13 @@ def stage_solve(W, tau, storage, layout, pivots, scene, K, full, free, out):
             free[i] = value
             if value != 0.0:
                 nonzero = True
-    if nonzero:
-        substitute(storage, layout, pivots, free)
+    if nonzero and substitute(storage, layout, pivots, scene, free) != OK:
+        # CG failed: say so in the counters and poison the stage, so that a fixed step
+        # fails (the Python side then takes the numpy path, which falls back to SuperLU)
+        # and an adaptive one is rejected and retried smaller
+        scene[18][1] += 1
+        for i in range(free.shape[0]):
+            free[i] = math.nan
     for k in range(n):
         i = free_index[k]
         kv = free[i] if (i >= 0 and nonzero) else 0.0
@@ -658,11 +757,15 @@ def rosenbrock_stages(y, h, stages, drag, scene, layout, a, c, gamma, new_rate, 
     return solved
 
 
-def rosenbrock_fixed(y, steps, h, drag, scene, layout, a, c, m, gamma, new_rate, coupled, solution_stages):
-    """``steps`` Rosenbrock steps of ``h`` from ``y`` (2 ndof), in place; returns ``(status, steps done, at rest)``.
+def rosenbrock_fixed(y, steps, h, drag, scene, layout, a, c, m, e, gamma, new_rate, coupled, solution_stages,
+                     guard, guard_limit, max_halvings):
+    """``steps`` Rosenbrock steps of ``h`` from ``y`` (2 ndof), in place; ``(status, steps done, rejected, at rest)``.
 
     The tableau in transformed form as arrays (:class:`integrator.methods.rosenbrock.RosenbrockTableau`);
-    only the first ``solution_stages`` stages are taken.
+    only the first ``solution_stages`` stages are taken. With ``guard`` (the
+    estimate ``e`` among those stages) a piece whose estimate exceeds
+    ``guard_limit (1 + |y0|)`` is redone as two halves, depth first, at most
+    ``max_halvings`` deep: ``RosenbrockMethod._guarded``, as a stack.
     """
     n2 = y.shape[0]
     n = n2 // 2
@@ -671,26 +774,52 @@ def rosenbrock_fixed(y, steps, h, drag, scene, layout, a, c, m, gamma, new_rate,
     K, D = np.empty((springs, dim, dim)), np.empty((springs, dim, dim))
     U = np.empty((solution_stages, n2))
     rate, point, rhs, coupling, weighted = np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2), np.empty(n2)
+    y1 = np.empty(n2)
     full, free = np.empty(n), np.empty(layout[1])
     storage = np.empty(layout[4])
     pivots = np.empty(layout[1] + 2, dtype=np.int64)
+    sizes = np.empty(max_halvings + 2)
+    depths = np.empty(max_halvings + 2, dtype=np.int64)
     solved = False
+    rejected = 0
     for step in range(steps):
-        spring_blocks(y[:n], y[n:], scene, K, D)
-        assemble(K, D, gamma * h, scene, layout, storage)
-        if factor(storage, layout, pivots) != OK:
-            return SINGULAR, step, not solved
-        if rosenbrock_stages(y, h, solution_stages, drag, scene, layout, a, c, gamma, new_rate, coupled, K, storage,
-                             pivots, f, U, rate, point, rhs, coupling, weighted, full, free):
-            solved = True
-        for k in range(n2):
-            total = y[k]
-            for i in range(solution_stages):
-                total += m[i] * U[i, k]
-            y[k] = total
+        top = 0
+        sizes[0], depths[0] = h, 0
+        while top >= 0:
+            piece, depth = sizes[top], depths[top]
+            spring_blocks(y[:n], y[n:], scene, K, D)
+            assemble(K, D, gamma * piece, scene, layout, storage)
+            status = factor(storage, layout, pivots, scene)
+            if status != OK:
+                return SINGULAR, step, rejected, not solved
+            if rosenbrock_stages(y, piece, solution_stages, drag, scene, layout, a, c, gamma, new_rate, coupled, K,
+                                 storage, pivots, f, U, rate, point, rhs, coupling, weighted, full, free):
+                solved = True
+            size = 0.0
+            for k in range(n2):
+                total = y[k]
+                for i in range(solution_stages):
+                    total += m[i] * U[i, k]
+                y1[k] = total
+                if guard:
+                    estimate = 0.0
+                    for i in range(solution_stages):
+                        estimate += e[i] * U[i, k]
+                    size = max(size, abs(estimate) / (1.0 + abs(y[k])))
+            if guard and not (size <= guard_limit):  # (a NaN estimate counts as too large)
+                if depth >= max_halvings:
+                    return DIVERGED, step, rejected, not solved
+                rejected += 1
+                sizes[top], depths[top] = 0.5 * piece, depth + 1
+                top += 1
+                sizes[top], depths[top] = 0.5 * piece, depth + 1
+                continue
+            for k in range(n2):
+                y[k] = y1[k]
+            top -= 1
         if not finite(y):
-            return NOT_FINITE, step, not solved
-    return OK, steps, not solved
+            return NOT_FINITE, step, rejected, not solved
+    return OK, steps, rejected, not solved
 
 
 def rosenbrock_adaptive(y, interval, h_max, first_step, previous_error, tolerance, drag, scene, layout, a, c, m, e,
@@ -726,7 +855,7 @@ def rosenbrock_adaptive(y, interval, h_max, first_step, previous_error, toleranc
         trial = remaining if last else dt
         spring_blocks(y[:n], y[n:], scene, K, D)
         assemble(K, D, gamma * trial, scene, layout, storage)
-        if factor(storage, layout, pivots) != OK:
+        if factor(storage, layout, pivots, scene) != OK:
             accept, next_step = False, trial * 0.2
         else:
             rosenbrock_stages(y, trial, stages, drag, scene, layout, a, c, gamma, new_rate, coupled, K, storage,
@@ -789,8 +918,8 @@ def bdf2_fixed(y, steps, h, drag, scene, layout, a, c, m, gamma, new_rate, coupl
     mass = scene[4]
     springs, dim = scene[0].shape[0], scene[8]
     before = y.copy()
-    status, done, at_rest = rosenbrock_fixed(y, 1, h, drag, scene, layout, a, c, m, gamma, new_rate, coupled,
-                                             startup_stages)
+    status, done, _, at_rest = rosenbrock_fixed(y, 1, h, drag, scene, layout, a, c, m, m, gamma, new_rate, coupled,
+                                                startup_stages, False, 1.0, 0)
     if status != OK or steps == 1:
         return status, done, at_rest
     f = np.empty(n)
@@ -805,7 +934,7 @@ def bdf2_fixed(y, steps, h, drag, scene, layout, a, c, m, gamma, new_rate, coupl
         weighted_rate(y, drag, scene, f, rate)
         spring_blocks(y[:n], y[n:], scene, K, D)
         assemble(K, D, tau, scene, layout, storage)
-        if factor(storage, layout, pivots) != OK:
+        if factor(storage, layout, pivots, scene) != OK:
             return SINGULAR, step, not solved
         for k in range(n2):
             difference[k] = (y[k] - before[k]) / (2.0 * h)
@@ -857,7 +986,7 @@ def extrapolation_row(j, y0, rate0, H, drag, scene, layout, K, D, storage, pivot
     mass = scene[4]
     dt = H / j
     assemble(K, D, dt, scene, layout, storage)
-    if factor(storage, layout, pivots) != OK:
+    if factor(storage, layout, pivots, scene) != OK:
         return SINGULAR
     for k in range(n2):
         y[k] = y0[k]

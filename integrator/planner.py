@@ -59,6 +59,8 @@ class SolvePath(str, enum.Enum):
     COMPILED_BANDED = "compiled_banded"
     #: banded with dim x dim particle blocks on three diagonals (chains): block LU inside
     COMPILED_BLOCK_TRIDIAGONAL = "compiled_block_tridiagonal"
+    #: wide sparse systems (cloth): Jacobi-preconditioned CG inside, on the CSR matrix the kernel assembles
+    COMPILED_CG = "compiled_cg"
     COMPILED_EXPLICIT = "compiled_explicit"
 
     def __str__(self) -> str:
@@ -106,6 +108,13 @@ CG_MIN_SIZE = 1000
 #: unknowns 11 s against 21 s, SuperLU minutes). A 3x3 block-Jacobi did no
 #: better than Jacobi.
 AMG_MIN_SIZE = 10_000
+#: From this CG tolerance on, the kernels' Jacobi-CG is used also where the auto
+#: policy would take multigrid: loose tolerances need few iterations and pyamg's
+#: setup dominates. Measured at the falling cloth's second step (h = 1/60): 3e4
+#: unknowns, rtol 1e-5: Jacobi 64 iterations, 53 ms, against AMG setup and
+#: solve 340 ms; 3e5 unknowns, 1e-5: 0.93 s against 2.8 s; at 1e-8 AMG wins
+#: there (3.2 s against Jacobi's 795 iterations, 8.1 s).
+JACOBI_BEATS_AMG_RTOL = 1e-6
 #: CG iterations before the auto policy gives up on CG for a solve (the stiff
 #: 10^4-particle cloth converges in about 500; an indefinite system may never).
 CG_MAX_ITERATIONS = 2000
@@ -262,6 +271,11 @@ def compiled_path(dynamics, method, solver=None, compiled: bool | None = None) -
     if method.explicit:
         return SolvePath.COMPILED_EXPLICIT
     mechanics = factorization_path(dynamics.system, solver)
+    if mechanics in (SolvePath.CG, SolvePath.CG_AMG):
+        policy = policy_of(solver)
+        if mechanics is SolvePath.CG or policy.rtol >= JACOBI_BEATS_AMG_RTOL:
+            return SolvePath.COMPILED_CG
+        return None  # multigrid-preconditioned CG from Python
     if mechanics is SolvePath.DENSE:
         return SolvePath.COMPILED_DENSE
     if mechanics is SolvePath.BANDED:

@@ -36,9 +36,10 @@ def test_cloth_benchmark_runs_and_reports_every_column(tmp_path):
     run("cloth_scaling.py", "--widths", "6", "12", "--steps", "1", "--out", str(out))
     rows = json.loads(out.read_text())["rows"]
     assert [r["particles"] for r in rows] == [36, 144]
-    for key in ("step_seconds", "assembly_seconds", "spmv_seconds", "solve_seconds", "baseline_step_seconds"):
+    for key in ("step_seconds_equal", "step_seconds_default", "assembly_seconds", "spmv_seconds",
+                "baseline_step_seconds"):
         assert all(math.isfinite(r[key]) and r[key] > 0 for r in rows), key
-    assert "growth_vs_particle_ratio" in rows[1]
+    assert "growth_vs_particle_ratio" in rows[1] and "growth_vs_particle_ratio_overall" in rows[1]
 
 
 def test_work_precision_benchmark_runs_and_reports_every_scene_and_goal(tmp_path):

@@ -34,8 +34,8 @@ def test_interface_names(fmu_dir):
     ("chain:60", 1e-3, "compiled_block_tridiagonal"),
     ("cloth:6", 1e-2, "compiled_banded"),
     ("cloth:8", 1e-2, "sparse_lu"),
-    ("cloth:20", 1 / 60, "cg_definite_jacobian"),
-    ("cloth:40", 1 / 60, "cg_definite_jacobian"),  # 9 202 springs: the compiled assembly, inside the FMU
+    ("cloth:20", 1 / 60, "compiled_cg_definite_jacobian"),
+    ("cloth:40", 1 / 60, "compiled_cg_definite_jacobian"),  # 9 202 springs
 ])
 def test_each_scene_reports_its_solve_path(mass_spring_unzipped, scene, h, path):
     fmu = Driven(mass_spring_unzipped, start_values=dict(scene=scene, h=h, fy=0.5))
@@ -151,12 +151,12 @@ def test_serialized_state_continues_bit_for_bit(mass_spring_unzipped):
 
 
 def test_serialized_state_of_a_cg_scene_continues_bit_for_bit(mass_spring_unzipped):
-    # cloth:20 takes the CG path, whose warm start is part of the state
+    # cloth:20 takes a CG path (the numpy one's warm start is part of the state)
     original = Driven(mass_spring_unzipped, instance_name="cg-a", start_values=dict(scene="cloth:20", h=1 / 60))
     fresh = Driven(mass_spring_unzipped, instance_name="cg-b", start_values=dict(scene="cloth:20", h=1 / 60))
     try:
         original.run([1 / 60] * 2)
-        assert original.get("solver_path") == "cg_definite_jacobian"
+        assert original.get("solver_path") == "compiled_cg_definite_jacobian"
         fresh.restore_serialized(original.serialized_state(), original.time)
         assert fresh.run([1 / 60] * 2) == original.run([1 / 60] * 2)
     finally:

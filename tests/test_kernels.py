@@ -18,6 +18,7 @@ import pytest
 
 import integrator as lib
 from integrator.compiled import KERNEL_DIGEST, cache_folder
+from integrator.compiled_stepping import scene_arrays
 from integrator.scenes import chain, cloth, load_scene, with_spring_stiffness
 
 KERNEL_METHODS = [name for name, cls in lib.METHODS.items() if cls.compiled]
@@ -200,9 +201,62 @@ def test_block_lu_falls_back_to_pivoted_band_lu_on_a_singular_pivot_block(first_
     storage, layout, dense = block_storage({(0, 0): first_block, (0, 1): np.eye(3), (1, 0): np.eye(3),
                                             (1, 1): 2.0 * np.eye(3)})
     pivots = np.zeros(layout[1] + 2, dtype=np.int64)
-    assert kernels().factor(storage, layout, pivots) == 0
+    scene, _ = scene_arrays(*from_setup(chain(3))[:1], lib.SolvePath.COMPILED_DENSE)  # (not read by this layout)
+    assert kernels().factor(storage, layout, pivots, scene) == 0
     b = np.arange(1.0, 7.0)
     expected = np.linalg.solve(dense, b)
-    kernels().substitute(storage, layout, pivots, b)
+    kernels().substitute(storage, layout, pivots, scene, b)
     assert pivots[-1] == (1 if first_block[0, 0] == 0 else 0)
     np.testing.assert_allclose(b, expected, rtol=1e-13, atol=1e-13)
+
+
+@pytest.fixture(scope="module")
+def cg_cloth():
+    """cloth:20: 1 194 unknowns, a wide band: the planner's CG path, with the definite spring Jacobian."""
+    system, state = from_setup(cloth(20))
+    assert system.definite_jacobian
+    return system, state
+
+
+def test_the_cg_kernel_takes_the_numpy_cg_paths_steps(cg_cloth):
+    system, state = cg_cloth
+    dynamics = system.bind(np.array([0.0, 0.0, 0.5]))
+    compiled = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(), 1 / 30, 1 / 60, solver=lib.AutoSolver(rtol=1e-12))
+    reference = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(), 1 / 30, 1 / 60,
+                            solver=lib.AutoSolver(rtol=1e-12), compiled=False)
+    assert (compiled.path, reference.path) == ("compiled_cg", "cg")
+    # the same Jacobi-CG from zero, to the same residual: the iterations agree to a few
+    assert abs(compiled.linear_iterations - reference.linear_iterations) <= 2
+    assert_same_state(compiled.state, reference.state, AMPLIFIED_AGREEMENT)
+
+
+def test_the_cg_kernel_refuses_a_matrix_without_a_positive_diagonal(cg_cloth):
+    from integrator.compiled import kernels
+
+    system, _ = cg_cloth
+    scene, layout = scene_arrays(system, lib.SolvePath.COMPILED_CG, lib.AutoSolver())
+    storage = np.zeros(layout[4])
+    pivots = np.zeros(layout[1] + 2, dtype=np.int64)
+    assert kernels().factor(storage, layout, pivots, scene) == 6  # CG_FAILED: the caller falls back to numpy
+
+
+@pytest.mark.parametrize("compiled", [None, False])
+def test_rosenbrock_fixed_steps_split_where_the_linearization_fails(cg_cloth, compiled):
+    # RODAS4 at h = 1/60 on the falling cloth: unguarded, one step reached velocities of 1e3-1e13 m/s;
+    # its free estimate exceeds the state's scale, the step is redone in halves and stays physical
+    system, state = cg_cloth
+    dynamics = system.bind(np.array([0.0, 0.0, 0.5]))
+    result = lib.advance(dynamics, state, lib.Rodas4(), 0.1, 1 / 60, solver=lib.AutoSolver(rtol=1e-10),
+                         compiled=compiled)
+    assert result.rejected_steps > 0
+    assert np.max(np.abs(result.state.v)) < 10.0  # free fall for 0.1 s reaches 1 m/s
+
+
+def test_the_guard_is_the_same_in_the_kernel_and_in_numpy(cg_cloth):
+    system, state = cg_cloth
+    dynamics = system.bind(np.array([0.0, 0.0, 0.5]))
+    compiled = lib.advance(dynamics, state, lib.Rodas4(), 1 / 30, 1 / 60, solver=lib.AutoSolver(rtol=1e-12))
+    reference = lib.advance(dynamics, state, lib.Rodas4(), 1 / 30, 1 / 60, solver=lib.AutoSolver(rtol=1e-12),
+                            compiled=False)
+    assert compiled.rejected_steps == reference.rejected_steps > 0
+    assert_same_state(compiled.state, reference.state, AMPLIFIED_AGREEMENT)

@@ -177,7 +177,7 @@ def test_auto_solver_uses_cg_on_large_cloth_and_matches_the_direct_path():
     a = d = state
     for _ in range(3):
         result = lib.advance(dynamics, a, method, h, h, solver=auto)
-        assert result.path == "cg"
+        assert result.path == "compiled_cg" and result.linear_iterations > 0
         a = result.state
         d = lib.advance(dynamics, d, method, h, h, solver=direct).state
     # CG to rtol 1e-12 on a matrix of condition ~1e4: positions agree to 1e-9 m

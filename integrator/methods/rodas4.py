@@ -25,6 +25,8 @@ RODAS4_TABLEAU = RosenbrockTableau(
        (8.083246795921522, -7.981132988064893, -31.52159432874371, 16.31930543123136, -6.058818238834054)),
     m=(*_A5, 1.0, 1.0),
     e=(0.0, 0.0, 0.0, 0.0, 0.0, 1.0),
+    # the estimate is the last stage, computed for the solution anyway: fixed steps are guarded for free
+    guards_fixed_steps=True,
 )
 
 
@@ -33,8 +35,11 @@ class Rodas4(RosenbrockMethod):
 
     Six solves with one matrix and five force evaluations per step (the
     Jacobian once). Its order holds with the exact Jacobian only (a
-    Rosenbrock method, not a W-method): on scenes that use the definite
-    spring Jacobian (large cloth, solved by CG) it drops to order 1-2.
+    Rosenbrock method, not a W-method), and its stability is linear
+    stability: a fixed step far too long for a strongly nonlinear scene is
+    unstable (the falling cloth at h = 1/60 reached velocities of 1e4-1e13
+    m/s in one step), so fixed steps are guarded by the free estimate and
+    split while it exceeds the state's scale.
     """
 
     name = "rosenbrock"

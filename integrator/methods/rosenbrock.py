@@ -31,7 +31,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+import math
+
 from ..control import StepProposal
+from ..errors import StepFailure
 from ..linear_implicit import linearize
 from .base import Method, StepResult, StepStats
 
@@ -55,6 +58,10 @@ class RosenbrockTableau:
         (``None``: every stage after the first does).
     filter_error : bool
         Pass the estimate through ``(I - gamma h J)^-1`` once more.
+    guards_fixed_steps : bool
+        Fixed steps are checked with the estimate (it must then come free:
+        stages of the solution only) and split while it exceeds the state's
+        scale.
     """
 
     gamma: float
@@ -64,6 +71,7 @@ class RosenbrockTableau:
     e: tuple | None = None
     new_rate: tuple | None = None
     filter_error: bool = False
+    guards_fixed_steps: bool = False
 
     @property
     def stages(self) -> int:
@@ -98,12 +106,19 @@ class RosenbrockMethod(Method):
 
     def step(self, dynamics, state, h, memory=None, *, solver=None, error_norm=None) -> StepResult:
         self.check_system(dynamics)
+        if error_norm is None and self.tableau.guards_fixed_steps:
+            return self._guarded(dynamics, state, h, solver, 0)
+        result, _ = self._step(dynamics, state, h, solver, error_norm)
+        return result
+
+    def _step(self, dynamics, state, h, solver, error_norm):
+        """The step, and the largest ``|e_i| / (1 + |y0_i|)`` of its estimate when a guard asks for it."""
         t = self.tableau
         a, c, m, e = t.arrays
         lin = linearize(dynamics, state, solver)
         tau = t.gamma * h
         y0 = lin.y0
-        with_error = error_norm is not None and t.e is not None
+        with_error = (error_norm is not None or t.guards_fixed_steps) and t.e is not None
         stages = t.stages if with_error else t.solution_stages
         U = np.empty((stages, y0.shape[0]))  # stage i in row i: every combination is one product
         rate = lin.rate0
@@ -116,13 +131,37 @@ class RosenbrockMethod(Method):
                 rhs = rate
             U[i] = lin.solve(tau * rhs, tau)
         y1 = y0 + m @ U[:t.solution_stages]
-        error = None
+        error, size = None, 0.0
         if with_error:
             estimate = e @ U
             if t.filter_error:
                 estimate = lin.solve(lin.weight(estimate), tau)
-            error = error_norm(estimate, y0, y1)
-        return StepResult(lin.unpack(y1), StepStats(lin.linear_iterations, 0, lin.path), error)
+            if error_norm is not None:
+                error = error_norm(estimate, y0, y1)
+            with np.errstate(over="ignore", invalid="ignore"):
+                size = float(np.max(np.abs(estimate) / (1.0 + np.abs(y0)))) if estimate.size else 0.0
+        return StepResult(lin.unpack(y1), StepStats(lin.linear_iterations, 0, lin.path), error), size
+
+    def _guarded(self, dynamics, state, h, solver, halvings: int) -> StepResult:
+        """A fixed step that is redone as two halves (recursively) while its estimate exceeds the state's scale.
+
+        A linearized step far too long for a strongly nonlinear scene (a stiff
+        cloth falling at h = 1/60 with RODAS4) can return a state off by orders
+        of magnitude and still finite; its own error estimate, larger than
+        ``1 + |y0|``, says so (on a linear problem it never is).
+        """
+        result, size = self._step(dynamics, state, h, solver, None)
+        if math.isfinite(size) and size <= GUARD_LIMIT:
+            return result
+        if halvings >= MAX_HALVINGS:
+            raise StepFailure(f"{self.name}: a fixed step of {h:g} s diverges even after {MAX_HALVINGS} halvings; "
+                              "reduce `h` or set a `tolerance`")
+        first = self._guarded(dynamics, state, 0.5 * h, solver, halvings + 1)
+        second = self._guarded(dynamics, first.state, 0.5 * h, solver, halvings + 1)
+        stats = StepStats(result.stats.linear_iterations + first.stats.linear_iterations
+                          + second.stats.linear_iterations, 0, second.stats.solver,
+                          1 + first.stats.rejected + second.stats.rejected)
+        return StepResult(second.state, stats)
 
     def linear_increment(self, h, A):
         """``Psi`` with ``y1 = y0 + Psi (A y0 + w)`` on ``y' = A y + w``, stage by stage from the tableau.
@@ -153,10 +192,11 @@ class RosenbrockMethod(Method):
 
     def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
         t = self.tableau
-        a, c, m, _ = t.arrays
-        status, done, at_rest = kernels.rosenbrock_fixed(y, steps, h, drag, scene, layout, a, c, m, t.gamma,
-                                                         t.rate_flags, t.coupled_flags, t.solution_stages)
-        return status, done, 0, at_rest
+        a, c, m, e = t.arrays
+        status, done, rejected, at_rest = kernels.rosenbrock_fixed(
+            y, steps, h, drag, scene, layout, a, c, m, e, t.gamma, t.rate_flags, t.coupled_flags, t.solution_stages,
+            t.guards_fixed_steps, GUARD_LIMIT, MAX_HALVINGS)
+        return status, done, rejected, at_rest
 
     def run_compiled_adaptive(self, kernels, y, H, h_max, first_step, proposal, tolerance, drag, scene, layout,
                               min_step_fraction, max_trials):
@@ -167,6 +207,12 @@ class RosenbrockMethod(Method):
             t.rate_flags, t.coupled_flags, t.stages, t.solution_stages, t.filter_error, self.error_order,
             min_step_fraction, max_trials)
         return status, accepted, rejected, StepProposal(step, 0, error)
+
+
+#: A guarded fixed step whose estimate exceeds this multiple of ``1 + |y0|`` is split in two ...
+GUARD_LIMIT = 1.0
+#: ... at most this many times over (2^10 pieces).
+MAX_HALVINGS = 10
 
 
 def _combine(base, weights, vectors, *, scale: float = 1.0):
