@@ -27,12 +27,9 @@ for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_variable, "1")  # single-threaded BLAS: must precede the numpy import
 
 import argparse  # noqa: E402
-import json  # noqa: E402
-import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
-import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -43,7 +40,7 @@ sys.path.insert(0, str(ROOT))
 
 import build_fmu  # noqa: E402
 import integrator as lib  # noqa: E402
-from benchmarks.common import machine, write_json  # noqa: E402
+from benchmarks.common import machine, median_time, write_json  # noqa: E402
 from integrator.scenes import chain, with_spring_stiffness  # noqa: E402
 
 STIFFNESS = 1e5   # N/m: h w = 2 sqrt(k / m) h = 0.9 at h = 1e-4 for chain:200 (m = 5 g)
@@ -150,16 +147,6 @@ def minimal_chain_implicit_euler(x, v, mass, stiffness, rest, gravity, drag, h, 
                 x[i, r] += h * v[i, r]
 
 
-def median(function, repeats):
-    function()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        function()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
-
-
 START_UP_SCRIPT = """
 import sys, time
 start = time.perf_counter()
@@ -216,9 +203,9 @@ def main(argv=None) -> int:
 
     library = lib.advance(dynamics, state, method, INTERVAL, SUBSTEP)
     difference = float(np.max(np.abs(minimal().ravel() - library.state.x)))
-    minimal_seconds = median(minimal, args.repeats) / substeps
-    compiled_seconds = median(lambda: lib.advance(dynamics, state, method, INTERVAL, SUBSTEP), args.repeats) / substeps
-    numpy_seconds = median(lambda: lib.advance(dynamics, state, method, INTERVAL, SUBSTEP, compiled=False),
+    minimal_seconds = median_time(minimal, args.repeats) / substeps
+    compiled_seconds = median_time(lambda: lib.advance(dynamics, state, method, INTERVAL, SUBSTEP), args.repeats) / substeps
+    numpy_seconds = median_time(lambda: lib.advance(dynamics, state, method, INTERVAL, SUBSTEP, compiled=False),
                            max(1, args.repeats // 2)) / substeps
 
     # (c) through the FMU
@@ -233,7 +220,7 @@ def main(argv=None) -> int:
         hosted.initialize({"scene": f"chain:{n}", "k": STIFFNESS, "h": SUBSTEP})
         assert hosted.step(INTERVAL), hosted.errors
         fmu_path_taken = hosted.get("solver_path")
-        fmu_seconds = median(lambda: hosted.step(INTERVAL), args.repeats) / substeps
+        fmu_seconds = median_time(lambda: hosted.step(INTERVAL), args.repeats) / substeps
         hosted.close()
         warm, warm_path = start_up(unzipped, n, None)
         cold = None

@@ -19,7 +19,6 @@ import argparse
 import statistics
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -29,17 +28,7 @@ sys.path.insert(0, str(ROOT))
 
 import build_fmu  # noqa: E402
 import integrator as lib  # noqa: E402
-from benchmarks.common import machine, write_json  # noqa: E402
-
-
-def median_time(function, repeats: int) -> float:
-    function()  # warm-up
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        function()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+from benchmarks.common import machine, median_time, write_json  # noqa: E402
 
 
 def build(dest: Path) -> tuple[Path, Path]:

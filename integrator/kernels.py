@@ -661,6 +661,39 @@ def substitute(storage, layout, pivots, scene, b):
     return OK
 
 
+# -- the adaptive drivers' shared decisions -------------------------------------------------
+
+def pi_decision(err, trial, memory, after_rejection, exponent):
+    """:class:`integrator.control.PIController`'s verdict: ``(accept, next step, error memory)``."""
+    if err <= 1.0:
+        if err == 0.0:
+            growth = 5.0
+        elif memory > 0.0 and not after_rejection:
+            growth = 0.9 * err ** (-0.7 * exponent) * memory ** (0.4 * exponent)
+        else:
+            growth = 0.9 * err ** -exponent
+        growth = min(5.0, max(0.2, growth))
+        if after_rejection:
+            growth = min(growth, 1.0)
+        return True, trial * growth, max(err, 1e-10)
+    shrink = 0.2 if not math.isfinite(err) else max(0.2, 0.9 * err ** -exponent)
+    return False, trial * shrink, memory
+
+
+def trial_step(interval, elapsed, dt):
+    """``(last, trial)``: the next step to try, shortened to end exactly at the interval's end."""
+    remaining = interval - elapsed
+    last = dt >= remaining * (1.0 - 1e-12)
+    return last, (remaining if last else dt)
+
+
+def next_step_size(accept, proposed, trial, dt, last, h_max):
+    """:func:`integrator.advance.advance_adaptive`'s next step: an accepted, shortened last step grows from ``dt``."""
+    if accept:
+        return min(h_max, max(trial, dt if last else 0.0) * (proposed / trial))
+    return proposed
+
+
 # -- the core: a linearization and its stage solves --------------------------------------
 
 def weighted_rate(y, drag, scene, f, rate):
@@ -727,7 +760,6 @@ def rosenbrock_stages(y, h, stages, drag, scene, layout, a, c, gamma, new_rate, 
     Returns whether any stage solved something (else the step was at rest).
     """
     n2 = y.shape[0]
-    n = n2 // 2
     mass = scene[4]
     tau = gamma * h
     solved = False
@@ -850,13 +882,11 @@ def rosenbrock_adaptive(y, interval, h_max, first_step, previous_error, toleranc
     accepted = rejected = 0
     after_rejection = False
     while elapsed < interval:
-        remaining = interval - elapsed
-        last = dt >= remaining * (1.0 - 1e-12)
-        trial = remaining if last else dt
+        last, trial = trial_step(interval, elapsed, dt)
         spring_blocks(y[:n], y[n:], scene, K, D)
         assemble(K, D, gamma * trial, scene, layout, storage)
         if factor(storage, layout, pivots, scene) != OK:
-            accept, next_step = False, trial * 0.2
+            accept, next_step, next_error = False, trial * 0.2, memory
         else:
             rosenbrock_stages(y, trial, stages, drag, scene, layout, a, c, gamma, new_rate, coupled, K, storage,
                               pivots, f, U, rate, point, rhs, coupling, weighted, full, free)
@@ -875,34 +905,17 @@ def rosenbrock_adaptive(y, interval, h_max, first_step, previous_error, toleranc
                 err = scaled_error(filtered, y, y1, tolerance)
             else:
                 err = scaled_error(estimate, y, y1, tolerance)
-            accept = err <= 1.0
-            if accept:
-                if err == 0.0:
-                    growth = 5.0
-                elif memory > 0.0 and not after_rejection:
-                    growth = 0.9 * err ** (-0.7 * exponent) * memory ** (0.4 * exponent)
-                else:
-                    growth = 0.9 * err ** -exponent
-                growth = min(5.0, max(0.2, growth))
-                if after_rejection:
-                    growth = min(growth, 1.0)
-                next_step = trial * growth
-                next_error = max(err, 1e-10)
-            else:
-                shrink = 0.2 if not math.isfinite(err) else max(0.2, 0.9 * err ** -exponent)
-                next_step = trial * shrink
+            accept, next_step, next_error = pi_decision(err, trial, memory, after_rejection, exponent)
+        dt = next_step_size(accept, next_step, trial, dt, last, h_max)
         if accept:
             for k in range(n2):
                 y[k] = y1[k]
             elapsed = interval if last else elapsed + trial
             accepted += 1
-            growth = next_step / trial
-            dt = min(h_max, max(trial, dt if last else 0.0) * growth)
             memory = next_error
             after_rejection = False
         else:
             rejected += 1
-            dt = next_step
             after_rejection = True
             if dt < min_step_fraction * interval:
                 return STEP_TOO_SMALL, accepted, rejected, dt, memory
@@ -1154,9 +1167,7 @@ def extrapolation_adaptive(y, interval, h_max, first_step, previous_order, toler
     accepted = rejected = 0
     after_rejection = False
     while elapsed < interval:
-        remaining = interval - elapsed
-        last = dt >= remaining * (1.0 - 1e-12)
-        trial = remaining if last else dt
+        last, trial = trial_step(interval, elapsed, dt)
         target = first_column if proposal_order == 0 else proposal_order
         target = max(2, min(max_order, target))
         # -- the step: rows until convergence, as ExtrapolatedEuler._adaptive
@@ -1237,19 +1248,16 @@ def extrapolation_adaptive(y, interval, h_max, first_step, previous_order, toler
                     chosen = min(chosen, target)
                 next_order = max(2, chosen)
         # -- the driver, as advance_adaptive
+        dt = next_step_size(accept, next_step, trial, dt, last, h_max)
+        proposal_order = next_order
         if accept:
             for k in range(n2):
                 y[k] = previous[column - 1, k]
             elapsed = interval if last else elapsed + trial
             accepted += 1
-            growth = next_step / trial
-            dt = min(h_max, max(trial, dt if last else 0.0) * growth)
-            proposal_order = next_order
             after_rejection = False
         else:
             rejected += 1
-            dt = next_step
-            proposal_order = next_order
             after_rejection = True
             if dt < min_step_fraction * interval:
                 return STEP_TOO_SMALL, accepted, rejected, dt, proposal_order
@@ -1421,40 +1429,25 @@ def explicit_rk_adaptive(y, interval, h_max, first_step, previous_error, toleran
     after_rejection = False
     unweighted_rate(y, drag, scene, f, stages[0])
     while elapsed < interval:
-        remaining = interval - elapsed
-        last = dt >= remaining * (1.0 - 1e-12)
-        trial = remaining if last else dt
+        last, trial = trial_step(interval, elapsed, dt)
         explicit_rk_step(y, trial, drag, scene, a, b, stages, f, point, y1)
         for k in range(n2):
             total = 0.0
             for i in range(count):
                 total += e[i] * stages[i, k]
             estimate[k] = trial * total
-        err = scaled_error(estimate, y, y1, tolerance)
-        if err <= 1.0:
-            if err == 0.0:
-                growth = 5.0
-            elif memory > 0.0 and not after_rejection:
-                growth = 0.9 * err ** (-0.7 * exponent) * memory ** (0.4 * exponent)
-            else:
-                growth = 0.9 * err ** -exponent
-            growth = min(5.0, max(0.2, growth))
-            if after_rejection:
-                growth = min(growth, 1.0)
-            next_step = trial * growth
+        accept, next_step, memory = pi_decision(scaled_error(estimate, y, y1, tolerance), trial, memory,
+                                                after_rejection, exponent)
+        dt = next_step_size(accept, next_step, trial, dt, last, h_max)
+        if accept:
             for k in range(n2):
                 y[k] = y1[k]
             elapsed = interval if last else elapsed + trial
             accepted += 1
-            growth = next_step / trial
-            dt = min(h_max, max(trial, dt if last else 0.0) * growth)
-            memory = max(err, 1e-10)
             after_rejection = False
             unweighted_rate(y, drag, scene, f, stages[0])
         else:
-            shrink = 0.2 if not math.isfinite(err) else max(0.2, 0.9 * err ** -exponent)
             rejected += 1
-            dt = trial * shrink
             after_rejection = True
             if dt < min_step_fraction * interval:
                 return STEP_TOO_SMALL, accepted, rejected, dt, memory

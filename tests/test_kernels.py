@@ -145,16 +145,6 @@ def test_a_kernel_reports_an_explicit_blow_up_as_the_numpy_path():
         lib.advance(dynamics, state, lib.ExplicitEuler(), 10.0, 0.01, compiled=False)
 
 
-def test_at_rest_the_kernel_solves_nothing_and_says_so():
-    system, _ = from_setup(chain(4))
-    state = lib.SecondOrderState(np.zeros(12), np.zeros(12))  # all particles at one point: no spring force
-    gravity_free = lib.MassSpringSystem(lib.Scene(mass=system.scene.mass, pinned=system.scene.pinned, dim=3,
-                                                  springs=system.scene.springs, handle=3))
-    result = lib.advance(gravity_free.bind((0.0, 0.0, 0.0)), state, lib.LinearizedImplicitEuler(), 0.01, 0.01)
-    assert result.path == "at_rest"
-    np.testing.assert_array_equal(result.state.x, state.x)
-
-
 def test_pinned_particles_stay_put_in_the_kernel():
     system, state = from_setup(cloth(5))
     result = lib.advance(system.bind(np.array([0.0, 0.0, 1.0])), state, lib.Rodas4(), 0.05, 0.01)

@@ -28,8 +28,10 @@ class ExplicitEuler(Method):
     stability = "h k <= 2 (first order); unstable for undamped oscillators"
     compiled = True
 
+    symplectic = False
+
     def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
-        status, done, _ = kernels.explicit_fixed(y, steps, h, drag, scene, False)
+        status, done, _ = kernels.explicit_fixed(y, steps, h, drag, scene, self.symplectic)
         return status, done, 0, False
 
     def step(self, dynamics, state, h, memory=None, *, solver=None, error_norm=None) -> StepResult:
@@ -53,7 +55,7 @@ class ExplicitEuler(Method):
         return 2.0 / (rate * (damping_ratio + math.sqrt(damping_ratio**2 - 1.0)))
 
 
-class SymplecticEuler(Method):
+class SymplecticEuler(ExplicitEuler):
     """Semi-implicit (symplectic) Euler: ``v1 = v0 + h M^-1 f(x0, v0)``, ``x1 = x0 + h v1``.
 
     Order 1, second-order systems only. Explicit (no linear solve) and
@@ -67,11 +69,7 @@ class SymplecticEuler(Method):
     a_stable = False
     systems = (2,)
     stability = "h w <= 2 for x'' = -w^2 x (second-order systems only)"
-    compiled = True
-
-    def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
-        status, done, _ = kernels.explicit_fixed(y, steps, h, drag, scene, True)
-        return status, done, 0, False
+    symplectic = True  # the kernel's variant (run_compiled is ExplicitEuler's)
 
     def step(self, dynamics, state, h, memory=None, *, solver=None, error_norm=None) -> StepResult:
         self.check_system(dynamics)
