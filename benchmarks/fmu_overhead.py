@@ -91,9 +91,11 @@ def main(argv=None) -> int:
         for substeps in (1, 100):
             closed = median_time(lambda: [lib.advance(dynamics, state, stepper, 1e-3, 1e-3 / substeps) for _ in range(200)],
                                  args.repeats)
+            # the generic sparse path: stepwise on the numpy path (stepped compiled, the
+            # second-order particle is cheaper than this, see benchmarks/compiled_stepping.py)
             generic = median_time(
-                lambda: [lib.advance(dynamics, state, stepper, 1e-3, 1e-3 / substeps, stepwise=True) for _ in range(20)],
-                args.repeats) * 10
+                lambda: [lib.advance(dynamics, state, stepper, 1e-3, 1e-3 / substeps, stepwise=True, compiled=False)
+                         for _ in range(20)], args.repeats) * 10
             record(f"Closed form vs generic sparse path, order {order}, {substeps} substep(s) (library)",
                    closed, generic, 100.0, higher_is_better=True)
 

@@ -131,12 +131,12 @@ def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwis
     n = substep_count(H, h)
     dt = H / n
     path = plan(dynamics, state, method, step=dt, substeps=n, stepwise=stepwise, solver=solver, compiled=compiled)
-    if path in (SolvePath.CLOSED_FORM, SolvePath.LTI_POWER):
-        with np.errstate(over="ignore", invalid="ignore"):
-            if path is SolvePath.CLOSED_FORM:
-                jumped = advance_closed_form(dynamics, state, method, dt, n)
-            else:
-                jumped = advance_linear_coupled(dynamics, state, method, dt, n, solver)
+    if path is SolvePath.CLOSED_FORM or path is SolvePath.LTI_POWER:
+        # (the closed form runs on Python floats, the matrix power silences its own overflow)
+        if path is SolvePath.CLOSED_FORM:
+            jumped = advance_closed_form(dynamics, state, method, dt, n)
+        else:
+            jumped = advance_linear_coupled(dynamics, state, method, dt, n, solver)
         if jumped is False:
             raise StepFailure(f"{method.name} produced a non-finite state within {n} substeps of {dt:g} s")
         return AdvanceResult(jumped, n, 0, 0, path.value)

@@ -242,7 +242,9 @@ def plan(dynamics, state, method, *, step: float, substeps: int, stepwise: bool 
     against), ``None`` uses them when numba is installed.
     """
     if not stepwise and method.linear_map_available:
-        if dynamics.decoupled_modes() is not None:
+        # (a mass-spring system knows it is decoupled without building its modes' inputs)
+        decoupled = (dynamics.system.decoupled if dynamics.order == 2 else dynamics.decoupled_modes()) is not None
+        if decoupled:
             return SolvePath.CLOSED_FORM
         if dynamics.order == 2 and _lti_power_pays(dynamics.system, method, step, substeps, solver):
             return SolvePath.LTI_POWER
