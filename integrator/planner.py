@@ -82,9 +82,17 @@ LTI_MAX_DOFS = 64
 #: substeps): building the power (2 ndof + 1 + dim probing steps and about
 #: 2 log2(n) dense products) then costs a few communication steps of
 #: stepping, and every later one a single matrix-vector product instead of n
-#: factorized solves (benchmarks/lti_power.py: 880x-7500x at 66-384 dofs).
+#: factorized solves (benchmarks/lti_power.py on the numpy path, 2026-12-12:
+#: 880x-7500x at 66-384 dofs).
 LTI_LARGE_MAX_DOFS = 384
 LTI_MIN_SUBSTEPS = 32
+#: Where the substeps would run compiled, a substep costs 4-21 us instead of
+#: about 0.5 ms, and the power (10-270 ms to build at 30-384 dofs) pays back
+#: only with many substeps, at any size: measured 2026-12-14, 1000 substeps
+#: repay it in 2-14 communication steps, 32 substeps in 60-330, one substep
+#: never (the matrix-vector product of a 63-dof scene, 34 us, is slower than
+#: its compiled substep, 28 us).
+LTI_MIN_SUBSTEPS_COMPILED = 512
 #: Powered maps kept per system: (2 ndof + 4)^2 doubles each (4.8 MB at 384 dofs).
 LTI_CACHE_ENTRIES = 32
 #: Systems with at most this many unknowns are solved densely: LAPACK's dense
@@ -232,7 +240,8 @@ def plan(dynamics, state, method, *, step: float, substeps: int, stepwise: bool 
     In order: ``CLOSED_FORM`` when the dynamics are decoupled and linear and
     the method has a linear one-step map; ``LTI_POWER`` for small (or
     mid-size, with many substeps, from the second such interval) linear
-    coupled mass-spring scenes; the compiled interval (``COMPILED_DENSE``,
+    coupled mass-spring scenes, and where the substeps would run compiled
+    only with at least ``LTI_MIN_SUBSTEPS_COMPILED`` of them; the compiled interval (``COMPILED_DENSE``,
     ``COMPILED_BANDED``, ``COMPILED_EXPLICIT``) for mass-spring scenes whose
     matrix is dense or banded, with a method that has a kernel; otherwise
     stepping in Python, and the linear-solve path of every step
@@ -246,9 +255,10 @@ def plan(dynamics, state, method, *, step: float, substeps: int, stepwise: bool 
         decoupled = (dynamics.system.decoupled if dynamics.order == 2 else dynamics.decoupled_modes()) is not None
         if decoupled:
             return SolvePath.CLOSED_FORM
-        if dynamics.order == 2 and _lti_power_pays(dynamics.system, method, step, substeps, solver):
-            return SolvePath.LTI_POWER
     kernel = compiled_path(dynamics, method, solver, compiled)
+    if not stepwise and method.linear_map_available and dynamics.order == 2 and _lti_power_pays(
+            dynamics.system, method, step, substeps, solver, stepping_compiled=kernel is not None):
+        return SolvePath.LTI_POWER
     if kernel is not None:
         return kernel
     if method.explicit:
@@ -298,8 +308,10 @@ def compiled_available() -> bool:
 _COMPILED_AVAILABLE: bool | None = None
 
 
-def _lti_power_pays(system, method, step, substeps, solver) -> bool:
+def _lti_power_pays(system, method, step, substeps, solver, *, stepping_compiled: bool) -> bool:
     if not system.linear or system.ndof > LTI_LARGE_MAX_DOFS:
+        return False
+    if stepping_compiled and substeps < LTI_MIN_SUBSTEPS_COMPILED:
         return False
     if system.ndof <= LTI_MAX_DOFS:
         return True

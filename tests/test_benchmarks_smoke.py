@@ -100,7 +100,7 @@ def test_study_benchmark_runs_and_reports_both_ratios(tmp_path, particle_fmu):
 
 def test_lti_power_benchmark_reports_every_scene(tmp_path):
     out = tmp_path / "lti.json"
-    run("lti_power.py", "--particles", "10", "30", "--substeps", "40", "--out", str(out))
+    run("lti_power.py", "--particles", "10", "30", "--substeps", "600", "--out", str(out))
     rows = json.loads(out.read_text())["rows"]
     assert [r["path"] for r in rows] == ["lti_power", "lti_power"]
     assert all(r["max_difference"] < 1e-9 and r["ratio"] > 0 for r in rows)

@@ -85,8 +85,8 @@ def test_a_slanted_penalty_line_couples_the_axes_into_the_matrix_power():
                       penalty_lines=lib.PenaltyLines.create([0], [[0.0, 0.0]], [[1.0, 1.0]], [100.0]))
     system = lib.MassSpringSystem(scene)
     state = system.initial_state([[0.0, 1.0]])
-    fast = lib.advance(system.bind((0.0, 1.0)), state, lib.LinearizedImplicitEuler(), 0.1, 0.01)
-    slow = lib.advance(system.bind((0.0, 1.0)), state, lib.LinearizedImplicitEuler(), 0.1, 0.01, stepwise=True)
+    fast = lib.advance(system.bind((0.0, 1.0)), state, lib.LinearizedImplicitEuler(), 0.1, 1e-4)
+    slow = lib.advance(system.bind((0.0, 1.0)), state, lib.LinearizedImplicitEuler(), 0.1, 1e-4, stepwise=True)
     assert (fast.path, slow.path) == ("lti_power", "compiled_dense")
     np.testing.assert_allclose(fast.state.x, slow.state.x, rtol=1e-12, atol=1e-14)
 
@@ -106,9 +106,9 @@ def small_linear_chain(n=6):
 def test_small_linear_coupled_scene_takes_the_matrix_power_and_equals_stepping(method):
     system, state = small_linear_chain()
     dynamics = system.bind((0.4, -0.2, 1.0))
-    fast = lib.advance(dynamics, state, lib.make_method(method), 0.05, 1e-3)
-    slow = lib.advance(dynamics, state, lib.make_method(method), 0.05, 1e-3, stepwise=True)
-    assert fast.path == "lti_power" and fast.substeps == 50
+    fast = lib.advance(dynamics, state, lib.make_method(method), 0.1, 1e-4)
+    slow = lib.advance(dynamics, state, lib.make_method(method), 0.1, 1e-4, stepwise=True)
+    assert fast.path == "lti_power" and fast.substeps == 1000
     np.testing.assert_allclose(fast.state.x, slow.state.x, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(fast.state.v, slow.state.v, rtol=1e-10, atol=1e-11)
 
@@ -116,12 +116,21 @@ def test_small_linear_coupled_scene_takes_the_matrix_power_and_equals_stepping(m
 def test_matrix_power_is_reused_for_a_new_input():
     system, state = small_linear_chain()
     stepper = lib.LinearizedImplicitEuler()
-    lib.advance(system.bind((0.0, 0.0, 0.0)), state, stepper, 0.05, 1e-3)
+    lib.advance(system.bind((0.0, 0.0, 0.0)), state, stepper, 0.1, 1e-4)
     assert len(solve_cache(system).affine_powers) == 1
-    fast = lib.advance(system.bind((1.0, 2.0, 3.0)), state, stepper, 0.05, 1e-3)
-    slow = lib.advance(system.bind((1.0, 2.0, 3.0)), state, stepper, 0.05, 1e-3, stepwise=True)
+    fast = lib.advance(system.bind((1.0, 2.0, 3.0)), state, stepper, 0.1, 1e-4)
+    slow = lib.advance(system.bind((1.0, 2.0, 3.0)), state, stepper, 0.1, 1e-4, stepwise=True)
     assert len(solve_cache(system).affine_powers) == 1
     np.testing.assert_allclose(fast.state.x, slow.state.x, rtol=1e-10, atol=1e-12)
+
+
+def test_a_small_linear_scene_with_few_substeps_steps_compiled_and_takes_the_power_on_numpy():
+    system, state = small_linear_chain()
+    dynamics, stepper = system.bind((0.4, -0.2, 1.0)), lib.LinearizedImplicitEuler()
+    compiled = lib.advance(dynamics, state, stepper, 0.05, 1e-3)   # 50 substeps: a compiled substep beats the build
+    on_numpy = lib.advance(dynamics, state, stepper, 0.05, 1e-3, compiled=False)  # a numpy substep does not
+    assert (compiled.path, on_numpy.path) == ("compiled_dense", "lti_power")
+    np.testing.assert_allclose(compiled.state.x, on_numpy.state.x, rtol=1e-10, atol=1e-12)
 
 
 def test_nonlinear_scenes_do_not_take_the_matrix_power():
@@ -136,9 +145,9 @@ def test_a_mid_size_linear_scene_takes_the_matrix_power_from_its_second_interval
     assert system.ndof > LTI_MAX_DOFS
     dynamics = system.bind((0.4, -0.2, 1.0))
     stepper = lib.LinearizedImplicitEuler()
-    first = lib.advance(dynamics, state, stepper, 0.05, 1e-3)    # 50 substeps: stepped, the (dt, n) remembered
-    second = lib.advance(dynamics, state, stepper, 0.05, 1e-3)   # the same interval again: the power
-    few = lib.advance(dynamics, state, stepper, 0.01, 1e-3)      # 10 substeps: stepping is cheaper
+    first = lib.advance(dynamics, state, stepper, 0.1, 1e-4)     # 1000 substeps: stepped, the (dt, n) remembered
+    second = lib.advance(dynamics, state, stepper, 0.1, 1e-4)    # the same interval again: the power
+    few = lib.advance(dynamics, state, stepper, 0.01, 1e-4)      # 100 substeps: compiled stepping is cheaper
     assert (first.path, second.path, few.path) == ("compiled_block_tridiagonal", "lti_power", "compiled_block_tridiagonal")
     np.testing.assert_allclose(second.state.x, first.state.x, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(second.state.v, first.state.v, rtol=1e-10, atol=1e-11)
