@@ -1,10 +1,15 @@
-"""First-order systems ``dX/dt = f(X)`` with a sparse Jacobian ``df/dX``.
+"""First-order systems ``dX/dt = f(X)`` with a Jacobian ``df/dX``.
 
 These are the slides' examples. A first-order system is any object with
 
 * ``order = 1`` and ``size`` (the length of ``X``),
 * ``rhs(X) -> ndarray, shape (size,)``,
-* ``jacobian(X) -> scipy.sparse matrix, shape (size, size)``.
+* ``jacobian(X) -> scipy.sparse matrix or dense ndarray, shape (size, size)``
+  (the small examples here return dense arrays: a 2 x 2 ``scipy.sparse.diags``
+  costs about 190 us, two thirds of a step; a system of up to
+  ``planner.DENSE_SIZE_LIMIT`` states is solved densely either way),
+* optionally ``decoupled_modes()`` (see :mod:`integrator.closed_form`), for the
+  closed-form path; a system without it is stepped.
 
 Systems are immutable: an input (the dragging force) or a parameter change
 makes a new, cheap object (a NamedTuple: built in a fraction of a microsecond,
@@ -16,7 +21,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-import scipy.sparse as sp
 
 
 class Decay(NamedTuple):
@@ -33,7 +37,7 @@ class Decay(NamedTuple):
         return -self.k * X
 
     def jacobian(self, X: np.ndarray):
-        return sp.csr_matrix(np.array([[-self.k]]))
+        return np.array([[-self.k]])
 
     def decoupled_modes(self):
         """``X' = lam X + b`` per dof, for the closed-form path."""
@@ -64,7 +68,7 @@ class ParticleOnLineFirstOrder(NamedTuple):
         return np.array([self.fx, self.fy - self.k * X[1]])
 
     def jacobian(self, X: np.ndarray):
-        return sp.diags([0.0, -self.k], format="csr")
+        return np.array([[0.0, 0.0], [0.0, -self.k]])
 
     def decoupled_modes(self):
         """``X' = lam X + b`` per dof, for the closed-form path: two independent scalar equations."""

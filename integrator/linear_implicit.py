@@ -112,9 +112,17 @@ class FirstOrderLinearization(Linearization):
         self.dynamics = dynamics
         self.y0 = X0
         self.rate0 = dynamics.rhs(X0)
-        self.jacobian = sp.csr_matrix(dynamics.jacobian(X0) if jacobian is None else jacobian)
-        self._identity = sp.identity(X0.shape[0], format="csr")
-        self.planned = matrix_path(self._identity - self.jacobian, solver)
+        jacobian = dynamics.jacobian(X0) if jacobian is None else jacobian
+        # I - tau J has J's structure and the diagonal: J plans its path
+        self.planned = matrix_path(jacobian, solver)
+        if self.planned is SolvePath.DENSE:
+            # small systems never touch scipy.sparse again: building sparse
+            # matrices cost about 200 us of a 300 us step of a 2-state system
+            self.jacobian = jacobian.toarray() if sp.issparse(jacobian) else np.asarray(jacobian, dtype=float)
+            self._identity = np.eye(X0.shape[0])
+        else:
+            self.jacobian = sp.csr_matrix(jacobian)
+            self._identity = sp.identity(X0.shape[0], format="csr")
         self.path, self.reported = self.planned.value, None
 
     def rate(self, y):

@@ -252,7 +252,7 @@ def plan(dynamics, state, method, *, step: float, substeps: int, stepwise: bool 
     """
     if not stepwise and method.linear_map_available:
         # (a mass-spring system knows it is decoupled without building its modes' inputs)
-        decoupled = (dynamics.system.decoupled if dynamics.order == 2 else dynamics.decoupled_modes()) is not None
+        decoupled = (dynamics.system.decoupled if dynamics.order == 2 else _first_order_modes(dynamics)) is not None
         if decoupled:
             return SolvePath.CLOSED_FORM
     kernel = compiled_path(dynamics, method, solver, compiled)
@@ -264,8 +264,21 @@ def plan(dynamics, state, method, *, step: float, substeps: int, stepwise: bool 
     if method.explicit:
         return SolvePath.EXPLICIT
     if dynamics.order == 1:
-        return matrix_path(dynamics.jacobian(state), solver)
+        return first_order_path(dynamics, state, solver)
     return linear_path(dynamics.system, solver)
+
+
+def _first_order_modes(dynamics):
+    """A first-order system's decoupled modes, or None: ``decoupled_modes()`` is optional in its protocol."""
+    modes = getattr(dynamics, "decoupled_modes", None)
+    return None if modes is None else modes()
+
+
+def first_order_path(dynamics, X, solver=None) -> SolvePath:
+    """The path of a first-order system's ``I - tau df/dX``: its size decides, or else its Jacobian at ``X``."""
+    if policy_of(solver).kind != "cg" and dynamics.size <= DENSE_SIZE_LIMIT:
+        return SolvePath.DENSE  # without evaluating the Jacobian (an advance plans once per call)
+    return matrix_path(dynamics.jacobian(X), solver)
 
 
 def compiled_path(dynamics, method, solver=None, compiled: bool | None = None) -> SolvePath | None:

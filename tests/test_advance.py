@@ -70,3 +70,31 @@ def test_the_closed_form_path_takes_any_number_of_substeps():
     assert result.substeps == 10**9 and result.path == "closed_form"
     # (1 + h k)^-n, written without forming 1 + 1e-9 (whose rounding alone is a 1e-7 relative error here)
     np.testing.assert_allclose(result.state, [math.exp(-(10**9) * math.log1p(1e-9))], rtol=1e-12)
+
+
+class SparseLinearFirstOrder:
+    """``X' = A X`` with a tridiagonal sparse ``A`` too large for the dense path."""
+
+    order = 1
+
+    def __init__(self, size: int):
+        import scipy.sparse as sp
+
+        self.size = size
+        self.A = sp.diags([np.full(size - 1, 1.0), np.full(size, -1e4), np.full(size - 1, 2.0)], [-1, 0, 1],
+                          format="csr")
+
+    def rhs(self, X):
+        return self.A @ X
+
+    def jacobian(self, X):
+        return self.A
+
+
+def test_a_large_sparse_first_order_system_steps_on_a_sparse_path_and_solves_the_implicit_euler_system():
+    system, h = SparseLinearFirstOrder(200), 1e-3
+    X0 = np.linspace(1.0, 2.0, system.size)
+    result = advance(system, X0, LinearizedImplicitEuler(), h, h)
+    expected = np.linalg.solve(np.eye(system.size) - h * system.A.toarray(), X0)
+    assert result.path == "banded"
+    np.testing.assert_allclose(result.state, expected, rtol=1e-12)
