@@ -1368,12 +1368,33 @@ def unweighted_rate(y, drag, scene, f, rate):
         rate[n + k] = f[k] / mass[k] if free_index[k] >= 0 else 0.0
 
 
-def explicit_rk_step(y, h, drag, scene, a, b, stages, f, point, y1):
-    """One explicit Runge-Kutta step from ``y`` into ``y1``; ``stages[0]`` must hold ``f(y)``.
+def first_same_as_last(a, b):
+    """Whether the tableau's last stage is taken at the new point (its last row of ``a`` is ``b``, ``b_s = 0``)."""
+    count = b.shape[0]
+    if b[count - 1] != 0.0:
+        return False
+    for j in range(count - 1):
+        if a[count - 1, j] != b[j]:
+            return False
+    return True
 
-    The last stage is taken at ``y1`` itself when the tableau is first-same-as-last
-    (its last row of ``a`` is ``b``), so that it is the next step's first.
+
+def next_first_stage(y, drag, scene, stages, f, fsal):
+    """``stages[0] = f(y)`` at the accepted new point: the last stage itself when the tableau is FSAL.
+
+    Its point was summed in the same order as ``y`` (``b_s = 0`` adds nothing),
+    so it is bit for bit the same state, and one force evaluation per step is saved.
     """
+    if fsal:
+        last = stages.shape[0] - 1
+        for k in range(y.shape[0]):
+            stages[0, k] = stages[last, k]
+    else:
+        unweighted_rate(y, drag, scene, f, stages[0])
+
+
+def explicit_rk_step(y, h, drag, scene, a, b, stages, f, point, y1):
+    """One explicit Runge-Kutta step from ``y`` into ``y1``; ``stages[0]`` must hold ``f(y)``."""
     n2 = y.shape[0]
     count = b.shape[0]
     for i in range(1, count):
@@ -1398,6 +1419,7 @@ def explicit_rk_fixed(y, steps, h, drag, scene, a, b):
     stages = np.empty((count, n2))
     f = np.empty(n)
     point, y1 = np.empty(n2), np.empty(n2)
+    fsal = first_same_as_last(a, b)
     unweighted_rate(y, drag, scene, f, stages[0])
     for step in range(steps):
         explicit_rk_step(y, h, drag, scene, a, b, stages, f, point, y1)
@@ -1405,7 +1427,7 @@ def explicit_rk_fixed(y, steps, h, drag, scene, a, b):
             y[k] = y1[k]
         if not finite(y):
             return NOT_FINITE, step
-        unweighted_rate(y, drag, scene, f, stages[0])
+        next_first_stage(y, drag, scene, stages, f, fsal)
     return OK, steps
 
 
@@ -1427,6 +1449,7 @@ def explicit_rk_adaptive(y, interval, h_max, first_step, previous_error, toleran
     elapsed = 0.0
     accepted = rejected = 0
     after_rejection = False
+    fsal = first_same_as_last(a, b)
     unweighted_rate(y, drag, scene, f, stages[0])
     while elapsed < interval:
         last, trial = trial_step(interval, elapsed, dt)
@@ -1445,7 +1468,7 @@ def explicit_rk_adaptive(y, interval, h_max, first_step, previous_error, toleran
             elapsed = interval if last else elapsed + trial
             accepted += 1
             after_rejection = False
-            unweighted_rate(y, drag, scene, f, stages[0])
+            next_first_stage(y, drag, scene, stages, f, fsal)
         else:
             rejected += 1
             after_rejection = True

@@ -250,3 +250,16 @@ def test_the_guard_is_the_same_in_the_kernel_and_in_numpy(cg_cloth):
                             compiled=False)
     assert compiled.rejected_steps == reference.rejected_steps > 0
     assert_same_state(compiled.state, reference.state, AMPLIFIED_AGREEMENT)
+
+
+def test_only_a_first_same_as_last_tableau_reuses_its_last_stage():
+    from integrator.compiled import kernels
+    from integrator.methods.dopri5 import DOPRI5_TABLEAU
+    from integrator.methods.runge_kutta import ButcherTableau
+
+    classical_rk4 = ButcherTableau(a=((), (0.5,), (0.0, 0.5), (0.0, 0.0, 1.0)), b=(1 / 6, 1 / 3, 1 / 3, 1 / 6),
+                                   b_hat=(0.0, 0.0, 0.0, 1.0))
+    dopri5_a, dopri5_b, _ = DOPRI5_TABLEAU.arrays
+    rk4_a, rk4_b, _ = classical_rk4.arrays
+    assert kernels().first_same_as_last(dopri5_a, dopri5_b)
+    assert not kernels().first_same_as_last(rk4_a, rk4_b)

@@ -25,7 +25,8 @@ class Dopri5(ExplicitRungeKutta):
     Stable for ``h k`` up to about 3.3 on ``x' = -k x`` and ``h w`` up to about 1.0
     on an undamped oscillator (found on its stability function): for stiff
     scenes the controller holds it there, and an implicit method is cheaper.
-    Six force evaluations per step (the seventh is the next step's first).
+    Six force evaluations per step compiled (the seventh, at the new point, is the
+    next step's first); the numpy step, stateless, evaluates all seven.
     """
 
     name = "dopri5"
