@@ -17,15 +17,30 @@ one's code (see shared/FMI-NOTES.md). So each FMU's resources hold
   ``fmu_src.slave_support.hold_loader_reference``).
 
 The model description is then post-checked to carry the capability flags.
+
+Native hosts (a C/C++ program that ``dlopen``s ``binaries/linux64/<fmu>.so``,
+e.g. fmusim or OMSimulator's binary) have no Python in their process, and
+pythonfmu's library expects one. So, where a C compiler is found, the linux64
+binary becomes ``native/python_loader.c`` (it starts the Python this FMU was
+built with when the process has none, then forwards every FMI call) and
+pythonfmu's library moves beside it as ``<fmu>-pythonfmu.so``;
+``resources/stiffspring-python.cfg`` records that Python (its libpython, home
+and site-packages). Python hosts are unaffected: the loader sees the running
+interpreter and loads nothing else. Without a compiler the FMU is built for
+Python hosts only, and the build says so.
 """
 
 from __future__ import annotations
 
 import argparse
 import hashlib
+import os
 import re
 import shutil
+import site
+import subprocess
 import sys
+import sysconfig
 import tempfile
 import zipfile
 from pathlib import Path
@@ -46,6 +61,14 @@ FMUS = {
 SSPS = {
     "DraggedParticle": ("DraggedParticle.ssd", ("ParticleOnLine", "DragController")),
 }
+
+#: The loader that lets native hosts run the FMUs, and the FMI 2.0 headers it is compiled with.
+NATIVE_LOADER = ROOT / "native" / "python_loader.c"
+FMI2_HEADERS = ROOT / "native" / "fmi2"
+#: Where the loader looks for the recorded Python, relative to the FMU's root.
+PYTHON_CONFIG = "resources/stiffspring-python.cfg"
+LINUX_BINARIES = "binaries/linux64"
+REAL_LIBRARY_SUFFIX = "-pythonfmu.so"  # must match native/python_loader.c
 
 ABSOLUTE_IMPORT = re.compile(r"^(\s*)from integrator(\.| )", re.MULTILINE)
 
@@ -93,7 +116,7 @@ def build(fmu_name: str, dest: Path) -> Path:
             "hold_loader_reference(globals())\n"
         )
         try:
-            return FmuBuilder.build_FMU(
+            fmu = FmuBuilder.build_FMU(
                 script,
                 dest=dest / f"{fmu_name}.fmu",
                 project_files=[bundle],
@@ -106,6 +129,74 @@ def build(fmu_name: str, dest: Path) -> Path:
             # process and look for submodules in a folder that is gone.
             for name in [m for m in sys.modules if m.split(".")[0] in (bundle_name, script.stem)]:
                 del sys.modules[name]
+    add_native_loader(Path(fmu), fmu_name)
+    return Path(fmu)
+
+
+def recorded_python() -> dict[str, str] | None:
+    """The Python running this build, as the loader needs it (None, with the reason printed, if it cannot embed)."""
+    libdir, soname = sysconfig.get_config_var("LIBDIR"), sysconfig.get_config_var("INSTSONAME")
+    libpython = Path(libdir or "", soname or "")
+    if not soname or ".so" not in soname or not libpython.is_file():
+        print(f"build_fmu: this Python has no shared libpython ({libpython}); the FMUs run in Python hosts only",
+              file=sys.stderr)
+        return None
+    # pythonfmu starts the interpreter with these as PYTHONHOME and PYTHONPATH
+    home = sys.base_prefix if sys.base_prefix == sys.base_exec_prefix else f"{sys.base_prefix}:{sys.base_exec_prefix}"
+    return {
+        "libpython": str(libpython),
+        "home": home,
+        "path": os.pathsep.join(site.getsitepackages()),
+        "version": f"{sys.version_info.major}.{sys.version_info.minor}",
+    }
+
+
+def c_compiler() -> str | None:
+    """The C compiler to build the native loader with: $CC, else cc, gcc or clang on PATH."""
+    candidates = [os.environ["CC"]] if os.environ.get("CC") else ["cc", "gcc", "clang"]
+    return next((found for name in candidates if (found := shutil.which(name))), None)
+
+
+def compile_native_loader(output: Path) -> bool:
+    compiler = c_compiler()
+    if compiler is None:
+        print("build_fmu: no C compiler ($CC, cc, gcc or clang); the FMUs run in Python hosts only, "
+              "not in native (C/C++) FMI tools", file=sys.stderr)
+        return False
+    # no -Werror: a user's compiler may warn where ours does not (tests/test_native_host.py uses it)
+    command = [compiler, "-shared", "-fPIC", "-O2", "-Wall", f"-I{FMI2_HEADERS}",
+               str(NATIVE_LOADER), "-o", str(output), "-ldl"]
+    result = subprocess.run(command, capture_output=True, text=True)
+    if result.returncode != 0:
+        print(f"build_fmu: compiling the native loader failed, so the FMUs run in Python hosts only:\n"
+              f"{' '.join(command)}\n{result.stderr}", file=sys.stderr)
+        return False
+    return True
+
+
+def add_native_loader(fmu: Path, fmu_name: str) -> None:
+    """Make ``fmu``'s linux64 binary load in a native host (see the module docstring); unchanged if it cannot."""
+    python = recorded_python()
+    if python is None:
+        return
+    binary = f"{LINUX_BINARIES}/{fmu_name}.so"
+    with tempfile.TemporaryDirectory(prefix="stiffspring_loader_") as tmp:
+        loader = Path(tmp) / "loader.so"
+        if not compile_native_loader(loader):
+            return
+        rewritten = Path(tmp) / fmu.name
+        with zipfile.ZipFile(fmu) as source, zipfile.ZipFile(rewritten, "w", zipfile.ZIP_DEFLATED) as target:
+            for item in source.infolist():
+                data = source.read(item)
+                if item.filename == binary:
+                    target.writestr(f"{LINUX_BINARIES}/{fmu_name}{REAL_LIBRARY_SUFFIX}", data)
+                elif item.filename != PYTHON_CONFIG:
+                    target.writestr(item, data)
+            if binary not in source.namelist():
+                raise SystemExit(f"build_fmu: {fmu} has no {binary}")
+            target.write(loader, binary)
+            target.writestr(PYTHON_CONFIG, "".join(f"{key}={value}\n" for key, value in python.items()))
+        shutil.move(rewritten, fmu)
 
 
 def build_ssp(ssp_name: str, dest: Path) -> Path:

@@ -1,0 +1,359 @@
+/* The FMUs' linux64 binary for native hosts: prepares Python, then forwards every
+ * FMI 2.0 co-simulation call to pythonfmu's export library.
+ *
+ * pythonfmu's library (shipped beside this one as <model>-pythonfmu.so) expects
+ * to be loaded into a process that already runs Python: it has no libpython
+ * dependency, so a C/C++ host that dlopen()s it directly fails with "undefined
+ * symbol: _Py_NoneStruct". build_fmu.py puts this loader in its place. When the
+ * library is loaded (a constructor) it
+ *
+ *   1. looks for a Python already running in the process (Py_IsInitialized
+ *      visible to dlsym, and true): a Python host (fmpy, libcosimpy, ecos, a Dask worker) is used as
+ *      it is, nothing else is loaded;
+ *   2. otherwise reads resources/stiffspring-python.cfg, the Python the FMU was
+ *      built with (its libpython, home and site-packages), sets PYTHONHOME and
+ *      PYTHONPATH where the host has not set them (a host's PYTHONHOME,
+ *      PYTHONPATH or VIRTUAL_ENV wins), loads libpython with RTLD_GLOBAL
+ *      (extension modules such as math and numpy find the interpreter's symbols
+ *      only in the global scope, and a host opens FMUs with RTLD_LOCAL) and
+ *      starts the interpreter (initialize_python says why here);
+ *   3. loads pythonfmu's library (RTLD_LOCAL), resolves its FMI functions and
+ *      guards its exit-time double free (release_pythonfmu_state).
+ *
+ * A failure is kept as a message: fmi2Instantiate reports it through the host's
+ * logger and returns NULL, every other call returns fmi2Error. Nothing here
+ * aborts the host. libpython is never unloaded (extension modules cannot be).
+ */
+
+#define _GNU_SOURCE
+#include <dlfcn.h>
+#include <libgen.h>
+#include <limits.h>
+#include <signal.h>
+#include <stdarg.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "fmi2Functions.h"
+
+#define CONFIG_NAME "stiffspring-python.cfg"
+#define REAL_LIBRARY_SUFFIX "-pythonfmu.so"
+#define MESSAGE_SIZE 2048
+#define VALUE_SIZE 4096
+
+/* Every FMI 2.0 function pythonfmu's export library defines (co-simulation and the common ones). */
+#define FMI2_FUNCTIONS(X) \
+    X(fmi2GetTypesPlatform) X(fmi2GetVersion) X(fmi2SetDebugLogging) X(fmi2Instantiate) X(fmi2FreeInstance) \
+    X(fmi2SetupExperiment) X(fmi2EnterInitializationMode) X(fmi2ExitInitializationMode) X(fmi2Terminate) \
+    X(fmi2Reset) X(fmi2GetReal) X(fmi2GetInteger) X(fmi2GetBoolean) X(fmi2GetString) X(fmi2SetReal) \
+    X(fmi2SetInteger) X(fmi2SetBoolean) X(fmi2SetString) X(fmi2GetFMUstate) X(fmi2SetFMUstate) \
+    X(fmi2FreeFMUstate) X(fmi2SerializedFMUstateSize) X(fmi2SerializeFMUstate) X(fmi2DeSerializeFMUstate) \
+    X(fmi2GetDirectionalDerivative) X(fmi2SetRealInputDerivatives) X(fmi2GetRealOutputDerivatives) \
+    X(fmi2DoStep) X(fmi2CancelStep) X(fmi2GetStatus) X(fmi2GetRealStatus) X(fmi2GetIntegerStatus) \
+    X(fmi2GetBooleanStatus) X(fmi2GetStringStatus)
+
+#define DECLARE_POINTER(name) name##TYPE *name;
+static struct { FMI2_FUNCTIONS(DECLARE_POINTER) } real;
+
+static void *real_library = NULL;
+static char failure[MESSAGE_SIZE] = "";
+/* Whether this loader started Python (a native host), and the host's SIGINT action before it did. */
+static int started_python = 0;
+static struct sigaction host_interrupt;
+
+static void fail(const char *format, ...)
+{
+    va_list arguments;
+    va_start(arguments, format);
+    vsnprintf(failure, sizeof failure, format, arguments);
+    va_end(arguments);
+}
+
+/* Formats a path into out; 0 (and a failure message) if it does not fit. */
+static int format_path(char *out, size_t size, const char *format, ...)
+{
+    va_list arguments;
+    int length;
+    va_start(arguments, format);
+    length = vsnprintf(out, size, format, arguments);
+    va_end(arguments);
+    if (length < 0 || (size_t)length >= size) {
+        fail("a path is longer than %zu characters: %s...", size - 1, out);
+        return 0;
+    }
+    return 1;
+}
+
+/* The value of "key=value" in the config file, or NULL. */
+static const char *config_value(const char *config, const char *key, char *value)
+{
+    FILE *file = fopen(config, "r");
+    char line[VALUE_SIZE + 64];
+    size_t key_length = strlen(key);
+    const char *found = NULL;
+    if (file == NULL) return NULL;
+    while (fgets(line, sizeof line, file) != NULL) {
+        if (strncmp(line, key, key_length) == 0 && line[key_length] == '=') {
+            char *start = line + key_length + 1;
+            start[strcspn(start, "\r\n")] = '\0';
+            snprintf(value, VALUE_SIZE, "%s", start);
+            found = value;
+            break;
+        }
+    }
+    fclose(file);
+    return found;
+}
+
+static int file_exists(const char *path)
+{
+    FILE *file = fopen(path, "r");
+    if (file == NULL) return 0;
+    fclose(file);
+    return 1;
+}
+
+/* Whether home (a PYTHONHOME: prefix[:exec_prefix]) holds Python version's standard library.
+ * Checked here because Py_Initialize aborts the whole process when it finds none. */
+static int has_standard_library(const char *home, const char *version, const char *config)
+{
+    char prefix[VALUE_SIZE], os_module[PATH_MAX];
+    snprintf(prefix, sizeof prefix, "%s", home);
+    prefix[strcspn(prefix, ":")] = '\0';
+    if (!format_path(os_module, sizeof os_module, "%s/lib/python%s/os.py", prefix, version)) return 0;
+    if (!file_exists(os_module)) {
+        fail("no Python %s standard library under PYTHONHOME %s (from %s): no %s; set PYTHONHOME to the "
+             "Python the FMU was built with, or rebuild the FMU with build_fmu.py",
+             version, home, getenv("PYTHONHOME") != NULL ? "the environment" : config, os_module);
+        return 0;
+    }
+    return 1;
+}
+
+/* Starts the interpreter on the thread loading the FMU, rather than leaving it to pythonfmu.
+ *
+ * pythonfmu starts Python on a worker thread of its own that then only waits. Python
+ * installs its SIGINT handler (when any module imports `signal`), and that handler
+ * only sets a flag for the thread Python was started on: measured here, Ctrl-C (SIGINT)
+ * no longer stopped a native host running MassSpring; the run went on until killed.
+ * Started here, pythonfmu sees a running Python and leaves it alone; the host's SIGINT
+ * disposition is restored after each fmi2Instantiate (restore_host_interrupt). The
+ * interpreter is never finalized (it lives until the process exits; a finalized
+ * interpreter cannot import numpy again). The thread state is released, as pythonfmu
+ * does, so that each FMI call takes the GIL wherever the host calls it from. */
+static int initialize_python(void *python, const char *libpython)
+{
+    int (*is_initialized)(void) = (int (*)(void))dlsym(python, "Py_IsInitialized");
+    void (*initialize)(int) = (void (*)(int))dlsym(python, "Py_InitializeEx");
+    void *(*save_thread)(void) = (void *(*)(void))dlsym(python, "PyEval_SaveThread");
+    if (is_initialized == NULL || initialize == NULL || save_thread == NULL) {
+        fail("%s lacks Py_IsInitialized, Py_InitializeEx or PyEval_SaveThread: not a Python library", libpython);
+        return 0;
+    }
+    if (!is_initialized()) {
+        sigaction(SIGINT, NULL, &host_interrupt);
+        started_python = 1;
+        initialize(0); /* 0: Python installs no signal handlers of its own at start */
+        save_thread();
+    }
+    return 1;
+}
+
+/* The host's SIGINT handling back, after Python (importing `signal`) may have taken it over. */
+static void restore_host_interrupt(void)
+{
+    if (started_python) sigaction(SIGINT, &host_interrupt, NULL);
+}
+
+/* Step 2 of the header: the environment and libpython, for a process without Python. */
+static int start_python(const char *binaries, int libpython_loaded)
+{
+    char config[PATH_MAX], libpython[VALUE_SIZE], home[VALUE_SIZE], path[VALUE_SIZE], version[VALUE_SIZE];
+    char soname[VALUE_SIZE], candidate[PATH_MAX];
+    void *python;
+    const char *host_home = getenv("PYTHONHOME"), *virtual_env = getenv("VIRTUAL_ENV");
+
+    if (!format_path(config, sizeof config, "%s/../../resources/" CONFIG_NAME, binaries)) return 0;
+    if (config_value(config, "libpython", libpython) == NULL || config_value(config, "home", home) == NULL ||
+        config_value(config, "path", path) == NULL || config_value(config, "version", version) == NULL) {
+        fail("no Python in this process and no complete %s (keys libpython, home, path, version): "
+             "rebuild the FMU with build_fmu.py", config);
+        return 0;
+    }
+    if (!has_standard_library(host_home != NULL && host_home[0] != '\0' ? host_home : home, version, config))
+        return 0;
+    if (host_home != NULL && host_home[0] != '\0') {
+        /* the host's Python: its libpython, when it has one with the recorded name */
+        snprintf(soname, sizeof soname, "%s", libpython);
+        if (format_path(candidate, sizeof candidate, "%s/lib/%s", host_home, basename(soname)) &&
+            file_exists(candidate))
+            snprintf(libpython, sizeof libpython, "%s", candidate);
+    } else {
+        setenv("PYTHONHOME", home, 0);
+    }
+    if (getenv("PYTHONPATH") == NULL) {
+        if (virtual_env != NULL && virtual_env[0] != '\0') {
+            if (!format_path(candidate, sizeof candidate, "%s/lib/python%s/site-packages", virtual_env, version))
+                return 0;
+            setenv("PYTHONPATH", candidate, 0);
+        } else {
+            setenv("PYTHONPATH", path, 0);
+        }
+    }
+    /* a libpython already in the global scope (a host that embeds Python but has not started it) is used */
+    python = libpython_loaded ? RTLD_DEFAULT : dlopen(libpython, RTLD_NOW | RTLD_GLOBAL);
+    if (python == NULL) {
+        fail("cannot load the Python library %s (recorded in %s): %s", libpython, config, dlerror());
+        return 0;
+    }
+    return initialize_python(python, libpython);
+}
+
+/* pythonfmu's library cannot be unloaded (its C++ symbols are STB_GNU_UNIQUE, which
+ * makes it RTLD_NODELETE), so at process exit its static shared_ptr holding the
+ * interpreter state is destroyed by the exit handlers first and then assigned
+ * nullptr again by its finalizePythonInterpreter destructor function: a double
+ * free, measured here as "free(): corrupted unsorted chunks" in every native run
+ * whose host exits normally. Calling finalizePythonInterpreter earlier, from a
+ * handler registered after the library was loaded (so run before that static
+ * destructor, or when this loader is unloaded), leaves an empty pointer for both. */
+static void (*release_python_state)(void) = NULL;
+
+static void release_pythonfmu_state(void)
+{
+    if (release_python_state != NULL) release_python_state();
+}
+
+__attribute__((constructor)) static void load_pythonfmu(void)
+{
+    Dl_info self;
+    char own_path[PATH_MAX], binaries[PATH_MAX], stem[PATH_MAX], real_path[PATH_MAX];
+    char *dot;
+    int (*running)(void);
+
+    if (dladdr((void *)&load_pythonfmu, &self) == 0 || self.dli_fname == NULL) {
+        fail("cannot find this FMU binary's own path (dladdr failed)");
+        return;
+    }
+    /* dirname() and basename() may modify their argument: each gets its own copy */
+    snprintf(own_path, sizeof own_path, "%s", self.dli_fname);
+    snprintf(binaries, sizeof binaries, "%s", dirname(own_path));
+    snprintf(own_path, sizeof own_path, "%s", self.dli_fname);
+    snprintf(stem, sizeof stem, "%s", basename(own_path));
+    dot = strrchr(stem, '.');
+    if (dot != NULL) *dot = '\0';
+
+    running = (int (*)(void))dlsym(RTLD_DEFAULT, "Py_IsInitialized");
+    if ((running == NULL || !running()) && !start_python(binaries, running != NULL)) return;
+
+    if (!format_path(real_path, sizeof real_path, "%s/%s" REAL_LIBRARY_SUFFIX, binaries, stem)) return;
+    real_library = dlopen(real_path, RTLD_NOW | RTLD_LOCAL);
+    if (real_library == NULL) {
+        fail("cannot load pythonfmu's library %s: %s", real_path, dlerror());
+        return;
+    }
+#define RESOLVE(name)                                                                   \
+    real.name = (name##TYPE *)dlsym(real_library, #name);                               \
+    if (real.name == NULL) {                                                            \
+        fail("pythonfmu's library %s has no %s", real_path, #name);                     \
+        dlclose(real_library);                                                          \
+        real_library = NULL;                                                            \
+        return;                                                                         \
+    }
+    FMI2_FUNCTIONS(RESOLVE)
+#undef RESOLVE
+    release_python_state = (void (*)(void))dlsym(real_library, "finalizePythonInterpreter");
+    if (release_python_state != NULL) atexit(release_pythonfmu_state);
+}
+
+__attribute__((destructor)) static void unload_pythonfmu(void)
+{
+    /* balances this loader's dlopen; the library itself stays (RTLD_NODELETE, see above) */
+    if (real_library != NULL) dlclose(real_library);
+    real_library = NULL;
+}
+
+#define READY (real_library != NULL)
+
+const char *fmi2GetTypesPlatform(void) { return READY ? real.fmi2GetTypesPlatform() : fmi2TypesPlatform; }
+
+const char *fmi2GetVersion(void) { return READY ? real.fmi2GetVersion() : fmi2Version; }
+
+fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2String fmuGUID,
+                              fmi2String fmuResourceLocation, const fmi2CallbackFunctions *functions,
+                              fmi2Boolean visible, fmi2Boolean loggingOn)
+{
+    if (READY) {
+        fmi2Component instance = real.fmi2Instantiate(instanceName, fmuType, fmuGUID, fmuResourceLocation, functions,
+                                                      visible, loggingOn);
+        restore_host_interrupt();
+        return instance;
+    }
+    if (functions != NULL && functions->logger != NULL)
+        functions->logger(functions->componentEnvironment, instanceName, fmi2Error, "logStatusError", "%s", failure);
+    fprintf(stderr, "%s: %s\n", instanceName != NULL ? instanceName : "FMU", failure);
+    return NULL;
+}
+
+void fmi2FreeInstance(fmi2Component c)
+{
+    if (READY) real.fmi2FreeInstance(c);
+}
+
+/* The forwarders of every call that takes an instance: fmi2Error when nothing could be loaded. */
+#define FORWARD(name, parameters, arguments) \
+    fmi2Status name parameters { return READY ? real.name arguments : fmi2Error; }
+
+FORWARD(fmi2SetDebugLogging, (fmi2Component c, fmi2Boolean loggingOn, size_t nCategories,
+                              const fmi2String categories[]), (c, loggingOn, nCategories, categories))
+FORWARD(fmi2SetupExperiment, (fmi2Component c, fmi2Boolean toleranceDefined, fmi2Real tolerance,
+                              fmi2Real startTime, fmi2Boolean stopTimeDefined, fmi2Real stopTime),
+        (c, toleranceDefined, tolerance, startTime, stopTimeDefined, stopTime))
+FORWARD(fmi2EnterInitializationMode, (fmi2Component c), (c))
+FORWARD(fmi2ExitInitializationMode, (fmi2Component c), (c))
+FORWARD(fmi2Terminate, (fmi2Component c), (c))
+FORWARD(fmi2Reset, (fmi2Component c), (c))
+FORWARD(fmi2GetReal, (fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Real value[]),
+        (c, vr, nvr, value))
+FORWARD(fmi2GetInteger, (fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Integer value[]),
+        (c, vr, nvr, value))
+FORWARD(fmi2GetBoolean, (fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Boolean value[]),
+        (c, vr, nvr, value))
+FORWARD(fmi2GetString, (fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2String value[]),
+        (c, vr, nvr, value))
+FORWARD(fmi2SetReal, (fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Real value[]),
+        (c, vr, nvr, value))
+FORWARD(fmi2SetInteger, (fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Integer value[]),
+        (c, vr, nvr, value))
+FORWARD(fmi2SetBoolean, (fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Boolean value[]),
+        (c, vr, nvr, value))
+FORWARD(fmi2SetString, (fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2String value[]),
+        (c, vr, nvr, value))
+FORWARD(fmi2GetFMUstate, (fmi2Component c, fmi2FMUstate *FMUstate), (c, FMUstate))
+FORWARD(fmi2SetFMUstate, (fmi2Component c, fmi2FMUstate FMUstate), (c, FMUstate))
+FORWARD(fmi2FreeFMUstate, (fmi2Component c, fmi2FMUstate *FMUstate), (c, FMUstate))
+FORWARD(fmi2SerializedFMUstateSize, (fmi2Component c, fmi2FMUstate FMUstate, size_t *size), (c, FMUstate, size))
+FORWARD(fmi2SerializeFMUstate, (fmi2Component c, fmi2FMUstate FMUstate, fmi2Byte serializedState[], size_t size),
+        (c, FMUstate, serializedState, size))
+FORWARD(fmi2DeSerializeFMUstate, (fmi2Component c, const fmi2Byte serializedState[], size_t size,
+                                  fmi2FMUstate *FMUstate), (c, serializedState, size, FMUstate))
+FORWARD(fmi2GetDirectionalDerivative, (fmi2Component c, const fmi2ValueReference vUnknown_ref[], size_t nUnknown,
+                                       const fmi2ValueReference vKnown_ref[], size_t nKnown,
+                                       const fmi2Real dvKnown[], fmi2Real dvUnknown[]),
+        (c, vUnknown_ref, nUnknown, vKnown_ref, nKnown, dvKnown, dvUnknown))
+FORWARD(fmi2SetRealInputDerivatives, (fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                                      const fmi2Integer order[], const fmi2Real value[]),
+        (c, vr, nvr, order, value))
+FORWARD(fmi2GetRealOutputDerivatives, (fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+                                       const fmi2Integer order[], fmi2Real value[]),
+        (c, vr, nvr, order, value))
+FORWARD(fmi2DoStep, (fmi2Component c, fmi2Real currentCommunicationPoint, fmi2Real communicationStepSize,
+                     fmi2Boolean noSetFMUStatePriorToCurrentPoint),
+        (c, currentCommunicationPoint, communicationStepSize, noSetFMUStatePriorToCurrentPoint))
+FORWARD(fmi2CancelStep, (fmi2Component c), (c))
+FORWARD(fmi2GetStatus, (fmi2Component c, const fmi2StatusKind s, fmi2Status *value), (c, s, value))
+FORWARD(fmi2GetRealStatus, (fmi2Component c, const fmi2StatusKind s, fmi2Real *value), (c, s, value))
+FORWARD(fmi2GetIntegerStatus, (fmi2Component c, const fmi2StatusKind s, fmi2Integer *value), (c, s, value))
+FORWARD(fmi2GetBooleanStatus, (fmi2Component c, const fmi2StatusKind s, fmi2Boolean *value), (c, s, value))
+FORWARD(fmi2GetStringStatus, (fmi2Component c, const fmi2StatusKind s, fmi2String *value), (c, s, value))
