@@ -164,7 +164,7 @@ def compile_native_loader(output: Path) -> bool:
               "not in native (C/C++) FMI tools", file=sys.stderr)
         return False
     # no -Werror: a user's compiler may warn where ours does not (tests/test_native_host.py uses it)
-    command = [compiler, "-shared", "-fPIC", "-O2", "-Wall", f"-I{FMI2_HEADERS}",
+    command = [compiler, "-shared", "-fPIC", "-pthread", "-O2", "-Wall", f"-I{FMI2_HEADERS}",
                str(NATIVE_LOADER), "-o", str(output), "-ldl"]
     result = subprocess.run(command, capture_output=True, text=True)
     if result.returncode != 0:

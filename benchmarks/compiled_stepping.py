@@ -154,7 +154,7 @@ sys.path.insert(0, {root!r})
 from stiffspring.fmu_host import HostedFMU
 fmu = HostedFMU({unzipped!r}, instance_name="start-up")
 fmu.initialize({{"scene": "chain:{n}", "k": {k}, "h": {h}}})
-assert fmu.step({interval}), fmu.errors
+assert fmu.step({interval}), fmu.refusals
 print(time.perf_counter() - start, fmu.get("solver_path"))
 fmu.close()
 """
@@ -218,7 +218,7 @@ def main(argv=None) -> int:
 
         hosted = HostedFMU(unzipped, instance_name="bench")
         hosted.initialize({"scene": f"chain:{n}", "k": STIFFNESS, "h": SUBSTEP})
-        assert hosted.step(INTERVAL), hosted.errors
+        assert hosted.step(INTERVAL), hosted.refusals
         fmu_path_taken = hosted.get("solver_path")
         fmu_seconds = median_time(lambda: hosted.step(INTERVAL), args.repeats) / substeps
         hosted.close()

@@ -45,6 +45,14 @@ def cursor_position(path: str, t: float, *, target_x, target_y, direction, speed
 class DragController(SafeSlave):
     """Spring-damper drag ``f = kc (cursor - p) - cc v_p`` from a scripted cursor."""
 
+    # At the start the cursor is at the target (the circle: radius further along x).
+    INITIAL_DEPENDENCIES = {
+        "fx": ("kc", "cc", "path", "target_x", "radius", "x", "vx"),
+        "fy": ("kc", "cc", "path", "target_y", "y", "vy"),
+        "cursor_x": ("path", "target_x", "radius"),
+        "cursor_y": ("path", "target_y"),
+    }
+
     author = "stiffspring"
     description = (
         "A cursor dragging a particle through a spring-damper (the interactive dragging of Baraff's "
@@ -87,10 +95,6 @@ class DragController(SafeSlave):
         add(Real("cursor_x", causality=O, variability=CONTINUOUS, description="cursor position, x"), unit="m")
         add(Real("cursor_y", causality=O, variability=CONTINUOUS, description="cursor position, y"), unit="m")
 
-        self._start_time = 0.0
-
-    def setup_experiment(self, start_time, stop_time=None, tolerance=None):
-        self._start_time = float(start_time)
 
     def _parameters(self) -> dict:
         kc = require_real("kc", self.kc, minimum=0.0, what=" (cursor spring stiffness, N/m)")

@@ -6,10 +6,10 @@ Serialized, it is UTF-8 JSON in this documented, versioned format::
 
     {
       "format": "stiffspring-fmu-state",
-      "version": 3,
+      "version": 4,
       "model": "ParticleOnLine",
       "variables": {"k": 1000.0, "method": "implicit_euler", "order": 1, ...},
-      "internal": {...}            # model-specific, e.g. {"X": [x, y]}
+      "internal": {"refusal": null, "time": 0.5, ...}   # the communication point, then model-specific fields
     }
 
 Every registered variable appears under ``variables`` with its FMI type's
@@ -30,8 +30,9 @@ import json
 
 STATE_FORMAT = "stiffspring-fmu-state"
 #: 2: the adaptive step hint and the `tolerance` parameter; 3: the hint became the
-#: controller's whole proposal (step, order, error), for the PI and extrapolation controllers.
-STATE_VERSION = 3
+#: controller's whole proposal (step, order, error), for the PI and extrapolation controllers;
+#: 4: the instance's communication point `time` (a restore moves the instance there).
+STATE_VERSION = 4
 #: A blob larger than this is refused before parsing (a ParticleOnLine state is
 #: under 1 kB; a MassSpring cloth of 10^5 particles about 15 MB).
 MAX_STATE_BYTES = 1 << 28

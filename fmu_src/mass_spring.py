@@ -43,6 +43,17 @@ class MassSpring(SafeSlave):
         "particle, integrated with linearized implicit Euler (Baraff-Witkin) on the cheapest exact solve path."
     )
 
+    # the scene's initial state; the potential energy also from the stiffness (k) and damping-free springs
+    INITIAL_DEPENDENCIES = {
+        **{name: ("scene",) for name in HANDLE_OUTPUTS},
+        "kinetic_energy": ("scene",),
+        "potential_energy": ("scene", "k"),
+        "max_strain": ("scene",),
+        "substeps": (),
+        "linear_iterations": (),
+        "solver_path": (),
+    }
+
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
         self.scene = "chain:10"

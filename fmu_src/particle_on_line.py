@@ -44,6 +44,16 @@ class ParticleOnLine(SafeSlave):
         "linearized implicit Euler or, for comparison, explicit or symplectic Euler."
     )
 
+    # order 1 publishes the rate f(X) = [fx, fy - k y] as the velocity, order 2 the initial velocity
+    INITIAL_DEPENDENCIES = {
+        "x": ("x0",),
+        "y": ("y0",),
+        "vx": ("order", "vx0", "fx"),
+        "vy": ("order", "vy0", "fy", "k", "y0"),
+        "constraint_error": ("y0",),
+        "substeps": (),
+    }
+
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
         self.k = 1000.0

@@ -6,16 +6,29 @@ been seen to segfault the host. So this base class
 
 * never lets an exception escape ``exit_initialization_mode`` or ``do_step``:
   a refusal is logged and ``do_step`` returns ``False`` (``fmi2Discard``,
-  which fmpy and libcosim treat as a clean stop at the last good time);
-* leaves setters as plain attribute stores (a setter must not raise): values
-  are checked where they are used;
+  which fmpy and libcosim treat as a clean stop at the last good time), its
+  message with status fmi2Discard in ``logStatusDiscard``;
+* overrides pythonfmu's ``set_*``/``get_*``, which raise (so go fatal) on an
+  unknown value reference or one of another type: such a call is refused
+  whole with a logged error naming the reference, the instance unchanged.
+  pythonfmu returns fmi2OK from a set or get that did not raise, so the
+  refusal also stands in the way of every later step until ``fmi2Reset``: a
+  host that ignores the log cannot run on with a value it believes it set;
+* tracks the communication point: a ``fmi2DoStep`` from another time than the
+  instance's (the end of its last step, the start time, or a restored FMU
+  state's time) is refused, as the FMI Reference FMUs do;
+* leaves valid setters as plain attribute stores: values are checked where
+  they are used;
 * reports every refusal twice: through the FMI logger (seen when the host
   enables logging) and through Python's ``logging`` (printed on stderr by
   Python's last-resort handler when the host configured none), so a user who
   runs ``fmpy simulate`` without debug logging still learns why it stopped;
 * writes what pythonfmu's model description lacks and ``fmpy validate``
   demands: explicit variabilities, units (with ``UnitDefinitions``) and
-  ``ModelStructure/InitialUnknowns``.
+  ``ModelStructure/InitialUnknowns``; and each output's true
+  ``dependencies`` (none during stepping: outputs are sampled at the end of a
+  step, so a master finds no algebraic loop; for the initial values, what the
+  slave's ``INITIAL_DEPENDENCIES`` declares).
 """
 
 from __future__ import annotations
@@ -107,6 +120,15 @@ def guard_library_exit(resources: str | None, model_identifier: str) -> None:
         atexit.register(finalizer)
 
 
+#: A ``fmi2DoStep`` may start this far (relative to the time and the step) from the
+#: instance's time: round-off of the host's time arithmetic, such as fmpy's steps of
+#: 0.009999999999999995 s or libcosim's integer nanoseconds, not another point.
+COMMUNICATION_POINT_TOLERANCE = 1e-9
+
+#: What a refused get returns in place of each value, by FMI type.
+PLACEHOLDERS = {"Real": math.nan, "Integer": 0, "Boolean": False, "String": ""}
+
+
 class ParameterError(ValueError):
     """A variable holds a value the model cannot run with."""
 
@@ -159,10 +181,18 @@ class SafeSlave(Fmi2Slave):
     step has succeeded.
     """
 
+    #: Output name -> the inputs and parameters its initial value (after
+    #: fmi2ExitInitializationMode) depends on; every output must be declared.
+    INITIAL_DEPENDENCIES: dict[str, tuple[str, ...]] = {}
+
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
         self._units: dict[str, str] = {}
         self._refusal: str | None = None
+        self._rejected_call: str | None = None  # a refused set/get: every later step is refused too
+        self._restore_refused: str | None = None  # why the last fmi2SetFMUstate left the instance as it was
+        self._start_time = 0.0
+        self._time: float | None = None  # the communication point; None until initialized
         guard_library_exit(self.resources, type(self).__name__)
 
     # -- model description ---------------------------------------------
@@ -196,19 +226,95 @@ class SafeSlave(Fmi2Slave):
             index for index, var in enumerate(self.vars.values(), start=1)
             if var.causality == Fmi2Causality.output and var.initial in (None, Fmi2Initial.calculated, Fmi2Initial.approx)
         ]
+        # Outputs are sampled at the end of each step: none depends on an input.
+        outputs = structure.find("Outputs")
+        for unknown in [] if outputs is None else outputs:
+            unknown.set("dependencies", "")
         if initial_unknowns:
+            index_of = {var.name: index for index, var in enumerate(self.vars.values(), start=1)}
+            names = list(self.vars.values())
             node = SubElement(structure, "InitialUnknowns")
             for index in initial_unknowns:
-                SubElement(node, "Unknown", index=str(index))
+                name = names[index - 1].name
+                if name not in self.INITIAL_DEPENDENCIES:
+                    raise KeyError(f"{type(self).__name__}.INITIAL_DEPENDENCIES does not declare output {name!r}")
+                depends_on = sorted(index_of[known] for known in self.INITIAL_DEPENDENCIES[name])
+                SubElement(node, "Unknown", index=str(index), dependencies=" ".join(map(str, depends_on)))
         return root
 
     # -- refusals ------------------------------------------------------
     def refuse(self, message: str) -> bool:
-        """Report why a step is not taken; returns ``False`` for ``do_step``."""
+        """Report why a step is not taken (status fmi2Discard, as ``do_step`` returns); returns ``False``."""
+        text = f"{self.modelName} instance '{self.instance_name}': {message}"
+        self.log(text, Fmi2Status.discard)
+        LOGGER.error(text)
+        return False
+
+    def report_error(self, message: str) -> None:
+        """Report a call that was refused although pythonfmu will return fmi2OK for it (status fmi2Error)."""
         text = f"{self.modelName} instance '{self.instance_name}': {message}"
         self.log(text, Fmi2Status.error)
         LOGGER.error(text)
-        return False
+
+    # -- typed access (pythonfmu's raise, which is fmi2Fatal) ------------
+    def _reference_problem(self, call: str, vrs, fmi_type: str) -> str | None:
+        """Why ``call`` on ``vrs`` cannot be done (the first bad reference), or None."""
+        for vr in vrs:
+            var = self.vars.get(vr)
+            if var is None:
+                known = ", ".join(f"{v.value_reference} ({v.name})" for v in self.vars.values())
+                return f"{call} refused: unknown value reference {vr}; this FMU's value references are {known}."
+            if _fmi_type(var) != fmi_type:
+                return (f"{call} refused: value reference {vr} is `{var.name}`, a {_fmi_type(var)} variable, "
+                        f"not {fmi_type}; use fmi2{'Set' if call.startswith('fmi2Set') else 'Get'}{_fmi_type(var)}.")
+        return None
+
+    def _reject_call(self, problem: str) -> None:
+        self._rejected_call = problem
+        self.report_error(f"{problem} Nothing was changed; every later step is refused until fmi2Reset.")
+
+    def _set_values(self, call: str, fmi_type: str, vrs, values) -> None:
+        problem = self._reference_problem(call, vrs, fmi_type)
+        if problem is None and fmi_type == "String":
+            missing = [vr for vr, value in zip(vrs, values) if value is None]
+            if missing:
+                problem = f"{call} refused: a NULL string for value reference {missing[0]} (`{self.vars[missing[0]].name}`)."
+        if problem is not None:
+            self._reject_call(problem)
+            return
+        for vr, value in zip(vrs, values):
+            self.vars[vr].setter(value)
+
+    def _get_values(self, call: str, fmi_type: str, vrs, convert) -> list:
+        problem = self._reference_problem(call, vrs, fmi_type)
+        if problem is not None:
+            self._reject_call(problem)
+            return [PLACEHOLDERS[fmi_type]] * len(vrs)
+        return [convert(self.vars[vr].getter()) for vr in vrs]
+
+    def set_real(self, vrs, values):
+        self._set_values("fmi2SetReal", "Real", vrs, values)
+
+    def set_integer(self, vrs, values):
+        self._set_values("fmi2SetInteger", "Integer", vrs, values)
+
+    def set_boolean(self, vrs, values):
+        self._set_values("fmi2SetBoolean", "Boolean", vrs, values)
+
+    def set_string(self, vrs, values):
+        self._set_values("fmi2SetString", "String", vrs, values)
+
+    def get_real(self, vrs):
+        return self._get_values("fmi2GetReal", "Real", vrs, float)
+
+    def get_integer(self, vrs):
+        return self._get_values("fmi2GetInteger", "Integer", vrs, int)
+
+    def get_boolean(self, vrs):
+        return self._get_values("fmi2GetBoolean", "Boolean", vrs, bool)
+
+    def get_string(self, vrs):
+        return self._get_values("fmi2GetString", "String", vrs, str)
 
     def warn(self, message: str) -> None:
         text = f"{self.modelName} instance '{self.instance_name}': {message}"
@@ -222,11 +328,11 @@ class SafeSlave(Fmi2Slave):
             return {
                 "format": fmu_state.STATE_FORMAT, "version": fmu_state.STATE_VERSION, "model": type(self).__name__,
                 "variables": variables,
-                "internal": {"refusal": self._refusal, **self.internal_state()},
+                "internal": {"refusal": self._refusal, "time": self._time, **self.internal_state()},
             }
         except Exception as error:  # noqa: BLE001 -- escaping would be fmi2Fatal
             message = f"could not take the FMU state: {describe(error)}"
-            self.refuse(message)
+            self.report_error(message)
             return {"invalid": message}
 
     def _set_fmu_state(self, state) -> None:
@@ -244,14 +350,23 @@ class SafeSlave(Fmi2Slave):
             refusal = internal.pop("refusal", None)
             if refusal is not None and not isinstance(refusal, str):
                 raise fmu_state.InvalidState(f"FMU state field 'refusal' must be a string or null, got {refusal!r}")
+            if "time" not in internal:
+                raise fmu_state.InvalidState("FMU state has no field 'time'")
+            time = internal.pop("time")
+            if time is not None:
+                time = fmu_state.check_value("time", time, "Real")
             restore_internal = self.check_internal_state(internal)
         except Exception as error:  # noqa: BLE001 -- escaping would be fmi2Fatal
-            self.refuse(f"FMU state not restored, the instance is unchanged: {describe(error)}")
+            where = "" if self._time is None else f" (still at t = {self._time!r} s)"
+            self._restore_refused = f"FMU state not restored, the instance is unchanged{where}: {describe(error)}"
+            self.report_error(self._restore_refused)
             return
         # Everything is checked: only now is the instance changed.
         for name, value in checked.items():
             setattr(self, name, value)
         self._refusal = refusal
+        self._time = time
+        self._restore_refused = None
         restore_internal()
 
     @staticmethod
@@ -286,16 +401,39 @@ class SafeSlave(Fmi2Slave):
         return lambda: None
 
     # -- lifecycle -----------------------------------------------------
+    def setup_experiment(self, start_time, stop_time=None, tolerance=None):
+        self._start_time = float(start_time)
+
     def exit_initialization_mode(self):
+        self._time = self._start_time
         try:
             self._refusal = None
+            if self._rejected_call is not None:
+                raise ParameterError(f"an earlier call was refused: {self._rejected_call}")
             self.initialize()
         except Exception as error:  # noqa: BLE001 -- escaping would be fmi2Fatal
             self._refusal = f"initialization refused: {describe(error)}"
-            self.refuse(self._refusal)
+            self.report_error(self._refusal)
+
+    def _communication_point_problem(self, current_time: float, step_size: float) -> str | None:
+        """Why a step from ``current_time`` cannot start here (not initialized, another point), or None."""
+        if self._time is None:
+            return ("not initialized: call fmi2SetupExperiment, fmi2EnterInitializationMode and "
+                    "fmi2ExitInitializationMode before fmi2DoStep (also after fmi2Reset).")
+        slack = COMMUNICATION_POINT_TOLERANCE * max(abs(self._time), abs(current_time), step_size)
+        if math.isfinite(current_time) and abs(current_time - self._time) <= slack:
+            return None
+        problem = (f"fmi2DoStep from currentCommunicationPoint = {current_time!r} s, but the instance is at "
+                   f"t = {self._time!r} s (expected currentCommunicationPoint = {self._time!r}); no step taken.")
+        if self._restore_refused is not None:
+            problem += f" The last fmi2SetFMUstate was refused: {self._restore_refused}"
+        return problem
 
     def do_step(self, current_time: float, step_size: float) -> bool:
         try:
+            if self._rejected_call is not None:
+                return self.refuse(f"an earlier call was refused: {self._rejected_call} "
+                                   f"(no step taken at t = {current_time:g} s; fmi2Reset clears it)")
             if self._refusal is not None:
                 return self.refuse(f"{self._refusal} (no step taken at t = {current_time:g} s)")
             if not (math.isfinite(step_size) and step_size > 0):
@@ -303,7 +441,12 @@ class SafeSlave(Fmi2Slave):
                     f"the communication step size must be > 0 and finite but was {step_size!r} "
                     f"(at t = {current_time:g} s); no step taken."
                 )
+            problem = self._communication_point_problem(current_time, step_size)
+            if problem is not None:
+                return self.refuse(problem)
             self.advance(current_time, step_size)
+            # the host's own points from here on: its round-off does not accumulate against ours
+            self._time = current_time + step_size
             return True
         except Exception as error:  # noqa: BLE001 -- escaping would be fmi2Fatal
             return self.refuse(

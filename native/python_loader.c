@@ -29,6 +29,7 @@
 #include <dlfcn.h>
 #include <libgen.h>
 #include <limits.h>
+#include <pthread.h>
 #include <signal.h>
 #include <stdarg.h>
 #include <stdio.h>
@@ -276,6 +277,119 @@ __attribute__((destructor)) static void unload_pythonfmu(void)
 
 #define READY (real_library != NULL)
 
+/* Each live instance's name and logger, for the refusals made here rather than in Python. */
+typedef struct Instance {
+    fmi2Component component;
+    fmi2CallbackFunctions callbacks; /* a copy: the host's struct need not outlive fmi2Instantiate */
+    char name[256];
+    int fatal; /* a call returned fmi2Fatal: see fatal_guard */
+    struct Instance *next;
+} Instance;
+
+static Instance *instances = NULL;
+static pthread_mutex_t instances_lock = PTHREAD_MUTEX_INITIALIZER;
+
+static void remember_instance(fmi2Component component, fmi2String name, const fmi2CallbackFunctions *callbacks)
+{
+    Instance *instance = calloc(1, sizeof *instance);
+    if (instance == NULL) return; /* only the logging of this loader's own refusals is lost */
+    instance->component = component;
+    if (callbacks != NULL) instance->callbacks = *callbacks;
+    snprintf(instance->name, sizeof instance->name, "%s", name != NULL ? name : "");
+    pthread_mutex_lock(&instances_lock);
+    instance->next = instances;
+    instances = instance;
+    pthread_mutex_unlock(&instances_lock);
+}
+
+static void forget_instance(fmi2Component component)
+{
+    pthread_mutex_lock(&instances_lock);
+    for (Instance **link = &instances; *link != NULL; link = &(*link)->next) {
+        if ((*link)->component == component) {
+            Instance *gone = *link;
+            *link = gone->next;
+            free(gone);
+            break;
+        }
+    }
+    pthread_mutex_unlock(&instances_lock);
+}
+
+/* After fmi2Fatal, pythonfmu has already released the instance's Python objects (its
+ * handle_py_exception calls cleanPyObject) but keeps the pointers, and its
+ * fmi2FreeInstance releases them again: measured, the slave class lost one reference
+ * per fatal instance freed (9 -> 8 at the fatal, -> 7 at the free), and any later call
+ * would use the freed Python instance. So after a fatal nothing more reaches pythonfmu
+ * for that instance: calls return fmi2Fatal, and fmi2FreeInstance only forgets it (the
+ * small C++ object is leaked; its Python objects were freed at the fatal). */
+static int is_fatal(fmi2Component component)
+{
+    int fatal = 0;
+    pthread_mutex_lock(&instances_lock);
+    for (Instance *instance = instances; instance != NULL; instance = instance->next)
+        if (instance->component == component) {
+            fatal = instance->fatal;
+            break;
+        }
+    pthread_mutex_unlock(&instances_lock);
+    return fatal;
+}
+
+static fmi2Status fatal_guard(fmi2Component component, fmi2Status status)
+{
+    if (status == fmi2Fatal) {
+        pthread_mutex_lock(&instances_lock);
+        for (Instance *instance = instances; instance != NULL; instance = instance->next)
+            if (instance->component == component) instance->fatal = 1;
+        pthread_mutex_unlock(&instances_lock);
+    }
+    return status;
+}
+
+/* An error message to the instance's logger (category logStatusError). */
+static void log_to_host(fmi2Component component, const char *format, ...)
+{
+    char message[MESSAGE_SIZE];
+    va_list arguments;
+    va_start(arguments, format);
+    vsnprintf(message, sizeof message, format, arguments);
+    va_end(arguments);
+    pthread_mutex_lock(&instances_lock);
+    for (Instance *instance = instances; instance != NULL; instance = instance->next) {
+        if (instance->component == component && instance->callbacks.logger != NULL) {
+            instance->callbacks.logger(instance->callbacks.componentEnvironment, instance->name, fmi2Error,
+                                       "logStatusError", "%s", message);
+            break;
+        }
+    }
+    pthread_mutex_unlock(&instances_lock);
+}
+
+/* Whether text is valid UTF-8 as Python decodes it (no overlong forms, surrogates or values past
+ * U+10FFFF); if not, *offset is the first bad byte. */
+static int valid_utf8(const unsigned char *text, size_t *offset)
+{
+    size_t i = 0;
+    while (text[i] != 0) {
+        unsigned char lead = text[i];
+        size_t length;
+        unsigned int code, minimum;
+        if (lead < 0x80) { i++; continue; }
+        else if ((lead & 0xE0) == 0xC0) { length = 2; code = lead & 0x1F; minimum = 0x80; }
+        else if ((lead & 0xF0) == 0xE0) { length = 3; code = lead & 0x0F; minimum = 0x800; }
+        else if ((lead & 0xF8) == 0xF0) { length = 4; code = lead & 0x07; minimum = 0x10000; }
+        else { *offset = i; return 0; }
+        for (size_t k = 1; k < length; k++) {
+            if ((text[i + k] & 0xC0) != 0x80) { *offset = i; return 0; }
+            code = (code << 6) | (text[i + k] & 0x3F);
+        }
+        if (code < minimum || code > 0x10FFFF || (code >= 0xD800 && code <= 0xDFFF)) { *offset = i; return 0; }
+        i += length;
+    }
+    return 1;
+}
+
 const char *fmi2GetTypesPlatform(void) { return READY ? real.fmi2GetTypesPlatform() : fmi2TypesPlatform; }
 
 const char *fmi2GetVersion(void) { return READY ? real.fmi2GetVersion() : fmi2Version; }
@@ -288,6 +402,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
         fmi2Component instance = real.fmi2Instantiate(instanceName, fmuType, fmuGUID, fmuResourceLocation, functions,
                                                       visible, loggingOn);
         restore_host_interrupt();
+        if (instance != NULL) remember_instance(instance, instanceName, functions);
         return instance;
     }
     if (functions != NULL && functions->logger != NULL)
@@ -298,12 +413,39 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
 
 void fmi2FreeInstance(fmi2Component c)
 {
-    if (READY) real.fmi2FreeInstance(c);
+    int fatal = is_fatal(c);
+    forget_instance(c);
+    if (READY && !fatal) real.fmi2FreeInstance(c);
 }
 
-/* The forwarders of every call that takes an instance: fmi2Error when nothing could be loaded. */
-#define FORWARD(name, parameters, arguments) \
-    fmi2Status name parameters { return READY ? real.name arguments : fmi2Error; }
+/* Checked here because pythonfmu converts each string to Python before any slave code
+ * runs: invalid UTF-8 failed there with a misleading "object has no attribute
+ * 'set_string'" and fmi2Fatal. Refused here with fmi2Error, the instance unchanged. */
+fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2String value[])
+{
+    if (!READY) return fmi2Error;
+    if (is_fatal(c)) return fmi2Fatal;
+    for (size_t i = 0; i < nvr; i++) {
+        size_t offset;
+        if (value[i] != NULL && !valid_utf8((const unsigned char *)value[i], &offset)) {
+            log_to_host(c, "fmi2SetString refused: the value for value reference %u is not valid UTF-8 (byte 0x%02x "
+                           "at offset %zu); FMI strings are UTF-8. Nothing was changed.",
+                        (unsigned)vr[i], (unsigned char)value[i][offset], offset);
+            return fmi2Error;
+        }
+    }
+    return fatal_guard(c, real.fmi2SetString(c, vr, nvr, value));
+}
+
+/* The forwarders of every call that takes an instance: fmi2Error when nothing could be loaded,
+ * fmi2Fatal without calling pythonfmu once the instance went fatal. */
+#define FORWARD(name, parameters, arguments)                      \
+    fmi2Status name parameters                                    \
+    {                                                             \
+        if (!READY) return fmi2Error;                             \
+        if (is_fatal(c)) return fmi2Fatal;                        \
+        return fatal_guard(c, real.name arguments);               \
+    }
 
 FORWARD(fmi2SetDebugLogging, (fmi2Component c, fmi2Boolean loggingOn, size_t nCategories,
                               const fmi2String categories[]), (c, loggingOn, nCategories, categories))
@@ -327,8 +469,6 @@ FORWARD(fmi2SetReal, (fmi2Component c, const fmi2ValueReference vr[], size_t nvr
 FORWARD(fmi2SetInteger, (fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Integer value[]),
         (c, vr, nvr, value))
 FORWARD(fmi2SetBoolean, (fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2Boolean value[]),
-        (c, vr, nvr, value))
-FORWARD(fmi2SetString, (fmi2Component c, const fmi2ValueReference vr[], size_t nvr, const fmi2String value[]),
         (c, vr, nvr, value))
 FORWARD(fmi2GetFMUstate, (fmi2Component c, fmi2FMUstate *FMUstate), (c, FMUstate))
 FORWARD(fmi2SetFMUstate, (fmi2Component c, fmi2FMUstate FMUstate), (c, FMUstate))

@@ -11,6 +11,7 @@ from __future__ import annotations
 import itertools
 import os
 from ctypes import byref
+from typing import NamedTuple
 
 from fmpy import calloc, free, read_model_description
 from fmpy.fmi1 import FMICallException
@@ -26,6 +27,14 @@ from fmpy.logging import addLoggerProxy
 #: FMI 2.0 status codes.
 FMI_OK, FMI_WARNING, FMI_DISCARD, FMI_ERROR, FMI_FATAL = 0, 1, 2, 3, 4
 
+class LogMessage(NamedTuple):
+    """One message an instance logged: its FMI status, log category and text."""
+
+    status: int
+    category: str
+    text: str
+
+
 RECORDERS: dict[str, list] = {}
 _instance_counter = itertools.count()
 
@@ -33,7 +42,9 @@ _instance_counter = itertools.count()
 def _route(environment, instance_name, status, category, message):
     recorder = RECORDERS.get(instance_name.decode())
     if recorder is not None:
-        recorder.append((status, message.decode(errors="replace")))
+        # pythonfmu logs its own fatal errors with no category (NULL)
+        category = "" if category is None else category.decode(errors="replace")
+        recorder.append(LogMessage(status, category, message.decode(errors="replace")))
 
 
 CALLBACKS = fmi2CallbackFunctions()
@@ -50,7 +61,7 @@ class HostedFMU:
         self.description = description or read_model_description(str(unzipdir))
         self.variables = {v.name: v for v in self.description.modelVariables}
         self.instance_name = f"{instance_name}#{os.getpid()}.{next(_instance_counter)}"
-        self.messages: list[tuple[int, str]] = []
+        self.messages: list[LogMessage] = []
         RECORDERS[self.instance_name] = self.messages
         self.last_status = FMI_OK
         self.time = 0.0
@@ -60,12 +71,17 @@ class HostedFMU:
         self.fmu.instantiate(callbacks=CALLBACKS, loggingOn=True)
 
     @property
+    def refusals(self) -> list[str]:
+        """Every message of a refused call: a discarded step (fmi2Discard) or an error."""
+        return [m.text for m in self.messages if m.status >= FMI_DISCARD]
+
+    @property
     def errors(self) -> list[str]:
-        return [text for status, text in self.messages if status >= FMI_ERROR]
+        return [m.text for m in self.messages if m.status >= FMI_ERROR]
 
     @property
     def warnings(self) -> list[str]:
-        return [text for status, text in self.messages if status == FMI_WARNING]
+        return [m.text for m in self.messages if m.status == FMI_WARNING]
 
     def initialize(self, start_values=None, start_time=0.0):
         self.fmu.setupExperiment(startTime=start_time)

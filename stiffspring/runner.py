@@ -102,7 +102,7 @@ def run_point(digest: str, point: dict, config: dict, *, fmu_path: str | None = 
             fmu.time = t0
             if not fmu.step(t1 - t0):
                 status = "failed"
-                reason = fmu.errors[-1] if fmu.errors else f"fmi2DoStep returned status {fmu.last_status}"
+                reason = fmu.refusals[-1] if fmu.refusals else f"fmi2DoStep returned status {fmu.last_status}"
                 message = f"step at t = {t0:g} s refused: {reason}"
                 break
             stopped_at = t1

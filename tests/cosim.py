@@ -94,7 +94,7 @@ def record_fmpy_master(particle_unzipped, cursor_unzipped, particle=PARTICLE, cu
             for target, input_, value in transfers:
                 fmus[target].set(input_, value)
             for fmu in fmus.values():
-                assert fmu.step_to((k + 1) * step_ns / NS), fmu.errors
+                assert fmu.step_to((k + 1) * step_ns / NS), fmu.refusals
             rows.append([fmus[name].get(v) for name, variables in RECORDED.items() for v in variables])
         return np.array(rows)
     finally:

@@ -9,7 +9,7 @@ from stiffspring.fmu_host import HostedFMU
 class Driven(HostedFMU):
     """One FMU instance driven by hand, initialised at construction.
 
-    ``messages`` collects ``(status, text)`` of every message the FMU logged.
+    ``messages`` collects ``(status, category, text)`` of every message the FMU logged.
     """
 
     def __init__(self, unzipdir, *, instance_name="instance", start_values=None, start_time=0.0):

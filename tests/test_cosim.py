@@ -105,6 +105,31 @@ def test_ssp_runs_in_fmpy_and_settles_at_the_equilibrium(fmu_dir):
     np.testing.assert_allclose([result["particle.x"][-1], result["particle.y"][-1]], equilibrium(), atol=1e-9)
 
 
+ECOS_RUN = """
+import ctypes, sys
+from pathlib import Path
+# ecospy's library needs tbb's, which pip puts in the environment's lib/ (ecos asks for it on
+# LD_LIBRARY_PATH); loaded first, globally, it is found by its name.
+ctypes.CDLL(str(Path(sys.prefix) / "lib" / "libtbb.so.12"), mode=ctypes.RTLD_GLOBAL)
+from ecospy import EcosSimulation
+with EcosSimulation(ssp_path=sys.argv[1], step_size=0.01) as simulation:
+    assert simulation.init(parameter_set=sys.argv[2])
+    simulation.step_until(5.0)
+    print(simulation.get_real("particle::x"), simulation.get_real("particle::y"))
+"""
+
+
+def test_ssp_runs_in_ecos_with_its_one_parameter_set_and_settles_at_the_equilibrium(fmu_dir):
+    """ecos applies one named parameter set: both components' bindings share the name initialValues."""
+    import subprocess
+    import sys
+
+    run = subprocess.run([sys.executable, "-c", ECOS_RUN, str(fmu_dir / "DraggedParticle.ssp"), "initialValues"],
+                         capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    np.testing.assert_allclose([float(v) for v in run.stdout.split()], equilibrium(), atol=1e-9)
+
+
 def test_ssp_and_osp_files_describe_the_same_parameters(fmu_dir):
     import xml.etree.ElementTree as ET
 

@@ -59,7 +59,7 @@ def test_bad_value_is_refused_without_fatal(drag_unzipped, start_values, expecte
     try:
         assert not fmu.step(0.1)
         assert fmu.last_status == 2  # fmi2Discard
-        assert all(text in fmu.errors[-1] for text in expected), fmu.errors
+        assert all(text in fmu.refusals[-1] for text in expected), fmu.refusals
     finally:
         fmu.close()
 

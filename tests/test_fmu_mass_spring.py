@@ -40,7 +40,7 @@ def test_interface_names(fmu_dir):
 def test_each_scene_reports_its_solve_path(mass_spring_unzipped, scene, h, path):
     fmu = Driven(mass_spring_unzipped, start_values=dict(scene=scene, h=h, fy=0.5))
     try:
-        assert fmu.step(0.02), fmu.errors
+        assert fmu.step(0.02), fmu.refusals
         assert fmu.get("solver_path") == path
         assert fmu.get("substeps") == lib.substep_count(0.02, h)
     finally:
@@ -121,7 +121,7 @@ def test_bad_input_is_refused(mass_spring_unzipped, start_values, expected):
     fmu = Driven(mass_spring_unzipped, start_values=start_values)
     try:
         assert not fmu.step(0.01)
-        assert all(text in fmu.errors[-1] for text in expected), fmu.errors
+        assert all(text in fmu.refusals[-1] for text in expected), fmu.refusals
     finally:
         fmu.close()
 
@@ -132,7 +132,7 @@ def test_malformed_scene_file_is_refused_naming_the_field(mass_spring_unzipped, 
     fmu = Driven(mass_spring_unzipped, start_values=dict(scene=str(path)))
     try:
         assert not fmu.step(0.01)
-        assert "`particles.mass` must be positive" in fmu.errors[-1]
+        assert "`particles.mass` must be positive" in fmu.refusals[-1]
     finally:
         fmu.close()
 

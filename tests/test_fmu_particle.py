@@ -279,7 +279,7 @@ def test_bad_start_value_is_refused_without_fatal(particle_unzipped, start_value
     try:
         assert not fmu.step(0.1)
         assert fmu.last_status == FMI_DISCARD
-        assert fmu.errors and all(text in fmu.errors[-1] for text in expected), fmu.errors
+        assert fmu.refusals and all(text in fmu.refusals[-1] for text in expected), fmu.refusals
         assert fmu.time == 0.0
         fmu.get("y")  # the instance still answers
     finally:
@@ -308,7 +308,7 @@ def test_bad_value_mid_run_is_refused_and_the_state_kept(particle_unzipped, name
         fmu.set(name, value)
         assert not fmu.step(0.1)
         assert fmu.last_status == FMI_DISCARD
-        assert all(text in fmu.errors[-1] for text in expected), fmu.errors
+        assert all(text in fmu.refusals[-1] for text in expected), fmu.refusals
         assert {v: fmu.get(v) for v in before} == before
     finally:
         fmu.close()
@@ -321,7 +321,7 @@ def test_non_positive_communication_step_is_refused(particle_unzipped, size):
         assert fmu.step(0.1)
         y = fmu.get("y")
         assert not fmu.step(size)
-        assert "communication step size must be > 0" in fmu.errors[-1] and repr(size) in fmu.errors[-1]
+        assert "communication step size must be > 0" in fmu.refusals[-1] and repr(size) in fmu.refusals[-1]
         assert fmu.get("y") == y
         assert fmu.step(0.1)  # a good step afterwards still works
     finally:
@@ -337,7 +337,7 @@ def test_explicit_blow_up_is_reported_with_hk_against_its_bound(particle_unzippe
             assert steps < 20
         last_good_y = fmu.get("y")
         assert math.isfinite(last_good_y)
-        message = fmu.errors[-1]
+        message = fmu.refusals[-1]
         assert "non-finite" in message and "h*k = 2.5 " in message and "h*k <= 2" in message
         assert any("stability region" in w for w in fmu.warnings)
     finally:
@@ -362,7 +362,7 @@ def test_tolerance_with_a_method_without_error_estimate_is_refused_naming_both(p
         fmu.set("tolerance", 1e-4)
         assert not fmu.step(0.1)
         assert fmu.last_status == FMI_DISCARD
-        assert all(text in fmu.errors[-1] for text in ["`tolerance` = 0.0001", f"'{method}'", "no error estimate", "sdirk2"]), fmu.errors
+        assert all(text in fmu.refusals[-1] for text in ["`tolerance` = 0.0001", f"'{method}'", "no error estimate", "sdirk2"]), fmu.refusals
         assert fmu.get("y") == y
         fmu.set("tolerance", 0.0)  # back to fixed steps: the instance goes on
         assert fmu.step(0.1)

@@ -73,7 +73,7 @@ def test_serialized_state_continues_bit_for_bit_in_a_fresh_instance(particle_unz
         reference = original.run(STEPS)
 
         fresh.restore_serialized(blob, t)
-        assert fresh.errors == []
+        assert fresh.refusals == []
         assert fresh.run(STEPS) == reference
     finally:
         original.close()

@@ -262,7 +262,7 @@ def test_ctrl_c_stops_a_native_host_as_the_host_decides(native_host, outside_che
 
 
 def test_native_loader_compiles_without_warnings(compiler, tmp_path):
-    command = [compiler, "-shared", "-fPIC", "-O2", "-Wall", "-Wextra", "-Werror", f"-I{build_fmu.FMI2_HEADERS}"]
+    command = [compiler, "-shared", "-fPIC", "-pthread", "-O2", "-Wall", "-Wextra", "-Werror", f"-I{build_fmu.FMI2_HEADERS}"]
     command += [str(build_fmu.NATIVE_LOADER), "-o", str(tmp_path / "loader.so"), "-ldl"]
     subprocess.run(command, check=True)
 
