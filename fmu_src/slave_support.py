@@ -193,6 +193,7 @@ class SafeSlave(Fmi2Slave):
         self._restore_refused: str | None = None  # why the last fmi2SetFMUstate left the instance as it was
         self._start_time = 0.0
         self._time: float | None = None  # the communication point; None until initialized
+        self._types_by_reference: dict[int, str] | None = None  # value reference -> FMI type
         guard_library_exit(self.resources, type(self).__name__)
 
     # -- model description ---------------------------------------------
@@ -205,6 +206,7 @@ class SafeSlave(Fmi2Slave):
                 raise KeyError(f"unit {unit!r} of {var.name!r} is not in UNIT_DEFINITIONS")
             self._units[var.name] = unit
         self.register_variable(var)
+        self._types_by_reference = None
 
     def to_xml(self, model_options=None) -> Element:
         root = super().to_xml(model_options or {})
@@ -257,40 +259,55 @@ class SafeSlave(Fmi2Slave):
         LOGGER.error(text)
 
     # -- typed access (pythonfmu's raise, which is fmi2Fatal) ------------
+    def _reference_types(self) -> dict[int, str]:
+        """Value reference -> FMI type name, built once (add_variable invalidates it)."""
+        if self._types_by_reference is None:
+            self._types_by_reference = {vr: _fmi_type(var) for vr, var in self.vars.items()}
+        return self._types_by_reference
+
     def _reference_problem(self, call: str, vrs, fmi_type: str) -> str | None:
         """Why ``call`` on ``vrs`` cannot be done (the first bad reference), or None."""
+        types = self._reference_types()
         for vr in vrs:
             var = self.vars.get(vr)
             if var is None:
                 known = ", ".join(f"{v.value_reference} ({v.name})" for v in self.vars.values())
                 return f"{call} refused: unknown value reference {vr}; this FMU's value references are {known}."
-            if _fmi_type(var) != fmi_type:
-                return (f"{call} refused: value reference {vr} is `{var.name}`, a {_fmi_type(var)} variable, "
-                        f"not {fmi_type}; use fmi2{'Set' if call.startswith('fmi2Set') else 'Get'}{_fmi_type(var)}.")
+            if types[vr] != fmi_type:
+                return (f"{call} refused: value reference {vr} is `{var.name}`, a {types[vr]} variable, "
+                        f"not {fmi_type}; use fmi2{'Set' if call.startswith('fmi2Set') else 'Get'}{types[vr]}.")
         return None
 
     def _reject_call(self, problem: str) -> None:
         self._rejected_call = problem
         self.report_error(f"{problem} Nothing was changed; every later step is refused until fmi2Reset.")
 
+    # The checks run in the loop of every get and set (these are called for every
+    # communication step); the messages are built only for a refused call.
     def _set_values(self, call: str, fmi_type: str, vrs, values) -> None:
-        problem = self._reference_problem(call, vrs, fmi_type)
-        if problem is None and fmi_type == "String":
-            missing = [vr for vr, value in zip(vrs, values) if value is None]
-            if missing:
-                problem = f"{call} refused: a NULL string for value reference {missing[0]} (`{self.vars[missing[0]].name}`)."
-        if problem is not None:
-            self._reject_call(problem)
-            return
+        types, variables = self._reference_types(), self.vars
         for vr, value in zip(vrs, values):
-            self.vars[vr].setter(value)
+            if types.get(vr) != fmi_type or (value is None and fmi_type == "String"):
+                break
+        else:
+            for vr, value in zip(vrs, values):
+                variables[vr].setter(value)
+            return
+        problem = self._reference_problem(call, vrs, fmi_type)
+        if problem is None:
+            missing = next(vr for vr, value in zip(vrs, values) if value is None)
+            problem = f"{call} refused: a NULL string for value reference {missing} (`{variables[missing].name}`)."
+        self._reject_call(problem)
 
     def _get_values(self, call: str, fmi_type: str, vrs, convert) -> list:
-        problem = self._reference_problem(call, vrs, fmi_type)
-        if problem is not None:
-            self._reject_call(problem)
-            return [PLACEHOLDERS[fmi_type]] * len(vrs)
-        return [convert(self.vars[vr].getter()) for vr in vrs]
+        types, variables = self._reference_types(), self.vars
+        values = []
+        for vr in vrs:
+            if types.get(vr) != fmi_type:
+                self._reject_call(self._reference_problem(call, vrs, fmi_type))
+                return [PLACEHOLDERS[fmi_type]] * len(vrs)
+            values.append(convert(variables[vr].getter()))
+        return values
 
     def set_real(self, vrs, values):
         self._set_values("fmi2SetReal", "Real", vrs, values)
@@ -417,6 +434,8 @@ class SafeSlave(Fmi2Slave):
 
     def _communication_point_problem(self, current_time: float, step_size: float) -> str | None:
         """Why a step from ``current_time`` cannot start here (not initialized, another point), or None."""
+        if current_time == self._time:
+            return None
         if self._time is None:
             return ("not initialized: call fmi2SetupExperiment, fmi2EnterInitializationMode and "
                     "fmi2ExitInitializationMode before fmi2DoStep (also after fmi2Reset).")

@@ -20,6 +20,7 @@ the scheduler's ``allowed-failures``, then the point is recorded as
 
 from __future__ import annotations
 
+import ctypes
 import multiprocessing
 import os
 import signal
@@ -37,9 +38,28 @@ class WorkerStartupError(RuntimeError):
     """Local worker processes die before they can take a run: nothing was run or stored."""
 
 
-def _worker_main(connection) -> None:
+def _die_with_coordinator(coordinator_pid: int) -> None:
+    """Have the kernel kill this worker when its coordinator dies, however it dies (Linux).
+
+    A coordinator killed with SIGKILL cannot stop its workers; without this a
+    worker was measured still running a point 1.5 s later (and would run on to
+    the point's timeout). Elsewhere this does nothing.
+    """
+    try:
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return
+    PR_SET_PDEATHSIG = 1
+    if prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) != 0:
+        return
+    if os.getppid() != coordinator_pid:  # it died before the request was in place
+        os._exit(1)
+
+
+def _worker_main(connection, coordinator_pid: int) -> None:
     """A local worker: say it is ready, then run what arrives on ``connection`` until told to stop (None)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the coordinator's to handle
+    _die_with_coordinator(coordinator_pid)
     connection.send("ready")
     while True:
         try:
@@ -64,7 +84,7 @@ def _exit_reason(exitcode) -> str:
 class _Worker:
     def __init__(self, context):
         self.connection, child = context.Pipe()
-        self.process = context.Process(target=_worker_main, args=(child,), daemon=True)
+        self.process = context.Process(target=_worker_main, args=(child, os.getpid()), daemon=True)
         self.process.start()
         child.close()
         self.task = None      # (key, point) being run

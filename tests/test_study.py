@@ -314,14 +314,42 @@ def start_cli(*args):
                             stderr=subprocess.PIPE, text=True)
 
 
+def paused(pids):
+    """SIGSTOP ``pids`` (their work holds still until SIGCONT); returns them."""
+    for pid in pids:
+        os.kill(pid, signal.SIGSTOP)
+    return pids
+
+
+def resumed(pids):
+    for pid in pids:
+        try:
+            os.kill(pid, signal.SIGCONT)
+        except ProcessLookupError:  # killed meanwhile (a SIGKILL ends a stopped process too)
+            pass
+
+
+def gone(pid) -> bool:
+    """Whether ``pid`` has exited (a zombie waiting for its parent counts as exited)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(") ")[-1].startswith("Z")
+    except FileNotFoundError:
+        return True
+
+
 @pytest.mark.parametrize("how", ["SIGINT", "SIGKILL"])
 def test_an_interrupted_study_resumes_computing_only_what_is_missing(tmp_path, particle_fmu, how):
     spec = slow_spec(tmp_path, particle_fmu)
     db = tmp_path / "resume.sqlite"
     process = start_cli("study", "run", spec, "--db", db, "--workers", "1", "--no-progress")
-    assert wait_for(lambda: stored_count(db) >= 3)
-    process.send_signal(getattr(signal, how))
-    _, stderr = process.communicate(timeout=60)
+    assert wait_for(lambda: stored_count(db) >= 3 and worker_processes(process.pid))
+    # The worker holds still until the interrupt has landed: the study cannot finish first.
+    workers = paused(worker_processes(process.pid))
+    try:
+        process.send_signal(getattr(signal, how))
+        _, stderr = process.communicate(timeout=60)
+    finally:
+        resumed(workers)
     if how == "SIGINT":
         assert process.returncode == 130 and "resume" in stderr
     first = {r["point_key"]: r["finished_at"] for r in study.results(db)}
@@ -331,6 +359,26 @@ def test_an_interrupted_study_resumes_computing_only_what_is_missing(tmp_path, p
     assert report.computed == 12 - len(first) and len(final) == 12
     assert all(final[k] == t for k, t in first.items())  # finished points were not recomputed
     assert all(r["status"] == "ok" for r in study.results(db))
+
+
+def cpu_seconds(pid) -> float:
+    """User + system CPU time of ``pid`` so far."""
+    fields = Path(f"/proc/{pid}/stat").read_text().split(") ")[-1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def test_a_killed_coordinators_workers_stop_with_it(tmp_path, particle_fmu):
+    """Killed with SIGKILL, the coordinator cannot stop its workers; the kernel must (measured without:
+    the workers ran on for 30 s, to the end of their points)."""
+    spec = slow_spec(tmp_path, particle_fmu, stop_time=1000.0)  # each point far longer than the test
+    process = start_cli("study", "run", spec, "--db", tmp_path / "orphans.sqlite", "--workers", "2", "--no-progress")
+    assert wait_for(lambda: len(worker_processes(process.pid)) == 2)
+    workers = worker_processes(process.pid)
+    # past start-up (about 1 s of CPU here): both are inside a point, not waiting for one
+    assert wait_for(lambda: all(cpu_seconds(pid) > 3.0 for pid in workers))
+    process.kill()
+    process.wait(timeout=60)  # not communicate(): orphaned workers would hold its pipes open
+    assert wait_for(lambda: all(gone(pid) for pid in workers), polls=100)  # 5 s
 
 
 def test_a_killed_worker_is_recorded_as_crashed_and_the_study_goes_on(tmp_path, particle_fmu):
@@ -425,8 +473,13 @@ def test_an_interrupted_dask_study_resumes_computing_only_what_is_missing(dask_c
     process = start_cli("study", "run", spec, "--db", db, "--scheduler", dask_cluster.scheduler_address,
                         "--no-progress")
     assert wait_for(lambda: stored_count(db) >= 2)
-    process.send_signal(signal.SIGINT)
-    _, stderr = process.communicate(timeout=60)
+    # The cluster's workers (this process's spawned children) hold still until the interrupt has landed.
+    workers = paused(worker_processes(os.getpid()))
+    try:
+        process.send_signal(signal.SIGINT)
+        _, stderr = process.communicate(timeout=60)
+    finally:
+        resumed(workers)
     assert process.returncode == 130, stderr
     first = {r["point_key"]: r["finished_at"] for r in study.results(db)}
     assert 2 <= len(first) < 10
