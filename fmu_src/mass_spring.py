@@ -13,6 +13,7 @@ import numpy as np
 from pythonfmu import Fmi2Causality, Fmi2Variability, Integer, Real, String
 
 from integrator import (
+    DEFAULT_MAX_WORK,
     DEFAULT_METHOD,
     METHODS,
     AutoSolver,
@@ -25,7 +26,8 @@ from integrator import (
 from integrator.scenes import load_scene, max_strain, with_spring_stiffness
 
 from .fmu_state import InvalidState, check_proposal, float_list, proposal_fields
-from .slave_support import TOLERANCE_DESCRIPTION, SafeSlave, require_method, require_real, require_tolerance
+from .slave_support import (MAX_WORK_DESCRIPTION, TOLERANCE_DESCRIPTION, SafeSlave, require_max_work, require_method,
+                            require_real, require_tolerance)
 
 P, I, O = Fmi2Causality.parameter, Fmi2Causality.input, Fmi2Causality.output
 FIXED, TUNABLE = Fmi2Variability.fixed, Fmi2Variability.tunable
@@ -67,6 +69,7 @@ class MassSpring(SafeSlave):
         self.kinetic_energy = self.potential_energy = self.max_strain = 0.0
         self.substeps = self.linear_iterations = 0
         self.solver_path = "none"
+        self.max_work = DEFAULT_MAX_WORK
 
         add = self.add_variable
         add(String("scene", causality=P, variability=FIXED,
@@ -99,6 +102,7 @@ class MassSpring(SafeSlave):
                                "compiled_explicit (a whole interval in one compiled call), factorized_once, dense, banded, "
                                "sparse_lu, explicit, at_rest; "
                                "large scenes: cg_definite_jacobian, cg_amg_definite_jacobian (..._then_sparse_lu_... after a CG failure)"))
+        add(Real("max_work", causality=P, variability=TUNABLE, description=MAX_WORK_DESCRIPTION), unit="1")
 
         self._setup = None            # the scene as loaded (fixed at initialization)
         self._state = None
@@ -116,7 +120,7 @@ class MassSpring(SafeSlave):
         method = require_method(self.method)
         tolerance = require_tolerance(self.tolerance, method)
         drag = [require_real(f"f{axis}", getattr(self, f"f{axis}"), what=" (dragging force input, N)") for axis in "xyz"]
-        return k, h, c, method, tolerance, drag
+        return k, h, c, method, tolerance, drag, require_max_work(self.max_work)
 
     def _system(self, k, c):
         """The system for these parameters; the one place its derived data are invalidated."""
@@ -132,7 +136,7 @@ class MassSpring(SafeSlave):
     def initialize(self):
         self._setup = load_scene(self.scene)
         self._system_key = self._cached_system = None
-        k, h, c, method, tolerance, drag = self._checked()
+        k, h, c, method, tolerance, drag, _ = self._checked()
         system = self._system(k, c)
         self._state = system.initial_state(self._setup.positions, self._setup.velocities)
         self._proposal = StepProposal()
@@ -141,10 +145,10 @@ class MassSpring(SafeSlave):
         self._publish(system, self._state)
 
     def advance(self, current_time, step_size):
-        k, h, c, method, tolerance, drag = self._checked()
+        k, h, c, method, tolerance, drag, max_work = self._checked()
         system = self._system(k, c)
         result = advance(system.bind(drag), self._state, make_method(method), step_size, h, solver=self._solver,
-                         tolerance=tolerance, proposal=self._proposal)
+                         tolerance=tolerance, proposal=self._proposal, max_work=max_work)
         self._state, self._proposal = result.state, result.proposal
         self.substeps, self.linear_iterations = result.substeps, result.linear_iterations
         self.solver_path = result.path + ("_definite_jacobian" if system.definite_jacobian else "")

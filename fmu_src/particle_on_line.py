@@ -14,6 +14,7 @@ import numpy as np
 from pythonfmu import Fmi2Causality, Fmi2Variability, Integer, Real, String
 
 from integrator import (
+    DEFAULT_MAX_WORK,
     DEFAULT_METHOD,
     METHODS,
     StepFailure,
@@ -28,7 +29,8 @@ from integrator import (
 )
 
 from .fmu_state import InvalidState, check_proposal, check_value, float_list, proposal_fields
-from .slave_support import TOLERANCE_DESCRIPTION, ParameterError, SafeSlave, require_method, require_real, require_tolerance
+from .slave_support import (MAX_WORK_DESCRIPTION, TOLERANCE_DESCRIPTION, ParameterError, SafeSlave, require_max_work,
+                            require_method, require_real, require_tolerance)
 
 P, I, O = Fmi2Causality.parameter, Fmi2Causality.input, Fmi2Causality.output
 FIXED, TUNABLE = Fmi2Variability.fixed, Fmi2Variability.tunable
@@ -72,6 +74,7 @@ class ParticleOnLine(SafeSlave):
         self.x = self.y = self.vx = self.vy = 0.0
         self.constraint_error = 0.0
         self.substeps = 0
+        self.max_work = DEFAULT_MAX_WORK
 
         add = self.add_variable
         add(Real("k", causality=P, variability=TUNABLE, description="penalty stiffness pulling the particle onto y = 0"), unit="N/m")
@@ -100,6 +103,7 @@ class ParticleOnLine(SafeSlave):
                  description="distance |y| from the line y = 0"), unit="m")
         add(Integer("substeps", causality=O, variability=DISCRETE,
                     description="internal steps taken in the last communication step"))
+        add(Real("max_work", causality=P, variability=TUNABLE, description=MAX_WORK_DESCRIPTION), unit="1")
 
         self._order = 1
         self._state = None
@@ -113,14 +117,15 @@ class ParticleOnLine(SafeSlave):
 
     # -- parameters ----------------------------------------------------
     def _checked_parameters(self):
-        """``(k, h, m, c, scheme, explicit, tolerance)``, re-checked and rebuilt only when a parameter changed."""
-        raw = (self.k, self.h, self.method, self.m, self.c, self.tolerance)
+        """``(k, h, m, c, scheme, explicit, tolerance, max_work)``, re-checked and rebuilt only when a parameter changed."""
+        raw = (self.k, self.h, self.method, self.m, self.c, self.tolerance, self.max_work)
         if raw != self._parameters_seen or self._checked is None:
             k, h, method, m, c = self._read_parameters()
             tolerance = require_tolerance(self.tolerance, method)
+            max_work = require_max_work(self.max_work)
             scheme = make_method(method)
             explicit = scheme.explicit
-            self._checked = (k, h, m, c, scheme, explicit, tolerance)
+            self._checked = (k, h, m, c, scheme, explicit, tolerance, max_work)
             self._parameters_seen = raw
             if self._order == 2 and (self._system_cache is None or self._system_cache[0] != (k, m, c)):
                 self._system_cache = ((k, m, c), MassSpringSystem(particle_on_line_scene(k=k, m=m, c=c)))
@@ -162,7 +167,7 @@ class ParticleOnLine(SafeSlave):
         self._publish(self._state, k, fx, fy)
 
     def advance(self, current_time, step_size):
-        k, h, m, c, scheme, explicit, tolerance = self._checked_parameters()
+        k, h, m, c, scheme, explicit, tolerance, max_work = self._checked_parameters()
         fx, fy = self._read_inputs()
         if explicit:
             self._warn_if_unstable(scheme, k, h, m, c, step_size / substep_count(step_size, h))
@@ -170,7 +175,7 @@ class ParticleOnLine(SafeSlave):
         dynamics = ParticleOnLineFirstOrder(k, fx, fy) if self._order == 1 else self._system_cache[1].bind((fx, fy))
         try:
             result = advance(dynamics, self._state, scheme, step_size, h,
-                             tolerance=tolerance, proposal=self._proposal)
+                             tolerance=tolerance, proposal=self._proposal, max_work=max_work)
         except StepFailure as failure:
             substep = step_size / substep_count(step_size, h)
             raise StepFailure(f"{failure}{self._stability_note(scheme, k, m, c, substep)}") from None

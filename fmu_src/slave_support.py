@@ -165,6 +165,17 @@ def require_tolerance(value, method: str) -> float:
     return tolerance
 
 
+#: The FMU parameter ``max_work``: its description, shared by the models.
+MAX_WORK_DESCRIPTION = ("most work one communication step may take substep by substep, in units of "
+                        "substeps x (unknowns + 30), / 50 on compiled paths; default 1e7, about half a minute here "
+                        "(2-3 us per unit); the closed-form and matrix-power paths are exempt")
+
+
+def require_max_work(value) -> float:
+    return require_real("max_work", value, minimum=0.0, strict=True,
+                        what=" (work units per communication step; see its description)")
+
+
 #: The FMU parameter ``tolerance``: its description, shared by the models.
 TOLERANCE_DESCRIPTION = ("error tolerance per internal step, absolute and relative on every position and velocity "
                          "(0: fixed steps of h; above 0: adaptive steps, h the largest; methods: "

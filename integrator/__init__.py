@@ -14,7 +14,7 @@ All internal imports are relative, so the package also works when the FMU
 build bundles it under another name.
 """
 
-from .advance import AdvanceResult, advance, simulate, substep_count
+from .advance import DEFAULT_MAX_WORK, AdvanceResult, advance, simulate, substep_count
 from .control import ErrorNorm, PIController, StepProposal
 from .errors import IntegratorError, StepFailure
 from .first_order import Decay, ParticleOnLineFirstOrder
@@ -50,7 +50,7 @@ from .methods import (
 )
 
 __all__ = [
-    "AdvanceResult", "advance", "simulate", "substep_count",
+    "AdvanceResult", "DEFAULT_MAX_WORK", "advance", "simulate", "substep_count",
     "ErrorNorm", "PIController", "StepProposal",
     "IntegratorError", "StepFailure",
     "Decay", "ParticleOnLineFirstOrder",

@@ -40,10 +40,18 @@ COMPILED_PATHS = (SolvePath.COMPILED_DENSE, SolvePath.COMPILED_BANDED, SolvePath
 #: How far above a whole number H / h may be and still count as it, in substeps
 #: (far above the division's round-off, ~1e-16 H / h, up to H / h ~ 1e9).
 SUBSTEP_SLACK = 1e-6
-#: Most substeps one interval may take one by one (the closed-form path has no
-#: limit: its cost does not grow with the count). Beyond this a tiny ``h`` would
-#: keep the caller (an FMU inside a co-simulation) busy for minutes or hours.
-MAX_STEPWISE_SUBSTEPS = 10_000_000
+#: The work one interval may take substep by substep unless the caller allows
+#: more (``max_work``); beyond it a tiny ``h`` or a huge interval would keep the
+#: caller (an FMU inside a co-simulation) busy for hours. Work is counted, not
+#: timed, so the same call is refused on every machine: each substep costs
+#: ``unknowns + SUBSTEP_OVERHEAD_UNKNOWNS`` units, divided by
+#: ``COMPILED_WORK_DISCOUNT`` on a compiled path. Measured here, a unit costs 2-3.4 us
+#: (cloth:10 on SuperLU 2.1 ms per substep, chain:10 and chain:100 compiled 5.9 and
+#: 28 us), so the default allows about half a minute. The closed-form and matrix-power
+#: paths are exempt: their cost does not grow with the substep count.
+DEFAULT_MAX_WORK = 1e7
+SUBSTEP_OVERHEAD_UNKNOWNS = 30
+COMPILED_WORK_DISCOUNT = 50
 #: An adaptive step below this fraction of the interval ends the attempt.
 MIN_STEP_FRACTION = 1e-12
 
@@ -87,6 +95,23 @@ class AdvanceResult(NamedTuple):
     proposal: StepProposal = StepProposal()
 
 
+def unknowns(state) -> int:
+    """Positions and velocities (second order) or components (first order) of ``state``."""
+    return int(state.size) if isinstance(state, np.ndarray) else 2 * int(state.x.size)
+
+
+def work_per_substep(state, compiled: bool) -> float:
+    """Work units of one substep on ``state`` (see :data:`DEFAULT_MAX_WORK`)."""
+    units = unknowns(state) + SUBSTEP_OVERHEAD_UNKNOWNS
+    return units / COMPILED_WORK_DISCOUNT if compiled else float(units)
+
+
+def check_max_work(max_work) -> float:
+    if not (isinstance(max_work, (int, float)) and max_work > 0 and not math.isnan(max_work)):
+        raise ValueError(f"`max_work` must be a positive number (work units, see DEFAULT_MAX_WORK), got {max_work!r}.")
+    return float(max_work)
+
+
 def is_finite_state(state) -> bool:
     if isinstance(state, np.ndarray):
         return bool(np.all(np.isfinite(state)))
@@ -94,7 +119,8 @@ def is_finite_state(state) -> bool:
 
 
 def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwise: bool = False,
-            tolerance: float = 0.0, proposal: StepProposal | None = None, compiled: bool | None = None) -> AdvanceResult:
+            tolerance: float = 0.0, proposal: StepProposal | None = None, compiled: bool | None = None,
+            max_work: float = DEFAULT_MAX_WORK) -> AdvanceResult:
     """Advance ``state`` of ``dynamics`` over ``H`` with substeps of at most ``h``.
 
     Parameters
@@ -116,18 +142,23 @@ def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwis
     compiled : bool or None
         ``False``: step in Python (the numpy reference of the kernels);
         ``None``: the compiled interval where the planner has one.
+    max_work : float
+        The most work (:data:`DEFAULT_MAX_WORK`) the interval may take substep
+        by substep; a larger need is refused before any substep is taken.
 
     Raises
     ------
     StepFailure
         If a substep fails (linear or Newton solve) or produces a non-finite
-        state. ``state`` itself is untouched, so the caller keeps the last good
-        state.
+        state, or the interval needs more than ``max_work``. ``state`` itself is
+        untouched, so the caller keeps the last good state.
     """
+    max_work = check_max_work(max_work)
     if tolerance != 0.0:
         if not (math.isfinite(tolerance) and tolerance > 0):
             raise ValueError(f"the `tolerance` must be non-negative and finite (0 for fixed steps), got {tolerance!r}.")
-        return advance_adaptive(dynamics, state, method, H, h, tolerance, proposal, solver, compiled=compiled)
+        return advance_adaptive(dynamics, state, method, H, h, tolerance, proposal, solver, compiled=compiled,
+                                max_work=max_work)
     n = substep_count(H, h)
     dt = H / n
     path = plan(dynamics, state, method, step=dt, substeps=n, stepwise=stepwise, solver=solver, compiled=compiled)
@@ -140,10 +171,12 @@ def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwis
         if jumped is False:
             raise StepFailure(f"{method.name} produced a non-finite state within {n} substeps of {dt:g} s")
         return AdvanceResult(jumped, n, 0, 0, path.value)
-    if n > MAX_STEPWISE_SUBSTEPS:
+    work = n * work_per_substep(state, path in COMPILED_PATHS)
+    if work > max_work:
         raise StepFailure(
-            f"the interval {H:g} s with the step h = {h:g} s needs {n} substeps, more than the "
-            f"{MAX_STEPWISE_SUBSTEPS} this scene may take one by one; raise `h` or shorten the interval"
+            f"the interval {H:g} s with the step h = {h:g} s needs {n} substeps of {unknowns(state)} unknowns on "
+            f"the {path.value} path, work {work:.3g}, more than `max_work` = {max_work:.3g} (about 2-3 us per unit); "
+            "raise `h`, shorten the communication step, or raise `max_work`"
         )
     if path in COMPILED_PATHS:
         try:
@@ -182,7 +215,8 @@ def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwis
 
 
 def advance_adaptive(dynamics, state, method, H: float, h_max: float, tolerance: float,
-                     proposal: StepProposal | None = None, solver=None, *, compiled: bool | None = None) -> AdvanceResult:
+                     proposal: StepProposal | None = None, solver=None, *, compiled: bool | None = None,
+                     max_work: float = DEFAULT_MAX_WORK) -> AdvanceResult:
     """Advance over ``H`` with steps of at most ``h_max`` (0: ``H``) chosen by the method's controller.
 
     Each step's embedded estimate is measured by :class:`~integrator.control.ErrorNorm`
@@ -201,7 +235,8 @@ def advance_adaptive(dynamics, state, method, H: float, h_max: float, tolerance:
     ------
     StepFailure
         When the method has no error estimate, when the step falls below
-        ``1e-12 H``, or after :data:`MAX_STEPWISE_SUBSTEPS` trials.
+        ``1e-12 H``, or after more trials than ``max_work`` allows (each trial
+        costs one substep's work, :func:`work_per_substep`).
     """
     if not method.adaptive:
         raise StepFailure(f"method {method.name!r} has no error estimate, so it cannot step adaptively "
@@ -213,13 +248,16 @@ def advance_adaptive(dynamics, state, method, H: float, h_max: float, tolerance:
     dt = min(previous.step, h_max) if previous.step > 0 else initial_step(dynamics, state, h_max)
     kernel = compiled_path(dynamics, method, solver, compiled)
     if kernel is not None:
+        max_trials = max(1, int(max_work / work_per_substep(state, compiled=True)))
         try:
             new_state, accepted, rejected, next_proposal, iterations = advance_compiled_adaptive(
                 dynamics, state, method, H, h_max, tolerance, dt, previous, kernel,
-                min_step_fraction=MIN_STEP_FRACTION, max_trials=MAX_STEPWISE_SUBSTEPS, solver=solver)
+                min_step_fraction=MIN_STEP_FRACTION, max_trials=max_trials, solver=solver)
             return AdvanceResult(new_state, accepted, iterations, 0, kernel.value, rejected, next_proposal)
         except CompiledSolveFailure:
-            return advance_adaptive(dynamics, state, method, H, h_max, tolerance, proposal, solver, compiled=False)
+            return advance_adaptive(dynamics, state, method, H, h_max, tolerance, proposal, solver, compiled=False,
+                                    max_work=max_work)
+    max_trials = max(1, int(max_work / work_per_substep(state, compiled=False)))
     elapsed = 0.0
     accepted = rejected = linear_iterations = 0
     after_rejection = False
@@ -258,9 +296,11 @@ def advance_adaptive(dynamics, state, method, H: float, h_max: float, tolerance:
                     f"adaptive {method.name}: the step fell to {dt:g} s after {accepted} accepted and {rejected} "
                     f"rejected steps, {elapsed:g} s into the interval of {H:g} s; the tolerance {tolerance:g} cannot be met",
                     linear_iterations=linear_iterations)
-        if accepted + rejected > MAX_STEPWISE_SUBSTEPS:
-            raise StepFailure(f"adaptive {method.name}: more than {MAX_STEPWISE_SUBSTEPS} steps in one interval of "
-                              f"{H:g} s at tolerance {tolerance:g}; loosen the tolerance", linear_iterations=linear_iterations)
+        if accepted + rejected > max_trials:
+            raise StepFailure(f"adaptive {method.name}: more than {max_trials} steps in one interval of {H:g} s at "
+                              f"tolerance {tolerance:g} (the work `max_work` = {max_work:.3g} allows); loosen the "
+                              "tolerance, shorten the communication step, or raise `max_work`",
+                              linear_iterations=linear_iterations)
     return AdvanceResult(current, accepted, linear_iterations, 0, path, rejected, previous)
 
 

@@ -193,6 +193,7 @@ def advance_compiled_adaptive(dynamics, state, method, H: float, h_max: float, t
             f"{rejected} rejected steps in the interval of {H:g} s; the tolerance {tolerance:g} cannot be met")
     if status == 4:
         raise StepFailure(f"adaptive {method.name}: more than {max_trials} steps in one interval of {H:g} s at "
-                          f"tolerance {tolerance:g}; loosen the tolerance")
+                          f"tolerance {tolerance:g} (what `max_work` allows); loosen the tolerance, shorten the "
+                          "communication step, or raise `max_work`")
     ndof = state.x.shape[0]
     return SecondOrderState(y[:ndof], y[ndof:]), accepted, rejected, next_proposal, iterations

@@ -25,7 +25,7 @@ def test_interface_names(fmu_dir):
     variables = {v.name: v.causality for v in read_model_description(str(fmu_dir / "MassSpring.fmu")).modelVariables}
     assert [n for n, c in variables.items() if c == "output"] == OUTPUTS
     assert [n for n, c in variables.items() if c == "input"] == ["fx", "fy", "fz"]
-    assert [n for n, c in variables.items() if c == "parameter"] == ["scene", "k", "h", "method", "tolerance", "c"]
+    assert [n for n, c in variables.items() if c == "parameter"] == ["scene", "k", "h", "method", "tolerance", "c", "max_work"]
 
 
 @pytest.mark.parametrize("scene, h, path", [
@@ -207,3 +207,29 @@ def test_fmu_chain_equals_the_library_for_the_stiff_methods(mass_spring_unzipped
         fmu.close()
     np.testing.assert_allclose(zs, library_chain_states(12, sizes, h=2e-3, drag=(0.3, 0.0, -1.0), method=method,
                                                         tolerance=tolerance), rtol=1e-13)
+
+
+# -- the work limit (deterministic: counted, not timed) ------------------------------------------
+def test_a_step_needing_more_work_than_max_work_is_refused_with_the_numbers(mass_spring_unzipped):
+    """chain:10 with h = 1e-3 s over one step of 1e4 s: 1e7 substeps (measured here about a minute
+    compiled, two hours on the numpy path); refused before any substep, naming the counts."""
+    fmu = Driven(mass_spring_unzipped, start_values={"scene": "chain:10", "h": 1e-3, "fx": 1.0})
+    try:
+        before = fmu.get("x")
+        assert not fmu.step(1e4)
+        message = fmu.refusals[-1]
+        assert all(text in message for text in ["10000000 substeps", "60 unknowns", "`max_work` = 1e+07"]), message
+        assert fmu.get("x") == before
+    finally:
+        fmu.close()
+
+
+def test_raising_max_work_lets_the_refused_step_run(mass_spring_unzipped):
+    """1000 compiled substeps of chain:10 are 1000 x (60 + 30) / 50 = 1800 work units."""
+    fmu = Driven(mass_spring_unzipped, start_values={"scene": "chain:10", "h": 1e-3, "max_work": 1799.0})
+    try:
+        assert not fmu.step(1.0)
+        fmu.set("max_work", 1800.0)
+        assert fmu.step(1.0), fmu.refusals
+    finally:
+        fmu.close()

@@ -39,6 +39,7 @@ INTERFACE = {
     "vy": ("output", "continuous", "Real"),
     "constraint_error": ("output", "continuous", "Real"),
     "substeps": ("output", "discrete", "Integer"),
+    "max_work": ("parameter", "tunable", "Real"),
 }
 
 
@@ -294,6 +295,7 @@ MID_RUN_REFUSALS = [
     ("method", "Implicit_Euler", ["`method`", "'Implicit_Euler'", "valid methods"]),
     ("tolerance", -1e-3, ["`tolerance`", "-0.001"]),
     ("tolerance", math.nan, ["`tolerance`", "nan"]),
+    ("max_work", 0.0, ["`max_work`", "0.0"]),
     ("fx", math.inf, ["`fx`", "inf"]),
     ("fy", math.nan, ["`fy`", "nan"]),
 ]
@@ -366,5 +368,15 @@ def test_tolerance_with_a_method_without_error_estimate_is_refused_naming_both(p
         assert fmu.get("y") == y
         fmu.set("tolerance", 0.0)  # back to fixed steps: the instance goes on
         assert fmu.step(0.1)
+    finally:
+        fmu.close()
+
+
+def test_the_closed_form_path_is_exempt_from_the_work_limit(particle_unzipped):
+    """10^9 substeps of 1e-9 s cost one closed-form evaluation, however small `max_work` is."""
+    fmu = Driven(particle_unzipped, start_values={"k": 10.0, "y0": 1.0, "h": 1e-9, "max_work": 1.0})
+    try:
+        assert fmu.step(1.0), fmu.refusals
+        assert fmu.get("substeps") == 10**9
     finally:
         fmu.close()
