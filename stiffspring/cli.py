@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sqlite3
 import sys
 
 from .executors import WorkerStartupError
@@ -71,6 +72,9 @@ def main(argv=None) -> int:
         return 0
     except (SpecError, StudyMismatch, WorkerStartupError, FileNotFoundError, ValueError) as error:
         print(f"stiffspring: error: {error}", file=sys.stderr)
+        return 2
+    except sqlite3.DatabaseError as error:  # damage found past the header check
+        print(f"stiffspring: error: the study database {args.db}: {error}", file=sys.stderr)
         return 2
 
 

@@ -93,6 +93,8 @@ class HostedFMU:
 
     def set(self, name, value):
         variable = self.variables[name]
+        if variable.type == "Integer" and isinstance(value, float) and value.is_integer():
+            value = int(value)  # a study spec may write an Integer as 2.0
         setter = {"Real": self.fmu.setReal, "Integer": self.fmu.setInteger, "String": self.fmu.setString,
                   "Boolean": self.fmu.setBoolean}[variable.type]
         setter([variable.valueReference], [value])

@@ -355,11 +355,34 @@ def check_against_fmu(spec: StudySpec) -> None:
             raise SpecError(f"`{where}`: {name!r} is a {variable.causality} of {description.modelName}, "
                             f"not a {' or '.join(causalities)}")
 
-    for name in spec.start_values:
+    def typed(where, name, value):
+        """``value`` must fit the variable's FMI type (checked before anything runs)."""
+        fmi_type = variables[name].type
+        if fmi_type == "Real":
+            fits = isinstance(value, (int, float)) and not isinstance(value, bool)
+        elif fmi_type == "Integer":
+            fits = (isinstance(value, int) and not isinstance(value, bool)) or (
+                isinstance(value, float) and value.is_integer())
+        elif fmi_type == "Boolean":
+            fits = isinstance(value, bool)
+        else:
+            fits = isinstance(value, str)
+        if not fits:
+            raise SpecError(f"`{where}` = {value!r}: {name!r} is a {fmi_type} variable of {description.modelName}"
+                            + (" (an integral number)" if fmi_type == "Integer" else ""))
+
+    for name, value in spec.start_values.items():
         need(f"start_values.{name}", name, ("parameter", "input"))
+        typed(f"start_values.{name}", name, value)
     for name in spec.swept:
         need(f"sweep: {name}", name, ("parameter", "input"))
+    for point in spec.points:
+        for name, value in point.items():
+            typed(f"sweep: {name}", name, value)
     for signal in spec.inputs:
         need(f"input.{signal.name}", signal.name, ("input",))
+        if variables[signal.name].type != "Real":
+            raise SpecError(f"`input.{signal.name}`: {signal.name!r} is a {variables[signal.name].type} input; "
+                            "input signals drive Real inputs")
     for output in spec.summary:
         need(f"summary.{output}", output, ("output",))

@@ -27,18 +27,42 @@ CREATE TABLE IF NOT EXISTS results (
 """
 
 
+#: The tables a study database has, and only these.
+STUDY_TABLES = {"meta", "results"}
+
+
 class StudyMismatch(ValueError):
     """The database was made by a different spec."""
 
 
+class NotAStudyDatabase(ValueError):
+    """The file is not a stiffspring study database (corrupt, or another program's); it is left untouched."""
+
+
 class ResultStore:
+    """A study database; ``create``: make the schema in a new or empty file (never in any other)."""
+
     def __init__(self, path, *, create: bool = True):
         self.path = Path(path)
         if not create and not self.path.is_file():
             raise FileNotFoundError(f"no study database at {self.path}")
+        if not create and self.path.stat().st_size == 0:
+            raise NotAStudyDatabase(f"{self.path} is empty, not a study database")
         self.connection = sqlite3.connect(str(self.path), timeout=30.0)
-        with self.connection:
-            self.connection.executescript(SCHEMA)
+        try:
+            tables = {name for (name,) in self.connection.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            if not tables and create:
+                with self.connection:
+                    self.connection.executescript(SCHEMA)
+            elif tables != STUDY_TABLES:
+                raise NotAStudyDatabase(f"{self.path} is not a stiffspring study database (its tables: "
+                                        f"{', '.join(sorted(tables)) or 'none'}); it was not changed")
+        except sqlite3.DatabaseError as error:
+            self.connection.close()
+            raise NotAStudyDatabase(f"{self.path} is not a readable SQLite database ({error}); it was not changed") from None
+        except NotAStudyDatabase:
+            self.connection.close()
+            raise
 
     def close(self):
         self.connection.close()

@@ -431,6 +431,80 @@ def test_cli_errors_are_one_clear_line(tmp_path):
     assert "Traceback" not in completed.stderr
 
 
+TYPED_LAYOUT = """
+fmu = "{fmu}"
+stop_time = 0.1
+step = 0.01
+{table}
+[summary]
+y = ["final"]
+"""
+A_SWEEP = "[sweep.grid]\nk = [100.0]"
+
+WRONG_TYPES = {  # a value the FMU variable's type cannot take -> what the refusal names
+    "h = 'small'": ("[start_values]\nh = \"small\"\n" + A_SWEEP, ["`start_values.h`", "'small'", "Real"]),
+    "order = 1.5": ("[start_values]\norder = 1.5\n" + A_SWEEP, ["`start_values.order`", "1.5", "Integer"]),
+    "method = 3": ("[start_values]\nmethod = 3\n" + A_SWEEP, ["`start_values.method`", "3", "String"]),
+    "swept k = true": ("[sweep.grid]\nk = [1.0, true]", ["`sweep: k`", "True", "Real"]),
+    "swept method = 1": ("[sweep.list]\nmethod = [1, 2]", ["`sweep: method`", "1", "String"]),
+}
+
+
+@pytest.mark.parametrize("case", WRONG_TYPES)
+def test_a_value_of_the_wrong_type_is_refused_before_anything_runs(tmp_path, particle_fmu, case):
+    table, expected = WRONG_TYPES[case]
+    spec = write_spec(tmp_path, TYPED_LAYOUT, fmu=particle_fmu, table=table)
+    db = tmp_path / "typed.sqlite"
+    completed = cli("study", "run", spec, "--db", db, "--no-progress")
+    assert completed.returncode == 2 and "Traceback" not in completed.stderr
+    assert all(text in completed.stderr for text in expected), completed.stderr
+    assert stored_count(db) == 0
+
+
+def test_an_integral_float_is_an_integer(tmp_path, particle_fmu):
+    spec = write_spec(tmp_path, TYPED_LAYOUT, fmu=particle_fmu, table="[start_values]\norder = 2.0\n" + A_SWEEP)
+    db = tmp_path / "integral.sqlite"
+    assert study.run_study(spec, db, workers=1, progress=False).computed == 1
+    assert [r["status"] for r in study.results(db)] == ["ok"], study.results(db)
+
+
+NOT_STUDY_DATABASES = {
+    "truncated": lambda path: path.write_bytes(b"SQLite format 3\x00" + b"\x00" * 40),
+    "random bytes": lambda path: path.write_bytes(bytes(range(256)) * 16),
+    "another program's": lambda path: sqlite3.connect(str(path)).executescript("CREATE TABLE songs (title TEXT);"),
+}
+
+
+@pytest.mark.parametrize("command", ["run", "status"])
+@pytest.mark.parametrize("kind", NOT_STUDY_DATABASES)
+def test_a_file_that_is_not_a_study_database_is_refused_in_one_line_and_left_unchanged(tmp_path, issue_spec, kind,
+                                                                                     command):
+    db = tmp_path / "other.sqlite"
+    NOT_STUDY_DATABASES[kind](db)
+    before = db.read_bytes()
+    args = ("study", "run", issue_spec, "--db", db, "--no-progress") if command == "run" else ("study", "status",
+                                                                                              "--db", db)
+    completed = cli(*args)
+    assert completed.returncode == 2 and "Traceback" not in completed.stderr
+    assert completed.stderr.startswith("stiffspring: error: ") and str(db) in completed.stderr
+    assert len(completed.stderr.strip().splitlines()) == 1
+    assert db.read_bytes() == before
+
+
+def test_status_of_an_empty_file_is_refused_and_writes_nothing(tmp_path):
+    db = tmp_path / "empty.sqlite"
+    db.touch()
+    completed = cli("study", "status", "--db", db)
+    assert completed.returncode == 2 and "empty" in completed.stderr
+    assert db.stat().st_size == 0
+
+
+def test_a_study_runs_into_a_new_empty_file(tmp_path, issue_spec):
+    db = tmp_path / "touched.sqlite"
+    db.touch()
+    assert study.run_study(issue_spec, db, workers=1, progress=False).computed == 6
+
+
 # -- Dask ------------------------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
