@@ -23,7 +23,8 @@ from integrator import (
     advance,
     make_method,
 )
-from integrator.scenes import load_scene, max_strain, with_spring_stiffness
+from integrator.scenes import (DEFAULT_MAX_MEMORY_BYTES, MAX_CHAIN, MAX_CLOTH, load_scene, max_strain,
+                               with_spring_stiffness)
 
 from .fmu_state import InvalidState, check_proposal, float_list, proposal_fields
 from .slave_support import (MAX_WORK_DESCRIPTION, TOLERANCE_DESCRIPTION, SafeSlave, require_max_work, require_method,
@@ -70,6 +71,7 @@ class MassSpring(SafeSlave):
         self.substeps = self.linear_iterations = 0
         self.solver_path = "none"
         self.max_work = DEFAULT_MAX_WORK
+        self.max_memory = DEFAULT_MAX_MEMORY_BYTES / 2**20
 
         add = self.add_variable
         add(String("scene", causality=P, variability=FIXED,
@@ -103,6 +105,9 @@ class MassSpring(SafeSlave):
                                "sparse_lu, explicit, at_rest; "
                                "large scenes: cg_definite_jacobian, cg_amg_definite_jacobian (..._then_sparse_lu_... after a CG failure)"))
         add(Real("max_work", causality=P, variability=TUNABLE, description=MAX_WORK_DESCRIPTION), unit="1")
+        add(Real("max_memory", causality=P, variability=FIXED,
+                 description="largest memory the scene may need, MB, estimated from its particles and springs before "
+                             f"it is built (default 2048: up to chain:{MAX_CHAIN}, cloth:{MAX_CLOTH})"), unit="1")
 
         self._setup = None            # the scene as loaded (fixed at initialization)
         self._state = None
@@ -134,7 +139,8 @@ class MassSpring(SafeSlave):
 
     # -- lifecycle -----------------------------------------------------
     def initialize(self):
-        self._setup = load_scene(self.scene)
+        max_memory = require_real("max_memory", self.max_memory, minimum=0.0, strict=True, what=" (MB)")
+        self._setup = load_scene(self.scene, max_memory=max_memory * 2**20)
         self._system_key = self._cached_system = None
         k, h, c, method, tolerance, drag, _ = self._checked()
         system = self._system(k, c)

@@ -45,13 +45,17 @@ SUBSTEP_SLACK = 1e-6
 #: caller (an FMU inside a co-simulation) busy for hours. Work is counted, not
 #: timed, so the same call is refused on every machine: each substep costs
 #: ``unknowns + SUBSTEP_OVERHEAD_UNKNOWNS`` units, divided by
-#: ``COMPILED_WORK_DISCOUNT`` on a compiled path. Measured here, a unit costs 2-3.4 us
-#: (cloth:10 on SuperLU 2.1 ms per substep, chain:10 and chain:100 compiled 5.9 and
-#: 28 us), so the default allows about half a minute. The closed-form and matrix-power
-#: paths are exempt: their cost does not grow with the substep count.
+#: ``COMPILED_WORK_DISCOUNT`` on a compiled path and times ``ITERATIVE_WORK_FACTOR``
+#: on the numpy CG paths. Measured here, a unit costs 2-3.4 us (cloth:10 on SuperLU
+#: 2.1 ms per substep, chain:10 and chain:100 compiled 5.9 and 28 us; cloth:100 and
+#: cloth:200 on CG with AMG 2.8 and 2.0 us per weighted unit), so the default allows
+#: about half a minute. The closed-form and matrix-power paths are exempt: their
+#: cost does not grow with the substep count.
 DEFAULT_MAX_WORK = 1e7
 SUBSTEP_OVERHEAD_UNKNOWNS = 30
 COMPILED_WORK_DISCOUNT = 50
+ITERATIVE_WORK_FACTOR = 5
+ITERATIVE_PATHS = (SolvePath.CG, SolvePath.CG_AMG, SolvePath.CG_THEN_SPARSE_LU, SolvePath.CG_AMG_THEN_SPARSE_LU)
 #: An adaptive step below this fraction of the interval ends the attempt.
 MIN_STEP_FRACTION = 1e-12
 
@@ -71,6 +75,9 @@ def substep_count(H: float, h: float) -> int:
     if h == 0 or h >= H:
         return 1
     ratio = H / h
+    if not math.isfinite(ratio):
+        raise StepFailure(f"the interval {H!r} s with the step h = {h!r} s needs more substeps than can be counted "
+                          "(H / h overflows); raise `h`")
     slack = max(SUBSTEP_SLACK, 4e-16 * ratio)  # the division's round-off for huge ratios
     return max(1, math.ceil(ratio - slack))
 
@@ -100,10 +107,12 @@ def unknowns(state) -> int:
     return int(state.size) if isinstance(state, np.ndarray) else 2 * int(state.x.size)
 
 
-def work_per_substep(state, compiled: bool) -> float:
+def work_per_substep(state, compiled: bool, iterative: bool = False) -> float:
     """Work units of one substep on ``state`` (see :data:`DEFAULT_MAX_WORK`)."""
     units = unknowns(state) + SUBSTEP_OVERHEAD_UNKNOWNS
-    return units / COMPILED_WORK_DISCOUNT if compiled else float(units)
+    if compiled:
+        return units / COMPILED_WORK_DISCOUNT
+    return float(units * ITERATIVE_WORK_FACTOR if iterative else units)
 
 
 def check_max_work(max_work) -> float:
@@ -171,7 +180,7 @@ def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwis
         if jumped is False:
             raise StepFailure(f"{method.name} produced a non-finite state within {n} substeps of {dt:g} s")
         return AdvanceResult(jumped, n, 0, 0, path.value)
-    work = n * work_per_substep(state, path in COMPILED_PATHS)
+    work = n * work_per_substep(state, path in COMPILED_PATHS, path in ITERATIVE_PATHS)
     if work > max_work:
         raise StepFailure(
             f"the interval {H:g} s with the step h = {h:g} s needs {n} substeps of {unknowns(state)} unknowns on "

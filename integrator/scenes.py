@@ -35,8 +35,64 @@ from .mass_spring import PenaltyLines, Scene, Springs
 DEFAULT_STIFFNESS = 1000.0
 #: Gravity of the built-in chain and cloth, m/s^2.
 GRAVITY = (0.0, 0.0, -9.81)
-#: Largest built-in chain / cloth (a cloth:W has W^2 particles).
-MAX_CHAIN, MAX_CLOTH = 1_000_000, 1000
+#: A scene's memory need is estimated from its size before anything of it is
+#: built: a base plus so much per particle and per spring. Measured here as the
+#: peak-RSS growth of building MassSpring and taking one step (chain:10^4 ... 568 628:
+#: 140-2150 MB, 3.3-3.8 kB per particle-and-spring, growing with size; cloth:50 ...
+#: 300: 142-1729 MB, about 0.3 kB per particle and 3 kB per spring, the CG matrix
+#: and its AMG hierarchy included); the constants bound every measurement from above.
+MEMORY_BASE_BYTES = 150 * 2**20
+MEMORY_PER_PARTICLE_BYTES = 512
+MEMORY_PER_SPRING_BYTES = 3584
+#: The default limit of that estimate (the MassSpring parameter ``max_memory``
+#: raises it), well under this machine's 24 GB.
+DEFAULT_MAX_MEMORY_BYTES = 2 * 2**30
+
+
+def estimated_memory(particles: int, springs: int) -> int:
+    """Bytes a scene of ``particles`` and ``springs`` needs (see MEMORY_BASE_BYTES)."""
+    return MEMORY_BASE_BYTES + MEMORY_PER_PARTICLE_BYTES * particles + MEMORY_PER_SPRING_BYTES * springs
+
+
+def check_memory(scene: str, particles: int, springs: int, max_memory: float) -> None:
+    """SceneError naming ``scene``, the estimate and the limit when the scene would need more."""
+    need = estimated_memory(particles, springs)
+    if need > max_memory:
+        raise SceneError(f"`scene` = {scene!r} ({particles} particles, {springs} springs) would need about "
+                         f"{need / 2**20:.0f} MB, more than the limit of {max_memory / 2**20:.0f} MB; use a smaller "
+                         "scene or raise `max_memory`")
+
+
+def cloth_springs(width: int) -> int:
+    """Springs of cloth:W: structural, shear and bend."""
+    return 2 * width * (width - 1) + 2 * (width - 1) ** 2 + 2 * width * max(width - 2, 0)
+
+
+def _largest(fits) -> int:
+    """The largest n >= 2 with fits(n) (fits is monotone), by bisection."""
+    low, high = 2, 2
+    while fits(high):
+        low, high = high, 2 * high
+    while high - low > 1:
+        middle = (low + high) // 2
+        low, high = (middle, high) if fits(middle) else (low, middle)
+    return low
+
+
+#: Largest built-in chain / cloth under the default memory limit (a cloth:W has W^2 particles).
+MAX_CHAIN = _largest(lambda n: estimated_memory(n, n - 1) <= DEFAULT_MAX_MEMORY_BYTES)
+MAX_CLOTH = _largest(lambda w: estimated_memory(w * w, cloth_springs(w)) <= DEFAULT_MAX_MEMORY_BYTES)
+
+
+#: A scene file larger than this is refused before it is read (a cloth:300 file
+#: of 90 000 particles and 180 000 springs is about 9 MB).
+MAX_SCENE_FILE_BYTES = 64 * 2**20
+#: The fields of each object of the format.
+SCENE_FIELDS = {
+    "scene": ("particles", "springs", "gravity", "handle"),
+    "particles": ("position", "velocity", "mass", "pinned"),
+    "springs": ("pairs", "stiffness", "rest_length", "damping"),
+}
 
 
 class SceneError(ValueError):
@@ -69,8 +125,8 @@ def chain(n: int, *, stiffness: float = DEFAULT_STIFFNESS, spacing: float = 0.1,
     ``rest_length`` defaults to the spacing; 0 makes every spring linear in the
     positions (with ``linear_damping``, a linear time-invariant scene).
     """
-    if not 2 <= n <= MAX_CHAIN:
-        raise SceneError(f"chain:N needs 2 <= N <= {MAX_CHAIN}, got N = {n}")
+    if n < 2:
+        raise SceneError(f"chain:N needs N >= 2, got N = {n}")
     positions = np.zeros((n, 3))
     positions[:, 2] = -spacing * np.arange(n)
     pairs = np.stack([np.arange(n - 1), np.arange(1, n)], axis=1)
@@ -91,8 +147,8 @@ def cloth(width: int, *, stiffness: float = DEFAULT_STIFFNESS, size: float = 1.0
     dragging force acts on a free corner. Shear springs get the structural
     stiffness, bend springs (two apart) a tenth of it.
     """
-    if not 2 <= width <= MAX_CLOTH:
-        raise SceneError(f"cloth:W needs 2 <= W <= {MAX_CLOTH}, got W = {width}")
+    if width < 2:
+        raise SceneError(f"cloth:W needs W >= 2, got W = {width}")
     spacing = size / (width - 1)
     index = np.arange(width * width).reshape(width, width)  # index[row, column]
     rows, columns = np.divmod(np.arange(width * width), width)
@@ -118,29 +174,59 @@ def cloth(width: int, *, stiffness: float = DEFAULT_STIFFNESS, size: float = 1.0
 
 def _count(spec: str, prefix: str) -> int:
     text = spec[len(prefix):]
-    if not text.isdigit():
+    if not (text.isascii() and text.isdigit()):  # not '²': a digit to isdigit(), not to int()
         raise SceneError(f"scene {spec!r}: the count after {prefix!r} must be a positive integer")
     return int(text)
 
 
-def load_scene(spec: str) -> SceneSetup:
-    """A built-in scene by name, or a scene from a JSON file (see the module docstring)."""
+def load_scene(spec: str, *, max_memory: float = DEFAULT_MAX_MEMORY_BYTES) -> SceneSetup:
+    """A built-in scene by name, or a scene from a JSON file (see the module docstring).
+
+    A scene whose estimated memory need (:func:`estimated_memory`) exceeds
+    ``max_memory`` bytes is refused before it is built.
+    """
     if not isinstance(spec, str) or not spec:
         raise SceneError(f"`scene` must be a built-in name (particle_on_line, chain:N, cloth:W) or a file path, got {spec!r}")
     if spec == "particle_on_line":
         return particle_on_line()
     if spec.startswith("chain:"):
-        return chain(_count(spec, "chain:"))
+        n = _count(spec, "chain:")
+        check_memory(spec, n, max(n - 1, 0), max_memory)
+        return chain(n)
     if spec.startswith("cloth:"):
-        return cloth(_count(spec, "cloth:"))
+        width = _count(spec, "cloth:")
+        check_memory(spec, width * width, cloth_springs(width), max_memory)
+        return cloth(width)
     path = Path(spec)
     if not path.is_file():
         raise SceneError(f"scene {spec!r} is neither a built-in scene (particle_on_line, chain:N, cloth:W) nor a file")
+    size = path.stat().st_size
+    if size > MAX_SCENE_FILE_BYTES:
+        raise SceneError(f"scene file {spec!r} has {size} bytes, more than the {MAX_SCENE_FILE_BYTES} a scene file may have")
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        data = json.loads(path.read_text(encoding="utf-8"), parse_constant=_no_constant)
     except (OSError, UnicodeDecodeError, ValueError) as error:
         raise SceneError(f"scene file {spec!r} is not readable JSON: {error}") from None
-    return scene_from_dict(data, name=str(path))
+    except RecursionError:  # the parser recurses once per level; the format needs 4
+        raise SceneError(f"scene file {spec!r} nests lists or objects too deeply (the format needs 4 levels)") from None
+    return scene_from_dict(data, name=str(path), max_memory=max_memory)
+
+
+def _no_constant(name: str):
+    raise ValueError(f"{name} is not a number of the scene format")
+
+
+def _check_fields(data, where: str) -> dict:
+    """``data`` as an object of the format's ``where`` with only its fields; SceneError naming a stray one."""
+    if not isinstance(data, dict):
+        raise SceneError(f"`{where}` must be an object, got {type(data).__name__}")
+    valid = SCENE_FIELDS[where]
+    unknown = sorted(set(data) - set(valid))
+    if unknown:
+        prefix = "" if where == "scene" else f"{where}."
+        raise SceneError(f"unknown scene field(s) {', '.join(f'`{prefix}{name}`' for name in unknown)}; "
+                         f"valid{' in `' + where + '`' if prefix else ''}: {', '.join(valid)}")
+    return data
 
 
 def _field(data: dict, key: str, where: str, *, required: bool = True, default=None):
@@ -153,12 +239,36 @@ def _field(data: dict, key: str, where: str, *, required: bool = True, default=N
     return data[key]
 
 
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _plain_numbers(value, shape, field: str):
+    """``value`` checked to be a number (filling ``shape``) or nested lists of numbers of exactly ``shape``."""
+    if _is_number(value):
+        return value
+    if len(shape) == 0 or not isinstance(value, list) or len(value) != shape[0]:
+        raise SceneError(f"`{field}` must have shape {list(shape)} (or be one number), got {value!r:.80}")
+    stack = [(value, 0)]
+    while stack:  # iterative: the depth is bounded by shape, not by the file
+        item, level = stack.pop()
+        if level == len(shape):
+            if not _is_number(item):
+                raise SceneError(f"`{field}` must contain numbers, got {item!r:.80}")
+        elif not isinstance(item, list) or len(item) != shape[level]:
+            raise SceneError(f"`{field}` must have shape {list(shape)}, got {item!r:.80} at depth {level}")
+        else:
+            stack.extend((element, level + 1) for element in item)
+    return value
+
+
 def _numbers(value, shape, field: str) -> np.ndarray:
     """``value`` as a float array of ``shape``; a scalar fills it."""
+    _plain_numbers(value, shape, field)
     try:
         array = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise SceneError(f"`{field}` must contain numbers, got {value!r:.80}") from None
+    except (TypeError, ValueError, OverflowError):
+        raise SceneError(f"`{field}` has a number too large for a float: {value!r:.80}") from None
     if array.ndim == 0:
         array = np.full(shape, float(array))
     if array.shape != shape:
@@ -168,7 +278,17 @@ def _numbers(value, shape, field: str) -> np.ndarray:
     return array
 
 
+def _is_integer(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
 def _indices(value, n: int, field: str, shape=None) -> np.ndarray:
+    pairs = shape is not None
+    if not isinstance(value, list) or not all(
+            (isinstance(item, list) and len(item) == 2 and all(_is_integer(i) for i in item)) if pairs
+            else _is_integer(item) for item in value):
+        raise SceneError(f"`{field}` must be {'a list of [i, j] pairs' if pairs else 'a list'} of particle indices, "
+                         f"got {value!r:.80}")
     array = np.asarray(value)
     if array.size == 0:
         return np.zeros(shape if shape else (0,), dtype=np.int64)
@@ -179,14 +299,15 @@ def _indices(value, n: int, field: str, shape=None) -> np.ndarray:
     return array.astype(np.int64)
 
 
-def scene_from_dict(data: dict, *, name: str = "scene") -> SceneSetup:
-    """A scene from the JSON format's dict; raises SceneError naming the field."""
-    particles = _field(data, "particles", "scene")
-    positions = np.asarray(_field(particles, "position", "particles"), dtype=object)
-    if positions.ndim != 2 or positions.shape[0] == 0 or positions.shape[1] != 3:
-        raise SceneError(f"`particles.position` must be a non-empty list of [x, y, z], got {particles['position']!r:.80}")
-    n = positions.shape[0]
-    positions = _numbers(particles["position"], (n, 3), "particles.position")
+def scene_from_dict(data: dict, *, name: str = "scene", max_memory: float = DEFAULT_MAX_MEMORY_BYTES) -> SceneSetup:
+    """A scene from the JSON format's dict; raises SceneError naming the field (or the memory need)."""
+    _check_fields(data, "scene")
+    particles = _check_fields(_field(data, "particles", "scene"), "particles")
+    raw_positions = _field(particles, "position", "particles")
+    if not isinstance(raw_positions, list) or not raw_positions:
+        raise SceneError(f"`particles.position` must be a non-empty list of [x, y, z], got {raw_positions!r:.80}")
+    n = len(raw_positions)
+    positions = _numbers(raw_positions, (n, 3), "particles.position")
     velocities = _numbers(_field(particles, "velocity", "particles", required=False, default=0.0), (n, 3), "particles.velocity")
     mass = _numbers(_field(particles, "mass", "particles"), (n,), "particles.mass")
     pinned = np.zeros(n, dtype=bool)
@@ -196,15 +317,25 @@ def scene_from_dict(data: dict, *, name: str = "scene") -> SceneSetup:
 
     springs = None
     spring_data = _field(data, "springs", "scene", required=False)
+    if spring_data is None:
+        check_memory(name, n, 0, max_memory)
     if spring_data is not None:
+        _check_fields(spring_data, "springs")
         pairs = _indices(_field(spring_data, "pairs", "springs"), n, "springs.pairs", shape=(0, 2))
         s = pairs.shape[0]
+        check_memory(name, n, s, max_memory)
         if s and np.any(pairs[:, 0] == pairs[:, 1]):
             raise SceneError("`springs.pairs` must join two different particles")
         stiffness = _numbers(_field(spring_data, "stiffness", "springs"), (s,), "springs.stiffness")
         rest = _field(spring_data, "rest_length", "springs")
-        rest = (np.linalg.norm(positions[pairs[:, 0]] - positions[pairs[:, 1]], axis=1) if rest is None
-                else _numbers(rest, (s,), "springs.rest_length"))
+        if rest is None:
+            with np.errstate(over="ignore", invalid="ignore"):
+                rest = np.linalg.norm(positions[pairs[:, 0]] - positions[pairs[:, 1]], axis=1)
+            if not np.all(np.isfinite(rest)):
+                raise SceneError("`springs.rest_length` = null: the initial distances overflow (positions as far apart "
+                                 f"as {float(np.abs(positions).max()):g} m); give the rest lengths or smaller positions")
+        else:
+            rest = _numbers(rest, (s,), "springs.rest_length")
         damping = _numbers(_field(spring_data, "damping", "springs", required=False, default=0.0), (s,), "springs.damping")
         for field, values in (("stiffness", stiffness), ("rest_length", rest), ("damping", damping)):
             if s and values.min() < 0:
@@ -216,9 +347,8 @@ def scene_from_dict(data: dict, *, name: str = "scene") -> SceneSetup:
     handle = _field(data, "handle", "scene")
     if isinstance(handle, bool) or not isinstance(handle, int) or not 0 <= handle < n:
         raise SceneError(f"`handle` must be a particle index 0..{n - 1}, got {handle!r}")
-    unknown = set(data) - {"particles", "springs", "gravity", "handle"}
-    if unknown:
-        raise SceneError(f"unknown scene field(s): {', '.join(sorted(unknown))}")
+    if pinned[handle]:
+        raise SceneError(f"`handle` = {handle} is pinned (in `particles.pinned`): the dragging force would move nothing")
     scene = Scene(mass=mass, pinned=pinned, dim=3, springs=springs, gravity=gravity, handle=handle)
     return SceneSetup(scene, positions, velocities, name)
 

@@ -25,7 +25,8 @@ def test_interface_names(fmu_dir):
     variables = {v.name: v.causality for v in read_model_description(str(fmu_dir / "MassSpring.fmu")).modelVariables}
     assert [n for n, c in variables.items() if c == "output"] == OUTPUTS
     assert [n for n, c in variables.items() if c == "input"] == ["fx", "fy", "fz"]
-    assert [n for n, c in variables.items() if c == "parameter"] == ["scene", "k", "h", "method", "tolerance", "c", "max_work"]
+    assert [n for n, c in variables.items() if c == "parameter"] == ["scene", "k", "h", "method", "tolerance", "c", "max_work",
+                                                                      "max_memory"]
 
 
 @pytest.mark.parametrize("scene, h, path", [
@@ -108,7 +109,7 @@ def test_stiffness_parameter_overrides_the_scene(mass_spring_unzipped):
 
 
 @pytest.mark.parametrize("start_values, expected", [
-    (dict(scene="cloth:1"), ["cloth:W needs 2 <= W"]),
+    (dict(scene="cloth:1"), ["cloth:W needs W >= 2"]),
     (dict(scene="/no/such/scene.json"), ["neither a built-in scene", "nor a file"]),
     (dict(k=-1.0), ["`k`", "-1.0"]),
     (dict(method="leapfrog"), ["`method`", "'leapfrog'"]),
@@ -233,3 +234,38 @@ def test_raising_max_work_lets_the_refused_step_run(mass_spring_unzipped):
         assert fmu.step(1.0), fmu.refusals
     finally:
         fmu.close()
+
+
+# -- the memory limit (estimated before anything is built) -----------------------------------
+@pytest.mark.parametrize("scene", ["chain:1000000", "cloth:1000"])
+def test_a_scene_over_the_memory_limit_is_refused_before_it_is_built(mass_spring_unzipped, scene):
+    """Both were allowed before: chain:1000000 reached 4.2 GB, cloth:1000 5.5 GB and a MemoryError."""
+    fmu = Driven(mass_spring_unzipped, start_values={"scene": scene})
+    try:
+        refusal = next(text for text in fmu.refusals if "initialization refused" in text)
+        assert all(part in refusal for part in [f"`scene` = '{scene}'", "MB, more than the limit of 2048 MB",
+                                                "`max_memory`"]), refusal
+    finally:
+        fmu.close()
+
+
+def test_a_scene_file_over_the_memory_limit_is_refused_naming_it(mass_spring_unzipped, tmp_path):
+    n = 1000
+    scene = {"particles": {"position": [[0.0, 0.0, -0.1 * i] for i in range(n)], "mass": 1.0, "pinned": [0]},
+             "springs": {"pairs": [[i, i + 1] for i in range(n - 1)], "stiffness": 100.0}, "handle": n - 1}
+    path = tmp_path / "scene.json"
+    path.write_text(json.dumps(scene))
+    fmu = Driven(mass_spring_unzipped, start_values={"scene": str(path), "max_memory": 100.0})
+    try:
+        refusal = next(text for text in fmu.refusals if "initialization refused" in text)
+        assert str(path) in refusal and "more than the limit of 100 MB" in refusal
+    finally:
+        fmu.close()
+
+
+def test_the_largest_chain_under_the_default_limit_is_built_and_one_more_is_not():
+    from integrator import scenes
+
+    assert scenes.estimated_memory(scenes.MAX_CHAIN, scenes.MAX_CHAIN - 1) <= scenes.DEFAULT_MAX_MEMORY_BYTES
+    with pytest.raises(scenes.SceneError, match="more than the limit"):
+        scenes.load_scene(f"chain:{scenes.MAX_CHAIN + 1}")

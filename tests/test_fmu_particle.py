@@ -380,3 +380,12 @@ def test_the_closed_form_path_is_exempt_from_the_work_limit(particle_unzipped):
         assert fmu.get("substeps") == 10**9
     finally:
         fmu.close()
+
+
+def test_a_substep_count_beyond_counting_is_refused_naming_h(particle_unzipped):
+    fmu = Driven(particle_unzipped, start_values={"k": 10.0, "h": 1e-300})
+    try:
+        assert not fmu.step(1e300)
+        assert "(H / h overflows); raise `h`" in fmu.refusals[-1] and "internal error" not in fmu.refusals[-1]
+    finally:
+        fmu.close()

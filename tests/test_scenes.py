@@ -86,7 +86,18 @@ def broken(path, value):
     (("springs", "damping"), float("nan"), "`springs.damping` must be finite"),
     (("gravity",), [0, 0], "`gravity` must have shape [3]"),
     (("handle",), 5, "`handle` must be a particle index 0..2"),
-    (("extra",), 1, "unknown scene field(s): extra"),
+    (("extra",), 1, "unknown scene field(s) `extra`"),
+    # found by the fuzz of issue 15: each was an "internal error" or silently accepted
+    (("springs", "pairs"), [[0, 1], [1, 2, 0]], "`springs.pairs` must be a list of [i, j] pairs"),
+    (("particles", "mass"), [1, 10**400, 1], "`particles.mass` has a number too large for a float"),
+    (("particles", "position"), [[0, 0, 0], [1, 0, 0], [-1e300, 0, 0]], "initial distances overflow"),
+    (("springs", "dampng"), 0.1, "`springs.dampng`"),
+    (("particles", "masss"), 1.0, "`particles.masss`"),
+    (("particles", "mass"), "1", "`particles.mass` must have shape [3]"),
+    (("particles", "mass"), ["1", 1, 1], "`particles.mass` must contain numbers"),
+    (("particles", "mass"), [True, 1, 1], "`particles.mass` must contain numbers"),
+    (("springs", "pairs"), [[0, True]], "`springs.pairs` must be a list of [i, j] pairs"),
+    (("particles", "pinned"), [0, 2], "`handle` = 2 is pinned"),
 ])
 def test_malformed_scene_names_the_field(path, value, message):
     with pytest.raises(SceneError) as error:
@@ -259,3 +270,71 @@ def test_compiled_free_system_matrix_equals_the_numpy_one():
     fast = system.free_system_matrix(evaluation, 1 / 60)
     slow = system.pattern.free_matrix(system.system_values(evaluation, 1 / 60))
     assert abs(fast - slow).max() <= 1e-14 * abs(slow).max()
+
+
+def test_a_misspelt_nested_field_is_refused_with_the_valid_names():
+    with pytest.raises(SceneError) as error:
+        scene_from_dict(broken(("springs", "dampng"), 0.1))
+    assert "valid in `springs`: pairs, stiffness, rest_length, damping" in str(error.value)
+
+
+def test_a_deeply_nested_scene_file_is_refused(tmp_path):
+    path = tmp_path / "deep.json"
+    path.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(SceneError, match="too deeply"):
+        load_scene(str(path))
+
+
+def test_a_scene_file_over_the_size_limit_is_refused_before_reading(tmp_path, monkeypatch):
+    import integrator.scenes as scenes
+
+    path = tmp_path / "big.json"
+    path.write_text(json.dumps(GOOD))
+    monkeypatch.setattr(scenes, "MAX_SCENE_FILE_BYTES", path.stat().st_size - 1)
+    monkeypatch.setattr(type(path), "read_text", lambda *a, **k: pytest.fail("the file was read"))
+    with pytest.raises(SceneError, match="bytes, more than"):
+        load_scene(str(path))
+
+
+def test_json_constants_are_not_numbers(tmp_path):
+    path = tmp_path / "nan.json"
+    path.write_text(json.dumps(GOOD).replace('"damping": 0.1', '"damping": NaN'))
+    with pytest.raises(SceneError, match="NaN is not a number"):
+        load_scene(str(path))
+
+
+@pytest.mark.parametrize("spec", ["chain:\u00b2", "cloth:\u0663"])
+def test_a_non_ascii_digit_in_a_scene_count_is_refused_by_name(spec):
+    with pytest.raises(SceneError, match="must be a positive integer"):
+        load_scene(spec)
+
+
+def mutated_scenes():
+    """Hypothesis: GOOD with one field replaced by arbitrary JSON."""
+    from hypothesis import strategies as st
+
+    json_values = st.recursive(
+        st.none() | st.booleans() | st.integers(-10**30, 10**30) | st.floats(allow_nan=True) | st.text(max_size=5),
+        lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=6), children, max_size=4),
+        max_leaves=12)
+    paths = st.sampled_from([("particles",), ("particles", "position"), ("particles", "velocity"),
+                             ("particles", "mass"), ("particles", "pinned"), ("springs",), ("springs", "pairs"),
+                             ("springs", "stiffness"), ("springs", "rest_length"), ("springs", "damping"),
+                             ("gravity",), ("handle",), ("extra",), ("springs", "extra")])
+    return st.tuples(paths, json_values)
+
+
+def test_fuzzed_scenes_load_or_are_refused_by_name_never_otherwise():
+    """A scene dict with any one field replaced: a SceneSetup or a SceneError, no other exception."""
+    from hypothesis import given, settings
+
+    @settings(max_examples=300, deadline=None, derandomize=True)
+    @given(mutated_scenes())
+    def check(case):
+        path, value = case
+        try:
+            scene_from_dict(broken(path, value))
+        except SceneError:
+            pass
+
+    check()

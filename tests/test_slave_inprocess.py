@@ -1,5 +1,6 @@
 """Tier 1: the ParticleOnLine slave class in-process, and the build's bundling."""
 
+import math
 import zipfile
 
 import pytest
@@ -64,3 +65,63 @@ def test_bundle_rewrites_library_imports_to_the_bundled_copy(particle_fmu):
 def test_initial_outputs_are_the_initial_state(order):
     slave = make_slave(order=order, x0=0.25, y0=-0.5, vx0=1.0, vy0=2.0)
     assert (slave.x, slave.y, slave.constraint_error) == (0.25, -0.5, 0.5)
+
+
+def fuzzed_calls():
+    """Hypothesis: a sequence of FMI calls as a host could make them, valid and not."""
+    from hypothesis import strategies as st
+
+    values = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-3, 10**6), st.booleans(),
+                       st.sampled_from(["implicit_euler", "explicit_euler", "rosenbrock", "nope", "", "chain:3",
+                                        "cloth:2", "chain:\u00b2", "particle_on_line"]))
+    call = st.one_of(
+        st.tuples(st.just("set"), st.integers(0, 25), values),
+        st.tuples(st.just("get"), st.integers(0, 25), st.sampled_from(["Real", "Integer", "String", "Boolean"])),
+        st.tuples(st.just("step"), st.sampled_from([0.0, 0.01, 0.5, -1.0, math.nan]),
+                  st.sampled_from([0.01, 0.1, 0.0, -0.1, math.inf, 1e300])),
+        st.tuples(st.just("init"), st.just(None), st.just(None)),
+        st.tuples(st.just("state"), st.just(None), st.booleans()),
+    )
+    return st.lists(call, max_size=25)
+
+
+def run_calls(slave_class, calls) -> list[str]:
+    """Make ``calls`` on a fresh instance as pythonfmu would; any escaping exception fails the test."""
+    slave = slave_class(instance_name="fuzz")
+    slave.setup_experiment(0.0)
+    time = 0.0
+    for kind, a, b in calls:
+        if kind == "set":
+            fmi_type = {bool: "Boolean", int: "Integer", float: "Real", str: "String"}[type(b)]
+            getattr(slave, f"set_{fmi_type.lower()}")([a], [b])
+        elif kind == "get":
+            getattr(slave, f"get_{b.lower()}")([a])
+        elif kind == "step":
+            if slave.do_step(time + a, b):
+                time += a + b
+        elif kind == "init":
+            slave.enter_initialization_mode()
+            slave.exit_initialization_mode()
+        else:
+            state = slave._get_fmu_state()
+            blob = slave._fmu_state_to_bytes(state)
+            slave._set_fmu_state(slave._fmu_state_from_bytes(blob[: len(blob) // 2] if b else blob))
+    return [message.msg for message in slave.log_queue]
+
+
+@pytest.mark.parametrize("slave_class", ["ParticleOnLine", "MassSpring", "DragController"])
+def test_fuzzed_call_sequences_never_escape_and_never_hit_an_internal_error(slave_class):
+    from hypothesis import given, settings
+
+    from fmu_src.drag_controller import DragController
+    from fmu_src.mass_spring import MassSpring
+
+    cls = {"ParticleOnLine": ParticleOnLine, "MassSpring": MassSpring, "DragController": DragController}[slave_class]
+
+    @settings(max_examples=60, deadline=None, derandomize=True)
+    @given(fuzzed_calls())
+    def check(calls):
+        messages = run_calls(cls, calls)
+        assert not [m for m in messages if "internal error" in m], messages
+
+    check()
