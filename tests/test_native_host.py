@@ -250,7 +250,9 @@ def test_ctrl_c_stops_a_native_host_as_the_host_decides(native_host, outside_che
     unzipdir = outside_checkout["MassSpring"]
     command = [str(native_host), *host_arguments(unzipdir, "MassSpring", 1, 1)]
     command[4] = "1e9"  # a run far longer than the test: only the interrupt can end it
-    host = subprocess.Popen(command, env={}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # the default action, whatever this test run inherited (a shell's background job ignores SIGINT)
+    host = subprocess.Popen(command, env={}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         # Python is running and the slave imported once the host reports stepping
         assert host.stdout.readline() == "instance 0 stepping\n", host.stderr.read()

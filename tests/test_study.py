@@ -309,9 +309,15 @@ def worker_processes(pid: int) -> list[int]:
     return found
 
 
+def default_interrupt():
+    """In the child before exec: SIGINT's default action, whatever the test run inherited (a shell's
+    background job ignores SIGINT, and Python then installs no KeyboardInterrupt handler)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def start_cli(*args):
     return subprocess.Popen([sys.executable, "-m", "stiffspring.cli", *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=default_interrupt)
 
 
 def paused(pids):
