@@ -12,10 +12,22 @@ from .spec import SpecError
 from .store import StudyMismatch
 
 
+#: One example per study action, shown by ``stiffspring --help`` and ``stiffspring study --help``.
+STUDY_EXAMPLES = """examples:
+  stiffspring study run studies/eps_question.toml --db out/eps.sqlite   run or resume a study
+  stiffspring study status --db out/eps.sqlite                         what it holds (JSON)
+  stiffspring study export --db out/eps.sqlite --csv out/eps.csv       one CSV row per point
+  stiffspring study plot --db out/eps.sqlite --x h --y k --value constraint_error_max --out out/eps.png
+                                                                       heat map of a summary"""
+
+
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="stiffspring", description="stiffspring tools")
+    parser = argparse.ArgumentParser(prog="stiffspring", description="stiffspring tools",
+                                     epilog="commands:\n  study    parameter studies over an FMU\n\n" + STUDY_EXAMPLES,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     commands = parser.add_subparsers(dest="command", required=True)
-    study = commands.add_parser("study", help="parameter studies over an FMU")
+    study = commands.add_parser("study", help="parameter studies over an FMU", epilog=STUDY_EXAMPLES,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     actions = study.add_subparsers(dest="action", required=True)
 
     run = actions.add_parser("run", help="run (or resume) a study; results go into the SQLite database")

@@ -431,6 +431,21 @@ def test_cli_run_shows_progress_and_export_writes_the_csv(tmp_path, particle_fmu
     assert plot.returncode == 0 and (tmp_path / "cli.png").stat().st_size > 10_000
 
 
+@pytest.mark.parametrize("command", [(), ("study",)])
+def test_the_help_shows_an_example_of_every_study_action(command):
+    completed = cli(*command, "--help")
+    assert completed.returncode == 0
+    for action in ("run", "status", "export", "plot"):
+        assert f"stiffspring study {action} " in completed.stdout, action
+
+
+def test_the_helps_example_spec_exists():
+    from stiffspring.cli import STUDY_EXAMPLES
+
+    spec = next(word for word in STUDY_EXAMPLES.split() if word.endswith(".toml"))
+    assert (Path(__file__).resolve().parents[1] / spec).is_file()
+
+
 def test_cli_errors_are_one_clear_line(tmp_path):
     completed = cli("study", "status", "--db", tmp_path / "none.sqlite")
     assert completed.returncode == 2 and "no study database" in completed.stderr
