@@ -2,7 +2,7 @@
 
 pythonfmu loads a slave by module name and caches it in ``sys.modules``; two
 FMUs whose slave modules (or bundled packages) share a name run the first
-one's code (see the pythonfmu defects in the README's "Layout and development"). So each FMU's resources hold
+one's code (see the pythonfmu defects in docs/development.md). So each FMU's resources hold
 
 * ``stiffspring_<fmu>_<digest>/`` -- this repository's ``integrator`` and
   ``fmu_src`` packages, where ``<digest>`` hashes their sources, so only

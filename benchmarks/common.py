@@ -11,7 +11,7 @@ from pathlib import Path
 
 
 def machine() -> str:
-    """The machine the figures were measured on, as the README tables name it."""
+    """The machine the figures were measured on, as the docs tables name it."""
     return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 

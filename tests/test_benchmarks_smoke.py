@@ -1,6 +1,6 @@
 """Short but real runs of the benchmark scripts: they run end to end and write complete results.
 
-Speed itself is never asserted here (shared, noisy machines); the full runs are in the README.
+Speed itself is never asserted here (shared, noisy machines); the full runs are in docs/benchmarks.md and docs/methods.md.
 """
 
 from __future__ import annotations

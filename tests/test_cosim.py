@@ -84,7 +84,7 @@ def ssd_parameter_set(ssp):
     """The SSD's component parameter bindings as one system-level parameter set.
 
     fmpy's ``simulate_ssp`` reads bindings but applies only the ``parameter_set``
-    it is given (fmpy 0.3.32), so the README shows this conversion.
+    it is given (fmpy 0.3.32), so docs/pipelines.md shows this conversion.
     """
     from fmpy.ssp.ssd import Parameter, ParameterSet, find_components, read_ssd
 

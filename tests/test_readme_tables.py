@@ -1,4 +1,4 @@
-"""The README's variable tables against the built model descriptions: names, causality, variability,
+"""The docs' variable tables against the built model descriptions: names, causality, variability,
 type, and the default where a row states one for one variable."""
 
 from __future__ import annotations
@@ -11,16 +11,26 @@ from fmpy import read_model_description
 
 ROOT = Path(__file__).resolve().parents[1]
 HEADER = "| name | causality / variability | meaning |"
-#: The README's tables, in order.
-TABLE_FMUS = ("ParticleOnLine", "DragController", "MassSpring")
+#: The page holding each FMU's variable table.
+TABLE_PAGES = {"ParticleOnLine": "docs/fmus.md", "DragController": "docs/pipelines.md", "MassSpring": "docs/scenes.md"}
+TABLE_FMUS = tuple(TABLE_PAGES)
 CAUSALITIES = {"parameter": "parameter", "parameters": "parameter", "input": "input", "inputs": "input",
                "output": "output", "outputs": "output"}
 TYPES = ("String", "Integer", "Boolean")
 
 
 def readme_tables() -> list[dict[str, dict]]:
-    """Each table: name -> {causality, variability (or None), type, default (or None)}."""
-    tables, lines = [], (ROOT / "README.md").read_text().splitlines()
+    """Each table, in TABLE_FMUS order: name -> {causality, variability (or None), type, default (or None)}."""
+    tables = []
+    for page in TABLE_PAGES.values():
+        found = page_tables(ROOT / page)
+        assert len(found) == 1, f"{page} should hold exactly one variable table"
+        tables += found
+    return tables
+
+
+def page_tables(path: Path) -> list[dict[str, dict]]:
+    tables, lines = [], path.read_text().splitlines()
     for start, line in enumerate(lines):
         if line.strip() != HEADER:
             continue
