@@ -28,8 +28,50 @@ def test_the_readme_has_python_snippets():
     assert len(SNIPPETS) >= 4
 
 
-@pytest.mark.parametrize("index", range(len(SNIPPETS)))
-def test_readme_python_snippet_runs(workdir, index):
+NUMBER = r"-?\d+(?:\.\d*)?(?:e[-+]?\d+)?"
+
+
+def promise(snippet: str):
+    """What the comment on a snippet's last ``print`` promises: ("<=", bound), ("~", values) or None.
+
+    ``# <= fy / k = 1e-3: ...`` bounds the printed number by the last number before the
+    colon; ``# ~[1.0, 0.1]`` or ``# 1.0, 0.1`` gives the printed numbers.
+    """
+    prints = [line for line in snippet.splitlines() if line.startswith("print(") and "#" in line]
+    if not prints:
+        return None
+    comment = prints[-1].split("#", 1)[1].strip()
+    if comment.startswith("<="):
+        return "<=", float(re.findall(NUMBER, comment.split(":")[0])[-1])
+    return "~", [float(x) for x in re.findall(NUMBER, comment)]
+
+
+def run_snippet(workdir, index):
     completed = subprocess.run([sys.executable, "-c", SNIPPETS[index]], cwd=workdir, capture_output=True,
                                text=True, timeout=300)
     assert completed.returncode == 0, completed.stderr[-3000:]
+    return completed.stdout
+
+
+@pytest.mark.parametrize("index", range(len(SNIPPETS)))
+def test_readme_python_snippet_runs(workdir, index):
+    run_snippet(workdir, index)
+
+
+PROMISING = [index for index, snippet in enumerate(SNIPPETS) if promise(snippet) is not None]
+
+
+def test_most_snippets_promise_a_value():
+    assert len(PROMISING) >= 4
+
+
+@pytest.mark.parametrize("index", PROMISING)
+def test_a_snippet_prints_what_its_comment_promises(workdir, index):
+    kind, expected = promise(SNIPPETS[index])
+    # the last line of nothing but numbers: hosts such as libcosim log to stdout too
+    line = [text for text in run_snippet(workdir, index).splitlines() if re.fullmatch(r"[\[\]\d\s,.eE+-]+", text)][-1]
+    printed = [float(x) for x in re.findall(NUMBER, line)]
+    if kind == "<=":
+        assert len(printed) == 1 and printed[0] <= expected, printed
+    else:
+        assert printed == pytest.approx(expected, rel=1e-6, abs=1e-6), printed
