@@ -1,230 +1,25 @@
-"""Build stiffspring's FMUs (and the SSP of the dragged particle) into ``dist/``: ``python build_fmu.py [--dest DIR]``.
+"""Build stiffspring's FMUs and the SSP into ``dist/``: ``python build_fmu.py [--dest DIR] [FMU ...]``.
 
-pythonfmu loads a slave by module name and caches it in ``sys.modules``; two
-FMUs whose slave modules (or bundled packages) share a name run the first
-one's code (see the pythonfmu defects in docs/development.md). So each FMU's resources hold
-
-* ``stiffspring_<fmu>_<digest>/`` -- this repository's ``integrator`` and
-  ``fmu_src`` packages, where ``<digest>`` hashes their sources, so only
-  identical code ever shares a name; ``from integrator ...`` lines in
-  ``fmu_src`` become relative imports of the bundled copy. The FMU's name is
-  part of it because a package, once imported, keeps looking for its
-  submodules in the folder it was first imported from: fmpy deletes that
-  folder after a run, and a second FMU sharing the package name would then
-  fail to import its own slave module;
-* ``<fmu>_<digest>.py`` -- a small slave module importing the slave class
-  (and working around a reference-count bug of pythonfmu 0.7.0's loader, see
-  ``fmu_src.slave_support.hold_loader_reference``).
-
-The model description is then post-checked to carry the capability flags.
-
-Native hosts (a C/C++ program that ``dlopen``s ``binaries/linux64/<fmu>.so``,
-e.g. fmusim or OMSimulator's binary) have no Python in their process, and
-pythonfmu's library expects one. So, where a C compiler is found, the linux64
-binary becomes ``native/python_loader.c`` (it starts the Python this FMU was
-built with when the process has none, then forwards every FMI call) and
-pythonfmu's library moves beside it as ``<fmu>-pythonfmu.so``;
-``resources/stiffspring-python.cfg`` records that Python (its libpython, home
-and site-packages). Python hosts are unaffected: the loader sees the running
-interpreter and loads nothing else. Without a compiler the FMU is built for
-Python hosts only, and the build says so.
+The build itself is :mod:`stiffspring.build` (also ``stiffspring build`` once the
+package is installed); this script runs it from a checkout.
 """
 
 from __future__ import annotations
 
-import argparse
-import hashlib
-import os
-import re
-import shutil
-import site
-import subprocess
 import sys
-import sysconfig
-import tempfile
-import zipfile
-from pathlib import Path
 
-from pythonfmu import FmuBuilder
-
-ROOT = Path(__file__).resolve().parent
-PACKAGES = ("integrator", "fmu_src")
-
-#: FMU name -> (module in fmu_src, slave class).
-FMUS = {
-    "ParticleOnLine": ("particle_on_line", "ParticleOnLine"),
-    "DragController": ("drag_controller", "DragController"),
-    "MassSpring": ("mass_spring", "MassSpring"),
-}
-
-#: SSP archives: name -> (system structure in pipelines/, FMUs it references).
-SSPS = {
-    "DraggedParticle": ("DraggedParticle.ssd", ("ParticleOnLine", "DragController")),
-}
-
-#: The loader that lets native hosts run the FMUs, and the FMI 2.0 headers it is compiled with.
-NATIVE_LOADER = ROOT / "native" / "python_loader.c"
-FMI2_HEADERS = ROOT / "native" / "fmi2"
-#: Where the loader looks for the recorded Python, relative to the FMU's root.
-PYTHON_CONFIG = "resources/stiffspring-python.cfg"
-LINUX_BINARIES = "binaries/linux64"
-REAL_LIBRARY_SUFFIX = "-pythonfmu.so"  # must match native/python_loader.c
-
-ABSOLUTE_IMPORT = re.compile(r"^(\s*)from integrator(\.| )", re.MULTILINE)
-
-
-def source_digest() -> str:
-    """Hash of every bundled source file (names and contents)."""
-    digest = hashlib.sha256()
-    for package in PACKAGES:
-        for path in sorted((ROOT / package).rglob("*.py")):
-            digest.update(str(path.relative_to(ROOT)).encode())
-            digest.update(path.read_bytes())
-    return digest.hexdigest()[:12]
-
-
-def stage_bundle(staging: Path, bundle_name: str) -> Path:
-    """Copy the packages into ``staging/bundle_name`` with fmu_src's imports made relative."""
-    bundle = staging / bundle_name
-    bundle.mkdir()
-    (bundle / "__init__.py").write_text('"""stiffspring code bundled into an FMU by build_fmu.py."""\n')
-    for package in PACKAGES:
-        shutil.copytree(ROOT / package, bundle / package, ignore=shutil.ignore_patterns("__pycache__"))
-    for path in (bundle / "fmu_src").rglob("*.py"):
-        text = ABSOLUTE_IMPORT.sub(r"\1from ..integrator\2", path.read_text())
-        if re.search(r"^\s*import integrator", text, re.MULTILINE):
-            raise SystemExit(f"{path.name}: use 'from integrator import ...' so the bundle can rewrite it")
-        path.write_text(text)
-    return bundle
-
-
-def build(fmu_name: str, dest: Path) -> Path:
-    module, class_name = FMUS[fmu_name]
-    digest = source_digest()
-    bundle_name = f"stiffspring_{module.replace('_', '')}_{digest}"
-    with tempfile.TemporaryDirectory(prefix="stiffspring_build_") as tmp:
-        staging = Path(tmp)
-        bundle = stage_bundle(staging, bundle_name)
-        script = staging / f"{module}_{digest}.py"
-        script.write_text(
-            f'"""{fmu_name} slave module, generated by build_fmu.py."""\n'
-            f"from {bundle_name}.fmu_src.{module} import {class_name}\n"
-            f"from {bundle_name}.fmu_src.slave_support import hold_loader_reference\n"
-            "\n"
-            "# pythonfmu 0.7.0's loader releases this module's namespace once per\n"
-            "# instance; see hold_loader_reference.\n"
-            "hold_loader_reference(globals())\n"
-        )
-        try:
-            fmu = FmuBuilder.build_FMU(
-                script,
-                dest=dest / f"{fmu_name}.fmu",
-                project_files=[bundle],
-                canGetAndSetFMUstate=True,
-                canSerializeFMUstate=True,
-            )
-        finally:
-            # The builder imported the staged modules from this temporary folder;
-            # left in sys.modules they would shadow the FMU's own copy in this
-            # process and look for submodules in a folder that is gone.
-            for name in [m for m in sys.modules if m.split(".")[0] in (bundle_name, script.stem)]:
-                del sys.modules[name]
-    add_native_loader(Path(fmu), fmu_name)
-    return Path(fmu)
-
-
-def recorded_python() -> dict[str, str] | None:
-    """The Python running this build, as the loader needs it (None, with the reason printed, if it cannot embed)."""
-    libdir, soname = sysconfig.get_config_var("LIBDIR"), sysconfig.get_config_var("INSTSONAME")
-    libpython = Path(libdir or "", soname or "")
-    if not soname or ".so" not in soname or not libpython.is_file():
-        print(f"build_fmu: this Python has no shared libpython ({libpython}); the FMUs run in Python hosts only",
-              file=sys.stderr)
-        return None
-    # pythonfmu starts the interpreter with these as PYTHONHOME and PYTHONPATH
-    home = sys.base_prefix if sys.base_prefix == sys.base_exec_prefix else f"{sys.base_prefix}:{sys.base_exec_prefix}"
-    return {
-        "libpython": str(libpython),
-        "home": home,
-        "path": os.pathsep.join(site.getsitepackages()),
-        "version": f"{sys.version_info.major}.{sys.version_info.minor}",
-    }
-
-
-def c_compiler() -> str | None:
-    """The C compiler to build the native loader with: $CC, else cc, gcc or clang on PATH."""
-    candidates = [os.environ["CC"]] if os.environ.get("CC") else ["cc", "gcc", "clang"]
-    return next((found for name in candidates if (found := shutil.which(name))), None)
-
-
-def compile_native_loader(output: Path) -> bool:
-    compiler = c_compiler()
-    if compiler is None:
-        print("build_fmu: no C compiler ($CC, cc, gcc or clang); the FMUs run in Python hosts only, "
-              "not in native (C/C++) FMI tools", file=sys.stderr)
-        return False
-    # no -Werror: a user's compiler may warn where ours does not (tests/test_native_host.py uses it)
-    command = [compiler, "-shared", "-fPIC", "-pthread", "-O2", "-Wall", f"-I{FMI2_HEADERS}",
-               str(NATIVE_LOADER), "-o", str(output), "-ldl"]
-    result = subprocess.run(command, capture_output=True, text=True)
-    if result.returncode != 0:
-        print(f"build_fmu: compiling the native loader failed, so the FMUs run in Python hosts only:\n"
-              f"{' '.join(command)}\n{result.stderr}", file=sys.stderr)
-        return False
-    return True
-
-
-def add_native_loader(fmu: Path, fmu_name: str) -> None:
-    """Make ``fmu``'s linux64 binary load in a native host (see the module docstring); unchanged if it cannot."""
-    python = recorded_python()
-    if python is None:
-        return
-    binary = f"{LINUX_BINARIES}/{fmu_name}.so"
-    with tempfile.TemporaryDirectory(prefix="stiffspring_loader_") as tmp:
-        loader = Path(tmp) / "loader.so"
-        if not compile_native_loader(loader):
-            return
-        rewritten = Path(tmp) / fmu.name
-        with zipfile.ZipFile(fmu) as source, zipfile.ZipFile(rewritten, "w", zipfile.ZIP_DEFLATED) as target:
-            for item in source.infolist():
-                data = source.read(item)
-                if item.filename == binary:
-                    target.writestr(f"{LINUX_BINARIES}/{fmu_name}{REAL_LIBRARY_SUFFIX}", data)
-                elif item.filename != PYTHON_CONFIG:
-                    target.writestr(item, data)
-            if binary not in source.namelist():
-                raise SystemExit(f"build_fmu: {fmu} has no {binary}")
-            target.write(loader, binary)
-            target.writestr(PYTHON_CONFIG, "".join(f"{key}={value}\n" for key, value in python.items()))
-        shutil.move(rewritten, fmu)
-
-
-def build_ssp(ssp_name: str, dest: Path) -> Path:
-    """Pack ``pipelines/<ssd>`` with the already built FMUs from ``dest`` into ``dest/<name>.ssp``."""
-    ssd, fmus = SSPS[ssp_name]
-    target = dest / f"{ssp_name}.ssp"
-    with zipfile.ZipFile(target, "w", zipfile.ZIP_DEFLATED) as archive:
-        archive.write(ROOT / "pipelines" / ssd, "SystemStructure.ssd")
-        for fmu in fmus:
-            archive.write(dest / f"{fmu}.fmu", f"resources/{fmu}.fmu")
-    return target
-
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dest", type=Path, default=ROOT / "dist", help="output folder (default: dist/)")
-    parser.add_argument("fmus", nargs="*", default=list(FMUS), help=f"FMUs to build (default: {', '.join(FMUS)})")
-    args = parser.parse_args(argv)
-    args.dest.mkdir(parents=True, exist_ok=True)
-    for name in args.fmus:
-        if name not in FMUS:
-            parser.error(f"unknown FMU {name!r}; known: {', '.join(FMUS)}")
-        print(f"built {build(name, args.dest)}")
-    for name, (_, needed) in SSPS.items():
-        if all((args.dest / f"{fmu}.fmu").exists() for fmu in needed):
-            print(f"built {build_ssp(name, args.dest)}")
-    return 0
-
+from stiffspring.build import (  # noqa: F401 -- the names the tests and benchmarks use
+    FMI2_HEADERS,
+    FMUS,
+    NATIVE_LOADER,
+    PYTHON_CONFIG,
+    SSPS,
+    build,
+    build_ssp,
+    c_compiler,
+    main,
+    source_digest,
+)
 
 if __name__ == "__main__":
     sys.exit(main())

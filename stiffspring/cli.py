@@ -23,9 +23,13 @@ STUDY_EXAMPLES = """examples:
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stiffspring", description="stiffspring tools",
-                                     epilog="commands:\n  study    parameter studies over an FMU\n\n" + STUDY_EXAMPLES,
+                                     epilog="commands:\n  build    build the FMUs and the SSP, e.g. stiffspring build "
+                                            "--out fmus\n  study    parameter studies over an FMU\n\n" + STUDY_EXAMPLES,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     commands = parser.add_subparsers(dest="command", required=True)
+    build = commands.add_parser("build", help="build the FMUs and the SSP (default folder: dist/)",
+                                add_help=False)
+    build.add_argument("arguments", nargs=argparse.REMAINDER, help="as python build_fmu.py: [--out DIR] [FMU ...]")
     study = commands.add_parser("study", help="parameter studies over an FMU", epilog=STUDY_EXAMPLES,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     actions = study.add_subparsers(dest="action", required=True)
@@ -57,6 +61,11 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["build"]:  # its own options (argparse's REMAINDER would not pass a leading --out on)
+        from .build import main as build_main
+
+        return build_main(argv[1:], prog="stiffspring build")
     args = _parser().parse_args(argv)
     from . import study
 

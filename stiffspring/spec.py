@@ -48,6 +48,8 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .locations import fmu_folder
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - Python 3.10
@@ -150,13 +152,14 @@ def _scalar(where: str, value):
 
 
 def resolve_fmu(value, base: Path) -> Path:
-    """A built-in FMU name (from this checkout's ``dist/``) or a path relative to the spec file."""
+    """A built-in FMU name (in :func:`~stiffspring.locations.fmu_folder`) or a path relative to the spec file."""
     if not isinstance(value, str) or not value:
         raise SpecError(f"`fmu` must be a path or one of {', '.join(BUILT_IN_FMUS)}, got {value!r}")
     if value in BUILT_IN_FMUS:
-        path = Path(__file__).resolve().parents[1] / "dist" / f"{value}.fmu"
+        path = fmu_folder() / f"{value}.fmu"
         if not path.is_file():
-            raise SpecError(f"`fmu` = {value!r}: the built-in FMU {path} is not built yet; run `python build_fmu.py`")
+            raise SpecError(f"`fmu` = {value!r}: the built-in FMU {path} is not built yet; run `stiffspring build` "
+                            "(or `python build_fmu.py` in a checkout), or set STIFFSPRING_FMU_DIR")
         return path
     path = (base / value).resolve()
     if not path.is_file():
