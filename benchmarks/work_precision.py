@@ -842,12 +842,16 @@ STYLES = {"ours": "-", "ours, numpy": "-.", "peer": "--", "compiled peer": ":"} 
 PLOTTED_LEVELS = (1e-2, 1e-4, 1e-6, 1e-8)  # a contestant is drawn if it is its family's best at one of these
 
 
-def plotted(points: list[dict]) -> list[str]:
-    """Each family's contestants that are its best at some level of :data:`PLOTTED_LEVELS`, or its most accurate if none reaches one."""
-    levels = PLOTTED_LEVELS
+#: The README's figure: per scene only ours (compiled) against the peers, each family's best
+#: at the levels the table reports (the full figure in docs/ draws every family at more levels).
+FEW_FAMILIES, FEW_LEVELS = ("ours", "peer", "compiled peer"), (1e-2, 1e-4, 1e-6)
+
+
+def plotted(points: list[dict], families=FAMILIES, levels=PLOTTED_LEVELS) -> list[str]:
+    """Each family's contestants that are its best at some level of ``levels``, or its most accurate if none reaches one."""
     rows = table(points, levels)
     chosen = []
-    for family in FAMILIES:
+    for family in families:
         mine = [r for r in rows if r["family"] == family]
         best = [best_of(mine, family, f"{level:g}") for level in levels]
         names = [b["contestant"] for b in best if b is not None]
@@ -859,7 +863,7 @@ def plotted(points: list[dict]) -> list[str]:
     return chosen
 
 
-def plot(problems_: list, path: Path) -> None:
+def plot(problems_: list, path: Path, *, families=FAMILIES, levels=PLOTTED_LEVELS) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -870,7 +874,7 @@ def plot(problems_: list, path: Path) -> None:
     figure, axes = plt.subplots(rows, columns, figsize=(5.2 * columns, 4.2 * rows), squeeze=False)
     palette = plt.get_cmap("tab10")  # per panel (each has its legend): no two curves of a panel share a colour
     for axis, problem in zip(axes.flat, problems_):
-        for index, contestant in enumerate(plotted(problem.points)):
+        for index, contestant in enumerate(plotted(problem.points, families, levels)):
             mine = [p for p in problem.points if p["contestant"] == contestant]
             # errors below 1e-12 are round-off (exact discrete solutions): drawn at the floor
             pts = sorted((p["seconds"], max(p["max_error"], ERROR_FLOOR)) for p in mine
@@ -887,12 +891,55 @@ def plot(problems_: list, path: Path) -> None:
         axis.legend(fontsize=6, loc="best", framealpha=0.7)
     for axis in list(axes.flat)[len(problems_):]:
         axis.axis("off")
-    figure.suptitle("solid: ours; dash-dotted: ours, numpy path; dashed: Python-side peers; dotted: compiled peers "
-                    "(each family's best somewhere)",
-                    fontsize=9)
+    drawn = {"ours": "solid: ours", "ours, numpy": "dash-dotted: ours, numpy path",
+             "peer": "dashed: Python-side peers", "compiled peer": "dotted: CVODE on a compiled right-hand side"}
+    figure.suptitle("; ".join(drawn[f] for f in families) + " (each family's best at an error of "
+                    + ", ".join(f"{level:g}" for level in levels) + ")", fontsize=9)
     figure.tight_layout(rect=(0, 0, 1, 0.97))
     figure.savefig(path, dpi=110)
     plt.close(figure)
+
+
+def plot_summary(comparison: list[dict], path: Path) -> None:
+    """One panel: per scene and error level, how many times faster the best of ours is than the best
+    compiled peer (CVODE on a numba right-hand side) at the same maximum error."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenes = list(dict.fromkeys(row["scene"] for row in comparison))
+    levels = sorted({row["level"] for row in comparison}, reverse=True)
+    ratio = {(row["scene"], row["level"]): row["compiled_over_ours"] for row in comparison}
+    figure, axis = plt.subplots(figsize=(9.5, 4.2))
+    width = 0.8 / len(levels)
+    colours = plt.get_cmap("viridis")
+    for k, level in enumerate(levels):
+        xs = [i + (k - (len(levels) - 1) / 2) * width for i in range(len(scenes))]
+        values = [ratio.get((scene, level)) or float("nan") for scene in scenes]
+        bars = axis.bar(xs, values, width * 0.95, label=f"max error {level:g}", color=colours(0.15 + 0.35 * k))
+        axis.bar_label(bars, labels=[f"{v:.1f}" if v == v else "" for v in values], fontsize=7, padding=1)
+    axis.axhline(1.0, color="black", linewidth=0.8)
+    axis.text(-0.45, 1.04, "1: as fast as the peer", fontsize=7, ha="left", va="bottom")
+    axis.set_yscale("log")
+    highest = max((v for v in ratio.values() if v), default=1.0)
+    axis.set_ylim(0.8, highest * 2.5)  # room above the bars for the legend and the labels
+    axis.set_xticks(range(len(scenes)), [scene.replace(", ", ",\n") for scene in scenes], fontsize=8)
+    axis.set_ylabel("times faster than compiled CVODE", fontsize=9)
+    axis.set_title("stiffspring (best method, compiled) against SUNDIALS CVODE on a compiled right-hand side, "
+                   "same max error", fontsize=9)
+    axis.legend(fontsize=8, loc="upper left", ncols=len(levels))
+    axis.grid(True, axis="y", which="both", alpha=0.3)
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+def write_figures(problems_: list, comparison: list[dict], out_dir: Path) -> None:
+    """The full figure, the README's few-curves figure and the summary panel."""
+    plot(problems_, out_dir / "work_precision.png")
+    plot(problems_, out_dir / "work_precision_few.png", families=FEW_FAMILIES, levels=FEW_LEVELS)
+    plot_summary(comparison, out_dir / "work_precision_summary.png")
 
 
 # -- main ---------------------------------------------------------------------------
@@ -921,15 +968,15 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--budget", type=float, default=1.0, help="stop a sweep after a run longer than this, s")
     parser.add_argument("--out-dir", type=Path, default=ROOT / "out")
-    parser.add_argument("--replot", type=Path, default=None, help="only redraw the PNG from this JSON")
+    parser.add_argument("--replot", type=Path, default=None, help="only redraw the PNGs from this JSON")
     args = parser.parse_args(argv)
     if args.replot is not None:
         from types import SimpleNamespace
 
         saved = json.loads(args.replot.read_text())
         args.out_dir.mkdir(parents=True, exist_ok=True)
-        plot([SimpleNamespace(name=s["name"], points=s["points"]) for s in saved["scenes"]],
-             args.out_dir / "work_precision.png")
+        write_figures([SimpleNamespace(name=s["name"], points=s["points"]) for s in saved["scenes"]],
+                      saved["comparison"], args.out_dir)
         return 0
     started_all = time.perf_counter()
     found = select(args.scenes, args.quick)
@@ -959,7 +1006,7 @@ def main(argv=None) -> int:
                                                   compile_seconds=p.compiled.compile_seconds),
                               comparison=p.comparison, table=p.table, points=p.points) for p in found]}
     write_json(args.out_dir / "work_precision.json", result)
-    plot(found, args.out_dir / "work_precision.png")
+    write_figures(found, result["comparison"], args.out_dir)
 
     print(f"machine: {result['machine']}, single-threaded BLAS; time [ms] to reach the max error over the output grid")
     for problem in found:

@@ -45,7 +45,8 @@ def test_cloth_benchmark_runs_and_reports_every_column(tmp_path):
 def test_work_precision_benchmark_runs_and_reports_every_scene_and_goal(tmp_path):
     stdout = run("work_precision.py", "--quick", "--repeats", "1", "--budget", "0.2", "--out-dir", str(tmp_path))
     result = json.loads((tmp_path / "work_precision.json").read_text())
-    assert (tmp_path / "work_precision.png").stat().st_size > 10_000
+    for picture in ("work_precision.png", "work_precision_few.png", "work_precision_summary.png"):
+        assert (tmp_path / picture).stat().st_size > 10_000, picture
     scenes = {s["name"]: s for s in result["scenes"]}
     assert len(scenes) == 5 and "chain:10" in scenes and result["machine"]
     for scene in scenes.values():
