@@ -183,7 +183,7 @@ class Problem:
         return self.flat(self.state)
 
     def flat(self, state) -> np.ndarray:
-        return state if isinstance(state, np.ndarray) else np.concatenate([state.x, state.v])
+        return state if isinstance(state, np.ndarray) else state.flat()
 
     def measured(self, flat: np.ndarray) -> np.ndarray:
         """What the error is measured on: the state (first order) or the positions (second order)."""

@@ -201,7 +201,7 @@ def advance_linear_coupled(dynamics, state, method, dt: float, n: int, solver=No
 
         def step(z, dynamics_=zero_input):
             new = method.step(dynamics_, type(state)(z[:ndof].copy(), z[ndof:].copy()), dt, solver=solver).state
-            return np.concatenate([new.x, new.v])
+            return new.flat()
 
         offset = step(np.zeros(size))
         augmented = np.zeros((size + 1 + dim, size + 1 + dim))

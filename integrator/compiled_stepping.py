@@ -156,7 +156,7 @@ def advance_compiled(dynamics, state, method, dt: float, n: int, path: SolvePath
         With the substep and the reason, as the numpy path; ``state`` is untouched.
         :class:`CompiledSolveFailure` when the kernels' CG failed.
     """
-    y = np.concatenate([state.x, state.v])
+    y = state.flat()
     (status, done, rejected, at_rest), iterations, cg_failures = _run(
         lambda scene, layout: method.run_compiled(kernels(), y, n, dt, _drag(dynamics), scene, layout),
         dynamics, path, solver)
@@ -167,9 +167,8 @@ def advance_compiled(dynamics, state, method, dt: float, n: int, path: SolvePath
             raise StepFailure(f"{method.name} produced a non-finite state at substep {done + 1} of {n} (step {dt:g} s)")
         raise StepFailure(f"substep {done + 1} of {n}: {_STATUS.get(status, f'kernel status {status}')} "
                           f"({method.name}, step {dt:g} s); reduce `h`")
-    ndof = state.x.shape[0]
     reported = SolvePath.AT_REST.value if at_rest and path is not SolvePath.COMPILED_EXPLICIT else path.value
-    return SecondOrderState(y[:ndof], y[ndof:]), rejected, reported, iterations
+    return SecondOrderState.from_flat(y), rejected, reported, iterations
 
 
 def advance_compiled_adaptive(dynamics, state, method, H: float, h_max: float, tolerance: float, first_step: float,
@@ -180,7 +179,7 @@ def advance_compiled_adaptive(dynamics, state, method, H: float, h_max: float, t
     below ``min_step_fraction * H`` or more than ``max_trials`` steps are tried
     (:class:`CompiledSolveFailure` when the kernels' CG failed on the way).
     """
-    y = np.concatenate([state.x, state.v])
+    y = state.flat()
     (status, accepted, rejected, next_proposal), iterations, cg_failures = _run(
         lambda scene, layout: method.run_compiled_adaptive(
             kernels(), y, H, h_max, first_step, proposal, tolerance, _drag(dynamics), scene, layout,
@@ -195,5 +194,4 @@ def advance_compiled_adaptive(dynamics, state, method, H: float, h_max: float, t
         raise StepFailure(f"adaptive {method.name}: more than {max_trials} steps in one interval of {H:g} s at "
                           f"tolerance {tolerance:g} (what `max_work` allows); loosen the tolerance, shorten the "
                           "communication step, or raise `max_work`")
-    ndof = state.x.shape[0]
-    return SecondOrderState(y[:ndof], y[ndof:]), accepted, rejected, next_proposal, iterations
+    return SecondOrderState.from_flat(y), accepted, rejected, next_proposal, iterations

@@ -154,7 +154,7 @@ class SecondOrderLinearization(Linearization):
         self.free = system.free_dofs
         self.mass = system.mass_per_dof
         self.evaluation = dynamics.evaluate(state.x, state.v) if evaluation is None else evaluation
-        self.y0 = np.concatenate([state.x, state.v])
+        self.y0 = state.flat()
         self.rate0 = np.concatenate([state.v, self.evaluation.f])
         self.planned = linear_path(system, solver)
         self.path = self.planned.value
@@ -171,7 +171,7 @@ class SecondOrderLinearization(Linearization):
         return np.concatenate([dy[:n], self.mass * dy[n:]])
 
     def unpack(self, y):
-        return SecondOrderState(y[:self.n], y[self.n:])
+        return SecondOrderState.from_flat(y)
 
     def solve(self, W, tau):
         n = self.n
@@ -240,4 +240,4 @@ def linearize(dynamics, state, solver=None):
 
 def flat(state) -> np.ndarray:
     """A state as one flat array: ``X``, or ``(x, v)``."""
-    return state if isinstance(state, np.ndarray) else np.concatenate([state.x, state.v])
+    return state if isinstance(state, np.ndarray) else state.flat()

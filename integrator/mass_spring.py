@@ -150,6 +150,16 @@ class SecondOrderState:
     def is_finite(self) -> bool:
         return bool(np.all(np.isfinite(self.x)) and np.all(np.isfinite(self.v)))
 
+    def flat(self) -> np.ndarray:
+        """``[x, v]`` as one vector (a copy): the first-order form's state."""
+        return np.concatenate([self.x, self.v])
+
+    @classmethod
+    def from_flat(cls, y: np.ndarray) -> "SecondOrderState":
+        """The inverse of :meth:`flat` (views of ``y``, first half positions)."""
+        half = y.shape[0] // 2
+        return cls(y[:half], y[half:])
+
 
 class ForceEvaluation:
     """``f`` (shape ``(ndof,)``) and the Jacobians ``df/dx``, ``df/dv`` at one state.

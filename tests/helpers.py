@@ -25,7 +25,7 @@ def reference_second_order(dynamics, state, t_end: float):
     """The state at ``t_end`` from scipy's DOP853 at rtol = atol = 1e-13 (flat ``(x, v)``)."""
     from scipy.integrate import solve_ivp
 
-    y0 = np.concatenate([state.x, state.v])
+    y0 = state.flat()
     solution = solve_ivp(dynamics.first_order_rhs, (0.0, t_end), y0, method="DOP853", rtol=1e-13, atol=1e-13)
     assert solution.success, solution.message
     return solution.y[:, -1]

@@ -184,7 +184,7 @@ def test_first_order_form_jacobian_matches_finite_differences_of_its_rhs():
     rng = np.random.default_rng(5)
     state = system.initial_state(setup.positions + 0.01 * rng.standard_normal(setup.positions.shape),
                                  0.1 * rng.standard_normal(setup.positions.shape))
-    y = np.concatenate([state.x, state.v])
+    y = state.flat()
     numeric = finite_difference_jacobian(lambda z: dynamics.first_order_rhs(0.0, z), y)
     np.testing.assert_allclose(dynamics.first_order_jacobian(0.0, y).toarray(), numeric, rtol=1e-6, atol=1e-5)
     pinned = np.concatenate([system.scene.pinned.repeat(3)] * 2)

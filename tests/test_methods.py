@@ -396,7 +396,7 @@ def long_chain():
     system = MassSpringSystem(setup.scene)
     dynamics = system.bind(np.array([1.0, 0.0, 0.0]))
     state = system.initial_state(setup.positions, setup.velocities)
-    y0 = np.concatenate([state.x, state.v])
+    y0 = state.flat()
     reference = solve_ivp(dynamics.first_order_rhs, (0.0, 0.025), y0, method="Radau", rtol=1e-11, atol=1e-11,
                           jac=dynamics.first_order_jacobian).y[:state.x.size, -1]
     return dynamics, state, reference

@@ -76,8 +76,7 @@ class ExplicitRungeKutta(Method):
         error = None if error_norm is None else error_norm(h * (e @ stages), y0, y1)
         if dynamics.order == 1:
             return StepResult(y1, StepStats(), error)
-        n = y0.shape[0] // 2
-        return StepResult(SecondOrderState(y1[:n], y1[n:]), StepStats(), error)
+        return StepResult(SecondOrderState.from_flat(y1), StepStats(), error)
 
     def linear_increment(self, h, A):
         a, b, _ = self.tableau.arrays
