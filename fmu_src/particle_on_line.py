@@ -13,6 +13,7 @@ import math
 import numpy as np
 from pythonfmu import Fmi2Causality, Fmi2Variability, Integer, Real, String
 
+from integrator.stability import particle_stability_note
 from integrator import (
     DEFAULT_MAX_WORK,
     DEFAULT_METHOD,
@@ -178,7 +179,7 @@ class ParticleOnLine(SafeSlave):
                              tolerance=tolerance, proposal=self._proposal, max_work=max_work)
         except StepFailure as failure:
             substep = step_size / substep_count(step_size, h)
-            raise StepFailure(f"{failure}{self._stability_note(scheme, k, m, c, substep)}") from None
+            raise StepFailure(f"{failure}{particle_stability_note(scheme, self._order, k, m, c, substep)}") from None
         # Only now, with the step complete and finite, is the state replaced.
         self._state = result.state
         self.substeps = result.substeps
@@ -188,7 +189,7 @@ class ParticleOnLine(SafeSlave):
     def _publish(self, state, k, fx, fy):
         if self._order == 1:
             self.x, self.y = state.tolist()
-            self.vx, self.vy = fx, fy - k * self.y
+            self.vx, self.vy = ParticleOnLineFirstOrder(k, fx, fy).rate(self.y)
         else:
             self.x, self.y = state.x.tolist()
             self.vx, self.vy = state.v.tolist()
@@ -235,24 +236,7 @@ class ParticleOnLine(SafeSlave):
 
         return apply
 
-    # -- stability diagnostics -----------------------------------------
-    def _stability_note(self, scheme, k, m, c, substep) -> str:
-        """Where ``substep`` stands against the method's stability bound ('' when inside it)."""
-        if self._order == 1:
-            rate, damping_ratio, product = k, 0.0, "h*k"
-        else:
-            rate = math.sqrt(k / m)
-            damping_ratio = c / (2.0 * math.sqrt(k * m)) if k > 0 else math.inf
-            product = "h*sqrt(k/m)"
-        limit = scheme.stable_step_limit(self._order, rate, damping_ratio)
-        if math.isinf(limit) or substep <= limit:
-            return ""
-        if limit == 0:
-            return (f"; {product} = {substep * rate:g}: {scheme.name} is unstable for an undamped "
-                    f"oscillator at any step; use method 'implicit_euler' or 'symplectic_euler'")
-        return (f"; {product} = {substep * rate:g} exceeds {scheme.name}'s stability bound "
-                f"{product} <= {limit * rate:g}: use h < {limit:g} s or method 'implicit_euler'")
-
+    # -- stability diagnostics (the physics: integrator.stability) -------
     def _warn_if_unstable(self, scheme, k, h, m, c, substep):
         """Warn once per parameter setting when a method runs past its stability bound."""
         # Keyed on the parameters, not on the substep itself, which varies by
@@ -261,7 +245,7 @@ class ParticleOnLine(SafeSlave):
         if key == self._warned_unstable:
             return
         self._warned_unstable = key
-        note = self._stability_note(scheme, k, m, c, substep)
+        note = particle_stability_note(scheme, self._order, k, m, c, substep)
         if note:
             self.warn(f"the internal step {substep:g} s is outside {scheme.name}'s stability region{note}")
 

@@ -64,8 +64,12 @@ class ParticleOnLineFirstOrder(NamedTuple):
     order = 1
     size = 2
 
+    def rate(self, y: float) -> tuple[float, float]:
+        """``f(X)`` at a height ``y``, as Python floats (the FMU publishes it as the velocity)."""
+        return self.fx, self.fy - self.k * y
+
     def rhs(self, X: np.ndarray) -> np.ndarray:
-        return np.array([self.fx, self.fy - self.k * X[1]])
+        return np.array(self.rate(X[1]))
 
     def jacobian(self, X: np.ndarray):
         return np.array([[0.0, 0.0], [0.0, -self.k]])

@@ -418,3 +418,14 @@ def test_adaptive_extrapolation_rejects_and_shrinks_a_large_first_step(long_chai
     result = advance(dynamics, state, ExtrapolatedEuler(), 0.025, 0.025, tolerance=1e-6)
     assert result.rejected_steps > 0 and result.proposal.step < 0.025
     assert np.max(np.abs(result.state.x - reference)) < 1e-5
+
+
+def test_the_particles_stability_note_names_the_bound_it_exceeds():
+    """Explicit Euler on X' = -k X is stable for h k <= 2: at k = 100, h = 0.03 it is not."""
+    from integrator import make_method
+    from integrator.stability import particle_stability_note
+
+    note = particle_stability_note(make_method("explicit_euler"), 1, 100.0, 1.0, 0.0, 0.03)
+    assert "h*k = 3 exceeds" in note and "h < 0.02 s" in note
+    assert particle_stability_note(make_method("explicit_euler"), 1, 100.0, 1.0, 0.0, 0.019) == ""
+    assert particle_stability_note(make_method("implicit_euler"), 2, 1e6, 1.0, 0.0, 1.0) == ""
