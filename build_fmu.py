@@ -18,6 +18,7 @@ from stiffspring.build import (  # noqa: F401 -- the names the tests and benchma
     build_ssp,
     c_compiler,
     main,
+    recorded_python,
     source_digest,
 )
 

@@ -165,7 +165,7 @@ class ParticleOnLine(SafeSlave):
             self._state = SecondOrderState(np.array(start[:2]), np.array(start[2:]))
         self.substeps = 0
         self._proposal = StepProposal()
-        self._publish(self._state, k, fx, fy)
+        self._publish(self._state, ParticleOnLineFirstOrder(k, fx, fy))
 
     def advance(self, current_time, step_size):
         k, h, m, c, scheme, explicit, tolerance, max_work = self._checked_parameters()
@@ -184,12 +184,13 @@ class ParticleOnLine(SafeSlave):
         self._state = result.state
         self.substeps = result.substeps
         self._proposal = result.proposal
-        self._publish(result.state, k, fx, fy)
+        self._publish(result.state, dynamics)
 
-    def _publish(self, state, k, fx, fy):
+    def _publish(self, state, dynamics):
+        """The outputs from ``state``; order 1 publishes the rate of ``dynamics`` (the one just stepped) as the velocity."""
         if self._order == 1:
             self.x, self.y = state.tolist()
-            self.vx, self.vy = ParticleOnLineFirstOrder(k, fx, fy).rate(self.y)
+            self.vx, self.vy = dynamics.rate(self.y)
         else:
             self.x, self.y = state.x.tolist()
             self.vx, self.vy = state.v.tolist()

@@ -102,6 +102,10 @@ def guard_library_exit(resources: str | None, model_identifier: str) -> None:
     Python runs before the C exit handlers) empties the shared_ptr while it is
     still valid, so both later releases find it empty. The library is opened by
     path now, while the FMU's folder still exists (fmpy deletes it after a run).
+    Where build_fmu.py put its native loader in front of the library (Linux with
+    a C compiler), the loader does this itself with C's ``atexit``, which also
+    runs in hosts that never finalize Python; the loader exports no
+    ``finalizePythonInterpreter``, so this function then finds nothing to register.
     """
     if not resources:
         return

@@ -323,9 +323,13 @@ static void forget_instance(fmi2Component component)
  * would use the freed Python instance. So after a fatal nothing more reaches pythonfmu
  * for that instance: calls return fmi2Fatal, and fmi2FreeInstance only forgets it (the
  * small C++ object is leaked; its Python objects were freed at the fatal). */
+/* How many instances ever went fatal: until one does, no call needs the lookup (or the lock). */
+static int fatal_instances = 0;
+
 static int is_fatal(fmi2Component component)
 {
     int fatal = 0;
+    if (__atomic_load_n(&fatal_instances, __ATOMIC_ACQUIRE) == 0) return 0;
     pthread_mutex_lock(&instances_lock);
     for (Instance *instance = instances; instance != NULL; instance = instance->next)
         if (instance->component == component) {
@@ -342,6 +346,7 @@ static fmi2Status fatal_guard(fmi2Component component, fmi2Status status)
         pthread_mutex_lock(&instances_lock);
         for (Instance *instance = instances; instance != NULL; instance = instance->next)
             if (instance->component == component) instance->fatal = 1;
+        __atomic_add_fetch(&fatal_instances, 1, __ATOMIC_RELEASE);
         pthread_mutex_unlock(&instances_lock);
     }
     return status;

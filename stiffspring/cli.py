@@ -27,9 +27,8 @@ def _parser() -> argparse.ArgumentParser:
                                             "--out fmus\n  study    parameter studies over an FMU\n\n" + STUDY_EXAMPLES,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     commands = parser.add_subparsers(dest="command", required=True)
-    build = commands.add_parser("build", help="build the FMUs and the SSP (default folder: dist/)",
-                                add_help=False)
-    build.add_argument("arguments", nargs=argparse.REMAINDER, help="as python build_fmu.py: [--out DIR] [FMU ...]")
+    # listed for --help only: main() hands `build ...` to stiffspring.build before parsing
+    commands.add_parser("build", help="build the FMUs and the SSP (default folder: dist/)", add_help=False)
     study = commands.add_parser("study", help="parameter studies over an FMU", epilog=STUDY_EXAMPLES,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     actions = study.add_subparsers(dest="action", required=True)

@@ -195,16 +195,13 @@ def marking_site_folder(folder: Path, marker: Path) -> Path:
     return folder
 
 
-def python_home() -> str:
-    return sys.base_prefix if sys.base_prefix == sys.base_exec_prefix else f"{sys.base_prefix}:{sys.base_exec_prefix}"
-
-
 def test_host_pythonhome_and_pythonpath_win_over_the_recorded_ones(native_host, outside_checkout, tmp_path):
     broken = copy_with_recorded_python(
         outside_checkout["ParticleOnLine"], tmp_path / "fmu", home="/nonexistent", path="/nonexistent"
     )
     marker = tmp_path / "marker"
-    env = {"PYTHONHOME": python_home(), "PYTHONPATH": str(marking_site_folder(tmp_path / "host_path", marker))}
+    env = {"PYTHONHOME": build_fmu.recorded_python()["home"],
+           "PYTHONPATH": str(marking_site_folder(tmp_path / "host_path", marker))}
     run = run_native(native_host, broken, "ParticleOnLine", env=env, loads=1, instances=1)
     assert run.returncode == 0, run.stderr
     assert marker.exists()
