@@ -8,15 +8,23 @@
    (goal: at least 100x).
 
 Timing: a warm-up run, then the median of repeated runs, alternating contestants.
+With ``--instructions`` (needs valgrind) the FMU overhead is also counted in
+instructions, which a shared machine does not disturb: each FMU runs under
+``valgrind --tool=callgrind`` for two numbers of steps, and the difference over
+the difference in steps is the cost of one communication step (start-up cancels).
 Writes JSON (default out/bench_fmu_overhead.json) and prints a table.
 
-Usage: python benchmarks/fmu_overhead.py [--repeats 5] [--steps 20000] [--out FILE]
+Usage: python benchmarks/fmu_overhead.py [--repeats 5] [--steps 20000] [--instructions] [--out FILE]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import re
+import shutil
 import statistics
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -47,10 +55,33 @@ def fmpy_run(fmu: Path, steps: int, **start_values):
                                 start_values=start_values)
 
 
+def instructions_per_step(fmu: Path, work: Path, low: int = 2000, high: int = 12000, **start_values) -> float:
+    """Instructions of one communication step of ``fmu`` under simulate_fmu, counted by callgrind.
+
+    The hash seed is fixed, because Python's start-up and imports (hundreds of
+    millions of instructions) otherwise vary by a few per mille between runs, which
+    would not cancel in the difference; the wide gap of steps divides what remains.
+    """
+    counts = []
+    environment = {**os.environ, "PYTHONHASHSEED": "0"}
+    for steps in (low, high):
+        out = work / f"callgrind.{fmu.stem}.{steps}"
+        script = ("from fmpy import simulate_fmu\n"
+                  f"simulate_fmu({str(fmu)!r}, stop_time={steps} * 1e-3, output_interval=1e-3, "
+                  f"start_values={start_values!r})\n")
+        subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={out}", sys.executable, "-c", script],
+                       check=True, capture_output=True, env=environment)
+        totals = re.search(r"^(?:summary|totals): (\d+)", out.read_text(), re.MULTILINE)
+        counts.append(int(totals.group(1)))
+    return (counts[1] - counts[0]) / (high - low)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--steps", type=int, default=20_000, help="communication steps per FMU run")
+    parser.add_argument("--instructions", action="store_true",
+                        help="also count the FMU overhead in instructions (valgrind's callgrind)")
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "bench_fmu_overhead.json")
     args = parser.parse_args(argv)
 
@@ -72,6 +103,15 @@ def main(argv=None) -> int:
             t_particle.append(median_time(fmpy_run(particle, args.steps, **one_substep), 1))
         record("FMU overhead: ParticleOnLine vs no-op FMU (simulate_fmu, 1 substep/step)",
                statistics.median(t_particle), statistics.median(t_noop), 1.3)
+        if args.instructions:
+            if shutil.which("valgrind") is None:
+                raise SystemExit("--instructions needs valgrind on the PATH")
+            work = Path(tmp)
+            particle_count = instructions_per_step(particle, work, **one_substep)
+            noop_count = instructions_per_step(noop, work)
+            record("FMU overhead in instructions per step (callgrind), ParticleOnLine vs no-op",
+                   particle_count, noop_count, 1.3)
+            results["instructions_per_step"] = {"ParticleOnLine": particle_count, "no-op": noop_count}
 
         many = dict(one_substep, h=1e-6)  # 1000 substeps of a 1 ms communication step
         t_many, t_one = [], []

@@ -16,13 +16,8 @@ from __future__ import annotations
 
 import math
 
-from pythonfmu import Fmi2Causality, Fmi2Variability, Real, String
-
-from .fmu_state import InvalidState, check_value
-from .slave_support import ParameterError, SafeSlave, require_real
-
-P, I, O = Fmi2Causality.parameter, Fmi2Causality.input, Fmi2Causality.output
-TUNABLE, CONTINUOUS = Fmi2Variability.tunable, Fmi2Variability.continuous
+from .declarations import CONTINUOUS, REAL_FIELD, TUNABLE, Input, Output, Parameter, StateField, one_of, real
+from .slave_support import ParameterError, SafeSlave
 
 PATHS = ("point", "line", "circle")
 
@@ -59,62 +54,39 @@ class DragController(SafeSlave):
         "implicit-methods example); connect it to ParticleOnLine."
     )
 
-    def __init__(self, **kwargs):
-        super().__init__(**kwargs)
-        self.kc = 50.0
-        self.cc = 5.0
-        self.path = "point"
-        self.target_x = 1.0
-        self.target_y = 0.5
-        self.direction = 0.0
-        self.speed = 0.5
-        self.radius = 0.5
-        self.x = self.y = self.vx = self.vy = 0.0
-        self.fx = self.fy = 0.0
-        self.cursor_x = self.cursor_y = 0.0
+    kc = Parameter("Real", TUNABLE, 50.0, "cursor spring stiffness", unit="N/m", check=real(minimum=0.0))
+    cc = Parameter("Real", TUNABLE, 5.0, "damping on the particle velocity", unit="N.s/m", check=real(minimum=0.0))
+    path = Parameter("String", TUNABLE, "point",
+                     "cursor path: point (fixed), line (from the target at speed along direction), "
+                     "circle (round the target at radius, tangential speed)", check=one_of(PATHS, what="cursor path"))
+    target_x = Parameter("Real", TUNABLE, 1.0, "cursor point, start of the line, or centre of the circle: x", unit="m")
+    target_y = Parameter("Real", TUNABLE, 0.5, "cursor point, start of the line, or centre of the circle: y", unit="m")
+    direction = Parameter("Real", TUNABLE, 0.0, "direction of the line path", unit="rad")
+    speed = Parameter("Real", TUNABLE, 0.5, "cursor speed on the line or circle", unit="m/s")
+    radius = Parameter("Real", TUNABLE, 0.5, "radius of the circle path", unit="m", check=real(minimum=0.0))
+    x = Input("Real", 0.0, "particle x position", unit="m")
+    y = Input("Real", 0.0, "particle y position", unit="m")
+    vx = Input("Real", 0.0, "particle x velocity", unit="m/s")
+    vy = Input("Real", 0.0, "particle y velocity", unit="m/s")
+    fx = Output("Real", CONTINUOUS, "dragging force on the particle, x", unit="N")
+    fy = Output("Real", CONTINUOUS, "dragging force on the particle, y", unit="N")
+    cursor_x = Output("Real", CONTINUOUS, "cursor position, x", unit="m")
+    cursor_y = Output("Real", CONTINUOUS, "cursor position, y", unit="m")
 
-        add = self.add_variable
-        add(Real("kc", causality=P, variability=TUNABLE, description="cursor spring stiffness"), unit="N/m")
-        add(Real("cc", causality=P, variability=TUNABLE, description="damping on the particle velocity"), unit="N.s/m")
-        add(String("path", causality=P, variability=TUNABLE,
-                   description="cursor path: point (fixed), line (from the target at speed along direction), "
-                               "circle (round the target at radius, tangential speed)"))
-        add(Real("target_x", causality=P, variability=TUNABLE,
-                 description="cursor point, start of the line, or centre of the circle: x"), unit="m")
-        add(Real("target_y", causality=P, variability=TUNABLE,
-                 description="cursor point, start of the line, or centre of the circle: y"), unit="m")
-        add(Real("direction", causality=P, variability=TUNABLE, description="direction of the line path"), unit="rad")
-        add(Real("speed", causality=P, variability=TUNABLE, description="cursor speed on the line or circle"), unit="m/s")
-        add(Real("radius", causality=P, variability=TUNABLE, description="radius of the circle path"), unit="m")
-        add(Real("x", causality=I, variability=CONTINUOUS, description="particle x position"), unit="m")
-        add(Real("y", causality=I, variability=CONTINUOUS, description="particle y position"), unit="m")
-        add(Real("vx", causality=I, variability=CONTINUOUS, description="particle x velocity"), unit="m/s")
-        add(Real("vy", causality=I, variability=CONTINUOUS, description="particle y velocity"), unit="m/s")
-        add(Real("fx", causality=O, variability=CONTINUOUS, description="dragging force on the particle, x"), unit="N")
-        add(Real("fy", causality=O, variability=CONTINUOUS, description="dragging force on the particle, y"), unit="N")
-        add(Real("cursor_x", causality=O, variability=CONTINUOUS, description="cursor position, x"), unit="m")
-        add(Real("cursor_y", causality=O, variability=CONTINUOUS, description="cursor position, y"), unit="m")
+    INTERNAL_STATE = (StateField("start_time", "_start_time", REAL_FIELD),)
 
-
-    def _parameters(self) -> dict:
-        kc = require_real("kc", self.kc, minimum=0.0, what=" (cursor spring stiffness, N/m)")
-        cc = require_real("cc", self.cc, minimum=0.0, what=" (damping, N s/m)")
-        if not isinstance(self.path, str) or self.path not in PATHS:
-            raise ParameterError(f"`path` = {self.path!r} is not a known cursor path; valid paths: {', '.join(PATHS)}.")
-        geometry = dict(
-            target_x=require_real("target_x", self.target_x, what=" (m)"),
-            target_y=require_real("target_y", self.target_y, what=" (m)"),
-            direction=require_real("direction", self.direction, what=" (rad)"),
-            speed=require_real("speed", self.speed, what=" (m/s)"),
-            radius=require_real("radius", self.radius, minimum=0.0, strict=self.path == "circle", what=" (m)"),
-        )
-        return dict(kc=kc, cc=cc, geometry=geometry)
+    def make_plan(self) -> dict:
+        kc, cc, path, target_x, target_y, direction, speed, radius = self.checked(
+            "kc", "cc", "path", "target_x", "target_y", "direction", "speed", "radius")
+        if path == "circle" and radius == 0:
+            raise ParameterError(f"`radius` must be > 0 for `path` = 'circle', got {radius!r} (radius of the circle path, m).")
+        geometry = dict(target_x=target_x, target_y=target_y, direction=direction, speed=speed, radius=radius)
+        return dict(kc=kc, cc=cc, path=path, geometry=geometry)
 
     def _update_outputs(self, t: float) -> None:
-        parameters = self._parameters()
-        particle = [require_real(name, getattr(self, name), what=" (particle state input)")
-                    for name in ("x", "y", "vx", "vy")]
-        cx, cy = cursor_position(self.path, t - self._start_time, **parameters["geometry"])
+        parameters = self.plan()
+        particle = self.checked("x", "y", "vx", "vy")
+        cx, cy = cursor_position(parameters["path"], t - self._start_time, **parameters["geometry"])
         kc, cc = parameters["kc"], parameters["cc"]
         # Outputs change only once everything is checked.
         self.cursor_x, self.cursor_y = cx, cy
@@ -126,16 +98,3 @@ class DragController(SafeSlave):
 
     def advance(self, current_time, step_size):
         self._update_outputs(current_time + step_size)
-
-    def internal_state(self) -> dict:
-        return {"start_time": self._start_time}
-
-    def check_internal_state(self, internal: dict):
-        if set(internal) != {"start_time"}:
-            raise InvalidState(f"DragController internal state fields must be start_time; got {sorted(internal)}")
-        start_time = check_value("start_time", internal["start_time"], "Real")
-
-        def apply():
-            self._start_time = start_time
-
-        return apply

@@ -33,6 +33,12 @@ STATE_FORMAT = "stiffspring-fmu-state"
 #: controller's whole proposal (step, order, error), for the PI and extrapolation controllers;
 #: 4: the instance's communication point `time` (a restore moves the instance there).
 STATE_VERSION = 4
+#: Older versions this FMU still loads, upgraded by :func:`upgrade` (variables added
+#: since keep the instance's values; see ``added_in_state_version`` in fmu_src.declarations).
+READABLE_VERSIONS = (2, 3, 4)
+#: The communication point of a state written before version 4 recorded it: the
+#: restored instance takes the host's next point as its own.
+TIME_NOT_RECORDED = float("nan")
 #: A blob larger than this is refused before parsing (a ParticleOnLine state is
 #: under 1 kB; a MassSpring cloth of 10^5 particles about 15 MB).
 MAX_STATE_BYTES = 1 << 28
@@ -65,13 +71,31 @@ def check_envelope(state, model: str) -> None:
         raise InvalidState(f"FMU state must be a JSON object, got {type(state).__name__}")
     if state.get("format") != STATE_FORMAT:
         raise InvalidState(f"not a stiffspring FMU state (format {state.get('format')!r}, expected {STATE_FORMAT!r})")
-    if state.get("version") != STATE_VERSION:
-        raise InvalidState(f"unsupported FMU state version {state.get('version')!r} (this FMU reads {STATE_VERSION})")
+    version = state.get("version")
+    if type(version) is not int or version not in READABLE_VERSIONS:
+        readable = ", ".join(map(str, READABLE_VERSIONS))
+        raise InvalidState(f"unsupported FMU state version {version!r} (this FMU reads versions {readable})")
     if state.get("model") != model:
         raise InvalidState(f"FMU state of model {state.get('model')!r} cannot be loaded into {model!r}")
     for key in ("variables", "internal"):
         if not isinstance(state.get(key), dict):
             raise InvalidState(f"FMU state field {key!r} must be an object")
+
+
+def upgrade(state: dict) -> dict:
+    """The ``internal`` fields of an envelope-checked ``state`` in the current version's form (a new dict).
+
+    Version 2 kept the adaptive step alone (``step_hint``): it becomes the
+    proposal's step, with no order and no error memory. Versions 2 and 3 did
+    not record the communication point: :data:`TIME_NOT_RECORDED`.
+    """
+    internal = dict(state["internal"])
+    version = state["version"]
+    if version == 2 and isinstance(internal, dict) and "step_hint" in internal:
+        internal["proposal"] = {"step": internal.pop("step_hint"), "order": 0, "error": 0.0}
+    if version < 4:
+        internal.setdefault("time", TIME_NOT_RECORDED)
+    return internal
 
 
 def check_value(name: str, value, fmi_type: str):

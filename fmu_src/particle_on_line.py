@@ -1,41 +1,81 @@
 """The ParticleOnLine FMU: the slides' particle dragged off a penalty line.
 
-FMI plumbing only: the physics is :class:`integrator.ParticleOnLineFirstOrder`
-(``order = 1``, the slides' ``X' = [fx, fy - k y]``) or
-:func:`integrator.particle_on_line_scene` (``order = 2``,
-``m x'' = [fx, fy] + [0, -k y] - c v``), advanced by :func:`integrator.advance`.
+FMI plumbing only: the physics is :mod:`integrator.particle` (order 1, the
+slides' ``X' = [fx, fy - k y]``; order 2, ``m x'' = [fx, fy] + [0, -k y] - c v``),
+its stability diagnostics :mod:`integrator.stability`.
+
+Each ``do_step`` runs the step plan the parameters decided (made once per
+parameter change, :meth:`ParticleOnLine.make_plan`): with a method that has
+a linear one-step map and fixed steps, the closed form prepared for the
+communication step size (:func:`integrator.particle.particle_interval`);
+otherwise :func:`integrator.advance` on the particle's dynamics.
 """
 
 from __future__ import annotations
 
-import math
+from math import isfinite
 
 import numpy as np
-from pythonfmu import Fmi2Causality, Fmi2Variability, Integer, Real, String
 
+from integrator import SecondOrderState, StepFailure, StepProposal, advance, make_method, substep_count
+from integrator.particle import ParticleOnLineSecondOrder, particle_dynamics, particle_interval, particle_velocity
+from integrator.first_order import ParticleOnLineFirstOrder
+from integrator.planner import closed_form_applies
 from integrator.stability import particle_stability_note
-from integrator import (
-    DEFAULT_MAX_WORK,
-    DEFAULT_METHOD,
-    METHODS,
-    StepFailure,
-    MassSpringSystem,
-    ParticleOnLineFirstOrder,
-    SecondOrderState,
-    advance,
-    StepProposal,
-    make_method,
-    particle_on_line_scene,
-    substep_count,
-)
 
-from .fmu_state import InvalidState, check_proposal, check_value, float_list, proposal_fields
-from .slave_support import (MAX_WORK_DESCRIPTION, TOLERANCE_DESCRIPTION, ParameterError, SafeSlave, require_max_work,
-                            require_method, require_real, require_tolerance)
+from .declarations import (CONTINUOUS, DISCRETE, FIXED, PROPOSAL_FIELD, TUNABLE, FieldType, Input, Output, Parameter,
+                           StateField, integer_field, nullable, one_of, real, tuple_field)
+from .fmu_state import InvalidState, float_list
+from .slave_support import (ParameterError, SafeSlave, max_work_parameter, method_parameter, require_adaptive,
+                            tolerance_parameter)
 
-P, I, O = Fmi2Causality.parameter, Fmi2Causality.input, Fmi2Causality.output
-FIXED, TUNABLE = Fmi2Variability.fixed, Fmi2Variability.tunable
-CONTINUOUS, DISCRETE = Fmi2Variability.continuous, Fmi2Variability.discrete
+
+def _write_particle_state(state: list) -> dict:
+    if len(state) == 2:
+        return {"X": list(state)}
+    return {"x": list(state[:2]), "v": list(state[2:])}
+
+
+def _read_particle_state(name, value, fields, instance):
+    """Order 1: ``{"X": [x, y]}``; order 2: ``{"x": [x, y], "v": [vx, vy]}`` (the documented format)."""
+    keys = {"X"} if fields["order"] == 1 else {"x", "v"}
+    if not isinstance(value, dict) or set(value) != keys:
+        raise InvalidState(f"FMU state field {name!r} of order {fields['order']} must be an object with "
+                           f"{', '.join(sorted(keys))}, got {value!r}")
+    if fields["order"] == 1:
+        return float_list("X", value["X"], 2)
+    return float_list("x", value["x"], 2) + float_list("v", value["v"], 2)
+
+
+PARTICLE_STATE = FieldType(_write_particle_state, _read_particle_state)
+
+
+class ParticlePlan:
+    """What the parameters decide, checked once: the method and, on the closed form, the prepared interval.
+
+    ``interval(state, fx, fy)`` is the closed form of a communication step of
+    ``step_size`` (see :func:`integrator.particle.particle_interval`) in
+    ``substeps``; :meth:`prepare` makes it for another step size.
+    """
+
+    __slots__ = ("order", "k", "h", "m", "c", "scheme", "tolerance", "max_work", "closed_form", "explicit",
+                 "step_size", "interval", "substeps")
+
+    def __init__(self, order, k, h, m, c, scheme, tolerance, max_work, closed_form):
+        self.order, self.k, self.h, self.m, self.c = order, k, h, m, c
+        self.scheme, self.tolerance, self.max_work, self.closed_form = scheme, tolerance, max_work, closed_form
+        self.explicit = scheme.explicit
+        self.step_size = self.interval = None
+        self.substeps = 0
+
+    def prepare(self, step_size: float) -> None:
+        n = substep_count(step_size, self.h)
+        self.interval = particle_interval(self.order, self.scheme, step_size / n, n, self.k, self.m, self.c)
+        self.substeps, self.step_size = n, step_size
+
+    def stability_note(self, step_size: float) -> str:
+        substep = step_size / substep_count(step_size, self.h)
+        return particle_stability_note(self.scheme, self.order, self.k, self.m, self.c, substep)
 
 
 class ParticleOnLine(SafeSlave):
@@ -47,6 +87,30 @@ class ParticleOnLine(SafeSlave):
         "linearized implicit Euler or, for comparison, explicit or symplectic Euler."
     )
 
+    k = Parameter("Real", TUNABLE, 1000.0, "penalty stiffness pulling the particle onto y = 0", unit="N/m",
+                  check=real(minimum=0.0))
+    h = Parameter("Real", TUNABLE, 1e-3, "internal step size (0: one step per communication step)", unit="s",
+                  check=real(minimum=0.0))
+    method = method_parameter()
+    tolerance = tolerance_parameter()
+    order = Parameter("Integer", FIXED, 1, "1: first-order form X' = f (the slides'); 2: Newtonian m x'' = f - c v",
+                      check=one_of((1, 2), what="order"))
+    m = Parameter("Real", TUNABLE, 1.0, "particle mass (order 2)", unit="kg", check=real(minimum=0.0))
+    c = Parameter("Real", TUNABLE, 0.0, "linear damping coefficient (order 2)", unit="N.s/m", check=real(minimum=0.0))
+    x0 = Parameter("Real", FIXED, 0.0, "initial x position", unit="m")
+    y0 = Parameter("Real", FIXED, 0.0, "initial y position", unit="m")
+    vx0 = Parameter("Real", FIXED, 0.0, "initial x velocity (order 2)", unit="m/s")
+    vy0 = Parameter("Real", FIXED, 0.0, "initial y velocity (order 2)", unit="m/s")
+    fx = Input("Real", 0.0, "dragging force, x component", unit="N")
+    fy = Input("Real", 0.0, "dragging force, y component", unit="N")
+    x = Output("Real", CONTINUOUS, "particle x position", unit="m")
+    y = Output("Real", CONTINUOUS, "particle y position", unit="m")
+    vx = Output("Real", CONTINUOUS, "particle x velocity (order 1: the rate f(X))", unit="m/s")
+    vy = Output("Real", CONTINUOUS, "particle y velocity (order 1: the rate f(X))", unit="m/s")
+    constraint_error = Output("Real", CONTINUOUS, "distance |y| from the line y = 0", unit="m")
+    substeps = Output("Integer", DISCRETE, "internal steps taken in the last communication step")
+    max_work = max_work_parameter()
+
     # order 1 publishes the rate f(X) = [fx, fy - k y] as the velocity, order 2 the initial velocity
     INITIAL_DEPENDENCIES = {
         "x": ("x0",),
@@ -57,196 +121,104 @@ class ParticleOnLine(SafeSlave):
         "substeps": (),
     }
 
+    INTERNAL_STATE = (
+        StateField("order", "_order", integer_field(1, 2)),
+        StateField("state", "_state", nullable(PARTICLE_STATE)),
+        StateField("proposal", "_proposal", PROPOSAL_FIELD),
+        StateField("warned_unstable", "_warned_unstable", nullable(tuple_field(5))),
+    )
+
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
-        self.k = 1000.0
-        self.h = 1e-3
-        self.method = DEFAULT_METHOD
-        self.tolerance = 0.0
-        self.order = 1
-        self.m = 1.0
-        self.c = 0.0
-        self.x0 = 0.0
-        self.y0 = 0.0
-        self.vx0 = 0.0
-        self.vy0 = 0.0
-        self.fx = 0.0
-        self.fy = 0.0
-        self.x = self.y = self.vx = self.vy = 0.0
-        self.constraint_error = 0.0
-        self.substeps = 0
-        self.max_work = DEFAULT_MAX_WORK
-
-        add = self.add_variable
-        add(Real("k", causality=P, variability=TUNABLE, description="penalty stiffness pulling the particle onto y = 0"), unit="N/m")
-        add(Real("h", causality=P, variability=TUNABLE,
-                 description="internal step size (0: one step per communication step)"), unit="s")
-        add(String("method", causality=P, variability=TUNABLE,
-                   description="integration method: " + ", ".join(METHODS)))
-        add(Real("tolerance", causality=P, variability=TUNABLE, description=TOLERANCE_DESCRIPTION), unit="1")
-        add(Integer("order", causality=P, variability=FIXED,
-                    description="1: first-order form X' = f (the slides'); 2: Newtonian m x'' = f - c v"))
-        add(Real("m", causality=P, variability=TUNABLE, description="particle mass (order 2)"), unit="kg")
-        add(Real("c", causality=P, variability=TUNABLE, description="linear damping coefficient (order 2)"), unit="N.s/m")
-        add(Real("x0", causality=P, variability=FIXED, description="initial x position"), unit="m")
-        add(Real("y0", causality=P, variability=FIXED, description="initial y position"), unit="m")
-        add(Real("vx0", causality=P, variability=FIXED, description="initial x velocity (order 2)"), unit="m/s")
-        add(Real("vy0", causality=P, variability=FIXED, description="initial y velocity (order 2)"), unit="m/s")
-        add(Real("fx", causality=I, variability=CONTINUOUS, description="dragging force, x component"), unit="N")
-        add(Real("fy", causality=I, variability=CONTINUOUS, description="dragging force, y component"), unit="N")
-        add(Real("x", causality=O, variability=CONTINUOUS, description="particle x position"), unit="m")
-        add(Real("y", causality=O, variability=CONTINUOUS, description="particle y position"), unit="m")
-        add(Real("vx", causality=O, variability=CONTINUOUS,
-                 description="particle x velocity (order 1: the rate f(X))"), unit="m/s")
-        add(Real("vy", causality=O, variability=CONTINUOUS,
-                 description="particle y velocity (order 1: the rate f(X))"), unit="m/s")
-        add(Real("constraint_error", causality=O, variability=CONTINUOUS,
-                 description="distance |y| from the line y = 0"), unit="m")
-        add(Integer("substeps", causality=O, variability=DISCRETE,
-                    description="internal steps taken in the last communication step"))
-        add(Real("max_work", causality=P, variability=TUNABLE, description=MAX_WORK_DESCRIPTION), unit="1")
-
         self._order = 1
-        self._state = None
-        # Derived from the tunable parameters, rebuilt in _checked_parameters when
-        # any of them changes (the one place that invalidates them).
-        self._parameters_seen = None   # the raw (k, h, method, m, c) last checked
-        self._checked = None           # (k, h, m, c, scheme, explicit) for them
-        self._system_cache = None      # (k, m, c) -> MassSpringSystem (order 2)
-        self._warned_unstable = None
+        self._state = None  # the flat state, a list of floats: [x, y], order 2 [x, y, vx, vy]
+        self._warned_unstable = None  # the parameters last warned about (a method past its stability bound)
         self._proposal = StepProposal()  # adaptive stepping: where the controller left off
 
-    # -- parameters ----------------------------------------------------
-    def _checked_parameters(self):
-        """``(k, h, m, c, scheme, explicit, tolerance, max_work)``, re-checked and rebuilt only when a parameter changed."""
-        raw = (self.k, self.h, self.method, self.m, self.c, self.tolerance, self.max_work)
-        if raw != self._parameters_seen or self._checked is None:
-            k, h, method, m, c = self._read_parameters()
-            tolerance = require_tolerance(self.tolerance, method)
-            max_work = require_max_work(self.max_work)
-            scheme = make_method(method)
-            explicit = scheme.explicit
-            self._checked = (k, h, m, c, scheme, explicit, tolerance, max_work)
-            self._parameters_seen = raw
-            if self._order == 2 and (self._system_cache is None or self._system_cache[0] != (k, m, c)):
-                self._system_cache = ((k, m, c), MassSpringSystem(particle_on_line_scene(k=k, m=m, c=c)))
-        return self._checked
-
-    def _read_parameters(self):
-        """The tunable parameters, checked; raises ParameterError naming the culprit."""
-        k = require_real("k", self.k, minimum=0.0, what=" (penalty stiffness, N/m)")
-        h = require_real("h", self.h, minimum=0.0, what=" (internal step, s; 0 means one step per communication step)")
-        require_method(self.method)
-        m = require_real("m", self.m, minimum=0.0, strict=self._order == 2, what=" (mass, kg)")
-        c = require_real("c", self.c, minimum=0.0, what=" (damping, N s/m)")
-        if self._order == 1 and self.method == "symplectic_euler":
+    # -- the plan: parameters checked once per change --------------------
+    def make_plan(self) -> ParticlePlan:
+        k, h, method, m, c, tolerance, max_work = self.checked("k", "h", "method", "m", "c", "tolerance", "max_work")
+        require_adaptive(tolerance, method)
+        if self._order == 2 and m == 0:
+            raise ParameterError(f"`m` must be > 0 for `order` = 2, got {m!r} (particle mass, kg).")
+        if self._order == 1 and method == "symplectic_euler":
             raise ParameterError("`method` = 'symplectic_euler' needs `order` = 2 (a second-order system); got `order` = 1.")
-        return k, h, self.method, m, c
+        scheme = make_method(method)
+        direct = ParticleOnLineFirstOrder(k) if self._order == 1 else ParticleOnLineSecondOrder(k, m, c)
+        closed_form = tolerance == 0 and closed_form_applies(direct, scheme)
+        return ParticlePlan(self._order, k, h, m, c, scheme, tolerance, max_work, closed_form)
 
     def _read_inputs(self):
         fx, fy = self.fx, self.fy
-        if type(fx) is float and type(fy) is float and math.isfinite(fx) and math.isfinite(fy):
-            return fx, fy  # the common case, without the formatting of require_real
-        return (require_real("fx", fx, what=" (dragging force input, N)"),
-                require_real("fy", fy, what=" (dragging force input, N)"))
+        if type(fx) is float and type(fy) is float and isfinite(fx) and isfinite(fy):
+            return fx, fy  # the common case, without the checker's formatting
+        return self.checked("fx", "fy")
 
     # -- lifecycle -----------------------------------------------------
     def initialize(self):
-        if self.order not in (1, 2):
-            raise ParameterError(f"`order` must be 1 or 2, got {self.order!r}.")
-        self._order = int(self.order)
-        start = [require_real(name, getattr(self, name), what=" (initial state)") for name in ("x0", "y0", "vx0", "vy0")]
-        self._parameters_seen = self._checked = None
-        k = self._checked_parameters()[0]
+        self._order = int(self.checked("order")[0])
+        start = self.checked("x0", "y0", "vx0", "vy0")
+        self.invalidate()
+        plan = self.plan()
         fx, fy = self._read_inputs()
-        if self._order == 1:
-            self._state = np.array(start[:2])
-        else:
-            self._state = SecondOrderState(np.array(start[:2]), np.array(start[2:]))
+        self._state = start[:2] if self._order == 1 else start
         self.substeps = 0
         self._proposal = StepProposal()
-        self._publish(self._state, ParticleOnLineFirstOrder(k, fx, fy))
+        self._publish(plan, self._state, fx, fy)
 
     def advance(self, current_time, step_size):
-        k, h, m, c, scheme, explicit, tolerance, max_work = self._checked_parameters()
+        plan = self._plan or self.plan()
         fx, fy = self._read_inputs()
-        if explicit:
-            self._warn_if_unstable(scheme, k, h, m, c, step_size / substep_count(step_size, h))
-        # order 1 inline: building the dynamics is most of this method's own cost
-        dynamics = ParticleOnLineFirstOrder(k, fx, fy) if self._order == 1 else self._system_cache[1].bind((fx, fy))
+        if plan.explicit:
+            self._warn_if_unstable(plan, step_size)
+        if not plan.closed_form:
+            new, self.substeps = self._advance_stepping(plan, step_size, fx, fy)
+            self._state = new
+            self._publish(plan, new, fx, fy)
+            return
+        if step_size != plan.step_size:
+            plan.prepare(step_size)
+        moved = plan.interval(self._state, fx, fy)
+        if moved is None:
+            raise StepFailure(f"{plan.scheme.name} produced a non-finite state within {plan.substeps} substeps of "
+                              f"{step_size / plan.substeps:g} s{plan.stability_note(step_size)}")
+        # Only now, with the step complete and finite, is the state replaced (the
+        # outputs as _publish sets them, written out: this is every step's path).
+        self._state, self.vx, self.vy = moved
+        self.x, y = moved[0][0], moved[0][1]
+        self.y, self.constraint_error = y, abs(y)
+        self.substeps = plan.substeps
+
+    def _advance_stepping(self, plan: ParticlePlan, step_size: float, fx: float, fy: float):
+        """The generic path (adaptive steps, methods without a linear map): :func:`integrator.advance`."""
+        dynamics = particle_dynamics(plan.order, plan.k, plan.m, plan.c, fx, fy)
+        flat = np.array(self._state)
+        state = flat if plan.order == 1 else SecondOrderState.from_flat(flat)
         try:
-            result = advance(dynamics, self._state, scheme, step_size, h,
-                             tolerance=tolerance, proposal=self._proposal, max_work=max_work)
+            result = advance(dynamics, state, plan.scheme, step_size, plan.h, tolerance=plan.tolerance,
+                             proposal=self._proposal, max_work=plan.max_work)
         except StepFailure as failure:
-            substep = step_size / substep_count(step_size, h)
-            raise StepFailure(f"{failure}{particle_stability_note(scheme, self._order, k, m, c, substep)}") from None
-        # Only now, with the step complete and finite, is the state replaced.
-        self._state = result.state
-        self.substeps = result.substeps
+            raise StepFailure(f"{failure}{plan.stability_note(step_size)}") from None
         self._proposal = result.proposal
-        self._publish(result.state, dynamics)
+        new = result.state if plan.order == 1 else result.state.flat()
+        return new.tolist(), result.substeps
 
-    def _publish(self, state, dynamics):
-        """The outputs from ``state``; order 1 publishes the rate of ``dynamics`` (the one just stepped) as the velocity."""
-        if self._order == 1:
-            self.x, self.y = state.tolist()
-            self.vx, self.vy = dynamics.rate(self.y)
-        else:
-            self.x, self.y = state.x.tolist()
-            self.vx, self.vy = state.v.tolist()
-        self.constraint_error = abs(self.y)
-
-    # -- FMU state -----------------------------------------------------
-    def internal_state(self) -> dict:
-        if self._state is None:
-            arrays = None
-        elif self._order == 1:
-            arrays = {"X": self._state.tolist()}
-        else:
-            arrays = {"x": self._state.x.tolist(), "v": self._state.v.tolist()}
-        return {"order": self._order, "state": arrays, "proposal": proposal_fields(self._proposal),
-                "warned_unstable": None if self._warned_unstable is None else list(self._warned_unstable)}
-
-    def check_internal_state(self, internal: dict):
-        if set(internal) != {"order", "state", "proposal", "warned_unstable"}:
-            raise InvalidState("ParticleOnLine internal state fields must be order, state, proposal, warned_unstable; "
-                               f"got {sorted(internal)}")
-        order = check_value("order", internal["order"], "Integer")
-        proposal = StepProposal(*check_proposal(internal["proposal"]))
-        if order not in (1, 2):
-            raise InvalidState(f"FMU state field 'order' must be 1 or 2, got {order!r}")
-        arrays = internal["state"]
-        if arrays is None:
-            state = None
-        elif not isinstance(arrays, dict):
-            raise InvalidState(f"FMU state field 'state' must be an object or null, got {arrays!r}")
-        elif order == 1:
-            state = np.array(float_list("X", arrays.get("X"), 2))
-        else:
-            state = SecondOrderState(np.array(float_list("x", arrays.get("x"), 2)),
-                                     np.array(float_list("v", arrays.get("v"), 2)))
-        warned = internal["warned_unstable"]
-        if warned is not None and not (isinstance(warned, list) and len(warned) == 5):
-            raise InvalidState(f"FMU state field 'warned_unstable' must be null or a list of 5, got {warned!r}")
-
-        def apply():
-            self._order, self._state, self._proposal = order, state, proposal
-            self._warned_unstable = None if warned is None else tuple(warned)
-            # derived from the parameters: rebuilt at the next step
-            self._parameters_seen = self._checked = self._system_cache = None
-
-        return apply
+    def _publish(self, plan: ParticlePlan, state: list, fx: float, fy: float):
+        """The outputs from the flat ``state``; order 1 publishes its rate as the velocity."""
+        self.x, self.y = state[0], state[1]
+        self.vx, self.vy = particle_velocity(plan.order, plan.k, state, fx, fy)
+        self.constraint_error = abs(state[1])
 
     # -- stability diagnostics (the physics: integrator.stability) -------
-    def _warn_if_unstable(self, scheme, k, h, m, c, substep):
+    def _warn_if_unstable(self, plan: ParticlePlan, step_size: float):
         """Warn once per parameter setting when a method runs past its stability bound."""
         # Keyed on the parameters, not on the substep itself, which varies by
         # round-off with the host's communication step.
-        key = (scheme.name, k, h, m, c)
+        key = (plan.scheme.name, plan.k, plan.h, plan.m, plan.c)
         if key == self._warned_unstable:
             return
         self._warned_unstable = key
-        note = particle_stability_note(scheme, self._order, k, m, c, substep)
+        note = plan.stability_note(step_size)
         if note:
-            self.warn(f"the internal step {substep:g} s is outside {scheme.name}'s stability region{note}")
-
+            substep = step_size / substep_count(step_size, plan.h)
+            self.warn(f"the internal step {substep:g} s is outside {plan.scheme.name}'s stability region{note}")

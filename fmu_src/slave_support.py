@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import atexit
 import ctypes
+from functools import partial
 import logging
 import math
 import sys
@@ -44,10 +45,12 @@ from xml.etree.ElementTree import Element, SubElement
 from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
 from pythonfmu.enums import Fmi2Initial, Fmi2Status
 
-from integrator import ADAPTIVE_METHODS, METHODS, StepFailure
+from integrator import ADAPTIVE_METHODS, DEFAULT_MAX_WORK, DEFAULT_METHOD, METHODS, StepFailure
 from integrator.scenes import SceneError
 
 from . import fmu_state
+from .declarations import (TUNABLE, Parameter, ParameterError, StateField, Variable, attribute, declared_variables,
+                           one_of, read_fields, real, require_real, write_fields)
 
 LOGGER = logging.getLogger("stiffspring.fmu")
 
@@ -133,57 +136,33 @@ COMMUNICATION_POINT_TOLERANCE = 1e-9
 PLACEHOLDERS = {"Real": math.nan, "Integer": 0, "Boolean": False, "String": ""}
 
 
-class ParameterError(ValueError):
-    """A variable holds a value the model cannot run with."""
+#: The variables both physics models share, declared once here (each model calls these in its class body).
+def method_parameter() -> Parameter:
+    return Parameter("String", TUNABLE, DEFAULT_METHOD, "integration method: " + ", ".join(METHODS),
+                     check=one_of(METHODS, what="method"))
 
 
-def require_real(name: str, value, *, minimum: float | None = None, strict: bool = False, what: str = "") -> float:
-    """Return ``value`` as a float, or raise :class:`ParameterError` naming ``name`` and the value."""
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        raise ParameterError(f"`{name}` must be a number, got {value!r}{what}.") from None
-    if not math.isfinite(number):
-        raise ParameterError(f"`{name}` must be finite, got {number!r}{what}.")
-    if minimum is not None and (number < minimum or (strict and number == minimum)):
-        relation = ">" if strict else ">="
-        raise ParameterError(f"`{name}` must be {relation} {minimum:g}, got {number!r}{what}.")
-    return number
+def tolerance_parameter() -> Parameter:
+    return Parameter("Real", TUNABLE, 0.0,
+                     "error tolerance per internal step, absolute and relative on every position and velocity "
+                     "(0: fixed steps of h; above 0: adaptive steps, h the largest; methods: "
+                     + ", ".join(ADAPTIVE_METHODS) + ")", unit="1", check=real(minimum=0.0))
 
 
-def require_method(value) -> str:
-    """``value`` as a known integration method, or ParameterError listing the valid names."""
-    if not isinstance(value, str) or value not in METHODS:
-        raise ParameterError(f"`method` = {value!r} is not a known method; valid methods: {', '.join(METHODS)}.")
-    return value
+def max_work_parameter() -> Parameter:
+    return Parameter("Real", TUNABLE, DEFAULT_MAX_WORK,
+                     "most work one communication step may take substep by substep, in units of "
+                     "substeps x (unknowns + 30), / 50 on compiled paths (the default is about half a minute here, "
+                     "2-3 us per unit); the closed-form and matrix-power paths are exempt",
+                     unit="1", check=real(minimum=0.0, strict=True), added_in_state_version=4)
 
 
-def require_tolerance(value, method: str) -> float:
-    """``value`` as the adaptive-stepping tolerance for ``method`` (0: fixed steps), or ParameterError."""
-    tolerance = require_real("tolerance", value, minimum=0.0,
-                             what=" (error tolerance per internal step; 0 means fixed steps of `h`)")
+def require_adaptive(tolerance: float, method: str) -> None:
+    """Refuse a ``tolerance`` above 0 (adaptive steps) for a ``method`` without an error estimate."""
     if tolerance > 0 and method not in ADAPTIVE_METHODS:
         raise ParameterError(
             f"`tolerance` = {tolerance!r} asks for adaptive steps, but `method` = {method!r} has no error estimate; "
             f"use `tolerance` = 0 or one of: {', '.join(ADAPTIVE_METHODS)}.")
-    return tolerance
-
-
-#: The FMU parameter ``max_work``: its description, shared by the models.
-MAX_WORK_DESCRIPTION = ("most work one communication step may take substep by substep, in units of "
-                        "substeps x (unknowns + 30), / 50 on compiled paths; default 1e7, about half a minute here "
-                        "(2-3 us per unit); the closed-form and matrix-power paths are exempt")
-
-
-def require_max_work(value) -> float:
-    return require_real("max_work", value, minimum=0.0, strict=True,
-                        what=" (work units per communication step; see its description)")
-
-
-#: The FMU parameter ``tolerance``: its description, shared by the models.
-TOLERANCE_DESCRIPTION = ("error tolerance per internal step, absolute and relative on every position and velocity "
-                         "(0: fixed steps of h; above 0: adaptive steps, h the largest; methods: "
-                         + ", ".join(ADAPTIVE_METHODS) + ")")
 
 
 class SafeSlave(Fmi2Slave):
@@ -200,8 +179,12 @@ class SafeSlave(Fmi2Slave):
     #: fmi2ExitInitializationMode) depends on; every output must be declared.
     INITIAL_DEPENDENCIES: dict[str, tuple[str, ...]] = {}
 
+    #: The internal state fields (see :mod:`fmu_src.declarations`), generic in serialization and checks.
+    INTERNAL_STATE: tuple[StateField, ...] = ()
+
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
+        self._plan = None  # what the parameters decide, prepared by make_plan(); a parameter set forgets it
         self._units: dict[str, str] = {}
         self._refusal: str | None = None
         self._rejected_call: str | None = None  # a refused set/get: every later step is refused too
@@ -209,7 +192,48 @@ class SafeSlave(Fmi2Slave):
         self._start_time = 0.0
         self._time: float | None = None  # the communication point; None until initialized
         self._types_by_reference: dict[int, str] | None = None  # value reference -> FMI type
+        self._accessors_by_type: tuple[dict, dict] | None = None
         guard_library_exit(self.resources, type(self).__name__)
+        for variable in self.declared():
+            self.__dict__[variable.name] = variable.default
+            # C-level accessors (pythonfmu's default is a lambda calling getattr: twice the cost per value)
+            registered = variable.pythonfmu_variable(getter=partial(getattr, self, variable.name),
+                                                     setter=partial(setattr, self, variable.name))
+            self.add_variable(registered, unit=variable.unit)
+
+    # -- declared variables and the step plan --------------------------
+    @classmethod
+    def declared(cls) -> tuple[Variable, ...]:
+        """The class's variable declarations, in registration order."""
+        return cls._declarations()[0]
+
+    @classmethod
+    def _declarations(cls) -> tuple[tuple[Variable, ...], dict[str, Variable]]:
+        found = cls.__dict__.get("_declared")
+        if found is None:
+            declared = declared_variables(cls)
+            found = cls._declared = (declared, {variable.name: variable for variable in declared})
+        return found
+
+    def checked(self, *names: str) -> list:
+        """The named variables' values checked by their declarations (ParameterError naming the first bad one)."""
+        by_name = self._declarations()[1]
+        return [by_name[name].check(getattr(self, name)) for name in names]
+
+    def invalidate(self) -> None:
+        """Forget everything derived from the parameters (the plan); rebuilt at the next step."""
+        self._plan = None
+
+    def plan(self):
+        """The step plan for the current parameters, prepared by :meth:`make_plan` when they changed."""
+        plan = self._plan
+        if plan is None:
+            plan = self._plan = self.make_plan()
+        return plan
+
+    def make_plan(self):
+        """Check the parameters and prepare what every step needs (subclasses; the default has nothing)."""
+        return ()
 
     # -- model description ---------------------------------------------
     def add_variable(self, var, *, unit: str | None = None):
@@ -221,7 +245,7 @@ class SafeSlave(Fmi2Slave):
                 raise KeyError(f"unit {unit!r} of {var.name!r} is not in UNIT_DEFINITIONS")
             self._units[var.name] = unit
         self.register_variable(var)
-        self._types_by_reference = None
+        self._types_by_reference = self._accessors_by_type = None
 
     def to_xml(self, model_options=None) -> Element:
         root = super().to_xml(model_options or {})
@@ -300,29 +324,40 @@ class SafeSlave(Fmi2Slave):
     # The checks run in the loop of every get and set (these are called for every
     # communication step); the messages are built only for a refused call.
     def _set_values(self, call: str, fmi_type: str, vrs, values) -> None:
-        types, variables = self._reference_types(), self.vars
-        for vr, value in zip(vrs, values):
-            if types.get(vr) != fmi_type or (value is None and fmi_type == "String"):
-                break
-        else:
-            for vr, value in zip(vrs, values):
-                variables[vr].setter(value)
+        setters = self._typed_accessors()[1][fmi_type]
+        try:
+            targets = [setters[vr] for vr in vrs]
+        except KeyError:  # a reference of another type, or none
+            self._reject_call(self._reference_problem(call, vrs, fmi_type))
             return
-        problem = self._reference_problem(call, vrs, fmi_type)
-        if problem is None:
+        if fmi_type == "String" and None in values:
             missing = next(vr for vr, value in zip(vrs, values) if value is None)
-            problem = f"{call} refused: a NULL string for value reference {missing} (`{variables[missing].name}`)."
-        self._reject_call(problem)
+            self._reject_call(f"{call} refused: a NULL string for value reference {missing} "
+                              f"(`{self.vars[missing].name}`).")
+            return
+        for setter, value in zip(targets, values):
+            setter(value)
 
     def _get_values(self, call: str, fmi_type: str, vrs, convert) -> list:
-        types, variables = self._reference_types(), self.vars
-        values = []
-        for vr in vrs:
-            if types.get(vr) != fmi_type:
-                self._reject_call(self._reference_problem(call, vrs, fmi_type))
-                return [PLACEHOLDERS[fmi_type]] * len(vrs)
-            values.append(convert(variables[vr].getter()))
-        return values
+        getters = self._typed_accessors()[0][fmi_type]
+        try:
+            if convert is None:
+                return [getters[vr]() for vr in vrs]
+            return [convert(getters[vr]()) for vr in vrs]
+        except KeyError:  # a reference of another type, or none
+            self._reject_call(self._reference_problem(call, vrs, fmi_type))
+            return [PLACEHOLDERS[fmi_type]] * len(vrs)
+
+    def _typed_accessors(self) -> tuple[dict[str, dict], dict[str, dict]]:
+        """FMI type -> {value reference: getter}, and the same for setters (built once, as the reference types)."""
+        if self._accessors_by_type is None:
+            getters: dict[str, dict] = {name: {} for name in PLACEHOLDERS}
+            setters: dict[str, dict] = {name: {} for name in PLACEHOLDERS}
+            for vr, fmi_type in self._reference_types().items():
+                getters[fmi_type][vr] = self.vars[vr].getter
+                setters[fmi_type][vr] = self.vars[vr].setter
+            self._accessors_by_type = getters, setters
+        return self._accessors_by_type
 
     def set_real(self, vrs, values):
         self._set_values("fmi2SetReal", "Real", vrs, values)
@@ -337,7 +372,8 @@ class SafeSlave(Fmi2Slave):
         self._set_values("fmi2SetString", "String", vrs, values)
 
     def get_real(self, vrs):
-        return self._get_values("fmi2GetReal", "Real", vrs, float)
+        # (no conversion: pythonfmu's PyFloat_AsDouble takes any number, as the base class relies on)
+        return self._get_values("fmi2GetReal", "Real", vrs, None)
 
     def get_integer(self, vrs):
         return self._get_values("fmi2GetInteger", "Integer", vrs, int)
@@ -372,13 +408,17 @@ class SafeSlave(Fmi2Slave):
             if isinstance(state, dict) and "invalid" in state:
                 raise fmu_state.InvalidState(state["invalid"])
             fmu_state.check_envelope(state, type(self).__name__)
-            variables = state["variables"]
+            variables, version = state["variables"], state["version"]
             expected = {var.name: _fmi_type(var) for var in self.vars.values()}
-            if set(variables) != set(expected):
-                missing, extra = sorted(set(expected) - set(variables)), sorted(set(variables) - set(expected))
-                raise fmu_state.InvalidState(f"FMU state variables do not match: missing {missing}, unknown {extra}")
-            checked = {name: fmu_state.check_value(name, variables[name], expected[name]) for name in expected}
-            internal = dict(state["internal"])
+            # a variable added since the state's version keeps the instance's value
+            newer = {variable.name for variable in self.declared() if variable.added_in_state_version > version}
+            missing = set(expected) - set(variables) - newer
+            if missing or set(variables) - set(expected):
+                raise fmu_state.InvalidState(f"FMU state variables do not match: missing {sorted(missing)}, "
+                                             f"unknown {sorted(set(variables) - set(expected))}")
+            checked = {name: fmu_state.check_value(name, variables[name], expected[name])
+                       for name in expected if name in variables}
+            internal = fmu_state.upgrade(state)
             refusal = internal.pop("refusal", None)
             if refusal is not None and not isinstance(refusal, str):
                 raise fmu_state.InvalidState(f"FMU state field 'refusal' must be a string or null, got {refusal!r}")
@@ -419,18 +459,25 @@ class SafeSlave(Fmi2Slave):
             return {"invalid": f"serialized FMU state rejected: {describe(error)}"}
 
     def internal_state(self) -> dict:
-        """JSON-able copy of what decides the future besides the variables (subclasses extend)."""
-        return {}
+        """JSON-able copy of what decides the future besides the variables: the declared INTERNAL_STATE."""
+        return write_fields(self, self.INTERNAL_STATE)
 
     def check_internal_state(self, internal: dict):
         """Check ``internal`` (from :meth:`internal_state`) and return a function that applies it.
 
-        Raises :class:`fmu_state.InvalidState` (or :class:`ParameterError`)
-        without changing the instance when something is wrong.
+        Raises :class:`fmu_state.InvalidState` without changing the instance
+        when something is wrong; applying also forgets the plan (derived data
+        are rebuilt at the next step).
         """
-        if internal:
-            raise fmu_state.InvalidState(f"unexpected internal FMU state fields {sorted(internal)}")
-        return lambda: None
+        values = read_fields(self, internal, self.INTERNAL_STATE)
+
+        def apply():
+            for path, value in values.items():
+                owner, _, name = path.rpartition(".")
+                setattr(self if not owner else attribute(self, owner), name, value)
+            self.invalidate()
+
+        return apply
 
     # -- lifecycle -----------------------------------------------------
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):
@@ -454,6 +501,8 @@ class SafeSlave(Fmi2Slave):
         if self._time is None:
             return ("not initialized: call fmi2SetupExperiment, fmi2EnterInitializationMode and "
                     "fmi2ExitInitializationMode before fmi2DoStep (also after fmi2Reset).")
+        if math.isnan(self._time) and math.isfinite(current_time):  # restored from a state without it (TIME_NOT_RECORDED)
+            return None
         slack = COMMUNICATION_POINT_TOLERANCE * max(abs(self._time), abs(current_time), step_size)
         if math.isfinite(current_time) and abs(current_time - self._time) <= slack:
             return None
@@ -464,6 +513,20 @@ class SafeSlave(Fmi2Slave):
         return problem
 
     def do_step(self, current_time: float, step_size: float) -> bool:
+        # The common case first, in one test: at the instance's point, nothing refused, a
+        # positive finite step (NaN fails every comparison). Anything else takes the
+        # checks below, which say what is wrong.
+        if current_time == self._time and self._refusal is None and self._rejected_call is None and (
+                0.0 < step_size < math.inf):
+            try:
+                self.advance(current_time, step_size)
+                self._time = current_time + step_size
+                return True
+            except Exception as error:  # noqa: BLE001 -- escaping would be fmi2Fatal
+                return self._refuse_step(current_time, step_size, error)
+        return self._checked_step(current_time, step_size)
+
+    def _checked_step(self, current_time: float, step_size: float) -> bool:
         try:
             if self._rejected_call is not None:
                 return self.refuse(f"an earlier call was refused: {self._rejected_call} "
@@ -483,10 +546,11 @@ class SafeSlave(Fmi2Slave):
             self._time = current_time + step_size
             return True
         except Exception as error:  # noqa: BLE001 -- escaping would be fmi2Fatal
-            return self.refuse(
-                f"step from t = {current_time:g} s by {step_size:g} s refused, state kept at t = {current_time:g} s: "
-                f"{describe(error)}"
-            )
+            return self._refuse_step(current_time, step_size, error)
+
+    def _refuse_step(self, current_time: float, step_size: float, error: Exception) -> bool:
+        return self.refuse(f"step from t = {current_time:g} s by {step_size:g} s refused, state kept at "
+                           f"t = {current_time:g} s: {describe(error)}")
 
     def initialize(self) -> None:  # pragma: no cover - abstract
         raise NotImplementedError

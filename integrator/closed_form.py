@@ -110,21 +110,80 @@ def _first_order_power(method, dt, n, lam):
     return power, growth, a_minus_1, c
 
 
-@lru_cache(maxsize=POWER_CACHE_SIZE)
-def _first_order_powers(method, dt, n, rates):
-    return tuple(_first_order_power(method, dt, n, lam) for lam in rates)
+def _diverged(*args):
+    """The prepared interval of a map whose power overflows: never finite."""
+    return None
 
 
 @lru_cache(maxsize=POWER_CACHE_SIZE)
-def _second_order_powers(method, dt, n, coefficients):
+def first_order_interval(method, dt: float, n: int, rates: tuple):
+    """``n`` substeps of ``dt`` of ``method`` on ``X_i' = rates[i] X_i + b_i``, prepared once.
+
+    Returns ``interval(values, inputs)``: the new values (a list of floats)
+    from ``values`` and the inputs ``b`` (sequences of floats), or None when a
+    value is not finite. The powers are computed here, once per argument
+    combination, so a call is a few float operations per dof.
+    """
+    try:
+        powers = tuple(_first_order_power(method, dt, n, lam) for lam in rates)
+    except OverflowError:
+        return _diverged
+    isfinite = math.isfinite
+
+    def interval(values, inputs):
+        new = []
+        for value, b, (power, growth, a_minus_1, c) in zip(values, inputs, powers):
+            if a_minus_1 == 0.0:  # lam = 0: the rate is constant
+                value += n * c * b
+            else:
+                fixed_point = -c * b / a_minus_1
+                if -0.5 < power < 0.5:  # mostly decayed: X* + a^n (X0 - X*)
+                    value = fixed_point + power * (value - fixed_point)
+                else:  # mostly kept: X0 + (a^n - 1)(X0 - X*)
+                    value += growth * (value - fixed_point)
+            if not isfinite(value):
+                return None
+            new.append(value)
+        return new
+
+    return interval
+
+
+@lru_cache(maxsize=POWER_CACHE_SIZE)
+def second_order_interval(method, dt: float, n: int, coefficients: tuple):
+    """``n`` substeps of ``dt`` of ``method`` on ``m_i p_i'' = b_i + kappa_i p_i + gamma_i v_i``, prepared once.
+
+    ``coefficients[i] = (kappa, gamma, m)``, ``m = None`` for a pinned dof
+    (it does not move). Returns ``interval(positions, velocities, inputs)``:
+    the new ``(positions, velocities)`` as lists of floats, or None when a
+    value is not finite.
+    """
     powers = []
-    for kappa, gamma, mass in coefficients:
-        if mass is None:  # a pinned dof does not move
-            powers.append(None)
-            continue
-        ((s00, s01), (s10, s11)), (g0, g1) = affine_power(*second_order_map(method, dt, kappa, gamma, mass), n)
-        powers.append((s00, s01, s10, s11, g0, g1))
-    return tuple(powers)
+    try:
+        for kappa, gamma, mass in coefficients:
+            if mass is None:
+                powers.append(None)
+                continue
+            ((s00, s01), (s10, s11)), (g0, g1) = affine_power(*second_order_map(method, dt, kappa, gamma, mass), n)
+            powers.append((s00, s01, s10, s11, g0, g1))
+    except OverflowError:
+        return _diverged
+    isfinite = math.isfinite
+
+    def interval(positions, velocities, inputs):
+        positions, velocities = list(positions), list(velocities)
+        for dof, (b, powered) in enumerate(zip(inputs, powers)):
+            if powered is None:
+                continue
+            s00, s01, s10, s11, g0, g1 = powered
+            p, v = positions[dof], velocities[dof]
+            p, v = s00 * p + s01 * v + b * g0, s10 * p + s11 * v + b * g1
+            if not (isfinite(p) and isfinite(v)):
+                return None
+            positions[dof], velocities[dof] = p, v
+        return positions, velocities
+
+    return interval
 
 
 def advance_closed_form(dynamics, state, method, dt: float, n: int):
@@ -133,37 +192,13 @@ def advance_closed_form(dynamics, state, method, dt: float, n: int):
     Returns the new state, or ``False`` when the result is not finite.
     """
     kind, coefficients, inputs = dynamics.decoupled_modes()
-    isfinite = math.isfinite
-    try:
-        if kind == "first":
-            new = state.copy()  # cheaper than building an array from a list
-            for dof, (value, b, (power, growth, a_minus_1, c)) in enumerate(zip(
-                    state.tolist(), inputs, _first_order_powers(method, dt, n, coefficients))):
-                if a_minus_1 == 0.0:  # lam = 0: the rate is constant
-                    value += n * c * b
-                else:
-                    fixed_point = -c * b / a_minus_1
-                    if -0.5 < power < 0.5:  # mostly decayed: X* + a^n (X0 - X*)
-                        value = fixed_point + power * (value - fixed_point)
-                    else:  # mostly kept: X0 + (a^n - 1)(X0 - X*)
-                        value += growth * (value - fixed_point)
-                if not isfinite(value):
-                    return False
-                new[dof] = value
-            return new
-        positions, velocities = state.x.tolist(), state.v.tolist()
-        for dof, (b, powered) in enumerate(zip(inputs, _second_order_powers(method, dt, n, coefficients))):
-            if powered is None:
-                continue
-            s00, s01, s10, s11, g0, g1 = powered
-            p, v = positions[dof], velocities[dof]
-            p, v = s00 * p + s01 * v + b * g0, s10 * p + s11 * v + b * g1
-            if not (isfinite(p) and isfinite(v)):
-                return False
-            positions[dof], velocities[dof] = p, v
-    except OverflowError:
+    if kind == "first":
+        values = first_order_interval(method, dt, n, tuple(coefficients))(state.tolist(), inputs)
+        return False if values is None else np.array(values)
+    moved = second_order_interval(method, dt, n, tuple(coefficients))(state.x.tolist(), state.v.tolist(), inputs)
+    if moved is None:
         return False
-    return type(state)(np.array(positions), np.array(velocities))
+    return type(state)(np.array(moved[0]), np.array(moved[1]))
 
 
 def _matrix_power(matrix: np.ndarray, n: int) -> np.ndarray:

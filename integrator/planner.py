@@ -250,11 +250,8 @@ def plan(dynamics, state, method, *, step: float, substeps: int, stepwise: bool 
     ``compiled=False`` skips the kernels (the numpy reference they are tested
     against), ``None`` uses them when numba is installed.
     """
-    if not stepwise and method.linear_map_available:
-        # (a mass-spring system knows it is decoupled without building its modes' inputs)
-        decoupled = (dynamics.system.decoupled if dynamics.order == 2 else _first_order_modes(dynamics)) is not None
-        if decoupled:
-            return SolvePath.CLOSED_FORM
+    if not stepwise and closed_form_applies(dynamics, method):
+        return SolvePath.CLOSED_FORM
     kernel = compiled_path(dynamics, method, solver, compiled)
     if not stepwise and method.linear_map_available and dynamics.order == 2 and _lti_power_pays(
             dynamics.system, method, step, substeps, solver, stepping_compiled=kernel is not None):
@@ -268,8 +265,23 @@ def plan(dynamics, state, method, *, step: float, substeps: int, stepwise: bool 
     return linear_path(dynamics.system, solver)
 
 
-def _first_order_modes(dynamics):
-    """A first-order system's decoupled modes, or None: ``decoupled_modes()`` is optional in its protocol."""
+def closed_form_applies(dynamics, method) -> bool:
+    """Whether ``method`` advances ``dynamics`` in closed form: decoupled linear dynamics, a linear one-step map.
+
+    Dynamics stated in decoupled form (no ``system``, such as
+    :class:`~integrator.particle.ParticleOnLineSecondOrder`) say so through
+    ``decoupled_modes()``.
+    """
+    if not method.linear_map_available:
+        return False
+    system = getattr(dynamics, "system", None)
+    if system is not None:  # a mass-spring system knows it is decoupled without building its modes' inputs
+        return system.decoupled is not None
+    return _stated_modes(dynamics) is not None
+
+
+def _stated_modes(dynamics):
+    """The modes a dynamics object states (``decoupled_modes()``, optional in its protocol), or None."""
     modes = getattr(dynamics, "decoupled_modes", None)
     return None if modes is None else modes()
 

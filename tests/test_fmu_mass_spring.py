@@ -6,27 +6,15 @@ import json
 
 import numpy as np
 import pytest
-from fmpy import read_model_description
 from fmpy.validation import validate_fmu
 
 import integrator as lib
 from integrator.scenes import load_scene
 from tests.fmu_driver import Driven
 
-OUTPUTS = ["x", "y", "z", "vx", "vy", "vz", "kinetic_energy", "potential_energy", "max_strain",
-           "substeps", "linear_iterations", "solver_path"]
-
 
 def test_fmpy_validate_finds_no_problem(fmu_dir):
     assert validate_fmu(str(fmu_dir / "MassSpring.fmu")) == []
-
-
-def test_interface_names(fmu_dir):
-    variables = {v.name: v.causality for v in read_model_description(str(fmu_dir / "MassSpring.fmu")).modelVariables}
-    assert [n for n, c in variables.items() if c == "output"] == OUTPUTS
-    assert [n for n, c in variables.items() if c == "input"] == ["fx", "fy", "fz"]
-    assert [n for n, c in variables.items() if c == "parameter"] == ["scene", "k", "h", "method", "tolerance", "c", "max_work",
-                                                                      "max_memory"]
 
 
 @pytest.mark.parametrize("scene, h, path", [

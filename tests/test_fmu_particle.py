@@ -18,31 +18,6 @@ from tests.helpers import fitted_order
 
 FMI_DISCARD = 2
 
-INTERFACE = {
-    # name: (causality, variability, type)
-    "k": ("parameter", "tunable", "Real"),
-    "h": ("parameter", "tunable", "Real"),
-    "method": ("parameter", "tunable", "String"),
-    "tolerance": ("parameter", "tunable", "Real"),
-    "order": ("parameter", "fixed", "Integer"),
-    "m": ("parameter", "tunable", "Real"),
-    "c": ("parameter", "tunable", "Real"),
-    "x0": ("parameter", "fixed", "Real"),
-    "y0": ("parameter", "fixed", "Real"),
-    "vx0": ("parameter", "fixed", "Real"),
-    "vy0": ("parameter", "fixed", "Real"),
-    "fx": ("input", "continuous", "Real"),
-    "fy": ("input", "continuous", "Real"),
-    "x": ("output", "continuous", "Real"),
-    "y": ("output", "continuous", "Real"),
-    "vx": ("output", "continuous", "Real"),
-    "vy": ("output", "continuous", "Real"),
-    "constraint_error": ("output", "continuous", "Real"),
-    "substeps": ("output", "discrete", "Integer"),
-    "max_work": ("parameter", "tunable", "Real"),
-}
-
-
 def run(fmu, *, stop_time=1.0, interval=0.1, **start_values):
     return simulate_fmu(str(fmu), stop_time=stop_time, output_interval=interval, start_values=start_values)
 
@@ -50,12 +25,6 @@ def run(fmu, *, stop_time=1.0, interval=0.1, **start_values):
 # -- model description ---------------------------------------------------
 def test_fmpy_validate_finds_no_problem(particle_fmu):
     assert validate_fmu(str(particle_fmu)) == []
-
-
-def test_variables_are_the_documented_interface(particle_fmu):
-    description = read_model_description(str(particle_fmu))
-    found = {v.name: (v.causality, v.variability, v.type) for v in description.modelVariables}
-    assert found == INTERFACE
 
 
 def test_every_variable_has_a_description_and_every_real_a_unit(particle_fmu):
@@ -111,7 +80,7 @@ K_NEEDED = F_MAX / EPS
 
 def test_implicit_euler_keeps_the_particle_within_eps_at_a_large_step(particle_fmu):
     result = run(particle_fmu, stop_time=1.0, interval=0.01, k=K_NEEDED, h=1e-2, fy=F_MAX, method="implicit_euler")
-    assert K_NEEDED * 1e-2 == pytest.approx(1e4)
+    assert np.all(result["substeps"][1:] == 1)  # one internal step of h = 1e-2 per communication step: h k = 1e4
     assert result["time"][-1] == pytest.approx(1.0)
     assert np.max(result["constraint_error"]) <= EPS * (1 + 1e-12)
     assert result["constraint_error"][-1] == pytest.approx(EPS, rel=1e-9)

@@ -1,75 +1,83 @@
-"""The docs' variable tables against the built model descriptions: names, causality, variability,
-type, and the default where a row states one for one variable."""
+"""Each FMU's variables, declared once in its slave class: the built model description states
+exactly the declarations, and the docs' variable tables are the declarations' rendering.
+
+Run ``python -m tests.test_readme_tables`` to rewrite the docs' tables after changing a declaration.
+"""
 
 from __future__ import annotations
 
-import re
+import sys
 from pathlib import Path
 
 import pytest
 from fmpy import read_model_description
 
+from fmu_src.declarations import declared_variables, variable_table
+from fmu_src.drag_controller import DragController
+from fmu_src.mass_spring import MassSpring
+from fmu_src.particle_on_line import ParticleOnLine
+
 ROOT = Path(__file__).resolve().parents[1]
 HEADER = "| name | causality / variability | meaning |"
 #: The page holding each FMU's variable table.
-TABLE_PAGES = {"ParticleOnLine": "docs/fmus.md", "DragController": "docs/pipelines.md", "MassSpring": "docs/scenes.md"}
-TABLE_FMUS = tuple(TABLE_PAGES)
-CAUSALITIES = {"parameter": "parameter", "parameters": "parameter", "input": "input", "inputs": "input",
-               "output": "output", "outputs": "output"}
-TYPES = ("String", "Integer", "Boolean")
+TABLE_PAGES = {ParticleOnLine: "docs/fmus.md", DragController: "docs/pipelines.md", MassSpring: "docs/scenes.md"}
+SLAVES = tuple(TABLE_PAGES)
 
 
-def readme_tables() -> list[dict[str, dict]]:
-    """Each table, in TABLE_FMUS order: name -> {causality, variability (or None), type, default (or None)}."""
-    tables = []
-    for page in TABLE_PAGES.values():
-        found = page_tables(ROOT / page)
-        assert len(found) == 1, f"{page} should hold exactly one variable table"
-        tables += found
-    return tables
+def page_table(path: Path) -> tuple[list[str], int, int]:
+    """The page's lines and the start and end line of its one variable table."""
+    lines = path.read_text().splitlines()
+    starts = [index for index, line in enumerate(lines) if line.strip() == HEADER]
+    assert len(starts) == 1, f"{path} should hold exactly one variable table"
+    end = starts[0]
+    while end < len(lines) and lines[end].startswith("|"):
+        end += 1
+    return lines, starts[0], end
 
 
-def page_tables(path: Path) -> list[dict[str, dict]]:
-    tables, lines = [], path.read_text().splitlines()
-    for start, line in enumerate(lines):
-        if line.strip() != HEADER:
-            continue
-        table = {}
-        for row in lines[start + 2:]:
-            if not row.startswith("|"):
-                break
-            names_cell, kind_cell, meaning = (cell.strip() for cell in row.strip("|").split("|", 2))
-            names = re.findall(r"`([^`]+)`", names_cell)
-            words = kind_cell.replace(",", " ").split()
-            causality = next(CAUSALITIES[w] for w in words if w in CAUSALITIES)
-            variability = next((w for w in words if w in ("tunable", "fixed")), None)
-            fmi_type = next((w for w in words if w in TYPES), "Real")
-            default = re.search(r"default (-?[0-9.e+-]+)", meaning)
-            for name in names:
-                table[name] = {"causality": causality, "variability": variability, "type": fmi_type,
-                               "default": float(default.group(1).rstrip(".")) if default and len(names) == 1 else None}
-        tables.append(table)
-    return tables
+def rewrite_tables() -> None:
+    for slave, page in TABLE_PAGES.items():
+        lines, start, end = page_table(ROOT / page)
+        lines[start:end] = variable_table(slave).splitlines()
+        (ROOT / page).write_text("\n".join(lines) + "\n")
 
 
-def test_the_readme_has_one_table_per_fmu():
-    assert len(readme_tables()) == len(TABLE_FMUS)
+@pytest.mark.parametrize("slave", SLAVES, ids=lambda slave: slave.__name__)
+def test_the_docs_table_is_the_rendering_of_the_declarations(slave):
+    lines, start, end = page_table(ROOT / TABLE_PAGES[slave])
+    assert "\n".join(lines[start:end]) == variable_table(slave), (
+        f"{TABLE_PAGES[slave]} differs from {slave.__name__}'s declarations; run `python -m tests.test_readme_tables`")
 
 
-@pytest.mark.parametrize("index, name", list(enumerate(TABLE_FMUS)))
-def test_a_readme_table_lists_exactly_the_fmus_variables(fmu_dir, index, name):
-    variables = {v.name for v in read_model_description(str(fmu_dir / f"{name}.fmu")).modelVariables}
-    assert set(readme_tables()[index]) == variables
+@pytest.mark.parametrize("slave", SLAVES, ids=lambda slave: slave.__name__)
+def test_the_model_description_states_exactly_the_declarations(fmu_dir, slave):
+    described = read_model_description(str(fmu_dir / f"{slave.__name__}.fmu")).modelVariables
+    found = [(v.name, v.causality, v.variability, v.type, v.unit, v.description) for v in described]
+    declared = [(d.name, d.causality.name, d.variability.name, d.fmi_type, d.unit, d.description)
+                for d in declared_variables(slave)]
+    assert found == declared
 
 
-@pytest.mark.parametrize("index, name", list(enumerate(TABLE_FMUS)))
-def test_a_readme_table_states_each_variables_causality_variability_type_and_default(fmu_dir, index, name):
-    variables = {v.name: v for v in read_model_description(str(fmu_dir / f"{name}.fmu")).modelVariables}
-    for variable_name, documented in readme_tables()[index].items():
-        variable = variables[variable_name]
-        assert documented["causality"] == variable.causality, variable_name
-        assert documented["type"] == variable.type, variable_name
-        if documented["variability"] is not None:
-            assert documented["variability"] == variable.variability, variable_name
-        if documented["default"] is not None:
-            assert documented["default"] == pytest.approx(float(variable.start)), variable_name
+@pytest.mark.parametrize("slave", SLAVES, ids=lambda slave: slave.__name__)
+def test_every_start_value_is_the_declared_default(fmu_dir, slave):
+    described = {v.name: v for v in read_model_description(str(fmu_dir / f"{slave.__name__}.fmu")).modelVariables}
+    for declaration in declared_variables(slave):
+        if declaration.causality.name == "output":
+            continue  # calculated: no start value
+        start = described[declaration.name].start
+        if declaration.fmi_type == "String":
+            assert start == declaration.default, declaration.name
+        else:
+            assert float(start) == declaration.default, declaration.name
+
+
+@pytest.mark.parametrize("slave", SLAVES, ids=lambda slave: slave.__name__)
+def test_a_fresh_instance_holds_every_declared_default(slave):
+    instance = slave(instance_name="defaults")
+    assert {d.name: getattr(instance, d.name) for d in declared_variables(slave)} == {
+        d.name: d.default for d in declared_variables(slave)}
+
+
+if __name__ == "__main__":
+    rewrite_tables()
+    sys.exit(0)
