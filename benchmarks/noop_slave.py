@@ -17,6 +17,7 @@ class NoOpParticle(Fmi2Slave):
         self.x0 = self.y0 = self.vx0 = self.vy0 = self.fx = self.fy = 0.0
         self.x = self.y = self.vx = self.vy = self.constraint_error = 0.0
         self.substeps = 0
+        self.max_work = 1e7
         for name in ("k", "h", "tolerance", "m", "c"):
             self.register_variable(Real(name, causality=P, variability=TUNABLE))
         self.register_variable(String("method", causality=P, variability=TUNABLE))
@@ -28,6 +29,7 @@ class NoOpParticle(Fmi2Slave):
         for name in ("x", "y", "vx", "vy", "constraint_error"):
             self.register_variable(Real(name, causality=O, variability=CONTINUOUS))
         self.register_variable(Integer("substeps", causality=O, variability=DISCRETE))
+        self.register_variable(Real("max_work", causality=P, variability=TUNABLE))
 
     def do_step(self, current_time, step_size):
         return True
