@@ -16,7 +16,7 @@ import numpy as np
 
 from .compiled import kernels
 from .errors import StepFailure
-from .mass_spring import SecondOrderState
+from .state import SecondOrderState
 from .planner import CG_MAX_ITERATIONS, SolvePath, policy_of, solve_cache
 
 #: Layout kinds of the kernels' matrix storage (integrator.kernels.DENSE, BANDED, BLOCK_TRIDIAGONAL, CSR).

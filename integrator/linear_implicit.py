@@ -36,7 +36,7 @@ import scipy.sparse as sp
 
 from .errors import StepFailure
 from .linear_algebra import BandedLU
-from .mass_spring import SecondOrderState
+from .state import SecondOrderState
 from .planner import (
     SolvePath,
     factorization_path,

@@ -16,7 +16,7 @@ where a list is allowed means the same value for all)::
 :class:`SceneError` naming the field and the problem.
 
 :func:`load_scene` returns a :class:`SceneSetup`: the immutable
-:class:`~integrator.mass_spring.Scene` plus the initial positions and
+:class:`~integrator.scene.Scene` plus the initial positions and
 velocities (state, kept apart from the scene).
 """
 
@@ -29,7 +29,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .mass_spring import PenaltyLines, Scene, Springs
+from .scene import PenaltyLines, Scene, Springs
 
 #: The stiffness of built-in scenes' springs and penalty line, N/m.
 DEFAULT_STIFFNESS = 1000.0

@@ -6,7 +6,7 @@ import numpy as np
 
 from ..errors import StepFailure
 from ..linear_implicit import FirstOrderLinearization, SecondOrderLinearization
-from ..mass_spring import SecondOrderState
+from ..state import SecondOrderState
 from .base import StepResult, StepStats
 from .implicit_euler import LinearizedImplicitEuler
 

@@ -24,7 +24,7 @@ import numpy as np
 
 from ..control import StepProposal
 from ..linear_implicit import flat
-from ..mass_spring import SecondOrderState
+from ..state import SecondOrderState
 from .base import Method, StepResult, StepStats, free_acceleration
 
 

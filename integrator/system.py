@@ -1,14 +1,12 @@
-"""Second-order mass-spring systems ``M x'' = f(x, v)``.
+"""Second-order mass-spring systems ``M x'' = f(x, v)``: a scene plus what is derived from it.
 
-Three things are kept apart:
-
-* :class:`Scene` -- immutable configuration: particles (mass, pinned), springs,
-  penalty lines, gravity, linear damping and the handle particle;
-* :class:`SecondOrderState` -- positions and velocities, flattened to degrees
-  of freedom (``dof = particle * dim + axis``);
-* :class:`MassSpringSystem` -- a scene plus the data derived from it once
-  (mass per dof, free dofs), and :meth:`MassSpringSystem.bind` to hold an input
-  (the dragging force) fixed over a step.
+* :class:`MassSpringSystem` -- a :class:`~integrator.scene.Scene` plus the data
+  derived from it once (mass per dof, free dofs, the sparsity pattern, the
+  fast paths that apply: decoupled dofs, constant Jacobians, compiled
+  spring assembly), and :meth:`MassSpringSystem.bind` to hold an input (the
+  dragging force) fixed over a step;
+* :class:`BoundMassSpring` -- that system with its input held: what a method
+  integrates.
 
 Pinned particles are eliminated from the implicit systems (their rows and
 columns are dropped) rather than held by stiff springs.
@@ -22,238 +20,11 @@ import numpy as np
 import scipy.sparse as sp
 
 from . import forces as F
+from .assembly import ForceEvaluation, pattern_of, summed_values, triplet_slots
 from .compiled import assemble_springs, free_system_values
 from .planner import CLOSED_FORM_MAX_DOFS, solve_cache, wants_definite_jacobian
-
-
-def _as_float_array(value, shape, name: str) -> np.ndarray:
-    array = np.broadcast_to(np.asarray(value, dtype=float), shape).copy()
-    if not np.all(np.isfinite(array)):
-        raise ValueError(f"`{name}` must be finite, got {value!r}.")
-    return array
-
-
-@dataclass(frozen=True)
-class Springs:
-    """Springs between particle pairs.
-
-    Attributes
-    ----------
-    pairs : ndarray of int, shape (s, 2)
-    stiffness, rest_length, damping : ndarray, shape (s,)
-        N/m, m, N s/m.
-    """
-
-    pairs: np.ndarray
-    stiffness: np.ndarray
-    rest_length: np.ndarray
-    damping: np.ndarray
-
-    @classmethod
-    def create(cls, pairs, stiffness, rest_length, damping=0.0) -> "Springs":
-        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
-        s = pairs.shape[0]
-        springs = cls(
-            pairs,
-            _as_float_array(stiffness, (s,), "stiffness"),
-            _as_float_array(rest_length, (s,), "rest_length"),
-            _as_float_array(damping, (s,), "damping"),
-        )
-        for name in ("stiffness", "rest_length", "damping"):
-            if np.any(getattr(springs, name) < 0):
-                raise ValueError(f"spring `{name}` must be non-negative, got {getattr(springs, name).min()!r}.")
-        return springs
-
-
-@dataclass(frozen=True)
-class PenaltyLines:
-    """Penalty forces pulling particles onto lines (see :func:`forces.penalty_line_forces`)."""
-
-    particles: np.ndarray
-    points: np.ndarray
-    directions: np.ndarray
-    stiffness: np.ndarray
-
-    @classmethod
-    def create(cls, particles, points, directions, stiffness) -> "PenaltyLines":
-        particles = np.atleast_1d(np.asarray(particles, dtype=np.int64))
-        q = particles.shape[0]
-        points = np.atleast_2d(np.asarray(points, dtype=float))
-        dim = points.shape[1]
-        directions = _as_float_array(directions, (q, dim), "directions")
-        norms = np.linalg.norm(directions, axis=1)
-        if np.any(norms == 0):
-            raise ValueError("penalty line `directions` must be non-zero vectors.")
-        stiffness = _as_float_array(stiffness, (q,), "stiffness")
-        if np.any(stiffness < 0):
-            raise ValueError(f"penalty `stiffness` must be non-negative, got {stiffness.min()!r}.")
-        return cls(particles, _as_float_array(points, (q, dim), "points"), directions / norms[:, None], stiffness)
-
-
-@dataclass(frozen=True)
-class Scene:
-    """Immutable configuration of a mass-spring system.
-
-    Attributes
-    ----------
-    mass : ndarray, shape (n,)
-        Particle masses, kg (positive for free particles).
-    pinned : ndarray of bool, shape (n,)
-        Pinned particles never move.
-    dim : int
-        Spatial dimension (2 or 3).
-    springs : Springs or None
-    penalty_lines : PenaltyLines or None
-    gravity : ndarray, shape (dim,)
-        m/s^2.
-    linear_damping : float
-        Damping of every particle's velocity, ``f = -c v``, N s/m.
-    handle : int or None
-        Particle the dragging force acts on.
-    """
-
-    mass: np.ndarray
-    pinned: np.ndarray
-    dim: int
-    springs: Springs | None = None
-    penalty_lines: PenaltyLines | None = None
-    gravity: np.ndarray | None = None
-    linear_damping: float = 0.0
-    handle: int | None = None
-
-    def __post_init__(self):
-        n = self.mass.shape[0]
-        free_mass = self.mass[~self.pinned]
-        if not np.all(np.isfinite(self.mass)) or np.any(free_mass <= 0):
-            raise ValueError(f"free particles need positive finite `mass`, got {free_mass.min()!r}.")
-        if self.springs is not None and self.springs.pairs.size and (
-            self.springs.pairs.min() < 0 or self.springs.pairs.max() >= n
-        ):
-            raise ValueError(f"spring `pairs` must index particles 0..{n - 1}.")
-        if self.handle is not None and not 0 <= self.handle < n:
-            raise ValueError(f"`handle` must index a particle 0..{n - 1}, got {self.handle!r}.")
-        if not (np.isfinite(self.linear_damping) and self.linear_damping >= 0):
-            raise ValueError(f"`linear_damping` must be non-negative and finite, got {self.linear_damping!r}.")
-
-    @property
-    def n_particles(self) -> int:
-        return self.mass.shape[0]
-
-
-@dataclass(frozen=True)
-class SecondOrderState:
-    """Positions and velocities, flattened: ``x, v : ndarray, shape (n * dim,)``."""
-
-    x: np.ndarray
-    v: np.ndarray
-
-    def is_finite(self) -> bool:
-        return bool(np.all(np.isfinite(self.x)) and np.all(np.isfinite(self.v)))
-
-    def flat(self) -> np.ndarray:
-        """``[x, v]`` as one vector (a copy): the first-order form's state."""
-        return np.concatenate([self.x, self.v])
-
-    @classmethod
-    def from_flat(cls, y: np.ndarray) -> "SecondOrderState":
-        """The inverse of :meth:`flat` (views of ``y``, first half positions)."""
-        half = y.shape[0] // 2
-        return cls(y[:half], y[half:])
-
-
-class ForceEvaluation:
-    """``f`` (shape ``(ndof,)``) and the Jacobians ``df/dx``, ``df/dv`` at one state.
-
-    The Jacobians are held as their values on the system's fixed sparsity
-    pattern (:class:`SparsityPattern`; ``None``: identically zero), from which
-    the implicit system matrix is formed without sparse arithmetic and
-    products are taken without building a matrix object; ``dfdx`` and
-    ``dfdv`` build the scipy matrices on first use.
-    """
-
-    __slots__ = ("f", "dfdx_values", "dfdv_values", "pattern", "_dfdx", "_dfdv")
-
-    def __init__(self, f: np.ndarray, pattern: "SparsityPattern", dfdx_values, dfdv_values):
-        self.f, self.pattern = f, pattern
-        self.dfdx_values, self.dfdv_values = dfdx_values, dfdv_values
-        self._dfdx = self._dfdv = None
-
-    @property
-    def dfdx(self) -> sp.csr_matrix:
-        if self._dfdx is None:
-            self._dfdx = self.pattern.matrix(self.dfdx_values)
-        return self._dfdx
-
-    @property
-    def dfdv(self) -> sp.csr_matrix:
-        if self._dfdv is None:
-            self._dfdv = self.pattern.matrix(self.dfdv_values)
-        return self._dfdv
-
-    def dfdx_times(self, u: np.ndarray) -> np.ndarray:
-        """``df/dx @ u``, shape (ndof,)."""
-        if self.dfdx_values is None:
-            return np.zeros_like(u)
-        return self.pattern.times(self.dfdx_values, u)
-
-
-class SparsityPattern:
-    """The CSR structure shared by ``df/dx``, ``df/dv`` and the implicit system matrix.
-
-    Fixed by the topology (springs, penalty lines, damping), it is computed
-    once: every COO triplet the force kernels emit gets the index of its CSR
-    slot (``scatter``), so assembling a step's matrices is one ``bincount``
-    per matrix, with no COO-to-CSR conversion. The pattern includes the
-    diagonal (for the mass matrix) and a restriction to the free dofs.
-    """
-
-    def __init__(self, ndof: int, rows: np.ndarray, cols: np.ndarray, free_dofs: np.ndarray):
-        diagonal = np.arange(ndof)
-        keys = np.unique(np.concatenate([rows * ndof + cols, diagonal * ndof + diagonal]))
-        self.ndof = ndof
-        self.nnz = keys.size
-        pattern_rows, self.indices = np.divmod(keys, ndof)
-        self.indptr = np.searchsorted(pattern_rows, np.arange(ndof + 1))
-        self._keys = keys
-        self.diagonal = np.searchsorted(keys, diagonal * ndof + diagonal)
-        # restriction to the free dofs: which slots survive, and their new CSR structure
-        is_free = np.zeros(ndof, dtype=bool)
-        is_free[free_dofs] = True
-        new_index = np.full(ndof, -1)
-        new_index[free_dofs] = np.arange(free_dofs.size)
-        self.free_slots = np.flatnonzero(is_free[pattern_rows] & is_free[self.indices])
-        free_rows = new_index[pattern_rows[self.free_slots]]
-        self.free_indices = new_index[self.indices[self.free_slots]]
-        self.free_indptr = np.searchsorted(free_rows, np.arange(free_dofs.size + 1))
-        self.n_free = free_dofs.size
-        # scipy keeps CSR indices as int32 when they fit; handing it int64 arrays
-        # makes it convert (copy) them for every matrix built on the pattern.
-        if self.nnz < np.iinfo(np.int32).max:
-            self.indices, self.indptr = self.indices.astype(np.int32), self.indptr.astype(np.int32)
-            self.free_indices, self.free_indptr = self.free_indices.astype(np.int32), self.free_indptr.astype(np.int32)
-
-    def scatter(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-        """CSR slot of each ``(row, col)`` triplet (all must lie in the pattern)."""
-        return np.searchsorted(self._keys, rows * self.ndof + cols)
-
-    def matrix(self, values: np.ndarray | None) -> sp.csr_matrix:
-        """The matrix with these values (``None``: the zero matrix, which stores nothing)."""
-        if values is None:
-            return sp.csr_matrix((self.ndof, self.ndof))
-        return sp.csr_matrix((values, self.indices, self.indptr), shape=(self.ndof, self.ndof))
-
-    def times(self, values: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """``A @ u`` for the matrix with these values, without building it (every row stores its diagonal)."""
-        return np.add.reduceat(values * u[self.indices], self.indptr[:-1])
-
-    def free_times(self, free_values: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """The same on the free-dof pattern, for values of :meth:`free_matrix`'s layout."""
-        return np.add.reduceat(free_values * u[self.free_indices], self.free_indptr[:-1])
-
-    def free_matrix(self, values: np.ndarray) -> sp.csr_matrix:
-        """The matrix with these full-pattern values, restricted to the free dofs."""
-        return sp.csr_matrix((values[self.free_slots], self.free_indices, self.free_indptr),
-                             shape=(self.n_free, self.n_free))
+from .scene import Scene, _as_float_array
+from .state import SecondOrderState
 
 
 class MassSpringSystem:
@@ -286,15 +57,13 @@ class MassSpringSystem:
         terms = self.force_terms(zeros, zeros)
         dfdx_parts = [t.dfdx for t in terms if t.dfdx is not None]
         dfdv_parts = [t.dfdv for t in terms if t.dfdv is not None]
-        rows = np.concatenate([p.rows for p in dfdx_parts + dfdv_parts] or [np.empty(0, dtype=np.int64)])
-        cols = np.concatenate([p.cols for p in dfdx_parts + dfdv_parts] or [np.empty(0, dtype=np.int64)])
-        self.pattern = SparsityPattern(self.ndof, rows, cols, self.free_dofs)
+        self.pattern = pattern_of(self.ndof, dfdx_parts + dfdv_parts, self.free_dofs)
         if definite_jacobian is None:
             band = solve_cache(self).free_band_layout(self).width
             definite_jacobian = wants_definite_jacobian(self.pattern.n_free, band)
         self.definite_jacobian = bool(definite_jacobian)
-        self._dfdx_scatter = self._scatter(dfdx_parts)
-        self._dfdv_scatter = self._scatter(dfdv_parts)
+        self._dfdx_slots = triplet_slots(self.pattern, dfdx_parts)
+        self._dfdv_slots = triplet_slots(self.pattern, dfdv_parts)
         self._mass_values = np.zeros(self.pattern.nnz)
         self._mass_values[self.pattern.diagonal] = self.mass_per_dof
         self._compiled = self._compiled_spring_assembly(terms)
@@ -312,7 +81,7 @@ class MassSpringSystem:
     COMPILED_MIN_SPRINGS = 5000
 
     def _compiled_spring_assembly(self, terms):
-        """Slot indices for the compiled spring kernel, and the other forces' scatter, or None."""
+        """Slot indices for the compiled spring kernel, and the other forces' triplet slots, or None."""
         springs = self.scene.springs
         if springs is None or springs.pairs.shape[0] < self.COMPILED_MIN_SPRINGS or self.scene.dim != 3:
             return None
@@ -323,12 +92,7 @@ class MassSpringSystem:
         other_dfdx = [t.dfdx for t in others if t.dfdx is not None]
         other_dfdv = [t.dfdv for t in others if t.dfdv is not None]
         has_dfdv = bool(np.any(springs.damping != 0)) or bool(other_dfdv)
-        return slots, self._scatter(other_dfdx), self._scatter(other_dfdv), has_dfdv
-
-    def _scatter(self, parts):
-        if not parts:
-            return None
-        return self.pattern.scatter(np.concatenate([p.rows for p in parts]), np.concatenate([p.cols for p in parts]))
+        return slots, triplet_slots(self.pattern, other_dfdx), triplet_slots(self.pattern, other_dfdv), has_dfdv
 
     def _has_constant_jacobians(self) -> bool:
         """Linear forces only: zero-rest-length undamped springs, penalty lines, linear damping, gravity."""
@@ -403,8 +167,8 @@ class MassSpringSystem:
         f = np.zeros(self.ndof)
         for term in terms:
             f += term.force.ravel()
-        dfdx = self._values(self._dfdx_scatter, [t.dfdx for t in terms if t.dfdx is not None])
-        dfdv = self._values(self._dfdv_scatter, [t.dfdv for t in terms if t.dfdv is not None])
+        dfdx = summed_values(self.pattern, self._dfdx_slots, [t.dfdx for t in terms if t.dfdx is not None])
+        dfdv = summed_values(self.pattern, self._dfdv_slots, [t.dfdv for t in terms if t.dfdv is not None])
         return ForceEvaluation(f, self.pattern, dfdx, dfdv)
 
     def forces(self, x: np.ndarray, v: np.ndarray, drag=None) -> np.ndarray:
@@ -431,7 +195,7 @@ class MassSpringSystem:
         return f
 
     def _evaluate_compiled(self, x, v, drag) -> ForceEvaluation:
-        slots, other_dfdx_scatter, other_dfdv_scatter, has_dfdv = self._compiled
+        slots, other_dfdx_slots, other_dfdv_slots, has_dfdv = self._compiled
         scene, nnz = self.scene, self.pattern.nnz
         springs = scene.springs
         shape = (scene.n_particles, scene.dim)
@@ -445,23 +209,13 @@ class MassSpringSystem:
         others = self.force_terms(x, v, drag, springs=False)
         for term in others:
             f += term.force.ravel()
-        extra = self._values(other_dfdx_scatter, [t.dfdx for t in others if t.dfdx is not None])
+        extra = summed_values(self.pattern, other_dfdx_slots, [t.dfdx for t in others if t.dfdx is not None])
         if extra is not None:
             dfdx += extra
-        extra = self._values(other_dfdv_scatter, [t.dfdv for t in others if t.dfdv is not None])
+        extra = summed_values(self.pattern, other_dfdv_slots, [t.dfdv for t in others if t.dfdv is not None])
         if extra is not None:
             dfdv += extra
         return ForceEvaluation(f, self.pattern, dfdx, dfdv if has_dfdv else None)
-
-    def _values(self, scatter, parts) -> np.ndarray | None:
-        """Sum the triplet values into the pattern's slots (duplicates add up: blocks overlap).
-
-        ``None`` when no force has this Jacobian (no damping: no damping Jacobian).
-        """
-        if scatter is None:
-            return None
-        values = np.concatenate([p.values for p in parts])
-        return np.bincount(scatter, weights=values, minlength=self.pattern.nnz)
 
     def system_values(self, evaluation: ForceEvaluation, h: float) -> np.ndarray:
         """Values of ``M - h df/dv - h^2 df/dx`` on the pattern (absent Jacobians skipped)."""
@@ -575,18 +329,3 @@ class BoundMassSpring:
         for axis, force in enumerate(self.drag.tolist()):
             inputs[first + axis] += force
         return "second", coefficients, inputs
-
-
-def particle_on_line_scene(*, k: float, m: float = 1.0, c: float = 0.0) -> Scene:
-    """One particle in the plane on the penalty line ``y = 0`` (the slides' example).
-
-    ``m x'' = [fx, fy] + [0, -k y] - c v``.
-    """
-    return Scene(
-        mass=np.array([float(m)]),
-        pinned=np.array([False]),
-        dim=2,
-        penalty_lines=PenaltyLines.create([0], [[0.0, 0.0]], [[1.0, 0.0]], [k]),
-        linear_damping=float(c),
-        handle=0,
-    )

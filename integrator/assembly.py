@@ -1,0 +1,146 @@
+"""CSR assembly of the force Jacobians on a pattern fixed by the topology.
+
+:class:`SparsityPattern` is the CSR structure shared by ``df/dx``, ``df/dv``
+and the implicit system matrix, computed once per system; the force kernels'
+COO triplets are scattered into its slots (:func:`triplet_slots`,
+:func:`summed_values`), so a step's matrices are one ``bincount`` each.
+:class:`ForceEvaluation` is one state's force and Jacobian values on it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+
+class ForceEvaluation:
+    """``f`` (shape ``(ndof,)``) and the Jacobians ``df/dx``, ``df/dv`` at one state.
+
+    The Jacobians are held as their values on the system's fixed sparsity
+    pattern (:class:`SparsityPattern`; ``None``: identically zero), from which
+    the implicit system matrix is formed without sparse arithmetic and
+    products are taken without building a matrix object; ``dfdx`` and
+    ``dfdv`` build the scipy matrices on first use.
+    """
+
+    __slots__ = ("f", "dfdx_values", "dfdv_values", "pattern", "_dfdx", "_dfdv")
+
+    def __init__(self, f: np.ndarray, pattern: "SparsityPattern", dfdx_values, dfdv_values):
+        self.f, self.pattern = f, pattern
+        self.dfdx_values, self.dfdv_values = dfdx_values, dfdv_values
+        self._dfdx = self._dfdv = None
+
+    @property
+    def dfdx(self) -> sp.csr_matrix:
+        if self._dfdx is None:
+            self._dfdx = self.pattern.matrix(self.dfdx_values)
+        return self._dfdx
+
+    @property
+    def dfdv(self) -> sp.csr_matrix:
+        if self._dfdv is None:
+            self._dfdv = self.pattern.matrix(self.dfdv_values)
+        return self._dfdv
+
+    def dfdx_times(self, u: np.ndarray) -> np.ndarray:
+        """``df/dx @ u``, shape (ndof,)."""
+        if self.dfdx_values is None:
+            return np.zeros_like(u)
+        return self.pattern.times(self.dfdx_values, u)
+
+
+class SparsityPattern:
+    """The CSR structure shared by ``df/dx``, ``df/dv`` and the implicit system matrix.
+
+    Fixed by the topology (springs, penalty lines, damping), it is computed
+    once: every COO triplet the force kernels emit gets the index of its CSR
+    slot (``scatter``), so assembling a step's matrices is one ``bincount``
+    per matrix, with no COO-to-CSR conversion. The pattern includes the
+    diagonal (for the mass matrix) and a restriction to the free dofs.
+    """
+
+    def __init__(self, ndof: int, rows: np.ndarray, cols: np.ndarray, free_dofs: np.ndarray):
+        diagonal = np.arange(ndof)
+        keys = np.unique(np.concatenate([rows * ndof + cols, diagonal * ndof + diagonal]))
+        self.ndof = ndof
+        self.nnz = keys.size
+        pattern_rows, self.indices = np.divmod(keys, ndof)
+        self.indptr = np.searchsorted(pattern_rows, np.arange(ndof + 1))
+        self._keys = keys
+        self.diagonal = np.searchsorted(keys, diagonal * ndof + diagonal)
+        # restriction to the free dofs: which slots survive, and their new CSR structure
+        is_free = np.zeros(ndof, dtype=bool)
+        is_free[free_dofs] = True
+        new_index = np.full(ndof, -1)
+        new_index[free_dofs] = np.arange(free_dofs.size)
+        self.free_slots = np.flatnonzero(is_free[pattern_rows] & is_free[self.indices])
+        free_rows = new_index[pattern_rows[self.free_slots]]
+        self.free_indices = new_index[self.indices[self.free_slots]]
+        self.free_indptr = np.searchsorted(free_rows, np.arange(free_dofs.size + 1))
+        self.n_free = free_dofs.size
+        # scipy keeps CSR indices as int32 when they fit; handing it int64 arrays
+        # makes it convert (copy) them for every matrix built on the pattern.
+        if self.nnz < np.iinfo(np.int32).max:
+            self.indices, self.indptr = self.indices.astype(np.int32), self.indptr.astype(np.int32)
+            self.free_indices, self.free_indptr = self.free_indices.astype(np.int32), self.free_indptr.astype(np.int32)
+
+    def scatter(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """CSR slot of each ``(row, col)`` triplet (all must lie in the pattern)."""
+        return np.searchsorted(self._keys, rows * self.ndof + cols)
+
+    def matrix(self, values: np.ndarray | None) -> sp.csr_matrix:
+        """The matrix with these values (``None``: the zero matrix, which stores nothing)."""
+        if values is None:
+            return sp.csr_matrix((self.ndof, self.ndof))
+        return sp.csr_matrix((values, self.indices, self.indptr), shape=(self.ndof, self.ndof))
+
+    def times(self, values: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """``A @ u`` for the matrix with these values, without building it (every row stores its diagonal)."""
+        return np.add.reduceat(values * u[self.indices], self.indptr[:-1])
+
+    def free_times(self, free_values: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The same on the free-dof pattern, for values of :meth:`free_matrix`'s layout."""
+        return np.add.reduceat(free_values * u[self.free_indices], self.free_indptr[:-1])
+
+    def free_matrix(self, values: np.ndarray) -> sp.csr_matrix:
+        """The matrix with these full-pattern values, restricted to the free dofs."""
+        return sp.csr_matrix((values[self.free_slots], self.free_indices, self.free_indptr),
+                             shape=(self.n_free, self.n_free))
+
+
+def pattern_of(ndof: int, parts, free_dofs: np.ndarray) -> SparsityPattern:
+    """The pattern holding every triplet of ``parts`` (the kernels' Jacobian triplets), plus the diagonal.
+
+    Parameters
+    ----------
+    ndof : int
+        Degrees of freedom.
+    parts : list of forces.Triplets
+        Each with ``rows`` and ``cols``, int arrays of equal length.
+    free_dofs : ndarray of int, shape (n_free,)
+        The dofs the implicit systems keep.
+    """
+    empty = [np.empty(0, dtype=np.int64)]
+    rows = np.concatenate([p.rows for p in parts] or empty)
+    cols = np.concatenate([p.cols for p in parts] or empty)
+    return SparsityPattern(ndof, rows, cols, free_dofs)
+
+
+def triplet_slots(pattern: SparsityPattern, parts) -> np.ndarray | None:
+    """The CSR slot of every triplet of ``parts``, in order (``None`` without parts: that Jacobian is zero)."""
+    if not parts:
+        return None
+    return pattern.scatter(np.concatenate([p.rows for p in parts]), np.concatenate([p.cols for p in parts]))
+
+
+def summed_values(pattern: SparsityPattern, slots: np.ndarray | None, parts) -> np.ndarray | None:
+    """The triplet values of ``parts`` summed into their ``slots`` (from :func:`triplet_slots`), shape (nnz,).
+
+    Duplicates add up: the kernels' blocks overlap where springs share a
+    particle. ``None`` when no force has this Jacobian (no damping: no
+    damping Jacobian).
+    """
+    if slots is None:
+        return None
+    values = np.concatenate([p.values for p in parts])
+    return np.bincount(slots, weights=values, minlength=pattern.nnz)
