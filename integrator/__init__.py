@@ -20,8 +20,8 @@ from .errors import IntegratorError, StepFailure
 from .first_order import Decay, ParticleOnLineFirstOrder
 from .linear_algebra import LinearSolveResult
 from .planner import AutoSolver, ConjugateGradient, DirectSolver, SolvePath, plan
-from .scene import PenaltyLines, Scene, Springs, particle_on_line_scene
-from .scenes import SceneError, SceneSetup, load_scene
+from .scene import PenaltyLines, Scene, Springs
+from .scenes import SceneError, SceneSetup, load_scene, particle_on_line_scene
 from .state import SecondOrderState
 from .system import MassSpringSystem
 from .methods import (

@@ -126,19 +126,3 @@ class Scene:
     @property
     def n_particles(self) -> int:
         return self.mass.shape[0]
-
-
-
-def particle_on_line_scene(*, k: float, m: float = 1.0, c: float = 0.0) -> Scene:
-    """One particle in the plane on the penalty line ``y = 0`` (the slides' example).
-
-    ``m x'' = [fx, fy] + [0, -k y] - c v``.
-    """
-    return Scene(
-        mass=np.array([float(m)]),
-        pinned=np.array([False]),
-        dim=2,
-        penalty_lines=PenaltyLines.create([0], [[0.0, 0.0]], [[1.0, 0.0]], [k]),
-        linear_damping=float(c),
-        handle=0,
-    )

@@ -108,13 +108,27 @@ class SceneSetup(NamedTuple):
     name: str
 
 
-def particle_on_line(stiffness: float = DEFAULT_STIFFNESS) -> SceneSetup:
-    """The slides' particle, in 3-D: a penalty line along the x-axis, dragged directly."""
-    scene = Scene(
-        mass=np.ones(1), pinned=np.zeros(1, dtype=bool), dim=3,
-        penalty_lines=PenaltyLines.create([0], [[0.0, 0.0, 0.0]], [[1.0, 0.0, 0.0]], [stiffness]),
+def particle_on_line_scene(*, k: float, m: float = 1.0, c: float = 0.0, dim: int = 2) -> Scene:
+    """One particle on the penalty line along the x-axis through the origin (the slides' example), dragged directly.
+
+    In the plane (``dim = 2``, the ParticleOnLine FMU's form)
+    ``m x'' = [fx, fy] + [0, -k y] - c v``; in 3-D the line pulls ``y`` and
+    ``z`` back alike.
+    """
+    origin, along_x = np.zeros(dim), np.eye(dim)[0]
+    return Scene(
+        mass=np.array([float(m)]),
+        pinned=np.array([False]),
+        dim=dim,
+        penalty_lines=PenaltyLines.create([0], [origin], [along_x], [k]),
+        linear_damping=float(c),
         handle=0,
     )
+
+
+def particle_on_line(stiffness: float = DEFAULT_STIFFNESS) -> SceneSetup:
+    """The built-in ``particle_on_line``: :func:`particle_on_line_scene` in 3-D (unit mass), at rest at the origin."""
+    scene = particle_on_line_scene(k=stiffness, dim=3)
     return SceneSetup(scene, np.zeros((1, 3)), np.zeros((1, 3)), "particle_on_line")
 
 

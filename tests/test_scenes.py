@@ -36,6 +36,16 @@ def test_cloth_pins_two_corners_and_drags_a_free_one():
     assert setup.scene.pinned.sum() == 2 and not setup.scene.pinned[setup.scene.handle]
 
 
+def test_the_built_in_particle_on_line_is_the_planar_particle_with_z_pulled_back_as_y():
+    k = lib.scenes.DEFAULT_STIFFNESS
+    planar = lib.MassSpringSystem(lib.particle_on_line_scene(k=k))
+    spatial = lib.MassSpringSystem(load_scene("particle_on_line").scene)
+    assert (planar.scene.dim, spatial.scene.dim) == (2, 3) and planar.scene.handle == spatial.scene.handle == 0
+    in_plane = planar.forces(np.array([0.3, -0.2]), np.array([0.5, 0.1]), np.array([1.0, 2.0]))
+    in_space = spatial.forces(np.array([0.3, -0.2, -0.2]), np.array([0.5, 0.1, 0.1]), np.array([1.0, 2.0, 2.0]))
+    np.testing.assert_array_equal(in_space, [in_plane[0], in_plane[1], in_plane[1]])
+
+
 @pytest.mark.parametrize("spec", ["chain:1", "chain:x", "cloth:0", "cloth:-3", "no_such_scene", ""])
 def test_bad_scene_spec_is_refused_by_name(spec):
     with pytest.raises(SceneError, match="scene|chain|cloth"):
