@@ -16,12 +16,12 @@ build bundles it under another name.
 
 from .advance import DEFAULT_MAX_WORK, AdvanceResult, advance, simulate, substep_count
 from .control import ErrorNorm, PIController, StepProposal
-from .errors import IntegratorError, StepFailure
+from .errors import IntegratorError, SceneError, StepFailure
 from .first_order import Decay, ParticleOnLineFirstOrder
 from .linear_algebra import LinearSolveResult
 from .planner import AutoSolver, ConjugateGradient, DirectSolver, SolvePath, plan
 from .scene import PenaltyLines, Scene, Springs
-from .scenes import SceneError, SceneSetup, load_scene, particle_on_line_scene
+from .scenes import SceneSetup, load_scene, particle_on_line_scene
 from .state import SecondOrderState
 from .system import MassSpringSystem
 from .methods import (

@@ -4,6 +4,10 @@ Every failure that would otherwise leave a silently wrong state is raised as a
 :class:`StepFailure`, which carries a human-readable message and the counters
 gathered up to the failure. Callers (the FMU layer, scripts) catch it and keep
 the state from before the step, which the library never modifies in place.
+
+A scene or initial state that cannot be used -- from a builder, a scene file
+or a caller -- is refused as a :class:`SceneError` naming the field and the
+value (the checks are :mod:`integrator.scene`'s).
 """
 
 from __future__ import annotations
@@ -29,3 +33,7 @@ class StepFailure(IntegratorError):
         self.message = message
         self.linear_iterations = linear_iterations
         self.newton_iterations = newton_iterations
+
+
+class SceneError(ValueError):
+    """A scene spec, scene file or scene value that cannot be used; the message names the field."""

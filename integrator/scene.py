@@ -1,103 +1,255 @@
-"""Immutable configuration of a mass-spring system: particles, springs, penalty lines.
+"""Immutable configuration of a mass-spring system: particles, springs, penalty lines, and their checks.
 
 A :class:`Scene` holds what does not change during a run (masses, pinned
 particles, springs, penalty lines, gravity, linear damping and the handle
 particle); the changing state is :class:`integrator.state.SecondOrderState`,
 and what is derived from a scene (sparsity pattern, caches) lives with
 :class:`integrator.system.MassSpringSystem`.
+
+Every way a scene is made -- the built-in builders of :mod:`integrator.scenes`,
+a JSON scene file, a caller's own -- ends in these constructors, and they
+check every field with the few checkers below (:func:`real_array`,
+:func:`index_array`, :func:`particle_index`): one set of rules, and one
+:class:`~integrator.errors.SceneError` message per rule, naming the field as
+the scene format does (``particles.mass``, ``springs.stiffness``, ...) and the
+value. The constructors take numbers, lists or arrays and store float or int
+arrays of the checked shapes.
 """
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import SceneError
 
-def _as_float_array(value, shape, name: str) -> np.ndarray:
-    array = np.broadcast_to(np.asarray(value, dtype=float), shape).copy()
-    if not np.all(np.isfinite(array)):
-        raise ValueError(f"`{name}` must be finite, got {value!r}.")
+
+def _is_real(value) -> bool:
+    """A real number, not a bool (JSON's ``true`` would otherwise pass as 1)."""
+    # the exact-type test first: a scene file's million numbers are plain floats and ints,
+    # and the abstract-class test costs several times more
+    return type(value) in (float, int) or (isinstance(value, numbers.Real) and not isinstance(value, (bool, np.bool_)))
+
+
+def _is_index(value) -> bool:
+    return type(value) is int or (isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_)))
+
+
+def _check_real_structure(value, shape: tuple[int, ...], field: str) -> None:
+    """Refuse ``value`` unless it is one real number or nests lists/arrays of real numbers to exactly ``shape``.
+
+    Walked before numpy sees the value: numpy would turn ``[True, 1]`` into
+    numbers and ragged lists into an error that names no field.
+    """
+    if _is_real(value) or (isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "iuf"):
+        return
+    if not shape:
+        raise SceneError(f"`{field}` must be a number, got {value!r:.80}")
+    if not isinstance(value, (list, tuple, np.ndarray)) or len(value) != shape[0]:
+        raise SceneError(f"`{field}` must have shape {list(shape)} (or be one number), got {value!r:.80}")
+    stack = [(value, 0)]
+    while stack:  # iterative: the depth is bounded by shape, not by the value
+        item, level = stack.pop()
+        if isinstance(item, np.ndarray):
+            if item.shape != shape[level:]:
+                raise SceneError(f"`{field}` must have shape {list(shape)}, got an array of shape "
+                                 f"{list(item.shape)} at depth {level}")
+            if item.dtype.kind not in "iuf":
+                raise SceneError(f"`{field}` must contain numbers, got an array of {item.dtype}")
+        elif level == len(shape):
+            if not _is_real(item):
+                raise SceneError(f"`{field}` must contain numbers, got {item!r:.80}")
+        elif not isinstance(item, (list, tuple)) or len(item) != shape[level]:
+            raise SceneError(f"`{field}` must have shape {list(shape)}, got {item!r:.80} at depth {level}")
+        else:
+            stack.extend((element, level + 1) for element in item)
+
+
+def real_array(value, shape: tuple[int, ...], field: str, *, non_negative: bool = False) -> np.ndarray:
+    """``value`` as a new finite float array of ``shape``; one number fills it.
+
+    Parameters
+    ----------
+    value : number, or nested lists or an array of exactly ``shape``
+    shape : tuple of int
+    field : str
+        The name the error gives (the scene format's, e.g. ``"springs.stiffness"``).
+    non_negative : bool
+        Refuse negative values too.
+
+    Raises
+    ------
+    SceneError
+        Naming ``field``: a wrong shape, something not a number (a bool is
+        not one), a number too large for a float, a non-finite or (with
+        ``non_negative``) negative value.
+    """
+    _check_real_structure(value, shape, field)
+    try:
+        array = np.array(value, dtype=float)
+    except OverflowError:  # a JSON integer such as 10**400
+        raise SceneError(f"`{field}` has a number too large for a float: {value!r:.80}") from None
+    if array.ndim == 0:
+        array = np.full(shape, float(array))
+    finite = np.isfinite(array)
+    if not np.all(finite):
+        raise SceneError(f"`{field}` must be finite, got {float(array[~finite].flat[0])!r}")
+    if non_negative and array.size and array.min() < 0:
+        raise SceneError(f"`{field}` must be non-negative, got {float(array.min())!r}")
     return array
+
+
+def index_array(value, field: str, *, n: int | None = None, pairs: bool = False) -> np.ndarray:
+    """``value`` -- a list or int array of particle indices -- as an int64 array, shape (m,).
+
+    ``pairs``: a list of ``[i, j]`` pairs of them, shape (m, 2). With ``n``,
+    every index must lie in ``0..n-1``.
+
+    Raises
+    ------
+    SceneError
+        Naming ``field``: not a list of indices (or of pairs of them; a bool
+        is not an index), or an index outside ``0..n-1``.
+    """
+    kind = "a list of [i, j] pairs of particle indices" if pairs else "a list of particle indices"
+    width = (2,) if pairs else ()
+    if isinstance(value, np.ndarray):
+        well_formed = value.size == 0 or (value.dtype.kind in "iu" and value.ndim == 1 + len(width)
+                                          and value.shape[1:] == width)
+    elif isinstance(value, (list, tuple)):
+        well_formed = all(
+            isinstance(item, (list, tuple, np.ndarray)) and len(item) == 2 and all(_is_index(i) for i in item)
+            if pairs else _is_index(item) for item in value)
+    else:
+        well_formed = False
+    if not well_formed:
+        raise SceneError(f"`{field}` must be {kind}, got {value!r:.80}")
+    particles = "particles" if n is None else f"particles 0..{n - 1}"
+    try:
+        array = np.asarray(value, dtype=np.int64).reshape((-1, *width))
+    except OverflowError:  # a JSON integer beyond int64
+        raise SceneError(f"`{field}` must index {particles}, got {value!r:.80}") from None
+    if n is not None and array.size and (array.min() < 0 or array.max() >= n):
+        raise SceneError(f"`{field}` must index {particles}, got {int(array.min())}..{int(array.max())}")
+    return array
+
+
+def particle_index(value, n: int, field: str) -> int:
+    """``value`` as the index of one of ``n`` particles; SceneError naming ``field`` otherwise."""
+    if not (_is_index(value) and 0 <= value < n):
+        raise SceneError(f"`{field}` must be a particle index 0..{n - 1}, got {value!r:.80}")
+    return int(value)
+
+
+def _set(instance, **fields) -> None:
+    """Store checked values on a frozen dataclass: its fields are set once, in ``__post_init__``."""
+    for name, value in fields.items():
+        object.__setattr__(instance, name, value)
 
 
 @dataclass(frozen=True)
 class Springs:
-    """Springs between particle pairs.
+    """Springs between particle pairs; checked at construction.
 
     Attributes
     ----------
     pairs : ndarray of int, shape (s, 2)
+        The two particles of each spring (two different ones).
     stiffness, rest_length, damping : ndarray, shape (s,)
-        N/m, m, N s/m.
+        N/m, m, N s/m, non-negative; one number stands for every spring.
     """
 
     pairs: np.ndarray
     stiffness: np.ndarray
     rest_length: np.ndarray
-    damping: np.ndarray
+    damping: np.ndarray = 0.0
+
+    def __post_init__(self):
+        pairs = index_array(self.pairs, "springs.pairs", pairs=True)
+        joined_to_itself = np.flatnonzero(pairs[:, 0] == pairs[:, 1])
+        if joined_to_itself.size:
+            spring = int(joined_to_itself[0])
+            raise SceneError(f"`springs.pairs` must join two different particles, got {pairs[spring].tolist()} "
+                             f"(spring {spring})")
+        s = pairs.shape[0]
+        _set(self, pairs=pairs, **{name: real_array(getattr(self, name), (s,), f"springs.{name}", non_negative=True)
+                                   for name in ("stiffness", "rest_length", "damping")})
 
     @classmethod
     def create(cls, pairs, stiffness, rest_length, damping=0.0) -> "Springs":
-        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
-        s = pairs.shape[0]
-        springs = cls(
-            pairs,
-            _as_float_array(stiffness, (s,), "stiffness"),
-            _as_float_array(rest_length, (s,), "rest_length"),
-            _as_float_array(damping, (s,), "damping"),
-        )
-        for name in ("stiffness", "rest_length", "damping"):
-            if np.any(getattr(springs, name) < 0):
-                raise ValueError(f"spring `{name}` must be non-negative, got {getattr(springs, name).min()!r}.")
-        return springs
+        """The same as the constructor, by the name the builders have always called."""
+        return cls(pairs, stiffness, rest_length, damping)
 
 
 @dataclass(frozen=True)
 class PenaltyLines:
-    """Penalty forces pulling particles onto lines (see :func:`forces.penalty_line_forces`)."""
+    """Penalty forces pulling particles onto lines (see :func:`forces.penalty_line_forces`); checked at construction.
+
+    Attributes
+    ----------
+    particles : ndarray of int, shape (q,)
+        The particle each line pulls.
+    points : ndarray, shape (q, dim)
+        A point of each line, m.
+    directions : ndarray, shape (q, dim)
+        Each line's direction, stored as a unit vector (given: any non-zero vector).
+    stiffness : ndarray, shape (q,)
+        N/m, non-negative.
+    """
 
     particles: np.ndarray
     points: np.ndarray
     directions: np.ndarray
     stiffness: np.ndarray
 
-    @classmethod
-    def create(cls, particles, points, directions, stiffness) -> "PenaltyLines":
-        particles = np.atleast_1d(np.asarray(particles, dtype=np.int64))
+    def __post_init__(self):
+        particles = index_array(self.particles, "penalty_lines.particles")
         q = particles.shape[0]
-        points = np.atleast_2d(np.asarray(points, dtype=float))
-        dim = points.shape[1]
-        directions = _as_float_array(directions, (q, dim), "directions")
+        try:
+            dim = np.shape(self.points)[-1]
+        except (ValueError, IndexError):  # ragged, or a bare number
+            raise SceneError(f"`penalty_lines.points` must have shape [{q}, dim], got {self.points!r:.80}") from None
+        points = real_array(self.points, (q, dim), "penalty_lines.points")
+        directions = real_array(self.directions, (q, dim), "penalty_lines.directions")
         norms = np.linalg.norm(directions, axis=1)
         if np.any(norms == 0):
-            raise ValueError("penalty line `directions` must be non-zero vectors.")
-        stiffness = _as_float_array(stiffness, (q,), "stiffness")
-        if np.any(stiffness < 0):
-            raise ValueError(f"penalty `stiffness` must be non-negative, got {stiffness.min()!r}.")
-        return cls(particles, _as_float_array(points, (q, dim), "points"), directions / norms[:, None], stiffness)
+            raise SceneError(f"`penalty_lines.directions` must be non-zero vectors, got a zero one for line "
+                             f"{int(np.flatnonzero(norms == 0)[0])}")
+        stiffness = real_array(self.stiffness, (q,), "penalty_lines.stiffness", non_negative=True)
+        _set(self, particles=particles, points=points, directions=directions / norms[:, None], stiffness=stiffness)
+
+    @classmethod
+    def create(cls, particles, points, directions, stiffness) -> "PenaltyLines":
+        """The same as the constructor, by the name the builders have always called."""
+        return cls(particles, points, directions, stiffness)
+
+
+#: The spatial dimensions a scene may have.
+DIMENSIONS = (2, 3)
 
 
 @dataclass(frozen=True)
 class Scene:
-    """Immutable configuration of a mass-spring system.
+    """Immutable configuration of a mass-spring system; checked at construction.
 
     Attributes
     ----------
     mass : ndarray, shape (n,)
-        Particle masses, kg (positive for free particles).
+        Particle masses, kg (positive for free particles); one number stands for every particle.
     pinned : ndarray of bool, shape (n,)
-        Pinned particles never move.
+        Pinned particles never move. Its length is the number of particles.
     dim : int
         Spatial dimension (2 or 3).
     springs : Springs or None
     penalty_lines : PenaltyLines or None
-    gravity : ndarray, shape (dim,)
+    gravity : ndarray, shape (dim,), or None
         m/s^2.
     linear_damping : float
         Damping of every particle's velocity, ``f = -c v``, N s/m.
     handle : int or None
-        Particle the dragging force acts on.
+        Particle the dragging force acts on (a free one).
     """
 
     mass: np.ndarray
@@ -110,18 +262,34 @@ class Scene:
     handle: int | None = None
 
     def __post_init__(self):
-        n = self.mass.shape[0]
-        free_mass = self.mass[~self.pinned]
-        if not np.all(np.isfinite(self.mass)) or np.any(free_mass <= 0):
-            raise ValueError(f"free particles need positive finite `mass`, got {free_mass.min()!r}.")
-        if self.springs is not None and self.springs.pairs.size and (
-            self.springs.pairs.min() < 0 or self.springs.pairs.max() >= n
-        ):
-            raise ValueError(f"spring `pairs` must index particles 0..{n - 1}.")
-        if self.handle is not None and not 0 <= self.handle < n:
-            raise ValueError(f"`handle` must index a particle 0..{n - 1}, got {self.handle!r}.")
-        if not (np.isfinite(self.linear_damping) and self.linear_damping >= 0):
-            raise ValueError(f"`linear_damping` must be non-negative and finite, got {self.linear_damping!r}.")
+        pinned = np.asarray(self.pinned)
+        if pinned.dtype != bool or pinned.ndim != 1 or not pinned.size:
+            raise SceneError(f"`pinned` must be a non-empty bool mask over the particles, got {self.pinned!r:.80}")
+        n = pinned.shape[0]
+        mass = real_array(self.mass, (n,), "particles.mass")
+        free_mass = mass[~pinned]
+        if np.any(free_mass <= 0):
+            raise SceneError(f"`particles.mass` must be positive for free particles, got {float(free_mass.min())!r}")
+        if not (_is_index(self.dim) and self.dim in DIMENSIONS):
+            raise SceneError(f"`dim` must be one of {DIMENSIONS}, got {self.dim!r:.80}")
+        for name, kind in (("springs", Springs), ("penalty_lines", PenaltyLines)):
+            part = getattr(self, name)
+            if part is not None and not isinstance(part, kind):
+                raise SceneError(f"`{name}` must be a {kind.__name__} or None, got {type(part).__name__}")
+        if self.springs is not None:
+            index_array(self.springs.pairs, "springs.pairs", n=n, pairs=True)
+        if self.penalty_lines is not None:
+            index_array(self.penalty_lines.particles, "penalty_lines.particles", n=n)
+            if self.penalty_lines.points.shape[1] != self.dim:
+                raise SceneError(f"`penalty_lines.points` must be points in {self.dim}-D (the scene's `dim`), "
+                                 f"got {self.penalty_lines.points.shape[1]}-D ones")
+        gravity = None if self.gravity is None else real_array(self.gravity, (self.dim,), "gravity")
+        linear_damping = float(real_array(self.linear_damping, (), "linear_damping", non_negative=True))
+        handle = None if self.handle is None else particle_index(self.handle, n, "handle")
+        if handle is not None and pinned[handle]:
+            raise SceneError(f"`handle` = {handle} is pinned (in `particles.pinned`): the dragging force would move "
+                             "nothing")
+        _set(self, mass=mass, pinned=pinned.copy(), gravity=gravity, linear_damping=linear_damping, handle=handle)
 
     @property
     def n_particles(self) -> int:

@@ -13,7 +13,9 @@ where a list is allowed means the same value for all)::
 ``velocity``, ``pinned``, ``damping`` and ``gravity`` are optional;
 ``rest_length: null`` means the initial distances. Spring force
 ``k (|d| - L) d / |d|``, damping along the spring. A malformed file raises
-:class:`SceneError` naming the field and the problem.
+:class:`SceneError` naming the field and the problem; the values are checked
+by the scene's constructors (:mod:`integrator.scene`), by the same rules as
+the built-in scenes here and any scene made in code.
 
 :func:`load_scene` returns a :class:`SceneSetup`: the immutable
 :class:`~integrator.scene.Scene` plus the initial positions and
@@ -29,7 +31,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .scene import PenaltyLines, Scene, Springs
+from .errors import SceneError
+from .scene import PenaltyLines, Scene, Springs, index_array, particle_index, real_array
 
 #: The stiffness of built-in scenes' springs and penalty line, N/m.
 DEFAULT_STIFFNESS = 1000.0
@@ -93,10 +96,6 @@ SCENE_FIELDS = {
     "particles": ("position", "velocity", "mass", "pinned"),
     "springs": ("pairs", "stiffness", "rest_length", "damping"),
 }
-
-
-class SceneError(ValueError):
-    """A scene spec or scene file that cannot be used; the message names the field."""
 
 
 class SceneSetup(NamedTuple):
@@ -253,117 +252,56 @@ def _field(data: dict, key: str, where: str, *, required: bool = True, default=N
     return data[key]
 
 
-def _is_number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def _plain_numbers(value, shape, field: str):
-    """``value`` checked to be a number (filling ``shape``) or nested lists of numbers of exactly ``shape``."""
-    if _is_number(value):
-        return value
-    if len(shape) == 0 or not isinstance(value, list) or len(value) != shape[0]:
-        raise SceneError(f"`{field}` must have shape {list(shape)} (or be one number), got {value!r:.80}")
-    stack = [(value, 0)]
-    while stack:  # iterative: the depth is bounded by shape, not by the file
-        item, level = stack.pop()
-        if level == len(shape):
-            if not _is_number(item):
-                raise SceneError(f"`{field}` must contain numbers, got {item!r:.80}")
-        elif not isinstance(item, list) or len(item) != shape[level]:
-            raise SceneError(f"`{field}` must have shape {list(shape)}, got {item!r:.80} at depth {level}")
-        else:
-            stack.extend((element, level + 1) for element in item)
-    return value
-
-
-def _numbers(value, shape, field: str) -> np.ndarray:
-    """``value`` as a float array of ``shape``; a scalar fills it."""
-    _plain_numbers(value, shape, field)
-    try:
-        array = np.asarray(value, dtype=float)
-    except (TypeError, ValueError, OverflowError):
-        raise SceneError(f"`{field}` has a number too large for a float: {value!r:.80}") from None
-    if array.ndim == 0:
-        array = np.full(shape, float(array))
-    if array.shape != shape:
-        raise SceneError(f"`{field}` must have shape {list(shape)}, got {list(array.shape)}")
-    if not np.all(np.isfinite(array)):
-        raise SceneError(f"`{field}` must be finite")
-    return array
-
-
-def _is_integer(value) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
-
-
-def _indices(value, n: int, field: str, shape=None) -> np.ndarray:
-    pairs = shape is not None
-    if not isinstance(value, list) or not all(
-            (isinstance(item, list) and len(item) == 2 and all(_is_integer(i) for i in item)) if pairs
-            else _is_integer(item) for item in value):
-        raise SceneError(f"`{field}` must be {'a list of [i, j] pairs' if pairs else 'a list'} of particle indices, "
-                         f"got {value!r:.80}")
-    array = np.asarray(value)
-    if array.size == 0:
-        return np.zeros(shape if shape else (0,), dtype=np.int64)
-    if array.dtype.kind not in "iu" or (shape is not None and array.shape[1:] != shape[1:]) or array.ndim != (len(shape) if shape else 1):
-        raise SceneError(f"`{field}` must be {'a list of [i, j] pairs' if shape else 'a list'} of particle indices, got {value!r:.80}")
-    if array.min() < 0 or array.max() >= n:
-        raise SceneError(f"`{field}` must index particles 0..{n - 1}, got {int(array.min())}..{int(array.max())}")
-    return array.astype(np.int64)
+def _initial_distances(positions: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """``rest_length: null``: each spring's length at the initial positions; SceneError where that overflows."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        rest = np.linalg.norm(positions[pairs[:, 0]] - positions[pairs[:, 1]], axis=1)
+    if not np.all(np.isfinite(rest)):
+        raise SceneError("`springs.rest_length` = null: the initial distances overflow (positions as far apart "
+                         f"as {float(np.abs(positions).max()):g} m); give the rest lengths or smaller positions")
+    return rest
 
 
 def scene_from_dict(data: dict, *, name: str = "scene", max_memory: float = DEFAULT_MAX_MEMORY_BYTES) -> SceneSetup:
-    """A scene from the JSON format's dict; raises SceneError naming the field (or the memory need)."""
+    """A scene from the JSON format's dict; raises SceneError naming the field (or the memory need).
+
+    Only what is the format's own is checked here: its objects and their
+    fields, the positions (which fix the particle count), pinned particles
+    given as indices, ``rest_length: null``, the memory need and that a
+    handle is given. The values themselves go to the scene's constructors
+    (:mod:`integrator.scene`), which check them as they check every scene.
+    """
     _check_fields(data, "scene")
     particles = _check_fields(_field(data, "particles", "scene"), "particles")
     raw_positions = _field(particles, "position", "particles")
     if not isinstance(raw_positions, list) or not raw_positions:
         raise SceneError(f"`particles.position` must be a non-empty list of [x, y, z], got {raw_positions!r:.80}")
     n = len(raw_positions)
-    positions = _numbers(raw_positions, (n, 3), "particles.position")
-    velocities = _numbers(_field(particles, "velocity", "particles", required=False, default=0.0), (n, 3), "particles.velocity")
-    mass = _numbers(_field(particles, "mass", "particles"), (n,), "particles.mass")
+    positions = real_array(raw_positions, (n, 3), "particles.position")
+    velocities = real_array(_field(particles, "velocity", "particles", required=False, default=0.0), (n, 3),
+                            "particles.velocity")
     pinned = np.zeros(n, dtype=bool)
-    pinned[_indices(_field(particles, "pinned", "particles", required=False, default=[]), n, "particles.pinned")] = True
-    if np.any(mass[~pinned] <= 0):
-        raise SceneError(f"`particles.mass` must be positive for free particles, got {float(mass[~pinned].min())!r}")
+    pinned[index_array(_field(particles, "pinned", "particles", required=False, default=[]), "particles.pinned",
+                       n=n)] = True
 
     springs = None
     spring_data = _field(data, "springs", "scene", required=False)
     if spring_data is None:
         check_memory(name, n, 0, max_memory)
-    if spring_data is not None:
+    else:
         _check_fields(spring_data, "springs")
-        pairs = _indices(_field(spring_data, "pairs", "springs"), n, "springs.pairs", shape=(0, 2))
-        s = pairs.shape[0]
-        check_memory(name, n, s, max_memory)
-        if s and np.any(pairs[:, 0] == pairs[:, 1]):
-            raise SceneError("`springs.pairs` must join two different particles")
-        stiffness = _numbers(_field(spring_data, "stiffness", "springs"), (s,), "springs.stiffness")
+        # the indices are checked before anything is built on them: the memory need, the initial distances
+        pairs = index_array(_field(spring_data, "pairs", "springs"), "springs.pairs", n=n, pairs=True)
+        check_memory(name, n, pairs.shape[0], max_memory)
         rest = _field(spring_data, "rest_length", "springs")
-        if rest is None:
-            with np.errstate(over="ignore", invalid="ignore"):
-                rest = np.linalg.norm(positions[pairs[:, 0]] - positions[pairs[:, 1]], axis=1)
-            if not np.all(np.isfinite(rest)):
-                raise SceneError("`springs.rest_length` = null: the initial distances overflow (positions as far apart "
-                                 f"as {float(np.abs(positions).max()):g} m); give the rest lengths or smaller positions")
-        else:
-            rest = _numbers(rest, (s,), "springs.rest_length")
-        damping = _numbers(_field(spring_data, "damping", "springs", required=False, default=0.0), (s,), "springs.damping")
-        for field, values in (("stiffness", stiffness), ("rest_length", rest), ("damping", damping)):
-            if s and values.min() < 0:
-                raise SceneError(f"`springs.{field}` must be non-negative, got {float(values.min())!r}")
-        springs = Springs.create(pairs, stiffness, rest, damping)
+        springs = Springs.create(pairs, _field(spring_data, "stiffness", "springs"),
+                                 _initial_distances(positions, pairs) if rest is None else rest,
+                                 _field(spring_data, "damping", "springs", required=False, default=0.0))
 
-    gravity = _field(data, "gravity", "scene", required=False)
-    gravity = None if gravity is None else _numbers(gravity, (3,), "gravity")
-    handle = _field(data, "handle", "scene")
-    if isinstance(handle, bool) or not isinstance(handle, int) or not 0 <= handle < n:
-        raise SceneError(f"`handle` must be a particle index 0..{n - 1}, got {handle!r}")
-    if pinned[handle]:
-        raise SceneError(f"`handle` = {handle} is pinned (in `particles.pinned`): the dragging force would move nothing")
-    scene = Scene(mass=mass, pinned=pinned, dim=3, springs=springs, gravity=gravity, handle=handle)
+    # the format requires a handle (the MassSpring FMU drags it); a Scene may have none
+    handle = particle_index(_field(data, "handle", "scene"), n, "handle")
+    scene = Scene(mass=_field(particles, "mass", "particles"), pinned=pinned, dim=3, springs=springs,
+                  gravity=_field(data, "gravity", "scene", required=False), handle=handle)
     return SceneSetup(scene, positions, velocities, name)
 
 

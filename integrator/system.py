@@ -23,7 +23,7 @@ from . import forces as F
 from .assembly import ForceEvaluation, pattern_of, summed_values, triplet_slots
 from .compiled import assemble_springs, free_system_values
 from .planner import CLOSED_FORM_MAX_DOFS, solve_cache, wants_definite_jacobian
-from .scene import Scene, _as_float_array
+from .scene import Scene, real_array
 from .state import SecondOrderState
 
 
@@ -130,11 +130,16 @@ class MassSpringSystem:
         return coefficients, tuple(constant.tolist())
 
     def initial_state(self, positions, velocities=None) -> SecondOrderState:
-        """The state at these positions and velocities; pinned particles get zero velocity
-        (the steppers never change a pinned velocity, so a nonzero one would drag the pin along)."""
+        """The state at ``positions`` and ``velocities`` (each shape ``(n, dim)``; velocities default to rest).
+
+        Pinned particles get zero velocity: the steppers never change a pinned
+        velocity, so a nonzero one would drag the pin along. A wrong shape or
+        a non-finite value raises :class:`~integrator.errors.SceneError`
+        naming the argument (the scene's checks, :func:`integrator.scene.real_array`).
+        """
         shape = (self.scene.n_particles, self.scene.dim)
-        x = _as_float_array(positions, shape, "positions").ravel()
-        v = np.zeros(self.ndof) if velocities is None else _as_float_array(velocities, shape, "velocities").ravel()
+        x = real_array(positions, shape, "positions").ravel()
+        v = np.zeros(self.ndof) if velocities is None else real_array(velocities, shape, "velocities").ravel()
         v[np.repeat(self.scene.pinned, self.scene.dim)] = 0.0
         return SecondOrderState(x, v)
 

@@ -115,6 +115,45 @@ def test_malformed_scene_names_the_field(path, value, message):
     assert message in str(error.value)
 
 
+@pytest.mark.parametrize("build, message", [
+    (lambda: chain(3, stiffness=-1.0), "`springs.stiffness` must be non-negative, got -1.0"),
+    (lambda: lib.Springs(np.array([[0, 1]]), 1.0, np.nan), "`springs.rest_length` must be finite, got nan"),
+    (lambda: lib.Springs.create([[1, 1]], 1.0, 1.0), "`springs.pairs` must join two different particles"),
+    (lambda: lib.Springs.create([[0, True]], 1.0, 1.0), "`springs.pairs` must be a list of [i, j] pairs"),
+    (lambda: cloth(3, total_mass=0.0), "`particles.mass` must be positive for free particles, got 0.0"),
+    (lambda: lib.Scene(mass=1.0, pinned=np.zeros(2, dtype=bool), dim=3, springs=lib.Springs.create([[0, 2]], 1.0, 1.0)),
+     "`springs.pairs` must index particles 0..1, got 0..2"),
+    (lambda: lib.Scene(mass=1.0, pinned=np.array([True, False]), dim=3, handle=0), "`handle` = 0 is pinned"),
+    (lambda: lib.Scene(mass=1.0, pinned=np.zeros(1, dtype=bool), dim=3, handle=True),
+     "`handle` must be a particle index 0..0"),
+    (lambda: lib.Scene(mass=1.0, pinned=np.zeros(1, dtype=bool), dim=3, gravity=[0.0, 0.0]),
+     "`gravity` must have shape [3]"),
+    (lambda: lib.particle_on_line_scene(k=np.nan), "`penalty_lines.stiffness` must be finite, got nan"),
+    (lambda: lib.particle_on_line_scene(k=1.0, c=-0.1), "`linear_damping` must be non-negative, got -0.1"),
+    (lambda: lib.PenaltyLines.create([0], [[0.0, 0.0]], [[0.0, 0.0]], 1.0),
+     "`penalty_lines.directions` must be non-zero"),
+    (lambda: lib.MassSpringSystem(chain(2).scene).initial_state([[0, 0, 0], [0, 0, np.inf]]),
+     "`positions` must be finite, got inf"),
+])
+def test_a_scene_made_in_code_is_refused_by_the_rules_and_words_a_scene_file_gets(build, message):
+    # one checked constructor for built-in scenes, scene files and callers' own (integrator.scene)
+    with pytest.raises(SceneError) as error:
+        build()
+    assert message in str(error.value)
+
+
+def test_scene_values_are_stored_as_checked_arrays_of_their_shapes():
+    springs = lib.Springs.create([[0, 1], [1, 2]], 100, [1, 2])
+    assert springs.pairs.dtype == np.int64 and springs.pairs.shape == (2, 2)
+    np.testing.assert_array_equal(springs.stiffness, [100.0, 100.0])
+    np.testing.assert_array_equal(springs.damping, [0.0, 0.0])
+    lines = lib.PenaltyLines.create([0], [[0.0, 0.0]], [[3.0, 4.0]], 5.0)
+    np.testing.assert_allclose(lines.directions, [[0.6, 0.8]], rtol=1e-15)  # stored as a unit vector
+    scene = lib.Scene(mass=2.0, pinned=[False, True, False], dim=2, springs=springs, gravity=(0, -9.81), handle=2)
+    np.testing.assert_array_equal(scene.mass, [2.0, 2.0, 2.0])
+    assert scene.gravity.dtype == float and scene.pinned.tolist() == [False, True, False]
+
+
 def test_unreadable_scene_file_is_refused(tmp_path):
     path = tmp_path / "bad.json"
     path.write_text("{not json")
