@@ -124,6 +124,21 @@ def test_matrix_power_is_reused_for_a_new_input():
     np.testing.assert_allclose(fast.state.x, slow.state.x, rtol=1e-10, atol=1e-12)
 
 
+def test_cg_policies_of_different_tolerances_each_get_their_own_matrix_power():
+    # the map is measured by stepping with the policy's solves: a looser CG measures another map,
+    # and must get the one a fresh system measures for it, not the tighter policy's
+    tight, loose = lib.ConjugateGradient(rtol=1e-12), lib.ConjugateGradient(rtol=1e-2)
+    stepper, drag = lib.LinearizedImplicitEuler(), (0.4, -0.2, 1.0)
+    system, state = small_linear_chain()
+    after_tight = lib.advance(system.bind(drag), state, stepper, 0.1, 1e-4, solver=tight)
+    after_loose = lib.advance(system.bind(drag), state, stepper, 0.1, 1e-4, solver=loose)
+    fresh_system, _ = small_linear_chain()
+    fresh = lib.advance(fresh_system.bind(drag), state, stepper, 0.1, 1e-4, solver=loose)
+    assert after_tight.path == after_loose.path == fresh.path == "lti_power"
+    np.testing.assert_array_equal(after_loose.state.x, fresh.state.x)
+    assert len(solve_cache(system).affine_powers) == 2
+
+
 def test_a_small_linear_scene_with_few_substeps_steps_compiled_and_takes_the_power_on_numpy():
     system, state = small_linear_chain()
     dynamics, stepper = system.bind((0.4, -0.2, 1.0)), lib.LinearizedImplicitEuler()
