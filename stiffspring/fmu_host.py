@@ -55,7 +55,12 @@ addLoggerProxy(byref(CALLBACKS))
 
 
 class HostedFMU:
-    """One co-simulation instance of an unzipped FMU, its log messages in ``messages``."""
+    """One co-simulation instance of an unzipped FMU, its log messages in ``messages``.
+
+    ``time`` is the instance's current communication point: this host owns it
+    (:meth:`initialize` sets it, :meth:`step` and :meth:`step_to` advance it);
+    a caller that restores an FMU state sets it to the state's time.
+    """
 
     def __init__(self, unzipdir, *, instance_name="instance", description=None):
         self.description = description or read_model_description(str(unzipdir))
@@ -107,13 +112,33 @@ class HostedFMU:
         return value.decode() if isinstance(value, bytes) else value
 
     def step(self, size) -> bool:
-        """``fmi2DoStep`` from the current time; True on OK, False (status kept in ``last_status``) otherwise."""
+        """``fmi2DoStep`` of ``size`` from the current time, which then advances by ``size``.
+
+        True on OK, False (status kept in ``last_status``, the time unchanged)
+        otherwise. A host that steps over a grid uses :meth:`step_to`, so that
+        its times are the grid's and not a running sum of step sizes.
+        """
+        if not self._do_step(size):
+            return False
+        self.time += size
+        return True
+
+    def step_to(self, time) -> bool:
+        """``fmi2DoStep`` from the current time to ``time`` (the step size is their difference), as :meth:`step`.
+
+        On OK the current time is ``time`` itself.
+        """
+        if not self._do_step(time - self.time):
+            return False
+        self.time = time
+        return True
+
+    def _do_step(self, size) -> bool:
         try:
             self.fmu.doStep(currentCommunicationPoint=self.time, communicationStepSize=size)
         except FMICallException as error:
             self.last_status = error.status
             return False
-        self.time += size
         return True
 
     def close(self):

@@ -74,6 +74,8 @@ def run_point(digest: str, point: dict, config: dict, *, fmu_path: str | None = 
               fmu_bytes: bytes | None = None) -> dict:
     """Run one parameter point; never raises. Returns ``status`` (ok, failed, timeout, error), ``message``,
     ``run_time`` (s), ``stopped_at`` (s) and ``summaries``."""
+    from integrator import substep_count
+
     from .fmu_host import HostedFMU
     from .spec import InputSignal
 
@@ -94,13 +96,15 @@ def run_point(digest: str, point: dict, config: dict, *, fmu_path: str | None = 
 
         sample()
         stop_time, step = config["stop_time"], config["step"]
-        n_steps = max(1, math.ceil(stop_time / step - 1e-9))
+        # counted as the library counts substeps: a stop time within round-off of a
+        # whole number of steps takes that number, not one more of a sliver
+        n_steps = substep_count(stop_time, step)
         for i in range(n_steps):
-            t0, t1 = i * step, min((i + 1) * step, stop_time)
+            t0 = fmu.time  # the host's: where the previous step ended, on the grid
+            t1 = stop_time if i == n_steps - 1 else (i + 1) * step
             for signal in signals:
                 fmu.set(signal.name, signal.at(t0))
-            fmu.time = t0
-            if not fmu.step(t1 - t0):
+            if not fmu.step_to(t1):
                 status = "failed"
                 reason = fmu.refusals[-1] if fmu.refusals else f"fmi2DoStep returned status {fmu.last_status}"
                 message = f"step at t = {t0:g} s refused: {reason}"

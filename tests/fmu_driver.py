@@ -1,5 +1,5 @@
 """The test driver: :class:`stiffspring.fmu_host.HostedFMU` (FMU2Slave with name-based get/set and the
-recorded FMI log) plus what the tests need on top: FMU state, reset, stepping to a time."""
+recorded FMI log) plus what the tests need on top: FMU state, reset, a run over a list of step sizes."""
 
 from __future__ import annotations
 
@@ -43,10 +43,3 @@ class Driven(HostedFMU):
         self.fmu.setFMUstate(state)
         self.fmu.freeFMUstate(state)
         self.time = time
-
-    def step_to(self, time) -> bool:
-        """``fmi2DoStep`` from the current time to ``time`` (the step size is their difference)."""
-        if not self.step(time - self.time):
-            return False
-        self.time = time
-        return True

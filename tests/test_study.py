@@ -251,6 +251,20 @@ def test_step_and_table_inputs_reach_the_fmu(tmp_path, particle_fmu):
     assert result["summaries"]["x_final"] == pytest.approx(expected_x, rel=1e-9)
 
 
+def test_a_stop_time_a_round_off_past_a_whole_number_of_steps_takes_that_number(tmp_path, particle_fmu):
+    # 0.1 + 1e-9 s in steps of 0.01 s: ten steps (the library's substep_count), the last ending at the
+    # stop time, not an eleventh of 1e-9 s. That sliver would start at t = 0.1 and hold fx = 1e9 over
+    # it, moving x by 1 m; on the ten steps fx is 0 throughout.
+    text = ISSUE_LAYOUT.replace("stop_time = 1.0", "stop_time = 0.100000001").replace(
+        "fy = 1000.0", "fx = {step_time = 0.1, before = 0.0, after = 1e9}").replace(
+        'constraint_error = ["max", "final"]', 'x = ["final"]')
+    spec = load_spec(write_spec(tmp_path, text, fmu=particle_fmu))
+    result = run_point(file_digest(spec.fmu), {"k": 1e2, "method": "implicit_euler"}, spec.run_config(),
+                       fmu_path=str(spec.fmu))
+    assert result["status"] == "ok" and result["stopped_at"] == 0.100000001
+    assert result["summaries"]["x_final"] == 0.0
+
+
 def test_a_refused_parameter_is_a_failed_run_with_the_fmus_message(tmp_path, particle_fmu):
     spec = load_spec(write_spec(tmp_path, ISSUE_LAYOUT, fmu=particle_fmu))
     result = run_point(file_digest(spec.fmu), {"k": -1.0, "method": "implicit_euler"}, spec.run_config(),
