@@ -207,14 +207,27 @@ def test_compressed_springs_get_a_positive_definite_system_with_the_definite_jac
 
 @FAST
 @given(random_scenes(linear=False))
-def test_compressed_springs_with_the_exact_jacobian_give_a_finite_step_or_a_failure(setup):
+def test_compressed_springs_with_the_exact_jacobian_give_the_linearized_step_or_a_failure(setup):
+    # advance refuses a non-finite state by itself; a step it returns must also be the step: the
+    # velocity change solves Baraff-Witkin's system with the exact (indefinite under compression)
+    # Jacobian, (M - h df/dv - h^2 df/dx) dv = h (f + h df/dx v0) on the free dofs, and x1 = x0 + h v1
     scene, x, v, h = setup
     system = MassSpringSystem(scene)
+    assert not system.definite_jacobian  # a small scene is solved directly, with the exact Jacobian
     try:
         result = advance(system.bind(), SecondOrderState(x, v), LinearizedImplicitEuler(), h, h)
     except StepFailure:
         return
-    assert result.state.is_finite()
+    after, free = result.state, system.free_dofs
+    evaluation = system.evaluate(x, v)
+    matrix = (np.diag(system.mass_per_dof) - h * evaluation.dfdv.toarray()
+              - h * h * evaluation.dfdx.toarray())[np.ix_(free, free)]
+    rhs = h * (evaluation.f + h * (evaluation.dfdx @ v))[free]
+    dv = after.v - v
+    residual = matrix @ dv[free] - rhs
+    assert np.linalg.norm(residual) <= 1e-10 * (np.linalg.norm(matrix) * np.linalg.norm(dv[free]) + np.linalg.norm(rhs))
+    assert not np.any(np.delete(dv, free))  # pinned particles keep their (zero) velocity
+    np.testing.assert_allclose(after.x, x + h * after.v, rtol=1e-14, atol=1e-14)
 
 
 # -- long runs ------------------------------------------------------------------------
