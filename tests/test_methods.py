@@ -268,8 +268,22 @@ def test_pi_controller_rejects_and_shrinks_an_error_above_one():
 
 # -- adaptive stepping ------------------------------------------------------------------------
 
-def test_the_adaptive_methods_are_those_with_an_embedded_estimate():
-    assert set(ADAPTIVE_METHODS) == {"implicit_euler", "sdirk2", "extrapolated_euler", "rosenbrock", "dopri5"}
+@pytest.mark.parametrize("method", list(METHODS))
+def test_a_method_steps_adaptively_exactly_when_its_step_gives_an_error_estimate(method):
+    # from each method's own step, not a list of names: asked for an error norm, a method with an
+    # embedded estimate returns the scaled error; then advance with a tolerance lets the controller
+    # choose the steps (more than the one fixed step h = 0 means) and refuses every other method
+    scheme = make_method(method)
+    system = MassSpringSystem(particle_on_line_scene(k=1e4))  # every method integrates second order
+    dynamics, state = system.bind((1.0, 0.0)), SecondOrderState(np.array([0.0, 0.01]), np.zeros(2))
+    estimates = scheme.step(dynamics, state, 1e-3, error_norm=ErrorNorm(1e-4)).error is not None
+    assert (method in ADAPTIVE_METHODS) == estimates
+    if estimates:
+        result = advance(dynamics, state, scheme, 0.1, 0.0, tolerance=1e-4)
+        assert result.substeps > 1 and result.proposal.step > 0
+    else:
+        with pytest.raises(StepFailure, match="has no error estimate"):
+            advance(dynamics, state, scheme, 0.1, 0.0, tolerance=1e-4)
 
 
 def tolerance_exponent(scheme) -> float:
