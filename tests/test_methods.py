@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from helpers import fitted_order, reference_second_order
 from integrator import (
     ADAPTIVE_METHODS,
     BDF2,
@@ -35,6 +34,7 @@ from integrator import (
 from integrator.methods.extrapolation import FIRST_COLUMN, MAX_ORDER
 from integrator.methods.sdirk2 import SDIRK2_GAMMA
 from integrator.scenes import chain
+from tests.helpers import fitted_order, reference_second_order
 
 FIRST_ORDER_METHODS = [name for name, cls in METHODS.items() if 1 in cls.systems]
 IMPLICIT_METHODS = [name for name, cls in METHODS.items() if not cls.explicit]
