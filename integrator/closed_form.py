@@ -40,7 +40,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from .planner import LTI_MAX_DOFS, lti_key, policy_of, solve_cache
+from .planner import LTI_MAX_DOFS, lti_key, solve_cache
 
 #: Distinct (method, step, substeps, coefficients) combinations remembered.
 POWER_CACHE_SIZE = 512
@@ -213,23 +213,6 @@ def _matrix_power(matrix: np.ndarray, n: int) -> np.ndarray:
     return result
 
 
-def powered_map_key(system, method, solver, dt: float, n: int) -> tuple:
-    """What decides the powered one-step map of ``system``: the key under which it is cached.
-
-    The planner's :func:`~integrator.planner.lti_key` (method, policy kind,
-    step, substeps) and, for a policy that may solve by CG, the settings its CG
-    solves get (:meth:`cg_options`: tolerance, iteration cap, preconditioner,
-    fallback): the map is measured by stepping, so a CG policy of another
-    tolerance measures another map and must not be handed this one. The warm
-    start is left out: it is the policy's state, not a setting.
-    """
-    policy = policy_of(solver)
-    settings = () if policy.kind == "direct" else tuple(
-        (name, value) for name, value in sorted(policy.cg_options(system.pattern.n_free).items())
-        if name != "warm_start")
-    return (*lti_key(method, solver, dt, n), settings)
-
-
 def advance_linear_coupled(dynamics, state, method, dt: float, n: int, solver=None):
     """``n`` substeps of a linear time-invariant mass-spring scene at once (the planner's ``LTI_POWER``).
 
@@ -245,7 +228,7 @@ def advance_linear_coupled(dynamics, state, method, dt: float, n: int, solver=No
     system = dynamics.system
     ndof, dim = system.ndof, system.scene.dim
     cache = solve_cache(system)
-    key = powered_map_key(system, method, solver, dt, n)
+    key = lti_key(system, method, solver, dt, n)
     powered = cache.affine_powers.get(key)
     if powered is None:
         size = 2 * ndof

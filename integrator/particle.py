@@ -24,7 +24,8 @@ from typing import NamedTuple
 
 from .closed_form import first_order_interval, second_order_interval
 from .first_order import ParticleOnLineFirstOrder
-from .mass_spring import MassSpringSystem, particle_on_line_scene
+from .scenes import particle_on_line_scene
+from .system import MassSpringSystem
 
 
 class ParticleOnLineSecondOrder(NamedTuple):

@@ -345,7 +345,7 @@ def _lti_power_pays(system, method, step, substeps, solver, *, stepping_compiled
     # mid-size: built at the second interval with this (step, substeps), so a host
     # that varies its step never pays for a power it uses once
     cache = solve_cache(system)
-    key = lti_key(method, solver, step, substeps)
+    key = lti_key(system, method, solver, step, substeps)
     if key in cache.affine_powers:
         return True
     if key in cache.lti_seen:
@@ -354,8 +354,21 @@ def _lti_power_pays(system, method, step, substeps, solver, *, stepping_compiled
     return False
 
 
-def lti_key(method, solver, step: float, substeps: int) -> tuple:
-    return (method, policy_of(solver).kind, step, substeps)
+def lti_key(system, method, solver, step: float, substeps: int) -> tuple:
+    """What decides the powered one-step map of ``system``: the key under which it is cached.
+
+    The method, the policy's kind, the step and the substeps, and for a policy
+    that may solve by CG the settings its CG solves get (:meth:`cg_options`:
+    tolerance, iteration cap, preconditioner, fallback): the map is measured by
+    stepping, so a CG policy of another tolerance measures another map and must
+    not be handed this one. The warm start is left out: it is the policy's
+    state, not a setting.
+    """
+    policy = policy_of(solver)
+    settings = () if policy.kind == "direct" else tuple(
+        (name, value) for name, value in sorted(policy.cg_options(system.pattern.n_free).items())
+        if name != "warm_start")
+    return (method, policy.kind, step, substeps, settings)
 
 
 def linear_path(system, solver=None) -> SolvePath:
