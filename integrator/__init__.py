@@ -18,6 +18,7 @@ from .advance import DEFAULT_MAX_WORK, AdvanceResult, advance, simulate, substep
 from .control import ErrorNorm, PIController, StepProposal
 from .errors import IntegratorError, SceneError, StepFailure
 from .first_order import Decay, ParticleOnLineFirstOrder
+from .particle import ParticleOnLineSecondOrder
 from .linear_algebra import LinearSolveResult
 from .planner import AutoSolver, ConjugateGradient, DirectSolver, SolvePath, plan
 from .scene import PenaltyLines, Scene, Springs
@@ -48,7 +49,7 @@ __all__ = [
     "AdvanceResult", "DEFAULT_MAX_WORK", "advance", "simulate", "substep_count",
     "ErrorNorm", "PIController", "StepProposal",
     "IntegratorError", "StepFailure",
-    "Decay", "ParticleOnLineFirstOrder",
+    "Decay", "ParticleOnLineFirstOrder", "ParticleOnLineSecondOrder",
     "AutoSolver", "ConjugateGradient", "DirectSolver", "LinearSolveResult", "SolvePath", "plan",
     "SceneError", "SceneSetup", "load_scene",
     "MassSpringSystem", "PenaltyLines", "Scene", "SecondOrderState", "Springs", "particle_on_line_scene",
