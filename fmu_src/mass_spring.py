@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from integrator import AutoSolver, MassSpringSystem, StepProposal, advance, make_method
+from integrator import AutoSolver, MassSpringSystem, SolvePath, StepProposal, advance, make_method
 from integrator.scenes import DEFAULT_MAX_MEMORY_BYTES, MAX_CHAIN, MAX_CLOTH, load_scene, max_strain, with_spring_stiffness
 
 from .declarations import (CONTINUOUS, DISCRETE, FIXED, PROPOSAL_FIELD, TUNABLE, Input, Output, Parameter, StateField,
@@ -82,10 +82,11 @@ class MassSpring(SafeSlave):
     linear_iterations = Output("Integer", DISCRETE,
                                "linear-solver iterations in the last communication step (0 for direct solves)")
     solver_path = Output("String", DISCRETE,
-                         "solve path of the last step: closed_form, lti_power, compiled_dense, compiled_banded, "
-                         "compiled_explicit (a whole interval in one compiled call), factorized_once, dense, banded, "
-                         "sparse_lu, explicit, at_rest; large scenes: cg_definite_jacobian, "
-                         "cg_amg_definite_jacobian (..._then_sparse_lu_... after a CG failure)", default="none")
+                         "solve path of the last step (compiled_...: a whole interval in one compiled call): "
+                         + ", ".join(path.value for path in SolvePath)
+                         + "; with _definite_jacobian appended where the springs take CG's definite Jacobian; "
+                         "none before the first step",
+                         default="none")
     max_work = max_work_parameter()
     max_memory = Parameter("Real", FIXED, DEFAULT_MAX_MEMORY_BYTES / 2**20,
                            "largest memory the scene may need, MB, estimated from its particles and springs before "
