@@ -35,7 +35,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 from pythonfmu import Fmi2Causality, Fmi2Variability, Integer, Real, String
 
-from integrator import SecondOrderState, StepProposal
+from integrator import METHODS, SecondOrderState, StepProposal
 
 from .fmu_state import InvalidState, check_proposal, check_value, float_list, proposal_fields
 
@@ -102,11 +102,14 @@ class Variable:
     causality: Fmi2Causality
 
     def __init__(self, fmi_type: str, variability: Fmi2Variability, default, description: str, *,
-                 unit: str | None = None, check: Callable | None = None, added_in_state_version: int = 2):
+                 unit: str | None = None, check: Callable | None = None, added_in_state_version: int = 2,
+                 label: str | None = None):
+        """``label``: what the value is, in a refusal's message (default: the description up to its first ``;``)."""
         if fmi_type not in FMI_TYPES:
             raise TypeError(f"unsupported FMI type {fmi_type!r}")
         self.fmi_type, self.variability, self.default = fmi_type, variability, default
         self.description, self.unit = description, unit
+        self.label = label if label is not None else description.split(";")[0]
         self.checker = check if check is not None else (real() if fmi_type == "Real" else None)
         #: FMU states of an older format version may lack the variable (it keeps its value).
         self.added_in_state_version = added_in_state_version
@@ -117,9 +120,8 @@ class Variable:
 
     @property
     def what(self) -> str:
-        """What the value is, for messages: `` (description, unit)`` (the description up to its first aside)."""
-        short = self.description.split(" (")[0].split(";")[0].split(": ")[0]
-        return f" ({short}, {self.unit})" if self.unit not in (None, "1") else f" ({short})"
+        """What the value is, for messages: `` (label, unit)``."""
+        return f" ({self.label}, {self.unit})" if self.unit not in (None, "1") else f" ({self.label})"
 
     def check(self, value):
         """``value`` as the model uses it; raises ParameterError naming the variable and the value."""
@@ -128,6 +130,9 @@ class Variable:
     def pythonfmu_variable(self, **accessors):
         return FMI_TYPES[self.fmi_type](self.name, causality=self.causality, variability=self.variability,
                                         description=self.description, **accessors)
+
+
+_UNSET = object()
 
 
 class Parameter(Variable):
@@ -141,8 +146,13 @@ class Parameter(Variable):
         return instance.__dict__[self.name]
 
     def __set__(self, instance, value):
-        instance.__dict__[self.name] = value
-        instance.__dict__["_plan"] = None
+        state = instance.__dict__
+        old = state.get(self.name, _UNSET)
+        state[self.name] = value
+        # A host may send every tunable parameter before each step: an equal value keeps the plan
+        # (NaN is never equal, and 1 is not 1.0 here: the check may see them differently).
+        if type(old) is not type(value) or old != value:
+            state["_plan"] = None
 
 
 class Input(Variable):
@@ -179,11 +189,12 @@ def variable_table(cls) -> str:
             kind = f"{variable.fmi_type} {kind}"
         if variable.causality == Fmi2Causality.parameter:
             kind += f", {variable.variability.name}"
-        meaning = variable.description
+        parts = [variable.description]
         if variable.unit not in (None, "1"):
-            meaning += f", {variable.unit}"
+            parts.append(variable.unit)
         if variable.causality != Fmi2Causality.output:
-            meaning += f", default {_format_default(variable.default)}"
+            parts.append(f"default {_format_default(variable.default)}")
+        meaning = "; ".join(parts)
         rows.append(f"| `{variable.name}` | {kind} | {meaning.replace('|', chr(92) + '|')} |")
     return "\n".join(rows)
 
@@ -212,11 +223,17 @@ class FieldType(NamedTuple):
 
 
 class StateField(NamedTuple):
-    """An internal-state field: its name in the FMU state, the instance attribute holding it, its type."""
+    """An internal-state field: its name in the FMU state, the instance attribute holding it, its type.
+
+    A field added in a later format version has ``added_in_state_version``; a state
+    of an older version, which lacks it, reads ``missing`` (a JSON value) in its place.
+    """
 
     name: str
     attribute: str
     type: FieldType
+    added_in_state_version: int = 2
+    missing: object = None
 
 
 def nullable(field_type: FieldType) -> FieldType:
@@ -237,6 +254,24 @@ def integer_field(*choices: int) -> FieldType:
 
 
 PROPOSAL_FIELD = FieldType(proposal_fields, lambda name, value, fields, instance: StepProposal(*check_proposal(value)))
+
+
+def _read_lti_history(name, value, fields, instance):
+    """The planner's seen mid-size keys (integrator.planner.lti_history): [method, kind, step, substeps, settings]."""
+    def valid(entry):
+        return (isinstance(entry, list) and len(entry) == 5 and entry[0] in METHODS and isinstance(entry[1], str)
+                and type(entry[2]) is float and math.isfinite(entry[2]) and type(entry[3]) is int
+                and isinstance(entry[4], list) and all(
+                    isinstance(setting, list) and len(setting) == 2 and isinstance(setting[0], str)
+                    and (setting[1] is None or type(setting[1]) in (bool, int, float, str)) for setting in entry[4]))
+    if not (isinstance(value, list) and all(map(valid, value))):
+        raise InvalidState(f"FMU state field {name!r} must be a list of [method, kind, step, substeps, settings], "
+                           f"got {value!r:.200}")
+    return value
+
+
+#: What the planner remembers of a system's intervals (see integrator.planner.lti_history).
+LTI_HISTORY_FIELD = FieldType(lambda history: history, _read_lti_history)
 
 
 def _read_vector(name, value, fields, instance):
@@ -281,8 +316,10 @@ def write_fields(instance, fields: tuple[StateField, ...]) -> dict:
     return {field.name: field.type.write(attribute(instance, field.attribute)) for field in fields}
 
 
-def read_fields(instance, internal: dict, fields: tuple[StateField, ...]) -> dict:
-    """Attribute -> checked value for every declared field of ``internal``; raises InvalidState."""
+def read_fields(instance, internal: dict, fields: tuple[StateField, ...], version: int) -> dict:
+    """Attribute -> checked value for every declared field of ``internal`` (of format ``version``); raises InvalidState."""
+    internal = {**{field.name: field.missing for field in fields if field.added_in_state_version > version},
+                **internal}
     names = [field.name for field in fields]
     if set(internal) != set(names):
         raise InvalidState(f"{type(instance).__name__} internal state fields must be {', '.join(names)}; got {sorted(internal)}")

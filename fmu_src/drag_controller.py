@@ -34,6 +34,9 @@ def cursor_position(path: str, t: float, *, target_x, target_y, direction, speed
     if path == "line":
         return target_x + speed * t * math.cos(direction), target_y + speed * t * math.sin(direction)
     angle = speed * t / radius
+    if not math.isfinite(angle):
+        raise ParameterError(f"the circle's angle `speed` * t / `radius` = {speed!r} * {t!r} / {radius!r} is not finite; "
+                             "raise `radius` or lower `speed`.")
     return target_x + radius * math.cos(angle), target_y + radius * math.sin(angle)
 
 
@@ -88,10 +91,15 @@ class DragController(SafeSlave):
         particle = self.checked("x", "y", "vx", "vy")
         cx, cy = cursor_position(parameters["path"], t - self._start_time, **parameters["geometry"])
         kc, cc = parameters["kc"], parameters["cc"]
+        fx = kc * (cx - particle[0]) - cc * particle[2]
+        fy = kc * (cy - particle[1]) - cc * particle[3]
+        if not all(map(math.isfinite, (cx, cy, fx, fy))):
+            raise ParameterError(f"the cursor ({cx!r}, {cy!r}) or the force ({fx!r}, {fy!r}) at t = {t!r} s is not finite "
+                                 f"(`path` = {parameters['path']!r}, `speed` = {parameters['geometry']['speed']!r}, "
+                                 f"`kc` = {kc!r}, `cc` = {cc!r}).")
         # Outputs change only once everything is checked.
         self.cursor_x, self.cursor_y = cx, cy
-        self.fx = kc * (cx - particle[0]) - cc * particle[2]
-        self.fy = kc * (cy - particle[1]) - cc * particle[3]
+        self.fx, self.fy = fx, fy
 
     def initialize(self):
         self._update_outputs(self._start_time)

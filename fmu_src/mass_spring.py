@@ -11,9 +11,11 @@ from __future__ import annotations
 from typing import NamedTuple
 
 from integrator import AutoSolver, MassSpringSystem, SolvePath, StepProposal, advance, make_method
+from integrator.planner import lti_history, restore_lti_history
 from integrator.scenes import DEFAULT_MAX_MEMORY_BYTES, MAX_CHAIN, MAX_CLOTH, load_scene, max_strain, with_spring_stiffness
 
-from .declarations import (CONTINUOUS, DISCRETE, FIXED, PROPOSAL_FIELD, TUNABLE, Input, Output, Parameter, StateField,
+from .declarations import (CONTINUOUS, DISCRETE, FIXED, LTI_HISTORY_FIELD, PROPOSAL_FIELD, TUNABLE, Input, Output,
+                           Parameter, StateField,
                            VECTOR_FIELD, nullable, real, second_order_state_field)
 from .fmu_state import InvalidState
 from .slave_support import SafeSlave, max_work_parameter, method_parameter, require_adaptive, tolerance_parameter
@@ -98,16 +100,32 @@ class MassSpring(SafeSlave):
         # CG's warm start decides the next solution's round-off: part of the state
         StateField("warm_start", "_solver.previous_solution", nullable(VECTOR_FIELD)),
         StateField("proposal", "_proposal", PROPOSAL_FIELD),
+        # which intervals the planner has seen: it decides when the matrix power starts
+        StateField("lti_history", "_lti_history", LTI_HISTORY_FIELD, added_in_state_version=5, missing=[]),
     )
+
+    STATE_FIELD = "state"
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
         self._setup = None            # the scene as loaded (fixed at initialization)
+        self._loaded_scene = None     # the `scene` it was loaded from
         self._state = None
         self._solver = AutoSolver()   # the planner's default policy, with CG's warm start (part of the state)
         self._system_key = None       # (k, c) of _cached_system, which the plan reuses while they are unchanged
         self._cached_system = None
         self._proposal = StepProposal()  # adaptive stepping: where the controller left off
+        self._restored_lti_history = None  # a restored planner history, given to the system at the next plan
+
+    @property
+    def _lti_history(self) -> list:
+        if self._restored_lti_history is not None:
+            return self._restored_lti_history
+        return [] if self._cached_system is None else lti_history(self._cached_system)
+
+    @_lti_history.setter
+    def _lti_history(self, history: list) -> None:
+        self._restored_lti_history = history
 
     # -- the plan: parameters checked once per change --------------------
     def make_plan(self) -> MassSpringPlan:
@@ -119,12 +137,24 @@ class MassSpring(SafeSlave):
             # need the definite Jacobian (CG's positive definite matrix)
             self._cached_system = MassSpringSystem(setup.scene)
             self._system_key = (k, c)
+        if self._restored_lti_history is not None:
+            restore_lti_history(self._cached_system, self._restored_lti_history)
+            self._restored_lti_history = None
         return MassSpringPlan(h, make_method(method), tolerance, max_work, self._cached_system)
+
+    def check_restored_variables(self, variables: dict) -> None:
+        # the positions belong to the scene this instance loaded (a scene of the same size would pass the shapes)
+        if self._setup is not None and variables.get("scene", self._loaded_scene) != self._loaded_scene:
+            raise InvalidState(f"FMU state of `scene` = {variables['scene']!r} cannot be restored into an instance "
+                               f"initialized with `scene` = {self._loaded_scene!r}")
 
     # -- lifecycle -----------------------------------------------------
     def initialize(self):
         (max_memory,) = self.checked("max_memory")
         self._setup = load_scene(self.scene, max_memory=max_memory * 2**20)
+        self._loaded_scene = self.scene
+        self._restored_lti_history = None
+        self._system_key = self._cached_system = None  # another scene: the system is rebuilt
         self.invalidate()
         system = self.plan().system
         self._state = system.initial_state(self._setup.positions, self._setup.velocities)

@@ -91,10 +91,10 @@ class ParticleOnLine(SafeSlave):
                   check=real(minimum=0.0))
     h = Parameter("Real", TUNABLE, 1e-3, "internal step size (0: one step per communication step)", unit="s",
                   check=real(minimum=0.0))
-    method = method_parameter()
+    method = method_parameter("; symplectic_euler needs order 2")
     tolerance = tolerance_parameter()
     order = Parameter("Integer", FIXED, 1, "1: first-order form X' = f (the slides'); 2: Newtonian m x'' = f - c v",
-                      check=one_of((1, 2), what="order"))
+                      check=one_of((1, 2), what="order"), label="order of the equations")
     m = Parameter("Real", TUNABLE, 1.0, "particle mass (order 2)", unit="kg", check=real(minimum=0.0))
     c = Parameter("Real", TUNABLE, 0.0, "linear damping coefficient (order 2)", unit="N.s/m", check=real(minimum=0.0))
     x0 = Parameter("Real", FIXED, 0.0, "initial x position", unit="m")
@@ -127,6 +127,8 @@ class ParticleOnLine(SafeSlave):
         StateField("proposal", "_proposal", PROPOSAL_FIELD),
         StateField("warned_unstable", "_warned_unstable", nullable(tuple_field(5))),
     )
+
+    STATE_FIELD = "state"
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
@@ -178,6 +180,7 @@ class ParticleOnLine(SafeSlave):
             return
         if step_size != plan.step_size:
             plan.prepare(step_size)
+            self._proposal = StepProposal()  # fixed steps leave no controller memory (as advance's result says)
         moved = plan.interval(self._state, fx, fy)
         if moved is None:
             raise StepFailure(f"{plan.scheme.name} produced a non-finite state within {plan.substeps} substeps of "

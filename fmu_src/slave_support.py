@@ -137,8 +137,10 @@ PLACEHOLDERS = {"Real": math.nan, "Integer": 0, "Boolean": False, "String": ""}
 
 
 #: The variables both physics models share, declared once here (each model calls these in its class body).
-def method_parameter() -> Parameter:
-    return Parameter("String", TUNABLE, DEFAULT_METHOD, "integration method: " + ", ".join(METHODS),
+def method_parameter(note: str = "") -> Parameter:
+    """``note``: what the model adds about the methods (the particle: which need order 2)."""
+    return Parameter("String", TUNABLE, DEFAULT_METHOD,
+                     "integration method: " + ", ".join(METHODS) + note + " (see docs/methods.md)",
                      check=one_of(METHODS, what="method"))
 
 
@@ -146,15 +148,18 @@ def tolerance_parameter() -> Parameter:
     return Parameter("Real", TUNABLE, 0.0,
                      "error tolerance per internal step, absolute and relative on every position and velocity "
                      "(0: fixed steps of h; above 0: adaptive steps, h the largest; methods: "
-                     + ", ".join(ADAPTIVE_METHODS) + ")", unit="1", check=real(minimum=0.0))
+                     + ", ".join(ADAPTIVE_METHODS) + "; extrapolated_euler also chooses its order)", unit="1",
+                     check=real(minimum=0.0), label="error tolerance per internal step")
 
 
 def max_work_parameter() -> Parameter:
     return Parameter("Real", TUNABLE, DEFAULT_MAX_WORK,
                      "most work one communication step may take substep by substep, in units of "
-                     "substeps x (unknowns + 30), / 50 on compiled paths (the default is about half a minute here, "
-                     "2-3 us per unit); the closed-form and matrix-power paths are exempt",
-                     unit="1", check=real(minimum=0.0, strict=True), added_in_state_version=4)
+                     "substeps x (unknowns + 30), / 50 on the compiled paths, x 5 on the numpy CG paths; the "
+                     "closed-form and matrix-power paths are exempt (1e7 is about 30 s at the 2-3 us per unit "
+                     "measured on the project's machine; see docs/fmus.md, The work limit)",
+                     unit="1", check=real(minimum=0.0, strict=True), added_in_state_version=4,
+                     label="work units per communication step, see its description")
 
 
 def require_adaptive(tolerance: float, method: str) -> None:
@@ -181,6 +186,8 @@ class SafeSlave(Fmi2Slave):
 
     #: The internal state fields (see :mod:`fmu_src.declarations`), generic in serialization and checks.
     INTERNAL_STATE: tuple[StateField, ...] = ()
+    #: The internal field that is null exactly while the instance is not initialized (None: no such field).
+    STATE_FIELD: str | None = None
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
@@ -427,7 +434,13 @@ class SafeSlave(Fmi2Slave):
             time = internal.pop("time")
             if time is not None:
                 time = fmu_state.check_value("time", time, "Real")
-            restore_internal = self.check_internal_state(internal)
+            if self.STATE_FIELD is not None and (internal.get(self.STATE_FIELD) is None) != (time is None):
+                raise fmu_state.InvalidState(
+                    f"FMU state fields {self.STATE_FIELD!r} and 'time' must both be set (an initialized instance) "
+                    f"or both be null, got {self.STATE_FIELD!r} = {internal.get(self.STATE_FIELD)!r:.60} "
+                    f"and 'time' = {time!r}")
+            self.check_restored_variables(checked)
+            restore_internal = self.check_internal_state(internal, version)
         except Exception as error:  # noqa: BLE001 -- escaping would be fmi2Fatal
             where = "" if self._time is None else f" (still at t = {self._time!r} s)"
             self._restore_refused = f"FMU state not restored, the instance is unchanged{where}: {describe(error)}"
@@ -462,14 +475,17 @@ class SafeSlave(Fmi2Slave):
         """JSON-able copy of what decides the future besides the variables: the declared INTERNAL_STATE."""
         return write_fields(self, self.INTERNAL_STATE)
 
-    def check_internal_state(self, internal: dict):
-        """Check ``internal`` (from :meth:`internal_state`) and return a function that applies it.
+    def check_restored_variables(self, variables: dict) -> None:
+        """Refuse (InvalidState) variables of a state that this instance cannot take (subclasses; default: any)."""
+
+    def check_internal_state(self, internal: dict, version: int = fmu_state.STATE_VERSION):
+        """Check ``internal`` (from :meth:`internal_state`, of format ``version``) and return a function applying it.
 
         Raises :class:`fmu_state.InvalidState` without changing the instance
         when something is wrong; applying also forgets the plan (derived data
         are rebuilt at the next step).
         """
-        values = read_fields(self, internal, self.INTERNAL_STATE)
+        values = read_fields(self, internal, self.INTERNAL_STATE, version)
 
         def apply():
             for path, value in values.items():

@@ -345,9 +345,8 @@ def _lti_power_pays(system, method, step, substeps, solver, *, stepping_compiled
     # mid-size: built at the second interval with this (step, substeps), so a host
     # that varies its step never pays for a power it uses once
     cache = solve_cache(system)
+    # (the seen keys alone decide, so that a restored history, lti_history, decides the same)
     key = lti_key(system, method, solver, step, substeps)
-    if key in cache.affine_powers:
-        return True
     if key in cache.lti_seen:
         return True
     cache.lti_seen.add(key)
@@ -369,6 +368,25 @@ def lti_key(system, method, solver, step: float, substeps: int) -> tuple:
         (name, value) for name, value in sorted(policy.cg_options(system.pattern.n_free).items())
         if name != "warm_start")
     return (method, policy.kind, step, substeps, settings)
+
+
+def lti_history(system) -> list:
+    """The mid-size keys ``system``'s planner has seen once, as plain data (sorted lists of JSON scalars).
+
+    They decide whether the next interval takes the matrix power, so an FMU's
+    state carries them: a restored instance then decides as the original would.
+    """
+    return sorted([method.name, kind, step, substeps, [list(setting) for setting in settings]]
+                  for method, kind, step, substeps, settings in solve_cache(system).lti_seen)
+
+
+def restore_lti_history(system, history: list) -> None:
+    """Make ``history`` (from :func:`lti_history`, already checked) the keys ``system``'s planner has seen."""
+    from .methods import make_method  # (here: the methods import the planner, through linear_implicit)
+
+    solve_cache(system).lti_seen = {
+        (make_method(name), kind, step, substeps, tuple(tuple(setting) for setting in settings))
+        for name, kind, step, substeps, settings in history}
 
 
 def linear_path(system, solver=None) -> SolvePath:

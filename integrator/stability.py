@@ -17,7 +17,7 @@ def particle_rate(order: int, k: float, m: float, c: float) -> tuple[float, floa
     step-times-rate product is written (``h*k`` or ``h*sqrt(k/m)``)."""
     if order == 1:
         return k, 0.0, "h*k"
-    damping_ratio = c / (2.0 * math.sqrt(k * m)) if k > 0 else math.inf
+    damping_ratio = c / (2.0 * math.sqrt(k * m)) if k * m > 0 else math.inf  # (k m may underflow to 0)
     return math.sqrt(k / m), damping_ratio, "h*sqrt(k/m)"
 
 

@@ -124,3 +124,104 @@ def test_a_version_2_particle_continues_as_the_library_does():
                            proposal=lib.StepProposal(internal["step_hint"], 0, 0.0))
     assert slave.do_step(0.3, 0.1)
     assert (slave.x, slave.y, slave.vx, slave.vy) == tuple(expected.state.flat().tolist())
+
+
+# -- what the review found: each a case that failed before its fix -------------------------
+def scene_file(tmp_path, name: str, data: dict) -> str:
+    path = tmp_path / f"{name}.json"
+    path.write_text(json.dumps(data))
+    return str(path)
+
+
+def hanging(mass: float) -> dict:
+    return {"particles": {"position": [[0, 0, 0], [0, 0, -0.1], [0, 0, -0.2]], "mass": mass, "pinned": [0]},
+            "springs": {"pairs": [[0, 1], [1, 2]], "stiffness": 100.0, "rest_length": None},
+            "gravity": [0, 0, -9.81], "handle": 2}
+
+
+def linear_chain(particles: int = 30) -> dict:
+    """Zero rest lengths: a linear mid-size scene, which the planner puts on the matrix power from its second interval."""
+    return {"particles": {"position": [[0, 0, -0.1 * i] for i in range(particles)], "mass": 0.1, "pinned": [0]},
+            "springs": {"pairs": [[i, i + 1] for i in range(particles - 1)], "stiffness": 50.0, "rest_length": 0.0},
+            "gravity": [0, 0, -9.81], "handle": particles - 1}
+
+
+def test_initializing_again_with_another_scene_steps_that_scene(tmp_path):
+    light, heavy = scene_file(tmp_path, "light", hanging(0.1)), scene_file(tmp_path, "heavy", hanging(10.0))
+    reused = initialized(MassSpring, scene=light)
+    reused.scene = heavy
+    reused.exit_initialization_mode()
+    fresh = initialized(MassSpring, scene=heavy)
+    assert reused.do_step(0.0, 0.05) and fresh.do_step(0.0, 0.05)
+    assert (reused.z, reused.kinetic_energy) == (fresh.z, fresh.kinetic_energy)
+
+
+def test_a_fixed_step_after_adaptive_ones_leaves_no_controller_memory():
+    slave = initialized(ParticleOnLine, order=2, method="dopri5", tolerance=1e-6, h=0.01, fy=10.0)
+    slave.do_step(0.0, 0.05)
+    assert slave._proposal != lib.StepProposal()
+    slave.tolerance = 0.0
+    slave.do_step(0.05, 0.05)
+    assert slave._proposal == lib.StepProposal()  # as advance's fixed-step result
+
+
+def test_setting_a_parameter_to_its_value_keeps_the_plan():
+    slave = initialized(ParticleOnLine)
+    slave.do_step(0.0, 0.1)
+    plan = slave._plan
+    slave.k, slave.method = 1000.0, "implicit_euler"
+    assert slave._plan is plan
+
+
+def test_a_restored_linear_scene_continues_bit_for_bit_in_a_fresh_instance(tmp_path):
+    """The planner's history (which intervals it has seen) decides when the matrix power starts: part of the state."""
+    scene = scene_file(tmp_path, "linear", linear_chain())
+    original = initialized(MassSpring, scene=scene, h=1e-4, fx=0.5)
+    assert original.do_step(0.0, 0.06)
+    blob = MassSpring._fmu_state_to_bytes(original._get_fmu_state())
+    expected = []
+    for step in range(1, 4):
+        assert original.do_step(0.06 * step, 0.06)
+        expected.append((original.solver_path, original.x, original.z, original.vz))
+    fresh = initialized(MassSpring, scene=scene)
+    fresh._set_fmu_state(MassSpring._fmu_state_from_bytes(blob))
+    assert fresh._restore_refused is None, fresh._restore_refused
+    found = []
+    for step in range(1, 4):
+        assert fresh.do_step(0.06 * step, 0.06)
+        found.append((fresh.solver_path, fresh.x, fresh.z, fresh.vz))
+    assert found == expected and expected[0][0] == "lti_power"
+
+
+def test_a_state_with_a_time_but_no_state_is_refused():
+    slave = initialized(ParticleOnLine)
+    state = slave._get_fmu_state()
+    state["internal"]["state"] = None
+    slave._set_fmu_state(state)
+    assert "'state' and 'time' must both be set" in slave._restore_refused
+    assert slave.do_step(0.0, 0.1)
+
+
+def test_a_mass_spring_state_of_another_scene_is_refused(tmp_path):
+    light, heavy = scene_file(tmp_path, "light", hanging(0.1)), scene_file(tmp_path, "heavy", hanging(10.0))
+    state = initialized(MassSpring, scene=light)._get_fmu_state()
+    target = initialized(MassSpring, scene=heavy)
+    target._set_fmu_state(state)
+    assert "cannot be restored into an instance initialized with `scene`" in target._restore_refused
+
+
+@pytest.mark.parametrize("values, named", [
+    (dict(path="circle", radius=1e-320, speed=1.0), "`radius`"),
+    (dict(path="line", speed=1e308, kc=1e10), "`speed`"),
+])
+def test_a_cursor_that_leaves_the_finite_range_is_refused_by_name(values, named):
+    slave = initialized(DragController, **values)
+    assert not slave.do_step(0.0, 10.0)
+    message = slave.log_queue[-1].msg
+    assert named in message and "internal error" not in message
+
+
+def test_an_underflowing_mass_and_stiffness_get_no_internal_error():
+    slave = initialized(ParticleOnLine, order=2, k=5e-324, m=1e-300, method="explicit_euler")
+    slave.do_step(0.0, 0.1)
+    assert not [record.msg for record in slave.log_queue if "internal error" in record.msg]
