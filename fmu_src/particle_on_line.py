@@ -51,27 +51,35 @@ PARTICLE_STATE = FieldType(_write_particle_state, _read_particle_state)
 
 
 class ParticlePlan:
-    """What the parameters decide, checked once: the method and, on the closed form, the prepared interval.
+    """What the parameters decide, checked once: the method and, on the closed form, the prepared intervals.
 
-    ``interval(state, fx, fy)`` is the closed form of a communication step of
-    ``step_size`` (see :func:`integrator.particle.particle_interval`) in
-    ``substeps``; :meth:`prepare` makes it for another step size.
+    ``prepared`` maps a communication step size to its closed form (see
+    :func:`integrator.particle.particle_interval`) and substep count. Hosts'
+    step sizes differ in their last bits from step to step (fmpy's are
+    differences of grid times: half of its 1 ms steps differ from the other
+    half), so a few of them are kept, not only the last.
     """
 
     __slots__ = ("order", "k", "h", "m", "c", "scheme", "tolerance", "max_work", "closed_form", "explicit",
-                 "step_size", "interval", "substeps")
+                 "prepared")
+
+    #: Step sizes whose closed form is kept; more (a host varying its step) start the collection again.
+    MAX_PREPARED = 64
 
     def __init__(self, order, k, h, m, c, scheme, tolerance, max_work, closed_form):
         self.order, self.k, self.h, self.m, self.c = order, k, h, m, c
         self.scheme, self.tolerance, self.max_work, self.closed_form = scheme, tolerance, max_work, closed_form
         self.explicit = scheme.explicit
-        self.step_size = self.interval = None
-        self.substeps = 0
+        self.prepared: dict[float, tuple] = {}
 
-    def prepare(self, step_size: float) -> None:
+    def prepare(self, step_size: float) -> tuple:
+        """``(interval, substeps)`` for ``step_size``, made and kept."""
+        if len(self.prepared) >= self.MAX_PREPARED:
+            self.prepared.clear()
         n = substep_count(step_size, self.h)
-        self.interval = particle_interval(self.order, self.scheme, step_size / n, n, self.k, self.m, self.c)
-        self.substeps, self.step_size = n, step_size
+        found = self.prepared[step_size] = (
+            particle_interval(self.order, self.scheme, step_size / n, n, self.k, self.m, self.c), n)
+        return found
 
     def stability_note(self, step_size: float) -> str:
         substep = step_size / substep_count(step_size, self.h)
@@ -170,7 +178,9 @@ class ParticleOnLine(SafeSlave):
 
     def advance(self, current_time, step_size):
         plan = self._plan or self.plan()
-        fx, fy = self._read_inputs()
+        fx, fy = self.fx, self.fy
+        if not (type(fx) is float and type(fy) is float and isfinite(fx) and isfinite(fy)):
+            fx, fy = self._read_inputs()  # (the common case above: this is every step's path)
         if plan.explicit:
             self._warn_if_unstable(plan, step_size)
         if not plan.closed_form:
@@ -178,19 +188,22 @@ class ParticleOnLine(SafeSlave):
             self._state = new
             self._publish(plan, new, fx, fy)
             return
-        if step_size != plan.step_size:
-            plan.prepare(step_size)
-            self._proposal = StepProposal()  # fixed steps leave no controller memory (as advance's result says)
-        moved = plan.interval(self._state, fx, fy)
+        prepared = plan.prepared.get(step_size)
+        if prepared is None:
+            if not plan.prepared:  # this plan's first step: fixed steps leave no controller memory (as advance's)
+                self._proposal = StepProposal()
+            prepared = plan.prepare(step_size)
+        interval, substeps = prepared
+        moved = interval(self._state, fx, fy)
         if moved is None:
-            raise StepFailure(f"{plan.scheme.name} produced a non-finite state within {plan.substeps} substeps of "
-                              f"{step_size / plan.substeps:g} s{plan.stability_note(step_size)}")
+            raise StepFailure(f"{plan.scheme.name} produced a non-finite state within {substeps} substeps of "
+                              f"{step_size / substeps:g} s{plan.stability_note(step_size)}")
         # Only now, with the step complete and finite, is the state replaced (the
         # outputs as _publish sets them, written out: this is every step's path).
         self._state, self.vx, self.vy = moved
         self.x, y = moved[0][0], moved[0][1]
         self.y, self.constraint_error = y, abs(y)
-        self.substeps = plan.substeps
+        self.substeps = substeps
 
     def _advance_stepping(self, plan: ParticlePlan, step_size: float, fx: float, fy: float):
         """The generic path (adaptive steps, methods without a linear map): :func:`integrator.advance`."""
