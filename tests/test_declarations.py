@@ -225,3 +225,12 @@ def test_an_underflowing_mass_and_stiffness_get_no_internal_error():
     slave = initialized(ParticleOnLine, order=2, k=5e-324, m=1e-300, method="explicit_euler")
     slave.do_step(0.0, 0.1)
     assert not [record.msg for record in slave.log_queue if "internal error" in record.msg]
+
+
+@pytest.mark.parametrize("model", SLAVES)
+def test_value_references_are_those_of_version_2(model):
+    """A state lists the variables in value-reference order: a declaration moved would renumber a host's references."""
+    written_then = list(json.loads(old_blob(model))["variables"])
+    declared_now = [variable.name for variable in SLAVES[model].declared()]
+    added_since = [variable.name for variable in SLAVES[model].declared() if variable.added_in_state_version > 2]
+    assert declared_now == written_then + added_since
