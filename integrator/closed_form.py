@@ -77,7 +77,8 @@ def affine_power(matrix, offset, n: int):
 
 def first_order_map(method, h: float, lam: float) -> tuple[float, float]:
     """``(a - 1, c)`` of one step ``X -> a X + c b`` on ``X' = lam X + b``: ``a - 1 = Psi lam``, ``c = Psi``."""
-    increment = float(method.linear_increment(h, np.array([[lam]]))[0, 0])
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):  # (as in second_order_map)
+        increment = float(method.linear_increment(h, np.array([[lam]]))[0, 0])
     return increment * lam, increment
 
 
@@ -88,9 +89,12 @@ def second_order_map(method, h: float, kappa: float, gamma: float, m: float):
     ``S = I + Psi A``, ``e = Psi (0, 1/m)``.
     """
     A = np.array([[0.0, 1.0], [kappa / m, gamma / m]])
-    increment = method.linear_increment(h, A)
-    S = np.eye(2) + increment @ A
-    e = increment @ np.array([0.0, 1.0 / m])
+    # extreme coefficients overflow here; the interval's result is checked (not finite: refused),
+    # so numpy's warning would only print into the host's stderr
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        increment = method.linear_increment(h, A)
+        S = np.eye(2) + increment @ A
+        e = increment @ np.array([0.0, 1.0 / m])
     return ((float(S[0, 0]), float(S[0, 1])), (float(S[1, 0]), float(S[1, 1]))), (float(e[0]), float(e[1]))
 
 
