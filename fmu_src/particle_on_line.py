@@ -158,19 +158,13 @@ class ParticleOnLine(SafeSlave):
         closed_form = tolerance == 0 and closed_form_applies(direct, scheme)
         return ParticlePlan(self._order, k, h, m, c, scheme, tolerance, max_work, closed_form)
 
-    def _read_inputs(self):
-        fx, fy = self.fx, self.fy
-        if type(fx) is float and type(fy) is float and isfinite(fx) and isfinite(fy):
-            return fx, fy  # the common case, without the checker's formatting
-        return self.checked("fx", "fy")
-
     # -- lifecycle -----------------------------------------------------
     def initialize(self):
         self._order = int(self.checked("order")[0])
         start = self.checked("x0", "y0", "vx0", "vy0")
         self.invalidate()
         plan = self.plan()
-        fx, fy = self._read_inputs()
+        fx, fy = self.checked("fx", "fy")
         self._state = start[:2] if self._order == 1 else start
         self.substeps = 0
         self._proposal = StepProposal()
@@ -179,8 +173,9 @@ class ParticleOnLine(SafeSlave):
     def advance(self, current_time, step_size):
         plan = self._plan or self.plan()
         fx, fy = self.fx, self.fy
+        # finite floats, tested inline (this is every step's path); anything else goes to the checker
         if not (type(fx) is float and type(fy) is float and isfinite(fx) and isfinite(fy)):
-            fx, fy = self._read_inputs()  # (the common case above: this is every step's path)
+            fx, fy = self.checked("fx", "fy")
         if plan.explicit:
             self._warn_if_unstable(plan, step_size)
         if not plan.closed_form:
