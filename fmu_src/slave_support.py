@@ -434,6 +434,9 @@ class SafeSlave(Fmi2Slave):
             time = internal.pop("time")
             if time is not None:
                 time = fmu_state.check_value("time", time, "Real")
+                # NaN only as an old format's unrecorded point (fmu_state.upgrade)
+                if not math.isfinite(time) and not (version < 4 and math.isnan(time)):
+                    raise fmu_state.InvalidState(f"FMU state field 'time' must be finite, got {time!r}")
             if self.STATE_FIELD is not None and (internal.get(self.STATE_FIELD) is None) != (time is None):
                 raise fmu_state.InvalidState(
                     f"FMU state fields {self.STATE_FIELD!r} and 'time' must both be set (an initialized instance) "

@@ -4,6 +4,7 @@ state is the declared fields, and FMU states of the older format versions still 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -234,3 +235,12 @@ def test_value_references_are_those_of_version_2(model):
     declared_now = [variable.name for variable in SLAVES[model].declared()]
     added_since = [variable.name for variable in SLAVES[model].declared() if variable.added_in_state_version > 2]
     assert declared_now == written_then + added_since
+
+
+@pytest.mark.parametrize("time", [math.inf, math.nan])
+def test_a_current_state_with_a_time_that_is_not_finite_is_refused(time):
+    slave = initialized(ParticleOnLine)
+    state = slave._get_fmu_state()
+    state["internal"]["time"] = time
+    slave._set_fmu_state(state)
+    assert "'time' must be finite" in slave._restore_refused
