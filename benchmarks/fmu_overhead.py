@@ -87,10 +87,10 @@ def main(argv=None) -> int:
 
     results = {"machine": machine(), "steps": args.steps, "repeats": args.repeats, "benchmarks": []}
 
-    def record(name, contestant, baseline, goal, *, higher_is_better=False):
+    def record(name, contestant, baseline, goal, *, higher_is_better=False, unit="s"):
         ratio = contestant / baseline if not higher_is_better else baseline / contestant
         met = ratio >= goal if higher_is_better else ratio <= goal
-        results["benchmarks"].append(dict(name=name, seconds=contestant, baseline_seconds=baseline, ratio=ratio,
+        results["benchmarks"].append(dict(name=name, value=contestant, baseline=baseline, unit=unit, ratio=ratio,
                                           goal=goal, goal_kind="at least" if higher_is_better else "at most", met=met))
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -110,8 +110,7 @@ def main(argv=None) -> int:
             particle_count = instructions_per_step(particle, work, **one_substep)
             noop_count = instructions_per_step(noop, work)
             record("FMU overhead in instructions per step (callgrind), ParticleOnLine vs no-op",
-                   particle_count, noop_count, 1.3)
-            results["instructions_per_step"] = {"ParticleOnLine": particle_count, "no-op": noop_count}
+                   particle_count, noop_count, 1.3, unit="instructions per step")
 
         many = dict(one_substep, h=1e-6)  # 1000 substeps of a 1 ms communication step
         t_many, t_one = [], []

@@ -152,7 +152,7 @@ class Parameter(Variable):
         # A host may send every tunable parameter before each step: an equal value keeps the plan
         # (NaN is never equal, and 1 is not 1.0 here: the check may see them differently).
         if type(old) is not type(value) or old != value:
-            state["_plan"] = None
+            instance.invalidate()
 
 
 class Input(Variable):

@@ -165,7 +165,7 @@ class MassSpring(SafeSlave):
         self._publish(system, self._state)
 
     def advance(self, current_time, step_size):
-        plan = self._plan or self.plan()
+        plan = self.plan()
         drag = self.checked("fx", "fy", "fz")
         system = plan.system
         result = advance(system.bind(drag), self._state, plan.scheme, step_size, plan.h, solver=self._solver,

@@ -81,8 +81,10 @@ class ParticlePlan:
             particle_interval(self.order, self.scheme, step_size / n, n, self.k, self.m, self.c), n)
         return found
 
-    def stability_note(self, step_size: float) -> str:
-        substep = step_size / substep_count(step_size, self.h)
+    def substep(self, step_size: float) -> float:
+        return step_size / substep_count(step_size, self.h)
+
+    def stability_note(self, substep: float) -> str:
         return particle_stability_note(self.scheme, self.order, self.k, self.m, self.c, substep)
 
 
@@ -165,10 +167,10 @@ class ParticleOnLine(SafeSlave):
         self.invalidate()
         plan = self.plan()
         fx, fy = self.checked("fx", "fy")
-        self._state = start[:2] if self._order == 1 else start
+        state = start[:2] if self._order == 1 else start
         self.substeps = 0
         self._proposal = StepProposal()
-        self._publish(plan, self._state, fx, fy)
+        self._take((state, *particle_velocity(self._order, plan.k, state, fx, fy)))
 
     def advance(self, current_time, step_size):
         plan = self._plan or self.plan()
@@ -178,26 +180,22 @@ class ParticleOnLine(SafeSlave):
             fx, fy = self.checked("fx", "fy")
         if plan.explicit:
             self._warn_if_unstable(plan, step_size)
-        if not plan.closed_form:
-            new, self.substeps = self._advance_stepping(plan, step_size, fx, fy)
-            self._state = new
-            self._publish(plan, new, fx, fy)
-            return
-        prepared = plan.prepared.get(step_size)
-        if prepared is None:
-            if not plan.prepared:  # this plan's first step: fixed steps leave no controller memory (as advance's)
-                self._proposal = StepProposal()
-            prepared = plan.prepare(step_size)
-        interval, substeps = prepared
-        moved = interval(self._state, fx, fy)
-        if moved is None:
-            raise StepFailure(f"{plan.scheme.name} produced a non-finite state within {substeps} substeps of "
-                              f"{step_size / substeps:g} s{plan.stability_note(step_size)}")
-        # Only now, with the step complete and finite, is the state replaced (the
-        # outputs as _publish sets them, written out: this is every step's path).
-        self._state, self.vx, self.vy = moved
-        self.x, y = moved[0][0], moved[0][1]
-        self.y, self.constraint_error = y, abs(y)
+        if plan.closed_form:
+            prepared = plan.prepared.get(step_size)
+            if prepared is None:
+                if not plan.prepared:  # this plan's first step: fixed steps leave no controller memory (as advance's)
+                    self._proposal = StepProposal()
+                prepared = plan.prepare(step_size)
+            interval, substeps = prepared
+            moved = interval(self._state, fx, fy)
+            if moved is None:
+                substep = step_size / substeps
+                raise StepFailure(f"{plan.scheme.name} produced a non-finite state within {substeps} substeps of "
+                                  f"{substep:g} s{plan.stability_note(substep)}")
+        else:
+            moved, substeps = self._advance_stepping(plan, step_size, fx, fy)
+        # Only now, with the step complete and finite, is the state replaced.
+        self._take(moved)
         self.substeps = substeps
 
     def _advance_stepping(self, plan: ParticlePlan, step_size: float, fx: float, fy: float):
@@ -209,16 +207,17 @@ class ParticleOnLine(SafeSlave):
             result = advance(dynamics, state, plan.scheme, step_size, plan.h, tolerance=plan.tolerance,
                              proposal=self._proposal, max_work=plan.max_work)
         except StepFailure as failure:
-            raise StepFailure(f"{failure}{plan.stability_note(step_size)}") from None
+            raise StepFailure(f"{failure}{plan.stability_note(plan.substep(step_size))}") from None
         self._proposal = result.proposal
-        new = result.state if plan.order == 1 else result.state.flat()
-        return new.tolist(), result.substeps
+        new = (result.state if plan.order == 1 else result.state.flat()).tolist()
+        return (new, *particle_velocity(plan.order, plan.k, new, fx, fy)), result.substeps
 
-    def _publish(self, plan: ParticlePlan, state: list, fx: float, fy: float):
-        """The outputs from the flat ``state``; order 1 publishes its rate as the velocity."""
-        self.x, self.y = state[0], state[1]
-        self.vx, self.vy = particle_velocity(plan.order, plan.k, state, fx, fy)
-        self.constraint_error = abs(state[1])
+    def _take(self, moved: tuple) -> None:
+        """The new flat state and the outputs from ``(state, vx, vy)`` (a closed form's result, or stepping's)."""
+        self._state, self.vx, self.vy = moved
+        state = moved[0]
+        self.x, y = state[0], state[1]
+        self.y, self.constraint_error = y, abs(y)
 
     # -- stability diagnostics (the physics: integrator.stability) -------
     def _warn_if_unstable(self, plan: ParticlePlan, step_size: float):
@@ -229,7 +228,7 @@ class ParticleOnLine(SafeSlave):
         if key == self._warned_unstable:
             return
         self._warned_unstable = key
-        note = plan.stability_note(step_size)
+        substep = plan.substep(step_size)
+        note = plan.stability_note(substep)
         if note:
-            substep = step_size / substep_count(step_size, plan.h)
             self.warn(f"the internal step {substep:g} s is outside {plan.scheme.name}'s stability region{note}")

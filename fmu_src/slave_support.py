@@ -198,8 +198,7 @@ class SafeSlave(Fmi2Slave):
         self._restore_refused: str | None = None  # why the last fmi2SetFMUstate left the instance as it was
         self._start_time = 0.0
         self._time: float | None = None  # the communication point; None until initialized
-        self._types_by_reference: dict[int, str] | None = None  # value reference -> FMI type
-        self._accessors_by_type: tuple[dict, dict] | None = None
+        self._accessors_by_type: tuple[dict, dict] | None = None  # see _typed_accessors
         guard_library_exit(self.resources, type(self).__name__)
         for variable in self.declared():
             self.__dict__[variable.name] = variable.default
@@ -252,7 +251,7 @@ class SafeSlave(Fmi2Slave):
                 raise KeyError(f"unit {unit!r} of {var.name!r} is not in UNIT_DEFINITIONS")
             self._units[var.name] = unit
         self.register_variable(var)
-        self._types_by_reference = self._accessors_by_type = None
+        self._accessors_by_type = None
 
     def to_xml(self, model_options=None) -> Element:
         root = super().to_xml(model_options or {})
@@ -305,23 +304,17 @@ class SafeSlave(Fmi2Slave):
         LOGGER.error(text)
 
     # -- typed access (pythonfmu's raise, which is fmi2Fatal) ------------
-    def _reference_types(self) -> dict[int, str]:
-        """Value reference -> FMI type name, built once (add_variable invalidates it)."""
-        if self._types_by_reference is None:
-            self._types_by_reference = {vr: _fmi_type(var) for vr, var in self.vars.items()}
-        return self._types_by_reference
-
     def _reference_problem(self, call: str, vrs, fmi_type: str) -> str | None:
         """Why ``call`` on ``vrs`` cannot be done (the first bad reference), or None."""
-        types = self._reference_types()
         for vr in vrs:
             var = self.vars.get(vr)
             if var is None:
                 known = ", ".join(f"{v.value_reference} ({v.name})" for v in self.vars.values())
                 return f"{call} refused: unknown value reference {vr}; this FMU's value references are {known}."
-            if types[vr] != fmi_type:
-                return (f"{call} refused: value reference {vr} is `{var.name}`, a {types[vr]} variable, "
-                        f"not {fmi_type}; use fmi2{'Set' if call.startswith('fmi2Set') else 'Get'}{types[vr]}.")
+            found = _fmi_type(var)
+            if found != fmi_type:
+                return (f"{call} refused: value reference {vr} is `{var.name}`, a {found} variable, "
+                        f"not {fmi_type}; use fmi2{'Set' if call.startswith('fmi2Set') else 'Get'}{found}.")
         return None
 
     def _reject_call(self, problem: str) -> None:
@@ -356,13 +349,13 @@ class SafeSlave(Fmi2Slave):
             return [PLACEHOLDERS[fmi_type]] * len(vrs)
 
     def _typed_accessors(self) -> tuple[dict[str, dict], dict[str, dict]]:
-        """FMI type -> {value reference: getter}, and the same for setters (built once, as the reference types)."""
+        """FMI type -> {value reference: getter}, and the same for setters (built once; add_variable forgets them)."""
         if self._accessors_by_type is None:
             getters: dict[str, dict] = {name: {} for name in PLACEHOLDERS}
             setters: dict[str, dict] = {name: {} for name in PLACEHOLDERS}
-            for vr, fmi_type in self._reference_types().items():
-                getters[fmi_type][vr] = self.vars[vr].getter
-                setters[fmi_type][vr] = self.vars[vr].setter
+            for vr, var in self.vars.items():
+                getters[_fmi_type(var)][vr] = var.getter
+                setters[_fmi_type(var)][vr] = var.setter
             self._accessors_by_type = getters, setters
         return self._accessors_by_type
 
