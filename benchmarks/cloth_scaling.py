@@ -45,9 +45,10 @@ sys.path.insert(0, str(ROOT))
 import integrator as lib  # noqa: E402
 from benchmarks.common import machine, write_json  # noqa: E402
 from integrator.compiled import kernels  # noqa: E402
-from integrator.compiled_stepping import scene_arrays  # noqa: E402
-from integrator.planner import CG_MAX_ITERATIONS, AutoSolver, SolvePath  # noqa: E402
-from integrator.scenes import cloth  # noqa: E402
+from integrator.stepping.compiled import scene_arrays  # noqa: E402
+from integrator.linalg.policies import CG_MAX_ITERATIONS, AutoSolver  # noqa: E402
+from integrator.stepping.plan import Kernel  # noqa: E402
+from integrator.model.builders import cloth  # noqa: E402
 
 H = 1 / 60
 SCIPY_DEFAULT_RTOL = 1e-5  # scipy.sparse.linalg.cg's own default
@@ -86,7 +87,7 @@ def straightforward_step(system, state, drag):
 
 def assembly_and_product(system, state, drag):
     """Seconds of the compiled assembly (forces, blocks, CSR values) and of one scipy product of that matrix."""
-    scene, layout = scene_arrays(system, SolvePath.COMPILED_CG, AutoSolver())
+    scene, layout = scene_arrays(system, Kernel.CG, AutoSolver(), definite=True)
     k = kernels()
     n = system.ndof
     springs = scene[0].shape[0]
@@ -110,7 +111,7 @@ def assembly_and_product(system, state, drag):
 
 def measure(width: int, steps: int, rtol: float) -> dict:
     setup = cloth(width)
-    system = lib.MassSpringSystem(setup.scene)  # the planner gives large cloth the definite Jacobian
+    system = lib.MassSpringSystem(setup.scene)  # the plan gives large cloth CG and the definite Jacobian
     drag = np.array([0.0, 0.0, 0.5])
     dynamics = system.bind(drag)
     method = lib.LinearizedImplicitEuler()

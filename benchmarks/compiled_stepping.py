@@ -41,7 +41,7 @@ sys.path.insert(0, str(ROOT))
 import build_fmu  # noqa: E402
 import integrator as lib  # noqa: E402
 from benchmarks.common import machine, median_time, write_json  # noqa: E402
-from integrator.scenes import chain, with_spring_stiffness  # noqa: E402
+from integrator.model.builders import chain, with_spring_stiffness  # noqa: E402
 
 STIFFNESS = 1e5   # N/m: h w = 2 sqrt(k / m) h = 0.9 at h = 1e-4 for chain:200 (m = 5 g)
 INTERVAL, SUBSTEP = 0.01, 1e-4

@@ -23,7 +23,7 @@ sys.path.insert(0, str(ROOT))
 
 import integrator as lib  # noqa: E402
 from benchmarks.common import machine, write_json  # noqa: E402
-from integrator.scenes import chain  # noqa: E402
+from integrator.model.builders import chain  # noqa: E402
 
 
 def linear_chain(n: int):

@@ -256,8 +256,18 @@ def integer_field(*choices: int) -> FieldType:
 PROPOSAL_FIELD = FieldType(proposal_fields, lambda name, value, fields, instance: StepProposal(*check_proposal(value)))
 
 
-def _read_lti_history(name, value, fields, instance):
-    """The planner's seen mid-size keys (integrator.planner.lti_history): [method, kind, step, substeps, settings]."""
+def _write_interval_history(history: set) -> list:
+    """The interval keys as JSON lists, sorted (the state's bytes must not depend on the set's order)."""
+    return sorted([identity if isinstance(identity, str) else list(identity), kind, step, substeps,
+                   [list(setting) for setting in settings]]
+                  for identity, kind, step, substeps, settings in history)
+
+
+def _read_interval_history(name, value, fields, instance):
+    """The intervals stepped before (integrator.stepping.plan.interval_key): [method, kind, step, substeps, settings].
+
+    ``method`` is a method's identity: its name (every method the FMU runs has its default configuration).
+    """
     def valid(entry):
         return (isinstance(entry, list) and len(entry) == 5 and entry[0] in METHODS and isinstance(entry[1], str)
                 and type(entry[2]) is float and math.isfinite(entry[2]) and type(entry[3]) is int
@@ -267,11 +277,12 @@ def _read_lti_history(name, value, fields, instance):
     if not (isinstance(value, list) and all(map(valid, value))):
         raise InvalidState(f"FMU state field {name!r} must be a list of [method, kind, step, substeps, settings], "
                            f"got {value!r:.200}")
-    return value
+    return {(identity, kind, step, substeps, tuple(tuple(setting) for setting in settings))
+            for identity, kind, step, substeps, settings in value}
 
 
-#: What the planner remembers of a system's intervals (see integrator.planner.lti_history).
-LTI_HISTORY_FIELD = FieldType(lambda history: history, _read_lti_history)
+#: The intervals a MassSpring system was stepped over before, which decide when the matrix power starts.
+LTI_HISTORY_FIELD = FieldType(_write_interval_history, _read_interval_history)
 
 
 def _read_vector(name, value, fields, instance):

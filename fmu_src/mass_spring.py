@@ -1,6 +1,6 @@
 """The MassSpring FMU: a scene of particles and springs, dragged at its handle particle.
 
-FMI plumbing only: scenes come from :func:`integrator.scenes.load_scene`
+FMI plumbing only: scenes come from :func:`integrator.model.builders.load_scene`
 (``particle_on_line``, ``chain:N``, ``cloth:W`` or a JSON file), the physics
 from :class:`integrator.MassSpringSystem` and :func:`integrator.advance`,
 which also picks the cheapest exact solve path (reported in ``solver_path``).
@@ -11,8 +11,8 @@ from __future__ import annotations
 from typing import NamedTuple
 
 from integrator import AutoSolver, MassSpringSystem, SolvePath, StepProposal, advance, make_method
-from integrator.planner import lti_history, restore_lti_history
-from integrator.scenes import DEFAULT_MAX_MEMORY_BYTES, MAX_CHAIN, MAX_CLOTH, load_scene, max_strain, with_spring_stiffness
+from integrator.stepping.plan import solver_path
+from integrator.model.builders import DEFAULT_MAX_MEMORY_BYTES, MAX_CHAIN, MAX_CLOTH, load_scene, max_strain, with_spring_stiffness
 
 from .declarations import (CONTINUOUS, DISCRETE, FIXED, LTI_HISTORY_FIELD, PROPOSAL_FIELD, TUNABLE, Input, Output,
                            Parameter, StateField,
@@ -100,8 +100,8 @@ class MassSpring(SafeSlave):
         # CG's warm start decides the next solution's round-off: part of the state
         StateField("warm_start", "_solver.previous_solution", nullable(VECTOR_FIELD)),
         StateField("proposal", "_proposal", PROPOSAL_FIELD),
-        # which intervals the planner has seen: it decides when the matrix power starts
-        StateField("lti_history", "_lti_history", LTI_HISTORY_FIELD, added_in_state_version=5, missing=[]),
+        # which intervals were stepped before: it decides when the matrix power starts
+        StateField("lti_history", "_interval_history", LTI_HISTORY_FIELD, added_in_state_version=5, missing=[]),
     )
 
     STATE_FIELD = "state"
@@ -111,21 +111,22 @@ class MassSpring(SafeSlave):
         self._setup = None            # the scene as loaded (fixed at initialization)
         self._loaded_scene = None     # the `scene` it was loaded from
         self._state = None
-        self._solver = AutoSolver()   # the planner's default policy, with CG's warm start (part of the state)
+        self._solver = AutoSolver()   # the default policy, with CG's warm start (part of the state)
         self._system_key = None       # (k, c) of _cached_system, which the plan reuses while they are unchanged
         self._cached_system = None
         self._proposal = StepProposal()  # adaptive stepping: where the controller left off
-        self._restored_lti_history = None  # a restored planner history, given to the system at the next plan
+        self._restored_history = None  # a restored interval history, given to the system at the next plan
 
     @property
-    def _lti_history(self) -> list:
-        if self._restored_lti_history is not None:
-            return self._restored_lti_history
-        return [] if self._cached_system is None else lti_history(self._cached_system)
+    def _interval_history(self) -> set:
+        """The intervals the system was stepped over before (plain keys; see integrator.stepping.plan.Plan)."""
+        if self._restored_history is not None:
+            return self._restored_history
+        return set() if self._cached_system is None else self._cached_system.interval_history
 
-    @_lti_history.setter
-    def _lti_history(self, history: list) -> None:
-        self._restored_lti_history = history
+    @_interval_history.setter
+    def _interval_history(self, history: set) -> None:
+        self._restored_history = history
 
     # -- the plan: parameters checked once per change --------------------
     def make_plan(self) -> MassSpringPlan:
@@ -133,13 +134,13 @@ class MassSpring(SafeSlave):
         require_adaptive(tolerance, method)
         if (k, c) != self._system_key:
             setup = with_spring_stiffness(self._setup, k, damping=c if c > 0 else None)
-            # the planner decides the solve path, and with it whether the springs
-            # need the definite Jacobian (CG's positive definite matrix)
+            # each step's plan decides the solve path, and with it whether the
+            # springs need the definite Jacobian (CG's positive definite matrix)
             self._cached_system = MassSpringSystem(setup.scene)
             self._system_key = (k, c)
-        if self._restored_lti_history is not None:
-            restore_lti_history(self._cached_system, self._restored_lti_history)
-            self._restored_lti_history = None
+        if self._restored_history is not None:  # (after a rebuild: the history belongs to the restored parameters)
+            self._cached_system.interval_history = set(self._restored_history)
+            self._restored_history = None
         return MassSpringPlan(h, make_method(method), tolerance, max_work, self._cached_system)
 
     def check_restored_variables(self, variables: dict) -> None:
@@ -153,7 +154,7 @@ class MassSpring(SafeSlave):
         (max_memory,) = self.checked("max_memory")
         self._setup = load_scene(self.scene, max_memory=max_memory * 2**20)
         self._loaded_scene = self.scene
-        self._restored_lti_history = None
+        self._restored_history = None
         self._system_key = self._cached_system = None  # another scene: the system is rebuilt
         self.invalidate()
         system = self.plan().system
@@ -169,10 +170,12 @@ class MassSpring(SafeSlave):
         drag = self.checked("fx", "fy", "fz")
         system = plan.system
         result = advance(system.bind(drag), self._state, plan.scheme, step_size, plan.h, solver=self._solver,
-                         tolerance=plan.tolerance, proposal=self._proposal, max_work=plan.max_work)
+                         tolerance=plan.tolerance, proposal=self._proposal, max_work=plan.max_work,
+                         history=system.interval_history)
         self._state, self._proposal = result.state, result.proposal
         self.substeps, self.linear_iterations = result.substeps, result.linear_iterations
-        self.solver_path = result.path + ("_definite_jacobian" if system.definite_jacobian else "")
+        self.solver_path = solver_path(result.plan, at_rest=result.at_rest, fell_back=result.fell_back,
+                                       name_definite_jacobian=True)
         self._publish(system, result.state)
 
     def _publish(self, system, state):

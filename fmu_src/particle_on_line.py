@@ -1,13 +1,13 @@
 """The ParticleOnLine FMU: the slides' particle dragged off a penalty line.
 
-FMI plumbing only: the physics is :mod:`integrator.particle` (order 1, the
+FMI plumbing only: the physics is :mod:`integrator.model.particle` (order 1, the
 slides' ``X' = [fx, fy - k y]``; order 2, ``m x'' = [fx, fy] + [0, -k y] - c v``),
-its stability diagnostics :mod:`integrator.stability`.
+its stability diagnostics :mod:`integrator.methods.stability`.
 
 Each ``do_step`` runs the step plan the parameters decided (made once per
 parameter change, :meth:`ParticleOnLine.make_plan`): with a method that has
 a linear one-step map and fixed steps, the closed form prepared for the
-communication step size (:func:`integrator.particle.particle_interval`);
+communication step size (:func:`integrator.stepping.particle.particle_interval`);
 otherwise :func:`integrator.advance` on the particle's dynamics.
 """
 
@@ -18,10 +18,11 @@ from math import isfinite
 import numpy as np
 
 from integrator import SecondOrderState, StepFailure, StepProposal, advance, make_method, substep_count
-from integrator.particle import ParticleOnLineSecondOrder, particle_dynamics, particle_interval, particle_velocity
-from integrator.first_order import ParticleOnLineFirstOrder
-from integrator.planner import closed_form_applies
-from integrator.stability import particle_stability_note
+from integrator.methods.stability import particle_stability_note
+from integrator.model.first_order import ParticleOnLineFirstOrder
+from integrator.model.particle import ParticleOnLineSecondOrder, particle_dynamics, particle_velocity
+from integrator.stepping.particle import particle_interval
+from integrator.stepping.plan import takes_closed_form
 
 from .declarations import (CONTINUOUS, DISCRETE, FIXED, PROPOSAL_FIELD, TUNABLE, FieldType, Input, Output, Parameter,
                            StateField, integer_field, nullable, one_of, real, tuple_field)
@@ -157,7 +158,7 @@ class ParticleOnLine(SafeSlave):
             raise ParameterError("`method` = 'symplectic_euler' needs `order` = 2 (a second-order system); got `order` = 1.")
         scheme = make_method(method)
         direct = ParticleOnLineFirstOrder(k) if self._order == 1 else ParticleOnLineSecondOrder(k, m, c)
-        closed_form = tolerance == 0 and closed_form_applies(direct, scheme)
+        closed_form = takes_closed_form(direct, scheme, tolerance=tolerance)
         return ParticlePlan(self._order, k, h, m, c, scheme, tolerance, max_work, closed_form)
 
     # -- lifecycle -----------------------------------------------------

@@ -46,7 +46,7 @@ from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Intege
 from pythonfmu.enums import Fmi2Initial, Fmi2Status
 
 from integrator import ADAPTIVE_METHODS, DEFAULT_MAX_WORK, DEFAULT_METHOD, METHODS, StepFailure
-from integrator.scenes import SceneError
+from integrator.model.builders import SceneError
 
 from . import fmu_state
 from .declarations import (TUNABLE, Parameter, ParameterError, StateField, Variable, attribute, declared_variables,

@@ -7,24 +7,31 @@ a family of linearly implicit methods over one core
 (:mod:`integrator.linear_implicit`): Rosenbrock tableaus (trapezoidal,
 SDIRK2, RODAS4), BDF2, extrapolated linearly implicit Euler of orders 1-8,
 a Newton-solved implicit Euler, with explicit and symplectic Euler to
-compare against, adaptive step-size (and order) control, and one planner
-for the solve path (:mod:`integrator.planner`). Knows nothing of FMI.
+compare against, adaptive step-size (and order) control, and one plan of
+how an interval is advanced (:mod:`integrator.stepping.plan`). Knows nothing
+of FMI.
+
+Layers, each importing only those below it: ``kernels`` (compiled loops, with
+their loader ``compiled``); ``model`` (scenes, state, forces, the system) and
+``linalg`` (factorizations and which one a structure gets); ``methods`` (the
+linearly implicit core, the methods as coefficients over it, step-size
+control); ``stepping`` (plan, execute, closed forms, the compiled interval).
 
 All internal imports are relative, so the package also works when the FMU
 build bundles it under another name.
 """
 
-from .advance import DEFAULT_MAX_WORK, AdvanceResult, advance, simulate, substep_count
-from .control import ErrorNorm, PIController, StepProposal
 from .errors import IntegratorError, SceneError, StepFailure
-from .first_order import Decay, ParticleOnLineFirstOrder
-from .particle import ParticleOnLineSecondOrder
-from .linear_algebra import LinearSolveResult
-from .planner import AutoSolver, ConjugateGradient, DirectSolver, SolvePath, plan
-from .scene import PenaltyLines, Scene, Springs
-from .scenes import SceneSetup, load_scene, particle_on_line_scene
-from .state import SecondOrderState
-from .system import MassSpringSystem
+from .linalg import AutoSolver, ConjugateGradient, DirectSolver, LinearSolveResult
+from .model.builders import SceneSetup, load_scene, particle_on_line_scene
+from .model.first_order import Decay, ParticleOnLineFirstOrder
+from .model.particle import ParticleOnLineSecondOrder
+from .model.scene import PenaltyLines, Scene, Springs
+from .model.state import SecondOrderState
+from .model.system import MassSpringSystem
+from .methods.control import ErrorNorm, PIController, StepProposal
+from .stepping.execute import DEFAULT_MAX_WORK, AdvanceResult, advance, execute, simulate, substep_count
+from .stepping.plan import Plan, SolvePath, plan
 from .methods import (
     ADAPTIVE_METHODS,
     BDF2,
@@ -46,11 +53,11 @@ from .methods import (
 )
 
 __all__ = [
-    "AdvanceResult", "DEFAULT_MAX_WORK", "advance", "simulate", "substep_count",
+    "AdvanceResult", "DEFAULT_MAX_WORK", "advance", "execute", "simulate", "substep_count",
     "ErrorNorm", "PIController", "StepProposal",
     "IntegratorError", "StepFailure",
     "Decay", "ParticleOnLineFirstOrder", "ParticleOnLineSecondOrder",
-    "AutoSolver", "ConjugateGradient", "DirectSolver", "LinearSolveResult", "SolvePath", "plan",
+    "AutoSolver", "ConjugateGradient", "DirectSolver", "LinearSolveResult", "Plan", "SolvePath", "plan",
     "SceneError", "SceneSetup", "load_scene",
     "MassSpringSystem", "PenaltyLines", "Scene", "SecondOrderState", "Springs", "particle_on_line_scene",
     "ADAPTIVE_METHODS", "BDF2", "DEFAULT_METHOD", "METHODS", "SDIRK2", "Dopri5", "ExplicitEuler", "ExtrapolatedEuler",

@@ -57,7 +57,7 @@ def test_simulate_times_come_from_an_integer_counter():
 
 def test_too_many_stepwise_substeps_are_refused_not_attempted():
     from integrator import MassSpringSystem
-    from integrator.scenes import chain
+    from integrator.model.builders import chain
 
     setup = chain(3)
     system = MassSpringSystem(setup.scene)

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 import integrator as lib
-from integrator.closed_form import affine_power
-from integrator.planner import LTI_MAX_DOFS, solve_cache
-from integrator.scenes import chain
+from integrator.stepping.closed_form import affine_power
+from integrator.stepping.closed_form import PowerCache
+from integrator.stepping.plan import LTI_MAX_DOFS
+from integrator.model.builders import chain
 
 #: Tolerance of the comparison: repeated squaring rounds differently from
 #: stepping, by a few ulps per squaring (log2 of the substep count).
@@ -117,10 +118,10 @@ def test_matrix_power_is_reused_for_a_new_input():
     system, state = small_linear_chain()
     stepper = lib.LinearizedImplicitEuler()
     lib.advance(system.bind((0.0, 0.0, 0.0)), state, stepper, 0.1, 1e-4)
-    assert len(solve_cache(system).affine_powers) == 1
+    assert len(system.derived(PowerCache).affine_powers) == 1
     fast = lib.advance(system.bind((1.0, 2.0, 3.0)), state, stepper, 0.1, 1e-4)
     slow = lib.advance(system.bind((1.0, 2.0, 3.0)), state, stepper, 0.1, 1e-4, stepwise=True)
-    assert len(solve_cache(system).affine_powers) == 1
+    assert len(system.derived(PowerCache).affine_powers) == 1
     np.testing.assert_allclose(fast.state.x, slow.state.x, rtol=1e-10, atol=1e-12)
 
 
@@ -136,7 +137,7 @@ def test_cg_policies_of_different_tolerances_each_get_their_own_matrix_power():
     fresh = lib.advance(fresh_system.bind(drag), state, stepper, 0.1, 1e-4, solver=loose)
     assert after_tight.path == after_loose.path == fresh.path == "lti_power"
     np.testing.assert_array_equal(after_loose.state.x, fresh.state.x)
-    assert len(solve_cache(system).affine_powers) == 2
+    assert len(system.derived(PowerCache).affine_powers) == 2
 
 
 def test_a_small_linear_scene_with_few_substeps_steps_compiled_and_takes_the_power_on_numpy():
@@ -149,8 +150,8 @@ def test_a_small_linear_scene_with_few_substeps_steps_compiled_and_takes_the_pow
 
 
 def test_nonlinear_scenes_do_not_take_the_matrix_power():
-    system = lib.MassSpringSystem(lib.scenes.chain(4).scene)
-    result = lib.advance(system.bind((0.0, 0.0, 0.0)), system.initial_state(lib.scenes.chain(4).positions),
+    system = lib.MassSpringSystem(lib.model.builders.chain(4).scene)
+    result = lib.advance(system.bind((0.0, 0.0, 0.0)), system.initial_state(lib.model.builders.chain(4).positions),
                          lib.LinearizedImplicitEuler(), 0.01, 1e-3)
     assert result.path == "compiled_dense"
 

@@ -9,7 +9,7 @@ import pytest
 from fmpy.validation import validate_fmu
 
 import integrator as lib
-from integrator.scenes import load_scene
+from integrator.model.builders import load_scene
 from tests.fmu_driver import Driven
 
 
@@ -252,7 +252,7 @@ def test_a_scene_file_over_the_memory_limit_is_refused_naming_it(mass_spring_unz
 
 
 def test_the_largest_chain_under_the_default_limit_is_built_and_one_more_is_not():
-    from integrator import scenes
+    from integrator.model import builders as scenes
 
     assert scenes.estimated_memory(scenes.MAX_CHAIN, scenes.MAX_CHAIN - 1) <= scenes.DEFAULT_MAX_MEMORY_BYTES
     with pytest.raises(scenes.SceneError, match="more than the limit"):

@@ -5,7 +5,7 @@ import pytest
 import scipy.sparse as sp
 
 from integrator import MassSpringSystem, PenaltyLines, Scene, Springs
-from integrator import forces as F
+from integrator.model import forces as F
 from tests.helpers import finite_difference_jacobian
 
 RNG_SEED = 20011
@@ -176,7 +176,7 @@ def test_definite_jacobian_equals_the_exact_one_for_stretched_undamped_springs()
 
 
 def test_first_order_form_jacobian_matches_finite_differences_of_its_rhs():
-    from integrator.scenes import chain
+    from integrator.model.builders import chain
 
     setup = chain(4)
     system = MassSpringSystem(setup.scene)

@@ -18,8 +18,9 @@ import pytest
 
 import integrator as lib
 from integrator.compiled import KERNEL_DIGEST, cache_folder
-from integrator.compiled_stepping import scene_arrays
-from integrator.scenes import chain, cloth, load_scene, with_spring_stiffness
+from integrator.stepping.compiled import scene_arrays
+from integrator.stepping.plan import Kernel
+from integrator.model.builders import chain, cloth, load_scene, with_spring_stiffness
 
 KERNEL_METHODS = [name for name, cls in lib.METHODS.items() if cls.compiled]
 ADAPTIVE_KERNEL_METHODS = [name for name in KERNEL_METHODS if name in lib.ADAPTIVE_METHODS]
@@ -161,7 +162,7 @@ def test_kernels_are_cached_in_a_per_user_folder_keyed_by_their_source():
 
 
 def test_chains_factorize_by_blocks_and_cloth_by_the_band(scenes):
-    paths = {name: lib.plan(system.bind(drag_for(system)), state, lib.Rodas4(), step=1e-3, substeps=1).value
+    paths = {name: lib.plan(system.bind(drag_for(system)), state, lib.Rodas4(), step=1e-3, substeps=1).path.value
              for name, (system, state) in scenes.items()}
     assert paths["chain:30 (block tridiagonal)"] == "compiled_block_tridiagonal"
     assert paths["cloth:5 (banded)"] == "compiled_banded"
@@ -191,7 +192,7 @@ def test_block_lu_falls_back_to_pivoted_band_lu_on_a_singular_pivot_block(first_
     storage, layout, dense = block_storage({(0, 0): first_block, (0, 1): np.eye(3), (1, 0): np.eye(3),
                                             (1, 1): 2.0 * np.eye(3)})
     pivots = np.zeros(layout[1] + 2, dtype=np.int64)
-    scene, _ = scene_arrays(*from_setup(chain(3))[:1], lib.SolvePath.COMPILED_DENSE)  # (not read by this layout)
+    scene, _ = scene_arrays(*from_setup(chain(3))[:1], Kernel.DENSE)  # (not read by this layout)
     assert kernels().factor(storage, layout, pivots, scene) == 0
     b = np.arange(1.0, 7.0)
     expected = np.linalg.solve(dense, b)
@@ -204,7 +205,7 @@ def test_block_lu_falls_back_to_pivoted_band_lu_on_a_singular_pivot_block(first_
 def cg_cloth():
     """cloth:20: 1 194 unknowns, a wide band: the planner's CG path, with the definite spring Jacobian."""
     system, state = from_setup(cloth(20))
-    assert system.definite_jacobian
+    assert lib.plan(system.bind(), state, lib.LinearizedImplicitEuler(), step=1 / 60, substeps=1).definite_jacobian
     return system, state
 
 
@@ -224,7 +225,7 @@ def test_the_cg_kernel_refuses_a_matrix_without_a_positive_diagonal(cg_cloth):
     from integrator.compiled import kernels
 
     system, _ = cg_cloth
-    scene, layout = scene_arrays(system, lib.SolvePath.COMPILED_CG, lib.AutoSolver())
+    scene, layout = scene_arrays(system, Kernel.CG, lib.AutoSolver(), definite=True)
     storage = np.zeros(layout[4])
     pivots = np.zeros(layout[1] + 2, dtype=np.int64)
     assert kernels().factor(storage, layout, pivots, scene) == 6  # CG_FAILED: the caller falls back to numpy

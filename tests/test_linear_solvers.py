@@ -5,7 +5,7 @@ import pytest
 import scipy.sparse as sp
 
 from integrator import ConjugateGradient, DirectSolver
-from integrator.planner import DENSE_SIZE_LIMIT
+from integrator.linalg.policies import DENSE_SIZE_LIMIT
 
 
 def laplacian_spd(n, shift=0.1):

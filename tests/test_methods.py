@@ -33,7 +33,7 @@ from integrator import (
 )
 from integrator.methods.extrapolation import FIRST_COLUMN, MAX_ORDER
 from integrator.methods.sdirk2 import SDIRK2_GAMMA
-from integrator.scenes import chain
+from integrator.model.builders import chain
 from tests.helpers import fitted_order, reference_second_order
 
 FIRST_ORDER_METHODS = [name for name, cls in METHODS.items() if 1 in cls.systems]
@@ -202,7 +202,7 @@ def test_trapezoidal_keeps_the_energy_of_an_undamped_oscillator(hw):
 
 def test_implicit_eulers_derived_two_by_two_map_is_the_exact_implicit_euler_map():
     # (I - h A) z1 = z0 + h w: the map derived from the one-stage tableau must be exactly this
-    from integrator.closed_form import second_order_map
+    from integrator.stepping.closed_form import second_order_map
 
     for h, kappa, gamma, m in [(0.1, -100.0, -0.5, 2.0), (1e-4, -1e6, 0.0, 1.0), (3.0, 0.0, -2.0, 0.5)]:
         A = np.array([[0.0, 1.0], [kappa / m, gamma / m]])
@@ -437,7 +437,7 @@ def test_adaptive_extrapolation_rejects_and_shrinks_a_large_first_step(long_chai
 def test_the_particles_stability_note_names_the_bound_it_exceeds():
     """Explicit Euler on X' = -k X is stable for h k <= 2: at k = 100, h = 0.03 it is not."""
     from integrator import make_method
-    from integrator.stability import particle_stability_note
+    from integrator.methods.stability import particle_stability_note
 
     note = particle_stability_note(make_method("explicit_euler"), 1, 100.0, 1.0, 0.0, 0.03)
     assert "h*k = 3 exceeds" in note and "h < 0.02 s" in note

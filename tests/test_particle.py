@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 import integrator as lib
-from integrator.particle import ParticleOnLineSecondOrder, particle_dynamics, particle_interval, particle_velocity
-from integrator.planner import closed_form_applies
+from integrator.model.particle import ParticleOnLineSecondOrder, particle_dynamics, particle_velocity
+from integrator.stepping.particle import particle_interval
+from integrator.stepping.plan import closed_form_applies
 
 LINEAR_MAP_METHODS = [name for name in lib.METHODS if lib.make_method(name).linear_map_available]
 

@@ -10,8 +10,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 import integrator as lib
-from integrator.scenes import SceneError, chain, cloth, load_scene, max_strain, scene_from_dict, with_spring_stiffness
-from integrator.planner import solve_cache
+from integrator.model.builders import SceneError, chain, cloth, load_scene, max_strain, scene_from_dict, with_spring_stiffness
+from integrator.methods.core import LinearCache
 
 
 @pytest.mark.parametrize("width", [2, 3, 7])
@@ -37,7 +37,7 @@ def test_cloth_pins_two_corners_and_drags_a_free_one():
 
 
 def test_the_built_in_particle_on_line_is_the_planar_particle_with_z_pulled_back_as_y():
-    k = lib.scenes.DEFAULT_STIFFNESS
+    k = lib.model.builders.DEFAULT_STIFFNESS
     planar = lib.MassSpringSystem(lib.particle_on_line_scene(k=k))
     spatial = lib.MassSpringSystem(load_scene("particle_on_line").scene)
     assert (planar.scene.dim, spatial.scene.dim) == (2, 3) and planar.scene.handle == spatial.scene.handle == 0
@@ -204,7 +204,7 @@ def test_linear_scene_factorizes_once_and_matches_a_fresh_sparse_solve():
     dynamics, h = system.bind((1.0, 0.0, 0.5)), 1e-2
     # the numpy path (the kernels factorize every step: cheaper there than a cache)
     result = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(), 5 * h, h, compiled=False)
-    assert result.path == "factorized_once" and len(solve_cache(system).factorizations) == 1
+    assert result.path == "factorized_once" and len(system.derived(LinearCache).factorizations) == 1
     # the same five steps solved from scratch with scipy
     x, v = state.x, state.v
     free = system.free_dofs
@@ -229,17 +229,19 @@ def test_nonlinear_scene_is_not_treated_as_linear():
 
 
 def test_auto_solver_uses_cg_on_large_cloth_and_matches_the_direct_path():
+    # CG takes the definite spring Jacobian; a direct solve of the system with that Jacobian agrees
     setup = cloth(20)
     system = lib.MassSpringSystem(setup.scene)
     state = system.initial_state(setup.positions)
     dynamics, h = system.bind((0.0, 0.0, 1.0)), 1 / 60
+    definite = lib.MassSpringSystem(setup.scene, definite_jacobian=True).bind((0.0, 0.0, 1.0))
     auto, direct, method = lib.AutoSolver(rtol=1e-12), lib.DirectSolver(), lib.LinearizedImplicitEuler()
     a = d = state
     for _ in range(3):
         result = lib.advance(dynamics, a, method, h, h, solver=auto)
-        assert result.path == "compiled_cg" and result.linear_iterations > 0
+        assert result.path == "compiled_cg" and result.linear_iterations > 0 and result.plan.definite_jacobian
         a = result.state
-        d = lib.advance(dynamics, d, method, h, h, solver=direct).state
+        d = lib.advance(definite, d, method, h, h, solver=direct).state
     # CG to rtol 1e-12 on a matrix of condition ~1e4: positions agree to 1e-9 m
     np.testing.assert_allclose(a.x, d.x, rtol=0, atol=1e-9)
 
@@ -252,7 +254,7 @@ def test_auto_solver_falls_back_to_lu_when_cg_fails():
                   0.5 * np.ones(n - 200)], [-200, -1, 0, 1, 200], format="csr")
     x_true = np.linspace(-1, 1, n)
     result = lib.AutoSolver().solve(A, A @ x_true)
-    assert result.converged and result.method == "cg_then_sparse_lu"
+    assert result.converged and result.method == "cg" and result.fell_back
     np.testing.assert_allclose(result.x, x_true, rtol=1e-10, atol=1e-12)
 
 
@@ -286,14 +288,13 @@ def test_exactly_zero_right_hand_side_takes_the_at_rest_path():
 @pytest.mark.parametrize("definite", [False, True])
 def test_compiled_assembly_equals_the_numpy_kernels_on_a_moving_damped_cloth(definite):
     setup = with_spring_stiffness(cloth(32), 0.0, damping=0.3)  # 5 766 springs: the compiled path
-    compiled = lib.MassSpringSystem(setup.scene, definite_jacobian=definite)
-    assert compiled._compiled is not None
+    system = lib.MassSpringSystem(setup.scene)
+    assert system.compiled_assembly_possible
     rng = np.random.default_rng(11)
-    x = setup.positions.ravel() + 0.01 * rng.normal(size=compiled.ndof)
-    v = rng.normal(size=compiled.ndof)
-    fast = compiled.evaluate(x, v, np.array([0.1, 0.2, 0.3]))
-    compiled._compiled = None  # the same system, numpy kernels
-    slow = compiled.evaluate(x, v, np.array([0.1, 0.2, 0.3]))
+    x = setup.positions.ravel() + 0.01 * rng.normal(size=system.ndof)
+    v = rng.normal(size=system.ndof)
+    fast = system.evaluate(x, v, np.array([0.1, 0.2, 0.3]), definite=definite, compiled_assembly=True)
+    slow = system.evaluate(x, v, np.array([0.1, 0.2, 0.3]), definite=definite)
     np.testing.assert_allclose(fast.f, slow.f, rtol=1e-12, atol=1e-12)
     for which in ("dfdx_values", "dfdv_values"):
         reference = getattr(slow, which)
@@ -315,8 +316,8 @@ def test_compiled_free_system_matrix_equals_the_numpy_one():
     system = lib.MassSpringSystem(setup.scene)
     x = setup.positions.ravel() + 0.01
     v = np.full(system.ndof, 0.1)
-    evaluation = system.evaluate(x, v)
-    fast = system.free_system_matrix(evaluation, 1 / 60)
+    evaluation = system.evaluate(x, v, compiled_assembly=True)
+    fast = system.free_system_matrix(evaluation, 1 / 60, compiled_assembly=True)
     slow = system.pattern.free_matrix(system.system_values(evaluation, 1 / 60))
     assert abs(fast - slow).max() <= 1e-14 * abs(slow).max()
 
@@ -335,7 +336,7 @@ def test_a_deeply_nested_scene_file_is_refused(tmp_path):
 
 
 def test_a_scene_file_over_the_size_limit_is_refused_before_reading(tmp_path, monkeypatch):
-    import integrator.scenes as scenes
+    import integrator.model.builders as scenes
 
     path = tmp_path / "big.json"
     path.write_text(json.dumps(GOOD))

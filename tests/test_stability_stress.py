@@ -199,8 +199,8 @@ def test_compressed_springs_get_a_positive_definite_system_with_the_definite_jac
     # What CG needs: compression is clamped (no negative geometric stiffness), so
     # M - h df/dv - h^2 df/dx is symmetric positive definite at any step.
     scene, x, v, h = setup
-    system = MassSpringSystem(scene, definite_jacobian=True)
-    matrix = system.free_system_matrix(system.evaluate(x, v), h).toarray()
+    dynamics = MassSpringSystem(scene, definite_jacobian=True).bind()
+    matrix = dynamics.free_system_matrix(dynamics.evaluate(x, v), h).toarray()
     np.testing.assert_allclose(matrix, matrix.T, rtol=1e-12, atol=1e-12 * np.abs(matrix).max())
     assert np.linalg.eigvalsh(matrix).min() > 0
 
@@ -213,11 +213,11 @@ def test_compressed_springs_with_the_exact_jacobian_give_the_linearized_step_or_
     # Jacobian, (M - h df/dv - h^2 df/dx) dv = h (f + h df/dx v0) on the free dofs, and x1 = x0 + h v1
     scene, x, v, h = setup
     system = MassSpringSystem(scene)
-    assert not system.definite_jacobian  # a small scene is solved directly, with the exact Jacobian
     try:
         result = advance(system.bind(), SecondOrderState(x, v), LinearizedImplicitEuler(), h, h)
     except StepFailure:
         return
+    assert not result.plan.definite_jacobian  # a small scene is solved directly, with the exact Jacobian
     after, free = result.state, system.free_dofs
     evaluation = system.evaluate(x, v)
     matrix = (np.diag(system.mass_per_dof) - h * evaluation.dfdv.toarray()

@@ -147,12 +147,15 @@ def test_pinned_particles_do_not_move(stepper):
     np.testing.assert_array_equal(final.v[:2], 0.0)
 
 
-def test_conjugate_gradient_path_matches_the_direct_path():
+def test_conjugate_gradient_path_matches_the_direct_path_on_the_same_system():
+    # a CG policy takes the definite spring Jacobian (CG needs a symmetric positive definite
+    # matrix): a direct solve of the system with that Jacobian gives the same steps
     system, state = chain(n=30)
-    dynamics = system.bind((0.0, 5.0))
-    direct = advance(dynamics, state, LinearizedImplicitEuler(), 0.1, 1e-2).state
-    cg = advance(dynamics, state, LinearizedImplicitEuler(), 0.1, 1e-2, solver=ConjugateGradient(rtol=1e-13))
-    assert cg.linear_iterations > 0
+    definite = MassSpringSystem(system.scene, definite_jacobian=True)
+    direct = advance(definite.bind((0.0, 5.0)), state, LinearizedImplicitEuler(), 0.1, 1e-2).state
+    cg = advance(system.bind((0.0, 5.0)), state, LinearizedImplicitEuler(), 0.1, 1e-2,
+                 solver=ConjugateGradient(rtol=1e-13))
+    assert cg.linear_iterations > 0 and cg.plan.definite_jacobian
     np.testing.assert_allclose(cg.state.x, direct.x, rtol=1e-9, atol=1e-12)
 
 

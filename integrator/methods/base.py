@@ -14,7 +14,7 @@ Contract of a method (what a subclass states and implements):
    -> StepResult``. It never modifies ``state``; a failure raises
    :class:`~integrator.errors.StepFailure`. ``memory`` is what the previous
    step returned (``None`` at an interval's start); ``solver`` the
-   linear-solver policy for :mod:`integrator.planner`; with an ``error_norm``
+   linear setup of a plan, or a bare policy (:mod:`integrator.linalg`); with an ``error_norm``
    (adaptive stepping) the result's ``error`` is the scaled error norm of its
    embedded estimate (at most 1: acceptable).
 3. One-step methods whose effect on a linear problem is known give
@@ -45,21 +45,30 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..control import PIController
+from .control import PIController
 from ..errors import StepFailure
 
 
 class StepStats(NamedTuple):
-    """Work done by one step, and the linear-solve path it took (a :class:`~integrator.planner.SolvePath` value).
+    """Work done by one step, and what its last linear solve met.
 
     ``rejected`` counts pieces of the step the method redid smaller on its
-    own (the extrapolated Euler splits a macro step that diverges).
+    own (the extrapolated Euler splits a macro step that diverges);
+    ``at_rest``: the last solve had a zero right-hand side (nothing to solve);
+    ``fell_back``: its CG did not converge and SuperLU finished it.
     """
 
     linear_iterations: int = 0
     newton_iterations: int = 0
-    solver: str = "explicit"
     rejected: int = 0
+    at_rest: bool = False
+    fell_back: bool = False
+
+    @staticmethod
+    def of_split(discarded_iterations: int, first: "StepStats", second: "StepStats") -> "StepStats":
+        """A step redone as two halves: every solve's iterations, one more rejection, the second half's outcome."""
+        return StepStats(discarded_iterations + first.linear_iterations + second.linear_iterations, 0,
+                         1 + first.rejected + second.rejected, second.at_rest, second.fell_back)
 
 
 class StepResult(NamedTuple):
@@ -126,6 +135,17 @@ class Method:
     def parameters(self) -> tuple:
         """The configuration that distinguishes two instances (none by default)."""
         return ()
+
+    @property
+    def identity(self):
+        """Plain data naming this method and its configuration, for keys that must be serialised.
+
+        The name alone for the default configuration (every FMU's method), else
+        ``(name, *parameters)``: two methods have the same identity exactly when
+        they compare equal, and no registry is needed to compare one.
+        """
+        parameters = self.parameters()
+        return self.name if parameters == type(self)().parameters() else (self.name, *parameters)
 
     def __eq__(self, other) -> bool:
         return type(self) is type(other) and self.parameters() == other.parameters()

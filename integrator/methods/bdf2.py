@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ..linear_implicit import flat, linearize
+from .core import flat, linearize
 from .base import Method, StepResult, StepStats
 from .sdirk2 import SDIRK2
 
@@ -44,4 +44,4 @@ class BDF2(Method):
         rate = lin.rate0 + lin.weight((y_n - memory) / (2.0 * h))
         tau = 2.0 * h / 3.0
         y1 = y_n + tau * lin.solve(rate, tau)
-        return StepResult(lin.unpack(y1), StepStats(lin.linear_iterations, 0, lin.path), None, y_n)
+        return StepResult(lin.unpack(y1), lin.stats(), None, y_n)

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from ..state import SecondOrderState
+from ..model.state import SecondOrderState
 from .base import Method, StepResult, StepStats, free_acceleration
 
 

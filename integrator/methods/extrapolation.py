@@ -54,9 +54,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..control import Decision, StepProposal
+from .control import Decision, StepProposal
 from ..errors import StepFailure
-from ..linear_implicit import linearize
+from .core import linearize
 from .base import Method, StepResult, StepStats
 
 #: The order (number of rows) of the fixed mode: T_22, A- and L-stable.
@@ -199,7 +199,7 @@ class ExtrapolatedEuler(Method):
                 change = float(np.max(np.abs(table[-1] - y0) / scale))
             diverged = not (math.isfinite(correction) and math.isfinite(change) and correction <= change)
         if not diverged:
-            return StepResult(lin.unpack(table[-1]), StepStats(lin.linear_iterations, 0, lin.path))
+            return StepResult(lin.unpack(table[-1]), lin.stats())
         if halvings >= MAX_HALVINGS:
             raise StepFailure(
                 f"extrapolated Euler (order {self.order}) diverges even at the macro step {h:g} s "
@@ -207,9 +207,7 @@ class ExtrapolatedEuler(Method):
                 "reduce `h` or set a `tolerance`", linear_iterations=lin.linear_iterations)
         first = self._fixed(dynamics, state, 0.5 * h, solver, halvings + 1)
         second = self._fixed(dynamics, first.state, 0.5 * h, solver, halvings + 1)
-        stats = StepStats(lin.linear_iterations + first.stats.linear_iterations + second.stats.linear_iterations,
-                          0, second.stats.solver, 1 + first.stats.rejected + second.stats.rejected)
-        return StepResult(second.state, stats)
+        return StepResult(second.state, StepStats.of_split(lin.linear_iterations, first.stats, second.stats))
 
     def _adaptive(self, dynamics, state, H, target, solver, error_norm) -> StepResult:
         lin = linearize(dynamics, state, solver)
@@ -229,7 +227,7 @@ class ExtrapolatedEuler(Method):
                 continue
             if err <= 1.0:
                 outcome = ExtrapolationOutcome(target, j, tuple(errors))
-                return StepResult(lin.unpack(table[-1]), StepStats(lin.linear_iterations, 0, lin.path),
+                return StepResult(lin.unpack(table[-1]), lin.stats(),
                                   err, outcome)
             # convergence monitor: the estimate falls by about n_{j+1} per column, so an
             # estimate this far above the tolerance will not converge by the last row
@@ -242,7 +240,7 @@ class ExtrapolatedEuler(Method):
     @staticmethod
     def _rejected(state, lin, target, errors, *, unstable=False) -> StepResult:
         outcome = ExtrapolationOutcome(target, 0, tuple(errors), unstable)
-        return StepResult(state, StepStats(lin.linear_iterations, 0, lin.path), math.inf, outcome)
+        return StepResult(state, lin.stats(), math.inf, outcome)
 
     # -- linear problems -------------------------------------------------------------
     def linear_increment(self, h, A):

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import StepFailure
-from ..linear_implicit import FirstOrderLinearization, SecondOrderLinearization
-from ..state import SecondOrderState
+from .core import FirstOrderLinearization, SecondOrderLinearization
+from ..model.state import SecondOrderState
 from .base import StepResult, StepStats
 from .implicit_euler import LinearizedImplicitEuler
 
@@ -72,7 +72,7 @@ class NewtonImplicitEuler(LinearizedImplicitEuler):
             if not np.all(np.isfinite(X)):
                 break
             if self._converged(correction, X):
-                return StepResult(X, StepStats(linear_iterations, iteration, lin.path))
+                return StepResult(X, lin.stats(linear_iterations=linear_iterations, newton_iterations=iteration))
         raise self._not_converged(h, linear_iterations)
 
     def _second_order(self, dynamics, state, h, solver):
@@ -101,5 +101,5 @@ class NewtonImplicitEuler(LinearizedImplicitEuler):
                 break
             if self._converged(ddv, v0 + dv):
                 return StepResult(SecondOrderState(x0 + dx, v0 + dv),
-                                  StepStats(linear_iterations, iteration, lin.path))
+                                  lin.stats(linear_iterations=linear_iterations, newton_iterations=iteration))
         raise self._not_converged(h, linear_iterations)

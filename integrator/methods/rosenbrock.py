@@ -33,9 +33,9 @@ import numpy as np
 
 import math
 
-from ..control import StepProposal
+from .control import StepProposal
 from ..errors import StepFailure
-from ..linear_implicit import linearize
+from .core import linearize
 from .base import Method, StepResult, StepStats
 
 
@@ -140,7 +140,7 @@ class RosenbrockMethod(Method):
                 error = error_norm(estimate, y0, y1)
             with np.errstate(over="ignore", invalid="ignore"):
                 size = float(np.max(np.abs(estimate) / (1.0 + np.abs(y0)))) if estimate.size else 0.0
-        return StepResult(lin.unpack(y1), StepStats(lin.linear_iterations, 0, lin.path), error), size
+        return StepResult(lin.unpack(y1), lin.stats(), error), size
 
     def _guarded(self, dynamics, state, h, solver, halvings: int) -> StepResult:
         """A fixed step that is redone as two halves (recursively) while its estimate exceeds the state's scale.
@@ -158,10 +158,7 @@ class RosenbrockMethod(Method):
                               "reduce `h` or set a `tolerance`")
         first = self._guarded(dynamics, state, 0.5 * h, solver, halvings + 1)
         second = self._guarded(dynamics, first.state, 0.5 * h, solver, halvings + 1)
-        stats = StepStats(result.stats.linear_iterations + first.stats.linear_iterations
-                          + second.stats.linear_iterations, 0, second.stats.solver,
-                          1 + first.stats.rejected + second.stats.rejected)
-        return StepResult(second.state, stats)
+        return StepResult(second.state, StepStats.of_split(result.stats.linear_iterations, first.stats, second.stats))
 
     def linear_increment(self, h, A):
         """``Psi`` with ``y1 = y0 + Psi (A y0 + w)`` on ``y' = A y + w``, stage by stage from the tableau.
@@ -179,14 +176,11 @@ class RosenbrockMethod(Method):
         stages, rate = [], identity
         for i in range(t.solution_stages):
             if t.evaluates_rate(i):
-                combined = _combine(None, t.a[i], stages)
+                combined = _combine(t.a[i], stages)
                 rate = identity if combined is None else identity + A @ combined
-            coupling = _combine(None, t.c[i], stages, scale=1.0 / h)
+            coupling = _combine(t.c[i], stages, scale=1.0 / h)
             stages.append(np.linalg.solve(matrix, rate if coupling is None else rate + coupling))
-        return _combine(None, t.m, stages)
-
-    def parameters(self):
-        return ()
+        return _combine(t.m, stages)
 
     compiled = True
 
@@ -215,9 +209,9 @@ GUARD_LIMIT = 1.0
 MAX_HALVINGS = 10
 
 
-def _combine(base, weights, vectors, *, scale: float = 1.0):
-    """``base + scale * sum_j weights[j] vectors[j]`` over the nonzero weights (``None`` when empty and no base)."""
-    total = base
+def _combine(weights, vectors, *, scale: float = 1.0):
+    """``scale * sum_j weights[j] vectors[j]`` over the nonzero weights (``None`` when none is)."""
+    total = None
     for weight, vector in zip(weights, vectors):
         if weight:
             term = (scale * weight) * vector

@@ -22,9 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..control import StepProposal
-from ..linear_implicit import flat
-from ..state import SecondOrderState
+from .control import StepProposal
+from .core import flat
+from ..model.state import SecondOrderState
 from .base import Method, StepResult, StepStats, free_acceleration
 
 

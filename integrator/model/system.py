@@ -1,28 +1,32 @@
 """Second-order mass-spring systems ``M x'' = f(x, v)``: a scene plus what is derived from it.
 
-* :class:`MassSpringSystem` -- a :class:`~integrator.scene.Scene` plus the data
-  derived from it once (mass per dof, free dofs, the sparsity pattern, the
-  fast paths that apply: decoupled dofs, constant Jacobians, compiled
-  spring assembly), and :meth:`MassSpringSystem.bind` to hold an input (the
+* :class:`MassSpringSystem` -- a :class:`~integrator.model.scene.Scene` plus the data
+  derived from it once (mass per dof, free dofs, the sparsity pattern, what
+  the scene allows: decoupled dofs, constant Jacobians, the compiled spring
+  assembly), and :meth:`MassSpringSystem.bind` to hold an input (the
   dragging force) fixed over a step;
-* :class:`BoundMassSpring` -- that system with its input held: what a method
-  integrates.
+* :class:`BoundMassSpring` -- that system with its input held and its force
+  evaluation configured (which spring Jacobian, which assembly): what a
+  method integrates.
 
-Pinned particles are eliminated from the implicit systems (their rows and
-columns are dropped) rather than held by stiff springs.
+The system decides no solver policy: which Jacobian and assembly a step uses
+is the plan's choice (:func:`integrator.stepping.plan.plan`), the system only
+provides them. Pinned particles are eliminated from the implicit systems
+(their rows and columns are dropped) rather than held by stiff springs.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
 
+from ..compiled import assemble_springs, free_system_values
 from . import forces as F
 from .assembly import ForceEvaluation, pattern_of, summed_values, triplet_slots
-from .compiled import assemble_springs, free_system_values
-from .planner import CLOSED_FORM_MAX_DOFS, solve_cache, wants_definite_jacobian
 from .scene import Scene, real_array
 from .state import SecondOrderState
 
@@ -30,61 +34,72 @@ from .state import SecondOrderState
 class MassSpringSystem:
     """A scene plus the data derived from it.
 
-    The derived data (mass per degree of freedom, the free dofs) are computed
-    here once; a new scene makes a new system, so nothing can go stale.
+    The derived data (mass per degree of freedom, the free dofs, the pattern)
+    are computed here once; a new scene makes a new system, so nothing can go
+    stale. The solve layers keep their own derived data of the system in
+    :meth:`derived`, dropped with it.
     """
 
     order = 2
 
     def __init__(self, scene: Scene, *, definite_jacobian: bool | None = None):
-        """``definite_jacobian``: use the springs' symmetric negative semi-definite
-        Jacobian approximation (see :func:`forces.spring_forces`), which CG
-        needs; ``None`` (the default) leaves it to the planner
-        (:func:`integrator.planner.wants_definite_jacobian`: when the scene
-        is solved by CG)."""
-        # Everything derived from the scene is computed here: a changed
-        # stiffness, mass, step topology makes a new scene and so a new system,
-        # which is the one place the derived data are invalidated (the solve
-        # paths' caches, integrator.planner.solve_cache, go with the system).
+        """``definite_jacobian``: ``True`` always use the springs' symmetric negative
+        semi-definite Jacobian approximation (see :func:`forces.spring_forces`),
+        which CG needs, ``False`` never; ``None`` (the default) leaves it to the
+        plan (the definite one where the system is solved by CG)."""
+        # Everything derived from the scene is computed here or in derived(): a
+        # changed stiffness, mass or topology makes a new scene and so a new
+        # system, which is the one place the derived data are invalidated.
         self.scene = scene
         self.ndof = scene.n_particles * scene.dim
         self.mass_per_dof = np.repeat(scene.mass, scene.dim)
         self.free_dofs = np.flatnonzero(~np.repeat(scene.pinned, scene.dim))
-        self.decoupled = self._decoupled_coefficients()
         self.linear = self._has_constant_jacobians()
-        self.definite_jacobian = False  # the pattern does not depend on it
+        self.definite_jacobian_override = definite_jacobian
+        springs = scene.springs
+        self.n_springs = 0 if springs is None else int(springs.pairs.shape[0])
         zeros = np.zeros(self.ndof)
         terms = self.force_terms(zeros, zeros)
         dfdx_parts = [t.dfdx for t in terms if t.dfdx is not None]
         dfdv_parts = [t.dfdv for t in terms if t.dfdv is not None]
         self.pattern = pattern_of(self.ndof, dfdx_parts + dfdv_parts, self.free_dofs)
-        if definite_jacobian is None:
-            band = solve_cache(self).free_band_layout(self).width
-            definite_jacobian = wants_definite_jacobian(self.pattern.n_free, band)
-        self.definite_jacobian = bool(definite_jacobian)
         self._dfdx_slots = triplet_slots(self.pattern, dfdx_parts)
         self._dfdv_slots = triplet_slots(self.pattern, dfdv_parts)
         self._mass_values = np.zeros(self.pattern.nnz)
         self._mass_values[self.pattern.diagonal] = self.mass_per_dof
-        self._compiled = self._compiled_spring_assembly(terms)
         self._free_mass_values = self._mass_values[self.pattern.free_slots]
         # what the force-only evaluation needs of the scene, computed once
         self._gravity_force = (None if scene.gravity is None
                                else (scene.mass[:, None] * scene.gravity[None, :]).ravel())
-        springs = scene.springs
-        self._spring_scatter = (None if springs is None or not springs.pairs.size
-                                else F.spring_scatter(springs.pairs, scene.dim))
+        self._spring_scatter = (None if not self.n_springs else F.spring_scatter(springs.pairs, scene.dim))
         self._springs_damped = springs is not None and bool(np.any(springs.damping != 0))
+        self._derived: dict = {}
+        #: The intervals a caller has stepped on this system, as plain keys (the
+        #: stepping layer's memory; see :func:`integrator.stepping.execute.advance`).
+        self.interval_history: set[tuple] = set()
 
-    #: Scenes with at least this many springs assemble them with the compiled
-    #: kernel (integrator.compiled); below, numpy is fast enough and nothing compiles.
-    COMPILED_MIN_SPRINGS = 5000
+    def derived(self, kind):
+        """The derived data of type ``kind``, made by ``kind(self)`` at first use and kept with the system.
 
-    def _compiled_spring_assembly(self, terms):
-        """Slot indices for the compiled spring kernel, and the other forces' triplet slots, or None."""
+        The layers that solve a system keep their caches here (factorizations,
+        powered maps, the kernels' arrays), so a new system starts with none.
+        """
+        found = self._derived.get(kind)
+        if found is None:
+            found = self._derived[kind] = kind(self)
+        return found
+
+    @property
+    def compiled_assembly_possible(self) -> bool:
+        """Whether the compiled spring kernel can assemble this scene (3-D, with springs)."""
+        return self.scene.dim == 3 and self.n_springs > 0
+
+    @cached_property
+    def _compiled_slots(self):
+        """Slot indices for the compiled spring kernel, and the other forces' triplet slots (built at first use)."""
         springs = self.scene.springs
-        if springs is None or springs.pairs.shape[0] < self.COMPILED_MIN_SPRINGS or self.scene.dim != 3:
-            return None
+        zeros = np.zeros(self.ndof)
+        terms = self.force_terms(zeros, zeros)
         spring_term, others = terms[0], terms[1:]
         s = springs.pairs.shape[0]
         slots = self.pattern.scatter(spring_term.dfdx.rows, spring_term.dfdx.cols)
@@ -100,15 +115,17 @@ class MassSpringSystem:
         return springs is None or not springs.pairs.size or bool(
             np.all(springs.rest_length == 0) and np.all(springs.damping == 0))
 
-    def _decoupled_coefficients(self):
+    @cached_property
+    def decoupled(self):
         """``((kappa, gamma, m) per dof, constant force per dof)`` when every dof evolves on its own, else None.
 
         True without springs when each penalty line runs along a coordinate
         axis (its projector is diagonal): the force on a dof then depends only
-        on that dof's position and velocity, linearly.
+        on that dof's position and velocity, linearly. (Computed at first use:
+        the plan asks only for scenes small enough for the closed form.)
         """
         scene = self.scene
-        if scene.springs is not None and scene.springs.pairs.size or self.ndof > CLOSED_FORM_MAX_DOFS:
+        if self.n_springs:
             return None
         kappa = np.zeros(self.ndof)
         constant = np.zeros(self.ndof)
@@ -143,8 +160,9 @@ class MassSpringSystem:
         v[np.repeat(self.scene.pinned, self.scene.dim)] = 0.0
         return SecondOrderState(x, v)
 
-    def force_terms(self, x: np.ndarray, v: np.ndarray, drag=None, *, springs: bool = True) -> list[F.ForceTerms]:
-        """Every force acting, as kernel outputs (x, v flattened); the springs' first."""
+    def force_terms(self, x: np.ndarray, v: np.ndarray, drag=None, *, springs: bool = True,
+                    definite: bool = False) -> list[F.ForceTerms]:
+        """Every force acting, as kernel outputs (x, v flattened); the springs' first (``definite``: their Jacobian)."""
         scene = self.scene
         shape = (scene.n_particles, scene.dim)
         xs, vs = x.reshape(shape), v.reshape(shape)
@@ -152,7 +170,7 @@ class MassSpringSystem:
         if springs and scene.springs is not None and scene.springs.pairs.size:
             s = scene.springs
             terms.append(F.spring_forces(xs, vs, s.pairs, s.stiffness, s.rest_length, s.damping,
-                                         definite=self.definite_jacobian))
+                                         definite=definite))
         if scene.penalty_lines is not None:
             p = scene.penalty_lines
             terms.append(F.penalty_line_forces(xs, p.particles, p.points, p.directions, p.stiffness))
@@ -164,11 +182,17 @@ class MassSpringSystem:
             terms.append(F.handle_forces(scene.n_particles, scene.handle, drag))
         return terms
 
-    def evaluate(self, x: np.ndarray, v: np.ndarray, drag=None) -> ForceEvaluation:
-        """Total force and Jacobians at ``(x, v)`` with dragging force ``drag``."""
-        if self._compiled is not None:
-            return self._evaluate_compiled(x, v, drag)
-        terms = self.force_terms(x, v, drag)
+    def evaluate(self, x: np.ndarray, v: np.ndarray, drag=None, *, definite: bool = False,
+                 compiled_assembly: bool = False) -> ForceEvaluation:
+        """Total force and Jacobians at ``(x, v)`` with dragging force ``drag``.
+
+        ``definite``: the springs' definite Jacobian; ``compiled_assembly``: the
+        springs assembled by the compiled kernel (only where
+        :attr:`compiled_assembly_possible`), the same values up to round-off.
+        """
+        if compiled_assembly:
+            return self._evaluate_compiled(x, v, drag, definite)
+        terms = self.force_terms(x, v, drag, definite=definite)
         f = np.zeros(self.ndof)
         for term in terms:
             f += term.force.ravel()
@@ -199,8 +223,8 @@ class MassSpringSystem:
             f[first:first + scene.dim] += drag
         return f
 
-    def _evaluate_compiled(self, x, v, drag) -> ForceEvaluation:
-        slots, other_dfdx_slots, other_dfdv_slots, has_dfdv = self._compiled
+    def _evaluate_compiled(self, x, v, drag, definite: bool) -> ForceEvaluation:
+        slots, other_dfdx_slots, other_dfdv_slots, has_dfdv = self._compiled_slots
         scene, nnz = self.scene, self.pattern.nnz
         springs = scene.springs
         shape = (scene.n_particles, scene.dim)
@@ -208,7 +232,7 @@ class MassSpringSystem:
         dfdx = np.zeros(nnz)
         dfdv = np.zeros(nnz) if has_dfdv else np.zeros(1)
         assemble_springs(x.reshape(shape), v.reshape(shape), springs.pairs[:, 0], springs.pairs[:, 1],
-                         springs.stiffness, springs.rest_length, springs.damping, self.definite_jacobian,
+                         springs.stiffness, springs.rest_length, springs.damping, definite,
                          slots, force, dfdx, dfdv)
         f = force.ravel()
         others = self.force_terms(x, v, drag, springs=False)
@@ -231,20 +255,23 @@ class MassSpringSystem:
             values = values - (h * h) * evaluation.dfdx_values
         return values
 
-    def free_system_values(self, evaluation: ForceEvaluation, h: float) -> np.ndarray:
-        """Values of ``M - h df/dv - h^2 df/dx`` restricted to the free dofs (the free pattern's layout)."""
-        if self._compiled is not None and evaluation.dfdx_values is not None:
+    def free_system_values(self, evaluation: ForceEvaluation, h: float, *, compiled_assembly: bool = False) -> np.ndarray:
+        """Values of ``M - h df/dv - h^2 df/dx`` restricted to the free dofs (the free pattern's layout).
+
+        ``compiled_assembly``: formed in one compiled pass (as the evaluation was assembled)."""
+        if compiled_assembly and evaluation.dfdx_values is not None:
             has_dfdv = evaluation.dfdv_values is not None
             return free_system_values(self._free_mass_values, evaluation.dfdx_values,
                                       evaluation.dfdv_values if has_dfdv else evaluation.dfdx_values,
                                       self.pattern.free_slots, h, has_dfdv)
         return self.system_values(evaluation, h)[self.pattern.free_slots]
 
-    def free_system_matrix(self, evaluation: ForceEvaluation, h: float) -> sp.csr_matrix:
+    def free_system_matrix(self, evaluation: ForceEvaluation, h: float, *,
+                           compiled_assembly: bool = False) -> sp.csr_matrix:
         """``M - h df/dv - h^2 df/dx`` restricted to the free dofs."""
         pattern = self.pattern
-        return sp.csr_matrix((self.free_system_values(evaluation, h), pattern.free_indices, pattern.free_indptr),
-                             shape=(pattern.n_free, pattern.n_free))
+        values = self.free_system_values(evaluation, h, compiled_assembly=compiled_assembly)
+        return sp.csr_matrix((values, pattern.free_indices, pattern.free_indptr), shape=(pattern.n_free, pattern.n_free))
 
     def energy(self, state: SecondOrderState) -> tuple[float, float]:
         """Kinetic and potential energy (springs, penalty lines, gravity), J."""
@@ -267,8 +294,14 @@ class MassSpringSystem:
         return kinetic, potential
 
     def bind(self, drag=None) -> "BoundMassSpring":
-        """The dynamics with the dragging force held at ``drag`` (shape ``(dim,)``)."""
-        return BoundMassSpring(self, None if drag is None else np.asarray(drag, dtype=float))
+        """The dynamics with the dragging force held at ``drag`` (shape ``(dim,)``).
+
+        Its force evaluation takes the exact spring Jacobian (or the one the
+        constructor's ``definite_jacobian`` fixed) and numpy's assembly; a plan
+        configures it for its solve (:meth:`BoundMassSpring.configured`).
+        """
+        return BoundMassSpring(self, None if drag is None else np.asarray(drag, dtype=float),
+                               definite_jacobian=bool(self.definite_jacobian_override))
 
 
 @dataclass(frozen=True)
@@ -277,12 +310,24 @@ class BoundMassSpring:
 
     The second-order dynamics contract: ``order = 2``, ``system`` (the
     :class:`MassSpringSystem`), ``evaluate(x, v)`` (force and Jacobians),
-    ``forces(x, v)`` (force alone) and ``decoupled_modes()``.
+    ``forces(x, v)`` (force alone), ``free_system_values(evaluation, tau)`` and
+    ``free_system_matrix(evaluation, tau)`` (Baraff-Witkin's matrix on the free
+    dofs) and ``decoupled_modes()``. ``definite_jacobian`` and
+    ``compiled_assembly`` say how the force Jacobians are evaluated
+    (:meth:`MassSpringSystem.evaluate`).
     """
 
     system: MassSpringSystem
     drag: np.ndarray | None = field(default=None)
+    definite_jacobian: bool = False
+    compiled_assembly: bool = False
     order = 2
+
+    def configured(self, *, definite_jacobian: bool, compiled_assembly: bool) -> "BoundMassSpring":
+        """These dynamics with the force evaluation a plan chose (``self`` when it is already that)."""
+        if (definite_jacobian, compiled_assembly) == (self.definite_jacobian, self.compiled_assembly):
+            return self
+        return dataclasses.replace(self, definite_jacobian=definite_jacobian, compiled_assembly=compiled_assembly)
 
     @property
     def mass_per_dof(self) -> np.ndarray:
@@ -293,7 +338,14 @@ class BoundMassSpring:
         return self.system.free_dofs
 
     def evaluate(self, x: np.ndarray, v: np.ndarray) -> ForceEvaluation:
-        return self.system.evaluate(x, v, self.drag)
+        return self.system.evaluate(x, v, self.drag, definite=self.definite_jacobian,
+                                    compiled_assembly=self.compiled_assembly)
+
+    def free_system_values(self, evaluation: ForceEvaluation, tau: float) -> np.ndarray:
+        return self.system.free_system_values(evaluation, tau, compiled_assembly=self.compiled_assembly)
+
+    def free_system_matrix(self, evaluation: ForceEvaluation, tau: float) -> sp.csr_matrix:
+        return self.system.free_system_matrix(evaluation, tau, compiled_assembly=self.compiled_assembly)
 
     def forces(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
         return self.system.forces(x, v, self.drag)

@@ -21,9 +21,12 @@ that form.
 A :class:`Linearization` is made once per step (or macro step) by
 :func:`linearize`; it evaluates the force and both Jacobians once, then
 factorizes the matrix once per distinct ``tau`` (a Rosenbrock step's stages
-share one, an extrapolation row its substeps) on the path the planner gives
-(:mod:`integrator.planner`). A linear scene's constant matrix is factorized
-once per ``tau`` for the whole run (the planner's cache).
+share one, an extrapolation row its substeps) with the solve of its
+:class:`~integrator.linalg.LinearSetup`: the plan's (``solver`` is then that
+setup), or for a method stepped on its own with a bare policy (or none) the
+one :func:`linear_setup` gives by the same rule. A linear scene's constant
+matrix is factorized once per ``tau`` for the whole run (:class:`LinearCache`,
+kept with the system).
 
 A failed solve raises :class:`~integrator.errors.StepFailure`; nothing here
 changes the state it was given.
@@ -34,18 +37,74 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from .errors import StepFailure
-from .linear_algebra import BandedLU
-from .state import SecondOrderState
-from .planner import (
-    SolvePath,
-    factorization_path,
-    factorize,
-    linear_path,
-    matrix_path,
-    policy_of,
-    solve_cache,
-)
+from ..errors import StepFailure
+from ..linalg.factorizations import BandedLU, BandLayout
+from ..linalg.policies import DENSE_SIZE_LIMIT, LinearSetup, LinearSolve, factorize, linear_solve_for, matrix_solve, policy_of
+from ..model.state import SecondOrderState
+from .base import StepStats
+
+#: Factorizations of a linear scene's constant matrix kept per system (one per step size).
+MAX_CACHED_FACTORIZATIONS = 8
+
+
+class LinearCache:
+    """What the stage solves of one system keep between steps (the system's :meth:`derived` data).
+
+    * ``setups``: the solve and whether it is factorized once, per policy kind;
+    * ``factorizations``: a linear scene's constant free-dof matrix, factorized
+      once per step ``tau`` (at most :data:`MAX_CACHED_FACTORIZATIONS`);
+    * the band layout of the free-dof pattern.
+    """
+
+    def __init__(self, system):
+        self.setups: dict[str, tuple[LinearSolve, bool]] = {}
+        self.factorizations: dict[float, object] = {}
+        pattern = system.pattern
+        self.band_layout = BandLayout(pattern.free_indptr, pattern.free_indices, pattern.n_free)
+
+    def constant_factorization(self, tau: float, build):
+        """The factorization for ``tau`` of a linear scene, built by ``build()`` at first use."""
+        factors = self.factorizations.get(tau)
+        if factors is None:
+            if len(self.factorizations) >= MAX_CACHED_FACTORIZATIONS:
+                self.factorizations.clear()
+            factors = self.factorizations[tau] = build()
+        return factors
+
+
+def system_setup(system, solver=None) -> LinearSetup:
+    """How a mass-spring ``system``'s implicit matrices are solved under the policy ``solver``.
+
+    By the structure of its free-dof matrix (:func:`~integrator.linalg.policies.linear_solve_for`),
+    decided once per system and policy kind; a linear scene's constant matrix is
+    factorized once per step size unless it is tiny or solved by CG.
+    """
+    policy = policy_of(solver)
+    cache = system.derived(LinearCache)
+    found = cache.setups.get(policy.kind)
+    if found is None:
+        size = system.pattern.n_free
+        solve = linear_solve_for(size, cache.band_layout.width, policy)
+        once = system.linear and size > DENSE_SIZE_LIMIT and solve in (LinearSolve.BANDED, LinearSolve.SPARSE_LU)
+        found = cache.setups[policy.kind] = (solve, once)
+    return LinearSetup(policy, *found)
+
+
+def first_order_solve(size: int, jacobian, solver=None) -> LinearSolve:
+    """The solve of a first-order system's ``I - tau df/dX``: dense when small, else by ``jacobian()``'s structure."""
+    policy = policy_of(solver)
+    if policy.kind != "cg" and size <= DENSE_SIZE_LIMIT:
+        return LinearSolve.DENSE  # without evaluating the Jacobian
+    return matrix_solve(jacobian(), policy)
+
+
+def linear_setup(dynamics, state, solver=None) -> LinearSetup:
+    """The setup of ``dynamics``' stage solves: ``solver`` itself when it is a plan's, else the rule's for its policy."""
+    if isinstance(solver, LinearSetup):
+        return solver
+    if dynamics.order == 1:
+        return LinearSetup(policy_of(solver), first_order_solve(dynamics.size, lambda: dynamics.jacobian(state), solver))
+    return system_setup(dynamics.system, solver)
 
 
 class Linearization:
@@ -57,19 +116,22 @@ class Linearization:
         The state, flat (``X``, or ``(x, v)``).
     rate0 : ndarray, shape (m,)
         The weighted rate at ``y0``.
+    setup : LinearSetup
+        The policy and its solve.
     linear_iterations : int
         CG iterations so far (0 for direct solves).
-    path : str
-        The path of the last solve (a :class:`SolvePath` value).
+    at_rest, fell_back : bool
+        What the last solve met: a zero right-hand side (nothing solved), or
+        CG not converging and SuperLU finishing.
     """
 
     order = 0
 
-    def __init__(self, solver):
-        self.solver = solver
-        self.policy = policy_of(solver)
+    def __init__(self, setup: LinearSetup):
+        self.setup = setup
+        self.policy = setup.policy
         self.linear_iterations = 0
-        self.solves = 0
+        self.at_rest = self.fell_back = False
         self._factors: dict[float, object] = {}
 
     # -- what a method uses ----------------------------------------------------
@@ -89,12 +151,16 @@ class Linearization:
         """The state for the flat ``y`` (an array, or a :class:`SecondOrderState`)."""
         raise NotImplementedError
 
+    def stats(self, *, linear_iterations: int | None = None, newton_iterations: int = 0) -> StepStats:
+        """The step's statistics with this linearization's last solve (``linear_iterations``: default its own)."""
+        return StepStats(self.linear_iterations if linear_iterations is None else linear_iterations,
+                         newton_iterations, at_rest=self.at_rest, fell_back=self.fell_back)
+
     # -- shared ------------------------------------------------------------------
     def _solved(self, factors, b: np.ndarray, what: str, tau: float) -> np.ndarray:
         result = factors.solve(b)
         self.linear_iterations += result.iterations
-        self.solves += 1
-        self.path = self.reported if self.reported is not None else result.method
+        self.at_rest, self.fell_back = False, result.fell_back
         if not result.converged:
             raise StepFailure(f"linear solve of the {what} at tau = {tau:g} failed: {result.describe()}",
                               linear_iterations=self.linear_iterations)
@@ -108,14 +174,14 @@ class FirstOrderLinearization(Linearization):
     order = 1
 
     def __init__(self, dynamics, X0: np.ndarray, solver=None, *, jacobian=None):
-        super().__init__(solver)
+        jacobian = dynamics.jacobian(X0) if jacobian is None else jacobian
+        super().__init__(solver if isinstance(solver, LinearSetup) else
+                         LinearSetup(policy_of(solver), first_order_solve(X0.shape[0], lambda: jacobian, solver)))
         self.dynamics = dynamics
         self.y0 = X0
         self.rate0 = dynamics.rhs(X0)
-        jacobian = dynamics.jacobian(X0) if jacobian is None else jacobian
-        # I - tau J has J's structure and the diagonal: J plans its path
-        self.planned = matrix_path(jacobian, solver)
-        if self.planned is SolvePath.DENSE:
+        # I - tau J has J's structure and the diagonal
+        if self.setup.solve is LinearSolve.DENSE:
             # small systems never touch scipy.sparse again: building sparse
             # matrices cost about 200 us of a 300 us step of a 2-state system
             self.jacobian = jacobian.toarray() if sp.issparse(jacobian) else np.asarray(jacobian, dtype=float)
@@ -123,7 +189,6 @@ class FirstOrderLinearization(Linearization):
         else:
             self.jacobian = sp.csr_matrix(jacobian)
             self._identity = sp.identity(X0.shape[0], format="csr")
-        self.path, self.reported = self.planned.value, None
 
     def rate(self, y):
         return self.dynamics.rhs(y)
@@ -137,7 +202,7 @@ class FirstOrderLinearization(Linearization):
     def solve(self, W, tau):
         factors = self._factors.get(tau)
         if factors is None:
-            factors = self._factors[tau] = factorize(self.planned, self._identity - tau * self.jacobian, self.solver)
+            factors = self._factors[tau] = factorize(self.setup.solve, self._identity - tau * self.jacobian, self.policy)
         return self._solved(factors, W, "stage system (I - tau df/dX)", tau)
 
 
@@ -147,8 +212,8 @@ class SecondOrderLinearization(Linearization):
     order = 2
 
     def __init__(self, dynamics, state: SecondOrderState, solver=None, *, evaluation=None):
-        super().__init__(solver)
         system = dynamics.system
+        super().__init__(solver if isinstance(solver, LinearSetup) else system_setup(system, solver))
         self.dynamics, self.system = dynamics, system
         self.n = system.ndof
         self.free = system.free_dofs
@@ -156,10 +221,6 @@ class SecondOrderLinearization(Linearization):
         self.evaluation = dynamics.evaluate(state.x, state.v) if evaluation is None else evaluation
         self.y0 = state.flat()
         self.rate0 = np.concatenate([state.v, self.evaluation.f])
-        self.planned = linear_path(system, solver)
-        self.path = self.planned.value
-        # a linear scene's reused factors report as such, whatever factorization they are
-        self.reported = self.path if self.planned is SolvePath.FACTORIZED_ONCE else None
         self._partial = self.free.size != self.n
 
     def rate(self, y):
@@ -184,7 +245,7 @@ class SecondOrderLinearization(Linearization):
         b = rhs[self.free] if self._partial else rhs
         if not b.any():
             # at rest in equilibrium with the input unchanged: nothing to solve
-            self.path = SolvePath.AT_REST.value
+            self.at_rest, self.fell_back = True, False
             return np.zeros(self.n)
         solution = self._solved(self._factorization(tau), b, "implicit system (M - tau df/dv - tau^2 df/dx)", tau)
         if not self._partial:
@@ -196,27 +257,22 @@ class SecondOrderLinearization(Linearization):
     def _factorization(self, tau: float):
         factors = self._factors.get(tau)
         if factors is None:
-            if self.planned is SolvePath.FACTORIZED_ONCE:
-                factors = solve_cache(self.system).constant_factorization(tau, lambda: self._factorize(tau))
+            if self.setup.factorized_once:
+                factors = self.system.derived(LinearCache).constant_factorization(tau, lambda: self._factorize(tau))
             else:
                 factors = self._factorize(tau)
             self._factors[tau] = factors
         return factors
 
     def _factorize(self, tau: float):
-        system, solver = self.system, self.solver
-        path = factorization_path(system, solver)
-        if path is SolvePath.BANDED:
-            values = system.free_system_values(self.evaluation, tau)
-            layout = solve_cache(system).free_band_layout(system)
-            pattern = system.pattern
-            return factorize_banded(layout, values, lambda u: pattern.free_times(values, u))
-        return factorize(path, system.free_system_matrix(self.evaluation, tau), solver)
-
-
-def factorize_banded(layout, values, matvec):
-    """Banded LU of the matrix with these free-pattern ``values`` (``matvec`` for the residual check)."""
-    return BandedLU(layout.bands(values), layout.lower, layout.upper, _MatVec(matvec))
+        solve = self.setup.solve
+        if solve is LinearSolve.BANDED:
+            values = self.dynamics.free_system_values(self.evaluation, tau)
+            layout = self.system.derived(LinearCache).band_layout
+            pattern = self.system.pattern
+            return BandedLU(layout.bands(values), layout.lower, layout.upper,
+                            _MatVec(lambda u: pattern.free_times(values, u)))
+        return factorize(solve, self.dynamics.free_system_matrix(self.evaluation, tau), self.policy)
 
 
 class _MatVec:

@@ -1,4 +1,4 @@
-"""Compiled stepping: a whole interval of a mass-spring scene in one kernel call (the planner's compiled paths).
+"""Compiled stepping: a whole interval of a mass-spring scene in one kernel call (a plan's :class:`Kernel`).
 
 The Python side of :mod:`integrator.kernels`: it packs a system into the
 kernels' plain arrays once (:func:`scene_arrays`, kept in the system's solve
@@ -14,49 +14,59 @@ from __future__ import annotations
 
 import numpy as np
 
-from .compiled import kernels
-from .errors import StepFailure
-from .state import SecondOrderState
-from .planner import CG_MAX_ITERATIONS, SolvePath, policy_of, solve_cache
+from ..compiled import kernels
+from ..errors import StepFailure
+from ..linalg.policies import CG_MAX_ITERATIONS, policy_of
+from ..methods.core import LinearCache
+from ..model.state import SecondOrderState
+from .plan import Kernel
 
 #: Layout kinds of the kernels' matrix storage (integrator.kernels.DENSE, BANDED, BLOCK_TRIDIAGONAL, CSR).
 DENSE_STORAGE, BANDED_STORAGE, BLOCK_STORAGE, CSR_STORAGE = 0, 1, 2, 3
 
 
-def scene_arrays(system, path: SolvePath, solver=None):
-    """``(scene, layout)``: the kernels' view of ``system`` for the compiled ``path``, built once per system.
+class KernelArrays:
+    """The kernels' arrays of a system, per kernel, spring Jacobian and CG settings (the system's derived data)."""
+
+    def __init__(self, system):
+        self.arrays: dict[tuple, tuple] = {}
+
+
+def scene_arrays(system, kernel: Kernel, solver=None, *, definite: bool = False):
+    """``(scene, layout)``: the kernels' view of ``system`` for ``kernel``, built once per system.
 
     ``scene`` is the tuple :mod:`integrator.kernels` unpacks; ``layout`` is
-    ``[kind, n_free, lower, upper, storage size]``: where the free dofs'
-    matrix ``M - tau df/dv - tau^2 df/dx`` lives (dense row-major, or LAPACK's
-    band storage), with the index of every Jacobian entry in it precomputed.
+    ``[kind, n_free, lower, upper, storage size, block size, dim]``: where the
+    free dofs' matrix ``M - tau df/dv - tau^2 df/dx`` lives (dense row-major,
+    or LAPACK's band storage), with the index of every Jacobian entry in it
+    precomputed. ``definite``: the springs' definite Jacobian.
     """
-    cache = solve_cache(system)
-    cg = compiled_cg_settings(system, solver) if path is SolvePath.COMPILED_CG else (0.0, 0)
-    key = ("compiled", path, cg)
-    found = cache.compiled.get(key)
+    cg = compiled_cg_settings(solver) if kernel is Kernel.CG else (0.0, 0)
+    key = (kernel, definite, cg)
+    cache = system.derived(KernelArrays).arrays
+    found = cache.get(key)
     if found is None:
-        found = cache.compiled[key] = _build(system, path, cache, cg)
+        found = cache[key] = _build(system, kernel, cg, definite)
     return found
 
 
-def _build(system, path: SolvePath, cache, cg):
+def _build(system, kernel: Kernel, cg, definite: bool):
     scene = system.scene
     dim, ndof = scene.dim, system.ndof
     free = system.free_dofs
     n_free = free.size
     free_index = np.full(ndof, -1, dtype=np.int64)
     free_index[free] = np.arange(n_free)
-    band = cache.free_band_layout(system)
+    band = system.derived(LinearCache).band_layout
     lower, upper = band.lower, band.upper
     block_size = 0
-    if path is SolvePath.COMPILED_BANDED:
+    if kernel is Kernel.BANDED:
         kind, rows = BANDED_STORAGE, 2 * lower + upper + 1
         size = rows * n_free
 
         def slot(r, c):
             return np.where((r >= 0) & (c >= 0), c * rows + lower + upper + r - c, -1)
-    elif path is SolvePath.COMPILED_BLOCK_TRIDIAGONAL:
+    elif kernel is Kernel.BLOCK_TRIDIAGONAL:
         kind = BLOCK_STORAGE
         lower = upper = 2 * dim - 1  # the fallback band holds every entry of three block diagonals
         block_size = 3 * n_free * dim  # (n_free / dim) block rows of three dim x dim blocks
@@ -66,7 +76,7 @@ def _build(system, path: SolvePath, cache, cg):
             which = c // dim - r // dim + 1
             index = ((r // dim * 3 + which) * dim + r % dim) * dim + c % dim
             return np.where((r >= 0) & (c >= 0), index, -1)
-    elif path is SolvePath.COMPILED_CG:
+    elif kernel is Kernel.CG:
         pattern = system.pattern
         kind, block_size = CSR_STORAGE, int(pattern.free_indices.size)
         size = block_size + 6 * n_free  # the values, then CG's inverse diagonal and work vectors
@@ -114,13 +124,13 @@ def _build(system, path: SolvePath, cache, cg):
         indptr, indices = np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64)
     arrays = (pairs, np.ascontiguousarray(spring), line_particles, np.ascontiguousarray(line_data),
               system.mass_per_dof.astype(float), gravity, is_free, free_index, int(dim), handle,
-              float(scene.linear_damping), bool(system.definite_jacobian), slots, diagonal, line_slots,
+              float(scene.linear_damping), bool(definite), slots, diagonal, line_slots,
               indptr, indices, np.array([cg[0], float(cg[1])]), np.zeros(2, dtype=np.int64))
     layout = np.array([kind, n_free, lower, upper, size, block_size, dim], dtype=np.int64)
     return arrays, layout
 
 
-def compiled_cg_settings(system, solver) -> tuple[float, int]:
+def compiled_cg_settings(solver) -> tuple[float, int]:
     """``(rtol, maxiter)`` of the kernels' Jacobi-CG: the policy's tolerance, the planner's iteration cap."""
     policy = policy_of(solver)
     return float(policy.rtol), int(CG_MAX_ITERATIONS)
@@ -139,16 +149,17 @@ class CompiledSolveFailure(StepFailure):
     """The kernels' CG did not converge: the caller steps the interval again on the numpy path (SuperLU fallback)."""
 
 
-def _run(call, dynamics, path, solver):
-    scene, layout = scene_arrays(dynamics.system, path, solver)
+def _run(call, plan, dynamics):
+    scene, layout = scene_arrays(dynamics.system, plan.kernel, plan.linear.policy if plan.linear else None,
+                                 definite=plan.definite_jacobian)
     counters = scene[18]
     counters[:] = 0
     outcome = call(scene, layout)
     return outcome, int(counters[0]), int(counters[1])
 
 
-def advance_compiled(dynamics, state, method, dt: float, n: int, path: SolvePath, solver=None):
-    """``n`` substeps of ``dt`` in one kernel call; returns ``(state, rejected, path value, CG iterations)``.
+def advance_compiled(plan, dynamics, state, method):
+    """The plan's substeps in one kernel call; returns ``(state, rejected, at rest, CG iterations)``.
 
     Raises
     ------
@@ -157,34 +168,34 @@ def advance_compiled(dynamics, state, method, dt: float, n: int, path: SolvePath
         :class:`CompiledSolveFailure` when the kernels' CG failed.
     """
     y = state.flat()
+    dt, n = plan.step, plan.substeps
     (status, done, rejected, at_rest), iterations, cg_failures = _run(
-        lambda scene, layout: method.run_compiled(kernels(), y, n, dt, _drag(dynamics), scene, layout),
-        dynamics, path, solver)
+        lambda scene, layout: method.run_compiled(kernels(), y, n, dt, _drag(dynamics), scene, layout), plan, dynamics)
     if status != 0:
-        if path is SolvePath.COMPILED_CG and (cg_failures or status == 1):
+        if plan.kernel is Kernel.CG and (cg_failures or status == 1):
             raise CompiledSolveFailure(f"compiled CG failed at substep {done + 1} of {n}")
         if status == 2:
             raise StepFailure(f"{method.name} produced a non-finite state at substep {done + 1} of {n} (step {dt:g} s)")
         raise StepFailure(f"substep {done + 1} of {n}: {_STATUS.get(status, f'kernel status {status}')} "
                           f"({method.name}, step {dt:g} s); reduce `h`")
-    reported = SolvePath.AT_REST.value if at_rest and path is not SolvePath.COMPILED_EXPLICIT else path.value
-    return SecondOrderState.from_flat(y), rejected, reported, iterations
+    return SecondOrderState.from_flat(y), rejected, bool(at_rest), iterations
 
 
-def advance_compiled_adaptive(dynamics, state, method, H: float, h_max: float, tolerance: float, first_step: float,
-                              proposal, path: SolvePath, *, min_step_fraction: float, max_trials: int, solver=None):
-    """An adaptive interval in one kernel call; returns ``(state, accepted, rejected, proposal, CG iterations)``.
+def advance_compiled_adaptive(plan, dynamics, state, method, H: float, first_step: float, proposal, *,
+                              min_step_fraction: float, max_trials: int):
+    """An adaptive interval over ``H`` in one kernel call; returns ``(state, accepted, rejected, proposal, CG iterations)``.
 
     Raises StepFailure with the numpy path's messages when the step falls
     below ``min_step_fraction * H`` or more than ``max_trials`` steps are tried
     (:class:`CompiledSolveFailure` when the kernels' CG failed on the way).
     """
     y = state.flat()
+    tolerance = plan.tolerance
     (status, accepted, rejected, next_proposal), iterations, cg_failures = _run(
         lambda scene, layout: method.run_compiled_adaptive(
-            kernels(), y, H, h_max, first_step, proposal, tolerance, _drag(dynamics), scene, layout,
-            min_step_fraction, max_trials), dynamics, path, solver)
-    if status != 0 and path is SolvePath.COMPILED_CG and cg_failures:
+            kernels(), y, H, plan.step, first_step, proposal, tolerance, _drag(dynamics), scene, layout,
+            min_step_fraction, max_trials), plan, dynamics)
+    if status != 0 and plan.kernel is Kernel.CG and cg_failures:
         raise CompiledSolveFailure(f"compiled CG failed {cg_failures} times in an adaptive interval")
     if status == 3:
         raise StepFailure(

@@ -31,7 +31,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .errors import SceneError
+from ..errors import SceneError
 from .scene import PenaltyLines, Scene, Springs, index_array, particle_index, real_array
 
 #: The stiffness of built-in scenes' springs and penalty line, N/m.

@@ -30,20 +30,23 @@ A dynamics object offers this path through ``decoupled_modes()``, returning
 ``coefficients[i] = (kappa, gamma, m)`` (``m = None`` for a pinned dof) and
 ``inputs[i] = b``; None when the dynamics are coupled. The coefficient tuples
 are the cache keys, the inputs are not. Whether the path is taken is decided
-by :func:`integrator.planner.plan`.
+by :func:`integrator.stepping.plan.plan`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from functools import lru_cache
 
 import numpy as np
 
-from .planner import LTI_MAX_DOFS, lti_key, solve_cache
+from .plan import LTI_MAX_DOFS
 
 #: Distinct (method, step, substeps, coefficients) combinations remembered.
 POWER_CACHE_SIZE = 512
+#: Powered maps of coupled scenes kept per system: (2 ndof + 4)^2 doubles each (4.8 MB at 384 dofs).
+LTI_CACHE_ENTRIES = 32
 
 
 def _compose(first, second):
@@ -217,29 +220,41 @@ def _matrix_power(matrix: np.ndarray, n: int) -> np.ndarray:
     return result
 
 
-def advance_linear_coupled(dynamics, state, method, dt: float, n: int, solver=None):
-    """``n`` substeps of a linear time-invariant mass-spring scene at once (the planner's ``LTI_POWER``).
+class PowerCache:
+    """The powered one-step maps of a system's linear intervals, by the plan's key (the system's derived data)."""
+
+    def __init__(self, system):
+        self.small = system.ndof <= LTI_MAX_DOFS
+        self.affine_powers: dict[tuple, np.ndarray] = {}
+
+    def remember(self, key: tuple, powered: np.ndarray) -> None:
+        if len(self.affine_powers) >= (LTI_CACHE_ENTRIES if self.small else LTI_CACHE_ENTRIES // 8):
+            self.affine_powers.clear()
+        self.affine_powers[key] = powered
+
+
+def advance_linear_coupled(dynamics, state, method, plan):
+    """The ``plan.substeps`` substeps of a linear time-invariant mass-spring scene at once (``LTI_POWER``).
 
     With constant Jacobians and the input held, a one-step method is an
     affine map of ``z = (x, v)``, affine in the dragging force ``b`` too:
     ``z -> S z + d + G b``. It is measured once, by stepping the basis states
-    (``2 ndof + 1 + dim`` steps, on the scene's own solve path), raised to the
+    (``2 ndof + 1 + dim`` steps, with the plan's linear solve), raised to the
     ``n``-th power by repeated squaring of the augmented matrix, and kept in
-    the system's solve cache. Each call then costs one dense matrix-vector
-    product, whatever ``n``. Returns the new state, or ``False`` when it is
-    not finite.
+    the system's :class:`PowerCache` under the plan's key. Each call then
+    costs one dense matrix-vector product, whatever ``n``. Returns the new
+    state, or ``False`` when it is not finite.
     """
     system = dynamics.system
-    ndof, dim = system.ndof, system.scene.dim
-    cache = solve_cache(system)
-    key = lti_key(system, method, solver, dt, n)
-    powered = cache.affine_powers.get(key)
+    ndof, dim, dt, n = system.ndof, system.scene.dim, plan.step, plan.substeps
+    cache = system.derived(PowerCache)
+    powered = cache.affine_powers.get(plan.interval_key)
     if powered is None:
         size = 2 * ndof
-        zero_input = system.bind(np.zeros(dim))
+        zero_input = dataclasses.replace(dynamics, drag=np.zeros(dim))
 
         def step(z, dynamics_=zero_input):
-            new = method.step(dynamics_, type(state)(z[:ndof].copy(), z[ndof:].copy()), dt, solver=solver).state
+            new = method.step(dynamics_, type(state)(z[:ndof].copy(), z[ndof:].copy()), dt, solver=plan.linear).state
             return new.flat()
 
         offset = step(np.zeros(size))
@@ -252,11 +267,11 @@ def advance_linear_coupled(dynamics, state, method, dt: float, n: int, solver=No
         for axis in range(dim):
             unit = np.zeros(dim)
             unit[axis] = 1.0
-            augmented[:size, size + 1 + axis] = step(np.zeros(size), system.bind(unit)) - offset
+            augmented[:size, size + 1 + axis] = step(np.zeros(size), dataclasses.replace(dynamics, drag=unit)) - offset
         augmented[size:, size:] = np.eye(1 + dim)
         with np.errstate(over="ignore", invalid="ignore"):  # an unstable method overflows: reported below
             powered = _matrix_power(augmented, n)[:size]
-        cache.remember_power(key, powered, small=ndof <= LTI_MAX_DOFS)
+        cache.remember(plan.interval_key, powered)
     drag = np.zeros(dim) if dynamics.drag is None else dynamics.drag
     with np.errstate(over="ignore", invalid="ignore"):
         z = powered @ np.concatenate([state.x, state.v, [1.0], drag])

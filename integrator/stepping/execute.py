@@ -12,10 +12,11 @@ Times are computed from integer counters (``t0 + i * H / n``), never by
 adding ``h`` repeatedly, so they do not drift over long runs.
 
 How the substeps are taken (all at once in closed form, by a matrix power,
-or one by one on a linear-solve path) is the planner's choice
-(:func:`integrator.planner.plan`). With a ``tolerance > 0`` the substeps are
-chosen adaptively instead (:func:`advance_adaptive`): ``h`` is then the
-largest step, and each step is accepted by the method's controller.
+or one by one, compiled or on the numpy path) is decided by
+:func:`integrator.stepping.plan.plan`; :func:`execute` carries a plan out, and
+:func:`advance` is the two in sequence. With a ``tolerance > 0`` the
+substeps are chosen adaptively instead: ``h`` is then the largest step, and
+each step is accepted by the method's controller.
 """
 
 from __future__ import annotations
@@ -25,17 +26,13 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ..errors import StepFailure
+from ..methods.base import free_acceleration
+from ..methods.control import Decision, ErrorNorm, StepProposal, STEP_SHRINK_MAX
+from ..methods.core import flat
 from .closed_form import advance_closed_form, advance_linear_coupled
-from .compiled_stepping import CompiledSolveFailure, advance_compiled, advance_compiled_adaptive
-from .control import Decision, ErrorNorm, StepProposal, STEP_SHRINK_MAX
-from .errors import StepFailure
-from .linear_implicit import flat
-from .methods.base import free_acceleration
-from .planner import SolvePath, compiled_path, plan
-
-#: The planner's paths that run a whole interval in one kernel call.
-COMPILED_PATHS = (SolvePath.COMPILED_DENSE, SolvePath.COMPILED_BANDED, SolvePath.COMPILED_BLOCK_TRIDIAGONAL,
-                  SolvePath.COMPILED_CG, SolvePath.COMPILED_EXPLICIT)
+from .compiled import CompiledSolveFailure, advance_compiled, advance_compiled_adaptive
+from .plan import IntervalPath, Plan, plan, solver_path
 
 #: How far above a whole number H / h may be and still count as it, in substeps
 #: (far above the division's round-off, ~1e-16 H / h, up to H / h ~ 1e9).
@@ -46,16 +43,14 @@ SUBSTEP_SLACK = 1e-6
 #: timed, so the same call is refused on every machine: each substep costs
 #: ``unknowns + SUBSTEP_OVERHEAD_UNKNOWNS`` units, divided by
 #: ``COMPILED_WORK_DISCOUNT`` on a compiled path and times ``ITERATIVE_WORK_FACTOR``
-#: on the numpy CG paths. Measured here, a unit costs 2-3.4 us (cloth:10 on SuperLU
-#: 2.1 ms per substep, chain:10 and chain:100 compiled 5.9 and 28 us; cloth:100 and
-#: cloth:200 on CG with AMG 2.8 and 2.0 us per weighted unit), so the default allows
-#: about half a minute. The closed-form and matrix-power paths are exempt: their
-#: cost does not grow with the substep count.
+#: on the numpy CG paths, so that a unit costs about the same time on every path
+#: (docs/benchmarks.md, "The work unit"); the default allows about half a minute.
+#: The closed-form and matrix-power paths are exempt: their cost does not grow
+#: with the substep count.
 DEFAULT_MAX_WORK = 1e7
 SUBSTEP_OVERHEAD_UNKNOWNS = 30
 COMPILED_WORK_DISCOUNT = 50
 ITERATIVE_WORK_FACTOR = 5
-ITERATIVE_PATHS = (SolvePath.CG, SolvePath.CG_AMG, SolvePath.CG_THEN_SPARSE_LU, SolvePath.CG_AMG_THEN_SPARSE_LU)
 #: An adaptive step below this fraction of the interval ends the attempt.
 MIN_STEP_FRACTION = 1e-12
 
@@ -83,23 +78,32 @@ def substep_count(H: float, h: float) -> int:
 
 
 class AdvanceResult(NamedTuple):
-    """A state after an interval, with the work it took and the path that ran.
+    """A state after an interval, with the work it took, the plan that ran and what it met.
 
-    ``path`` is a :class:`~integrator.planner.SolvePath` value: ``"closed_form"``,
-    ``"lti_power"`` or, stepping substep by substep, the linear-solve path of
-    the last substep. ``rejected_steps``: adaptive steps tried and rejected,
-    or fixed steps a method redid in pieces. ``proposal``: what the
-    adaptive controller proposes for the next interval (its step, order and
-    memory); pass it back as ``proposal=`` to continue seamlessly.
+    ``rejected_steps``: adaptive steps tried and rejected, or fixed steps a
+    method redid in pieces. ``proposal``: what the adaptive controller
+    proposes for the next interval (its step, order and memory); pass it back
+    as ``proposal=`` to continue seamlessly. ``plan``: the plan executed (the
+    numpy path's when the kernels' CG gave up: ``compiled_failed``);
+    ``at_rest``, ``fell_back``: what the last linear solve met (nothing to
+    solve; CG not converging, SuperLU finishing). :attr:`path` renders them.
     """
 
     state: object
     substeps: int
     linear_iterations: int
     newton_iterations: int
-    path: str = "explicit"
+    plan: Plan
     rejected_steps: int = 0
     proposal: StepProposal = StepProposal()
+    at_rest: bool = False
+    fell_back: bool = False
+    compiled_failed: bool = False
+
+    @property
+    def path(self) -> str:
+        """The :class:`~integrator.stepping.plan.SolvePath` value of the interval (``solver_path``)."""
+        return solver_path(self.plan, at_rest=self.at_rest, fell_back=self.fell_back)
 
 
 def unknowns(state) -> int:
@@ -108,7 +112,7 @@ def unknowns(state) -> int:
 
 
 def work_per_substep(state, compiled: bool, iterative: bool = False) -> float:
-    """Work units of one substep on ``state`` (see :data:`DEFAULT_MAX_WORK`)."""
+    """Work units of one substep on ``state`` (see :data:`DEFAULT_MAX_WORK`); ``iterative``: a numpy CG solve."""
     units = unknowns(state) + SUBSTEP_OVERHEAD_UNKNOWNS
     if compiled:
         return units / COMPILED_WORK_DISCOUNT
@@ -129,8 +133,8 @@ def is_finite_state(state) -> bool:
 
 def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwise: bool = False,
             tolerance: float = 0.0, proposal: StepProposal | None = None, compiled: bool | None = None,
-            max_work: float = DEFAULT_MAX_WORK) -> AdvanceResult:
-    """Advance ``state`` of ``dynamics`` over ``H`` with substeps of at most ``h``.
+            max_work: float = DEFAULT_MAX_WORK, history=None) -> AdvanceResult:
+    """Advance ``state`` of ``dynamics`` over ``H`` with substeps of at most ``h``: :func:`plan`, then :func:`execute`.
 
     Parameters
     ----------
@@ -139,21 +143,26 @@ def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwis
     method : Method
     H, h : float
         Interval and maximum internal step, s.
-    solver : linear-solver policy (:mod:`integrator.planner`), default auto
+    solver : linear-solver policy (:mod:`integrator.linalg.policies`), default auto
     stepwise : bool
-        Take the substeps one by one even where the planner has a closed form
+        Take the substeps one by one even where the plan has a closed form
         or a matrix power (they agree up to round-off; for tests and benchmarks).
     tolerance : float
         0: ``ceil(H / h)`` equal substeps. Above 0: adaptive substeps of at
-        most ``h`` (see :func:`advance_adaptive`), only for adaptive methods.
+        most ``h`` (0: ``H``), chosen by the method's controller; only for
+        adaptive methods.
     proposal : StepProposal
         Adaptive stepping: where the previous interval's controller left off.
     compiled : bool or None
         ``False``: step in Python (the numpy reference of the kernels);
-        ``None``: the compiled interval where the planner has one.
+        ``None``: the compiled interval where the plan has one.
     max_work : float
         The most work (:data:`DEFAULT_MAX_WORK`) the interval may take substep
         by substep; a larger need is refused before any substep is taken.
+    history : set, optional
+        The caller's memory of the intervals stepped before (plain keys, see
+        :attr:`~integrator.stepping.plan.Plan.remembers`); default: the
+        mass-spring system's own ``interval_history``.
 
     Raises
     ------
@@ -166,43 +175,85 @@ def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwis
     if tolerance != 0.0:
         if not (math.isfinite(tolerance) and tolerance > 0):
             raise ValueError(f"the `tolerance` must be non-negative and finite (0 for fixed steps), got {tolerance!r}.")
-        return advance_adaptive(dynamics, state, method, H, h, tolerance, proposal, solver, compiled=compiled,
-                                max_work=max_work)
-    n = substep_count(H, h)
-    dt = H / n
-    path = plan(dynamics, state, method, step=dt, substeps=n, stepwise=stepwise, solver=solver, compiled=compiled)
-    if path is SolvePath.CLOSED_FORM or path is SolvePath.LTI_POWER:
+        step, substeps = (H if h == 0 else min(h, H)), 0
+    else:
+        substeps = substep_count(H, h)
+        step = H / substeps
+    if history is None:
+        history = default_history(dynamics)
+    chosen = plan(dynamics, state, method, step=step, substeps=substeps, stepwise=stepwise, solver=solver,
+                  compiled=compiled, tolerance=tolerance, history=history)
+    return execute(chosen, dynamics, state, method, H, proposal=proposal, max_work=max_work, history=history)
+
+
+def default_history(dynamics):
+    """A mass-spring system's own ``interval_history``; dynamics without one remember nothing."""
+    system = getattr(dynamics, "system", None)
+    return set() if system is None else system.interval_history
+
+
+def execute(plan: Plan, dynamics, state, method, H: float, *, proposal: StepProposal | None = None,
+            max_work: float = DEFAULT_MAX_WORK, history=None) -> AdvanceResult:
+    """Carry out ``plan`` over the interval ``H`` from ``state``: the one function that executes a plan.
+
+    A compiled interval whose CG gives up (an indefinite matrix) is executed
+    again, the same plan on the numpy path with every argument, whose CG
+    falls back to SuperLU. After success, a key the plan :attr:`remembers`
+    goes into ``history``. Raises :class:`StepFailure` as :func:`advance`.
+    """
+    max_work = check_max_work(max_work)
+    if plan.interval is not IntervalPath.CLOSED_FORM and dynamics.order == 2:  # a bound mass-spring system
+        dynamics = dynamics.configured(definite_jacobian=plan.definite_jacobian,
+                                       compiled_assembly=plan.compiled_assembly)
+    try:
+        result = _execute(plan, dynamics, state, method, H, proposal, max_work)
+    except CompiledSolveFailure:
+        result = _execute(plan.on_numpy(), dynamics, state, method, H, proposal, max_work)._replace(
+            compiled_failed=True)
+    if plan.remembers is not None and history is not None:
+        history.add(plan.remembers)
+    return result
+
+
+def _execute(plan: Plan, dynamics, state, method, H, proposal, max_work) -> AdvanceResult:
+    if plan.interval is IntervalPath.CLOSED_FORM or plan.interval is IntervalPath.LTI_POWER:
+        dt, n = plan.step, plan.substeps
         # (the closed form runs on Python floats, the matrix power silences its own overflow)
-        if path is SolvePath.CLOSED_FORM:
+        if plan.interval is IntervalPath.CLOSED_FORM:
             jumped = advance_closed_form(dynamics, state, method, dt, n)
         else:
-            jumped = advance_linear_coupled(dynamics, state, method, dt, n, solver)
+            jumped = advance_linear_coupled(dynamics, state, method, plan)
         if jumped is False:
             raise StepFailure(f"{method.name} produced a non-finite state within {n} substeps of {dt:g} s")
-        return AdvanceResult(jumped, n, 0, 0, path.value)
-    work = n * work_per_substep(state, path in COMPILED_PATHS, path in ITERATIVE_PATHS)
+        return AdvanceResult(jumped, n, 0, 0, plan)
+    if plan.adaptive:
+        return _adaptive(plan, dynamics, state, method, H, proposal, max_work)
+    return _fixed(plan, dynamics, state, method, H, max_work)
+
+
+def _fixed(plan: Plan, dynamics, state, method, H, max_work) -> AdvanceResult:
+    """``plan.substeps`` equal substeps: in one compiled call, or one by one on the numpy path."""
+    dt, n = plan.step, plan.substeps
+    iterative = plan.kernel is None and plan.linear is not None and plan.linear.solve.iterative
+    work = n * work_per_substep(state, plan.compiled, iterative)
     if work > max_work:
         raise StepFailure(
-            f"the interval {H:g} s with the step h = {h:g} s needs {n} substeps of {unknowns(state)} unknowns on "
-            f"the {path.value} path, work {work:.3g}, more than `max_work` = {max_work:.3g} (about 2-3 us per unit); "
+            f"the interval {H:g} s needs {n} substeps of {dt:g} s, each of {unknowns(state)} unknowns on the "
+            f"{plan.path.value} path, work {work:.3g}, more than `max_work` = {max_work:.3g} (about 2-3 us per unit); "
             "raise `h`, shorten the communication step, or raise `max_work`"
         )
-    if path in COMPILED_PATHS:
-        try:
-            new_state, rejected, reported, iterations = advance_compiled(dynamics, state, method, dt, n, path, solver)
-            return AdvanceResult(new_state, n, iterations, 0, reported, rejected)
-        except CompiledSolveFailure:
-            # the kernels' CG gave up (an indefinite matrix): the numpy path, whose CG falls back to SuperLU
-            return advance(dynamics, state, method, H, h, solver=solver, stepwise=stepwise, compiled=False)
+    if plan.compiled:
+        new_state, rejected, at_rest, iterations = advance_compiled(plan, dynamics, state, method)
+        return AdvanceResult(new_state, n, iterations, 0, plan, rejected, at_rest=at_rest)
     linear_iterations = newton_iterations = rejected = 0
-    path_taken = path.value
+    at_rest = fell_back = False
     current, memory = state, None  # memory: a multistep method's history within this interval
     for substep in range(n):
         try:
             # An exploding explicit run overflows; that is detected and
             # reported below, so numpy's own overflow warnings are only noise.
             with np.errstate(over="ignore", invalid="ignore"):
-                result = method.step(dynamics, current, dt, memory, solver=solver)
+                result = method.step(dynamics, current, dt, memory, solver=plan.linear)
         except StepFailure as failure:
             raise StepFailure(
                 f"substep {substep + 1} of {n}: {failure.message}",
@@ -213,72 +264,61 @@ def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwis
         linear_iterations += stats.linear_iterations
         newton_iterations += stats.newton_iterations
         rejected += stats.rejected
-        path_taken = stats.solver
+        at_rest, fell_back = stats.at_rest, stats.fell_back
         if not is_finite_state(current):
             raise StepFailure(
                 f"{method.name} produced a non-finite state at substep {substep + 1} of {n} (step {dt:g} s)",
                 linear_iterations=linear_iterations,
                 newton_iterations=newton_iterations,
             )
-    return AdvanceResult(current, n, linear_iterations, newton_iterations, path_taken, rejected)
+    return AdvanceResult(current, n, linear_iterations, newton_iterations, plan, rejected, at_rest=at_rest,
+                         fell_back=fell_back)
 
 
-def advance_adaptive(dynamics, state, method, H: float, h_max: float, tolerance: float,
-                     proposal: StepProposal | None = None, solver=None, *, compiled: bool | None = None,
-                     max_work: float = DEFAULT_MAX_WORK) -> AdvanceResult:
-    """Advance over ``H`` with steps of at most ``h_max`` (0: ``H``) chosen by the method's controller.
+def _adaptive(plan: Plan, dynamics, state, method, H, proposal, max_work) -> AdvanceResult:
+    """Steps of at most ``plan.step`` over ``H`` chosen by the method's controller.
 
-    Each step's embedded estimate is measured by :class:`~integrator.control.ErrorNorm`
-    (absolute and relative tolerance both ``tol``, on every position and
-    velocity); the controller (:attr:`Method.controller`: PI control with the
-    method's error order, or the extrapolation's order-and-step control)
-    accepts or rejects it and proposes the next step. A step whose solve
-    fails or whose result is not finite is rejected. The last step is
-    shortened to end exactly at ``H``; ``proposal`` starts where the previous
-    interval's controller left off (without one, the first step is
-    :func:`initial_step`), and the result's is what it proposes next. Where
-    the planner has a compiled path the whole interval is one kernel call,
-    decision for decision the same.
+    Each step's embedded estimate is measured by :class:`~integrator.methods.control.ErrorNorm`
+    (absolute and relative tolerance both ``plan.tolerance``, on every
+    position and velocity); the controller (:attr:`Method.controller`: PI
+    control with the method's error order, or the extrapolation's
+    order-and-step control) accepts or rejects it and proposes the next step.
+    A step whose solve fails or whose result is not finite is rejected. The
+    last step is shortened to end exactly at ``H``; ``proposal`` starts where
+    the previous interval's controller left off (without one, the first step
+    is :func:`initial_step`), and the result's is what it proposes next. A
+    compiled plan runs the whole interval in one kernel call, decision for
+    decision the same.
 
-    Raises
-    ------
-    StepFailure
-        When the method has no error estimate, when the step falls below
-        ``1e-12 H``, or after more trials than ``max_work`` allows (each trial
-        costs one substep's work, :func:`work_per_substep`).
+    Raises :class:`StepFailure` when the method has no error estimate, when
+    the step falls below ``1e-12 H``, or after more trials than ``max_work``
+    allows (each trial costs one substep's work, :func:`work_per_substep`).
     """
+    tolerance, h_max = plan.tolerance, plan.step
     if not method.adaptive:
         raise StepFailure(f"method {method.name!r} has no error estimate, so it cannot step adaptively "
                           f"(tolerance {tolerance:g}); use tolerance = 0 or an adaptive method")
     controller = method.controller
     error_norm = ErrorNorm(tolerance)
-    h_max = H if h_max == 0 else min(h_max, H)
     previous = proposal if proposal is not None else StepProposal()
     dt = min(previous.step, h_max) if previous.step > 0 else initial_step(dynamics, state, h_max)
-    kernel = compiled_path(dynamics, method, solver, compiled)
-    if kernel is not None:
-        max_trials = max(1, int(max_work / work_per_substep(state, compiled=True)))
-        try:
-            new_state, accepted, rejected, next_proposal, iterations = advance_compiled_adaptive(
-                dynamics, state, method, H, h_max, tolerance, dt, previous, kernel,
-                min_step_fraction=MIN_STEP_FRACTION, max_trials=max_trials, solver=solver)
-            return AdvanceResult(new_state, accepted, iterations, 0, kernel.value, rejected, next_proposal)
-        except CompiledSolveFailure:
-            return advance_adaptive(dynamics, state, method, H, h_max, tolerance, proposal, solver, compiled=False,
-                                    max_work=max_work)
-    max_trials = max(1, int(max_work / work_per_substep(state, compiled=False)))
+    max_trials = max(1, int(max_work / work_per_substep(state, compiled=plan.compiled)))
+    if plan.compiled:
+        new_state, accepted, rejected, next_proposal, iterations = advance_compiled_adaptive(
+            plan, dynamics, state, method, H, dt, previous, min_step_fraction=MIN_STEP_FRACTION,
+            max_trials=max_trials)
+        return AdvanceResult(new_state, accepted, iterations, 0, plan, rejected, next_proposal)
     elapsed = 0.0
     accepted = rejected = linear_iterations = 0
-    after_rejection = False
+    after_rejection = at_rest = fell_back = False
     current = state
-    path = SolvePath.EXPLICIT.value
     while elapsed < H:
         remaining = H - elapsed
         last = dt >= remaining * (1.0 - 1e-12)
         trial = remaining if last else dt
         try:
             with np.errstate(over="ignore", invalid="ignore"):
-                result = method.step(dynamics, current, trial, previous.order or None, solver=solver,
+                result = method.step(dynamics, current, trial, previous.order or None, solver=plan.linear,
                                      error_norm=error_norm)
             linear_iterations += result.stats.linear_iterations
             decision = controller.decide(trial, result, previous, after_rejection)
@@ -286,7 +326,7 @@ def advance_adaptive(dynamics, state, method, H: float, h_max: float, tolerance:
             linear_iterations += failure.linear_iterations
             decision = Decision(False, previous._replace(step=trial * STEP_SHRINK_MAX))
         if decision.accept:
-            current, path = result.state, result.stats.solver
+            current, at_rest, fell_back = result.state, result.stats.at_rest, result.stats.fell_back
             elapsed = H if last else elapsed + trial
             accepted += 1
             # a last step shortened to end at H says nothing about the step the
@@ -310,7 +350,8 @@ def advance_adaptive(dynamics, state, method, H: float, h_max: float, tolerance:
                               f"tolerance {tolerance:g} (the work `max_work` = {max_work:.3g} allows); loosen the "
                               "tolerance, shorten the communication step, or raise `max_work`",
                               linear_iterations=linear_iterations)
-    return AdvanceResult(current, accepted, linear_iterations, 0, path, rejected, previous)
+    return AdvanceResult(current, accepted, linear_iterations, 0, plan, rejected, previous, at_rest=at_rest,
+                         fell_back=fell_back)
 
 
 #: The first adaptive step, without a proposal, changes no component by more

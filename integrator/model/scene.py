@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import SceneError
+from ..errors import SceneError
 
 
 def _is_real(value) -> bool:

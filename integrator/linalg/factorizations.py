@@ -1,7 +1,8 @@
 """Factorizations of the implicit systems' matrices: the mechanics, without the choice.
 
-Which factorization a matrix gets is decided in one place,
-:func:`integrator.planner.plan`; this module only carries it out. Every
+Which factorization a matrix gets is decided elsewhere (:mod:`integrator.linalg.policies`
+for a given structure, :func:`integrator.stepping.plan.plan` for a step); this module
+only carries it out. Every
 factorization is made once and then solves any number of right-hand sides:
 a Rosenbrock step solves all its stages with one matrix, an extrapolation row
 all its substeps, and a linear scene's constant matrix is factorized once per
@@ -54,7 +55,9 @@ class LinearSolveResult(NamedTuple):
         True relative residual ``|b - A x|_2 / |b|_2`` when it was computed,
         0 otherwise (later solves with checked factors).
     method : str
-        Which path ran (a :class:`~integrator.planner.SolvePath` value).
+        Which solve ran (a :class:`~integrator.linalg.policies.LinearSolve` value).
+    fell_back : bool
+        CG did not converge and SuperLU finished the solve (``x`` is SuperLU's).
     """
 
     x: np.ndarray
@@ -62,10 +65,12 @@ class LinearSolveResult(NamedTuple):
     iterations: int
     residual: float
     method: str
+    fell_back: bool = False
 
     def describe(self) -> str:
+        solver = f"{self.method} then sparse_lu" if self.fell_back else self.method
         return (
-            f"{self.method} solve {'converged' if self.converged else 'did not converge'}: "
+            f"{solver} solve {'converged' if self.converged else 'did not converge'}: "
             f"{self.iterations} iterations, relative residual {self.residual:.3e}"
         )
 
@@ -222,7 +227,7 @@ class ConjugateGradientSolve:
     symmetric damping (and always with the definite spring Jacobian). On
     other matrices CG may fail; the failure is reported through the flag and
     the true residual, or, with ``fallback``, the solve is finished by SuperLU
-    and the result says so (``<method>_then_sparse_lu``).
+    and the result says so (``fell_back``).
     """
 
     def __init__(self, matrix, *, rtol: float, maxiter: int, multigrid: bool, fallback: bool, warm_start=None):
@@ -246,8 +251,8 @@ class ConjugateGradientSolve:
         if self._lu is None:
             self._lu = SparseLU(self.matrix)
         direct = self._lu.solve(b)
-        return LinearSolveResult(direct.x, direct.converged, result.iterations, direct.residual,
-                                 f"{self.method}_then_sparse_lu")
+        return LinearSolveResult(direct.x, direct.converged, result.iterations, direct.residual, self.method,
+                                 fell_back=True)
 
     def _cg(self, b: np.ndarray) -> LinearSolveResult:
         if not self.definite_diagonal:

@@ -1,0 +1,358 @@
+"""One place decides how an interval is advanced: :func:`plan` returns a frozen :class:`Plan` and changes nothing.
+
+A plan says how the interval advances (:class:`IntervalPath`: in closed form,
+by a matrix power, or substep by substep), which linear solve each substep
+runs (a :class:`~integrator.linalg.LinearSetup`, chosen by the system's
+structure under the caller's policy), whether the substeps run in one
+compiled call (:class:`Kernel`), which spring Jacobian and which assembly
+the force evaluation uses, and the key under which a matrix power is cached
+or remembered. :func:`integrator.stepping.execute.execute` carries it out.
+
+What must persist between plans is the caller's, passed in as plain data:
+the intervals seen before (``history``, which decides when a mid-size linear
+scene's matrix power pays) is read here and updated by the executor after a
+successful interval. :func:`solver_path` renders a plan and what its
+execution met (at rest, fell back) as the strings hosts see
+(:class:`SolvePath`).
+
+The thresholds sit here; the measurements behind them are in
+docs/benchmarks.md ("Solve-path thresholds"), the matrix power's in
+``benchmarks/lti_power.py``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import importlib.util
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..linalg.policies import LinearSetup, LinearSolve, cg_settings, policy_of
+from ..methods.core import linear_setup, system_setup
+
+
+class IntervalPath(str, enum.Enum):
+    """How an interval is advanced."""
+
+    #: decoupled linear dynamics: all substeps as one affine map per dof (Python floats)
+    CLOSED_FORM = "closed_form"
+    #: a small coupled linear scene: the method's affine one-step map raised to the n-th power
+    LTI_POWER = "lti_power"
+    #: substep by substep (fixed or adaptive), on the numpy path or in one compiled call
+    STEPPING = "stepping"
+
+
+class Kernel(str, enum.Enum):
+    """The compiled interval (:mod:`integrator.kernels`) and the matrix storage inside it."""
+
+    DENSE = "compiled_dense"
+    BANDED = "compiled_banded"
+    #: banded with dim x dim particle blocks on three diagonals (chains): block LU inside
+    BLOCK_TRIDIAGONAL = "compiled_block_tridiagonal"
+    #: wide sparse systems (cloth): Jacobi-preconditioned CG inside, on the CSR matrix the kernel assembles
+    CG = "compiled_cg"
+    EXPLICIT = "compiled_explicit"
+
+
+class SolvePath(str, enum.Enum):
+    """What ``solver_path`` reports: how an interval was advanced or how its linear systems were solved."""
+
+    CLOSED_FORM = "closed_form"
+    LTI_POWER = "lti_power"
+    #: no linear solve (explicit methods)
+    EXPLICIT = "explicit"
+    #: the right-hand side was exactly zero (at rest in equilibrium): nothing solved
+    AT_REST = "at_rest"
+    DENSE = "dense"
+    BANDED = "banded"
+    SPARSE_LU = "sparse_lu"
+    #: a linear scene's constant matrix, factorized once per step size and reused
+    FACTORIZED_ONCE = "factorized_once"
+    CG = "cg"
+    CG_AMG = "cg_amg"
+    CG_THEN_SPARSE_LU = "cg_then_sparse_lu"
+    CG_AMG_THEN_SPARSE_LU = "cg_amg_then_sparse_lu"
+    COMPILED_DENSE = "compiled_dense"
+    COMPILED_BANDED = "compiled_banded"
+    COMPILED_BLOCK_TRIDIAGONAL = "compiled_block_tridiagonal"
+    COMPILED_CG = "compiled_cg"
+    COMPILED_EXPLICIT = "compiled_explicit"
+
+    def __str__(self) -> str:
+        return self.value
+
+    __format__ = str.__format__
+
+
+# -- thresholds (measured: docs/benchmarks.md, "Solve-path thresholds") ----------------
+
+#: Decoupled scenes with at most this many dofs take the closed form (a Python
+#: loop per dof: cheaper than numpy below this size).
+CLOSED_FORM_MAX_DOFS = 8
+#: Coupled linear scenes up to this many dofs advance by a dense matrix power;
+#: the augmented matrix has 2 ndof + 1 + dim rows, squared log2(n) times.
+LTI_MAX_DOFS = 64
+#: Up to this many dofs they do so when a communication step has at least
+#: LTI_MIN_SUBSTEPS substeps, from the second interval with the same (step,
+#: substeps): building the power (2 ndof + 1 + dim probing steps and about
+#: 2 log2(n) dense products) then costs a few communication steps of
+#: stepping, and every later one a single matrix-vector product instead of n
+#: factorized solves (benchmarks/lti_power.py).
+LTI_LARGE_MAX_DOFS = 384
+LTI_MIN_SUBSTEPS = 32
+#: Where the substeps would run compiled, a substep costs microseconds instead
+#: of about half a millisecond, and the power pays back only with many
+#: substeps, at any size (the matrix-vector product of a 63-dof scene is
+#: slower than its compiled substep).
+LTI_MIN_SUBSTEPS_COMPILED = 512
+#: From this CG tolerance on, the kernels' Jacobi-CG is used also where the auto
+#: policy would take multigrid: loose tolerances need few iterations and pyamg's
+#: set-up dominates; at tight ones multigrid wins (benchmarks/cloth_scaling.py).
+JACOBI_BEATS_AMG_RTOL = 1e-6
+#: Scenes with at least this many springs assemble them with the compiled
+#: kernel (integrator.compiled); below, numpy is fast enough and nothing compiles.
+COMPILED_ASSEMBLY_MIN_SPRINGS = 5000
+
+
+@dataclass(frozen=True)
+class Plan:
+    """How one interval is advanced: a value that can be printed and compared, made by :func:`plan`.
+
+    Attributes
+    ----------
+    interval : IntervalPath
+    step : float
+        Fixed steps: the substep, s; adaptive: the largest step.
+    substeps : int
+        Fixed steps: how many; adaptive: 0.
+    tolerance : float
+        0: fixed steps; above: adaptive steps to this tolerance.
+    linear : LinearSetup or None
+        The linear solve of every substep (also of the steps that measure a
+        matrix power) on the numpy path; None for explicit methods and the closed form.
+    kernel : Kernel or None
+        The substeps in one compiled call; None: on the numpy path.
+    definite_jacobian, compiled_assembly : bool
+        How the force Jacobians are evaluated (see
+        :meth:`~integrator.model.system.MassSpringSystem.evaluate`).
+    interval_key : tuple or None
+        Plain data naming a linear interval (method, policy, step, substeps, CG
+        settings): the matrix power's cache key, or, stepping a mid-size linear
+        scene, the key the caller's history remembers so that the next such
+        interval takes the power.
+    """
+
+    interval: IntervalPath
+    step: float
+    substeps: int
+    tolerance: float = 0.0
+    linear: LinearSetup | None = None
+    kernel: Kernel | None = None
+    definite_jacobian: bool = False
+    compiled_assembly: bool = False
+    interval_key: tuple | None = None
+
+    @property
+    def adaptive(self) -> bool:
+        return self.tolerance > 0
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the substeps run in one compiled call."""
+        return self.kernel is not None
+
+    @property
+    def remembers(self) -> tuple | None:
+        """The key a successful execution adds to the caller's history (a mid-size scene stepped), or None."""
+        return self.interval_key if self.interval is IntervalPath.STEPPING else None
+
+    @property
+    def path(self) -> SolvePath:
+        """The path as planned (what :func:`solver_path` reports when nothing special happens)."""
+        return SolvePath(solver_path(self))
+
+    def on_numpy(self) -> "Plan":
+        """The same plan without the compiled call: what runs when the kernels' CG gives up."""
+        return dataclasses.replace(self, kernel=None)
+
+
+def plan(dynamics, state, method, *, step: float, substeps: int, stepwise: bool = False, solver=None,
+         compiled: bool | None = None, tolerance: float = 0.0, history=()) -> Plan:
+    """How to advance ``dynamics`` from ``state`` with ``method``: ``substeps`` steps of ``step``, or adaptively.
+
+    In order: ``CLOSED_FORM`` when the dynamics are decoupled and linear (a
+    mass-spring system of at most :data:`CLOSED_FORM_MAX_DOFS` dofs) and the
+    method has a linear one-step map; ``LTI_POWER`` for small (or mid-size,
+    with many substeps, once ``history`` holds the interval) linear coupled
+    mass-spring scenes, and where the substeps would run compiled only with
+    at least :data:`LTI_MIN_SUBSTEPS_COMPILED` of them; otherwise stepping,
+    compiled (a :class:`Kernel`) for mass-spring scenes whose matrix the
+    kernels factorize (dense, banded, block tridiagonal, Jacobi-CG) with a
+    method that has a kernel, else on the numpy path. ``tolerance > 0`` steps
+    adaptively (``step`` the largest step): no closed form, no power.
+    ``stepwise=True`` skips the closed form and the matrix power (they equal
+    stepping up to round-off; the tests compare); ``compiled=False`` skips
+    the kernels and the compiled assembly (the numpy reference they are
+    tested against), ``None`` uses them when numba is installed. The springs
+    take the definite Jacobian where the solve is CG (CG needs a symmetric
+    positive definite matrix), unless the system was built with a choice.
+    ``history``: the interval keys seen before (:attr:`Plan.remembers`).
+    Reads only; changes nothing.
+    """
+    if takes_closed_form(dynamics, method, tolerance=tolerance, stepwise=stepwise):
+        return Plan(IntervalPath.CLOSED_FORM, step, substeps)
+    fixed_interval = not stepwise and not tolerance > 0
+    if dynamics.order == 1:
+        linear = None if method.explicit else linear_setup(dynamics, state, solver)
+        return Plan(IntervalPath.STEPPING, step, substeps, tolerance, linear)
+    system = dynamics.system
+    setup = system_setup(system, solver)
+    override = system.definite_jacobian_override
+    configuration = dict(
+        linear=None if method.explicit else setup,
+        definite_jacobian=setup.solve.iterative if override is None else bool(override),
+        compiled_assembly=(_compiled_allowed(compiled) and system.compiled_assembly_possible
+                           and system.n_springs >= COMPILED_ASSEMBLY_MIN_SPRINGS))
+    kernel = _kernel(system, method, setup, compiled)
+    if fixed_interval and method.linear_map_available and system.linear and system.ndof <= LTI_LARGE_MAX_DOFS:
+        key = interval_key(system, method, setup.policy, step, substeps)
+        pays, remember = _lti_power_pays(system, substeps, stepping_compiled=kernel is not None, seen=key in history)
+        if pays:
+            return Plan(IntervalPath.LTI_POWER, step, substeps, interval_key=key, **configuration)
+        return Plan(IntervalPath.STEPPING, step, substeps, kernel=kernel, interval_key=key if remember else None,
+                    **configuration)
+    return Plan(IntervalPath.STEPPING, step, substeps, tolerance, kernel=kernel, **configuration)
+
+
+def takes_closed_form(dynamics, method, *, tolerance: float = 0.0, stepwise: bool = False) -> bool:
+    """Whether :func:`plan` advances ``dynamics`` in closed form: fixed steps, not ``stepwise``, and
+    :func:`closed_form_applies` (the first decision of a plan, also asked alone by the particle's FMU,
+    whose closed form is prepared per communication step size)."""
+    return not stepwise and not tolerance > 0 and closed_form_applies(dynamics, method)
+
+
+def closed_form_applies(dynamics, method) -> bool:
+    """Whether ``method`` advances ``dynamics`` in closed form: decoupled linear dynamics, a linear one-step map.
+
+    Dynamics stated in decoupled form (no ``system``, such as
+    :class:`~integrator.model.particle.ParticleOnLineSecondOrder`) say so
+    through ``decoupled_modes()``; a mass-spring system when it is small
+    (:data:`CLOSED_FORM_MAX_DOFS`) and its dofs are decoupled.
+    """
+    if not method.linear_map_available:
+        return False
+    system = getattr(dynamics, "system", None)
+    if system is not None:  # (without building its modes' inputs)
+        return system.ndof <= CLOSED_FORM_MAX_DOFS and system.decoupled is not None
+    modes = getattr(dynamics, "decoupled_modes", None)  # (optional in the dynamics protocol)
+    return modes is not None and modes() is not None
+
+
+def compiled_available() -> bool:
+    """Whether numba is installed (it is a dependency; a stripped environment falls back to numpy)."""
+    global _COMPILED_AVAILABLE
+    if _COMPILED_AVAILABLE is None:
+        _COMPILED_AVAILABLE = importlib.util.find_spec("numba") is not None
+    return _COMPILED_AVAILABLE
+
+
+_COMPILED_AVAILABLE: bool | None = None
+
+
+def _compiled_allowed(compiled: bool | None) -> bool:
+    return compiled is True or (compiled is None and compiled_available())
+
+
+def _kernel(system, method, setup: LinearSetup, compiled: bool | None) -> Kernel | None:
+    """The compiled interval for ``method`` on ``system``, or None (see :func:`plan`).
+
+    Methods that declare a kernel, and matrices the kernels factorize
+    themselves (dense, banded): wide-band scenes keep SuperLU and CG with
+    pyamg's multigrid on the numpy path. A CG policy keeps the numpy path too.
+    """
+    if not (_compiled_allowed(compiled) and method.compiled) or setup.policy.kind == "cg":
+        return None
+    if method.explicit:
+        return Kernel.EXPLICIT
+    solve = setup.solve
+    if solve is LinearSolve.CG or (solve is LinearSolve.CG_AMG and setup.policy.rtol >= JACOBI_BEATS_AMG_RTOL):
+        return Kernel.CG
+    if solve is LinearSolve.DENSE:
+        return Kernel.DENSE
+    if solve is LinearSolve.BANDED:
+        return Kernel.BLOCK_TRIDIAGONAL if system.derived(KernelStructure).block_tridiagonal else Kernel.BANDED
+    return None  # sparse LU, multigrid-preconditioned CG: from Python
+
+
+class KernelStructure:
+    """What the kernel choice needs of a system's structure (the system's :meth:`derived` data).
+
+    ``block_tridiagonal``: the free-dof matrix couples each particle only
+    with its neighbours in the free numbering, so its ``dim x dim`` particle
+    blocks lie on three diagonals (a chain) and the kernels' block LU (2x
+    faster than the pointwise band LU on ``chain:200``) applies.
+    """
+
+    def __init__(self, system):
+        pattern, dim = system.pattern, system.scene.dim
+        rows = np.repeat(np.arange(pattern.n_free), np.diff(pattern.free_indptr))
+        self.block_tridiagonal = bool(pattern.n_free > 0 and np.all(
+            np.abs(rows // dim - pattern.free_indices // dim) <= 1))
+
+
+def _lti_power_pays(system, substeps: int, *, stepping_compiled: bool, seen: bool) -> tuple[bool, bool]:
+    """Whether a linear scene's interval takes the matrix power, and whether the caller is to remember it."""
+    if stepping_compiled and substeps < LTI_MIN_SUBSTEPS_COMPILED:
+        return False, False
+    if system.ndof <= LTI_MAX_DOFS:
+        return True, False
+    if substeps < LTI_MIN_SUBSTEPS:
+        return False, False
+    # mid-size: from the second interval with this key, so that a host that
+    # varies its step never pays for a power it uses once
+    return seen, not seen
+
+
+def interval_key(system, method, policy, step: float, substeps: int) -> tuple:
+    """What decides the powered one-step map of ``system``, as plain data (see :attr:`Plan.interval_key`).
+
+    The method's identity, the policy's kind, the step and the substeps, and
+    for a policy that may solve by CG the settings its CG solves get
+    (tolerance, iteration cap, preconditioner, fallback): the map is measured
+    by stepping, so a CG policy of another tolerance measures another map and
+    must not be handed this one. The warm start is left out: it is the
+    policy's state, not a setting.
+    """
+    policy = policy_of(policy)
+    return (method.identity, policy.kind, step, substeps, cg_settings(policy, system.pattern.n_free))
+
+
+#: What a step's linear solve reports when CG did not converge and SuperLU finished it.
+_FELL_BACK = {LinearSolve.CG: SolvePath.CG_THEN_SPARSE_LU, LinearSolve.CG_AMG: SolvePath.CG_AMG_THEN_SPARSE_LU}
+
+
+def solver_path(plan: Plan, *, at_rest: bool = False, fell_back: bool = False,
+                name_definite_jacobian: bool = False) -> str:
+    """The ``solver_path`` string of an interval executed by ``plan`` whose last solve met ``at_rest``/``fell_back``.
+
+    ``name_definite_jacobian``: append ``_definite_jacobian`` where the
+    springs took the definite Jacobian (the MassSpring FMU's form).
+    """
+    if plan.interval is not IntervalPath.STEPPING:
+        path = SolvePath(plan.interval.value)
+    elif plan.kernel is not None:
+        path = SolvePath.AT_REST if at_rest and plan.kernel is not Kernel.EXPLICIT else SolvePath(plan.kernel.value)
+    elif plan.linear is None:
+        path = SolvePath.EXPLICIT
+    elif at_rest:
+        path = SolvePath.AT_REST
+    elif plan.linear.factorized_once:
+        path = SolvePath.FACTORIZED_ONCE
+    elif fell_back:
+        path = _FELL_BACK[plan.linear.solve]
+    else:
+        path = SolvePath(plan.linear.solve.value)
+    suffix = "_definite_jacobian" if name_definite_jacobian and plan.definite_jacobian else ""
+    return path.value + suffix

@@ -1,0 +1,108 @@
+"""The plan: a value that changes nothing, the executor that carries it out, and the decisions it owns."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import integrator as lib
+from integrator.model.builders import chain, cloth
+from integrator.stepping.plan import IntervalPath, Kernel
+
+
+def linear_chain(n):
+    """Zero rest lengths, no damping: constant Jacobians (a linear scene)."""
+    setup = chain(n, stiffness=300.0, total_mass=0.2 * n, rest_length=0.0, linear_damping=0.1)
+    system = lib.MassSpringSystem(setup.scene)
+    return system, system.initial_state(setup.positions, np.full((n, 3), 0.05))
+
+
+def test_asking_for_a_plan_twice_changes_nothing():
+    # a mid-size linear scene's matrix power starts at the second interval stepped: a plan
+    # that is only looked at must not count as one
+    system, state = linear_chain(40)
+    dynamics, method = system.bind((0.4, -0.2, 1.0)), lib.LinearizedImplicitEuler()
+    first = lib.plan(dynamics, state, method, step=1e-4, substeps=1000)
+    second = lib.plan(dynamics, state, method, step=1e-4, substeps=1000)
+    assert first == second and first.interval is IntervalPath.STEPPING
+    assert system.interval_history == set()
+
+
+def test_an_executed_interval_is_remembered_by_the_callers_history_only():
+    system, state = linear_chain(40)
+    dynamics, method = system.bind((0.4, -0.2, 1.0)), lib.LinearizedImplicitEuler()
+    mine: set = set()
+    first = lib.advance(dynamics, state, method, 0.1, 1e-4, history=mine)
+    second = lib.advance(dynamics, state, method, 0.1, 1e-4, history=mine)
+    assert (first.path, second.path) == ("compiled_block_tridiagonal", "lti_power")
+    assert len(mine) == 1 and system.interval_history == set()
+
+
+def test_the_remembered_keys_are_plain_data_that_survive_json():
+    system, state = linear_chain(40)
+    history: set = set()
+    lib.advance(system.bind((0.0, 0.0, 1.0)), state, lib.ExtrapolatedEuler(3), 0.1, 1e-4, history=history)
+    (key,) = history
+    restored = json.loads(json.dumps(sorted(history)))[0]
+    identity, kind, step, substeps, settings = restored
+    assert (tuple(identity), kind, step, substeps, tuple(map(tuple, settings))) == key
+    assert tuple(identity) == ("extrapolated_euler", 3)  # not the default order: the key keeps it
+
+
+def test_a_method_in_its_default_configuration_is_named_by_its_name_alone():
+    assert lib.ExtrapolatedEuler().identity == "extrapolated_euler"
+    assert lib.ExtrapolatedEuler(3).identity != lib.ExtrapolatedEuler(2).identity
+
+
+def test_a_compiled_failure_reruns_the_plan_on_numpy_with_the_callers_max_work():
+    # compressed springs with the exact Jacobian: an indefinite matrix, on which the kernels'
+    # CG breaks down; the numpy path's CG falls back to SuperLU and costs 250x a compiled
+    # substep, which the caller's max_work does not allow (the default would)
+    setup = cloth(20)
+    system = lib.MassSpringSystem(setup.scene, definite_jacobian=False)
+    state = system.initial_state(setup.positions * 0.5)
+    dynamics, method = system.bind((0.0, 0.0, 0.0)), lib.LinearizedImplicitEuler()
+    assert lib.plan(dynamics, state, method, step=0.05, substeps=2).kernel is Kernel.CG
+    fallen = lib.advance(dynamics, state, method, 0.1, 0.05)
+    assert fallen.compiled_failed and fallen.path == "cg_then_sparse_lu"
+    with pytest.raises(lib.StepFailure, match=r"`max_work` = 1e\+03"):
+        lib.advance(dynamics, state, method, 0.1, 0.05, max_work=1000.0)
+
+
+def test_a_cg_policy_takes_the_definite_jacobian_on_a_small_scene():
+    setup = chain(10)
+    system = lib.MassSpringSystem(setup.scene)
+    state = system.initial_state(setup.positions)
+    method = lib.LinearizedImplicitEuler()
+    on_cg = lib.plan(system.bind(), state, method, step=1e-3, substeps=1, solver=lib.ConjugateGradient())
+    direct = lib.plan(system.bind(), state, method, step=1e-3, substeps=1)
+    assert on_cg.definite_jacobian and not direct.definite_jacobian
+
+
+def test_the_numpy_path_keeps_the_compiled_assembly_off():
+    setup = cloth(51)  # 7 500 springs: compiled assembly where compiled code is allowed
+    system = lib.MassSpringSystem(setup.scene)
+    state = system.initial_state(setup.positions)
+    method = lib.LinearizedImplicitEuler()
+    assert lib.plan(system.bind(), state, method, step=1e-3, substeps=1).compiled_assembly
+    assert not lib.plan(system.bind(), state, method, step=1e-3, substeps=1, compiled=False).compiled_assembly
+
+
+def test_a_system_built_with_a_jacobian_choice_keeps_it_under_any_policy():
+    setup = chain(10)
+    system = lib.MassSpringSystem(setup.scene, definite_jacobian=True)
+    state = system.initial_state(setup.positions)
+    assert lib.plan(system.bind(), state, lib.LinearizedImplicitEuler(), step=1e-3, substeps=1).definite_jacobian
+
+
+@pytest.mark.parametrize("tolerance", [0.0, 1e-6])
+def test_the_result_carries_the_plan_it_executed(tolerance):
+    setup = chain(10)
+    system = lib.MassSpringSystem(setup.scene)
+    state = system.initial_state(setup.positions)
+    dynamics, method = system.bind((0.0, 1.0, 0.0)), lib.Rodas4()
+    result = lib.advance(dynamics, state, method, 0.01, 1e-3, tolerance=tolerance)
+    step, substeps = (1e-3, 0) if tolerance else (1e-3, 10)
+    assert result.plan == lib.plan(dynamics, state, method, step=step, substeps=substeps, tolerance=tolerance)
