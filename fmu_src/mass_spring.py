@@ -11,7 +11,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 from integrator import AutoSolver, MassSpringSystem, SolvePath, StepProposal, advance, make_method
-from integrator.stepping.plan import solver_path
 from integrator.model.builders import DEFAULT_MAX_MEMORY_BYTES, MAX_CHAIN, MAX_CLOTH, load_scene, max_strain, with_spring_stiffness
 
 from .declarations import (CONTINUOUS, DISCRETE, FIXED, LTI_HISTORY_FIELD, PROPOSAL_FIELD, TUNABLE, Input, Output,
@@ -21,6 +20,8 @@ from .fmu_state import InvalidState
 from .slave_support import SafeSlave, max_work_parameter, method_parameter, require_adaptive, tolerance_parameter
 
 HANDLE_OUTPUTS = ("x", "y", "z", "vx", "vy", "vz")
+#: ``solver_path`` names the definite spring Jacobian, which the plan takes where the scene is solved by CG.
+DEFINITE_JACOBIAN_SUFFIX = "_definite_jacobian"
 
 
 def _scene_dofs(instance) -> int:
@@ -86,7 +87,7 @@ class MassSpring(SafeSlave):
     solver_path = Output("String", DISCRETE,
                          "solve path of the last step (compiled_...: a whole interval in one compiled call): "
                          + ", ".join(path.value for path in SolvePath)
-                         + "; with _definite_jacobian appended where the springs take CG's definite Jacobian; "
+                         + f"; with {DEFINITE_JACOBIAN_SUFFIX} appended where the springs take CG's definite Jacobian; "
                          "none before the first step",
                          default="none")
     max_work = max_work_parameter()
@@ -174,8 +175,7 @@ class MassSpring(SafeSlave):
                          history=system.interval_history)
         self._state, self._proposal = result.state, result.proposal
         self.substeps, self.linear_iterations = result.substeps, result.linear_iterations
-        self.solver_path = solver_path(result.plan, at_rest=result.at_rest, fell_back=result.fell_back,
-                                       name_definite_jacobian=True)
+        self.solver_path = result.path + (DEFINITE_JACOBIAN_SUFFIX if result.plan.definite_jacobian else "")
         self._publish(system, result.state)
 
     def _publish(self, system, state):

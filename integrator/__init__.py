@@ -30,8 +30,8 @@ from .model.scene import PenaltyLines, Scene, Springs
 from .model.state import SecondOrderState
 from .model.system import MassSpringSystem
 from .methods.control import ErrorNorm, PIController, StepProposal
-from .stepping.execute import DEFAULT_MAX_WORK, AdvanceResult, advance, execute, simulate, substep_count
-from .stepping.plan import Plan, SolvePath, plan
+from .stepping.execute import DEFAULT_MAX_WORK, AdvanceResult, SolvePath, advance, execute, simulate, substep_count
+from .stepping.plan import Plan, plan
 from .methods import (
     ADAPTIVE_METHODS,
     BDF2,

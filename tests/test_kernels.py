@@ -162,7 +162,7 @@ def test_kernels_are_cached_in_a_per_user_folder_keyed_by_their_source():
 
 
 def test_chains_factorize_by_blocks_and_cloth_by_the_band(scenes):
-    paths = {name: lib.plan(system.bind(drag_for(system)), state, lib.Rodas4(), step=1e-3, substeps=1).path.value
+    paths = {name: lib.plan(system.bind(drag_for(system)), state, lib.Rodas4(), step=1e-3, substeps=1).kernel.value
              for name, (system, state) in scenes.items()}
     assert paths["chain:30 (block tridiagonal)"] == "compiled_block_tridiagonal"
     assert paths["cloth:5 (banded)"] == "compiled_banded"

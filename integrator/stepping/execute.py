@@ -21,6 +21,7 @@ each step is accepted by the method's controller.
 
 from __future__ import annotations
 
+import enum
 import math
 from typing import NamedTuple
 
@@ -29,10 +30,11 @@ import numpy as np
 from ..errors import StepFailure
 from ..methods.base import free_acceleration
 from ..methods.control import Decision, ErrorNorm, StepProposal, STEP_SHRINK_MAX
+from ..linalg.policies import LinearSolve
 from ..methods.core import flat
 from .closed_form import advance_closed_form, advance_linear_coupled
 from .compiled import CompiledSolveFailure, advance_compiled, advance_compiled_adaptive
-from .plan import IntervalPath, Plan, plan, solver_path
+from .plan import IntervalPath, Kernel, Plan, plan
 
 #: How far above a whole number H / h may be and still count as it, in substeps
 #: (far above the division's round-off, ~1e-16 H / h, up to H / h ~ 1e9).
@@ -77,22 +79,76 @@ def substep_count(H: float, h: float) -> int:
     return max(1, math.ceil(ratio - slack))
 
 
+class SolvePath(str, enum.Enum):
+    """What ``solver_path`` reports: how an interval was advanced or how its linear systems were solved."""
+
+    CLOSED_FORM = "closed_form"
+    LTI_POWER = "lti_power"
+    #: no linear solve (explicit methods)
+    EXPLICIT = "explicit"
+    #: the right-hand side was exactly zero (at rest in equilibrium): nothing solved
+    AT_REST = "at_rest"
+    DENSE = "dense"
+    BANDED = "banded"
+    SPARSE_LU = "sparse_lu"
+    #: a linear scene's constant matrix, factorized once per step size and reused
+    FACTORIZED_ONCE = "factorized_once"
+    CG = "cg"
+    CG_AMG = "cg_amg"
+    CG_THEN_SPARSE_LU = "cg_then_sparse_lu"
+    CG_AMG_THEN_SPARSE_LU = "cg_amg_then_sparse_lu"
+    COMPILED_DENSE = "compiled_dense"
+    COMPILED_BANDED = "compiled_banded"
+    COMPILED_BLOCK_TRIDIAGONAL = "compiled_block_tridiagonal"
+    COMPILED_CG = "compiled_cg"
+    COMPILED_EXPLICIT = "compiled_explicit"
+
+    def __str__(self) -> str:
+        return self.value
+
+    __format__ = str.__format__
+
+
+#: What a step's linear solve reports when CG did not converge and SuperLU finished it.
+_FELL_BACK = {LinearSolve.CG: SolvePath.CG_THEN_SPARSE_LU, LinearSolve.CG_AMG: SolvePath.CG_AMG_THEN_SPARSE_LU}
+
+
+def solver_path(plan: Plan, *, at_rest: bool = False, fell_back: bool = False) -> SolvePath:
+    """What ``solver_path`` reports for an interval executed by ``plan`` whose last solve met ``at_rest``/``fell_back``."""
+    if plan.interval is not IntervalPath.STEPPING:
+        return SolvePath(plan.interval.value)
+    if plan.kernel is not None:
+        return SolvePath.AT_REST if at_rest and plan.kernel is not Kernel.EXPLICIT else SolvePath(plan.kernel.value)
+    if plan.linear is None:
+        return SolvePath.EXPLICIT
+    if at_rest:
+        return SolvePath.AT_REST
+    if plan.linear.factorized_once:
+        return SolvePath.FACTORIZED_ONCE
+    if fell_back:
+        return _FELL_BACK[plan.linear.solve]
+    return SolvePath(plan.linear.solve.value)
+
+
 class AdvanceResult(NamedTuple):
     """A state after an interval, with the work it took, the plan that ran and what it met.
 
-    ``rejected_steps``: adaptive steps tried and rejected, or fixed steps a
-    method redid in pieces. ``proposal``: what the adaptive controller
-    proposes for the next interval (its step, order and memory); pass it back
-    as ``proposal=`` to continue seamlessly. ``plan``: the plan executed (the
-    numpy path's when the kernels' CG gave up: ``compiled_failed``);
+    ``path``: what ``solver_path`` reports (a :class:`SolvePath` value, from
+    the plan and the outcome, :func:`solver_path`). ``plan``: the plan
+    executed (the numpy path's when the kernels' CG gave up:
+    ``compiled_failed``). ``rejected_steps``: adaptive steps tried and
+    rejected, or fixed steps a method redid in pieces. ``proposal``: what the
+    adaptive controller proposes for the next interval (its step, order and
+    memory); pass it back as ``proposal=`` to continue seamlessly.
     ``at_rest``, ``fell_back``: what the last linear solve met (nothing to
-    solve; CG not converging, SuperLU finishing). :attr:`path` renders them.
+    solve; CG not converging, SuperLU finishing).
     """
 
     state: object
     substeps: int
     linear_iterations: int
     newton_iterations: int
+    path: str
     plan: Plan
     rejected_steps: int = 0
     proposal: StepProposal = StepProposal()
@@ -100,10 +156,13 @@ class AdvanceResult(NamedTuple):
     fell_back: bool = False
     compiled_failed: bool = False
 
-    @property
-    def path(self) -> str:
-        """The :class:`~integrator.stepping.plan.SolvePath` value of the interval (``solver_path``)."""
-        return solver_path(self.plan, at_rest=self.at_rest, fell_back=self.fell_back)
+
+def _result(plan: Plan, state, substeps: int, linear_iterations: int = 0, newton_iterations: int = 0, *,
+            rejected: int = 0, proposal: StepProposal = StepProposal(), at_rest: bool = False,
+            fell_back: bool = False) -> AdvanceResult:
+    path = solver_path(plan, at_rest=at_rest, fell_back=fell_back).value
+    return AdvanceResult(state, substeps, linear_iterations, newton_iterations, path, plan, rejected, proposal,
+                         at_rest, fell_back)
 
 
 def unknowns(state) -> int:
@@ -225,7 +284,7 @@ def _execute(plan: Plan, dynamics, state, method, H, proposal, max_work) -> Adva
             jumped = advance_linear_coupled(dynamics, state, method, plan)
         if jumped is False:
             raise StepFailure(f"{method.name} produced a non-finite state within {n} substeps of {dt:g} s")
-        return AdvanceResult(jumped, n, 0, 0, plan)
+        return _result(plan, jumped, n)
     if plan.adaptive:
         return _adaptive(plan, dynamics, state, method, H, proposal, max_work)
     return _fixed(plan, dynamics, state, method, H, max_work)
@@ -239,12 +298,12 @@ def _fixed(plan: Plan, dynamics, state, method, H, max_work) -> AdvanceResult:
     if work > max_work:
         raise StepFailure(
             f"the interval {H:g} s needs {n} substeps of {dt:g} s, each of {unknowns(state)} unknowns on the "
-            f"{plan.path.value} path, work {work:.3g}, more than `max_work` = {max_work:.3g} (about 2-3 us per unit); "
+            f"{solver_path(plan).value} path, work {work:.3g}, more than `max_work` = {max_work:.3g} (about 2-3 us per unit); "
             "raise `h`, shorten the communication step, or raise `max_work`"
         )
     if plan.compiled:
         new_state, rejected, at_rest, iterations = advance_compiled(plan, dynamics, state, method)
-        return AdvanceResult(new_state, n, iterations, 0, plan, rejected, at_rest=at_rest)
+        return _result(plan, new_state, n, iterations, rejected=rejected, at_rest=at_rest)
     linear_iterations = newton_iterations = rejected = 0
     at_rest = fell_back = False
     current, memory = state, None  # memory: a multistep method's history within this interval
@@ -271,8 +330,8 @@ def _fixed(plan: Plan, dynamics, state, method, H, max_work) -> AdvanceResult:
                 linear_iterations=linear_iterations,
                 newton_iterations=newton_iterations,
             )
-    return AdvanceResult(current, n, linear_iterations, newton_iterations, plan, rejected, at_rest=at_rest,
-                         fell_back=fell_back)
+    return _result(plan, current, n, linear_iterations, newton_iterations, rejected=rejected, at_rest=at_rest,
+                   fell_back=fell_back)
 
 
 def _adaptive(plan: Plan, dynamics, state, method, H, proposal, max_work) -> AdvanceResult:
@@ -307,7 +366,7 @@ def _adaptive(plan: Plan, dynamics, state, method, H, proposal, max_work) -> Adv
         new_state, accepted, rejected, next_proposal, iterations = advance_compiled_adaptive(
             plan, dynamics, state, method, H, dt, previous, min_step_fraction=MIN_STEP_FRACTION,
             max_trials=max_trials)
-        return AdvanceResult(new_state, accepted, iterations, 0, plan, rejected, next_proposal)
+        return _result(plan, new_state, accepted, iterations, rejected=rejected, proposal=next_proposal)
     elapsed = 0.0
     accepted = rejected = linear_iterations = 0
     after_rejection = at_rest = fell_back = False
@@ -350,8 +409,8 @@ def _adaptive(plan: Plan, dynamics, state, method, H, proposal, max_work) -> Adv
                               f"tolerance {tolerance:g} (the work `max_work` = {max_work:.3g} allows); loosen the "
                               "tolerance, shorten the communication step, or raise `max_work`",
                               linear_iterations=linear_iterations)
-    return AdvanceResult(current, accepted, linear_iterations, 0, plan, rejected, previous, at_rest=at_rest,
-                         fell_back=fell_back)
+    return _result(plan, current, accepted, linear_iterations, rejected=rejected, proposal=previous, at_rest=at_rest,
+                   fell_back=fell_back)
 
 
 #: The first adaptive step, without a proposal, changes no component by more

@@ -6,14 +6,13 @@ runs (a :class:`~integrator.linalg.LinearSetup`, chosen by the system's
 structure under the caller's policy), whether the substeps run in one
 compiled call (:class:`Kernel`), which spring Jacobian and which assembly
 the force evaluation uses, and the key under which a matrix power is cached
-or remembered. :func:`integrator.stepping.execute.execute` carries it out.
+or remembered. :func:`integrator.stepping.execute.execute` carries it out
+and reports what happened.
 
 What must persist between plans is the caller's, passed in as plain data:
 the intervals seen before (``history``, which decides when a mid-size linear
 scene's matrix power pays) is read here and updated by the executor after a
-successful interval. :func:`solver_path` renders a plan and what its
-execution met (at rest, fell back) as the strings hosts see
-(:class:`SolvePath`).
+successful interval.
 
 The thresholds sit here; the measurements behind them are in
 docs/benchmarks.md ("Solve-path thresholds"), the matrix power's in
@@ -54,36 +53,6 @@ class Kernel(str, enum.Enum):
     #: wide sparse systems (cloth): Jacobi-preconditioned CG inside, on the CSR matrix the kernel assembles
     CG = "compiled_cg"
     EXPLICIT = "compiled_explicit"
-
-
-class SolvePath(str, enum.Enum):
-    """What ``solver_path`` reports: how an interval was advanced or how its linear systems were solved."""
-
-    CLOSED_FORM = "closed_form"
-    LTI_POWER = "lti_power"
-    #: no linear solve (explicit methods)
-    EXPLICIT = "explicit"
-    #: the right-hand side was exactly zero (at rest in equilibrium): nothing solved
-    AT_REST = "at_rest"
-    DENSE = "dense"
-    BANDED = "banded"
-    SPARSE_LU = "sparse_lu"
-    #: a linear scene's constant matrix, factorized once per step size and reused
-    FACTORIZED_ONCE = "factorized_once"
-    CG = "cg"
-    CG_AMG = "cg_amg"
-    CG_THEN_SPARSE_LU = "cg_then_sparse_lu"
-    CG_AMG_THEN_SPARSE_LU = "cg_amg_then_sparse_lu"
-    COMPILED_DENSE = "compiled_dense"
-    COMPILED_BANDED = "compiled_banded"
-    COMPILED_BLOCK_TRIDIAGONAL = "compiled_block_tridiagonal"
-    COMPILED_CG = "compiled_cg"
-    COMPILED_EXPLICIT = "compiled_explicit"
-
-    def __str__(self) -> str:
-        return self.value
-
-    __format__ = str.__format__
 
 
 # -- thresholds (measured: docs/benchmarks.md, "Solve-path thresholds") ----------------
@@ -167,11 +136,6 @@ class Plan:
     def remembers(self) -> tuple | None:
         """The key a successful execution adds to the caller's history (a mid-size scene stepped), or None."""
         return self.interval_key if self.interval is IntervalPath.STEPPING else None
-
-    @property
-    def path(self) -> SolvePath:
-        """The path as planned (what :func:`solver_path` reports when nothing special happens)."""
-        return SolvePath(solver_path(self))
 
     def on_numpy(self) -> "Plan":
         """The same plan without the compiled call: what runs when the kernels' CG gives up."""
@@ -327,32 +291,3 @@ def interval_key(system, method, policy, step: float, substeps: int) -> tuple:
     """
     policy = policy_of(policy)
     return (method.identity, policy.kind, step, substeps, cg_settings(policy, system.pattern.n_free))
-
-
-#: What a step's linear solve reports when CG did not converge and SuperLU finished it.
-_FELL_BACK = {LinearSolve.CG: SolvePath.CG_THEN_SPARSE_LU, LinearSolve.CG_AMG: SolvePath.CG_AMG_THEN_SPARSE_LU}
-
-
-def solver_path(plan: Plan, *, at_rest: bool = False, fell_back: bool = False,
-                name_definite_jacobian: bool = False) -> str:
-    """The ``solver_path`` string of an interval executed by ``plan`` whose last solve met ``at_rest``/``fell_back``.
-
-    ``name_definite_jacobian``: append ``_definite_jacobian`` where the
-    springs took the definite Jacobian (the MassSpring FMU's form).
-    """
-    if plan.interval is not IntervalPath.STEPPING:
-        path = SolvePath(plan.interval.value)
-    elif plan.kernel is not None:
-        path = SolvePath.AT_REST if at_rest and plan.kernel is not Kernel.EXPLICIT else SolvePath(plan.kernel.value)
-    elif plan.linear is None:
-        path = SolvePath.EXPLICIT
-    elif at_rest:
-        path = SolvePath.AT_REST
-    elif plan.linear.factorized_once:
-        path = SolvePath.FACTORIZED_ONCE
-    elif fell_back:
-        path = _FELL_BACK[plan.linear.solve]
-    else:
-        path = SolvePath(plan.linear.solve.value)
-    suffix = "_definite_jacobian" if name_definite_jacobian and plan.definite_jacobian else ""
-    return path.value + suffix
