@@ -43,11 +43,6 @@ class LinearSolve(str, enum.Enum):
     #: conjugate gradients preconditioned by pyamg's smoothed aggregation
     CG_AMG = "cg_amg"
 
-    def __str__(self) -> str:
-        return self.value
-
-    __format__ = str.__format__
-
     @property
     def iterative(self) -> bool:
         return self in (LinearSolve.CG, LinearSolve.CG_AMG)

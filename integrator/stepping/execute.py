@@ -79,29 +79,26 @@ def substep_count(H: float, h: float) -> int:
     return max(1, math.ceil(ratio - slack))
 
 
-class SolvePath(str, enum.Enum):
-    """What ``solver_path`` reports: how an interval was advanced or how its linear systems were solved."""
+#: What a linear solve that did not converge by CG and was finished by SuperLU reports.
+FELL_BACK_SUFFIX = "_then_sparse_lu"
 
-    CLOSED_FORM = "closed_form"
-    LTI_POWER = "lti_power"
-    #: no linear solve (explicit methods)
-    EXPLICIT = "explicit"
-    #: the right-hand side was exactly zero (at rest in equilibrium): nothing solved
-    AT_REST = "at_rest"
-    DENSE = "dense"
-    BANDED = "banded"
-    SPARSE_LU = "sparse_lu"
-    #: a linear scene's constant matrix, factorized once per step size and reused
-    FACTORIZED_ONCE = "factorized_once"
-    CG = "cg"
-    CG_AMG = "cg_amg"
-    CG_THEN_SPARSE_LU = "cg_then_sparse_lu"
-    CG_AMG_THEN_SPARSE_LU = "cg_amg_then_sparse_lu"
-    COMPILED_DENSE = "compiled_dense"
-    COMPILED_BANDED = "compiled_banded"
-    COMPILED_BLOCK_TRIDIAGONAL = "compiled_block_tridiagonal"
-    COMPILED_CG = "compiled_cg"
-    COMPILED_EXPLICIT = "compiled_explicit"
+
+def _reported_paths():
+    """Every value :func:`solver_path` can give, in the order the FMU's description lists them: derived from
+    the plan's vocabulary, so that a new interval path, linear solve or kernel is reported without a second list."""
+    direct = [solve.value for solve in LinearSolve if not solve.iterative]
+    iterative = [solve.value for solve in LinearSolve if solve.iterative]
+    values = ([path.value for path in IntervalPath if path is not IntervalPath.STEPPING]
+              + ["explicit",          # no linear solve (explicit methods)
+                 "at_rest"]           # the right-hand side was exactly zero (at rest in equilibrium): nothing solved
+              + direct + ["factorized_once"]  # a linear scene's constant matrix, factorized once per step size
+              + iterative + [value + FELL_BACK_SUFFIX for value in iterative]
+              + [kernel.value for kernel in Kernel])
+    return [(value.upper(), value) for value in values]
+
+
+class _Reported(str, enum.Enum):
+    """A reported name: prints as its value."""
 
     def __str__(self) -> str:
         return self.value
@@ -109,8 +106,10 @@ class SolvePath(str, enum.Enum):
     __format__ = str.__format__
 
 
-#: What a step's linear solve reports when CG did not converge and SuperLU finished it.
-_FELL_BACK = {LinearSolve.CG: SolvePath.CG_THEN_SPARSE_LU, LinearSolve.CG_AMG: SolvePath.CG_AMG_THEN_SPARSE_LU}
+#: What ``solver_path`` reports: how an interval was advanced or how its linear systems were solved.
+SolvePath = _Reported("SolvePath", _reported_paths(), module=__name__)
+
+
 
 
 def solver_path(plan: Plan, *, at_rest: bool = False, fell_back: bool = False) -> SolvePath:
@@ -126,7 +125,7 @@ def solver_path(plan: Plan, *, at_rest: bool = False, fell_back: bool = False) -
     if plan.linear.factorized_once:
         return SolvePath.FACTORIZED_ONCE
     if fell_back:
-        return _FELL_BACK[plan.linear.solve]
+        return SolvePath(plan.linear.solve.value + FELL_BACK_SUFFIX)
     return SolvePath(plan.linear.solve.value)
 
 
