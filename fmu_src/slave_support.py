@@ -288,19 +288,25 @@ class SafeSlave(Fmi2Slave):
                 SubElement(node, "Unknown", index=str(index), dependencies=" ".join(map(str, depends_on)))
         return root
 
-    # -- refusals ------------------------------------------------------
+    # -- refusals and warnings ------------------------------------------
+    def _report(self, message: str, status: Fmi2Status, level: int) -> None:
+        """Log ``message``, named by model and instance, to the host (FMI ``status``) and to LOGGER (``level``)."""
+        text = f"{self.modelName} instance '{self.instance_name}': {message}"
+        self.log(text, status)
+        LOGGER.log(level, text, stacklevel=2)  # the record names the caller (refuse, report_error, warn)
+
     def refuse(self, message: str) -> bool:
         """Report why a step is not taken (status fmi2Discard, as ``do_step`` returns); returns ``False``."""
-        text = f"{self.modelName} instance '{self.instance_name}': {message}"
-        self.log(text, Fmi2Status.discard)
-        LOGGER.error(text)
+        self._report(message, Fmi2Status.discard, logging.ERROR)
         return False
 
     def report_error(self, message: str) -> None:
         """Report a call that was refused although pythonfmu will return fmi2OK for it (status fmi2Error)."""
-        text = f"{self.modelName} instance '{self.instance_name}': {message}"
-        self.log(text, Fmi2Status.error)
-        LOGGER.error(text)
+        self._report(message, Fmi2Status.error, logging.ERROR)
+
+    def warn(self, message: str) -> None:
+        """Report a step taken that the host should know about (status fmi2Warning)."""
+        self._report(message, Fmi2Status.warning, logging.WARNING)
 
     # -- typed access (pythonfmu's raise, which is fmi2Fatal) ------------
     def _reference_problem(self, call: str, vrs, fmi_type: str) -> str | None:
@@ -382,11 +388,6 @@ class SafeSlave(Fmi2Slave):
 
     def get_string(self, vrs):
         return self._get_values("fmi2GetString", "String", vrs, str)
-
-    def warn(self, message: str) -> None:
-        text = f"{self.modelName} instance '{self.instance_name}': {message}"
-        self.log(text, Fmi2Status.warning)
-        LOGGER.warning(text)
 
     # -- FMU state (get/set and serialize; see fmu_state for the format) --
     def _get_fmu_state(self) -> dict:
