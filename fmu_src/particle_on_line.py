@@ -27,7 +27,7 @@ from .declarations import (CONTINUOUS, DISCRETE, FIXED, PROPOSAL_FIELD, TUNABLE,
                            StateField, integer_field, nullable, one_of, real, tuple_field)
 from .fmu_state import InvalidState, float_list
 from .slave_support import (ParameterError, SafeSlave, max_work_parameter, method_parameter, require_adaptive,
-                            tolerance_parameter)
+                            step_parameter, tolerance_parameter)
 
 
 def _write_particle_state(state: list) -> dict:
@@ -99,8 +99,7 @@ class ParticleOnLine(SafeSlave):
 
     k = Parameter("Real", TUNABLE, 1000.0, "penalty stiffness pulling the particle onto y = 0", unit="N/m",
                   check=real(minimum=0.0))
-    h = Parameter("Real", TUNABLE, 1e-3, "internal step size (0: one step per communication step)", unit="s",
-                  check=real(minimum=0.0))
+    h = step_parameter()
     method = method_parameter("; symplectic_euler needs order 2")
     tolerance = tolerance_parameter()
     order = Parameter("Integer", FIXED, 1, "1: first-order form X' = f (the slides'); 2: Newtonian m x'' = f - c v",

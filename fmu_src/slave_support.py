@@ -137,6 +137,11 @@ PLACEHOLDERS = {"Real": math.nan, "Integer": 0, "Boolean": False, "String": ""}
 
 
 #: The variables both physics models share, declared once here (each model calls these in its class body).
+def step_parameter() -> Parameter:
+    return Parameter("Real", TUNABLE, 1e-3, "internal step size (0: one step per communication step)", unit="s",
+                     check=real(minimum=0.0))
+
+
 def method_parameter(note: str = "") -> Parameter:
     """``note``: what the model adds about the methods (the particle: which need order 2)."""
     return Parameter("String", TUNABLE, DEFAULT_METHOD,
