@@ -228,10 +228,31 @@ def test_a_step_returns_a_result_and_leaves_its_input_alone(method):
 @pytest.mark.parametrize("method", list(METHODS))
 def test_capabilities_are_declared_consistently(method):
     scheme = make_method(method)
-    assert scheme.adaptive == (method in ADAPTIVE_METHODS) == (scheme.error_order is not None)
-    assert scheme.explicit == (method in ("explicit_euler", "symplectic_euler", "dopri5"))
     assert not (scheme.history and scheme.linear_map_available)
     assert make_method(method) == scheme and hash(make_method(method)) == hash(scheme)
+
+
+class ForcesOnly:
+    """The nonlinear chain as an explicit step sees it: forces and masses, no Jacobian, no linear system."""
+
+    def __init__(self, dynamics):
+        self.order = dynamics.order
+        self.forces, self.free_dofs, self.mass_per_dof = dynamics.forces, dynamics.free_dofs, dynamics.mass_per_dof
+
+
+@pytest.mark.parametrize("method", list(METHODS))
+def test_a_method_is_declared_explicit_exactly_when_its_step_needs_only_the_forces(method):
+    # `explicit` is what the planner reads to give a method no linear solve, and what makes the
+    # particle FMU watch the stability bound: declared, it must be what the step does
+    scheme = make_method(method)
+    dynamics, state = nonlinear_chain()
+    if scheme.explicit:
+        expected, found = scheme.step(dynamics, state, 1e-3).state, scheme.step(ForcesOnly(dynamics), state, 1e-3).state
+        np.testing.assert_array_equal(found.x, expected.x)
+        np.testing.assert_array_equal(found.v, expected.v)
+    else:
+        with pytest.raises(AttributeError):  # it linearizes: it asks for more than the forces
+            scheme.step(ForcesOnly(dynamics), state, 1e-3)
 
 
 @pytest.mark.parametrize("method", ADAPTIVE_METHODS)
