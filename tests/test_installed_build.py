@@ -16,6 +16,9 @@ import pytest
 from stiffspring.build import c_compiler
 
 ROOT = Path(__file__).resolve().parents[1]
+#: The environment of the installed package's commands: without PYTHONPATH, which (set to run the tests
+#: against a checkout) would put the checkout in front of the installed package.
+INSTALLED_ENV = {name: value for name, value in os.environ.items() if name != "PYTHONPATH"}
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +35,7 @@ def installed(tmp_path_factory) -> Path:
     shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(".git", ".venv", "dist", "out", "build", "*.egg-info",
                                                                 "__pycache__", ".pytest_cache"))
     installed = subprocess.run([str(python), "-m", "pip", "install", "--no-deps", str(source)],
-                               capture_output=True, text=True)
+                               capture_output=True, text=True, env=INSTALLED_ENV)
     assert installed.returncode == 0, installed.stderr[-3000:]
     packages = Path(subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"],
                                    check=True, capture_output=True, text=True).stdout.strip())
@@ -42,7 +45,7 @@ def installed(tmp_path_factory) -> Path:
 
 def run(python: Path, *args, cwd: Path, env=None):
     return subprocess.run([str(python), *args], cwd=cwd, capture_output=True, text=True, timeout=600,
-                          env={**os.environ, **(env or {})})
+                          env={**INSTALLED_ENV, **(env or {})})
 
 
 def test_the_installed_package_is_not_the_checkout(installed, tmp_path):
