@@ -1,5 +1,6 @@
-"""The slaves' declarations at work in-process: parameters forget the step plan, the internal
-state is the declared fields, and FMU states of the older format versions still load."""
+"""The slaves' declarations at work in-process: parameters forget the step plan, a state lacking a
+declared field is refused, and the FMU states written by the code of every readable format version
+still load and take the step that code took."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import pytest
 
 import integrator as lib
 from fmu_src.drag_controller import DragController
-from fmu_src.fmu_state import READABLE_VERSIONS, STATE_VERSION
+from fmu_src.fmu_state import READABLE_VERSIONS
 from fmu_src.mass_spring import MassSpring
 from fmu_src.particle_on_line import ParticleOnLine
 
@@ -30,13 +31,13 @@ def initialized(cls, **values):
     return slave
 
 
-def old_blob(model: str) -> bytes:
-    """A state written by the code of version 2 (commit 4bda63d^), kept in tests/data."""
-    return (DATA / f"{model}-state-v2.json").read_bytes().strip()
+def old_blob(model: str, version: int = 2) -> bytes:
+    """A state written by the code of format ``version``, kept in tests/data (see write_state_fixtures.py there)."""
+    return (DATA / f"{model}-state-v{version}.json").read_bytes().strip()
 
 
-def restored(model: str):
-    blob = old_blob(model)
+def restored(model: str, version: int = 2):
+    blob = old_blob(model, version)
     variables = json.loads(blob)["variables"]
     fixed = {name: variables[name] for name in ("scene", "order") if name in variables}
     slave = initialized(SLAVES[model], **fixed)
@@ -71,21 +72,43 @@ def test_the_next_step_uses_the_new_parameter():
     assert y == pytest.approx(expected, rel=1e-14)
 
 
+#: Each model's internal-state fields: the communication point and its declared INTERNAL_STATE.
+FIELDS = [(model, name) for model, cls in SLAVES.items() for name in ("time", *(f.name for f in cls.INTERNAL_STATE))]
+#: What an instance of each model is initialized with to take the others' states (a scene's positions belong to it).
+SCENES = {"MassSpring": {"scene": "chain:3"}}
+
+
+@pytest.mark.parametrize("model, field", FIELDS, ids=[f"{model}-{field}" for model, field in FIELDS])
+def test_a_state_lacking_one_of_its_fields_is_refused_and_changes_nothing(model, field):
+    source = initialized(SLAVES[model], **SCENES.get(model, {}))
+    assert source.do_step(0.0, 0.05)  # another time and another state than the target's
+    state = source._get_fmu_state()
+    del state["internal"][field]
+    target, twin = (initialized(SLAVES[model], **SCENES.get(model, {})) for _ in range(2))
+    assert target.do_step(0.0, 0.02) and twin.do_step(0.0, 0.02)
+    target._set_fmu_state(state)
+    assert target._restore_refused is not None and "the instance is unchanged" in target._restore_refused
+    assert target._get_fmu_state() == twin._get_fmu_state()
+
+
+@pytest.mark.parametrize("version", READABLE_VERSIONS)
 @pytest.mark.parametrize("model", SLAVES)
-def test_the_internal_state_holds_exactly_the_declared_fields(model):
-    slave = initialized(SLAVES[model])
-    internal = slave._get_fmu_state()["internal"]
-    assert list(internal) == ["refusal", "time", *[field.name for field in SLAVES[model].INTERNAL_STATE]]
-
-
-def test_the_format_reads_every_documented_version():
-    assert READABLE_VERSIONS == tuple(range(2, STATE_VERSION + 1))
-
-
-@pytest.mark.parametrize("model", SLAVES)
-def test_a_version_2_state_restores_its_variables(model):
-    slave, blob = restored(model)
+def test_a_state_written_by_every_readable_versions_code_restores_its_variables(model, version):
+    slave, blob = restored(model, version)
     assert {name: getattr(slave, name) for name in blob["variables"]} == blob["variables"]
+
+
+#: The states kept with the next step their writing code took from them (version 3 on).
+CONTINUED = sorted(path.name.removesuffix("-next.json") for path in DATA.glob("*-state-v*-next.json"))
+
+
+@pytest.mark.parametrize("name", CONTINUED)
+def test_a_restored_state_takes_the_step_the_code_that_wrote_it_took(name):
+    model, version = name.split("-state-v")
+    recorded = json.loads((DATA / f"{name}-next.json").read_text())
+    slave, _ = restored(model, int(version))
+    assert slave.do_step(recorded["time"], recorded["step"]), slave.log_queue[-1].msg
+    assert {variable: getattr(slave, variable) for variable in recorded["variables"]} == recorded["variables"]
 
 
 def test_a_version_2_particle_state_restores_the_state_and_the_step_hint():
