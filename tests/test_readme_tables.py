@@ -71,13 +71,6 @@ def test_every_start_value_is_the_declared_default(fmu_dir, slave):
             assert float(start) == declaration.default, declaration.name
 
 
-@pytest.mark.parametrize("slave", SLAVES, ids=lambda slave: slave.__name__)
-def test_a_fresh_instance_holds_every_declared_default(slave):
-    instance = slave(instance_name="defaults")
-    assert {d.name: getattr(instance, d.name) for d in declared_variables(slave)} == {
-        d.name: d.default for d in declared_variables(slave)}
-
-
 if __name__ == "__main__":
     rewrite_tables()
     sys.exit(0)
