@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import importlib.util
 import json
 import math
 import os
+import select
 import signal
 import sqlite3
 import subprocess
@@ -303,24 +305,11 @@ def stored_count(db) -> int:
         return 0
 
 
-def wait_for(condition, polls=2400):
-    """Poll ``condition`` every 50 ms, at most ``polls`` times (2 minutes)."""
-    for _ in range(polls):
-        if condition():
-            return True
-        time.sleep(0.05)
-    return False
-
-
-def worker_processes(pid: int) -> list[int]:
-    """The study's worker processes among the children of ``pid`` (not multiprocessing's resource tracker)."""
-    found = []
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        for child in (task / "children").read_text().split():
-            command = Path(f"/proc/{child}/cmdline").read_bytes().replace(b"\0", b" ")
-            if b"spawn_main" in command:
-                found.append(int(child))
-    return found
+PROBE = Path(__file__).resolve().parent / "study_probe.py"
+#: The longest a test waits for an event of a study: a last-resort guard against hanging forever when
+#: the event never comes (a broken change), far beyond what any of them takes on a loaded machine.
+#: What the tests assert is decided by the events, never by this deadline.
+GUARD_SECONDS = 300.0
 
 
 def default_interrupt():
@@ -329,49 +318,89 @@ def default_interrupt():
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def start_cli(*args):
-    return subprocess.Popen([sys.executable, "-m", "stiffspring.cli", *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, preexec_fn=default_interrupt)
+class ProbedStudy:
+    """The ``stiffspring`` command run through tests/study_probe.py, whose processes report their events
+    (``stored``, ``running``, ``holding``) on stdout; ``environment`` asks it to hold (see there)."""
+
+    def __init__(self, *args, **environment):
+        self.process = subprocess.Popen([sys.executable, str(PROBE), *map(str, args)], stdout=subprocess.PIPE,
+                                        stderr=subprocess.PIPE, text=True, preexec_fn=default_interrupt,
+                                        env={**os.environ, **environment})
+        self.events: list[list[str]] = []
+        self._unread = b""
+
+    def wait_for(self, done) -> list[list[str]]:
+        """Read the events as they are written until ``done(events)`` holds (an event: its line's words)."""
+        pipe, deadline = self.process.stdout.fileno(), time.monotonic() + GUARD_SECONDS
+        while not done(self.events):
+            ready, _, _ = select.select([pipe], [], [], max(0.0, deadline - time.monotonic()))
+            assert ready, f"no such event within the guard of {GUARD_SECONDS:g} s; events: {self.events}"
+            chunk = os.read(pipe, 1 << 16)
+            assert chunk, f"the study ended first: {self.process.stderr.read()[-2000:]}; events: {self.events}"
+            *lines, self._unread = (self._unread + chunk).split(b"\n")
+            self.events += [line.decode().split() for line in lines]
+        return self.events
+
+    def held(self) -> int:
+        """The process that holds (stops itself), once it says so."""
+        events = self.wait_for(lambda events: any(event[0] == "holding" for event in events))
+        return next(int(event[1]) for event in events if event[0] == "holding")
+
+    def running_workers(self, count: int) -> list[int]:
+        """The first ``count`` workers that have taken a point, once that many have."""
+        def taken(events):
+            return list(dict.fromkeys(int(event[1]) for event in events if event[0] == "running"))
+        return taken(self.wait_for(lambda events: len(taken(events)) >= count))[:count]
 
 
-def paused(pids):
-    """SIGSTOP ``pids`` (their work holds still until SIGCONT); returns them."""
-    for pid in pids:
-        os.kill(pid, signal.SIGSTOP)
-    return pids
+@pytest.fixture
+def probed():
+    """Starts :class:`ProbedStudy` runs; one still running at the end (a failed test) is killed, and with it its
+    workers (which the kernel kills when their coordinator dies)."""
+    runs = []
+
+    def start(*args, **environment) -> ProbedStudy:
+        runs.append(ProbedStudy(*args, **environment))
+        return runs[-1]
+
+    yield start
+    for run in runs:
+        if run.process.poll() is None:
+            run.process.kill()
+            run.process.wait()
+        run.process.stdout.close()
+        run.process.stderr.close()
 
 
-def resumed(pids):
-    for pid in pids:
-        try:
-            os.kill(pid, signal.SIGCONT)
-        except ProcessLookupError:  # killed meanwhile (a SIGKILL ends a stopped process too)
-            pass
+def stopped(process) -> bool:
+    """Wait until the child ``process`` stops (True) or ends (False), leaving it to be reaped by Popen.
+    (No guard: it is called once the process has said it holds, and it then does one or the other.)"""
+    return os.waitid(os.P_PID, process.pid, os.WSTOPPED | os.WEXITED | os.WNOWAIT).si_code == os.CLD_STOPPED
 
 
-def gone(pid) -> bool:
-    """Whether ``pid`` has exited (a zombie waiting for its parent counts as exited)."""
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().split(") ")[-1].startswith("Z")
-    except FileNotFoundError:
-        return True
+def ended(pidfds) -> bool:
+    """Wait until every process of ``pidfds`` (readable once it has ended, whoever reaps it) has ended, at
+    most the guard's time; whether they all did."""
+    waiting, deadline = set(pidfds), time.monotonic() + GUARD_SECONDS
+    while waiting and time.monotonic() < deadline:
+        ready, _, _ = select.select(list(waiting), [], [], max(0.0, deadline - time.monotonic()))
+        waiting -= set(ready)
+    return not waiting
 
 
 @pytest.mark.parametrize("how", ["SIGINT", "SIGKILL"])
-def test_an_interrupted_study_resumes_computing_only_what_is_missing(tmp_path, particle_fmu, how):
+def test_an_interrupted_study_resumes_computing_only_what_is_missing(tmp_path, particle_fmu, probed, how):
     spec = slow_spec(tmp_path, particle_fmu)
     db = tmp_path / "resume.sqlite"
-    process = start_cli("study", "run", spec, "--db", db, "--workers", "1", "--no-progress")
-    assert wait_for(lambda: stored_count(db) >= 3 and worker_processes(process.pid))
-    # The worker holds still until the interrupt has landed: the study cannot finish first.
-    workers = paused(worker_processes(process.pid))
-    try:
-        process.send_signal(getattr(signal, how))
-        _, stderr = process.communicate(timeout=60)
-    finally:
-        resumed(workers)
+    # The one worker stops itself as it takes the 4th point: three results are stored and no other
+    # can come, so the interrupt lands on a study that cannot finish first.
+    run = probed("study", "run", spec, "--db", db, "--workers", "1", "--no-progress",
+                 STIFFSPRING_PROBE_HOLD_POINT=f"4 {tmp_path / 'held'}")
+    run.held()
+    run.process.send_signal(getattr(signal, how))
+    _, stderr = run.process.communicate(timeout=GUARD_SECONDS)  # the held worker is killed with the coordinator
     if how == "SIGINT":
-        assert process.returncode == 130 and "resume" in stderr
+        assert run.process.returncode == 130 and "resume" in stderr
     first = {r["point_key"]: r["finished_at"] for r in study.results(db)}
     assert 3 <= len(first) < 12
     report = study.run_study(spec, db, workers=2, progress=False)
@@ -381,35 +410,35 @@ def test_an_interrupted_study_resumes_computing_only_what_is_missing(tmp_path, p
     assert all(r["status"] == "ok" for r in study.results(db))
 
 
-def cpu_seconds(pid) -> float:
-    """User + system CPU time of ``pid`` so far."""
-    fields = Path(f"/proc/{pid}/stat").read_text().split(") ")[-1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def test_a_killed_coordinators_workers_stop_with_it(tmp_path, particle_fmu):
+def test_a_killed_coordinators_workers_stop_with_it(tmp_path, particle_fmu, probed):
     """Killed with SIGKILL, the coordinator cannot stop its workers; the kernel must (measured without:
     the workers ran on for 30 s, to the end of their points)."""
-    spec = slow_spec(tmp_path, particle_fmu, stop_time=1000.0)  # each point far longer than the test
-    process = start_cli("study", "run", spec, "--db", tmp_path / "orphans.sqlite", "--workers", "2", "--no-progress")
-    assert wait_for(lambda: len(worker_processes(process.pid)) == 2)
-    workers = worker_processes(process.pid)
-    # past start-up (about 1 s of CPU here): both are inside a point, not waiting for one
-    assert wait_for(lambda: all(cpu_seconds(pid) > 3.0 for pid in workers))
-    process.kill()
-    process.wait(timeout=60)  # not communicate(): orphaned workers would hold its pipes open
-    assert wait_for(lambda: all(gone(pid) for pid in workers), polls=100)  # 5 s
+    # points of hours: a worker that outlives its coordinator does not end by itself while the test waits
+    spec = slow_spec(tmp_path, particle_fmu, stop_time=1e6, timeout=1e6)
+    run = probed("study", "run", spec, "--db", tmp_path / "orphans.sqlite", "--workers", "2", "--no-progress")
+    # both inside a point, not waiting for one: a waiting worker ends by itself once its coordinator's pipe closes
+    exits = [os.pidfd_open(pid) for pid in run.running_workers(2)]
+    try:
+        run.process.kill()
+        run.process.wait(timeout=GUARD_SECONDS)  # not communicate(): orphaned workers would hold its pipes open
+        assert ended(exits), "a worker outlived its coordinator"
+    finally:
+        for pidfd in exits:
+            with contextlib.suppress(ProcessLookupError):
+                signal.pidfd_send_signal(pidfd, signal.SIGKILL)
+            os.close(pidfd)
 
 
-def test_a_killed_worker_is_recorded_as_crashed_and_the_study_goes_on(tmp_path, particle_fmu):
+def test_a_killed_worker_is_recorded_as_crashed_and_the_study_goes_on(tmp_path, particle_fmu, probed):
     spec = slow_spec(tmp_path, particle_fmu, points=6)
     db = tmp_path / "crash.sqlite"
-    process = start_cli("study", "run", spec, "--db", db, "--workers", "1", "--no-progress")
-    assert wait_for(lambda: stored_count(db) >= 1)
-    assert wait_for(lambda: worker_processes(process.pid))
-    os.kill(worker_processes(process.pid)[0], signal.SIGKILL)
-    process.communicate(timeout=120)
-    assert process.returncode == 0
+    # The worker stops itself as it takes its second point (one result stored): it is killed inside a
+    # run, not between two; its replacement does not stop.
+    run = probed("study", "run", spec, "--db", db, "--workers", "1", "--no-progress",
+                 STIFFSPRING_PROBE_HOLD_POINT=f"2 {tmp_path / 'held'}")
+    os.kill(run.held(), signal.SIGKILL)
+    run.process.communicate(timeout=GUARD_SECONDS)
+    assert run.process.returncode == 0
     records = study.results(db)
     assert len(records) == 6
     crashed = [r for r in records if r["status"] == "crashed"]
@@ -576,20 +605,20 @@ def test_the_cli_runs_on_a_dask_scheduler_and_resumes_there(dask_cluster, tmp_pa
     assert all(math.isfinite(r["y_final"]) for r in study.results(db))
 
 
-def test_an_interrupted_dask_study_resumes_computing_only_what_is_missing(dask_cluster, tmp_path, particle_fmu):
+def test_an_interrupted_dask_study_resumes_computing_only_what_is_missing(dask_cluster, probed, tmp_path,
+                                                                       particle_fmu):
     spec = slow_spec(tmp_path, particle_fmu, points=10)
     db = tmp_path / "dask-resume.sqlite"
-    process = start_cli("study", "run", spec, "--db", db, "--scheduler", dask_cluster.scheduler_address,
-                        "--no-progress")
-    assert wait_for(lambda: stored_count(db) >= 2)
-    # The cluster's workers (this process's spawned children) hold still until the interrupt has landed.
-    workers = paused(worker_processes(os.getpid()))
-    try:
-        process.send_signal(signal.SIGINT)
-        _, stderr = process.communicate(timeout=60)
-    finally:
-        resumed(workers)
-    assert process.returncode == 130, stderr
+    # The coordinator stops itself right after storing its second result; the interrupt sent meanwhile
+    # lands there, before the cluster's results can be stored.
+    run = probed("study", "run", spec, "--db", db, "--scheduler", dask_cluster.scheduler_address, "--no-progress",
+                 STIFFSPRING_PROBE_HOLD_STORED="2")
+    run.held()
+    run.process.send_signal(signal.SIGINT)
+    if stopped(run.process):
+        os.kill(run.process.pid, signal.SIGCONT)
+    _, stderr = run.process.communicate(timeout=GUARD_SECONDS)
+    assert run.process.returncode == 130, stderr
     first = {r["point_key"]: r["finished_at"] for r in study.results(db)}
     assert 2 <= len(first) < 10
     report = study.run_study(spec, db, scheduler=dask_cluster.scheduler_address, progress=False)
