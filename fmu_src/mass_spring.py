@@ -17,7 +17,8 @@ from .declarations import (CONTINUOUS, DISCRETE, FIXED, LTI_HISTORY_FIELD, PROPO
                            Parameter, StateField,
                            VECTOR_FIELD, nullable, real, second_order_state_field)
 from .fmu_state import InvalidState
-from .slave_support import SafeSlave, max_work_parameter, method_parameter, require_adaptive, tolerance_parameter
+from .slave_support import (SafeSlave, max_work_parameter, method_parameter, require_adaptive, step_parameter,
+                            tolerance_parameter)
 
 HANDLE_OUTPUTS = ("x", "y", "z", "vx", "vy", "vz")
 #: ``solver_path`` names the definite spring Jacobian, which the plan takes where the scene is solved by CG.
@@ -63,8 +64,7 @@ class MassSpring(SafeSlave):
     scene = Parameter("String", FIXED, "chain:10", "particle_on_line, chain:N, cloth:W, or the path of a JSON scene file")
     k = Parameter("Real", TUNABLE, 0.0, "stiffness of every spring and penalty line (0: each keeps the scene's own)",
                   unit="N/m", check=real(minimum=0.0))
-    h = Parameter("Real", TUNABLE, 1e-3, "internal step size (0: one step per communication step)", unit="s",
-                  check=real(minimum=0.0))
+    h = step_parameter()
     method = method_parameter()
     tolerance = tolerance_parameter()
     c = Parameter("Real", TUNABLE, 0.0, "damping of every spring, along the spring (0: each keeps the scene's own)",

@@ -137,6 +137,11 @@ PLACEHOLDERS = {"Real": math.nan, "Integer": 0, "Boolean": False, "String": ""}
 
 
 #: The variables both physics models share, declared once here (each model calls these in its class body).
+def step_parameter() -> Parameter:
+    return Parameter("Real", TUNABLE, 1e-3, "internal step size (0: one step per communication step)", unit="s",
+                     check=real(minimum=0.0))
+
+
 def method_parameter(note: str = "") -> Parameter:
     """``note``: what the model adds about the methods (the particle: which need order 2)."""
     return Parameter("String", TUNABLE, DEFAULT_METHOD,
@@ -156,8 +161,7 @@ def max_work_parameter() -> Parameter:
     return Parameter("Real", TUNABLE, DEFAULT_MAX_WORK,
                      "most work one communication step may take substep by substep, in units of "
                      "substeps x (unknowns + 30), / 50 on the compiled paths, x 5 on the numpy CG paths; the "
-                     "closed-form and matrix-power paths are exempt (1e7 is about 30 s at the 2-3 us per unit "
-                     "measured on the project's machine; see docs/fmus.md, The work limit)",
+                     "closed-form and matrix-power paths are exempt (see docs/fmus.md, The work limit)",
                      unit="1", check=real(minimum=0.0, strict=True), added_in_state_version=4,
                      label="work units per communication step, see its description")
 
@@ -289,19 +293,25 @@ class SafeSlave(Fmi2Slave):
                 SubElement(node, "Unknown", index=str(index), dependencies=" ".join(map(str, depends_on)))
         return root
 
-    # -- refusals ------------------------------------------------------
+    # -- refusals and warnings ------------------------------------------
+    def _report(self, message: str, status: Fmi2Status, level: int) -> None:
+        """Log ``message``, named by model and instance, to the host (FMI ``status``) and to LOGGER (``level``)."""
+        text = f"{self.modelName} instance '{self.instance_name}': {message}"
+        self.log(text, status)
+        LOGGER.log(level, text, stacklevel=2)  # the record names the caller (refuse, report_error, warn)
+
     def refuse(self, message: str) -> bool:
         """Report why a step is not taken (status fmi2Discard, as ``do_step`` returns); returns ``False``."""
-        text = f"{self.modelName} instance '{self.instance_name}': {message}"
-        self.log(text, Fmi2Status.discard)
-        LOGGER.error(text)
+        self._report(message, Fmi2Status.discard, logging.ERROR)
         return False
 
     def report_error(self, message: str) -> None:
         """Report a call that was refused although pythonfmu will return fmi2OK for it (status fmi2Error)."""
-        text = f"{self.modelName} instance '{self.instance_name}': {message}"
-        self.log(text, Fmi2Status.error)
-        LOGGER.error(text)
+        self._report(message, Fmi2Status.error, logging.ERROR)
+
+    def warn(self, message: str) -> None:
+        """Report a step taken that the host should know about (status fmi2Warning)."""
+        self._report(message, Fmi2Status.warning, logging.WARNING)
 
     # -- typed access (pythonfmu's raise, which is fmi2Fatal) ------------
     def _reference_problem(self, call: str, vrs, fmi_type: str) -> str | None:
@@ -383,11 +393,6 @@ class SafeSlave(Fmi2Slave):
 
     def get_string(self, vrs):
         return self._get_values("fmi2GetString", "String", vrs, str)
-
-    def warn(self, message: str) -> None:
-        text = f"{self.modelName} instance '{self.instance_name}': {message}"
-        self.log(text, Fmi2Status.warning)
-        LOGGER.warning(text)
 
     # -- FMU state (get/set and serialize; see fmu_state for the format) --
     def _get_fmu_state(self) -> dict:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from .core import flat, linearize
-from .base import Method, StepResult, StepStats
+from .base import Method, StepResult
 from .sdirk2 import SDIRK2
 
 _STARTUP = SDIRK2()

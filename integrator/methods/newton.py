@@ -7,7 +7,7 @@ import numpy as np
 from ..errors import StepFailure
 from .core import FirstOrderLinearization, SecondOrderLinearization
 from ..model.state import SecondOrderState
-from .base import StepResult, StepStats
+from .base import StepResult
 from .implicit_euler import LinearizedImplicitEuler
 
 #: Maximum number of Newton iterations of the fully implicit Euler step.

@@ -46,7 +46,7 @@ SUBSTEP_SLACK = 1e-6
 #: ``unknowns + SUBSTEP_OVERHEAD_UNKNOWNS`` units, divided by
 #: ``COMPILED_WORK_DISCOUNT`` on a compiled path and times ``ITERATIVE_WORK_FACTOR``
 #: on the numpy CG paths, so that a unit costs about the same time on every path
-#: (docs/benchmarks.md, "The work unit"); the default allows about half a minute.
+#: (docs/benchmarks.md, "What a unit of work costs"); the default allows about half a minute.
 #: The closed-form and matrix-power paths are exempt: their cost does not grow
 #: with the substep count.
 DEFAULT_MAX_WORK = 1e7
