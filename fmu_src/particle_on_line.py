@@ -21,6 +21,7 @@ from integrator import SecondOrderState, StepFailure, StepProposal, advance, mak
 from integrator.methods.stability import particle_stability_note
 from integrator.model.first_order import ParticleOnLineFirstOrder
 from integrator.model.particle import ParticleOnLineSecondOrder, particle_dynamics, particle_velocity
+from integrator.stepping.closed_form import check_growth
 from integrator.stepping.particle import particle_interval
 from integrator.stepping.plan import takes_closed_form
 
@@ -74,12 +75,17 @@ class ParticlePlan:
         self.prepared: dict[float, tuple] = {}
 
     def prepare(self, step_size: float) -> tuple:
-        """``(interval, substeps)`` for ``step_size``, made and kept."""
+        """``(interval, substeps)`` for ``step_size``, made and kept; StepFailure when the interval is not
+        physical (it grows the particle's decaying motion: a method past its stability bound)."""
         if len(self.prepared) >= self.MAX_PREPARED:
             self.prepared.clear()
         n = substep_count(step_size, self.h)
-        found = self.prepared[step_size] = (
-            particle_interval(self.order, self.scheme, step_size / n, n, self.k, self.m, self.c), n)
+        interval = particle_interval(self.order, self.scheme, step_size / n, n, self.k, self.m, self.c)
+        try:
+            check_growth(interval, self.scheme, step_size / n, n)
+        except StepFailure as failure:
+            raise StepFailure(f"{failure}{self.stability_note(step_size / n)}") from None
+        found = self.prepared[step_size] = (interval, n)
         return found
 
     def substep(self, step_size: float) -> float:

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import integrator as lib
+from integrator.methods.stability import particle_rate
 from integrator.stepping.closed_form import affine_power
 from integrator.stepping.closed_form import PowerCache
 from integrator.stepping.plan import LTI_MAX_DOFS
@@ -36,8 +37,8 @@ FIRST_ORDER_CASES = [(1e3, 1e-4, 0.01), (1.0, 0.1, 1.0), (1e6, 1e-2, 1.0), (0.0,
 
 @pytest.mark.parametrize("method, k, h, H", [
     (method, *case) for method in FIRST_ORDER for case in FIRST_ORDER_CASES
-    # an explicit method past its stability bound diverges; the blow-up is tested on its own
-    if not case[1] * case[0] > lib.make_method(method).stable_step_limit(1, 1.0)
+    # an explicit method past its stability bound diverges, and is refused; that is tested on its own
+    if not (case[1] or case[2]) * case[0] > lib.make_method(method).stable_step_limit(1, 1.0)
 ])
 def test_first_order_closed_form_equals_stepping(method, k, h, H):
     dynamics = lib.ParticleOnLineFirstOrder(k=k, fx=2.0, fy=-3.0)
@@ -48,9 +49,20 @@ def test_first_order_closed_form_equals_stepping(method, k, h, H):
     np.testing.assert_allclose(fast.state, slow.state, rtol=RTOL, atol=1e-15)
 
 
-@pytest.mark.parametrize("method", SECOND_ORDER)
-@pytest.mark.parametrize("k, m, c, h, H", [(400.0, 1.0, 0.0, 1e-3, 0.05), (1e4, 2.0, 3.0, 1e-3, 0.1),
-                                           (0.0, 1.0, 0.5, 1e-2, 0.2), (25.0, 0.5, 0.0, 0.0, 0.01)])
+SECOND_ORDER_CASES = [(400.0, 1.0, 0.0, 1e-3, 0.05), (1e4, 2.0, 3.0, 1e-3, 0.1), (0.0, 1.0, 0.5, 1e-2, 0.2),
+                      (25.0, 0.5, 0.0, 0.0, 0.01)]
+
+
+def within_stability(method, k, m, c, step):
+    """Whether an explicit ``method`` is stable on the oscillator ``m y'' = -k y - c v`` at ``step``
+    (past its bound it grows the oscillation, and is refused: tested on its own)."""
+    rate, damping_ratio, _ = particle_rate(2, k, m, c)
+    return step <= lib.make_method(method).stable_step_limit(2, rate, damping_ratio)
+
+
+@pytest.mark.parametrize("method, k, m, c, h, H", [(method, *case) for method in SECOND_ORDER
+                                                   for case in SECOND_ORDER_CASES
+                                                   if within_stability(method, *case[:3], case[3] or case[4])])
 def test_second_order_closed_form_equals_stepping(method, k, m, c, h, H):
     system = lib.MassSpringSystem(lib.particle_on_line_scene(k=k, m=m, c=c))
     state = lib.SecondOrderState(np.array([0.1, 0.3]), np.array([-0.5, 1.0]))

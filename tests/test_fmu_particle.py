@@ -62,9 +62,10 @@ def test_explicit_euler_oscillates_for_hk_between_1_and_2(particle_fmu):
     assert np.all(np.abs(y[1:]) < np.abs(y[:-1]))
 
 
-def test_explicit_euler_explodes_for_hk_above_2(particle_fmu):
-    y = run(particle_fmu, k=30.0, h=0.1, y0=1.0, method="explicit_euler")["y"]  # h k = 3
-    np.testing.assert_allclose(np.abs(y), 2.0 ** np.arange(len(y)), rtol=1e-12)
+def test_explicit_euler_past_hk_2_is_refused_at_its_first_step(particle_fmu):
+    # h k = 3: each substep would double the distance from the line (never a state the FMU returns)
+    result = run(particle_fmu, k=30.0, h=0.1, y0=1.0, method="explicit_euler")
+    assert result["time"][-1] == 0.0 and np.all(result["y"] == 1.0)
 
 
 def test_implicit_euler_is_monotone_and_bounded_at_hk_1e6(particle_fmu):
@@ -302,14 +303,10 @@ def test_non_positive_communication_step_is_refused(particle_unzipped, size):
 def test_explicit_blow_up_is_reported_with_hk_against_its_bound(particle_unzipped):
     fmu = Driven(particle_unzipped, start_values=dict(k=1e4, h=2.5e-4, y0=1.0, method="explicit_euler"))
     try:
-        steps = 0
-        while fmu.step(0.1):
-            steps += 1
-            assert steps < 20
-        last_good_y = fmu.get("y")
-        assert math.isfinite(last_good_y)
+        assert not fmu.step(0.1)  # 400 substeps, each multiplying the distance from the line by -1.5
+        assert fmu.get("y") == 1.0  # the state kept
         message = fmu.refusals[-1]
-        assert "non-finite" in message and "h*k = 2.5 " in message and "h*k <= 2" in message
+        assert "grows a decaying mode" in message and "h*k = 2.5 " in message and "h*k <= 2" in message
         assert any("stability region" in w for w in fmu.warnings)
     finally:
         fmu.close()

@@ -176,12 +176,17 @@ def test_implicit_methods_never_grow_on_decay(method, hk):
 
 @pytest.mark.parametrize("hk", [0.1, 2.0, 1e6])
 def test_bdf2_on_decay_follows_the_bdf2_recurrence_after_an_sdirk2_start(hk):
+    # the method's own steps: at h k = 2 its second step grows |x| (a transient of the recurrence
+    # that advance refuses as not physical and redoes in halves)
     n = 12
-    result = advance(Decay(1.0), np.array([1.0]), BDF2(), n * hk, hk, stepwise=True)
+    state, memory = np.array([1.0]), None
+    for _ in range(n):
+        step = BDF2().step(Decay(1.0), state, hk, memory)
+        state, memory = step.state, step.memory
     x_prev, x = 1.0, SDIRK2().stability_function(-hk).real
     for _ in range(n - 1):  # (3/2 + z) x_{n+1} = 2 x_n - x_{n-1}/2, z = h k
         x_prev, x = x, (2.0 * x - 0.5 * x_prev) / (1.5 + hk)
-    assert result.state[0] == pytest.approx(x, rel=1e-10, abs=1e-300)
+    assert state[0] == pytest.approx(x, rel=1e-10, abs=1e-300)
 
 
 def test_trapezoidal_rings_on_the_stiffest_component():

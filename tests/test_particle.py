@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import integrator as lib
+from integrator.methods.stability import particle_rate
 from integrator.model.particle import ParticleOnLineSecondOrder, particle_dynamics, particle_velocity
 from integrator.stepping.particle import particle_interval
 from integrator.stepping.plan import closed_form_applies
@@ -27,11 +28,20 @@ def test_the_planner_takes_the_closed_form_for_the_direct_forms(order):
     assert closed_form_applies(direct, lib.make_method("implicit_euler"))
 
 
-@pytest.mark.parametrize("method, order", [(method, order) for method in LINEAR_MAP_METHODS for order in (1, 2)
-                                           if order == 2 or method != "symplectic_euler"])  # (second order only)
-@pytest.mark.parametrize("substeps", [1, 7])
+K, M, C, H = 400.0, 0.5, 0.2, 0.05
+
+
+def stable(method, order, substeps):
+    """Whether ``method`` is inside its stability bound on the particle (outside, it is refused: tested on its own)."""
+    rate, damping_ratio, _ = particle_rate(order, K, M, C)
+    return H / substeps <= lib.make_method(method).stable_step_limit(order, rate, damping_ratio)
+
+
+@pytest.mark.parametrize("method, order, substeps", [
+    (method, order, substeps) for method in LINEAR_MAP_METHODS for order in (1, 2) for substeps in (1, 7)
+    if (order == 2 or method != "symplectic_euler") and stable(method, order, substeps)])  # (symplectic: order 2 only)
 def test_the_prepared_interval_is_advance_bit_for_bit(method, order, substeps):
-    k, m, c, fx, fy, H = 400.0, 0.5, 0.2, 0.7, 3.0, 0.05
+    k, m, c, fx, fy = K, M, C, 0.7, 3.0
     start = (0.1, -0.2) if order == 1 else (0.1, -0.2, 0.3, 0.05)
     scheme = lib.make_method(method)
     interval = particle_interval(order, scheme, H / substeps, substeps, k, m, c)

@@ -66,7 +66,7 @@ def test_a_compiled_failure_reruns_the_plan_on_numpy_with_the_callers_max_work()
     dynamics, method = system.bind((0.0, 0.0, 0.0)), lib.LinearizedImplicitEuler()
     assert lib.plan(dynamics, state, method, step=0.05, substeps=2).kernel is Kernel.CG
     fallen = lib.advance(dynamics, state, method, 0.1, 0.05)
-    assert fallen.compiled_failed and fallen.path == "cg_then_sparse_lu"
+    assert fallen.compiled_failed and fallen.plan.kernel is None and fallen.path.startswith("cg")
     with pytest.raises(lib.StepFailure, match=r"`max_work` = 1e\+03"):
         lib.advance(dynamics, state, method, 0.1, 0.05, max_work=1000.0)
 

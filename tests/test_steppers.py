@@ -98,13 +98,20 @@ def test_explicit_euler_energy_factor_on_undamped_oscillator_is_1_plus_h2w2():
     np.testing.assert_allclose(sum(system.energy(after)) / sum(system.energy(state)), 1 + h * h * 400.0, rtol=1e-12)
 
 
-@pytest.mark.parametrize("hw, bounded", [(1.9, True), (2.1, False)])
-def test_symplectic_euler_is_stable_up_to_hw_2(hw, bounded):
+def test_symplectic_euler_is_stable_up_to_hw_2():
     system = oscillator()
-    h = hw / 20.0
+    h = 1.9 / 20.0
     state = SecondOrderState(np.array([0.0, 1.0]), np.zeros(2))
     final = advance(system.bind(), state, SymplecticEuler(), 300 * h, h).state
-    assert (np.max(np.abs(final.x)) < 10.0) == bounded
+    assert np.max(np.abs(final.x)) < 10.0
+
+
+def test_symplectic_euler_past_hw_2_is_refused_as_growing():
+    system = oscillator()
+    h = 2.1 / 20.0
+    state = SecondOrderState(np.array([0.0, 1.0]), np.zeros(2))
+    with pytest.raises(StepFailure, match="grows a decaying mode .* not physical"):
+        advance(system.bind(), state, SymplecticEuler(), 300 * h, h)
 
 
 def analytic_oscillator_y(t, y0, w):

@@ -102,7 +102,7 @@ def test_an_explicit_blow_up_is_recorded_with_the_fmus_message_and_the_study_goe
     by_point = {(r["k"], r["method"]): r for r in study.results(db)}
     blown = by_point[(1e6, "explicit_euler")]  # h k = 1e6 * 1e-3 = 1000 > 2
     assert blown["status"] == "failed"
-    assert "non-finite" in blown["message"] and "h*k = 1000" in blown["message"]
+    assert "not physical" in blown["message"] and "h*k = 1000" in blown["message"]
     assert by_point[(1e2, "explicit_euler")]["status"] == "ok"  # h k = 0.1
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 from .base import Method, StepResult, StepStats
 from .bdf2 import BDF2
 from .dopri5 import Dopri5
+from .esdirk import Esdirk4
 from .explicit import ExplicitEuler, SymplecticEuler
 from .extrapolation import ExtrapolatedEuler
 from .implicit_euler import LinearizedImplicitEuler
@@ -22,7 +23,7 @@ from .trapezoidal import Trapezoidal
 
 #: Method name -> class, in the order the FMUs list them.
 METHODS = {cls.name: cls for cls in (LinearizedImplicitEuler, ExplicitEuler, SymplecticEuler, NewtonImplicitEuler,
-                                     BDF2, SDIRK2, Trapezoidal, ExtrapolatedEuler, Rodas4, Dopri5)}
+                                     BDF2, SDIRK2, Trapezoidal, ExtrapolatedEuler, Rodas4, Dopri5, Esdirk4)}
 DEFAULT_METHOD = LinearizedImplicitEuler.name
 #: Methods with an embedded error estimate: the ones that can step adaptively (``tolerance > 0``).
 ADAPTIVE_METHODS = tuple(name for name, cls in METHODS.items() if cls().adaptive)
@@ -37,6 +38,6 @@ def make_method(name: str) -> Method:
     return cls()
 
 
-__all__ = ["ADAPTIVE_METHODS", "BDF2", "DEFAULT_METHOD", "METHODS", "Dopri5", "ExplicitEuler", "ExtrapolatedEuler",
+__all__ = ["ADAPTIVE_METHODS", "BDF2", "DEFAULT_METHOD", "METHODS", "Dopri5", "Esdirk4", "ExplicitEuler", "ExtrapolatedEuler",
            "LinearizedImplicitEuler", "Method", "NewtonImplicitEuler", "Rodas4", "SDIRK2", "StepResult",
            "StepStats", "SymplecticEuler", "Trapezoidal", "make_method"]

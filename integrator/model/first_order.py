@@ -8,8 +8,12 @@ These are the slides' examples. A first-order system is any object with
   (the small examples here return dense arrays: a 2 x 2 ``scipy.sparse.diags``
   costs about 190 us, two thirds of a step; a system of up to
   ``planner.DENSE_SIZE_LIMIT`` states is solved densely either way),
-* optionally ``decoupled_modes()`` (see :mod:`integrator.closed_form`), for the
-  closed-form path; a system without it is stepped.
+* optionally ``decoupled_modes()`` (see :mod:`integrator.stepping.closed_form`), for the
+  closed-form path; a system without it is stepped;
+* optionally ``energy_balance(before, after) -> (gain, scale)``: for a passive
+  system, what a step created of a function the exact flow never increases
+  (here the penalty energy less the work of the input), against the amount it
+  moved; a step that creates too much is refused (:mod:`integrator.stepping.guard`).
 
 Systems are immutable: an input (the dragging force) or a parameter change
 makes a new, cheap object (a NamedTuple: built in a fraction of a microsecond,
@@ -45,6 +49,11 @@ class Decay(NamedTuple):
 
     def exact(self, X0: np.ndarray, t: float) -> np.ndarray:
         return X0 * np.exp(-self.k * t)
+
+    def energy_balance(self, before: np.ndarray, after: np.ndarray) -> tuple[float, float]:
+        """``k x^2 / 2`` never grows along the exact decay (``k >= 0``)."""
+        energy0, energy1 = 0.5 * self.k * float(before @ before), 0.5 * self.k * float(after @ after)
+        return energy1 - energy0, energy0 + energy1
 
 
 class ParticleOnLineFirstOrder(NamedTuple):
@@ -83,3 +92,10 @@ class ParticleOnLineFirstOrder(NamedTuple):
             return np.array([X0[0] + self.fx * t, X0[1] + self.fy * t])
         equilibrium = self.fy / self.k
         return np.array([X0[0] + self.fx * t, equilibrium + (X0[1] - equilibrium) * np.exp(-self.k * t)])
+
+    def energy_balance(self, before: np.ndarray, after: np.ndarray) -> tuple[float, float]:
+        """The penalty energy ``k y^2 / 2`` less the input's work ``f . dX``: a gradient flow's, it never grows
+        along the exact motion (its rate is ``-(fx^2 + (fy - k y)^2)``)."""
+        energy0, energy1 = 0.5 * self.k * float(before[1]) ** 2, 0.5 * self.k * float(after[1]) ** 2
+        work_x, work_y = self.fx * float(after[0] - before[0]), self.fy * float(after[1] - before[1])
+        return (energy1 - energy0) - (work_x + work_y), energy0 + energy1 + abs(work_x) + abs(work_y)

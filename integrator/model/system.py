@@ -275,23 +275,57 @@ class MassSpringSystem:
 
     def energy(self, state: SecondOrderState) -> tuple[float, float]:
         """Kinetic and potential energy (springs, penalty lines, gravity), J."""
+        kinetic, potential = self._kinetic_and_elastic(state)
+        scene = self.scene
+        if scene.gravity is not None:
+            xs = state.x.reshape(scene.n_particles, scene.dim)
+            potential -= float(np.sum(scene.mass[:, None] * xs * scene.gravity[None, :]))
+        return kinetic, potential
+
+    def energy_balance(self, before: SecondOrderState, after: SecondOrderState, drag=None) -> tuple[float, float]:
+        """``(gain, scale)`` of a step from ``before`` to ``after`` with the dragging force ``drag`` held, J.
+
+        ``gain``: the energy the step created, the change of kinetic and elastic
+        energy (springs, penalty lines) less the work of gravity and of the
+        dragging force over the step's displacements. A passive scene (springs
+        damped along themselves, linear damping, penalty lines, gravity, a
+        constant dragging force) cannot create energy: the exact motion has
+        ``gain <= 0`` (damping dissipates). ``scale``: the energy the step moved,
+        ``KE + V`` before and after plus the magnitudes of the works (gravity's
+        particle by particle), against which a gain is measured. Works are taken
+        from the displacements, not as differences of potentials whose origin is
+        arbitrary.
+        """
+        kinetic0, elastic0 = self._kinetic_and_elastic(before)
+        kinetic1, elastic1 = self._kinetic_and_elastic(after)
+        scene = self.scene
+        displacement = (after.x - before.x).reshape(scene.n_particles, scene.dim)
+        work = 0.0
+        moved = 0.0
+        if scene.gravity is not None:
+            particle_work = scene.mass * (displacement @ scene.gravity)
+            work, moved = float(np.sum(particle_work)), float(np.sum(np.abs(particle_work)))
+        if drag is not None and scene.handle is not None:
+            drag_work = float(np.dot(drag, displacement[scene.handle]))
+            work, moved = work + drag_work, moved + abs(drag_work)
+        gain = (kinetic1 - kinetic0) + (elastic1 - elastic0) - work
+        return gain, kinetic0 + kinetic1 + elastic0 + elastic1 + moved
+
+    def _kinetic_and_elastic(self, state: SecondOrderState) -> tuple[float, float]:
         scene = self.scene
         kinetic = 0.5 * float(np.sum(self.mass_per_dof * state.v**2))
-        shape = (scene.n_particles, scene.dim)
-        xs = state.x.reshape(shape)
-        potential = 0.0
-        if scene.springs is not None and scene.springs.pairs.size:
+        xs = state.x.reshape(scene.n_particles, scene.dim)
+        elastic = 0.0
+        if self.n_springs:
             s = scene.springs
             length = np.linalg.norm(xs[s.pairs[:, 0]] - xs[s.pairs[:, 1]], axis=1)
-            potential += 0.5 * float(np.sum(s.stiffness * (length - s.rest_length) ** 2))
+            elastic += 0.5 * float(np.sum(s.stiffness * (length - s.rest_length) ** 2))
         if scene.penalty_lines is not None:
             p = scene.penalty_lines
             offset = xs[p.particles] - p.points
             along = np.einsum("qa,qa->q", offset, p.directions)[:, None] * p.directions
-            potential += 0.5 * float(np.sum(p.stiffness * np.sum((offset - along) ** 2, axis=1)))
-        if scene.gravity is not None:
-            potential -= float(np.sum(scene.mass[:, None] * xs * scene.gravity[None, :]))
-        return kinetic, potential
+            elastic += 0.5 * float(np.sum(p.stiffness * np.sum((offset - along) ** 2, axis=1)))
+        return kinetic, elastic
 
     def bind(self, drag=None) -> "BoundMassSpring":
         """The dynamics with the dragging force held at ``drag`` (shape ``(dim,)``).
@@ -343,6 +377,10 @@ class BoundMassSpring:
 
     def free_system_values(self, evaluation: ForceEvaluation, tau: float) -> np.ndarray:
         return self.system.free_system_values(evaluation, tau, compiled_assembly=self.compiled_assembly)
+
+    def energy_balance(self, before: SecondOrderState, after: SecondOrderState) -> tuple[float, float]:
+        """``(gain, scale)`` of a step with this input held (:meth:`MassSpringSystem.energy_balance`)."""
+        return self.system.energy_balance(before, after, self.drag)
 
     def free_system_matrix(self, evaluation: ForceEvaluation, tau: float) -> sp.csr_matrix:
         return self.system.free_system_matrix(evaluation, tau, compiled_assembly=self.compiled_assembly)

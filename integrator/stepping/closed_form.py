@@ -41,7 +41,13 @@ from functools import lru_cache
 
 import numpy as np
 
+from ..errors import StepFailure
+from .guard import AMPLITUDE_GROWTH_LIMIT, ENERGY_GAIN_LIMIT, energy_message, first_order_growth, growth_message, \
+    second_order_growth
 from .plan import LTI_MAX_DOFS
+
+#: The log of the amplitude growth a prepared interval may give a passive mode.
+LOG_GROWTH_LIMIT = math.log(AMPLITUDE_GROWTH_LIMIT)
 
 #: Distinct (method, step, substeps, coefficients) combinations remembered.
 POWER_CACHE_SIZE = 512
@@ -122,6 +128,9 @@ def _diverged(*args):
     return None
 
 
+_diverged.growth = math.inf
+
+
 @lru_cache(maxsize=POWER_CACHE_SIZE)
 def first_order_interval(method, dt: float, n: int, rates: tuple):
     """``n`` substeps of ``dt`` of ``method`` on ``X_i' = rates[i] X_i + b_i``, prepared once.
@@ -130,11 +139,15 @@ def first_order_interval(method, dt: float, n: int, rates: tuple):
     from ``values`` and the inputs ``b`` (sequences of floats), or None when a
     value is not finite. The powers are computed here, once per argument
     combination, so a call is a few float operations per dof.
+    ``interval.growth`` is the log of the largest growth of a passive mode's
+    amplitude over the interval (see :mod:`integrator.stepping.guard`).
     """
     try:
         powers = tuple(_first_order_power(method, dt, n, lam) for lam in rates)
     except OverflowError:
         return _diverged
+    growth = max((first_order_growth(a_minus_1, lam, n) for (_, _, a_minus_1, _), lam in zip(powers, rates)),
+                 default=0.0)
     isfinite = math.isfinite
 
     def interval(values, inputs):
@@ -153,6 +166,7 @@ def first_order_interval(method, dt: float, n: int, rates: tuple):
             new.append(value)
         return new
 
+    interval.growth = growth
     return interval
 
 
@@ -163,17 +177,20 @@ def second_order_interval(method, dt: float, n: int, coefficients: tuple):
     ``coefficients[i] = (kappa, gamma, m)``, ``m = None`` for a pinned dof
     (it does not move). Returns ``interval(positions, velocities, inputs)``:
     the new ``(positions, velocities)`` as lists of floats, or None when a
-    value is not finite.
+    value is not finite; ``interval.growth`` as :func:`first_order_interval`'s.
     """
     powers = []
+    growth = 0.0
     try:
         for kappa, gamma, mass in coefficients:
             if mass is None:
                 powers.append(None)
                 continue
-            ((s00, s01), (s10, s11)), (g0, g1) = affine_power(*second_order_map(method, dt, kappa, gamma, mass), n)
+            one_step = second_order_map(method, dt, kappa, gamma, mass)
+            growth = max(growth, second_order_growth(one_step[0], kappa, gamma, n))
+            ((s00, s01), (s10, s11)), (g0, g1) = affine_power(*one_step, n)
             powers.append((s00, s01, s10, s11, g0, g1))
-    except OverflowError:
+    except (OverflowError, ValueError):  # (ValueError: the log of a non-finite radius)
         return _diverged
     isfinite = math.isfinite
 
@@ -190,22 +207,34 @@ def second_order_interval(method, dt: float, n: int, coefficients: tuple):
             positions[dof], velocities[dof] = p, v
         return positions, velocities
 
+    interval.growth = growth
     return interval
 
 
 def advance_closed_form(dynamics, state, method, dt: float, n: int):
     """Advance a decoupled linear ``dynamics`` by ``n`` substeps of ``dt`` of ``method``.
 
-    Returns the new state, or ``False`` when the result is not finite.
+    Returns the new state, or ``False`` when the result is not finite; raises
+    :class:`StepFailure` when the interval grows a passive mode (not physical).
     """
     kind, coefficients, inputs = dynamics.decoupled_modes()
+    prepare = first_order_interval if kind == "first" else second_order_interval
+    interval = prepare(method, dt, n, tuple(coefficients))
+    check_growth(interval, method, dt, n)
     if kind == "first":
-        values = first_order_interval(method, dt, n, tuple(coefficients))(state.tolist(), inputs)
+        values = interval(state.tolist(), inputs)
         return False if values is None else np.array(values)
-    moved = second_order_interval(method, dt, n, tuple(coefficients))(state.x.tolist(), state.v.tolist(), inputs)
+    moved = interval(state.x.tolist(), state.v.tolist(), inputs)
     if moved is None:
         return False
     return type(state)(np.array(moved[0]), np.array(moved[1]))
+
+
+def check_growth(interval, method, dt: float, n: int) -> None:
+    """Refuse a prepared interval that grows a passive mode by more than the guard allows (an overflowing
+    one is left to the caller's finiteness check, which reports it as such)."""
+    if interval is not _diverged and interval.growth > LOG_GROWTH_LIMIT:
+        raise StepFailure(growth_message(method, interval.growth, n, dt))
 
 
 def _matrix_power(matrix: np.ndarray, n: int) -> np.ndarray:
@@ -277,4 +306,9 @@ def advance_linear_coupled(dynamics, state, method, plan):
         z = powered @ np.concatenate([state.x, state.v, [1.0], drag])
     if not np.all(np.isfinite(z)):
         return False
-    return type(state)(z[:ndof], z[ndof:])
+    new = type(state)(z[:ndof], z[ndof:])
+    # the interval as a whole, as a step (integrator.stepping.guard): a passive linear scene's energy cannot grow
+    gain, scale = dynamics.energy_balance(state, new)
+    if not gain <= ENERGY_GAIN_LIMIT * scale:
+        raise StepFailure(energy_message(method, gain, scale, f"{n} substeps of {dt:g} s"))
+    return new

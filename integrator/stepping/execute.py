@@ -34,6 +34,7 @@ from ..linalg.policies import LinearSolve
 from ..methods.core import flat
 from .closed_form import advance_closed_form, advance_linear_coupled
 from .compiled import CompiledSolveFailure, advance_compiled, advance_compiled_adaptive
+from .guard import checked_step, is_finite_state
 from .plan import IntervalPath, Kernel, Plan, plan
 
 #: How far above a whole number H / h may be and still count as it, in substeps
@@ -183,12 +184,6 @@ def check_max_work(max_work) -> float:
     return float(max_work)
 
 
-def is_finite_state(state) -> bool:
-    if isinstance(state, np.ndarray):
-        return bool(np.all(np.isfinite(state)))
-    return state.is_finite()
-
-
 def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwise: bool = False,
             tolerance: float = 0.0, proposal: StepProposal | None = None, compiled: bool | None = None,
             max_work: float = DEFAULT_MAX_WORK, history=None) -> AdvanceResult:
@@ -303,34 +298,65 @@ def _fixed(plan: Plan, dynamics, state, method, H, max_work) -> AdvanceResult:
     if plan.compiled:
         new_state, rejected, at_rest, iterations = advance_compiled(plan, dynamics, state, method)
         return _result(plan, new_state, n, iterations, rejected=rejected, at_rest=at_rest)
-    linear_iterations = newton_iterations = rejected = 0
-    at_rest = fell_back = False
+    counts = _Counts(budget=max_work - work, per_piece=work / n)
     current, memory = state, None  # memory: a multistep method's history within this interval
     for substep in range(n):
         try:
-            # An exploding explicit run overflows; that is detected and
-            # reported below, so numpy's own overflow warnings are only noise.
-            with np.errstate(over="ignore", invalid="ignore"):
-                result = method.step(dynamics, current, dt, memory, solver=plan.linear)
+            current, memory = _substep(plan, dynamics, method, current, dt, memory, counts, 0)
         except StepFailure as failure:
-            raise StepFailure(
-                f"substep {substep + 1} of {n}: {failure.message}",
-                linear_iterations=linear_iterations + failure.linear_iterations,
-                newton_iterations=newton_iterations + failure.newton_iterations,
-            ) from None
-        current, memory, stats = result.state, result.memory, result.stats
-        linear_iterations += stats.linear_iterations
-        newton_iterations += stats.newton_iterations
-        rejected += stats.rejected
-        at_rest, fell_back = stats.at_rest, stats.fell_back
-        if not is_finite_state(current):
-            raise StepFailure(
-                f"{method.name} produced a non-finite state at substep {substep + 1} of {n} (step {dt:g} s)",
-                linear_iterations=linear_iterations,
-                newton_iterations=newton_iterations,
-            )
-    return _result(plan, current, n, linear_iterations, newton_iterations, rejected=rejected, at_rest=at_rest,
-                   fell_back=fell_back)
+            raise StepFailure(f"substep {substep + 1} of {n}: {failure.message}",
+                              linear_iterations=counts.linear_iterations,
+                              newton_iterations=counts.newton_iterations) from None
+    return _result(plan, current, n, counts.linear_iterations, counts.newton_iterations, rejected=counts.rejected,
+                   at_rest=counts.at_rest, fell_back=counts.fell_back)
+
+
+class _Counts:
+    """What the substeps of a fixed interval did, and the work left for the pieces of split ones."""
+
+    def __init__(self, *, budget: float, per_piece: float):
+        self.linear_iterations = self.newton_iterations = self.rejected = 0
+        self.at_rest = self.fell_back = False
+        self.budget, self.per_piece = budget, per_piece
+
+    def add(self, stats) -> None:
+        self.linear_iterations += stats.linear_iterations
+        self.newton_iterations += stats.newton_iterations
+        self.rejected += stats.rejected
+        self.at_rest, self.fell_back = stats.at_rest, stats.fell_back
+
+
+def _substep(plan: Plan, dynamics, method, state, dt: float, memory, counts: _Counts, depth: int):
+    """One substep, checked (:func:`checked_step`); an implicit method's failed one is redone as two halves.
+
+    Depth first, at most :data:`MAX_HALVINGS` deep, each piece paid from the
+    interval's work budget; a multistep method restarts after a split (its
+    history has another spacing). An explicit method is not split: past its
+    stability bound its step is refused, the lesson it is here to show.
+    Returns ``(state, memory)``.
+    """
+    try:
+        result = checked_step(dynamics, method, state, dt, memory, plan.linear)
+    except StepFailure as failure:
+        counts.linear_iterations += failure.linear_iterations
+        counts.newton_iterations += failure.newton_iterations
+        if method.explicit:
+            raise
+        if depth >= MAX_HALVINGS:
+            raise StepFailure(f"{failure.message} (even in {2 ** depth} pieces of {dt:g} s)") from None
+        if counts.budget < 2 * counts.per_piece:
+            raise StepFailure(f"{failure.message}; splitting the step would take more work than `max_work` "
+                              "allows") from None
+        counts.budget -= 2 * counts.per_piece
+        counts.rejected += 1
+        half, _ = _substep(plan, dynamics, method, state, 0.5 * dt, None, counts, depth + 1)
+        return _substep(plan, dynamics, method, half, 0.5 * dt, None, counts, depth + 1)[0], None
+    counts.add(result.stats)
+    return result.state, result.memory
+
+
+#: A failed implicit step is split in halves at most this many times over (2^10 pieces).
+MAX_HALVINGS = 10
 
 
 def _adaptive(plan: Plan, dynamics, state, method, H, proposal, max_work) -> AdvanceResult:
@@ -375,9 +401,7 @@ def _adaptive(plan: Plan, dynamics, state, method, H, proposal, max_work) -> Adv
         last = dt >= remaining * (1.0 - 1e-12)
         trial = remaining if last else dt
         try:
-            with np.errstate(over="ignore", invalid="ignore"):
-                result = method.step(dynamics, current, trial, previous.order or None, solver=plan.linear,
-                                     error_norm=error_norm)
+            result = checked_step(dynamics, method, current, trial, previous.order or None, plan.linear, error_norm)
             linear_iterations += result.stats.linear_iterations
             decision = controller.decide(trial, result, previous, after_rejection)
         except StepFailure as failure:

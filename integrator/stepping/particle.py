@@ -21,7 +21,9 @@ def particle_interval(order: int, method, dt: float, n: int, k: float, m: float,
     Returns ``step(state, fx, fy)``: ``(new_state, vx, vy)``, the new flat state
     (a list of floats, ``[x, y]`` for order 1, ``[x, y, vx, vy]`` for order 2)
     and the velocity it publishes (:func:`particle_velocity`), or None when
-    the state is not finite. The state equals, bit for bit,
+    the state is not finite; ``step.growth`` is the interval's growth of a
+    passive mode (see :func:`integrator.stepping.closed_form.check_growth`).
+    The state equals, bit for bit,
     :func:`integrator.advance` on the same dynamics, which takes the same
     closed form (:func:`integrator.closed_form.first_order_interval`).
     """
@@ -32,6 +34,7 @@ def particle_interval(order: int, method, dt: float, n: int, k: float, m: float,
         def step(state, fx, fy):
             new = interval(state, (fx, fy))
             return None if new is None else (new, fx, fy - k * new[1])
+        step.growth = interval.growth
         return step
 
     _, coefficients, _ = ParticleOnLineSecondOrder(k, m, c).decoupled_modes()
@@ -43,4 +46,5 @@ def particle_interval(order: int, method, dt: float, n: int, k: float, m: float,
             return None
         (x, y), (vx, vy) = moved
         return [x, y, vx, vy], vx, vy
+    step.growth = oscillators.growth
     return step

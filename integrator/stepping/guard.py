@@ -1,0 +1,101 @@
+"""Never silently wrong: the checks a step must pass before its state is returned.
+
+A step of a mass-spring scene is refused (:class:`~integrator.errors.StepFailure`)
+when its state is not finite or when it created energy: a passive scene
+(springs damped along themselves, linear damping, penalty lines, gravity, a
+dragging force held over the step) cannot, so a step that created more than
+:data:`ENERGY_GAIN_LIMIT` of the energy it moved
+(:meth:`~integrator.model.system.MassSpringSystem.energy_balance`) went
+wrong, however finite its numbers. The executor redoes a refused step of an
+implicit method in halves; an explicit method's is refused (its stability
+bound is the lesson it is here to show).
+
+The closed forms (decoupled and coupled linear scenes) are checked once per
+prepared interval: a passive mode (``lam <= 0``, or ``kappa, gamma <= 0``)
+whose numerical map grows its amplitude by more than
+:data:`AMPLITUDE_GROWTH_LIMIT` over the interval is not physical
+(:func:`first_order_growth`, :func:`second_order_growth`).
+
+The measurements that set the limits are in docs/methods.md ("Never silently wrong").
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..errors import StepFailure
+
+#: A step may create at most this fraction of the energy it moves. Correct steps of the
+#: implicit methods on the tests' scenes create at most a few percent (docs/methods.md);
+#: the steps that went wrong created about as much as they moved.
+ENERGY_GAIN_LIMIT = 0.05
+#: The energy limit as an amplitude: a passive linear mode may not grow by more over an interval.
+AMPLITUDE_GROWTH_LIMIT = math.sqrt(1.0 + ENERGY_GAIN_LIMIT)
+
+
+def is_finite_state(state) -> bool:
+    if isinstance(state, np.ndarray):
+        return bool(np.all(np.isfinite(state)))
+    return state.is_finite()
+
+
+def checked_step(dynamics, method, state, dt: float, memory=None, solver=None, error_norm=None):
+    """``method.step``, refused (:class:`StepFailure`) when its result is not finite or not physical.
+
+    Not physical: the step created more than :data:`ENERGY_GAIN_LIMIT` of
+    the energy it moved (a mass-spring scene, or a first-order system that
+    states its energy balance).
+    """
+    # An exploding explicit run overflows; that is detected here, so numpy's own overflow warnings are only noise.
+    with np.errstate(over="ignore", invalid="ignore"):
+        result = method.step(dynamics, state, dt, memory, solver=solver, error_norm=error_norm)
+        new = result.state
+        if not is_finite_state(new):
+            raise StepFailure(f"{method.name} produced a non-finite state (step {dt:g} s)",
+                              linear_iterations=result.stats.linear_iterations,
+                              newton_iterations=result.stats.newton_iterations)
+        # every mass-spring system has it; a first-order system may (its protocol, integrator.model.first_order)
+        balance = dynamics.energy_balance if dynamics.order == 2 else getattr(dynamics, "energy_balance", None)
+        if balance is not None:
+            gain, scale = balance(state, new)
+            if not gain <= ENERGY_GAIN_LIMIT * scale:
+                raise StepFailure(energy_message(method, gain, scale, f"one step of {dt:g} s"),
+                                  linear_iterations=result.stats.linear_iterations,
+                                  newton_iterations=result.stats.newton_iterations)
+    return result
+
+
+def energy_message(method, gain: float, scale: float, what: str) -> str:
+    fraction = gain / scale if scale > 0 else math.inf
+    return (f"{method.name} created {gain:.3g} J in {what}, {fraction:.2g} of the {scale:.3g} J it moved "
+            "(a passive scene creates none): not physical")
+
+
+def first_order_growth(a_minus_1: float, lam: float, n: int) -> float:
+    """``log |a|^n``: how much ``n`` steps of ``X -> a X + c b`` grow a passive mode (``lam <= 0``; else 0)."""
+    if lam > 0:
+        return 0.0
+    return n * math.log(abs(1.0 + a_minus_1)) if a_minus_1 != -1.0 else -math.inf
+
+
+def second_order_growth(S, kappa: float, gamma: float, n: int) -> float:
+    """``log rho(S)^n`` for a passive oscillator's one-step map ``S`` (``kappa, gamma <= 0``; else 0)."""
+    if kappa > 0 or gamma > 0:
+        return 0.0
+    (s00, s01), (s10, s11) = S
+    half_trace, determinant = 0.5 * (s00 + s11), s00 * s11 - s01 * s10
+    discriminant = half_trace * half_trace - determinant
+    if discriminant >= 0:
+        root = math.sqrt(discriminant)
+        radius = max(abs(half_trace + root), abs(half_trace - root))
+    else:  # complex pair: |lambda|^2 = det
+        radius = math.sqrt(determinant)
+    return n * math.log(radius) if radius > 0 else -math.inf
+
+
+def growth_message(method, growth: float, n: int, dt: float) -> str:
+    factor = f"{math.exp(growth):.3g}" if growth < 700 else f"e^{growth:.3g}"
+    return (f"{method.name} grows a decaying mode by {factor} in {n} substeps of {dt:g} s "
+            "(a passive scene's modes do not grow): not physical")
