@@ -263,3 +263,58 @@ def test_long_run_times_come_from_the_step_counter_without_drift(steps):
     for _ in range(steps):
         accumulated += interval
     assert accumulated != times[-1]  # what adding the interval step by step would have given
+
+
+# -- a stiff nonlinear scene at co-simulation-sized steps -------------------------------
+#
+# Issue 22's scene: a chain of 20 light masses (k = 1e6 N/m, damping along the springs) hanging at rest, dragged
+# sideways at its free end. Its motion is a slow swing; the stiff springs only hold their lengths (strain about
+# 1e-4). Linearized steps of 0.01-0.05 s extrapolate the swing's rotation, stretch the springs and returned states
+# kilometres off with OK; a step must now be physical (handle within the swing of a tight reference, strain within
+# 10x the reference's) or be refused.
+
+COMPILED = False
+SWUNG_CHAIN_STEPS = [0.05, 0.02, 0.01, 0.005]
+SWING_TIME, SWING_OUTPUT = 0.5, 0.05
+IMPLICIT = [name for name, cls in METHODS.items() if not cls.explicit]
+
+
+def swung_chain():
+    from integrator.model.builders import hanging_chain
+
+    setup = hanging_chain(20, stiffness=1e6, damping=1.0)
+    system = MassSpringSystem(setup.scene)
+    return system, system.initial_state(setup.positions)
+
+
+def swing(method, h, *, tolerance=0.0):
+    """The handle every SWING_OUTPUT s and the largest strain, dragged by (1, 0, 0) N."""
+    from integrator.model.builders import max_strain
+
+    system, state = swung_chain()
+    dynamics, stepper = system.bind((1.0, 0.0, 0.0)), make_method(method)
+    handles, strain, proposal = [state.x[-3:]], 0.0, None
+    for _ in range(round(SWING_TIME / SWING_OUTPUT)):
+        result = advance(dynamics, state, stepper, SWING_OUTPUT, h, tolerance=tolerance, proposal=proposal, compiled=COMPILED)
+        state, proposal = result.state, result.proposal
+        handles.append(state.x[-3:])
+        strain = max(strain, max_strain(system.scene, state.x.reshape(-1, 3)))
+    return np.array(handles), strain
+
+
+@pytest.fixture(scope="module")
+def swing_reference():
+    return swing("rosenbrock", SWING_OUTPUT, tolerance=1e-9)
+
+
+@pytest.mark.parametrize("h", SWUNG_CHAIN_STEPS)
+@pytest.mark.parametrize("method", IMPLICIT)
+def test_a_swung_stiff_chain_is_physical_or_refused_at_any_step(swing_reference, method, h):
+    reference, reference_strain = swing_reference
+    try:
+        handles, strain = swing(method, h)
+    except StepFailure:
+        return  # refused with a message: allowed, never a wrong state
+    excursion = float(np.max(np.linalg.norm(reference - reference[0], axis=1)))
+    assert float(np.max(np.linalg.norm(handles - reference, axis=1))) <= excursion
+    assert strain <= 10.0 * reference_strain

@@ -49,6 +49,11 @@ from .control import PIController
 from ..errors import StepFailure
 
 
+#: A failed fixed step of an implicit method is split in halves at most this many times over (2^10
+#: pieces): by the executor on the numpy path (integrator.stepping.execute), inside the kernels compiled.
+MAX_HALVINGS = 10
+
+
 class StepStats(NamedTuple):
     """Work done by one step, and what its last linear solve met.
 
@@ -63,12 +68,6 @@ class StepStats(NamedTuple):
     rejected: int = 0
     at_rest: bool = False
     fell_back: bool = False
-
-    @staticmethod
-    def of_split(discarded_iterations: int, first: "StepStats", second: "StepStats") -> "StepStats":
-        """A step redone as two halves: every solve's iterations, one more rejection, the second half's outcome."""
-        return StepStats(discarded_iterations + first.linear_iterations + second.linear_iterations, 0,
-                         1 + first.rejected + second.rejected, second.at_rest, second.fell_back)
 
 
 class StepResult(NamedTuple):
@@ -100,6 +99,9 @@ class Method:
     linear_map_available: bool = True
     #: whether the method has a compiled form for mass-spring scenes (``run_compiled``)
     compiled: bool = False
+    #: whether a step is computed with the Jacobian at its start only (its stages solve linear systems,
+    #: not the nonlinear equations): its result is then checked against that linear model's validity
+    linearized: bool = False
 
     # -- the contract ----------------------------------------------------------
     def step(self, dynamics, state, h: float, memory=None, *, solver=None, error_norm=None) -> StepResult:

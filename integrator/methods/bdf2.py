@@ -27,6 +27,7 @@ class BDF2(Method):
     linear_map_available = False
     stability = "A- and L-stable (constant step)"
     compiled = True
+    linearized = True
 
     def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
         t = _STARTUP.tableau

@@ -24,7 +24,7 @@ Two modes:
   exceeds its whole change ``|T_KK - y0|``, or that fails the stability
   check, is outside the extrapolation's asymptotic range (an unguarded
   prototype of this method returned errors of 1e14 there): it is redone as
-  two halves, recursively, and counted in ``StepStats.rejected``. Neither
+  two halves, recursively, by the executor, and counted in its rejected steps. Neither
   can happen on a linear problem, where the step is exactly its (derived)
   linear map;
 * adaptive (an error norm given): SEULEX's order and step control, columns 2
@@ -57,7 +57,7 @@ import numpy as np
 from .control import Decision, StepProposal
 from ..errors import StepFailure
 from .core import linearize
-from .base import Method, StepResult, StepStats
+from .base import MAX_HALVINGS, Method, StepResult, StepStats
 
 #: The order (number of rows) of the fixed mode: T_22, A- and L-stable.
 FIXED_ORDER = 2
@@ -65,8 +65,6 @@ FIXED_ORDER = 2
 MAX_ORDER = 8
 #: The column the adaptive mode starts with (then the controller moves it).
 FIRST_COLUMN = 4
-#: How many times a fixed-mode macro step may be halved (2^10 pieces) before the step fails.
-MAX_HALVINGS = 10
 #: Work of one macro step, in force evaluations, for the order choice: the
 #: Jacobian evaluation, each row's factorization, each substep (a force
 #: evaluation and a solve), measured on chain:50 in Python.
@@ -123,6 +121,7 @@ class ExtrapolatedEuler(Method):
         return ExtrapolationController()
 
     compiled = True
+    linearized = True
 
     def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
         status, done, rejected = kernels.extrapolation_fixed(y, steps, h, self.order, drag, scene, layout, MAX_HALVINGS)
@@ -174,11 +173,11 @@ class ExtrapolatedEuler(Method):
     # -- the step -------------------------------------------------------------------
     def step(self, dynamics, state, h, memory=None, *, solver=None, error_norm=None) -> StepResult:
         if error_norm is None:
-            return self._fixed(dynamics, state, h, solver, 0)
+            return self._fixed(dynamics, state, h, solver)
         target = FIRST_COLUMN if memory is None else int(memory)
         return self._adaptive(dynamics, state, h, max(2, min(MAX_ORDER, target)), solver, error_norm)
 
-    def _fixed(self, dynamics, state, h, solver, halvings: int) -> StepResult:
+    def _fixed(self, dynamics, state, h, solver) -> StepResult:
         lin = linearize(dynamics, state, solver)
         y0 = lin.y0
         scale = 1.0 + np.abs(y0)
@@ -198,16 +197,11 @@ class ExtrapolatedEuler(Method):
                 correction = float(np.max(np.abs(table[-1] - table[-2]) / scale))
                 change = float(np.max(np.abs(table[-1] - y0) / scale))
             diverged = not (math.isfinite(correction) and math.isfinite(change) and correction <= change)
-        if not diverged:
-            return StepResult(lin.unpack(table[-1]), lin.stats())
-        if halvings >= MAX_HALVINGS:
-            raise StepFailure(
-                f"extrapolated Euler (order {self.order}) diverges even at the macro step {h:g} s "
-                f"({MAX_HALVINGS} halvings); the scene is too stiff or nonlinear for a frozen Jacobian: "
-                "reduce `h` or set a `tolerance`", linear_iterations=lin.linear_iterations)
-        first = self._fixed(dynamics, state, 0.5 * h, solver, halvings + 1)
-        second = self._fixed(dynamics, first.state, 0.5 * h, solver, halvings + 1)
-        return StepResult(second.state, StepStats.of_split(lin.linear_iterations, first.stats, second.stats))
+        if diverged:  # (the executor redoes the step in halves)
+            raise StepFailure(f"extrapolated Euler (order {self.order}) diverges at the macro step {h:g} s: the "
+                              "scene is too stiff or nonlinear for a frozen Jacobian over it",
+                              linear_iterations=lin.linear_iterations)
+        return StepResult(lin.unpack(table[-1]), lin.stats())
 
     def _adaptive(self, dynamics, state, H, target, solver, error_norm) -> StepResult:
         lin = linearize(dynamics, state, solver)

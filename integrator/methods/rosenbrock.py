@@ -36,7 +36,7 @@ import math
 from .control import StepProposal
 from ..errors import StepFailure
 from .core import linearize
-from .base import Method, StepResult, StepStats
+from .base import MAX_HALVINGS, Method, StepResult
 
 
 @dataclass(frozen=True)
@@ -106,9 +106,14 @@ class RosenbrockMethod(Method):
 
     def step(self, dynamics, state, h, memory=None, *, solver=None, error_norm=None) -> StepResult:
         self.check_system(dynamics)
-        if error_norm is None and self.tableau.guards_fixed_steps:
-            return self._guarded(dynamics, state, h, solver, 0)
-        result, _ = self._step(dynamics, state, h, solver, error_norm)
+        result, size = self._step(dynamics, state, h, solver, error_norm)
+        if error_norm is None and self.tableau.guards_fixed_steps and not (math.isfinite(size) and size <= GUARD_LIMIT):
+            # A linearized step far too long for a strongly nonlinear scene (a stiff cloth falling at
+            # h = 1/60 with RODAS4) can return a state off by orders of magnitude and still finite; its
+            # own error estimate, larger than 1 + |y0| (on a linear problem it never is), says so. The
+            # executor redoes the step in halves.
+            raise StepFailure(f"{self.name}: the step's own error estimate is {size:.3g} times the state's "
+                              f"scale 1 + |y| (step {h:g} s)", linear_iterations=result.stats.linear_iterations)
         return result
 
     def _step(self, dynamics, state, h, solver, error_norm):
@@ -142,24 +147,6 @@ class RosenbrockMethod(Method):
                 size = float(np.max(np.abs(estimate) / (1.0 + np.abs(y0)))) if estimate.size else 0.0
         return StepResult(lin.unpack(y1), lin.stats(), error), size
 
-    def _guarded(self, dynamics, state, h, solver, halvings: int) -> StepResult:
-        """A fixed step that is redone as two halves (recursively) while its estimate exceeds the state's scale.
-
-        A linearized step far too long for a strongly nonlinear scene (a stiff
-        cloth falling at h = 1/60 with RODAS4) can return a state off by orders
-        of magnitude and still finite; its own error estimate, larger than
-        ``1 + |y0|``, says so (on a linear problem it never is).
-        """
-        result, size = self._step(dynamics, state, h, solver, None)
-        if math.isfinite(size) and size <= GUARD_LIMIT:
-            return result
-        if halvings >= MAX_HALVINGS:
-            raise StepFailure(f"{self.name}: a fixed step of {h:g} s diverges even after {MAX_HALVINGS} halvings; "
-                              "reduce `h` or set a `tolerance`")
-        first = self._guarded(dynamics, state, 0.5 * h, solver, halvings + 1)
-        second = self._guarded(dynamics, first.state, 0.5 * h, solver, halvings + 1)
-        return StepResult(second.state, StepStats.of_split(result.stats.linear_iterations, first.stats, second.stats))
-
     def linear_increment(self, h, A):
         """``Psi`` with ``y1 = y0 + Psi (A y0 + w)`` on ``y' = A y + w``, stage by stage from the tableau.
 
@@ -183,6 +170,7 @@ class RosenbrockMethod(Method):
         return _combine(t.m, stages)
 
     compiled = True
+    linearized = True
 
     def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
         t = self.tableau
@@ -203,10 +191,8 @@ class RosenbrockMethod(Method):
         return status, accepted, rejected, StepProposal(step, 0, error)
 
 
-#: A guarded fixed step whose estimate exceeds this multiple of ``1 + |y0|`` is split in two ...
+#: A guarded fixed step whose estimate exceeds this multiple of ``1 + |y0|`` fails (and is split in two).
 GUARD_LIMIT = 1.0
-#: ... at most this many times over (2^10 pieces).
-MAX_HALVINGS = 10
 
 
 def _combine(weights, vectors, *, scale: float = 1.0):

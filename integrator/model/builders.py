@@ -153,6 +153,26 @@ def chain(n: int, *, stiffness: float = DEFAULT_STIFFNESS, spacing: float = 0.1,
     return SceneSetup(scene, positions, np.zeros((n, 3)), f"chain:{n}")
 
 
+def hanging_chain(n: int, *, stiffness: float = DEFAULT_STIFFNESS, damping: float = 0.0, spacing: float = 0.1,
+                  total_mass: float = 1.0) -> SceneSetup:
+    """:func:`chain` with springs damped along themselves (``damping``, N s/m), hanging at rest: in its static
+    equilibrium under gravity, each spring stretched by the weight of the particles below it.
+
+    The scene of a stiff chain whose motion, once dragged, is a slow swing:
+    the stiffness only holds the springs' lengths.
+    """
+    setup = chain(n, stiffness=stiffness, spacing=spacing, total_mass=total_mass)
+    scene = setup.scene
+    springs = Springs.create(scene.springs.pairs, stiffness, spacing, damping)
+    weight = total_mass / n * abs(GRAVITY[2])
+    stretched = spacing + weight * (n - 1 - np.arange(n - 1)) / stiffness  # spring i carries n - 1 - i particles
+    positions = np.zeros((n, 3))
+    positions[1:, 2] = -np.cumsum(stretched)
+    hanging = Scene(mass=scene.mass, pinned=scene.pinned, dim=3, springs=springs, gravity=scene.gravity,
+                    handle=scene.handle)
+    return SceneSetup(hanging, positions, np.zeros((n, 3)), f"hanging chain of {n}")
+
+
 def cloth(width: int, *, stiffness: float = DEFAULT_STIFFNESS, size: float = 1.0, total_mass: float = 1.0) -> SceneSetup:
     """A ``width x width`` grid in the x-y plane with structural, shear and bend springs.
 

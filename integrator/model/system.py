@@ -311,6 +311,40 @@ class MassSpringSystem:
         gain = (kinetic1 - kinetic0) + (elastic1 - elastic0) - work
         return gain, kinetic0 + kinetic1 + elastic0 + elastic1 + moved
 
+    def linearization_error(self, before: SecondOrderState, after: SecondOrderState, h: float,
+                            drag=None) -> tuple[float, float]:
+        """``(error, scale)``: how wrong a linear model at ``before`` is about the springs' forces at ``after``, N.
+
+        ``error``: the largest ``k |l1 - (l0 + u0 . dd)|`` over the springs, the
+        tension the model linear in the displacement ``dd`` misses (a link
+        turned by ``theta`` and moved straight is ``l0 theta^2 / 2`` longer than
+        the model says: on a stiff spring, a large force). ``scale``: the forces
+        the step involves, the loads (weights and the dragging force), the
+        largest tension at ``before`` and the step's momentum change per
+        second ``sum m |dv| / h``. A step computed with the Jacobian at
+        ``before`` (a linearized method) is only as good as that model.
+        """
+        scene = self.scene
+        dv = (after.v - before.v).reshape(scene.n_particles, scene.dim)
+        scale = float(np.sum(scene.mass * np.linalg.norm(dv, axis=1))) / h
+        if scene.gravity is not None:
+            scale += float(np.sum(scene.mass)) * float(np.linalg.norm(scene.gravity))
+        if drag is not None and scene.handle is not None:
+            scale += float(np.linalg.norm(drag))
+        if not self.n_springs:
+            return 0.0, scale
+        s = scene.springs
+        x0 = before.x.reshape(scene.n_particles, scene.dim)
+        x1 = after.x.reshape(scene.n_particles, scene.dim)
+        d0 = x0[s.pairs[:, 0]] - x0[s.pairs[:, 1]]
+        d1 = x1[s.pairs[:, 0]] - x1[s.pairs[:, 1]]
+        l0, l1 = np.linalg.norm(d0, axis=1), np.linalg.norm(d1, axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            along = np.where(l0 > 0, np.einsum("sa,sa->s", d0, d1 - d0) / l0, 0.0)
+        tension = s.stiffness * np.abs(l0 - s.rest_length)
+        error = s.stiffness * np.abs(l1 - (l0 + along))
+        return float(np.max(error)), scale + float(np.max(tension))
+
     def _kinetic_and_elastic(self, state: SecondOrderState) -> tuple[float, float]:
         scene = self.scene
         kinetic = 0.5 * float(np.sum(self.mass_per_dof * state.v**2))
@@ -381,6 +415,10 @@ class BoundMassSpring:
     def energy_balance(self, before: SecondOrderState, after: SecondOrderState) -> tuple[float, float]:
         """``(gain, scale)`` of a step with this input held (:meth:`MassSpringSystem.energy_balance`)."""
         return self.system.energy_balance(before, after, self.drag)
+
+    def linearization_error(self, before: SecondOrderState, after: SecondOrderState, h: float) -> tuple[float, float]:
+        """:meth:`MassSpringSystem.linearization_error` of a step of ``h`` with this input held."""
+        return self.system.linearization_error(before, after, h, self.drag)
 
     def free_system_matrix(self, evaluation: ForceEvaluation, tau: float) -> sp.csr_matrix:
         return self.system.free_system_matrix(evaluation, tau, compiled_assembly=self.compiled_assembly)

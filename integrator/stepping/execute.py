@@ -28,7 +28,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..errors import StepFailure
-from ..methods.base import free_acceleration
+from ..methods.base import MAX_HALVINGS, free_acceleration
 from ..methods.control import Decision, ErrorNorm, StepProposal, STEP_SHRINK_MAX
 from ..linalg.policies import LinearSolve
 from ..methods.core import flat
@@ -353,10 +353,6 @@ def _substep(plan: Plan, dynamics, method, state, dt: float, memory, counts: _Co
         return _substep(plan, dynamics, method, half, 0.5 * dt, None, counts, depth + 1)[0], None
     counts.add(result.stats)
     return result.state, result.memory
-
-
-#: A failed implicit step is split in halves at most this many times over (2^10 pieces).
-MAX_HALVINGS = 10
 
 
 def _adaptive(plan: Plan, dynamics, state, method, H, proposal, max_work) -> AdvanceResult:

@@ -31,6 +31,10 @@ from ..errors import StepFailure
 #: implicit methods on the tests' scenes create at most a few percent (docs/methods.md);
 #: the steps that went wrong created about as much as they moved.
 ENERGY_GAIN_LIMIT = 0.05
+#: A linearized step's springs may miss at most this multiple of the forces the step involves in tension
+#: (MassSpringSystem.linearization_error): beyond, the step extrapolated a rotation into stretch. Correct
+#: steps on the tests' scenes miss at most a quarter (docs/methods.md).
+LINEARIZATION_LIMIT = 1.0
 #: The energy limit as an amplitude: a passive linear mode may not grow by more over an interval.
 AMPLITUDE_GROWTH_LIMIT = math.sqrt(1.0 + ENERGY_GAIN_LIMIT)
 
@@ -46,7 +50,10 @@ def checked_step(dynamics, method, state, dt: float, memory=None, solver=None, e
 
     Not physical: the step created more than :data:`ENERGY_GAIN_LIMIT` of
     the energy it moved (a mass-spring scene, or a first-order system that
-    states its energy balance).
+    states its energy balance); or, for a method computed with the Jacobian
+    at the step's start (``method.linearized``) on a mass-spring scene, the
+    springs' tensions left that linearization by more than
+    :data:`LINEARIZATION_LIMIT` times the forces of the step.
     """
     # An exploding explicit run overflows; that is detected here, so numpy's own overflow warnings are only noise.
     with np.errstate(over="ignore", invalid="ignore"):
@@ -64,6 +71,13 @@ def checked_step(dynamics, method, state, dt: float, memory=None, solver=None, e
                 raise StepFailure(energy_message(method, gain, scale, f"one step of {dt:g} s"),
                                   linear_iterations=result.stats.linear_iterations,
                                   newton_iterations=result.stats.newton_iterations)
+            if method.linearized and dynamics.order == 2:
+                error, forces = dynamics.linearization_error(state, new, dt)
+                if not error <= LINEARIZATION_LIMIT * forces:
+                    raise StepFailure(
+                        f"{method.name}'s step of {dt:g} s left its linearization: a spring's tension is "
+                        f"{error:.3g} N off the model linear in the step, against forces of {forces:.3g} N",
+                        linear_iterations=result.stats.linear_iterations)
     return result
 
 
