@@ -13,6 +13,21 @@ cloth:4 over 0.1 s instead. Errors are the maximum over the output grid (and
 at the final time, in the JSON), of the whole state for first-order scenes
 and of the positions for second-order ones.
 
+Issue 22's stiff scenes, where the stiffness should be skipped (defined in
+``benchmarks/stiff_scenes.py``), observed every 0.05 s (a co-simulation's
+communication step) with the error on the handle's position, the observable
+a co-simulation uses: ``hanging_chain`` (20 particles, 1 kg, k = 1e6 N/m,
+damping 1 N s/m along the springs, pinned at the top and hanging at rest in
+static equilibrium, dragged sideways at its free end by (1, 0, 0) N for 2 s:
+a swing of about 0.9 m, strains below 1.1e-4), ``stiff_particle`` (the
+particle on the line, k = 1e6, m = 1 kg, c = 1 N s/m, from rest on the line,
+dragged along it by 1 N with 0.1 N across it, 2 s, analytic solution) and
+``stiff_cloth`` (cloth:8, k = 1e5, damping 1 N s/m along the springs,
+falling from flat and dragged at its handle corner, 0.5 s); ``--quick``:
+0.2, 0.2 and 0.1 s. Their reference is scipy DOP853 at rtol = atol = 1e-12
+(Radau at that tolerance takes minutes on them), checked against compiled
+CVODE BDF at 1e-12 (the discrepancy is in the JSON and the printed header).
+
 Contestants, all on the same forces-only right-hand side
 (``dynamics.rhs``, ``dynamics.first_order_rhs``) and, where they take one,
 the library's analytic Jacobian (``dynamics.first_order_jacobian``):
@@ -67,12 +82,23 @@ reach errors 1e-2, 1e-4, 1e-6 (log-log interpolation between its points,
 from one at most 100x above the level: not from a blown-up run), and per
 scene and level the best of each family with the ratios best Python-side
 peer / best of ours and best compiled peer / best of ours (above 1: ours is
-faster).
+faster); then per scene and level the best implicit and the best explicit
+method of ours (by the method's ``explicit`` declaration; on scenes with a
+closed form from the ``/stepwise`` runs, since the closed form costs the
+same at every step size) and the best compiled CVODE, with the ratios best
+explicit / best implicit and best compiled CVODE / best implicit. Runs of
+ours record the steps their method redid (``rejected_steps``); a run that
+raises :class:`integrator.StepFailure` is a failed point, and its sweep
+goes on to the next setting.
 
 Goals (issues): on chain:50 and chain:500 (chain:10 in --quick), at 1e-2,
 1e-4 and 1e-6, (a) the best of ours at least as fast as the best Python-side
 peer (ratio >= 1); (b) the best of ours in at most half the time of the best
-compiled peer (ratio >= 2).
+compiled peer (ratio >= 2). On the stiff scenes, issue 22's: (c) the best
+implicit method of ours faster than the best explicit one (ratio > 1); (d)
+the best implicit method of ours in at most a third of the best compiled
+CVODE's time (ratio >= 3). Either is met where ours reaches a level the
+other does not reach within its budget.
 
 Usage: python benchmarks/work_precision.py [--quick] [--scenes KEY ...] [--repeats 3] [--budget 1.0] [--out-dir out]
        python benchmarks/work_precision.py --replot out/work_precision.json
@@ -93,7 +119,7 @@ import sys  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass, field  # noqa: E402
 from pathlib import Path  # noqa: E402
-from typing import Callable  # noqa: E402
+from typing import Callable, NamedTuple  # noqa: E402
 
 import numpy as np  # noqa: E402
 import scipy.sparse as sp  # noqa: E402
@@ -104,6 +130,7 @@ sys.path.insert(0, str(ROOT))
 
 import integrator as lib  # noqa: E402
 from benchmarks.common import machine, write_json  # noqa: E402
+from benchmarks.stiff_scenes import DRAG, handle_dofs, hanging_chain, stiff_cloth  # noqa: E402
 
 LEVELS = (1e-2, 1e-4, 1e-6)  # the error levels of the tables and goals
 TOLERANCES = tuple(10.0 ** -e for e in range(2, 11))  # rtol = atol of the peers and of our adaptive runs
@@ -119,8 +146,17 @@ CVODE_MAX_STEPS = 100_000  # CVODE's max_num_steps per output interval (the run 
 DENSE_MAX_STATES = 600  # cvode BDF dense only up to this many states (an N^3 / 3 factorization per Jacobian)
 REFERENCE_TOLERANCE = 1e-12  # rtol = atol of the numerical reference and its check
 KERNEL_TOLERANCE = 1e-12  # compiled kernels must match the library to this, relative to the largest entry
-DRAG = (1.0, 0.0, 0.0)  # the dragging force on the mass-spring scenes' handle, N
 PEER_GOAL, COMPILED_GOAL = 1.0, 2.0  # goals: best peer / best ours and best compiled peer / best ours
+#: issue 22's goals on the stiff scenes: best explicit / best implicit of ours above this, and best
+#: compiled CVODE / best implicit of ours at least this
+EXPLICIT_GOAL, CVODE_GOAL = 1.0, 3.0
+OBSERVATION_INTERVAL = 0.05  # s: the stiff scenes' output grid, a co-simulation's communication step
+#: t_end of the stiff scenes, full and --quick
+STIFF_SECONDS = {"hanging_chain": (2.0, 0.2), "stiff_particle": (2.0, 0.2), "stiff_cloth": (0.5, 0.1)}
+#: the stiff particle: m = 1 kg on the penalty line (k = 1e6), lightly damped (c = 1 N s/m, a damping
+#: ratio of 5e-4 on the line's mode), from rest on the line, dragged along it by 1 N with 0.1 N across
+#: it, which excites the line's mode by 1e-7 m: a method that damps that mode away errs by no more
+STIFF_PARTICLE = dict(k=1e6, m=1.0, c=1.0, y0=0.0, fx=1.0, fy=0.1)
 FAMILIES = ("ours", "ours, numpy", "peer", "compiled peer")
 
 
@@ -155,8 +191,13 @@ class Problem:
     closed_form: bool           # whether advance() has a closed-form path here
     exact: Callable | None = None
     ndof: int = 0               # positions measured (second order)
+    observed: np.ndarray | None = None    # the flat state's entries measured instead (the handle's position)
+    stiff: bool = False                   # one of issue 22's stiff scenes: its goals are measured here
+    #: how a numerical reference is computed: "radau" (scipy Radau, checked by DOP853) or "dop853"
+    #: (scipy DOP853, checked by compiled CVODE BDF: Radau at 1e-12 takes minutes on the stiff scenes)
+    reference_by: str = "radau"
     reference: np.ndarray | None = None   # shape (outputs + 1, measured)
-    reference_check: float | None = None  # |Radau - DOP853| when the reference is numerical
+    reference_check: float | None = None  # |reference - check| when the reference is numerical
     order: np.ndarray | None = None
     back: np.ndarray | None = None
     band: tuple[int, int] = (0, 0)       # (lband, uband) of the interleaved Jacobian
@@ -186,8 +227,26 @@ class Problem:
         return state if isinstance(state, np.ndarray) else state.flat()
 
     def measured(self, flat: np.ndarray) -> np.ndarray:
-        """What the error is measured on: the state (first order) or the positions (second order)."""
+        """What the error is measured on: the state (first order), the positions (second order) or the handle."""
+        if self.observed is not None:
+            return flat[..., self.observed]
         return flat[..., :self.ndof] if self.second_order else flat
+
+    @property
+    def error_on(self) -> str:
+        if self.observed is not None:
+            return "handle position"
+        return "positions" if self.second_order else "state"
+
+    @property
+    def reference_label(self) -> str:
+        if self.exact is not None:
+            return "analytic"
+        return REFERENCES[self.reference_by][0]
+
+    @property
+    def check_label(self) -> str | None:
+        return None if self.exact is not None else REFERENCES[self.reference_by][1]
 
     def rhs(self, t, y):
         if not self.second_order:
@@ -208,7 +267,7 @@ def first_order(name, dynamics, X0, t_end, outputs):
                    exact=lambda t: dynamics.exact(np.asarray(X0, dtype=float), t))
 
 
-def particle_second_order(k, *, t_end, outputs, m=1.0, c=None, y0=0.1, fx=1.0, fy=10.0):
+def particle_second_order(k, *, t_end, outputs, m=1.0, c=None, y0=0.1, fx=1.0, fy=10.0, name=None):
     """m p'' = f + [0, -k y] - c v with a damping ratio 0.1 by default; exact solution per axis."""
     c = 0.2 * math.sqrt(k * m) if c is None else c
     system = lib.MassSpringSystem(lib.particle_on_line_scene(k=k, m=m, c=c))
@@ -224,18 +283,35 @@ def particle_second_order(k, *, t_end, outputs, m=1.0, c=None, y0=0.1, fx=1.0, f
         y = fy / k + math.exp(-zeta * w0 * t) * a * (math.cos(wd * t) + zeta * w0 / wd * math.sin(wd * t))
         return np.array([x, y])
 
-    problem = Problem(f"particle, 2nd order, k={k:.0e}".replace("e+0", "e"), system.bind((fx, fy)), state, t_end,
-                      outputs, True, ndof=2)
+    name = f"particle, 2nd order, k={k:.0e}".replace("e+0", "e") if name is None else name
+    problem = Problem(name, system.bind((fx, fy)), state, t_end, outputs, True, ndof=2)
     problem.exact = lambda t: np.concatenate([exact(t), [0.0, 0.0]])
     return problem
 
 
 def scene_problem(spec, *, t_end, outputs):
-    setup = lib.load_scene(spec)
+    return mass_spring_problem(spec, lib.load_scene(spec), t_end=t_end, outputs=outputs)
+
+
+def mass_spring_problem(name, setup, *, t_end, outputs, **fields):
+    """A mass-spring scene dragged at its handle by :data:`DRAG`; ``fields``: more of :class:`Problem`'s."""
     system = lib.MassSpringSystem(setup.scene)
     state = system.initial_state(setup.positions, setup.velocities)
     drag = np.array(DRAG[:setup.scene.dim])
-    return Problem(spec, system.bind(drag), state, t_end, outputs, False, ndof=state.x.size)
+    return Problem(name, system.bind(drag), state, t_end, outputs, False, ndof=state.x.size, **fields)
+
+
+def stiff_problem(key: str, quick: bool) -> Problem:
+    """Issue 22's stiff scenes, observed every :data:`OBSERVATION_INTERVAL` on the handle's position."""
+    t_end = STIFF_SECONDS[key][1 if quick else 0]
+    outputs = int(round(t_end / OBSERVATION_INTERVAL))
+    if key == "stiff_particle":
+        problem = particle_second_order(t_end=t_end, outputs=outputs, name=key, **STIFF_PARTICLE)
+        problem.observed, problem.stiff = np.arange(2), True  # the particle is the handle
+        return problem
+    setup = hanging_chain() if key == "hanging_chain" else stiff_cloth()
+    return mass_spring_problem(key, setup, t_end=t_end, outputs=outputs, observed=handle_dofs(setup.scene),
+                               stiff=True, reference_by="dop853")
 
 
 def catalogue(quick: bool) -> dict[str, Callable[[], Problem]]:
@@ -250,11 +326,14 @@ def catalogue(quick: bool) -> dict[str, Callable[[], Problem]]:
     }
     for spec in (("chain:10", "cloth:4") if quick else ("chain:50", "chain:500", "cloth:10")):
         scenes[spec] = lambda spec=spec: scene_problem(spec, t_end=0.1 if quick else 0.5, outputs=outputs)
+    for key in STIFF_SECONDS:
+        scenes[key] = lambda key=key: stiff_problem(key, quick)
     return scenes
 
 
 def select(keys: list[str] | None, quick: bool) -> list[Problem]:
-    """The scenes named by key (``decay``, ``particle1``, ``particle2``), full name, or any ``chain:N`` / ``cloth:W``."""
+    """The scenes named by key (``decay``, ``particle1``, ``particle2``, ``hanging_chain``, ...), full name, or any
+    ``chain:N`` / ``cloth:W``."""
     scenes = catalogue(quick)
     if not keys:
         return [make() for make in scenes.values()]
@@ -273,20 +352,38 @@ def select(keys: list[str] | None, quick: bool) -> list[Problem]:
     return found
 
 
+def scipy_reference(problem: Problem, method: str) -> np.ndarray:
+    """scipy's ``method`` at rtol = atol = :data:`REFERENCE_TOLERANCE` over the grid (Radau with the analytic Jacobian)."""
+    options = {"jac": problem.jacobian} if method == "Radau" else {}
+    solution = solve_ivp(problem.rhs, (0.0, problem.t_end), problem.y0, method=method, t_eval=problem.grid,
+                         rtol=REFERENCE_TOLERANCE, atol=REFERENCE_TOLERANCE, **options)
+    if not solution.success:
+        raise RuntimeError(f"{problem.name}: reference {method} failed: {solution.message}")
+    return solution.y.T
+
+
+def compiled_cvode_reference(problem: Problem) -> np.ndarray:
+    return cvode_run(problem, problem.compiled.rhsfn, REFERENCE_TOLERANCE, "BDF", "band", None)
+
+
+#: ``Problem.reference_by`` -> (reference, its check): labels and trajectories, shape (outputs + 1, states)
+REFERENCES = {
+    "radau": (f"scipy Radau rtol=atol={REFERENCE_TOLERANCE:g}", f"scipy DOP853 rtol=atol={REFERENCE_TOLERANCE:g}",
+              lambda problem: scipy_reference(problem, "Radau"), lambda problem: scipy_reference(problem, "DOP853")),
+    "dop853": (f"scipy DOP853 rtol=atol={REFERENCE_TOLERANCE:g}",
+               f"compiled CVODE BDF band rtol=atol={REFERENCE_TOLERANCE:g}",
+               lambda problem: scipy_reference(problem, "DOP853"), compiled_cvode_reference),
+}
+
+
 def set_reference(problem: Problem) -> None:
-    grid = problem.grid
+    """The measured quantity on the grid: analytic, or numerical and checked (needs :func:`compile_scene` first)."""
     if problem.exact is not None:
-        problem.reference = problem.measured(np.array([problem.exact(t) for t in grid]))
+        problem.reference = problem.measured(np.array([problem.exact(t) for t in problem.grid]))
         return
-    y0 = problem.y0
-    radau = solve_ivp(problem.rhs, (0.0, problem.t_end), y0, method="Radau", t_eval=grid, rtol=REFERENCE_TOLERANCE,
-                      atol=REFERENCE_TOLERANCE, jac=problem.jacobian)
-    dop = solve_ivp(problem.rhs, (0.0, problem.t_end), y0, method="DOP853", t_eval=grid, rtol=REFERENCE_TOLERANCE,
-                    atol=REFERENCE_TOLERANCE)
-    if not (radau.success and dop.success):
-        raise RuntimeError(f"{problem.name}: reference failed: {radau.message} / {dop.message}")
-    problem.reference = problem.measured(radau.y.T)
-    problem.reference_check = float(np.max(np.abs(problem.measured(radau.y.T) - problem.measured(dop.y.T))))
+    _, _, reference, check = REFERENCES[problem.reference_by]
+    problem.reference = problem.measured(reference(problem))
+    problem.reference_check = float(np.max(np.abs(problem.reference - problem.measured(check(problem)))))
 
 
 def set_layout(problem: Problem) -> None:
@@ -542,24 +639,34 @@ def compile_scene(problem: Problem) -> CompiledScene:
 # -- the runs -----------------------------------------------------------------------
 
 
+class OurRun(NamedTuple):
+    """What a run of ours returns besides the trajectory: the steps its method redid (``rejected_steps``)."""
+
+    trajectory: np.ndarray
+    rejected_steps: int
+
+
 def ours(problem: Problem, make_method: Callable, h: float, tolerance: float, stepwise: bool,
-         compiled: bool | None = None) -> np.ndarray:
+         compiled: bool | None = None) -> OurRun:
     """Our method over the output grid, interval by interval, carrying the controller's proposal.
 
     ``compiled=False``: the numpy path (family "ours, numpy"), where a scene would otherwise step compiled.
+    A step the method refuses raises :class:`integrator.StepFailure` (the sweep records the point as failed).
     """
     scheme = make_method()
     solver = lib.AutoSolver()
     grid = problem.grid
     state, proposal = problem.state, lib.StepProposal()
     trajectory = [problem.flat(state)]
+    rejected = 0
     for start, end in zip(grid[:-1], grid[1:]):
         result = lib.advance(problem.dynamics, state, scheme, end - start, h, solver=solver, stepwise=stepwise,
                              tolerance=tolerance, proposal=proposal, compiled=compiled)
         state, proposal = result.state, result.proposal
+        rejected += result.rejected_steps
         trajectory.append(problem.flat(state))
         Deadline.check()
-    return np.array(trajectory)
+    return OurRun(np.array(trajectory), rejected)
 
 
 def scipy_run(problem: Problem, method: str, tolerance: float) -> np.ndarray:
@@ -656,6 +763,9 @@ def sweep(problem: Problem, contestant: str, family: str, settings, run, repeats
         try:
             with np.errstate(all="ignore"):
                 seconds, trajectory, runs = timed_median(lambda: run(setting), repeats, budget)
+            extra = {}
+            if isinstance(trajectory, OurRun):
+                trajectory, extra["rejected_steps"] = trajectory
             final, maximum = errors_of(problem, trajectory)
         except RunLimit as limit:
             problem.points.append(dict(contestant=contestant, family=family, setting=setting, failed=str(limit)))
@@ -665,7 +775,7 @@ def sweep(problem: Problem, contestant: str, family: str, settings, run, repeats
                                        failed=f"{type(failure).__name__}: {failure}"[:200]))
             continue
         problem.points.append(dict(contestant=contestant, family=family, setting=setting, seconds=seconds,
-                                   final_error=final, max_error=maximum, runs=runs))
+                                   final_error=final, max_error=maximum, runs=runs, **extra))
         if seconds > budget or maximum < SMALLEST_ERROR:
             break
 
@@ -767,9 +877,21 @@ def table(points: list[dict], levels=LEVELS) -> list[dict]:
     return rows
 
 
-def best_of(rows: list[dict], family: str, key: str) -> dict | None:
-    reaching = [r for r in rows if r["family"] == family and r["times"][key] is not None]
+def best_of(rows: list[dict], family: str, key: str, *, kind: str | None = None, stepwise: bool = False) -> dict | None:
+    """The row of ``family`` fastest to ``key``; ``kind``: only "implicit" or "explicit" methods of ours;
+    ``stepwise``: only the ``/stepwise`` runs (where a closed form would make every step size cost the same)."""
+    reaching = [r for r in rows if r["family"] == family and r["times"][key] is not None
+                and (kind is None or method_kind(r["contestant"]) == kind)
+                and (not stepwise or r["contestant"].endswith("/stepwise"))]
     return min(reaching, key=lambda r: r["times"][key], default=None)
+
+
+def method_kind(contestant: str) -> str | None:
+    """ "explicit" or "implicit" for a contestant of ours (by its method's declaration), None for a peer."""
+    method = lib.METHODS.get(contestant.split("/")[0])
+    if method is None:
+        return None
+    return "explicit" if method.explicit else "implicit"
 
 
 def ratio(slower: dict | None, faster: dict | None, key: str) -> float | None:
@@ -784,18 +906,26 @@ def compare(problem: Problem) -> list[dict]:
 
     ``peer_over_ours``, ``compiled_over_ours``: best Python-side / compiled peer against the best of
     ours; ``peer_over_numpy``: the best Python-side peer against the best of our numpy path.
+    ``explicit_over_implicit``, ``compiled_over_implicit``: the best explicit method of ours and the
+    best compiled peer against the best implicit method of ours (issue 22), both of ours from the
+    ``/stepwise`` runs where the scene has a closed form (which costs the same at every step size).
     """
     rows = []
     for level in LEVELS:
         key = f"{level:g}"
         best = {family: best_of(problem.table, family, key) for family in FAMILIES}
+        for kind in ("implicit", "explicit"):
+            best[kind] = best_of(problem.table, "ours", key, kind=kind, stepwise=problem.closed_form)
         row = dict(scene=problem.name, level=level)
-        for family, prefix in zip(FAMILIES, ("ours", "numpy", "peer", "compiled")):
+        for family, prefix in (*zip(FAMILIES, ("ours", "numpy", "peer", "compiled")),
+                               ("implicit", "implicit"), ("explicit", "explicit")):
             row[f"best_{prefix}"] = best[family]["contestant"] if best[family] else None
             row[f"{prefix}_seconds"] = best[family]["times"][key] if best[family] else None
         row["peer_over_ours"] = ratio(best["peer"], best["ours"], key)
         row["compiled_over_ours"] = ratio(best["compiled peer"], best["ours"], key)
         row["peer_over_numpy"] = ratio(best["peer"], best["ours, numpy"], key)
+        row["explicit_over_implicit"] = ratio(best["explicit"], best["implicit"], key)
+        row["compiled_over_implicit"] = ratio(best["compiled peer"], best["implicit"], key)
         rows.append(row)
     for row in problem.table:
         for key in row["times"]:
@@ -812,25 +942,46 @@ def is_goal_scene(name: str) -> bool:
     return name.startswith("chain:")
 
 
+#: The goals: (label, comparison field, target, relation, ours, against); (a), (b) on the chains,
+#: (c), (d) issue 22's on its stiff scenes
+CHAIN_GOALS = (("(a) numpy path >= best Python-side peer", "peer_over_numpy", PEER_GOAL, ">=", "numpy", "peer"),
+               ("(b) best of ours >= 2x best compiled peer", "compiled_over_ours", COMPILED_GOAL, ">=", "ours",
+                "compiled"))
+STIFF_GOALS = (("(c) best implicit of ours faster than best explicit", "explicit_over_implicit", EXPLICIT_GOAL, ">",
+                "implicit", "explicit"),
+               ("(d) best implicit of ours <= 1/3 of compiled CVODE", "compiled_over_implicit", CVODE_GOAL, ">=",
+                "implicit", "compiled"))
+
+
 def goals(problems_: list[Problem]) -> list[dict]:
-    """The issues' two goals, measured on every chain and level."""
+    """The issues' goals, measured at every level: (a), (b) on every chain, (c), (d) on every stiff scene."""
     found = []
     for problem in problems_:
-        if not is_goal_scene(problem.name):
-            continue
+        wanted = CHAIN_GOALS if is_goal_scene(problem.name) else STIFF_GOALS if problem.stiff else ()
         for row in problem.comparison:
             key = f"{row['level']:g}"
-            for goal, value, target, mine, other in (
-                    (f"(a) numpy path >= best Python-side peer at {key}", row["peer_over_numpy"], PEER_GOAL, "numpy",
-                     "peer"),
-                    (f"(b) best of ours >= 2x best compiled peer at {key}", row["compiled_over_ours"], COMPILED_GOAL,
-                     "ours", "compiled")):
-                # ours reaching a level no peer reaches within its budget meets the goal
-                met = (value >= target) if value is not None else (row[f"best_{mine}"] is not None
-                                                                   and row[f"best_{other}"] is None)
-                found.append(dict(scene=problem.name, goal=goal, best=row[f"best_{mine}"], against=row[f"best_{other}"],
-                                  ratio=value, target=target, met=bool(met)))
+            for label, field_, target, relation, mine, other in wanted:
+                value = row[field_]
+                if value is not None:
+                    met = value > target if relation == ">" else value >= target
+                else:  # ours reaching a level the other does not reach within its budget meets the goal
+                    met = row[f"best_{mine}"] is not None and row[f"best_{other}"] is None
+                found.append(dict(scene=problem.name, goal=f"{label} at {key}", best=row[f"best_{mine}"],
+                                  against=row[f"best_{other}"], ratio=value, target=target, relation=relation,
+                                  met=bool(met)))
     return found
+
+
+def goal_summary(measured_goals: list[dict], scene: str) -> str:
+    """ "hold at every level", or which goal is missed at which levels."""
+    missed = {}
+    for goal in measured_goals:
+        if goal["scene"] == scene and not goal["met"]:
+            label, level = goal["goal"].rsplit(" at ", 1)
+            missed.setdefault(label.split(" ", 1)[0], []).append(level)
+    if not missed:
+        return "hold at every level"
+    return "do NOT hold: " + "; ".join(f"{label} at {', '.join(levels)}" for label, levels in missed.items())
 
 
 # -- plot ---------------------------------------------------------------------------
@@ -885,7 +1036,8 @@ def plot(problems_: list, path: Path, *, families=FAMILIES, levels=PLOTTED_LEVEL
         axis.set_ylim(ERROR_FLOOR / 3, 1e2)
         axis.set_title(problem.name, fontsize=9)
         axis.set_xlabel("run time [s]", fontsize=8)
-        axis.set_ylabel("max error over the grid", fontsize=8)
+        # a JSON of before the stiff scenes (--replot) names no error_on
+        axis.set_ylabel(f"max error of the {getattr(problem, 'error_on', None) or 'state'} over the grid", fontsize=8)
         axis.tick_params(labelsize=7)
         axis.grid(True, which="major", alpha=0.3)
         axis.legend(fontsize=6, loc="best", framealpha=0.7)
@@ -964,7 +1116,8 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true",
                         help="a short but real run (small scenes, coarse sweeps, every family)")
     parser.add_argument("--scenes", nargs="+", default=None,
-                        help="scene keys (decay particle1 particle2), names, or chain:N / cloth:W")
+                        help="scene keys (decay particle1 particle2 hanging_chain stiff_particle stiff_cloth), "
+                             "names, or chain:N / cloth:W")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--budget", type=float, default=1.0, help="stop a sweep after a run longer than this, s")
     parser.add_argument("--out-dir", type=Path, default=ROOT / "out")
@@ -975,16 +1128,17 @@ def main(argv=None) -> int:
 
         saved = json.loads(args.replot.read_text())
         args.out_dir.mkdir(parents=True, exist_ok=True)
-        write_figures([SimpleNamespace(name=s["name"], points=s["points"]) for s in saved["scenes"]],
+        write_figures([SimpleNamespace(name=s["name"], points=s["points"], error_on=s.get("error_on"))
+                       for s in saved["scenes"]],
                       saved["comparison"], args.out_dir)
         return 0
     started_all = time.perf_counter()
     found = select(args.scenes, args.quick)
     for problem in found:
         started = time.perf_counter()
-        set_reference(problem)
         set_layout(problem)
         problem.compiled = compile_scene(problem)
+        set_reference(problem)
         prepared = time.perf_counter() - started
         measure(problem, args.repeats, args.budget, args.quick)
         problem.table = table(problem.points)
@@ -999,8 +1153,8 @@ def main(argv=None) -> int:
               "total_seconds": total, "goals": measured_goals,
               "comparison": [row for p in found for row in p.comparison],
               "scenes": [dict(name=p.name, t_end=p.t_end, outputs=p.outputs, states=p.size, band=list(p.band),
-                              reference="analytic" if p.exact is not None else "scipy Radau rtol=atol=1e-12",
-                              reference_vs_dop853=p.reference_check,
+                              error_on=p.error_on, stiff=p.stiff, reference=p.reference_label,
+                              reference_check=p.check_label, reference_discrepancy=p.reference_check,
                               compiled_check=dict(rhs=p.compiled.rhs_discrepancy,
                                                   jacobian=p.compiled.jacobian_discrepancy,
                                                   compile_seconds=p.compiled.compile_seconds),
@@ -1011,8 +1165,10 @@ def main(argv=None) -> int:
     print(f"machine: {result['machine']}, single-threaded BLAS; time [ms] to reach the max error over the output grid")
     for problem in found:
         note = ("" if problem.reference_check is None
-                else f" (reference: Radau 1e-12, |Radau - DOP853| = {problem.reference_check:.1e})")
-        print(f"\n## {problem.name}, t_end = {problem.t_end:g} s, {problem.size} states, band {problem.band}{note}")
+                else f" (reference: {problem.reference_label}, its distance to {problem.check_label}: "
+                     f"{problem.reference_check:.1e})")
+        print(f"\n## {problem.name}, t_end = {problem.t_end:g} s, {problem.size} states, band {problem.band}, "
+              f"error on the {problem.error_on}{note}")
         print(f"{'contestant':<38}{'family':<15}" + "".join(
             f"{'@' + format(level, 'g'):>9}{'peer/x':>9}{'comp/x':>9}" for level in LEVELS))
         for row in problem.table:
@@ -1034,10 +1190,24 @@ def main(argv=None) -> int:
                   f"{milliseconds(row['peer_seconds']):>8}  {row['best_compiled'] or '-':<36}"
                   f"{milliseconds(row['compiled_seconds']):>8}{times(row['peer_over_ours']):>11}"
                   f"{times(row['compiled_over_ours']):>11}{times(row['peer_over_numpy']):>12}")
+    print("\n## implicit against explicit: the best of ours of each kind (where the scene has a closed form: "
+          "stepwise) and the best compiled CVODE, time [ms]; ratios: theirs / the best implicit")
+    print(f"{'scene':<28}{'level':>6}  {'best implicit of ours':<34}{'ms':>8}  {'best explicit of ours':<30}{'ms':>8}  "
+          f"{'best compiled CVODE':<36}{'ms':>8}{'expl/impl':>11}{'cvode/impl':>11}")
+    for problem in found:
+        for row in problem.comparison:
+            print(f"{problem.name:<28}{row['level']:>6g}  {row['best_implicit'] or '-':<34}"
+                  f"{milliseconds(row['implicit_seconds']):>8}  {row['best_explicit'] or '-':<30}"
+                  f"{milliseconds(row['explicit_seconds']):>8}  {row['best_compiled'] or '-':<36}"
+                  f"{milliseconds(row['compiled_seconds']):>8}{times(row['explicit_over_implicit']):>11}"
+                  f"{times(row['compiled_over_implicit']):>11}")
     print("\n## goals")
     for goal in measured_goals:
-        print(f"{goal['scene']:<12} {goal['goal']:<52} {goal['best'] or '-':<30} ratio {times(goal['ratio']):>7} "
-              f"(>= {goal['target']:g})  {'met' if goal['met'] else 'NOT met'}")
+        print(f"{goal['scene']:<15} {goal['goal']:<64} {goal['best'] or '-':<30} ratio {times(goal['ratio']):>7} "
+              f"({goal['relation']} {goal['target']:g})  {'met' if goal['met'] else 'NOT met'}")
+    for problem in found:
+        if problem.stiff:
+            print(f"{problem.name}: issue 22's goals {goal_summary(measured_goals, problem.name)}")
     print(f"\ntotal {total:.0f} s; written: {args.out_dir / 'work_precision.json'}, "
           f"{args.out_dir / 'work_precision.png'}")
     return 0
