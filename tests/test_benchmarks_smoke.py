@@ -11,7 +11,19 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+import pytest
+
+from integrator import METHODS
+
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.stability_map import CLASSES, Trajectory, classify  # noqa: E402
+
+LEVELS = ("0.01", "0.0001", "1e-06")
+OLD_SCENES = ("decay", "particle1", "particle2", "chain:10", "cloth:4")  # --quick's keys before issue 22
+STIFF_SCENES = ("hanging_chain", "stiff_particle", "stiff_cloth")
 
 
 def run(script, *args, timeout=600):
@@ -42,51 +54,165 @@ def test_cloth_benchmark_runs_and_reports_every_column(tmp_path):
     assert "growth_vs_particle_ratio" in rows[1] and "growth_vs_particle_ratio_overall" in rows[1]
 
 
-def test_work_precision_benchmark_runs_and_reports_every_scene_and_goal(tmp_path):
-    stdout = run("work_precision.py", "--quick", "--repeats", "1", "--budget", "0.2", "--out-dir", str(tmp_path))
+def work_precision(tmp_path, *args, budget="0.2"):
+    """A --quick run of work_precision.py: its stdout and its JSON's scenes by name (the pictures checked)."""
+    stdout = run("work_precision.py", "--quick", "--repeats", "1", "--budget", budget, "--out-dir", str(tmp_path),
+                 *args)
     result = json.loads((tmp_path / "work_precision.json").read_text())
     for picture in ("work_precision.png", "work_precision_few.png", "work_precision_summary.png"):
         assert (tmp_path / picture).stat().st_size > 10_000, picture
-    scenes = {s["name"]: s for s in result["scenes"]}
-    assert len(scenes) == 5 and "chain:10" in scenes and result["machine"]
-    for scene in scenes.values():
-        families = {p["family"] for p in scene["points"]}
-        # the numpy path as a family of its own where the scene would step compiled (mass-spring scenes)
-        compiled_scene = scene["name"].startswith(("chain", "cloth"))
-        expected = {"ours", "peer", "compiled peer"} | ({"ours, numpy"} if compiled_scene else set())
-        assert families == expected, scene["name"]
-        contestants = {p["contestant"] for p in scene["points"]}
-        assert {"cvode BDF band", "cvode Adams band", "scipy Radau", "scipy BDF", "scipy LSODA", "scipy DOP853",
-                "compiled cvode BDF band", "compiled cvode Adams band", "sdirk2", "sdirk2/adaptive", "bdf2",
-                "extrapolated_euler/order4", "extrapolated_euler/order6"} <= contestants, scene["name"]
-        # every family finished at least one run, with sane errors
-        finished = [p for p in scene["points"] if "seconds" in p]
-        assert {p["family"] for p in finished} == expected, scene["name"]
-        assert all(p["seconds"] > 0 and p["max_error"] >= p["final_error"] >= 0 for p in finished)
-        # the compiled kernels were checked against the library
-        assert scene["compiled_check"]["rhs"] <= 1e-12 and scene["compiled_check"]["jacobian"] <= 1e-12
-        # one comparison row per error level, naming the best of each family where one reached it
-        assert [row["level"] for row in scene["comparison"]] == [1e-2, 1e-4, 1e-6]
-        for row in scene["comparison"]:
-            assert {"best_ours", "best_numpy", "best_peer", "best_compiled", "peer_over_ours", "compiled_over_ours",
-                    "peer_over_numpy"} <= set(row)
+    assert result["machine"] and "## comparison" in stdout and "## goals" in stdout and "peer/ours" in stdout
+    return stdout, result, {s["name"]: s for s in result["scenes"]}
+
+
+def check_work_precision_scene(scene):
+    """Every family ran and finished, the kernels and the reference were checked, every comparison column is there."""
+    families = {p["family"] for p in scene["points"]}
+    # the numpy path as a family of its own where the scene would step compiled: the mass-spring scenes, which
+    # are those without a closed form (and so with a numerical reference)
+    compiled_scene = scene["reference"] != "analytic"
+    expected = {"ours", "peer", "compiled peer"} | ({"ours, numpy"} if compiled_scene else set())
+    assert families == expected, scene["name"]
+    contestants = {p["contestant"] for p in scene["points"]}
+    assert {"cvode BDF band", "cvode Adams band", "scipy Radau", "scipy BDF", "scipy LSODA", "scipy DOP853",
+            "compiled cvode BDF band", "compiled cvode Adams band", "sdirk2", "sdirk2/adaptive", "bdf2",
+            "extrapolated_euler/order4", "extrapolated_euler/order6"} <= contestants, scene["name"]
+    # every family finished at least one run, with sane errors
+    finished = [p for p in scene["points"] if "seconds" in p]
+    assert {p["family"] for p in finished} == expected, scene["name"]
+    assert all(p["seconds"] > 0 and p["max_error"] >= p["final_error"] >= 0 for p in finished)
+    # runs of ours say how many steps their method redid
+    assert all(isinstance(p["rejected_steps"], int) for p in finished if p["family"].startswith("ours"))
+    # the compiled kernels were checked against the library
+    assert scene["compiled_check"]["rhs"] <= 1e-12 and scene["compiled_check"]["jacobian"] <= 1e-12
     # the numerical reference agrees with its check far below the smallest error level
-    assert all(s["reference_vs_dop853"] < 1e-8 for s in scenes.values() if s["reference_vs_dop853"] is not None)
+    assert scene["reference_discrepancy"] is None or scene["reference_discrepancy"] < 1e-8, scene["name"]
+    # one comparison row per error level, naming the best of each family and kind where one reached it
+    assert [row["level"] for row in scene["comparison"]] == [1e-2, 1e-4, 1e-6]
+    for row in scene["comparison"]:
+        assert {"best_ours", "best_numpy", "best_peer", "best_compiled", "peer_over_ours", "compiled_over_ours",
+                "peer_over_numpy", "best_implicit", "implicit_seconds", "best_explicit", "explicit_seconds",
+                "explicit_over_implicit", "compiled_over_implicit"} <= set(row)
+
+
+def check_stiff_goals(result, stdout, scenes):
+    """Issue 22's goals (c) and (d) at every level of every stiff scene, and the table and summary printed."""
+    goals = {(g["scene"], g["goal"]): g for g in result["goals"]}
+    for name in scenes:
+        for level in LEVELS:
+            assert goals[name, f"(c) best implicit of ours faster than best explicit at {level}"]["relation"] == ">"
+            assert goals[name, f"(d) best implicit of ours <= 1/3 of compiled CVODE at {level}"]["target"] == 3.0
+        assert f"{name}: issue 22's goals " in stdout
+    assert "## implicit against explicit" in stdout and "expl/impl" in stdout and "cvode/impl" in stdout
+
+
+def test_work_precision_benchmark_runs_and_reports_every_scene_and_goal(tmp_path):
+    stdout, result, scenes = work_precision(tmp_path, "--scenes", *OLD_SCENES)
+    assert len(scenes) == 5 and "chain:10" in scenes
+    for scene in scenes.values():
+        check_work_precision_scene(scene)
     goals = {(g["scene"], g["goal"]) for g in result["goals"]}
-    for level in ("0.01", "0.0001", "1e-06"):
+    for level in LEVELS:
         assert ("chain:10", f"(a) numpy path >= best Python-side peer at {level}") in goals
         assert ("chain:10", f"(b) best of ours >= 2x best compiled peer at {level}") in goals
-    assert "## comparison" in stdout and "## goals" in stdout and "peer/ours" in stdout
+
+
+def test_work_precision_stiff_scenes_measure_the_handle_and_issue_22s_goals(tmp_path):
+    stdout, result, scenes = work_precision(tmp_path, "--scenes", "hanging_chain", "stiff_particle", budget="0.05")
+    assert set(scenes) == {"hanging_chain", "stiff_particle"}
+    for scene in scenes.values():
+        check_work_precision_scene(scene)
+        assert scene["error_on"] == "handle position" and scene["stiff"] and scene["outputs"] == 4
+    assert scenes["hanging_chain"]["reference"].startswith("scipy DOP853")
+    assert scenes["hanging_chain"]["reference_check"].startswith("compiled CVODE BDF")
+    # the particle has a closed form: its implicit / explicit comparison is between stepwise runs
+    for row in scenes["stiff_particle"]["comparison"]:
+        assert all(row[key] is None or row[key].endswith("/stepwise") for key in ("best_implicit", "best_explicit"))
+    check_stiff_goals(result, stdout, scenes)
+
+
+@pytest.mark.slow
+def test_work_precision_quick_runs_every_scene_and_every_goal(tmp_path):
+    stdout, result, scenes = work_precision(tmp_path)
+    assert set(scenes) == {"decay, k=1e4", "particle, 1st order, k=1e6", "particle, 2nd order, k=1e6", "chain:10",
+                           "cloth:4", *STIFF_SCENES}
+    for scene in scenes.values():
+        check_work_precision_scene(scene)
+    assert scenes["stiff_cloth"]["states"] == 2 * 3 * 64 and scenes["stiff_cloth"]["error_on"] == "handle position"
+    check_stiff_goals(result, stdout, STIFF_SCENES)
 
 
 def test_stability_map_benchmark_writes_a_map_for_every_method(tmp_path):
-    run("stability_map.py", "--points", "6", "--steps", "30", "--out-dir", str(tmp_path))
+    run("stability_map.py", "--panels", "linear", "--points", "6", "--steps", "30", "--out-dir", str(tmp_path))
     result = json.loads((tmp_path / "stability_map.json").read_text())
     assert (tmp_path / "stability_map.png").stat().st_size > 10_000
     methods = {(m["method"], m["order"]) for m in result["maps"]}
     assert ("trapezoidal", 2) in methods and ("symplectic_euler", 2) in methods and ("symplectic_euler", 1) not in methods
     by_method = {(m["method"], m["order"]): m["blow_ups"] for m in result["maps"]}
     assert by_method[("implicit_euler", 2)] == 0 and by_method[("explicit_euler", 1)] > 0
+
+
+def nonlinear_panel(tmp_path, *args):
+    """A run of the nonlinear panel: its stdout and the JSON's panel (the picture checked)."""
+    stdout = run("stability_map.py", "--panels", "nonlinear", "--out-dir", str(tmp_path), *args)
+    assert (tmp_path / "stability_map_nonlinear.png").stat().st_size > 10_000
+    return stdout, json.loads((tmp_path / "stability_map.json").read_text())["nonlinear"]
+
+
+def check_nonlinear_panel(stdout, panel, steps):
+    """A class for every method and step on both scenes, the measures behind it, and the grid printed."""
+    assert tuple(panel["classes"]) == CLASSES and panel["methods"] == list(METHODS) and panel["h"] == steps
+    assert [scene["scene"] for scene in panel["scenes"]] == ["hanging_chain", "falling_cloth"]
+    for scene in panel["scenes"]:
+        assert scene["excursion"] > 0 and scene["reference_max_strain"] > 0
+        assert scene["reference_discrepancy"] < 1e-3 * panel["handle_fraction"] * scene["excursion"]
+        cells = {(c["method"], c["h"]): c for c in scene["cells"]}
+        assert set(cells) == {(m, h) for m in METHODS for h in steps}
+        for cell in cells.values():
+            assert cell["class"] in CLASSES
+            if cell["class"] in ("refused", "crashed"):
+                assert cell["message"]
+            else:
+                assert {"handle_error", "handle_error_fraction", "max_strain", "strain_ratio",
+                        "rejected_steps"} <= set(cell)
+                assert (cell["rejected_steps"] > 0) == (cell["class"] == "redone") or cell["class"] == "wrong"
+        # a tight step of RODAS4 is right: the classifier does not call a right run wrong
+        assert cells["rosenbrock", min(steps)]["class"] in ("physical", "redone"), scene["scene"]
+        print_line = next(line for line in stdout.splitlines() if line.startswith("rosenbrock"))
+        assert len(print_line.split()) == 1 + len(steps)
+    assert "hanging chain:20" in stdout and "falling cloth:10" in stdout
+
+
+def test_stability_map_nonlinear_panel_classifies_every_method_and_step(tmp_path):
+    stdout, panel = nonlinear_panel(tmp_path, "--seconds", "0.05", "--h", "0.05", "0.001")
+    check_nonlinear_panel(stdout, panel, [0.05, 0.001])
+
+
+@pytest.mark.slow
+def test_stability_map_nonlinear_panel_at_full_length(tmp_path):
+    stdout, panel = nonlinear_panel(tmp_path)
+    check_nonlinear_panel(stdout, panel, panel["h"])
+    assert len(panel["h"]) == 7 and panel["h"][0] == 0.05 and panel["seconds"] == 0.5
+
+
+def reference_trajectory():
+    handle = np.array([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0], [1.0, 0.0, 0.0]])  # an excursion of 1 m
+    return Trajectory(handle, np.array([1e-4, 2e-4, 1e-4]))
+
+
+@pytest.mark.parametrize(("offset", "strain", "rejected", "expected"), [
+    (0.0, 2e-4, 0, "physical"),
+    (0.099, 1.99e-3, 0, "physical"),   # just inside both margins: 10% of the excursion, 10x the strain
+    (0.0, 2e-4, 3, "redone"),
+    (0.101, 2e-4, 0, "wrong"),         # the handle too far off
+    (0.0, 2.01e-3, 0, "wrong"),        # stretched too far
+    (0.0, 2.01e-3, 3, "wrong"),        # redone but still wrong
+    (math.nan, 2e-4, 0, "wrong"),      # non-finite: never physical
+])
+def test_nonlinear_classes_follow_the_documented_margins(offset, strain, rejected, expected):
+    reference = reference_trajectory()
+    run_ = Trajectory(reference.handle + np.array([0.0, offset, 0.0]), np.array([1e-4, strain, 1e-4]), rejected)
+    assert classify(run_, reference)["class"] == expected
 
 
 def test_study_benchmark_runs_and_reports_both_ratios(tmp_path, particle_fmu):
