@@ -139,6 +139,11 @@ class Trajectory:
     strain: np.ndarray
     rejected_steps: int = 0
 
+    @classmethod
+    def of(cls, seen: list[tuple[np.ndarray, float]], rejected_steps: int = 0) -> "Trajectory":
+        """From :func:`observe`'s ``(handle, strain)`` per communication point."""
+        return cls(np.array([handle for handle, _ in seen]), np.array([strain for _, strain in seen]), rejected_steps)
+
 
 def observe(setup: lib.SceneSetup, positions: np.ndarray) -> tuple[np.ndarray, float]:
     """The handle's position, shape (dim,), and the largest strain at ``positions``, shape (n * dim,)."""
@@ -165,7 +170,7 @@ def stepped(setup: lib.SceneSetup, method: lib.Method, h: float, seconds: float,
         state, proposal = result.state, result.proposal
         rejected += result.rejected_steps
         seen.append(observe(setup, state.x))
-    return Trajectory(np.array([handle for handle, _ in seen]), np.array([strain for _, strain in seen]), rejected)
+    return Trajectory.of(seen, rejected)
 
 
 def reference_run(setup: lib.SceneSetup, seconds: float) -> Trajectory:
@@ -178,8 +183,7 @@ def reference_run(setup: lib.SceneSetup, seconds: float) -> Trajectory:
                          rtol=REFERENCE_TOLERANCE, atol=REFERENCE_TOLERANCE)
     if not solution.success:
         raise RuntimeError(f"{setup.name}: the reference failed: {solution.message}")
-    seen = [observe(setup, y[:system.ndof]) for y in solution.y.T]
-    return Trajectory(np.array([handle for handle, _ in seen]), np.array([strain for _, strain in seen]))
+    return Trajectory.of([observe(setup, y[:system.ndof]) for y in solution.y.T])
 
 
 def excursion(reference: Trajectory) -> float:
