@@ -156,6 +156,7 @@ STIFF_SECONDS = {"hanging_chain": (2.0, 0.2), "stiff_particle": (2.0, 0.2), "sti
 #: the stiff particle: m = 1 kg on the penalty line (k = 1e6), lightly damped (c = 1 N s/m, a damping
 #: ratio of 5e-4 on the line's mode), from rest on the line, dragged along it by 1 N with 0.1 N across
 #: it, which excites the line's mode by 1e-7 m: a method that damps that mode away errs by no more
+#: than that on it, below every error level
 STIFF_PARTICLE = dict(k=1e6, m=1.0, c=1.0, y0=0.0, fx=1.0, fy=0.1)
 FAMILIES = ("ours", "ours, numpy", "peer", "compiled peer")
 
