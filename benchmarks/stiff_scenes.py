@@ -19,7 +19,8 @@ from __future__ import annotations
 import numpy as np
 
 import integrator as lib
-from integrator.model.builders import GRAVITY, chain, cloth, with_spring_stiffness
+from integrator.model import builders
+from integrator.model.builders import cloth, with_spring_stiffness
 
 DRAG = (1.0, 0.0, 0.0)  # the dragging force on every scene's handle, N
 
@@ -39,21 +40,8 @@ FALLING_CLOTH_STIFFNESS = 1e4  # N/m
 
 def hanging_chain(n: int = CHAIN_PARTICLES, *, stiffness: float = CHAIN_STIFFNESS, damping: float = CHAIN_DAMPING,
                   rest_length: float = CHAIN_REST_LENGTH, total_mass: float = CHAIN_MASS) -> lib.SceneSetup:
-    """A chain pinned at particle 0, hanging along -z at rest in static equilibrium under gravity.
-
-    Returns
-    -------
-    SceneSetup
-        ``positions`` shape (n, 3): particle ``j`` at ``z = -sum of the first
-        j spring lengths``; ``velocities`` zero.
-    """
-    setup = with_spring_stiffness(chain(n, stiffness=stiffness, total_mass=total_mass, rest_length=rest_length),
-                                  stiffness, damping=damping)
-    weight = total_mass / n * -GRAVITY[2]
-    lengths = rest_length + weight * (n - 1 - np.arange(n - 1)) / stiffness
-    positions = np.zeros((n, 3))
-    positions[1:, 2] = -np.cumsum(lengths)
-    return setup._replace(positions=positions, name=f"hanging chain:{n}")
+    """The library's :func:`integrator.model.builders.hanging_chain` with this benchmark's defaults."""
+    return builders.hanging_chain(n, stiffness=stiffness, damping=damping, spacing=rest_length, total_mass=total_mass)
 
 
 def stiff_cloth(width: int = STIFF_CLOTH_WIDTH, *, stiffness: float = STIFF_CLOTH_STIFFNESS,
