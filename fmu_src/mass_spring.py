@@ -10,7 +10,10 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from integrator import AutoSolver, MassSpringSystem, SolvePath, StepProposal, advance, make_method
+from math import isfinite
+
+from integrator import AutoSolver, MassSpringSystem, SolvePath, StepProposal, execute, make_method
+from integrator.stepping.execute import plan_interval
 from integrator.model.builders import DEFAULT_MAX_MEMORY_BYTES, MAX_CHAIN, MAX_CLOTH, load_scene, max_strain, with_spring_stiffness
 
 from .declarations import (CONTINUOUS, DISCRETE, FIXED, LTI_HISTORY_FIELD, PROPOSAL_FIELD, TUNABLE, Input, Output,
@@ -32,13 +35,29 @@ def _scene_dofs(instance) -> int:
 
 
 class MassSpringPlan(NamedTuple):
-    """What the parameters decide, checked once per change."""
+    """What the parameters decide, checked once per change; ``intervals``: the plan of each communication
+    step size met so far (a plan that depends on the system's history of intervals is made every step)."""
 
     h: float
     scheme: object
     tolerance: float
     max_work: float
     system: MassSpringSystem
+    intervals: dict
+
+    #: Step sizes whose plan is kept; more (a host varying its step) start the collection again.
+    MAX_INTERVALS = 64
+
+    def interval(self, step_size: float, dynamics, state, solver):
+        found = self.intervals.get(step_size)
+        if found is None:
+            found = plan_interval(dynamics, state, self.scheme, step_size, self.h, tolerance=self.tolerance,
+                                  solver=solver, history=self.system.interval_history)
+            if found.interval_key is None:
+                if len(self.intervals) >= self.MAX_INTERVALS:
+                    self.intervals.clear()
+                self.intervals[step_size] = found
+        return found
 
 
 class MassSpring(SafeSlave):
@@ -142,7 +161,7 @@ class MassSpring(SafeSlave):
         if self._restored_history is not None:  # (after a rebuild: the history belongs to the restored parameters)
             self._cached_system.interval_history = set(self._restored_history)
             self._restored_history = None
-        return MassSpringPlan(h, make_method(method), tolerance, max_work, self._cached_system)
+        return MassSpringPlan(h, make_method(method), tolerance, max_work, self._cached_system, {})
 
     def check_restored_variables(self, variables: dict) -> None:
         # the positions belong to the scene this instance loaded (a scene of the same size would pass the shapes)
@@ -167,12 +186,19 @@ class MassSpring(SafeSlave):
         self._publish(system, self._state)
 
     def advance(self, current_time, step_size):
-        plan = self.plan()
-        drag = self.checked("fx", "fy", "fz")
+        plan = self._plan or self.plan()
+        drag = self.fx, self.fy, self.fz
+        # finite floats, tested inline (this is every step's path); anything else goes to the checker
+        if not all(type(force) is float and isfinite(force) for force in drag):
+            drag = self.checked("fx", "fy", "fz")
         system = plan.system
-        result = advance(system.bind(drag), self._state, plan.scheme, step_size, plan.h, solver=self._solver,
-                         tolerance=plan.tolerance, proposal=self._proposal, max_work=plan.max_work,
-                         history=system.interval_history)
+        dynamics = system.bind(drag)
+        interval = plan.interval(step_size, dynamics, self._state, self._solver)
+        if interval.definite_jacobian or interval.compiled_assembly:
+            dynamics = dynamics.configured(definite_jacobian=interval.definite_jacobian,
+                                           compiled_assembly=interval.compiled_assembly)
+        result = execute(interval, dynamics, self._state, plan.scheme, step_size, proposal=self._proposal,
+                         max_work=plan.max_work, history=system.interval_history)
         self._state, self._proposal = result.state, result.proposal
         self.substeps, self.linear_iterations = result.substeps, result.linear_iterations
         self.solver_path = result.path + (DEFINITE_JACOBIAN_SUFFIX if result.plan.definite_jacobian else "")

@@ -34,6 +34,7 @@ class NewtonImplicitEuler(LinearizedImplicitEuler):
     name = "implicit_euler_newton"
     error_order = None
     compiled = False  # a Newton iteration per step: the numpy path
+    linearized = False  # (it solves the nonlinear equations: the linearization check does not apply)
     stability = "unconditionally stable (A- and L-stable); fails loudly if Newton does not converge"
 
     def __init__(self, *, tol: float = NEWTON_TOL, max_iterations: int = NEWTON_MAXITER):

@@ -361,15 +361,18 @@ class MassSpringSystem:
             elastic += 0.5 * float(np.sum(p.stiffness * np.sum((offset - along) ** 2, axis=1)))
         return kinetic, elastic
 
-    def bind(self, drag=None) -> "BoundMassSpring":
+    def bind(self, drag=None, *, definite_jacobian: bool | None = None,
+             compiled_assembly: bool = False) -> "BoundMassSpring":
         """The dynamics with the dragging force held at ``drag`` (shape ``(dim,)``).
 
         Its force evaluation takes the exact spring Jacobian (or the one the
-        constructor's ``definite_jacobian`` fixed) and numpy's assembly; a plan
-        configures it for its solve (:meth:`BoundMassSpring.configured`).
+        constructor's ``definite_jacobian`` fixed) and numpy's assembly unless
+        told otherwise; a plan configures it for its solve
+        (:meth:`BoundMassSpring.configured`, or a plan's choices passed here).
         """
+        definite = bool(self.definite_jacobian_override) if definite_jacobian is None else definite_jacobian
         return BoundMassSpring(self, None if drag is None else np.asarray(drag, dtype=float),
-                               definite_jacobian=bool(self.definite_jacobian_override))
+                               definite_jacobian=definite, compiled_assembly=compiled_assembly)
 
 
 @dataclass(frozen=True)

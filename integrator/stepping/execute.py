@@ -225,6 +225,17 @@ def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwis
         untouched, so the caller keeps the last good state.
     """
     max_work = check_max_work(max_work)
+    if history is None:
+        history = default_history(dynamics)
+    chosen = plan_interval(dynamics, state, method, H, h, tolerance=tolerance, stepwise=stepwise, solver=solver,
+                           compiled=compiled, history=history)
+    return execute(chosen, dynamics, state, method, H, proposal=proposal, max_work=max_work, history=history)
+
+
+def plan_interval(dynamics, state, method, H: float, h: float, *, tolerance: float = 0.0, stepwise: bool = False,
+                  solver=None, compiled: bool | None = None, history=()) -> Plan:
+    """The :func:`plan` of the interval ``H`` with substeps of at most ``h`` (``ceil(H / h)`` equal ones, or
+    adaptive ones of at most ``h`` with ``tolerance > 0``): what :func:`advance` executes."""
     if tolerance != 0.0:
         if not (math.isfinite(tolerance) and tolerance > 0):
             raise ValueError(f"the `tolerance` must be non-negative and finite (0 for fixed steps), got {tolerance!r}.")
@@ -232,11 +243,8 @@ def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwis
     else:
         substeps = substep_count(H, h)
         step = H / substeps
-    if history is None:
-        history = default_history(dynamics)
-    chosen = plan(dynamics, state, method, step=step, substeps=substeps, stepwise=stepwise, solver=solver,
-                  compiled=compiled, tolerance=tolerance, history=history)
-    return execute(chosen, dynamics, state, method, H, proposal=proposal, max_work=max_work, history=history)
+    return plan(dynamics, state, method, step=step, substeps=substeps, stepwise=stepwise, solver=solver,
+                compiled=compiled, tolerance=tolerance, history=history)
 
 
 def default_history(dynamics):
