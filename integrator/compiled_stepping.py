@@ -32,7 +32,7 @@ def scene_arrays(system, path: SolvePath, solver=None):
     band storage), with the index of every Jacobian entry in it precomputed.
     """
     cache = solve_cache(system)
-    cg = compiled_cg_settings(system, solver) if path is SolvePath.COMPILED_CG else (0.0, 0)
+    cg = compiled_cg_settings(solver) if path is SolvePath.COMPILED_CG else (0.0, 0)
     key = ("compiled", path, cg)
     found = cache.compiled.get(key)
     if found is None:
@@ -120,7 +120,7 @@ def _build(system, path: SolvePath, cache, cg):
     return arrays, layout
 
 
-def compiled_cg_settings(system, solver) -> tuple[float, int]:
+def compiled_cg_settings(solver) -> tuple[float, int]:
     """``(rtol, maxiter)`` of the kernels' Jacobi-CG: the policy's tolerance, the planner's iteration cap."""
     policy = policy_of(solver)
     return float(policy.rtol), int(CG_MAX_ITERATIONS)
