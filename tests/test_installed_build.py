@@ -41,8 +41,10 @@ def installed(tmp_path_factory) -> Path:
 
 
 def run(python: Path, *args, cwd: Path, env=None):
+    # (without the caller's PYTHONPATH: a test run with it pointing at a checkout would import that)
+    inherited = {name: value for name, value in os.environ.items() if name != "PYTHONPATH"}
     return subprocess.run([str(python), *args], cwd=cwd, capture_output=True, text=True, timeout=600,
-                          env={**os.environ, **(env or {})})
+                          env={**inherited, **(env or {})})
 
 
 def test_the_installed_package_is_not_the_checkout(installed, tmp_path):
