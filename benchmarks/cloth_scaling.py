@@ -89,9 +89,9 @@ def assembly_and_product(system, state, drag):
     scene, layout = scene_arrays(system, SolvePath.COMPILED_CG, AutoSolver())
     k = kernels()
     n = system.ndof
-    springs = scene[0].shape[0]
+    springs = scene.pairs.shape[0]
     f, K, D = np.empty(n), np.empty((springs, 3, 3)), np.empty((springs, 3, 3))
-    storage = np.empty(layout[4])
+    storage = np.empty(layout.size)
 
     def assemble():
         k.add_forces(state.x, state.v, drag, scene, f)
@@ -100,7 +100,7 @@ def assembly_and_product(system, state, drag):
 
     assemble()
     pattern = system.pattern
-    matrix = sp.csr_matrix((storage[:layout[5]], pattern.free_indices, pattern.free_indptr),
+    matrix = sp.csr_matrix((storage[:layout.values], pattern.free_indices, pattern.free_indptr),
                            shape=(pattern.n_free, pattern.n_free))
     vector = np.ones(pattern.n_free)
     product = min(timed(lambda: matrix @ vector)[0] for _ in range(7))

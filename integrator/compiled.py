@@ -1,18 +1,21 @@
-"""Loading the compiled kernels (:mod:`integrator.kernels`) with numba, with an on-disk cache that survives FMUs.
+"""Loading the compiled kernels (the package :mod:`integrator.kernels`) with numba, with an on-disk
+cache that survives FMUs.
 
 numba keeps its cache next to the source file, keyed by the file's path and
 modification time. An FMU's bundled code runs from a folder that fmpy deletes
 after every run, so a cache there is lost (or fails: "no locator available")
-and every run would pay the compilation again. So the kernel source is read
+and every run would pay the compilation again. So the kernel sources are read
 when this module is imported (an FMU's folder still exists then), written
-once into a stable per-user folder named by its hash,
-``~/.cache/stiffspring/kernels-<hash>/`` (``$STIFFSPRING_CACHE_DIR``, or
-``$XDG_CACHE_HOME/stiffspring``, when set), and imported from there under a
-module name unique to the hash; every function of it is given
-``numba.njit(cache=True)``. Two FMUs, a test run and the study workers all
-share one compiled copy per source version; a changed source has a new hash
-and never meets a stale cache. If the folder cannot be written the kernels
-compile into a temporary one (cached for that process only).
+once into a stable per-user folder named by one hash of them all,
+``~/.cache/stiffspring/kernels-<hash>/stiffspring_kernels_<hash>/``
+(``$STIFFSPRING_CACHE_DIR``, or ``$XDG_CACHE_HOME/stiffspring``, when set), and
+imported from there as a package of that name; every function of every module
+of it is given ``numba.njit(cache=True)``. Two FMUs, a test run and the study
+workers all share one compiled copy per source version. A changed source has
+a new hash and never meets a stale cache: numba's cache of a function checks
+only its own file, while its compiled code holds the functions of the other
+files it calls. If the folder cannot be written the kernels compile into a
+temporary one (cached for that process only).
 
 numba itself is imported at the first use, not with the package: scenes that
 never step compiled (the particle's closed form) never pay for it.
@@ -29,10 +32,22 @@ import tempfile
 import threading
 from pathlib import Path
 
-#: The kernel source, read now: an FMU's bundle folder may be gone at the first use.
-KERNEL_SOURCE = Path(__file__).with_name("kernels.py").read_text(encoding="utf-8")
-KERNEL_DIGEST = hashlib.sha256(KERNEL_SOURCE.encode("utf-8")).hexdigest()[:16]
-MODULE_NAME = f"stiffspring_kernels_{KERNEL_DIGEST}"
+#: The kernel package's sources by file name, read now: an FMU's bundle folder may be gone at the first use.
+KERNEL_SOURCES = {path.name: path.read_text(encoding="utf-8")
+                  for path in sorted(Path(__file__).with_name("kernels").glob("*.py"))}
+
+
+def _digest(sources: dict) -> str:
+    digest = hashlib.sha256()
+    for name, source in sources.items():
+        for part in (name, source):
+            data = part.encode("utf-8")
+            digest.update(len(data).to_bytes(8, "little") + data)  # (length first: no two splits hash alike)
+    return digest.hexdigest()[:16]
+
+
+KERNEL_DIGEST = _digest(KERNEL_SOURCES)
+PACKAGE_NAME = f"stiffspring_kernels_{KERNEL_DIGEST}"
 
 _lock = threading.Lock()
 _kernels = None
@@ -49,28 +64,35 @@ def cache_folder() -> Path:
 
 
 def _writable_copy() -> Path:
-    """The kernel source in the cache folder (written once, atomically), or in a temporary folder."""
+    """The kernel package in the cache folder (each file written once, atomically), or in a temporary folder."""
     for folder in (cache_folder(), None):
         try:
             if folder is None:
                 folder = Path(tempfile.mkdtemp(prefix="stiffspring-kernels-"))
-            folder.mkdir(parents=True, exist_ok=True)
-            path = folder / f"{MODULE_NAME}.py"
-            if not path.exists() or path.read_text(encoding="utf-8") != KERNEL_SOURCE:
-                partial = folder / f".{MODULE_NAME}.{os.getpid()}.tmp"
-                partial.write_text(KERNEL_SOURCE, encoding="utf-8")
-                os.replace(partial, path)  # another process may do the same: the same bytes either way
-            probe = folder / "__pycache__"
+            package = folder / PACKAGE_NAME
+            package.mkdir(parents=True, exist_ok=True)
+            for name, source in KERNEL_SOURCES.items():
+                path = package / name
+                # (an unchanged file is left alone: numba's cache index holds its modification time)
+                if not path.exists() or path.read_text(encoding="utf-8") != source:
+                    partial = package / f".{name}.{os.getpid()}.tmp"
+                    partial.write_text(source, encoding="utf-8")
+                    os.replace(partial, path)  # another process may do the same: the same bytes either way
+            probe = package / "__pycache__"
             probe.mkdir(exist_ok=True)
             if os.access(probe, os.W_OK):
-                return path
+                return package
         except OSError:
             continue
     raise OSError("no writable folder for the compiled kernels")  # pragma: no cover - tempfile always works
 
 
 def kernels():
-    """The compiled kernels module (loaded and decorated once per process)."""
+    """The compiled kernel package (loaded and decorated once per process).
+
+    Its attributes are the kernel functions (numba dispatchers), the status
+    codes, storage kinds and named tuples of :mod:`integrator.kernels.data`.
+    """
     global _kernels
     if _kernels is not None:
         return _kernels
@@ -83,28 +105,41 @@ def kernels():
 def _load():
     from numba import njit  # the first compiled step pays for this import, nothing earlier
 
-    path = _writable_copy()
-    module = sys.modules.get(MODULE_NAME)
-    if module is None:
-        spec = importlib.util.spec_from_file_location(MODULE_NAME, path)
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-        sys.modules[MODULE_NAME] = module
-        # Every function is compiled in the module's own namespace, so that the
-        # kernels' calls to each other resolve to compiled functions. error_model
-        # "numpy": a division by zero gives inf or nan (the kernels check for
-        # non-finite results) instead of a Python exception and its checks.
-        for name, function in list(vars(module).items()):
-            if inspect.isfunction(function) and function.__module__ == MODULE_NAME:
-                setattr(module, name, njit(cache=True, nogil=True, error_model="numpy")(function))
-    return module
+    package = sys.modules.get(PACKAGE_NAME)
+    if package is not None:  # another copy of this project in the process (a second FMU) loaded it
+        return package
+    folder = _writable_copy()
+    spec = importlib.util.spec_from_file_location(PACKAGE_NAME, folder / "__init__.py",
+                                                  submodule_search_locations=[str(folder)])
+    package = importlib.util.module_from_spec(spec)
+    sys.modules[PACKAGE_NAME] = package  # (before it runs: its relative imports look it up there)
+    try:
+        spec.loader.exec_module(package)
+    except BaseException:
+        for name in [name for name in sys.modules if name.split(".")[0] == PACKAGE_NAME]:
+            del sys.modules[name]
+        raise
+    modules = [module for name, module in sys.modules.items() if name.split(".")[0] == PACKAGE_NAME]
+    # error_model "numpy": a division by zero gives inf or nan (the kernels check for
+    # non-finite results) instead of a Python exception and its checks.
+    compiled = {function: njit(cache=True, nogil=True, error_model="numpy")(function)
+                for module in modules for function in vars(module).values()
+                if inspect.isfunction(function) and function.__module__ == module.__name__}
+    # numba resolves a called function from the caller's module globals when it compiles:
+    # every name bound to a kernel function, where it is defined and where it is imported
+    # (the other modules, the package's re-exports), must name the compiled one.
+    for module in modules:
+        for name, value in list(vars(module).items()):
+            if inspect.isfunction(value) and value in compiled:
+                setattr(module, name, compiled[value])
+    return package
 
 
 def assemble_springs(*args):
-    """The springs' force and Jacobian values into CSR slots (:func:`integrator.kernels.assemble_springs`)."""
+    """The springs' force and Jacobian values into CSR slots (:func:`integrator.kernels.forces.assemble_springs`)."""
     return kernels().assemble_springs(*args)
 
 
 def free_system_values(*args):
-    """``M - h df/dv - h^2 df/dx`` on the free pattern (:func:`integrator.kernels.free_system_values`)."""
+    """``M - h df/dv - h^2 df/dx`` on the free pattern (:func:`integrator.kernels.forces.free_system_values`)."""
     return kernels().free_system_values(*args)

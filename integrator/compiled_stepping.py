@@ -1,10 +1,13 @@
 """Compiled stepping: a whole interval of a mass-spring scene in one kernel call (the planner's compiled paths).
 
 The Python side of :mod:`integrator.kernels`: it packs a system into the
-kernels' plain arrays once (:func:`scene_arrays`, kept in the system's solve
-cache), hands the state over once per interval, reads it back once, and
-turns a kernel's status into the same :class:`~integrator.errors.StepFailure`
-the numpy path raises. Which methods have a compiled form is declared by the
+kernels' named tuples of plain arrays once (:func:`scene_arrays`, kept in the
+system's solve cache), hands the state over once per interval, reads it back
+once, and turns a kernel's status into the same
+:class:`~integrator.errors.StepFailure` the numpy path raises. The tuples'
+classes and the status codes are the loaded kernel package's
+(:func:`integrator.compiled.kernels`), the ones its compiled code knows.
+Which methods have a compiled form is declared by the
 method (``compiled``); the method calls its own kernel
 (``run_compiled`` / ``run_compiled_adaptive``). The numpy path stays the
 readable reference: the tests compare every kernel with it.
@@ -19,17 +22,14 @@ from .errors import StepFailure
 from .state import SecondOrderState
 from .planner import CG_MAX_ITERATIONS, SolvePath, policy_of, solve_cache
 
-#: Layout kinds of the kernels' matrix storage (integrator.kernels.DENSE, BANDED, BLOCK_TRIDIAGONAL, CSR).
-DENSE_STORAGE, BANDED_STORAGE, BLOCK_STORAGE, CSR_STORAGE = 0, 1, 2, 3
-
-
 def scene_arrays(system, path: SolvePath, solver=None):
     """``(scene, layout)``: the kernels' view of ``system`` for the compiled ``path``, built once per system.
 
-    ``scene`` is the tuple :mod:`integrator.kernels` unpacks; ``layout`` is
-    ``[kind, n_free, lower, upper, storage size]``: where the free dofs'
-    matrix ``M - tau df/dv - tau^2 df/dx`` lives (dense row-major, or LAPACK's
-    band storage), with the index of every Jacobian entry in it precomputed.
+    ``scene`` is a :class:`~integrator.kernels.data.KernelScene`, with the
+    index of every Jacobian entry in the storage precomputed; ``layout`` a
+    :class:`~integrator.kernels.data.MatrixLayout`: where the free dofs'
+    matrix ``M - tau df/dv - tau^2 df/dx`` lives (dense row-major, LAPACK's
+    band storage, particle blocks, or CSR).
     """
     cache = solve_cache(system)
     cg = compiled_cg_settings(solver) if path is SolvePath.COMPILED_CG else (0.0, 0)
@@ -41,6 +41,7 @@ def scene_arrays(system, path: SolvePath, solver=None):
 
 
 def _build(system, path: SolvePath, cache, cg):
+    k = kernels()
     scene = system.scene
     dim, ndof = scene.dim, system.ndof
     free = system.free_dofs
@@ -49,18 +50,18 @@ def _build(system, path: SolvePath, cache, cg):
     free_index[free] = np.arange(n_free)
     band = cache.free_band_layout(system)
     lower, upper = band.lower, band.upper
-    block_size = 0
+    values = 0
     if path is SolvePath.COMPILED_BANDED:
-        kind, rows = BANDED_STORAGE, 2 * lower + upper + 1
+        kind, rows = k.BANDED, 2 * lower + upper + 1
         size = rows * n_free
 
         def slot(r, c):
             return np.where((r >= 0) & (c >= 0), c * rows + lower + upper + r - c, -1)
     elif path is SolvePath.COMPILED_BLOCK_TRIDIAGONAL:
-        kind = BLOCK_STORAGE
+        kind = k.BLOCK_TRIDIAGONAL
         lower = upper = 2 * dim - 1  # the fallback band holds every entry of three block diagonals
-        block_size = 3 * n_free * dim  # (n_free / dim) block rows of three dim x dim blocks
-        size = 2 * block_size + (2 * lower + upper + 1) * n_free  # the blocks, their copy, the fallback band
+        values = 3 * n_free * dim  # (n_free / dim) block rows of three dim x dim blocks
+        size = 2 * values + (2 * lower + upper + 1) * n_free  # the blocks, their copy, the fallback band
 
         def slot(r, c):
             which = c // dim - r // dim + 1
@@ -68,14 +69,14 @@ def _build(system, path: SolvePath, cache, cg):
             return np.where((r >= 0) & (c >= 0), index, -1)
     elif path is SolvePath.COMPILED_CG:
         pattern = system.pattern
-        kind, block_size = CSR_STORAGE, int(pattern.free_indices.size)
-        size = block_size + 6 * n_free  # the values, then CG's inverse diagonal and work vectors
+        kind, values = k.CSR, int(pattern.free_indices.size)
+        size = values + 6 * n_free  # the values, then CG's inverse diagonal and work vectors
         keys = np.repeat(np.arange(n_free), np.diff(pattern.free_indptr)) * n_free + pattern.free_indices
 
         def slot(r, c):
             return np.where((r >= 0) & (c >= 0), np.searchsorted(keys, r * n_free + c), -1)
     else:
-        kind, size = DENSE_STORAGE, n_free * n_free
+        kind, size = k.DENSE, n_free * n_free
 
         def slot(r, c):
             return np.where((r >= 0) & (c >= 0), r * n_free + c, -1)
@@ -106,17 +107,21 @@ def _build(system, path: SolvePath, cache, cg):
     diagonal = slot(free_index, free_index).astype(np.int64)
     gravity = (np.zeros(ndof) if scene.gravity is None
                else (scene.mass[:, None] * scene.gravity[None, :]).ravel())
-    is_free = free_index >= 0
     handle = -1 if scene.handle is None else int(scene.handle)
-    if kind == CSR_STORAGE:
+    if kind == k.CSR:
         indptr, indices = system.pattern.free_indptr.astype(np.int64), system.pattern.free_indices.astype(np.int64)
     else:
         indptr, indices = np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    arrays = (pairs, np.ascontiguousarray(spring), line_particles, np.ascontiguousarray(line_data),
-              system.mass_per_dof.astype(float), gravity, is_free, free_index, int(dim), handle,
-              float(scene.linear_damping), bool(system.definite_jacobian), slots, diagonal, line_slots,
-              indptr, indices, np.array([cg[0], float(cg[1])]), np.zeros(2, dtype=np.int64))
-    layout = np.array([kind, n_free, lower, upper, size, block_size, dim], dtype=np.int64)
+    arrays = k.KernelScene(
+        pairs=pairs, spring=np.ascontiguousarray(spring), line_particles=line_particles,
+        line_data=np.ascontiguousarray(line_data), mass=system.mass_per_dof.astype(float), gravity=gravity,
+        free_index=free_index, dim=int(dim), handle=handle,
+        linear_damping=float(scene.linear_damping), definite=bool(system.definite_jacobian), spring_slots=slots,
+        diagonal_slots=diagonal, line_slots=line_slots, csr_indptr=indptr, csr_indices=indices,
+        cg_settings=k.CGSettings(rtol=float(cg[0]), max_iterations=int(cg[1])),
+        counters=np.zeros(2, dtype=np.int64))
+    layout = k.MatrixLayout(kind=int(kind), n_free=int(n_free), lower=int(lower), upper=int(upper), size=int(size),
+                            values=int(values), dim=int(dim))
     return arrays, layout
 
 
@@ -126,8 +131,11 @@ def compiled_cg_settings(solver) -> tuple[float, int]:
     return float(policy.rtol), int(CG_MAX_ITERATIONS)
 
 
-#: Kernel statuses (integrator.kernels) -> what went wrong, for the StepFailure message.
-_STATUS = {1: "the implicit matrix is singular", 2: "a non-finite state", 5: "a diverging macro step"}
+def _reason(k, status: int) -> str:
+    """What a kernel status says went wrong, for the StepFailure message."""
+    reasons = {k.SINGULAR: "the implicit matrix is singular", k.NOT_FINITE: "a non-finite state",
+               k.DIVERGED: "a diverging macro step"}
+    return reasons.get(status, f"kernel status {status}")
 
 
 def _drag(dynamics) -> np.ndarray:
@@ -141,10 +149,11 @@ class CompiledSolveFailure(StepFailure):
 
 def _run(call, dynamics, path, solver):
     scene, layout = scene_arrays(dynamics.system, path, solver)
-    counters = scene[18]
+    k = kernels()
+    counters = scene.counters
     counters[:] = 0
     outcome = call(scene, layout)
-    return outcome, int(counters[0]), int(counters[1])
+    return outcome, int(counters[k.CG_ITERATIONS]), int(counters[k.CG_FAILURES])
 
 
 def advance_compiled(dynamics, state, method, dt: float, n: int, path: SolvePath, solver=None):
@@ -157,16 +166,16 @@ def advance_compiled(dynamics, state, method, dt: float, n: int, path: SolvePath
         :class:`CompiledSolveFailure` when the kernels' CG failed.
     """
     y = state.flat()
+    k = kernels()
     (status, done, rejected, at_rest), iterations, cg_failures = _run(
-        lambda scene, layout: method.run_compiled(kernels(), y, n, dt, _drag(dynamics), scene, layout),
+        lambda scene, layout: method.run_compiled(k, y, n, dt, _drag(dynamics), scene, layout),
         dynamics, path, solver)
-    if status != 0:
-        if path is SolvePath.COMPILED_CG and (cg_failures or status == 1):
+    if status != k.OK:
+        if path is SolvePath.COMPILED_CG and (cg_failures or status == k.SINGULAR):
             raise CompiledSolveFailure(f"compiled CG failed at substep {done + 1} of {n}")
-        if status == 2:
+        if status == k.NOT_FINITE:
             raise StepFailure(f"{method.name} produced a non-finite state at substep {done + 1} of {n} (step {dt:g} s)")
-        raise StepFailure(f"substep {done + 1} of {n}: {_STATUS.get(status, f'kernel status {status}')} "
-                          f"({method.name}, step {dt:g} s); reduce `h`")
+        raise StepFailure(f"substep {done + 1} of {n}: {_reason(k, status)} ({method.name}, step {dt:g} s); reduce `h`")
     reported = SolvePath.AT_REST.value if at_rest and path is not SolvePath.COMPILED_EXPLICIT else path.value
     return SecondOrderState.from_flat(y), rejected, reported, iterations
 
@@ -180,17 +189,18 @@ def advance_compiled_adaptive(dynamics, state, method, H: float, h_max: float, t
     (:class:`CompiledSolveFailure` when the kernels' CG failed on the way).
     """
     y = state.flat()
+    k = kernels()
     (status, accepted, rejected, next_proposal), iterations, cg_failures = _run(
         lambda scene, layout: method.run_compiled_adaptive(
-            kernels(), y, H, h_max, first_step, proposal, tolerance, _drag(dynamics), scene, layout,
+            k, y, H, h_max, first_step, proposal, tolerance, _drag(dynamics), scene, layout,
             min_step_fraction, max_trials), dynamics, path, solver)
-    if status != 0 and path is SolvePath.COMPILED_CG and cg_failures:
+    if status != k.OK and path is SolvePath.COMPILED_CG and cg_failures:
         raise CompiledSolveFailure(f"compiled CG failed {cg_failures} times in an adaptive interval")
-    if status == 3:
+    if status == k.STEP_TOO_SMALL:
         raise StepFailure(
             f"adaptive {method.name}: the step fell to {next_proposal.step:g} s after {accepted} accepted and "
             f"{rejected} rejected steps in the interval of {H:g} s; the tolerance {tolerance:g} cannot be met")
-    if status == 4:
+    if status == k.TOO_MANY_STEPS:
         raise StepFailure(f"adaptive {method.name}: more than {max_trials} steps in one interval of {H:g} s at "
                           f"tolerance {tolerance:g} (what `max_work` allows); loosen the tolerance, shorten the "
                           "communication step, or raise `max_work`")

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import integrator as lib
-from integrator.compiled import KERNEL_DIGEST, cache_folder
+from integrator.compiled import KERNEL_DIGEST, PACKAGE_NAME, cache_folder, kernels
 from integrator.compiled_stepping import scene_arrays
 from integrator.scenes import chain, cloth, load_scene, with_spring_stiffness
 
@@ -156,8 +156,9 @@ def test_pinned_particles_stay_put_in_the_kernel():
 def test_kernels_are_cached_in_a_per_user_folder_keyed_by_their_source():
     folder = cache_folder()
     assert KERNEL_DIGEST in folder.name
-    assert (folder / f"stiffspring_kernels_{KERNEL_DIGEST}.py").exists()
-    assert any((folder / "__pycache__").glob("*.nbi"))  # numba's index files: the compiled code is on disk
+    package = folder / PACKAGE_NAME
+    assert (package / "__init__.py").exists()
+    assert any((package / "__pycache__").glob("*.nbi"))  # numba's index files: the compiled code is on disk
 
 
 def test_chains_factorize_by_blocks_and_cloth_by_the_band(scenes):
@@ -172,8 +173,9 @@ def block_storage(blocks):
     """The kernels' block-tridiagonal storage of ``blocks[(i, j)]`` (3x3 each) and its layout, 2 block rows."""
     n, dim, lower = 6, 3, 5
     block_size = 3 * n * dim
-    layout = np.array([2, n, lower, lower, 2 * block_size + (3 * lower + 1) * n, block_size, dim], dtype=np.int64)
-    storage = np.zeros(layout[4])
+    layout = kernels().MatrixLayout(kind=kernels().BLOCK_TRIDIAGONAL, n_free=n, lower=lower, upper=lower,
+                                    size=2 * block_size + (3 * lower + 1) * n, values=block_size, dim=dim)
+    storage = np.zeros(layout.size)
     dense = np.zeros((n, n))
     for (i, j), block in blocks.items():
         start = (i * 3 + (j - i + 1)) * 9
@@ -186,13 +188,11 @@ def block_storage(blocks):
 def test_block_lu_falls_back_to_pivoted_band_lu_on_a_singular_pivot_block(first_block):
     # [[D0, I], [I, 2 I]] is regular even when D0 is singular: the block LU cannot
     # start there, the band LU with row interchanges can
-    from integrator.compiled import kernels
-
     storage, layout, dense = block_storage({(0, 0): first_block, (0, 1): np.eye(3), (1, 0): np.eye(3),
                                             (1, 1): 2.0 * np.eye(3)})
-    pivots = np.zeros(layout[1] + 2, dtype=np.int64)
+    pivots = np.zeros(layout.n_free + 2, dtype=np.int64)
     scene, _ = scene_arrays(*from_setup(chain(3))[:1], lib.SolvePath.COMPILED_DENSE)  # (not read by this layout)
-    assert kernels().factor(storage, layout, pivots, scene) == 0
+    assert kernels().factor(storage, layout, pivots, scene) == kernels().OK
     b = np.arange(1.0, 7.0)
     expected = np.linalg.solve(dense, b)
     kernels().substitute(storage, layout, pivots, scene, b)
@@ -221,13 +221,11 @@ def test_the_cg_kernel_takes_the_numpy_cg_paths_steps(cg_cloth):
 
 
 def test_the_cg_kernel_refuses_a_matrix_without_a_positive_diagonal(cg_cloth):
-    from integrator.compiled import kernels
-
     system, _ = cg_cloth
     scene, layout = scene_arrays(system, lib.SolvePath.COMPILED_CG, lib.AutoSolver())
-    storage = np.zeros(layout[4])
-    pivots = np.zeros(layout[1] + 2, dtype=np.int64)
-    assert kernels().factor(storage, layout, pivots, scene) == 6  # CG_FAILED: the caller falls back to numpy
+    storage = np.zeros(layout.size)
+    pivots = np.zeros(layout.n_free + 2, dtype=np.int64)
+    assert kernels().factor(storage, layout, pivots, scene) == kernels().CG_FAILED  # the caller falls back to numpy
 
 
 @pytest.mark.parametrize("compiled", [None, False])
@@ -253,7 +251,6 @@ def test_the_guard_is_the_same_in_the_kernel_and_in_numpy(cg_cloth):
 
 
 def test_only_a_first_same_as_last_tableau_reuses_its_last_stage():
-    from integrator.compiled import kernels
     from integrator.methods.dopri5 import DOPRI5_TABLEAU
     from integrator.methods.runge_kutta import ButcherTableau
 

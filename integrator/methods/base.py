@@ -28,10 +28,12 @@ Contract of a method (what a subclass states and implements):
    (:class:`~integrator.control.PIController` from ``error_order`` unless the
    method brings its own).
 6. Methods with ``compiled = True`` give ``run_compiled(kernels, y, steps, h,
-   drag, scene, layout) -> (status, steps done, rejected, at rest)`` and, if
-   adaptive, ``run_compiled_adaptive(...) -> (status, accepted, rejected,
-   proposal)``: the same steps as ``step``, a whole interval in one call of
-   :mod:`integrator.kernels` (tested against ``step``).
+   drag, scene, layout) -> (status, steps done, rejected, at rest)``: the same
+   steps as ``step``, a whole interval in one call of :mod:`integrator.kernels`
+   (tested against ``step``). Adaptive ones name their ``kernel_family`` and
+   give ``kernel_coefficients(kernels)``, the named tuple of that family
+   (:mod:`integrator.kernels.data`); ``run_compiled_adaptive(...) -> (status,
+   accepted, rejected, proposal)`` then runs the kernels' one adaptive driver.
 
 Methods are configuration (they hold no state between steps: what a step
 passes on travels in ``memory``), compare equal when their type and
@@ -45,7 +47,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..control import PIController
+from ..control import PIController, StepProposal
 from ..errors import StepFailure
 
 
@@ -91,6 +93,9 @@ class Method:
     linear_map_available: bool = True
     #: whether the method has a compiled form for mass-spring scenes (``run_compiled``)
     compiled: bool = False
+    #: an adaptive compiled method's family: the argument of the kernels' adaptive driver
+    #: (``"rosenbrock"``, ``"butcher"`` or ``"extrapolation"``) its ``kernel_coefficients`` go to
+    kernel_family: str | None = None
 
     # -- the contract ----------------------------------------------------------
     def step(self, dynamics, state, h: float, memory=None, *, solver=None, error_norm=None) -> StepResult:
@@ -110,6 +115,21 @@ class Method:
     @property
     def controller(self):
         return PIController(self.error_order)
+
+    def run_compiled_adaptive(self, kernels, y, H, h_max, first_step, proposal, tolerance, drag, scene, layout,
+                              min_step_fraction, max_trials):
+        """An adaptive interval in one call of the kernels' adaptive driver, ``y`` advanced in place.
+
+        (The numbers are cast to the types the driver is compiled for: an integer
+        ``H`` would compile another copy of it.)
+        """
+        control = kernels.AdaptiveControl(interval=float(H), h_max=float(h_max), first_step=float(first_step),
+                                          error=float(proposal.error), order=int(proposal.order),
+                                          tolerance=float(tolerance), min_step_fraction=float(min_step_fraction),
+                                          max_trials=int(max_trials))
+        status, accepted, rejected, step, error, order = kernels.adaptive_interval(
+            y, control, drag, scene, layout, **{self.kernel_family: self.kernel_coefficients(kernels)})
+        return status, accepted, rejected, StepProposal(step, order, error)
 
     # -- derived -------------------------------------------------------------------
     def stability_function(self, z: complex) -> complex:

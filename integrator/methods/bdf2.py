@@ -29,10 +29,8 @@ class BDF2(Method):
     compiled = True
 
     def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
-        t = _STARTUP.tableau
-        a, c, m, _ = t.arrays
-        status, done, at_rest = kernels.bdf2_fixed(y, steps, h, drag, scene, layout, a, c, m, t.gamma, t.rate_flags,
-                                                   t.coupled_flags, t.solution_stages)
+        status, done, at_rest = kernels.bdf2_fixed(y, steps, h, drag, scene, layout,
+                                                   _STARTUP.kernel_coefficients(kernels))
         return status, done, 0, at_rest
 
     def step(self, dynamics, state, h, memory=None, *, solver=None, error_norm=None) -> StepResult:

@@ -31,7 +31,7 @@ class ExplicitEuler(Method):
     symplectic = False
 
     def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
-        status, done, _ = kernels.explicit_fixed(y, steps, h, drag, scene, self.symplectic)
+        status, done = kernels.explicit_fixed(y, steps, h, drag, scene, self.symplectic)
         return status, done, 0, False
 
     def step(self, dynamics, state, h, memory=None, *, solver=None, error_norm=None) -> StepResult:

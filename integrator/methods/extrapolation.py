@@ -71,8 +71,6 @@ MAX_HALVINGS = 10
 #: Jacobian evaluation, each row's factorization, each substep (a force
 #: evaluation and a solve), measured on chain:50 in Python.
 JACOBIAN_WORK, FACTORIZATION_WORK, SUBSTEP_WORK = 3.0, 1.5, 2.0
-#: The same for the kernels.
-WORK = np.array([JACOBIAN_WORK, FACTORIZATION_WORK, SUBSTEP_WORK])
 
 
 def substeps_of_row(j: int) -> int:
@@ -123,17 +121,19 @@ class ExtrapolatedEuler(Method):
         return ExtrapolationController()
 
     compiled = True
+    kernel_family = "extrapolation"
+
+    def kernel_coefficients(self, kernels):
+        """The method as the kernels' :class:`~integrator.kernels.data.ExtrapolationSettings`."""
+        return kernels.ExtrapolationSettings(order=self.order, max_order=MAX_ORDER, first_column=FIRST_COLUMN,
+                                             jacobian_work=JACOBIAN_WORK, factorization_work=FACTORIZATION_WORK,
+                                             substep_work=SUBSTEP_WORK)
 
     def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
-        status, done, rejected = kernels.extrapolation_fixed(y, steps, h, self.order, drag, scene, layout, MAX_HALVINGS)
+        # (the kernel does not tell a macro step at rest: the path stays the compiled one)
+        status, done, rejected, _ = kernels.halving_interval(y, steps, h, MAX_HALVINGS, drag, scene, layout,
+                                                             extrapolation=self.kernel_coefficients(kernels))
         return status, done, rejected, False
-
-    def run_compiled_adaptive(self, kernels, y, H, h_max, first_step, proposal, tolerance, drag, scene, layout,
-                              min_step_fraction, max_trials):
-        status, accepted, rejected, step, order = kernels.extrapolation_adaptive(
-            y, H, h_max, first_step, proposal.order, tolerance, drag, scene, layout, MAX_ORDER, FIRST_COLUMN,
-            min_step_fraction, max_trials, WORK)
-        return status, accepted, rejected, StepProposal(step, order, 0.0)
 
     # -- one row of the table ------------------------------------------------------
     def _row(self, lin, H: float, j: int, norm_scale: np.ndarray | None):

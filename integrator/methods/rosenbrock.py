@@ -33,7 +33,6 @@ import numpy as np
 
 import math
 
-from ..control import StepProposal
 from ..errors import StepFailure
 from ..linear_implicit import linearize
 from .base import Method, StepResult, StepStats
@@ -189,24 +188,23 @@ class RosenbrockMethod(Method):
         return ()
 
     compiled = True
+    kernel_family = "rosenbrock"
+
+    def kernel_coefficients(self, kernels):
+        """The tableau as the kernels' :class:`~integrator.kernels.data.RosenbrockCoefficients`, with its guard.
+
+        (A method without an estimate steps fixed only; its ``error_order`` is given as 0.)
+        """
+        t = self.tableau
+        a, c, m, e = t.arrays
+        return kernels.RosenbrockCoefficients(
+            a=a, c=c, m=m, e=e, gamma=float(t.gamma), new_rate=t.rate_flags, coupled=t.coupled_flags,
+            filter_error=bool(t.filter_error), error_order=int(self.error_order or 0),
+            guard=bool(t.guards_fixed_steps), guard_limit=GUARD_LIMIT)
 
     def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
-        t = self.tableau
-        a, c, m, e = t.arrays
-        status, done, rejected, at_rest = kernels.rosenbrock_fixed(
-            y, steps, h, drag, scene, layout, a, c, m, e, t.gamma, t.rate_flags, t.coupled_flags, t.solution_stages,
-            t.guards_fixed_steps, GUARD_LIMIT, MAX_HALVINGS)
-        return status, done, rejected, at_rest
-
-    def run_compiled_adaptive(self, kernels, y, H, h_max, first_step, proposal, tolerance, drag, scene, layout,
-                              min_step_fraction, max_trials):
-        t = self.tableau
-        a, c, m, e = t.arrays
-        status, accepted, rejected, step, error = kernels.rosenbrock_adaptive(
-            y, H, h_max, first_step, proposal.error, tolerance, drag, scene, layout, a, c, m, e, t.gamma,
-            t.rate_flags, t.coupled_flags, t.stages, t.solution_stages, t.filter_error, self.error_order,
-            min_step_fraction, max_trials)
-        return status, accepted, rejected, StepProposal(step, 0, error)
+        return kernels.halving_interval(y, steps, h, MAX_HALVINGS, drag, scene, layout,
+                                        rosenbrock=self.kernel_coefficients(kernels))
 
 
 #: A guarded fixed step whose estimate exceeds this multiple of ``1 + |y0|`` is split in two ...

@@ -22,7 +22,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..control import StepProposal
 from ..linear_implicit import flat
 from ..state import SecondOrderState
 from .base import Method, StepResult, StepStats, free_acceleration
@@ -64,6 +63,7 @@ class ExplicitRungeKutta(Method):
     explicit = True
     a_stable = False
     compiled = True
+    kernel_family = "butcher"
 
     def step(self, dynamics, state, h, memory=None, *, solver=None, error_norm=None) -> StepResult:
         a, b, e = self.tableau.arrays
@@ -119,18 +119,17 @@ class ExplicitRungeKutta(Method):
             low, high = (middle, high) if abs(self.stability_function(middle * direction)) <= 1 + 1e-12 else (low, middle)
         return low
 
-    def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
-        a, b, e = self.tableau.arrays
-        status, done = kernels.explicit_rk_fixed(y, steps, h, drag, scene, a, b)
-        return status, done, 0, False
+    def kernel_coefficients(self, kernels):
+        """The tableau as the kernels' :class:`~integrator.kernels.data.ButcherCoefficients`.
 
-    def run_compiled_adaptive(self, kernels, y, H, h_max, first_step, proposal, tolerance, drag, scene, layout,
-                              min_step_fraction, max_trials):
+        (A method that declares no ``error_order`` steps fixed only; it is given as 0.)
+        """
         a, b, e = self.tableau.arrays
-        status, accepted, rejected, step, error = kernels.explicit_rk_adaptive(
-            y, H, h_max, first_step, proposal.error, tolerance, drag, scene, a, b, e, self.error_order,
-            min_step_fraction, max_trials)
-        return status, accepted, rejected, StepProposal(step, 0, error)
+        return kernels.ButcherCoefficients(a=a, b=b, e=e, error_order=int(self.error_order or 0))
+
+    def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
+        status, done = kernels.explicit_rk_fixed(y, steps, h, drag, scene, self.kernel_coefficients(kernels))
+        return status, done, 0, False
 
 
 #: (tableau, angle) -> stability boundary along that ray: a few hundred derived R(z) each.

@@ -1,0 +1,36 @@
+"""Compiled kernels: a whole communication step of a mass-spring scene in one call.
+
+The compiled twin of the numpy path (:mod:`integrator.forces`, :mod:`integrator.linear_implicit`,
+:mod:`integrator.methods`), written as plain loops for numba and tested against it. These modules
+import only numpy, math and each other, and no other module of the project:
+:mod:`integrator.compiled` copies this package into a stable per-user folder so that numba's
+on-disk cache survives an FMU's temporary folder, and gives every function there
+``numba.njit(cache=True)``; here every function is undecorated.
+
+By role, each importing only modules listed before it:
+
+* :mod:`.data`: status codes, storage kinds, the named tuples of a scene, its matrix layout and
+  the methods' coefficients;
+* :mod:`.forces`: forces, spring Jacobian blocks, ``df/dx`` products, assembly into storage (and
+  the CSR assembly of large scenes for the numpy path);
+* :mod:`.cg`, :mod:`.factorizations`: Jacobi-CG; dense, band and block-tridiagonal LU, and the
+  dispatch on the layout;
+* :mod:`.control`: the scaled error and the PI controller's verdict;
+* :mod:`.linear_implicit`: a linearization and its stage solves;
+* :mod:`.rosenbrock`, :mod:`.extrapolation`, :mod:`.explicit`: one step of each method family
+  (and explicit Euler's and Runge-Kutta's fixed intervals);
+* :mod:`.drivers`: the fixed-step halving loop and the one adaptive loop;
+* :mod:`.bdf2`: BDF2's interval.
+
+Nothing allocates per substep but small work arrays made once per call. The Python side
+(:mod:`integrator.compiled_stepping`) names what it calls below.
+"""
+
+from .bdf2 import bdf2_fixed
+from .data import (BANDED, BLOCK_TRIDIAGONAL, CG_FAILED, CG_FAILURES, CG_ITERATIONS, CSR, DENSE, DIVERGED,
+                   NOT_FINITE, OK, SINGULAR, STEP_TOO_SMALL, TOO_MANY_STEPS, AdaptiveControl, ButcherCoefficients,
+                   CGSettings, ExtrapolationSettings, KernelScene, MatrixLayout, RosenbrockCoefficients)
+from .drivers import adaptive_interval, halving_interval
+from .explicit import explicit_fixed, explicit_rk_fixed, first_same_as_last
+from .factorizations import factor, substitute
+from .forces import add_forces, assemble, assemble_springs, free_system_values, spring_blocks

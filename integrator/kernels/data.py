@@ -1,0 +1,249 @@
+"""What crosses the compiled boundary: status codes, storage kinds, and the named tuples of a scene,
+its matrix layout and a method's coefficients.
+
+numba types a ``typing.NamedTuple`` by its class and fields and reads its fields by name at no cost,
+so nothing here is read by position. The bridge (:mod:`integrator.compiled_stepping`) builds these
+tuples from the classes of the loaded kernel package (:func:`integrator.compiled.kernels`), the
+same classes the compiled code and numba's cache index refer to.
+"""
+
+from typing import NamedTuple
+
+import numpy as np
+
+# -- statuses: the return code of an interval's kernel, OK or the first failure --------------------
+
+OK = 0
+#: a zero pivot: the implicit matrix is singular
+SINGULAR = 1
+#: the state became non-finite
+NOT_FINITE = 2
+#: adaptive stepping: the step fell below the minimum
+STEP_TOO_SMALL = 3
+#: adaptive stepping: more trials than allowed
+TOO_MANY_STEPS = 4
+#: fixed stepping: a piece still diverges after the last halving
+DIVERGED = 5
+#: conjugate gradients did not reach their tolerance (or the diagonal is not positive)
+CG_FAILED = 6
+
+# -- storage kinds of the free dofs' implicit matrix (MatrixLayout.kind) ---------------------------
+
+#: row-major ``n_free x n_free``
+DENSE = 0
+#: LAPACK's band factorization storage, Fortran order, ``2 lower + upper + 1`` rows
+BANDED = 1
+#: the particles' ``dim x dim`` blocks on three block diagonals, a copy and a fallback band
+BLOCK_TRIDIAGONAL = 2
+#: CSR values on the system's free pattern, then Jacobi-CG's work vectors
+CSR = 3
+
+# -- KernelScene.counters: what the kernels count for the caller -----------------------------------
+
+#: conjugate-gradient iterations
+CG_ITERATIONS = 0
+#: stage solves whose conjugate gradients failed
+CG_FAILURES = 1
+
+
+class CGSettings(NamedTuple):
+    """Jacobi-CG's stopping rule: the recursive residual below ``rtol |b|``, at most ``max_iterations``."""
+
+    rtol: float
+    max_iterations: int
+
+
+class KernelScene(NamedTuple):
+    """A mass-spring scene as plain arrays, with the index of every Jacobian entry in the matrix storage.
+
+    ``ndof = n_particles dim``; ``s`` springs, ``q`` penalty lines. A slot of -1 is an entry of a
+    pinned dof (not in the free system).
+
+    Attributes
+    ----------
+    pairs : ndarray of int64, shape (s, 2)
+        The particles each spring joins.
+    spring : ndarray, shape (s, 3)
+        Stiffness, rest length and damping of each spring.
+    line_particles : ndarray of int64, shape (q,)
+        The particle each penalty line holds.
+    line_data : ndarray, shape (q, 2 dim + 1)
+        A point of the line, its unit direction, its stiffness.
+    mass : ndarray, shape (ndof,)
+        Mass per dof.
+    gravity : ndarray, shape (ndof,)
+        The weight per dof, ``m g``.
+    free_index : ndarray of int64, shape (ndof,)
+        Each dof's row in the free system, -1 when pinned.
+    dim : int
+    handle : int
+        The particle the drag pulls, -1 for none.
+    linear_damping : float
+        ``f -= linear_damping v`` on every dof.
+    definite : bool
+        The springs' Jacobian is the definite approximation (see :func:`.forces.spring_blocks`).
+    spring_slots : ndarray of int64, shape (s, 4, dim^2)
+        Storage slot of each entry of a spring's blocks (ii, ij, ji, jj), row-major.
+    diagonal_slots : ndarray of int64, shape (ndof,)
+    line_slots : ndarray of int64, shape (q, dim^2)
+    csr_indptr, csr_indices : ndarray of int64
+        The free pattern (CSR storage only; else ``[0]`` and empty).
+    cg_settings : CGSettings
+    counters : ndarray of int64, shape (2,)
+        Written by the kernels, indexed by :data:`CG_ITERATIONS` and :data:`CG_FAILURES`.
+    """
+
+    pairs: np.ndarray
+    spring: np.ndarray
+    line_particles: np.ndarray
+    line_data: np.ndarray
+    mass: np.ndarray
+    gravity: np.ndarray
+    free_index: np.ndarray
+    dim: int
+    handle: int
+    linear_damping: float
+    definite: bool
+    spring_slots: np.ndarray
+    diagonal_slots: np.ndarray
+    line_slots: np.ndarray
+    csr_indptr: np.ndarray
+    csr_indices: np.ndarray
+    cg_settings: CGSettings
+    counters: np.ndarray
+
+
+class MatrixLayout(NamedTuple):
+    """Where the free dofs' matrix ``M - tau df/dv - tau^2 df/dx`` lives in one flat storage array.
+
+    Attributes
+    ----------
+    kind : int
+        :data:`DENSE`, :data:`BANDED`, :data:`BLOCK_TRIDIAGONAL` or :data:`CSR`.
+    n_free : int
+        Free dofs: the matrix is ``n_free x n_free``.
+    lower, upper : int
+        Bandwidths of the band storage (block tridiagonal: of its fallback band).
+    size : int
+        Length of the storage array.
+    values : int
+        How many of its first entries are the matrix itself where work space follows: the
+        blocks (block tridiagonal: then their copy and the fallback band) or the CSR values
+        (then CG's inverse diagonal and work vectors); 0 for dense and banded storage.
+    dim : int
+        The particles' block size.
+    """
+
+    kind: int
+    n_free: int
+    lower: int
+    upper: int
+    size: int
+    values: int
+    dim: int
+
+
+class RosenbrockCoefficients(NamedTuple):
+    """A Rosenbrock method in transformed form (:class:`integrator.methods.rosenbrock.RosenbrockTableau`).
+
+    ``s`` stages, of which the first ``r`` make the solution.
+
+    Attributes
+    ----------
+    a, c : ndarray, shape (s, s)
+        Stage coefficients, zero on and above the diagonal.
+    m : ndarray, shape (r,)
+        Solution weights.
+    e : ndarray, shape (s,)
+        Error-estimate weights.
+    gamma : float
+    new_rate : ndarray of bool, shape (s,)
+        Stage ``i`` evaluates the rate at its own point (else it reuses the last one).
+    coupled : ndarray of bool, shape (s,)
+        Stage ``i`` has a nonzero row of ``c``.
+    filter_error : bool
+        Pass the estimate through ``(I - gamma h J)^-1`` once more.
+    error_order : int
+        Order of the estimate's companion solution (the PI controller's exponent).
+    guard : bool
+        Fixed steps are checked with the estimate (its weights on the solution stages only).
+    guard_limit : float
+        A guarded step whose estimate exceeds this multiple of ``1 + |y0|`` is halved.
+    """
+
+    a: np.ndarray
+    c: np.ndarray
+    m: np.ndarray
+    e: np.ndarray
+    gamma: float
+    new_rate: np.ndarray
+    coupled: np.ndarray
+    filter_error: bool
+    error_order: int
+    guard: bool
+    guard_limit: float
+
+
+class ButcherCoefficients(NamedTuple):
+    """An explicit Runge-Kutta method (:class:`integrator.methods.runge_kutta.ButcherTableau`), ``s`` stages.
+
+    Attributes
+    ----------
+    a : ndarray, shape (s, s)
+    b : ndarray, shape (s,)
+    e : ndarray, shape (s,)
+        Weights of the embedded error estimate, ``b - b_hat``.
+    error_order : int
+    """
+
+    a: np.ndarray
+    b: np.ndarray
+    e: np.ndarray
+    error_order: int
+
+
+class ExtrapolationSettings(NamedTuple):
+    """The extrapolated Euler (:class:`integrator.methods.extrapolation.ExtrapolatedEuler`).
+
+    Attributes
+    ----------
+    order : int
+        Rows of a fixed-mode macro step.
+    max_order, first_column : int
+        The adaptive mode's highest column and the column it starts with.
+    jacobian_work, factorization_work, substep_work : float
+        Work of a macro step's parts, for the order choice.
+    """
+
+    order: int
+    max_order: int
+    first_column: int
+    jacobian_work: float
+    factorization_work: float
+    substep_work: float
+
+
+class AdaptiveControl(NamedTuple):
+    """An adaptive interval: its length, the step bounds, where the controller starts, when to give up.
+
+    Attributes
+    ----------
+    interval, h_max, first_step : float
+    error : float
+        The PI controller's memory, the last accepted scaled error (0: none).
+    order : int
+        The extrapolation's column to try (0: its first column).
+    tolerance : float
+    min_step_fraction : float
+        A rejected step below this fraction of the interval ends it.
+    max_trials : int
+    """
+
+    interval: float
+    h_max: float
+    first_step: float
+    error: float
+    order: int
+    tolerance: float
+    min_step_fraction: float
+    max_trials: int

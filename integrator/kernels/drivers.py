@@ -1,0 +1,180 @@
+"""The interval drivers: fixed steps halved while they diverge, and the one adaptive accept/reject loop.
+
+The method kernels take one step (:mod:`.rosenbrock`, :mod:`.explicit`, :mod:`.extrapolation`);
+these loops are the same for every family. A fixed-step family's *piece* takes a step from ``y``
+in place and returns a status: OK, DIVERGED (``y`` untouched, for the driver to halve) or a
+failure. An adaptive family's *attempt* tries a step from ``y``, judges it with its controller,
+advances ``y`` in place when it accepts, and returns the common result ``(accept, proposed next
+step, error, order)``, the last two the controller's memory: the PI controller's last accepted
+error or the extrapolation's next column (the other one 0).
+
+Which family steps is said by which of the coefficient arguments is given (the others are None):
+numba prunes the branches of an argument that is None when it compiles, so each family gets its
+own compiled driver holding only its own step, from one source. (An integer family code would be
+a value known only at run time: every family's step would then be typed and compiled together,
+with placeholder coefficients for the others. Passing the step function itself would do it too,
+but a function taking a function as argument is not cached by numba.)
+"""
+
+import numpy as np
+
+from .control import finite
+from .data import DIVERGED, NOT_FINITE, OK, STEP_TOO_SMALL, TOO_MANY_STEPS
+from .explicit import explicit_rk_attempt, explicit_rk_workspace
+from .extrapolation import extrapolation_attempt, extrapolation_piece, extrapolation_workspace
+from .rosenbrock import rosenbrock_attempt, rosenbrock_piece, rosenbrock_workspace
+
+#: A step this close to the rest of the interval is the last one, shortened or stretched to end at it.
+LAST_STEP_SLACK = 1e-12
+
+
+def trial_step(interval, elapsed, dt):
+    """``(last, trial)``: the next step to try, shortened to end exactly at the interval's end."""
+    remaining = interval - elapsed
+    last = dt >= remaining * (1.0 - LAST_STEP_SLACK)
+    return last, (remaining if last else dt)
+
+
+def next_step_size(accept, proposed, trial, dt, last, h_max):
+    """:func:`integrator.advance.advance_adaptive`'s next step: an accepted, shortened last step grows from ``dt``."""
+    if accept:
+        return min(h_max, max(trial, dt if last else 0.0) * (proposed / trial))
+    return proposed
+
+
+def halving_interval(y, steps, h, max_halvings, drag, scene, layout, rosenbrock=None, extrapolation=None):
+    """``steps`` fixed steps of ``h``, a diverging piece replaced by its two halves, at most ``max_halvings`` deep.
+
+    Depth first, as a stack: the numpy versions' recursion
+    (``RosenbrockMethod._guarded``, ``ExtrapolatedEuler._fixed``).
+
+    Parameters
+    ----------
+    y : ndarray, shape (2 ndof,)
+        The state, advanced in place.
+    steps : int
+    h : float
+    max_halvings : int
+    drag : ndarray, shape (dim,)
+    scene : KernelScene
+    layout : MatrixLayout
+    rosenbrock : RosenbrockCoefficients, optional
+    extrapolation : ExtrapolationSettings, optional
+        The method: exactly one of the two.
+
+    Returns
+    -------
+    status : int
+        OK, or the failure: SINGULAR, DIVERGED (after the last halving), NOT_FINITE.
+    done : int
+        The steps completed.
+    rejected : int
+        Pieces replaced by halves.
+    at_rest : bool
+        No Rosenbrock stage solved anything (always True for the extrapolation, which does not tell).
+    """
+    n = y.shape[0] // 2
+    if rosenbrock is not None:
+        rosenbrock_work = rosenbrock_workspace(n, scene, layout, rosenbrock.m.shape[0])
+    if extrapolation is not None:
+        extrapolation_work = extrapolation_workspace(n, scene, layout, extrapolation.order)
+    sizes = np.empty(max_halvings + 2)
+    depths = np.empty(max_halvings + 2, dtype=np.int64)
+    solved = False
+    rejected = 0
+    for step in range(steps):
+        top = 0
+        sizes[0], depths[0] = h, 0
+        while top >= 0:
+            piece, depth = sizes[top], depths[top]
+            if rosenbrock is not None:
+                status, moved = rosenbrock_piece(y, piece, rosenbrock, drag, scene, layout, rosenbrock_work)
+                solved = solved or moved
+            if extrapolation is not None:
+                status = extrapolation_piece(y, piece, extrapolation.order, drag, scene, layout, extrapolation_work)
+            if status == OK:
+                top -= 1
+            elif status == DIVERGED and depth < max_halvings:
+                rejected += 1
+                sizes[top], depths[top] = 0.5 * piece, depth + 1  # the second half, run after the first
+                top += 1
+                sizes[top], depths[top] = 0.5 * piece, depth + 1
+            else:
+                return status, step, rejected, not solved
+        if not finite(y):
+            return NOT_FINITE, step, rejected, not solved
+    return OK, steps, rejected, not solved
+
+
+def adaptive_interval(y, control, drag, scene, layout, rosenbrock=None, butcher=None, extrapolation=None):
+    """Adaptive stepping over ``control.interval``, in place: :func:`integrator.advance.advance_adaptive`'s loop.
+
+    Each trial step is shortened to end exactly at the interval's end; the
+    method's step accepts or rejects itself and proposes the next step
+    (:func:`next_step_size`); a rejected step below ``min_step_fraction`` of
+    the interval, or more than ``max_trials`` trials, end the interval.
+
+    Parameters
+    ----------
+    y : ndarray, shape (2 ndof,)
+        The state, advanced in place.
+    control : AdaptiveControl
+    drag : ndarray, shape (dim,)
+    scene : KernelScene
+    layout : MatrixLayout
+    rosenbrock : RosenbrockCoefficients, optional
+    butcher : ButcherCoefficients, optional
+    extrapolation : ExtrapolationSettings, optional
+        The method: exactly one of the three.
+
+    Returns
+    -------
+    status : int
+        OK, STEP_TOO_SMALL or TOO_MANY_STEPS.
+    accepted, rejected : int
+    step : float
+        The next step proposed.
+    error, order : float, int
+        The controller's memory: the PI controller's error (Rosenbrock and Runge-Kutta) or the
+        extrapolation's next column, the other 0.
+    """
+    n = y.shape[0] // 2
+    if rosenbrock is not None:
+        rosenbrock_work = rosenbrock_workspace(n, scene, layout, rosenbrock.a.shape[0])
+    if butcher is not None:
+        butcher_work = explicit_rk_workspace(y, drag, scene, butcher)
+    if extrapolation is not None:
+        extrapolation_work = extrapolation_workspace(n, scene, layout, extrapolation.max_order)
+    interval, h_max, tolerance = control.interval, control.h_max, control.tolerance
+    dt = min(control.first_step, h_max)
+    error, order = control.error, control.order
+    elapsed = 0.0
+    accepted = rejected = 0
+    # (not the constant False: numba would type the first attempt's argument as that
+    # literal, the later ones' as bool, and compile the attempt twice)
+    after_rejection = rejected > 0
+    while elapsed < interval:
+        last, trial = trial_step(interval, elapsed, dt)
+        if rosenbrock is not None:
+            accept, proposed, error, order = rosenbrock_attempt(y, trial, error, after_rejection, tolerance, rosenbrock,
+                                                         drag, scene, layout, rosenbrock_work)
+        if butcher is not None:
+            accept, proposed, error, order = explicit_rk_attempt(y, trial, error, after_rejection, tolerance, butcher,
+                                                                 drag, scene, butcher_work)
+        if extrapolation is not None:
+            accept, proposed, error, order = extrapolation_attempt(y, trial, order, after_rejection, tolerance,
+                                                                   extrapolation, drag, scene, layout,
+                                                                   extrapolation_work)
+        dt = next_step_size(accept, proposed, trial, dt, last, h_max)
+        if accept:
+            elapsed = interval if last else elapsed + trial
+            accepted += 1
+            after_rejection = False
+        else:
+            rejected += 1
+            after_rejection = True
+            if dt < control.min_step_fraction * interval:
+                return STEP_TOO_SMALL, accepted, rejected, dt, error, order
+        if accepted + rejected > control.max_trials:
+            return TOO_MANY_STEPS, accepted, rejected, dt, error, order
+    return OK, accepted, rejected, dt, error, order

@@ -1,0 +1,354 @@
+"""Forces, the springs' Jacobian blocks, ``df/dx`` products, and their assembly into matrix storage.
+
+The compiled twin of :mod:`integrator.forces` and :mod:`integrator.assembly`, as plain loops. A
+state is ``y = (x, v)``, flat, ``2 ndof``; a weighted rate ``W = (F_x, M F_v)`` as in the core
+(:mod:`integrator.linear_implicit`).
+"""
+
+import math
+
+import numpy as np
+
+from .data import BLOCK_TRIDIAGONAL
+
+
+def add_forces(x, v, drag, scene, f):
+    """The total force at ``(x, v)``.
+
+    Parameters
+    ----------
+    x, v : ndarray, shape (ndof,)
+    drag : ndarray, shape (dim,)
+        The force on the scene's handle (none without one).
+    scene : KernelScene
+    f : ndarray, shape (ndof,)
+        Written.
+    """
+    pairs, spring, dim = scene.pairs, scene.spring, scene.dim
+    lines, line_data = scene.line_particles, scene.line_data
+    gravity, linear_damping = scene.gravity, scene.linear_damping
+    ndof = f.shape[0]
+    for k in range(ndof):
+        f[k] = gravity[k] - linear_damping * v[k]
+    for s in range(pairs.shape[0]):
+        a = pairs[s, 0] * dim
+        b = pairs[s, 1] * dim
+        stiffness, rest, damping = spring[s, 0], spring[s, 1], spring[s, 2]
+        length2 = 0.0
+        closing = 0.0
+        for r in range(dim):
+            d = x[a + r] - x[b + r]
+            length2 += d * d
+            closing += d * (v[a + r] - v[b + r])
+        length = math.sqrt(length2)
+        if length > 0.0:
+            inverse = 1.0 / length
+            scale = stiffness * (1.0 - rest * inverse) + damping * closing * inverse * inverse
+        else:  # no direction: -k d (exact for zero rest length), no damping
+            scale = stiffness
+        for r in range(dim):
+            force = scale * (x[a + r] - x[b + r])
+            f[a + r] -= force
+            f[b + r] += force
+    for q in range(lines.shape[0]):
+        p = lines[q] * dim
+        stiffness = line_data[q, 2 * dim]
+        along = 0.0
+        for r in range(dim):
+            along += (x[p + r] - line_data[q, r]) * line_data[q, dim + r]
+        for r in range(dim):
+            offset = x[p + r] - line_data[q, r] - along * line_data[q, dim + r]
+            f[p + r] -= stiffness * offset
+    if scene.handle >= 0:
+        for r in range(dim):
+            f[scene.handle * dim + r] += drag[r]
+
+
+def spring_blocks(x, v, scene, K, D):
+    """The springs' Jacobian blocks at ``(x, v)``: ``K[s] = df_i/dx_i``, ``D[s] = df_i/dv_i``.
+
+    The blocks at (i, j) and (j, i) are ``-K[s]``, at (j, j) ``K[s]``. Exact,
+    or with ``scene.definite`` the symmetric negative semi-definite approximation
+    (compression clamped, the damping's position derivative dropped), as
+    :func:`integrator.forces.spring_forces`.
+
+    Parameters
+    ----------
+    x, v : ndarray, shape (ndof,)
+    scene : KernelScene
+    K, D : ndarray, shape (s, dim, dim)
+        Written.
+    """
+    pairs, spring, dim, definite = scene.pairs, scene.spring, scene.dim, scene.definite
+    u = np.empty(dim)
+    pw = np.empty(dim)
+    for s in range(pairs.shape[0]):
+        a = pairs[s, 0] * dim
+        b = pairs[s, 1] * dim
+        stiffness, rest, damping = spring[s, 0], spring[s, 1], spring[s, 2]
+        length2 = 0.0
+        for r in range(dim):
+            d = x[a + r] - x[b + r]
+            length2 += d * d
+        length = math.sqrt(length2)
+        inverse = 1.0 / length if length > 0.0 else 0.0
+        for r in range(dim):
+            u[r] = (x[a + r] - x[b + r]) * inverse
+        ratio = rest * inverse
+        jacobian_ratio = min(ratio, 1.0) if definite else ratio
+        transverse = -stiffness * (1.0 - jacobian_ratio)
+        along = -stiffness * jacobian_ratio
+        if damping == 0.0:
+            for r in range(dim):
+                for q in range(dim):
+                    K[s, r, q] = (u[r] * u[q]) * along
+                    D[s, r, q] = 0.0
+                K[s, r, r] += transverse
+            continue
+        closing = 0.0
+        for r in range(dim):
+            closing += u[r] * (v[a + r] - v[b + r])
+        for r in range(dim):
+            pw[r] = (v[a + r] - v[b + r]) - closing * u[r]
+        damp_x = not definite
+        c_over_l = damping * inverse
+        for r in range(dim):
+            for q in range(dim):
+                uu = u[r] * u[q]
+                value = uu * along
+                if r == q:
+                    value += transverse
+                if damp_x:
+                    projector = (1.0 if r == q else 0.0) - uu
+                    value -= c_over_l * (closing * projector + u[r] * pw[q])
+                K[s, r, q] = value
+                D[s, r, q] = -damping * uu
+
+
+def dfdx_times(w, scene, K, out):
+    """``out = df/dx @ w`` from the spring blocks ``K`` (shape (s, dim, dim)) and the penalty lines.
+
+    Parameters
+    ----------
+    w, out : ndarray, shape (ndof,)
+    """
+    pairs, dim = scene.pairs, scene.dim
+    lines, line_data = scene.line_particles, scene.line_data
+    out[:] = 0.0
+    for s in range(pairs.shape[0]):
+        a = pairs[s, 0] * dim
+        b = pairs[s, 1] * dim
+        for r in range(dim):
+            total = 0.0
+            for q in range(dim):
+                total += K[s, r, q] * (w[a + q] - w[b + q])
+            out[a + r] += total
+            out[b + r] -= total
+    for q in range(lines.shape[0]):
+        p = lines[q] * dim
+        stiffness = line_data[q, 2 * dim]
+        along = 0.0
+        for r in range(dim):
+            along += w[p + r] * line_data[q, dim + r]
+        for r in range(dim):
+            out[p + r] -= stiffness * (w[p + r] - along * line_data[q, dim + r])
+
+
+def assemble(K, D, tau, scene, layout, storage):
+    """``storage`` = ``M - tau df/dv - tau^2 df/dx`` of the free dofs, in the scene's ``layout``.
+
+    Parameters
+    ----------
+    K, D : ndarray, shape (s, dim, dim)
+        The spring blocks of :func:`spring_blocks`.
+    tau : float
+    scene : KernelScene
+    layout : MatrixLayout
+    storage : ndarray, shape (layout.size,)
+    """
+    dim, mass, linear_damping = scene.dim, scene.mass, scene.linear_damping
+    slots, diagonal_slots = scene.spring_slots, scene.diagonal_slots
+    lines, line_data, line_slots = scene.line_particles, scene.line_data, scene.line_slots
+    # (block tridiagonal: not the fallback copy and band, which the factorization writes)
+    used = layout.values if layout.kind == BLOCK_TRIDIAGONAL else layout.size
+    for k in range(used):
+        storage[k] = 0.0
+    tau2 = tau * tau
+    ndof = mass.shape[0]
+    for k in range(ndof):
+        slot = diagonal_slots[k]
+        if slot >= 0:
+            storage[slot] += mass[k] + tau * linear_damping
+    for s in range(scene.pairs.shape[0]):
+        for r in range(dim):
+            for q in range(dim):
+                # the (i, i) and (j, j) blocks get -value, (i, j) and (j, i) +value
+                value = tau * D[s, r, q] + tau2 * K[s, r, q]
+                entry = r * dim + q
+                slot = slots[s, 0, entry]
+                if slot >= 0:
+                    storage[slot] -= value
+                slot = slots[s, 1, entry]
+                if slot >= 0:
+                    storage[slot] += value
+                slot = slots[s, 2, entry]
+                if slot >= 0:
+                    storage[slot] += value
+                slot = slots[s, 3, entry]
+                if slot >= 0:
+                    storage[slot] -= value
+    for q in range(lines.shape[0]):
+        stiffness = line_data[q, 2 * dim]
+        for r in range(dim):
+            for c in range(dim):
+                slot = line_slots[q, r * dim + c]
+                if slot >= 0:
+                    projector = (1.0 if r == c else 0.0) - line_data[q, dim + r] * line_data[q, dim + c]
+                    storage[slot] += tau2 * stiffness * projector
+
+
+# -- rates of a state ------------------------------------------------------------------------------
+
+def weighted_rate(y, drag, scene, f, rate):
+    """``rate = (v, f(x, v))`` at ``y``.
+
+    Parameters
+    ----------
+    y, rate : ndarray, shape (2 ndof,)
+    f : ndarray, shape (ndof,)
+        Work space.
+    """
+    n = f.shape[0]
+    add_forces(y[:n], y[n:], drag, scene, f)
+    for k in range(n):
+        rate[k] = y[n + k]
+        rate[n + k] = f[k]
+
+
+def unweighted_rate(y, drag, scene, f, rate):
+    """``rate = (v, M^-1 f(x, v))`` at ``y``, pinned dofs at rest (shapes as :func:`weighted_rate`)."""
+    n = f.shape[0]
+    mass, free_index = scene.mass, scene.free_index
+    add_forces(y[:n], y[n:], drag, scene, f)
+    for k in range(n):
+        rate[k] = y[n + k]
+        rate[n + k] = f[k] / mass[k] if free_index[k] >= 0 else 0.0
+
+
+def weight_into(dy, mass, out):
+    """``out = (dy_x, M dy_v)``: an increment in the weighted form of a rate.
+
+    Parameters
+    ----------
+    dy, out : ndarray, shape (2 ndof,)
+    mass : ndarray, shape (ndof,)
+    """
+    n = mass.shape[0]
+    for k in range(n):
+        out[k] = dy[k]
+        out[n + k] = mass[k] * dy[n + k]
+
+
+# -- assembly of large scenes' Jacobians into CSR slots (the numpy path's helpers) ----------------
+#
+# The numpy kernel in integrator.forces builds (s, 3, 3) block arrays, four signed
+# copies of them and a bincount over 36 s triplets: about 50 sparse matrix-vector
+# products' worth of time per evaluation on a cloth. These make one pass over the
+# springs and add each block's nine values into the CSR slots of the system's fixed
+# pattern; the tests compare them with integrator.forces.spring_forces.
+
+def assemble_springs(x, v, i, j, stiffness, rest_length, damping, definite, slots, force, dfdx, dfdv):
+    """Add the springs' force and Jacobian values.
+
+    Parameters
+    ----------
+    x, v : ndarray, shape (n, 3)
+    i, j : ndarray of int, shape (s,)
+    stiffness, rest_length, damping : ndarray, shape (s,)
+    definite : bool
+        Clamp compression and drop the damping's position derivative
+        (see :func:`integrator.forces.spring_forces`).
+    slots : ndarray of int, shape (s, 4, 9)
+        CSR slot of each entry of the blocks (ii, ij, ji, jj), row-major.
+    force : ndarray, shape (n, 3)
+        Accumulated into.
+    dfdx, dfdv : ndarray, shape (nnz,)
+        Pattern values, accumulated into.
+    """
+    sign = (1.0, -1.0, -1.0, 1.0)
+    for s in range(i.shape[0]):
+        a, b = i[s], j[s]
+        d0 = x[a, 0] - x[b, 0]
+        d1 = x[a, 1] - x[b, 1]
+        d2 = x[a, 2] - x[b, 2]
+        length = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        inverse = 1.0 / length if length > 0.0 else 0.0
+        u0, u1, u2 = d0 * inverse, d1 * inverse, d2 * inverse
+        ratio = rest_length[s] * inverse
+        k, c = stiffness[s], damping[s]
+        w0 = v[a, 0] - v[b, 0]
+        w1 = v[a, 1] - v[b, 1]
+        w2 = v[a, 2] - v[b, 2]
+        closing = u0 * w0 + u1 * w1 + u2 * w2
+        pull = k * (1.0 - ratio)
+        f0 = -pull * d0 - c * closing * u0
+        f1 = -pull * d1 - c * closing * u1
+        f2 = -pull * d2 - c * closing * u2
+        force[a, 0] += f0
+        force[a, 1] += f1
+        force[a, 2] += f2
+        force[b, 0] -= f0
+        force[b, 1] -= f1
+        force[b, 2] -= f2
+
+        u = (u0, u1, u2)
+        pw = (w0 - closing * u0, w1 - closing * u1, w2 - closing * u2)
+        jacobian_ratio = min(ratio, 1.0) if definite else ratio
+        transverse = -k * (1.0 - jacobian_ratio)
+        along = -k * jacobian_ratio
+        damp_x = (not definite) and c != 0.0
+        c_over_l = c * inverse
+        for r in range(3):
+            for q in range(3):
+                value = along * u[r] * u[q]
+                if r == q:
+                    value += transverse
+                if damp_x:
+                    projector = (1.0 if r == q else 0.0) - u[r] * u[q]
+                    value -= c_over_l * (closing * projector + u[r] * pw[q])
+                entry = 3 * r + q
+                for block in range(4):
+                    dfdx[slots[s, block, entry]] += sign[block] * value
+                if c != 0.0:
+                    dv = -c * u[r] * u[q]
+                    for block in range(4):
+                        dfdv[slots[s, block, entry]] += sign[block] * dv
+
+
+def free_system_values(mass, dfdx, dfdv, slots, h, has_dfdv):
+    """Values of ``M - h df/dv - h^2 df/dx`` on the free-dof pattern, in one pass.
+
+    Parameters
+    ----------
+    mass : ndarray, shape (nnz_free,)
+        The mass matrix's values on the free pattern.
+    dfdx, dfdv : ndarray, shape (nnz,)
+        Values on the full pattern.
+    slots : ndarray of int, shape (nnz_free,)
+        The full pattern's slot of each free entry.
+    h : float
+    has_dfdv : bool
+
+    Returns
+    -------
+    ndarray, shape (nnz_free,)
+    """
+    out = np.empty(slots.shape[0])
+    h2 = h * h
+    for k in range(slots.shape[0]):
+        slot = slots[k]
+        value = mass[k] - h2 * dfdx[slot]
+        if has_dfdv:
+            value -= h * dfdv[slot]
+        out[k] = value
+    return out
