@@ -12,12 +12,16 @@ accepted and rejected steps and orders and agree to 1e-9.
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 import integrator as lib
-from integrator.compiled import KERNEL_DIGEST, PACKAGE_NAME, cache_folder, kernels
+from integrator.compiled import KERNEL_DIGEST, PACKAGE_NAME, kernels
 from integrator.compiled_stepping import scene_arrays
 from integrator.scenes import chain, cloth, load_scene, with_spring_stiffness
 
@@ -153,12 +157,56 @@ def test_pinned_particles_stay_put_in_the_kernel():
     np.testing.assert_array_equal(result.state.v[pinned], 0.0)
 
 
-def test_kernels_are_cached_in_a_per_user_folder_keyed_by_their_source():
-    folder = cache_folder()
+#: A process that steps a small chain compiled (explicit Euler: the kernels that compile fastest)
+#: and prints the kernels' cache folder and what numba's cache said about that kernel.
+CACHED_RUN = """
+import numpy as np
+import integrator as lib
+from integrator.compiled import cache_folder, kernels
+from integrator.scenes import chain
+
+setup = chain(3)
+system = lib.MassSpringSystem(setup.scene)
+lib.advance(system.bind(np.zeros(3)), system.initial_state(setup.positions), lib.ExplicitEuler(), 0.01, 1e-3,
+            compiled=True)
+stats = kernels().explicit_fixed.stats
+print(cache_folder())
+print(len(stats.cache_hits), len(stats.cache_misses))
+"""
+
+
+def run_with_cache_folder(folder):
+    """``(cache folder, cache hits, cache misses)`` of :data:`CACHED_RUN` in a new process."""
+    checkout = str(Path(lib.__file__).parents[1])  # (this checkout's integrator, not an installed one)
+    environment = {**os.environ, "STIFFSPRING_CACHE_DIR": str(folder),
+                   "PYTHONPATH": os.pathsep.join([checkout, os.environ.get("PYTHONPATH", "")])}
+    completed = subprocess.run([sys.executable, "-c", CACHED_RUN], capture_output=True, text=True, env=environment,
+                               timeout=600)
+    assert completed.returncode == 0, completed.stderr[-3000:]
+    where, counts = completed.stdout.split("\n")[:2]
+    hits, misses = map(int, counts.split())
+    return Path(where), hits, misses
+
+
+@pytest.fixture(scope="module")
+def first_cached_run(tmp_path_factory):
+    """A process that compiled the kernels it used into an empty cache folder."""
+    return run_with_cache_folder(tmp_path_factory.mktemp("kernel-cache"))
+
+
+def test_kernels_are_cached_in_a_folder_keyed_by_their_source(first_cached_run):
+    folder, hits, misses = first_cached_run
+    assert (hits, misses) == (0, 1)  # an empty cache: compiled
     assert KERNEL_DIGEST in folder.name
     package = folder / PACKAGE_NAME
-    assert (package / "__init__.py").exists()
-    assert any((package / "__pycache__").glob("*.nbi"))  # numba's index files: the compiled code is on disk
+    assert {path.name for path in package.glob("*.py")} == {
+        path.name for path in (Path(lib.__file__).parent / "kernels").glob("*.py")}
+    assert any((package / "__pycache__").glob("explicit.explicit_fixed-*.nbi"))  # numba's index: the code is on disk
+
+
+def test_a_second_process_loads_the_compiled_kernels_from_the_cache(first_cached_run):
+    folder, _, _ = first_cached_run
+    assert run_with_cache_folder(folder.parent) == (folder, 1, 0)
 
 
 def test_chains_factorize_by_blocks_and_cloth_by_the_band(scenes):
