@@ -55,7 +55,7 @@ class ParticlePlan:
     """What the parameters decide, checked once: the method and, on the closed form, the prepared intervals.
 
     ``prepared`` maps a communication step size to its closed form (see
-    :func:`integrator.particle.particle_interval`) and substep count. Hosts'
+    :func:`integrator.model.particle.particle_interval`) and substep count. Hosts'
     step sizes differ in their last bits from step to step (fmpy's are
     differences of grid times: half of its 1 ms steps differ from the other
     half), so a few of them are kept, not only the last.
@@ -219,7 +219,7 @@ class ParticleOnLine(SafeSlave):
         self.x, y = state[0], state[1]
         self.y, self.constraint_error = y, abs(y)
 
-    # -- stability diagnostics (the physics: integrator.stability) -------
+    # -- stability diagnostics (the physics: integrator.methods.stability) -------
     def _warn_if_unstable(self, plan: ParticlePlan, step_size: float):
         """Warn once per parameter setting when a method runs past its stability bound."""
         # Keyed on the parameters, not on the substep itself, which varies by

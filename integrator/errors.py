@@ -7,7 +7,7 @@ the state from before the step, which the library never modifies in place.
 
 A scene or initial state that cannot be used -- from a builder, a scene file
 or a caller -- is refused as a :class:`SceneError` naming the field and the
-value (the checks are :mod:`integrator.scene`'s).
+value (the checks are :mod:`integrator.model.scene`'s).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The particle's direct forms (integrator.particle): the order-2 decoupled form is the one-particle
+"""The particle's direct forms (integrator.model.particle): the order-2 decoupled form is the one-particle
 scene's, and the prepared closed-form interval is integrator.advance's, bit for bit."""
 
 from __future__ import annotations

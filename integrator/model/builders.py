@@ -14,11 +14,11 @@ where a list is allowed means the same value for all)::
 ``rest_length: null`` means the initial distances. Spring force
 ``k (|d| - L) d / |d|``, damping along the spring. A malformed file raises
 :class:`SceneError` naming the field and the problem; the values are checked
-by the scene's constructors (:mod:`integrator.scene`), by the same rules as
+by the scene's constructors (:mod:`integrator.model.scene`), by the same rules as
 the built-in scenes here and any scene made in code.
 
 :func:`load_scene` returns a :class:`SceneSetup`: the immutable
-:class:`~integrator.scene.Scene` plus the initial positions and
+:class:`~integrator.model.scene.Scene` plus the initial positions and
 velocities (state, kept apart from the scene).
 """
 
@@ -269,7 +269,7 @@ def scene_from_dict(data: dict, *, name: str = "scene", max_memory: float = DEFA
     fields, the positions (which fix the particle count), pinned particles
     given as indices, ``rest_length: null``, the memory need and that a
     handle is given. The values themselves go to the scene's constructors
-    (:mod:`integrator.scene`), which check them as they check every scene.
+    (:mod:`integrator.model.scene`), which check them as they check every scene.
     """
     _check_fields(data, "scene")
     particles = _check_fields(_field(data, "particles", "scene"), "particles")

@@ -8,7 +8,7 @@ These are the slides' examples. A first-order system is any object with
   (the small examples here return dense arrays: a 2 x 2 ``scipy.sparse.diags``
   costs about 190 us, two thirds of a step; a system of up to
   ``planner.DENSE_SIZE_LIMIT`` states is solved densely either way),
-* optionally ``decoupled_modes()`` (see :mod:`integrator.closed_form`), for the
+* optionally ``decoupled_modes()`` (see :mod:`integrator.stepping.closed_form`), for the
   closed-form path; a system without it is stepped.
 
 Systems are immutable: an input (the dragging force) or a parameter change

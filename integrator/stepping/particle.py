@@ -23,7 +23,7 @@ def particle_interval(order: int, method, dt: float, n: int, k: float, m: float,
     and the velocity it publishes (:func:`particle_velocity`), or None when
     the state is not finite. The state equals, bit for bit,
     :func:`integrator.advance` on the same dynamics, which takes the same
-    closed form (:func:`integrator.closed_form.first_order_interval`).
+    closed form (:func:`integrator.stepping.closed_form.first_order_interval`).
     """
     if order == 1:
         _, rates, _ = ParticleOnLineFirstOrder(k).decoupled_modes()
