@@ -4,7 +4,7 @@ Implements David Baraff's linearized implicit Euler (SIGGRAPH 2001 course
 notes) for first-order systems ``X' = f(X)`` and, in Baraff-Witkin's velocity
 form, for mass-spring systems ``M x'' = f(x, v)``, as the one-stage member of
 a family of linearly implicit methods over one core
-(:mod:`integrator.linear_implicit`): Rosenbrock tableaus (trapezoidal,
+(:mod:`integrator.methods.core`): Rosenbrock tableaus (trapezoidal,
 SDIRK2, RODAS4), BDF2, extrapolated linearly implicit Euler of orders 1-8,
 a Newton-solved implicit Euler, with explicit and symplectic Euler to
 compare against, adaptive step-size (and order) control, and one plan of

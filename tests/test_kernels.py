@@ -12,15 +12,19 @@ accepted and rejected steps and orders and agree to 1e-9.
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 import integrator as lib
-from integrator.compiled import KERNEL_DIGEST, cache_folder
+from integrator.compiled import KERNEL_DIGEST, PACKAGE_NAME, kernels
+from integrator.model.builders import chain, cloth, load_scene, with_spring_stiffness
 from integrator.stepping.compiled import scene_arrays
 from integrator.stepping.plan import Kernel
-from integrator.model.builders import chain, cloth, load_scene, with_spring_stiffness
 
 KERNEL_METHODS = [name for name, cls in lib.METHODS.items() if cls.compiled]
 ADAPTIVE_KERNEL_METHODS = [name for name in KERNEL_METHODS if name in lib.ADAPTIVE_METHODS]
@@ -154,11 +158,56 @@ def test_pinned_particles_stay_put_in_the_kernel():
     np.testing.assert_array_equal(result.state.v[pinned], 0.0)
 
 
-def test_kernels_are_cached_in_a_per_user_folder_keyed_by_their_source():
-    folder = cache_folder()
+#: A process that steps a small chain compiled (explicit Euler: the kernels that compile fastest)
+#: and prints the kernels' cache folder and what numba's cache said about that kernel.
+CACHED_RUN = """
+import numpy as np
+import integrator as lib
+from integrator.compiled import cache_folder, kernels
+from integrator.model.builders import chain
+
+setup = chain(3)
+system = lib.MassSpringSystem(setup.scene)
+lib.advance(system.bind(np.zeros(3)), system.initial_state(setup.positions), lib.ExplicitEuler(), 0.01, 1e-3,
+            compiled=True)
+stats = kernels().explicit_fixed.stats
+print(cache_folder())
+print(len(stats.cache_hits), len(stats.cache_misses))
+"""
+
+
+def run_with_cache_folder(folder):
+    """``(cache folder, cache hits, cache misses)`` of :data:`CACHED_RUN` in a new process."""
+    checkout = str(Path(lib.__file__).parents[1])  # (this checkout's integrator, not an installed one)
+    environment = {**os.environ, "STIFFSPRING_CACHE_DIR": str(folder),
+                   "PYTHONPATH": os.pathsep.join([checkout, os.environ.get("PYTHONPATH", "")])}
+    completed = subprocess.run([sys.executable, "-c", CACHED_RUN], capture_output=True, text=True, env=environment,
+                               timeout=600)
+    assert completed.returncode == 0, completed.stderr[-3000:]
+    where, counts = completed.stdout.split("\n")[:2]
+    hits, misses = map(int, counts.split())
+    return Path(where), hits, misses
+
+
+@pytest.fixture(scope="module")
+def first_cached_run(tmp_path_factory):
+    """A process that compiled the kernels it used into an empty cache folder."""
+    return run_with_cache_folder(tmp_path_factory.mktemp("kernel-cache"))
+
+
+def test_kernels_are_cached_in_a_folder_keyed_by_their_source(first_cached_run):
+    folder, hits, misses = first_cached_run
+    assert (hits, misses) == (0, 1)  # an empty cache: compiled
     assert KERNEL_DIGEST in folder.name
-    assert (folder / f"stiffspring_kernels_{KERNEL_DIGEST}.py").exists()
-    assert any((folder / "__pycache__").glob("*.nbi"))  # numba's index files: the compiled code is on disk
+    package = folder / PACKAGE_NAME
+    assert {path.name for path in package.glob("*.py")} == {
+        path.name for path in (Path(lib.__file__).parent / "kernels").glob("*.py")}
+    assert any((package / "__pycache__").glob("explicit.explicit_fixed-*.nbi"))  # numba's index: the code is on disk
+
+
+def test_a_second_process_loads_the_compiled_kernels_from_the_cache(first_cached_run):
+    folder, _, _ = first_cached_run
+    assert run_with_cache_folder(folder.parent) == (folder, 1, 0)
 
 
 def test_chains_factorize_by_blocks_and_cloth_by_the_band(scenes):
@@ -173,8 +222,9 @@ def block_storage(blocks):
     """The kernels' block-tridiagonal storage of ``blocks[(i, j)]`` (3x3 each) and its layout, 2 block rows."""
     n, dim, lower = 6, 3, 5
     block_size = 3 * n * dim
-    layout = np.array([2, n, lower, lower, 2 * block_size + (3 * lower + 1) * n, block_size, dim], dtype=np.int64)
-    storage = np.zeros(layout[4])
+    layout = kernels().MatrixLayout(kind=kernels().BLOCK_TRIDIAGONAL, n_free=n, lower=lower, upper=lower,
+                                    size=2 * block_size + (3 * lower + 1) * n, values=block_size, dim=dim)
+    storage = np.zeros(layout.size)
     dense = np.zeros((n, n))
     for (i, j), block in blocks.items():
         start = (i * 3 + (j - i + 1)) * 9
@@ -187,13 +237,11 @@ def block_storage(blocks):
 def test_block_lu_falls_back_to_pivoted_band_lu_on_a_singular_pivot_block(first_block):
     # [[D0, I], [I, 2 I]] is regular even when D0 is singular: the block LU cannot
     # start there, the band LU with row interchanges can
-    from integrator.compiled import kernels
-
     storage, layout, dense = block_storage({(0, 0): first_block, (0, 1): np.eye(3), (1, 0): np.eye(3),
                                             (1, 1): 2.0 * np.eye(3)})
-    pivots = np.zeros(layout[1] + 2, dtype=np.int64)
+    pivots = np.zeros(layout.n_free + 2, dtype=np.int64)
     scene, _ = scene_arrays(*from_setup(chain(3))[:1], Kernel.DENSE)  # (not read by this layout)
-    assert kernels().factor(storage, layout, pivots, scene) == 0
+    assert kernels().factor(storage, layout, pivots, scene) == kernels().OK
     b = np.arange(1.0, 7.0)
     expected = np.linalg.solve(dense, b)
     kernels().substitute(storage, layout, pivots, scene, b)
@@ -222,13 +270,11 @@ def test_the_cg_kernel_takes_the_numpy_cg_paths_steps(cg_cloth):
 
 
 def test_the_cg_kernel_refuses_a_matrix_without_a_positive_diagonal(cg_cloth):
-    from integrator.compiled import kernels
-
     system, _ = cg_cloth
     scene, layout = scene_arrays(system, Kernel.CG, lib.AutoSolver(), definite=True)
-    storage = np.zeros(layout[4])
-    pivots = np.zeros(layout[1] + 2, dtype=np.int64)
-    assert kernels().factor(storage, layout, pivots, scene) == 6  # CG_FAILED: the caller falls back to numpy
+    storage = np.zeros(layout.size)
+    pivots = np.zeros(layout.n_free + 2, dtype=np.int64)
+    assert kernels().factor(storage, layout, pivots, scene) == kernels().CG_FAILED  # the caller falls back to numpy
 
 
 @pytest.mark.parametrize("compiled", [None, False])
@@ -254,7 +300,6 @@ def test_the_guard_is_the_same_in_the_kernel_and_in_numpy(cg_cloth):
 
 
 def test_only_a_first_same_as_last_tableau_reuses_its_last_stage():
-    from integrator.compiled import kernels
     from integrator.methods.dopri5 import DOPRI5_TABLEAU
     from integrator.methods.runge_kutta import ButcherTableau
 

@@ -136,7 +136,7 @@ def test_malformed_scene_names_the_field(path, value, message):
      "`positions` must be finite, got inf"),
 ])
 def test_a_scene_made_in_code_is_refused_by_the_rules_and_words_a_scene_file_gets(build, message):
-    # one checked constructor for built-in scenes, scene files and callers' own (integrator.scene)
+    # one checked constructor for built-in scenes, scene files and callers' own (integrator.model.scene)
     with pytest.raises(SceneError) as error:
         build()
     assert message in str(error.value)

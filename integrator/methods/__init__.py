@@ -3,7 +3,7 @@
 Every method is a small class in its own module of this package, stating its
 order, error order, stability and capabilities (see :mod:`.base` for the
 contract); the implicit ones are coefficients over the one linearly implicit
-core (:mod:`integrator.linear_implicit`). Adding a method is its module and
+core (:mod:`integrator.methods.core`). Adding a method is its module and
 one line here.
 """
 

@@ -2,11 +2,11 @@
 
 A :class:`Scene` holds what does not change during a run (masses, pinned
 particles, springs, penalty lines, gravity, linear damping and the handle
-particle); the changing state is :class:`integrator.state.SecondOrderState`,
+particle); the changing state is :class:`integrator.model.state.SecondOrderState`,
 and what is derived from a scene (sparsity pattern, caches) lives with
-:class:`integrator.system.MassSpringSystem`.
+:class:`integrator.model.system.MassSpringSystem`.
 
-Every way a scene is made -- the built-in builders of :mod:`integrator.scenes`,
+Every way a scene is made -- the built-in builders of :mod:`integrator.model.builders`,
 a JSON scene file, a caller's own -- ends in these constructors, and they
 check every field with the few checkers below (:func:`real_array`,
 :func:`index_array`, :func:`particle_index`): one set of rules, and one

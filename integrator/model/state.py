@@ -1,6 +1,6 @@
 """The changing part of a mass-spring system: positions and velocities.
 
-Kept apart from the immutable configuration (:class:`integrator.scene.Scene`):
+Kept apart from the immutable configuration (:class:`integrator.model.scene.Scene`):
 a step takes a state and returns a new one, and never modifies its input.
 """
 

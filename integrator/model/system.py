@@ -152,7 +152,7 @@ class MassSpringSystem:
         Pinned particles get zero velocity: the steppers never change a pinned
         velocity, so a nonzero one would drag the pin along. A wrong shape or
         a non-finite value raises :class:`~integrator.errors.SceneError`
-        naming the argument (the scene's checks, :func:`integrator.scene.real_array`).
+        naming the argument (the scene's checks, :func:`integrator.model.scene.real_array`).
         """
         shape = (self.scene.n_particles, self.scene.dim)
         x = real_array(positions, shape, "positions").ravel()

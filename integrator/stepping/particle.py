@@ -25,7 +25,7 @@ def particle_interval(order: int, method, dt: float, n: int, k: float, m: float,
     passive mode (see :func:`integrator.stepping.closed_form.check_growth`).
     The state equals, bit for bit,
     :func:`integrator.advance` on the same dynamics, which takes the same
-    closed form (:func:`integrator.closed_form.first_order_interval`).
+    closed form (:func:`integrator.stepping.closed_form.first_order_interval`).
     """
     if order == 1:
         _, rates, _ = ParticleOnLineFirstOrder(k).decoupled_modes()
