@@ -16,8 +16,9 @@ By role, each importing only modules listed before it:
 * :mod:`.cg`, :mod:`.factorizations`: Jacobi-CG; dense, band and block-tridiagonal LU, and the
   dispatch on the layout;
 * :mod:`.control`: the scaled error and the PI controller's verdict;
+* :mod:`.guard`: the checks a step must pass (energy, linearization);
 * :mod:`.linear_implicit`: a linearization and its stage solves;
-* :mod:`.rosenbrock`, :mod:`.extrapolation`, :mod:`.explicit`: one step of each method family
+* :mod:`.rosenbrock`, :mod:`.extrapolation`, :mod:`.esdirk`, :mod:`.explicit`: one step of each method family
   (and explicit Euler's and Runge-Kutta's fixed intervals);
 * :mod:`.drivers`: the fixed-step halving loop and the one adaptive loop;
 * :mod:`.bdf2`: BDF2's interval.
@@ -28,8 +29,9 @@ Nothing allocates per substep but small work arrays made once per call. The Pyth
 
 from .bdf2 import bdf2_fixed
 from .data import (BANDED, BLOCK_TRIDIAGONAL, CG_FAILED, CG_FAILURES, CG_ITERATIONS, CSR, DENSE, DIVERGED,
-                   NOT_FINITE, OK, SINGULAR, STEP_TOO_SMALL, TOO_MANY_STEPS, AdaptiveControl, ButcherCoefficients,
-                   CGSettings, ExtrapolationSettings, KernelScene, MatrixLayout, RosenbrockCoefficients)
+                   NOT_FINITE, NOT_PHYSICAL, OK, SINGULAR, STEP_TOO_SMALL, TOO_MANY_STEPS, AdaptiveControl,
+                   ButcherCoefficients, CGSettings, EsdirkCoefficients, ExtrapolationSettings, GuardLimits, KernelScene,
+                   MatrixLayout, RosenbrockCoefficients)
 from .drivers import adaptive_interval, halving_interval
 from .explicit import explicit_fixed, explicit_rk_fixed, first_same_as_last
 from .factorizations import factor, substitute

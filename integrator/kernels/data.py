@@ -26,6 +26,8 @@ TOO_MANY_STEPS = 4
 DIVERGED = 5
 #: conjugate gradients did not reach their tolerance (or the diagonal is not positive)
 CG_FAILED = 6
+#: the step is not physical (it created energy, or left its linearization: :mod:`.guard`)
+NOT_PHYSICAL = 7
 
 # -- storage kinds of the free dofs' implicit matrix (MatrixLayout.kind) ---------------------------
 
@@ -51,6 +53,13 @@ class CGSettings(NamedTuple):
 
     rtol: float
     max_iterations: int
+
+
+class GuardLimits(NamedTuple):
+    """What a step may do before it is refused (:data:`integrator.stepping.guard.ENERGY_GAIN_LIMIT`, ``LINEARIZATION_LIMIT``)."""
+
+    energy_gain: float
+    linearization: float
 
 
 class KernelScene(NamedTuple):
@@ -89,6 +98,7 @@ class KernelScene(NamedTuple):
     csr_indptr, csr_indices : ndarray of int64
         The free pattern (CSR storage only; else ``[0]`` and empty).
     cg_settings : CGSettings
+    guard : GuardLimits
     counters : ndarray of int64, shape (2,)
         Written by the kernels, indexed by :data:`CG_ITERATIONS` and :data:`CG_FAILURES`.
     """
@@ -110,6 +120,7 @@ class KernelScene(NamedTuple):
     csr_indptr: np.ndarray
     csr_indices: np.ndarray
     cg_settings: CGSettings
+    guard: GuardLimits
     counters: np.ndarray
 
 
@@ -221,6 +232,37 @@ class ExtrapolationSettings(NamedTuple):
     jacobian_work: float
     factorization_work: float
     substep_work: float
+
+
+class EsdirkCoefficients(NamedTuple):
+    """An ESDIRK method with Newton-solved stages (:class:`integrator.methods.esdirk.EsdirkMethod`), ``s`` stages.
+
+    Attributes
+    ----------
+    a : ndarray, shape (s, s)
+        The full Butcher matrix (row 0 zero: the explicit first stage), ``gamma`` on the diagonal.
+    e : ndarray, shape (s,)
+        ``b - d``: the weights of the error estimate.
+    gamma : float
+    max_iterations : int
+        Newton iterations of a stage before the step fails.
+    fixed_tolerance : float
+        Fixed steps: a stage has converged when every correction is at most this times ``1 + |Y|``.
+    newton_fraction : float
+        Adaptive steps: ... at most this fraction of the error tolerance times ``1 + |Y|``.
+    divergence : float
+        From the third iteration, a correction this many times the one before diverges.
+    error_order : int
+    """
+
+    a: np.ndarray
+    e: np.ndarray
+    gamma: float
+    max_iterations: int
+    fixed_tolerance: float
+    newton_fraction: float
+    divergence: float
+    error_order: int
 
 
 class AdaptiveControl(NamedTuple):

@@ -19,9 +19,11 @@ but a function taking a function as argument is not cached by numba.)
 import numpy as np
 
 from .control import finite
-from .data import DIVERGED, NOT_FINITE, OK, STEP_TOO_SMALL, TOO_MANY_STEPS
+from .data import CG_FAILURES, DIVERGED, NOT_FINITE, NOT_PHYSICAL, OK, SINGULAR, STEP_TOO_SMALL, TOO_MANY_STEPS
+from .esdirk import esdirk_attempt, esdirk_piece, esdirk_workspace
 from .explicit import explicit_rk_attempt, explicit_rk_workspace
 from .extrapolation import extrapolation_attempt, extrapolation_piece, extrapolation_workspace
+from .guard import physical
 from .rosenbrock import rosenbrock_attempt, rosenbrock_piece, rosenbrock_workspace
 
 #: A step this close to the rest of the interval is the last one, shortened or stretched to end at it.
@@ -42,11 +44,17 @@ def next_step_size(accept, proposed, trial, dt, last, h_max):
     return proposed
 
 
-def halving_interval(y, steps, h, max_halvings, drag, scene, layout, rosenbrock=None, extrapolation=None):
-    """``steps`` fixed steps of ``h``, a diverging piece replaced by its two halves, at most ``max_halvings`` deep.
+def halving_interval(y, steps, h, max_halvings, drag, scene, layout, rosenbrock=None, extrapolation=None,
+                     esdirk=None):
+    """``steps`` fixed steps of ``h``, a failed piece replaced by its two halves, at most ``max_halvings`` deep.
 
-    Depth first, as a stack: the numpy versions' recursion
-    (``RosenbrockMethod._guarded``, ``ExtrapolatedEuler._fixed``).
+    Depth first, as a stack: the numpy executor's recursion
+    (:func:`integrator.stepping.execute._substep`). A piece fails when it diverges (the
+    method's own check: RODAS4's estimate, the extrapolation's table, ESDIRK's Newton
+    iteration), its matrix is singular, or its state is not finite or not physical
+    (:func:`.guard.physical`, with the linearization's check for the linearized methods);
+    a failed piece leaves ``y`` as it was. A failing compiled CG ends the interval at once
+    (the caller takes the numpy path).
 
     Parameters
     ----------
@@ -60,24 +68,31 @@ def halving_interval(y, steps, h, max_halvings, drag, scene, layout, rosenbrock=
     layout : MatrixLayout
     rosenbrock : RosenbrockCoefficients, optional
     extrapolation : ExtrapolationSettings, optional
-        The method: exactly one of the two.
+    esdirk : EsdirkCoefficients, optional
+        The method: exactly one of the three.
 
     Returns
     -------
     status : int
-        OK, or the failure: SINGULAR, DIVERGED (after the last halving), NOT_FINITE.
+        OK, or the last piece's failure after the last halving: SINGULAR, DIVERGED, NOT_FINITE,
+        NOT_PHYSICAL.
     done : int
         The steps completed.
     rejected : int
         Pieces replaced by halves.
     at_rest : bool
-        No Rosenbrock stage solved anything (always True for the extrapolation, which does not tell).
+        No Rosenbrock stage solved anything; ESDIRK: the last solve solved nothing (always True
+        for the extrapolation, which does not tell).
     """
-    n = y.shape[0] // 2
+    n2 = y.shape[0]
+    n = n2 // 2
     if rosenbrock is not None:
         rosenbrock_work = rosenbrock_workspace(n, scene, layout, rosenbrock.m.shape[0])
     if extrapolation is not None:
         extrapolation_work = extrapolation_workspace(n, scene, layout, extrapolation.order)
+    if esdirk is not None:
+        esdirk_work = esdirk_workspace(n, scene, layout, esdirk.a.shape[0])
+    before = np.empty(n2)
     sizes = np.empty(max_halvings + 2)
     depths = np.empty(max_halvings + 2, dtype=np.int64)
     solved = False
@@ -87,26 +102,38 @@ def halving_interval(y, steps, h, max_halvings, drag, scene, layout, rosenbrock=
         sizes[0], depths[0] = h, 0
         while top >= 0:
             piece, depth = sizes[top], depths[top]
+            for k in range(n2):
+                before[k] = y[k]
             if rosenbrock is not None:
                 status, moved = rosenbrock_piece(y, piece, rosenbrock, drag, scene, layout, rosenbrock_work)
                 solved = solved or moved
             if extrapolation is not None:
                 status = extrapolation_piece(y, piece, extrapolation.order, drag, scene, layout, extrapolation_work)
+            if esdirk is not None:
+                status, solved = esdirk_piece(y, piece, esdirk, drag, scene, layout, esdirk_work)
+            if scene.counters[CG_FAILURES] > 0:
+                return SINGULAR, step, rejected, not solved
+            if status == OK and not finite(y):
+                status = NOT_FINITE
+            elif status == OK and not physical(before, y, piece, drag, scene, esdirk is None):
+                status = NOT_PHYSICAL
             if status == OK:
                 top -= 1
-            elif status == DIVERGED and depth < max_halvings:
+                continue
+            for k in range(n2):
+                y[k] = before[k]
+            if depth < max_halvings:
                 rejected += 1
                 sizes[top], depths[top] = 0.5 * piece, depth + 1  # the second half, run after the first
                 top += 1
                 sizes[top], depths[top] = 0.5 * piece, depth + 1
             else:
                 return status, step, rejected, not solved
-        if not finite(y):
-            return NOT_FINITE, step, rejected, not solved
     return OK, steps, rejected, not solved
 
 
-def adaptive_interval(y, control, drag, scene, layout, rosenbrock=None, butcher=None, extrapolation=None):
+def adaptive_interval(y, control, drag, scene, layout, rosenbrock=None, butcher=None, extrapolation=None,
+                      esdirk=None):
     """Adaptive stepping over ``control.interval``, in place: :func:`integrator.stepping.execute.execute`'s loop.
 
     Each trial step is shortened to end exactly at the interval's end; the
@@ -125,7 +152,8 @@ def adaptive_interval(y, control, drag, scene, layout, rosenbrock=None, butcher=
     rosenbrock : RosenbrockCoefficients, optional
     butcher : ButcherCoefficients, optional
     extrapolation : ExtrapolationSettings, optional
-        The method: exactly one of the three.
+    esdirk : EsdirkCoefficients, optional
+        The method: exactly one of the four.
 
     Returns
     -------
@@ -145,6 +173,8 @@ def adaptive_interval(y, control, drag, scene, layout, rosenbrock=None, butcher=
         butcher_work = explicit_rk_workspace(y, drag, scene, butcher)
     if extrapolation is not None:
         extrapolation_work = extrapolation_workspace(n, scene, layout, extrapolation.max_order)
+    if esdirk is not None:
+        esdirk_work = esdirk_workspace(n, scene, layout, esdirk.a.shape[0])
     interval, h_max, tolerance = control.interval, control.h_max, control.tolerance
     dt = min(control.first_step, h_max)
     error, order = control.error, control.order
@@ -165,6 +195,9 @@ def adaptive_interval(y, control, drag, scene, layout, rosenbrock=None, butcher=
             accept, proposed, error, order = extrapolation_attempt(y, trial, order, after_rejection, tolerance,
                                                                    extrapolation, drag, scene, layout,
                                                                    extrapolation_work)
+        if esdirk is not None:
+            accept, proposed, error, order = esdirk_attempt(y, trial, error, after_rejection, tolerance, esdirk, drag,
+                                                            scene, layout, esdirk_work)
         dt = next_step_size(accept, proposed, trial, dt, last, h_max)
         if accept:
             elapsed = interval if last else elapsed + trial

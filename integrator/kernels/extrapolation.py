@@ -16,6 +16,7 @@ from .control import STEP_SHRINK_MAX, scaled_error
 from .data import DIVERGED, OK, SINGULAR
 from .factorizations import factor
 from .forces import assemble, spring_blocks, weight_into, weighted_rate
+from .guard import physical
 from .linear_implicit import Linearization, linearization, stage_solve
 
 #: ExtrapolationController's safety factor and bounds of a column's step change.
@@ -233,6 +234,8 @@ def extrapolation_attempt(y, trial, order, after_rejection, tolerance, settings,
     if unstable or count == 0:
         return False, 0.5 * trial, 0.0, target
     accept = column > 0
+    if accept and not physical(y, previous[column - 1], trial, drag, scene, True):
+        return False, trial * STEP_SHRINK_MAX, 0.0, order
     proposed, order = extrapolation_decision(trial, target, column, count, after_rejection, settings, work)
     if accept:
         for k in range(n2):

@@ -13,6 +13,7 @@ from .control import STEP_SHRINK_MAX, pi_decision, scaled_error
 from .data import DIVERGED, OK, SINGULAR
 from .forces import assemble, spring_blocks, weight_into, weighted_rate
 from .factorizations import factor
+from .guard import physical
 from .linear_implicit import Linearization, linearization, stage_solve
 
 
@@ -136,7 +137,8 @@ def rosenbrock_attempt(y, trial, error, after_rejection, tolerance, tableau, dra
 
     Every stage is taken; the estimate, filtered when the tableau asks, is
     judged by the PI controller (:func:`.control.pi_decision`), whose memory
-    ``error`` is. A singular matrix rejects the step with the largest shrink.
+    ``error`` is. A singular matrix, or a new state that is not physical
+    (:func:`.guard.physical`), rejects the step with the largest shrink.
     """
     n2 = y.shape[0]
     n = n2 // 2
@@ -156,6 +158,8 @@ def rosenbrock_attempt(y, trial, error, after_rejection, tolerance, tableau, dra
         for i in range(stages):
             total += e[i] * U[i, k]
         estimate[k] = total
+    if not physical(y, y1, trial, drag, scene, True):
+        return False, trial * STEP_SHRINK_MAX, error, 0
     if tableau.filter_error:
         weight_into(estimate, scene.mass, work.weighted)
         stage_solve(work.weighted, tableau.gamma * trial, linear.storage[0], linear.pivots[0], scene, layout, linear,

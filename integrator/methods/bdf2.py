@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from .core import flat, linearize
-from .base import Method, StepResult
+from .base import MAX_HALVINGS, Method, StepResult
 from .sdirk2 import SDIRK2
 
 _STARTUP = SDIRK2()
@@ -30,9 +30,7 @@ class BDF2(Method):
     linearized = True
 
     def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
-        status, done, at_rest = kernels.bdf2_fixed(y, steps, h, drag, scene, layout,
-                                                   _STARTUP.kernel_coefficients(kernels))
-        return status, done, 0, at_rest
+        return kernels.bdf2_fixed(y, steps, h, MAX_HALVINGS, drag, scene, layout, _STARTUP.kernel_coefficients(kernels))
 
     def step(self, dynamics, state, h, memory=None, *, solver=None, error_norm=None) -> StepResult:
         if memory is None:

@@ -41,7 +41,7 @@ from fractions import Fraction
 import numpy as np
 
 from ..errors import StepFailure
-from .base import Method, StepResult, StepStats
+from .base import MAX_HALVINGS, Method, StepResult, StepStats
 from .core import linearize
 
 #: Newton iterations of one stage before the step fails.
@@ -83,6 +83,19 @@ class EsdirkMethod(Method):
     """An ESDIRK method given by its class attribute ``tableau``, stages solved by Newton's method."""
 
     tableau: EsdirkTableau
+    compiled = True
+    kernel_family = "esdirk"
+
+    def kernel_coefficients(self, kernels):
+        """The method as the kernels' :class:`~integrator.kernels.data.EsdirkCoefficients`."""
+        A, _, e = self.tableau.arrays
+        return kernels.EsdirkCoefficients(a=A, e=e, gamma=float(self.tableau.gamma), max_iterations=NEWTON_MAXITER,
+                                          fixed_tolerance=NEWTON_TOL, newton_fraction=NEWTON_TOL_FRACTION,
+                                          divergence=NEWTON_DIVERGENCE, error_order=int(self.error_order))
+
+    def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
+        return kernels.halving_interval(y, steps, h, MAX_HALVINGS, drag, scene, layout,
+                                        esdirk=self.kernel_coefficients(kernels))
 
     def step(self, dynamics, state, h, memory=None, *, solver=None, error_norm=None) -> StepResult:
         A, b, e = self.tableau.arrays

@@ -20,8 +20,10 @@ import numpy as np
 from ..compiled import kernels
 from ..errors import StepFailure
 from ..linalg.policies import CG_MAX_ITERATIONS, policy_of
+from ..methods.base import MAX_HALVINGS
 from ..methods.core import LinearCache
 from ..model.state import SecondOrderState
+from .guard import ENERGY_GAIN_LIMIT, LINEARIZATION_LIMIT
 from .plan import Kernel
 
 class KernelArrays:
@@ -129,6 +131,7 @@ def _build(system, kernel: Kernel, cg, definite: bool):
         linear_damping=float(scene.linear_damping), definite=bool(definite), spring_slots=slots,
         diagonal_slots=diagonal, line_slots=line_slots, csr_indptr=indptr, csr_indices=indices,
         cg_settings=k.CGSettings(rtol=float(cg[0]), max_iterations=int(cg[1])),
+        guard=k.GuardLimits(energy_gain=float(ENERGY_GAIN_LIMIT), linearization=float(LINEARIZATION_LIMIT)),
         counters=np.zeros(2, dtype=np.int64))
     layout = k.MatrixLayout(kind=int(kind), n_free=int(n_free), lower=int(lower), upper=int(upper), size=int(size),
                             values=int(values), dim=int(dim))
@@ -143,8 +146,10 @@ def compiled_cg_settings(solver) -> tuple[float, int]:
 
 def _reason(k, status: int) -> str:
     """What a kernel status says went wrong, for the StepFailure message."""
-    reasons = {k.SINGULAR: "the implicit matrix is singular", k.NOT_FINITE: "a non-finite state",
-               k.DIVERGED: "a diverging macro step"}
+    reasons = {k.SINGULAR: "the implicit matrix is singular", k.NOT_FINITE: "produced a non-finite state",
+               k.DIVERGED: "a diverging step (its own check, or Newton's iteration)",
+               k.NOT_PHYSICAL: "a step that is not physical (it created energy, or its springs left the step's "
+                               "linearization: integrator.stepping.guard)"}
     return reasons.get(status, f"kernel status {status}")
 
 
@@ -185,8 +190,10 @@ def advance_compiled(plan, dynamics, state, method):
         if plan.kernel is Kernel.CG and (cg_failures or status == k.SINGULAR):
             raise CompiledSolveFailure(f"compiled CG failed at substep {done + 1} of {n}")
         if status == k.NOT_FINITE:
-            raise StepFailure(f"{method.name} produced a non-finite state at substep {done + 1} of {n} (step {dt:g} s)")
-        raise StepFailure(f"substep {done + 1} of {n}: {_reason(k, status)} ({method.name}, step {dt:g} s); reduce `h`")
+            raise StepFailure(f"substep {done + 1} of {n}: {method.name} produced a non-finite state (step {dt:g} s)")
+        where = "" if method.explicit else f", even in {2 ** MAX_HALVINGS} pieces"
+        raise StepFailure(f"substep {done + 1} of {n}: {_reason(k, status)} ({method.name}, step {dt:g} s{where}); "
+                          "reduce `h`")
     return SecondOrderState.from_flat(y), rejected, bool(at_rest), iterations
 
 

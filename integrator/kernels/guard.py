@@ -1,0 +1,111 @@
+"""Never silently wrong, compiled: the checks a step passes before its state is kept.
+
+The compiled twin of :mod:`integrator.stepping.guard`, decision for decision: a step is not
+physical when it created more than ``scene.guard.energy_gain`` of the energy it moved
+(:meth:`integrator.model.system.MassSpringSystem.energy_balance`), or, for a step computed with the
+Jacobian at its start, when a spring's tension left that linear model by more than
+``scene.guard.linearization`` times the forces the step involves
+(:meth:`~integrator.model.system.MassSpringSystem.linearization_error`).
+"""
+
+import math
+
+
+def energy_balance(y0, y1, drag, scene):
+    """``(gain, scale)``: the energy a step from ``y0`` to ``y1`` (shape (2 ndof,)) created, and the energy it moved."""
+    n = y0.shape[0] // 2
+    dim, mass, gravity = scene.dim, scene.mass, scene.gravity
+    kinetic0 = kinetic1 = 0.0
+    for k in range(n):
+        kinetic0 += mass[k] * y0[n + k] * y0[n + k]
+        kinetic1 += mass[k] * y1[n + k] * y1[n + k]
+    kinetic0, kinetic1 = 0.5 * kinetic0, 0.5 * kinetic1
+    elastic0, elastic1 = elastic_energy(y0, scene), elastic_energy(y1, scene)
+    work = moved = 0.0
+    for p in range(n // dim):
+        particle = 0.0
+        for r in range(dim):
+            particle += gravity[p * dim + r] * (y1[p * dim + r] - y0[p * dim + r])
+        work += particle
+        moved += abs(particle)
+    if scene.handle >= 0:
+        dragged = 0.0
+        for r in range(dim):
+            dragged += drag[r] * (y1[scene.handle * dim + r] - y0[scene.handle * dim + r])
+        work += dragged
+        moved += abs(dragged)
+    gain = (kinetic1 - kinetic0) + (elastic1 - elastic0) - work
+    return gain, kinetic0 + kinetic1 + elastic0 + elastic1 + moved
+
+
+def elastic_energy(y, scene):
+    """The springs' and penalty lines' energy at ``y``."""
+    pairs, spring, dim = scene.pairs, scene.spring, scene.dim
+    energy = 0.0
+    for s in range(pairs.shape[0]):
+        a, b = pairs[s, 0] * dim, pairs[s, 1] * dim
+        length2 = 0.0
+        for r in range(dim):
+            d = y[a + r] - y[b + r]
+            length2 += d * d
+        stretch = math.sqrt(length2) - spring[s, 1]
+        energy += 0.5 * spring[s, 0] * stretch * stretch
+    lines, line_data = scene.line_particles, scene.line_data
+    for q in range(lines.shape[0]):
+        p = lines[q] * dim
+        along = 0.0
+        for r in range(dim):
+            along += (y[p + r] - line_data[q, r]) * line_data[q, dim + r]
+        across = 0.0
+        for r in range(dim):
+            offset = y[p + r] - line_data[q, r] - along * line_data[q, dim + r]
+            across += offset * offset
+        energy += 0.5 * line_data[q, 2 * dim] * across
+    return energy
+
+
+def linearization_error(y0, y1, h, drag, scene):
+    """``(error, scale)``: the largest tension a model linear in the step misses, and the step's forces, N."""
+    n = y0.shape[0] // 2
+    dim, mass, gravity = scene.dim, scene.mass, scene.gravity
+    scale = 0.0
+    for p in range(n // dim):
+        change = weight = 0.0
+        for r in range(dim):
+            dv = y1[n + p * dim + r] - y0[n + p * dim + r]
+            change += dv * dv
+            weight += gravity[p * dim + r] * gravity[p * dim + r]
+        scale += mass[p * dim] * math.sqrt(change) / h + math.sqrt(weight)
+    if scene.handle >= 0:
+        pull = 0.0
+        for r in range(dim):
+            pull += drag[r] * drag[r]
+        scale += math.sqrt(pull)
+    pairs, spring = scene.pairs, scene.spring
+    error = tension = 0.0
+    for s in range(pairs.shape[0]):
+        a, b = pairs[s, 0] * dim, pairs[s, 1] * dim
+        l0 = l1 = along = 0.0
+        for r in range(dim):
+            d0 = y0[a + r] - y0[b + r]
+            d1 = y1[a + r] - y1[b + r]
+            l0 += d0 * d0
+            l1 += d1 * d1
+            along += d0 * (d1 - d0)
+        l0, l1 = math.sqrt(l0), math.sqrt(l1)
+        along = along / l0 if l0 > 0.0 else 0.0
+        error = max(error, spring[s, 0] * abs(l1 - (l0 + along)))
+        tension = max(tension, spring[s, 0] * abs(l0 - spring[s, 1]))
+    return error, scale + tension
+
+
+def physical(y0, y1, h, drag, scene, linearized):
+    """Whether a step of ``h`` from ``y0`` to ``y1`` passes the guard (``linearized``: also the linearization's)."""
+    gain, scale = energy_balance(y0, y1, drag, scene)
+    if not gain <= scene.guard.energy_gain * scale:
+        return False
+    if linearized:
+        error, forces = linearization_error(y0, y1, h, drag, scene)
+        if not error <= scene.guard.linearization * forces:
+            return False
+    return True
