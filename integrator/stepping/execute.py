@@ -34,7 +34,7 @@ from ..linalg.policies import LinearSolve
 from ..methods.core import flat
 from .closed_form import advance_closed_form, advance_linear_coupled
 from .compiled import CompiledSolveFailure, advance_compiled, advance_compiled_adaptive
-from .plan import IntervalPath, Kernel, Plan, plan
+from .plan import IntervalPath, Kernel, Plan, default_history, plan
 
 #: How far above a whole number H / h may be and still count as it, in substeps
 #: (far above the division's round-off, ~1e-16 H / h, up to H / h ~ 1e9).
@@ -112,12 +112,20 @@ SolvePath = _Reported("SolvePath", _reported_paths(), module=__name__)
 
 
 
+#: The reported value of each plan vocabulary word, looked up rather than built per interval (the
+#: closed form costs a few microseconds, an enum lookup by value would be a sizeable part of it).
+_INTERVAL_REPORTS = {path: SolvePath(path.value) for path in IntervalPath if path is not IntervalPath.STEPPING}
+_KERNEL_REPORTS = {kernel: SolvePath(kernel.value) for kernel in Kernel}
+_SOLVE_REPORTS = {solve: SolvePath(solve.value) for solve in LinearSolve}
+_FELL_BACK_REPORTS = {solve: SolvePath(solve.value + FELL_BACK_SUFFIX) for solve in LinearSolve if solve.iterative}
+
+
 def solver_path(plan: Plan, *, at_rest: bool = False, fell_back: bool = False) -> SolvePath:
     """What ``solver_path`` reports for an interval executed by ``plan`` whose last solve met ``at_rest``/``fell_back``."""
     if plan.interval is not IntervalPath.STEPPING:
-        return SolvePath(plan.interval.value)
+        return _INTERVAL_REPORTS[plan.interval]
     if plan.kernel is not None:
-        return SolvePath.AT_REST if at_rest and plan.kernel is not Kernel.EXPLICIT else SolvePath(plan.kernel.value)
+        return SolvePath.AT_REST if at_rest and plan.kernel is not Kernel.EXPLICIT else _KERNEL_REPORTS[plan.kernel]
     if plan.linear is None:
         return SolvePath.EXPLICIT
     if at_rest:
@@ -125,8 +133,8 @@ def solver_path(plan: Plan, *, at_rest: bool = False, fell_back: bool = False) -
     if plan.linear.factorized_once:
         return SolvePath.FACTORIZED_ONCE
     if fell_back:
-        return SolvePath(plan.linear.solve.value + FELL_BACK_SUFFIX)
-    return SolvePath(plan.linear.solve.value)
+        return _FELL_BACK_REPORTS[plan.linear.solve]
+    return _SOLVE_REPORTS[plan.linear.solve]
 
 
 class AdvanceResult(NamedTuple):
@@ -229,7 +237,8 @@ def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwis
         state, or the interval needs more than ``max_work``. ``state`` itself is
         untouched, so the caller keeps the last good state.
     """
-    max_work = check_max_work(max_work)
+    if max_work is not DEFAULT_MAX_WORK:
+        max_work = check_max_work(max_work)
     if tolerance != 0.0:
         if not (math.isfinite(tolerance) and tolerance > 0):
             raise ValueError(f"the `tolerance` must be non-negative and finite (0 for fixed steps), got {tolerance!r}.")
@@ -237,17 +246,9 @@ def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwis
     else:
         substeps = substep_count(H, h)
         step = H / substeps
-    if history is None:
-        history = default_history(dynamics)
     chosen = plan(dynamics, state, method, step=step, substeps=substeps, stepwise=stepwise, solver=solver,
                   compiled=compiled, tolerance=tolerance, history=history)
     return execute(chosen, dynamics, state, method, H, proposal=proposal, max_work=max_work, history=history)
-
-
-def default_history(dynamics):
-    """A mass-spring system's own ``interval_history``; dynamics without one remember nothing."""
-    system = getattr(dynamics, "system", None)
-    return set() if system is None else system.interval_history
 
 
 def execute(plan: Plan, dynamics, state, method, H: float, *, proposal: StepProposal | None = None,
@@ -259,7 +260,8 @@ def execute(plan: Plan, dynamics, state, method, H: float, *, proposal: StepProp
     falls back to SuperLU. After success, a key the plan :attr:`remembers`
     goes into ``history``. Raises :class:`StepFailure` as :func:`advance`.
     """
-    max_work = check_max_work(max_work)
+    if max_work is not DEFAULT_MAX_WORK:
+        max_work = check_max_work(max_work)
     if plan.interval is not IntervalPath.CLOSED_FORM and dynamics.order == 2:  # a bound mass-spring system
         dynamics = dynamics.configured(definite_jacobian=plan.definite_jacobian,
                                        compiled_assembly=plan.compiled_assembly)
@@ -268,8 +270,8 @@ def execute(plan: Plan, dynamics, state, method, H: float, *, proposal: StepProp
     except CompiledSolveFailure:
         result = _execute(plan.on_numpy(), dynamics, state, method, H, proposal, max_work)._replace(
             compiled_failed=True)
-    if plan.remembers is not None and history is not None:
-        history.add(plan.remembers)
+    if plan.remembers is not None:
+        (default_history(dynamics) if history is None else history).add(plan.remembers)
     return result
 
 

@@ -21,10 +21,9 @@ docs/benchmarks.md ("Solve-path thresholds"), the matrix power's in
 
 from __future__ import annotations
 
-import dataclasses
 import enum
 import importlib.util
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -85,8 +84,7 @@ JACOBI_BEATS_AMG_RTOL = 1e-6
 COMPILED_ASSEMBLY_MIN_SPRINGS = 5000
 
 
-@dataclass(frozen=True)
-class Plan:
+class Plan(NamedTuple):
     """How one interval is advanced: a value that can be printed and compared, made by :func:`plan`.
 
     Attributes
@@ -139,7 +137,7 @@ class Plan:
 
     def on_numpy(self) -> "Plan":
         """The same plan without the compiled call: what runs when the kernels' CG gives up."""
-        return dataclasses.replace(self, kernel=None)
+        return self._replace(kernel=None)
 
 
 def plan(dynamics, state, method, *, step: float, substeps: int, stepwise: bool = False, solver=None,
@@ -162,7 +160,8 @@ def plan(dynamics, state, method, *, step: float, substeps: int, stepwise: bool 
     tested against), ``None`` uses them when numba is installed. The springs
     take the definite Jacobian where the solve is CG (CG needs a symmetric
     positive definite matrix), unless the system was built with a choice.
-    ``history``: the interval keys seen before (:attr:`Plan.remembers`).
+    ``history``: the interval keys seen before (:attr:`Plan.remembers`);
+    None: the mass-spring system's own (:func:`default_history`).
     Reads only; changes nothing.
     """
     if takes_closed_form(dynamics, method, tolerance=tolerance, stepwise=stepwise):
@@ -182,12 +181,18 @@ def plan(dynamics, state, method, *, step: float, substeps: int, stepwise: bool 
     kernel = _kernel(system, method, setup, compiled)
     if fixed_interval and method.linear_map_available and system.linear and system.ndof <= LTI_LARGE_MAX_DOFS:
         key = interval_key(system, method, setup.policy, step, substeps)
-        pays, remember = _lti_power_pays(system, substeps, stepping_compiled=kernel is not None, seen=key in history)
+        pays, remember = _lti_power_pays(system, substeps, stepping_compiled=kernel is not None, seen=key in (system.interval_history if history is None else history))
         if pays:
             return Plan(IntervalPath.LTI_POWER, step, substeps, interval_key=key, **configuration)
         return Plan(IntervalPath.STEPPING, step, substeps, kernel=kernel, interval_key=key if remember else None,
                     **configuration)
     return Plan(IntervalPath.STEPPING, step, substeps, tolerance, kernel=kernel, **configuration)
+
+
+def default_history(dynamics):
+    """A mass-spring system's own ``interval_history``; dynamics without one remember nothing."""
+    system = getattr(dynamics, "system", None)
+    return set() if system is None else system.interval_history
 
 
 def takes_closed_form(dynamics, method, *, tolerance: float = 0.0, stepwise: bool = False) -> bool:
