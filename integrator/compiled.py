@@ -26,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import inspect
+import operator
 import os
 import sys
 import tempfile
@@ -51,6 +52,14 @@ PACKAGE_NAME = f"stiffspring_kernels_{KERNEL_DIGEST}"
 
 _lock = threading.Lock()
 _kernels = None
+
+#: The kernels Python calls, once per interval (the others are called only by kernels):
+#: :class:`RepeatedCall` skips numba's typing of their arguments.
+DRIVERS = ("halving_interval", "adaptive_interval", "explicit_fixed", "explicit_rk_fixed", "bdf2_fixed")
+#: Entry points kept per driver before the oldest are forgotten (each pins a scene's arrays).
+MAX_ENTRY_POINTS = 64
+#: The drivers' parameters made once per system or method and never changed (see :class:`RepeatedCall`).
+BUILT_ONCE = frozenset({"scene", "layout", "rosenbrock", "butcher", "extrapolation", "startup", "tableau"})
 
 
 def cache_folder() -> Path:
@@ -132,7 +141,88 @@ def _load():
         for name, value in list(vars(module).items()):
             if inspect.isfunction(value) and value in compiled:
                 setattr(module, name, compiled[value])
+    for name in DRIVERS:  # (after the loop above: no kernel calls a driver, so no kernel sees the wrapper)
+        setattr(package, name, RepeatedCall(getattr(package, name)))
     return package
+
+
+class RepeatedCall:
+    """A driver (a numba dispatcher) called with the same scene, layout and coefficients every interval.
+
+    numba's dispatcher types a named tuple in Python, field by field: some 6 us per call for a
+    scene, its layout and a method's coefficients, a quarter of a small chain's interval (a plain
+    tuple it fingerprints in C, 0.15 us per array). Those arguments (:data:`BUILT_ONCE`) are made
+    once per system and method and never change, so the compiled entry point chosen for them once
+    is chosen again by their identity (each held in the entry, so that no other object can take
+    its ``id``) and by the fingerprint numba itself gives the others (an array's dtype, dimensions,
+    layout and writability; a number's type; a control tuple's field types). A new combination
+    goes through the dispatcher, which compiles or loads what it needs.
+    """
+
+    def __init__(self, dispatcher):
+        from numba._dispatcher import compute_fingerprint  # (what the dispatcher keys its own C fast path on)
+
+        self.dispatcher = dispatcher
+        self._fingerprint = compute_fingerprint
+        parameters = inspect.signature(dispatcher.py_func).parameters.values()
+        self._parameters = [(parameter.name, parameter.default) for parameter in parameters]
+        self._pickers: dict[int, tuple] = {}  # per number of positional arguments
+        self._entries: dict[tuple, tuple] = {}
+
+    def __getattr__(self, name):  # the dispatcher's own attributes (``stats``, ``signatures``, ...)
+        return getattr(self.dispatcher, name)
+
+    def _pick(self, count: int) -> tuple:
+        """Two functions of ``count`` positional arguments: those built once, and the others."""
+        built_once = [i for i, (name, _) in enumerate(self._parameters[:count]) if name in BUILT_ONCE]
+        varying = [i for i in range(count) if i not in built_once]
+        return _picker(built_once), _picker(varying)
+
+    def _key(self, args, keywords) -> tuple:
+        count = len(args)
+        pickers = self._pickers.get(count)
+        if pickers is None:
+            pickers = self._pickers[count] = self._pick(count)
+        key = (count, *map(id, pickers[0](args)), *map(self._fingerprint, pickers[1](args)))
+        if keywords:
+            key += tuple((name, id(value) if name in BUILT_ONCE else self._fingerprint(value))
+                         for name, value in keywords.items())
+        return key
+
+    def __call__(self, *args, **keywords):
+        key = self._key(args, keywords)
+        found = self._entries.get(key)
+        if found is None:
+            result = self.dispatcher(*args, **keywords)
+            self._remember(key, args, keywords)
+            return result
+        entry_point, later = found[0], found[1]
+        # parameters after the given ones, by keyword or left out: the entry point takes them all
+        # in order (a left-out one is numba's omitted argument: its value is not read)
+        return entry_point(*args, *[keywords.get(name, default) for name, default in later])
+
+    def _remember(self, key, args, keywords) -> None:
+        dispatcher = self.dispatcher
+        types = [dispatcher.typeof_pyval(value) for value in args]
+        keyword_types = {name: dispatcher.typeof_pyval(value) for name, value in keywords.items()}
+        _, signature = dispatcher.fold_argument_types(types, keyword_types)
+        compiled = dispatcher.overloads.get(tuple(signature))
+        if compiled is None:  # (a conversion numba made on the way: leave such calls to the dispatcher)
+            return
+        if len(self._entries) >= MAX_ENTRY_POINTS:
+            self._entries.clear()
+        held = [*self._pickers[len(args)][0](args), *(value for name, value in keywords.items() if name in BUILT_ONCE)]
+        self._entries[key] = (compiled.entry_point, self._parameters[len(args):], held)
+
+
+def _picker(indices: list[int]):
+    """A function returning the arguments at ``indices`` as a tuple (``itemgetter`` returns one alone bare)."""
+    if len(indices) > 1:
+        return operator.itemgetter(*indices)
+    if indices:
+        index = indices[0]
+        return lambda args: (args[index],)
+    return lambda args: ()
 
 
 def assemble_springs(*args):

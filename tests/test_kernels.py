@@ -309,3 +309,70 @@ def test_only_a_first_same_as_last_tableau_reuses_its_last_stage():
     rk4_a, rk4_b, _ = classical_rk4.arrays
     assert kernels().first_same_as_last(dopri5_a, dopri5_b)
     assert not kernels().first_same_as_last(rk4_a, rk4_b)
+
+
+def interval_arguments(system, state, method):
+    """A compiled interval's arguments to its driver, as :mod:`integrator.stepping.compiled` makes them."""
+    dynamics = system.bind(drag_for(system))
+    chosen = lib.plan(dynamics, state, method, step=1e-3, substeps=3)
+    scene, layout = scene_arrays(system, chosen.kernel, chosen.linear.policy, definite=chosen.definite_jacobian)
+    return state.flat(), 3, 1e-3, 10, dynamics.drag.astype(float), scene, layout
+
+
+def counting_misses(monkeypatch, driver):
+    """A list that grows by one each time ``driver`` goes through numba's dispatcher."""
+    misses = []
+    remember = driver._remember
+    monkeypatch.setattr(driver, "_remember", lambda *args: (misses.append(args[0]), remember(*args)))
+    driver._entries.clear()
+    return misses
+
+
+def test_a_repeated_interval_reuses_the_entry_point_and_gets_the_dispatchers_state(scenes, monkeypatch):
+    system, state = scenes["chain:12 (dense)"]
+    method = lib.Rodas4()
+    driver = kernels().halving_interval
+    y, *rest = interval_arguments(system, state, method)
+    coefficients = method.compiled_coefficients(kernels())
+    through_dispatcher = y.copy()
+    expected = driver.dispatcher(through_dispatcher, *rest, rosenbrock=coefficients)
+    misses = counting_misses(monkeypatch, driver)
+    outcomes = []
+    for _ in range(3):
+        repeated = y.copy()
+        outcomes.append((driver(repeated, *rest, rosenbrock=coefficients), repeated))
+    assert len(misses) == 1
+    for outcome, repeated in outcomes:
+        assert outcome == expected
+        np.testing.assert_array_equal(repeated, through_dispatcher)
+
+
+def test_a_new_scene_or_method_gets_its_own_entry_point(scenes, monkeypatch):
+    driver = kernels().halving_interval
+    misses = counting_misses(monkeypatch, driver)
+    for name in ("chain:12 (dense)", "chain:30 (block tridiagonal)"):
+        system, state = scenes[name]
+        for method in (lib.Rodas4(), lib.LinearizedImplicitEuler()):
+            y, *rest = interval_arguments(system, state, method)
+            driver(y, *rest, rosenbrock=method.compiled_coefficients(kernels()))
+    assert len(misses) == 4
+
+
+def test_arrays_of_different_layouts_get_different_entry_points():
+    """numba compiles C-contiguous, Fortran, strided and float32 arrays apart: none may get another's entry point."""
+    driver = kernels().explicit_fixed
+    forces = np.arange(12.0).reshape(3, 4)
+    variants = (forces, np.asfortranarray(forces), forces[:, ::2], forces.astype(np.float32))
+    assert len({driver._key((variant, 1, 1e-3), {}) for variant in variants}) == 4
+
+
+@pytest.mark.parametrize("method", ADAPTIVE_KERNEL_METHODS)
+def test_repeated_adaptive_intervals_reuse_their_entry_point(scenes, monkeypatch, method):
+    """Each adaptive interval builds its own control tuple: it is known by its numbers' types, not its identity."""
+    system, state = scenes["chain:12 (dense)"]
+    dynamics = system.bind(drag_for(system))
+    stepper = lib.make_method(method)
+    misses = counting_misses(monkeypatch, kernels().adaptive_interval)
+    for _ in range(3):
+        state = lib.advance(dynamics, state, stepper, 0.01, 0.01, tolerance=1e-6).state
+    assert len(misses) == 1

@@ -9,6 +9,7 @@ import pytest
 
 import integrator as lib
 from integrator.model.builders import chain, cloth
+from integrator.linalg.policies import LinearSolve
 from integrator.stepping.plan import IntervalPath, Kernel
 
 
@@ -106,3 +107,30 @@ def test_the_result_carries_the_plan_it_executed(tolerance):
     result = lib.advance(dynamics, state, method, 0.01, 1e-3, tolerance=tolerance)
     step, substeps = (1e-3, 0) if tolerance else (1e-3, 10)
     assert result.plan == lib.plan(dynamics, state, method, step=step, substeps=substeps, tolerance=tolerance)
+
+
+@pytest.mark.parametrize("solver", [None, lib.DirectSolver(), lib.ConjugateGradient(rtol=1e-6)])
+@pytest.mark.parametrize("method", ["implicit_euler", "symplectic_euler", "rosenbrock", "implicit_euler_newton"])
+def test_a_remembered_plan_is_the_plan_made_afresh(method, solver):
+    from integrator.stepping.plan import PlanMemory, _plan
+
+    setup = chain(12)
+    system = lib.MassSpringSystem(setup.scene)
+    state = system.initial_state(setup.positions, setup.velocities)
+    dynamics, stepper = system.bind((0.4, -0.2, 1.0)), lib.make_method(method)
+    for tolerance in (0.0, 1e-6):
+        arguments = dict(step=1e-3, substeps=4, solver=solver, tolerance=tolerance)
+        first = lib.plan(dynamics, state, stepper, **arguments)
+        assert lib.plan(dynamics, state, stepper, **arguments) is first  # (from the memory)
+        assert first == _plan(dynamics, state, stepper, 1e-3, 4, False, solver, None, tolerance, None)
+    assert len(system.derived(PlanMemory).plans) == 2
+
+
+def test_each_policy_object_gets_its_own_plan():
+    setup = chain(12)
+    system = lib.MassSpringSystem(setup.scene)
+    state = system.initial_state(setup.positions, setup.velocities)
+    dynamics, method = system.bind((0.4, -0.2, 1.0)), lib.LinearizedImplicitEuler()
+    direct = lib.plan(dynamics, state, method, step=1e-3, substeps=4, solver=lib.DirectSolver())
+    by_cg = lib.plan(dynamics, state, method, step=1e-3, substeps=4, solver=lib.ConjugateGradient())
+    assert direct.linear.solve is LinearSolve.DENSE and by_cg.linear.solve is LinearSolve.CG

@@ -125,6 +125,14 @@ class Method:
     def controller(self):
         return PIController(self.error_order)
 
+    def compiled_coefficients(self, kernels):
+        """:meth:`kernel_coefficients`, built once per method: the kernels' drivers find their compiled
+        code by the identity of what they are given (:class:`integrator.compiled.RepeatedCall`)."""
+        found = self.__dict__.get("_compiled_coefficients")
+        if found is None or found[0] is not kernels:
+            found = self._compiled_coefficients = (kernels, self.kernel_coefficients(kernels))
+        return found[1]
+
     def run_compiled_adaptive(self, kernels, y, H, h_max, first_step, proposal, tolerance, drag, scene, layout,
                               min_step_fraction, max_trials):
         """An adaptive interval in one call of the kernels' adaptive driver, ``y`` advanced in place.
@@ -137,7 +145,7 @@ class Method:
                                           tolerance=float(tolerance), min_step_fraction=float(min_step_fraction),
                                           max_trials=int(max_trials))
         status, accepted, rejected, step, error, order = kernels.adaptive_interval(
-            y, control, drag, scene, layout, **{self.kernel_family: self.kernel_coefficients(kernels)})
+            y, control, drag, scene, layout, **{self.kernel_family: self.compiled_coefficients(kernels)})
         return status, accepted, rejected, StepProposal(step, order, error)
 
     # -- derived -------------------------------------------------------------------

@@ -30,7 +30,7 @@ class BDF2(Method):
 
     def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
         status, done, at_rest = kernels.bdf2_fixed(y, steps, h, drag, scene, layout,
-                                                   _STARTUP.kernel_coefficients(kernels))
+                                                   _STARTUP.compiled_coefficients(kernels))
         return status, done, 0, at_rest
 
     def step(self, dynamics, state, h, memory=None, *, solver=None, error_norm=None) -> StepResult:

@@ -132,7 +132,7 @@ class ExtrapolatedEuler(Method):
     def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
         # (the kernel does not tell a macro step at rest: the path stays the compiled one)
         status, done, rejected, _ = kernels.halving_interval(y, steps, h, MAX_HALVINGS, drag, scene, layout,
-                                                             extrapolation=self.kernel_coefficients(kernels))
+                                                             extrapolation=self.compiled_coefficients(kernels))
         return status, done, rejected, False
 
     # -- one row of the table ------------------------------------------------------

@@ -198,7 +198,7 @@ class RosenbrockMethod(Method):
 
     def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
         return kernels.halving_interval(y, steps, h, MAX_HALVINGS, drag, scene, layout,
-                                        rosenbrock=self.kernel_coefficients(kernels))
+                                        rosenbrock=self.compiled_coefficients(kernels))
 
 
 #: A guarded fixed step whose estimate exceeds this multiple of ``1 + |y0|`` is split in two ...

@@ -128,7 +128,7 @@ class ExplicitRungeKutta(Method):
         return kernels.ButcherCoefficients(a=a, b=b, e=e, error_order=int(self.error_order or 0))
 
     def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
-        status, done = kernels.explicit_rk_fixed(y, steps, h, drag, scene, self.kernel_coefficients(kernels))
+        status, done = kernels.explicit_rk_fixed(y, steps, h, drag, scene, self.compiled_coefficients(kernels))
         return status, done, 0, False
 
 

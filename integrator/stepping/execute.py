@@ -112,26 +112,32 @@ SolvePath = _Reported("SolvePath", _reported_paths(), module=__name__)
 
 
 
-#: The reported value of each plan vocabulary word, looked up rather than built per interval (the
-#: closed form costs a few microseconds, an enum lookup by value would be a sizeable part of it).
-_INTERVAL_REPORTS = {path: SolvePath(path.value) for path in IntervalPath if path is not IntervalPath.STEPPING}
-_KERNEL_REPORTS = {kernel: SolvePath(kernel.value) for kernel in Kernel}
-_SOLVE_REPORTS = {solve: SolvePath(solve.value) for solve in LinearSolve}
-_FELL_BACK_REPORTS = {solve: SolvePath(solve.value + FELL_BACK_SUFFIX) for solve in LinearSolve if solve.iterative}
+#: The reported value of each plan vocabulary word, as a plain string looked up rather than built
+#: per interval (an enum's ``.value`` or lookup by value costs a sizeable part of a small interval).
+_INTERVAL_REPORTS = {path: SolvePath(path.value).value for path in IntervalPath if path is not IntervalPath.STEPPING}
+_KERNEL_REPORTS = {kernel: SolvePath(kernel.value).value for kernel in Kernel}
+_SOLVE_REPORTS = {solve: SolvePath(solve.value).value for solve in LinearSolve}
+_FELL_BACK_REPORTS = {solve: SolvePath(solve.value + FELL_BACK_SUFFIX).value for solve in LinearSolve if solve.iterative}
+_AT_REST, _EXPLICIT, _FACTORIZED_ONCE = SolvePath.AT_REST.value, SolvePath.EXPLICIT.value, SolvePath.FACTORIZED_ONCE.value
 
 
 def solver_path(plan: Plan, *, at_rest: bool = False, fell_back: bool = False) -> SolvePath:
     """What ``solver_path`` reports for an interval executed by ``plan`` whose last solve met ``at_rest``/``fell_back``."""
+    return SolvePath(reported_value(plan, at_rest=at_rest, fell_back=fell_back))
+
+
+def reported_value(plan: Plan, *, at_rest: bool = False, fell_back: bool = False) -> str:
+    """:func:`solver_path`'s value, the string an :class:`AdvanceResult` carries."""
     if plan.interval is not IntervalPath.STEPPING:
         return _INTERVAL_REPORTS[plan.interval]
     if plan.kernel is not None:
-        return SolvePath.AT_REST if at_rest and plan.kernel is not Kernel.EXPLICIT else _KERNEL_REPORTS[plan.kernel]
+        return _AT_REST if at_rest and plan.kernel is not Kernel.EXPLICIT else _KERNEL_REPORTS[plan.kernel]
     if plan.linear is None:
-        return SolvePath.EXPLICIT
+        return _EXPLICIT
     if at_rest:
-        return SolvePath.AT_REST
+        return _AT_REST
     if plan.linear.factorized_once:
-        return SolvePath.FACTORIZED_ONCE
+        return _FACTORIZED_ONCE
     if fell_back:
         return _FELL_BACK_REPORTS[plan.linear.solve]
     return _SOLVE_REPORTS[plan.linear.solve]
@@ -167,7 +173,7 @@ class AdvanceResult(NamedTuple):
 def _result(plan: Plan, state, substeps: int, linear_iterations: int = 0, newton_iterations: int = 0, *,
             rejected: int = 0, proposal: StepProposal = StepProposal(), at_rest: bool = False,
             fell_back: bool = False) -> AdvanceResult:
-    path = solver_path(plan, at_rest=at_rest, fell_back=fell_back).value
+    path = reported_value(plan, at_rest=at_rest, fell_back=fell_back)
     return AdvanceResult(state, substeps, linear_iterations, newton_iterations, path, plan, rejected, proposal,
                          at_rest, fell_back)
 
@@ -262,17 +268,23 @@ def execute(plan: Plan, dynamics, state, method, H: float, *, proposal: StepProp
     """
     if max_work is not DEFAULT_MAX_WORK:
         max_work = check_max_work(max_work)
-    if plan.interval is not IntervalPath.CLOSED_FORM and dynamics.order == 2:  # a bound mass-spring system
-        dynamics = dynamics.configured(definite_jacobian=plan.definite_jacobian,
-                                       compiled_assembly=plan.compiled_assembly)
     try:
-        result = _execute(plan, dynamics, state, method, H, proposal, max_work)
+        result = _execute(plan, _configured(plan, dynamics), state, method, H, proposal, max_work)
     except CompiledSolveFailure:
-        result = _execute(plan.on_numpy(), dynamics, state, method, H, proposal, max_work)._replace(
+        on_numpy = plan.on_numpy()
+        result = _execute(on_numpy, _configured(on_numpy, dynamics), state, method, H, proposal, max_work)._replace(
             compiled_failed=True)
-    if plan.remembers is not None:
+    if plan.interval_key is not None and plan.remembers is not None:  # (the first test is the cheap one)
         (default_history(dynamics) if history is None else history).add(plan.remembers)
     return result
+
+
+def _configured(plan: Plan, dynamics):
+    """``dynamics`` with the force evaluation ``plan`` chose, where Python evaluates forces (the
+    kernels take theirs from the scene arrays; the closed form evaluates none)."""
+    if plan.kernel is not None or plan.interval is IntervalPath.CLOSED_FORM or dynamics.order != 2:
+        return dynamics
+    return dynamics.configured(definite_jacobian=plan.definite_jacobian, compiled_assembly=plan.compiled_assembly)
 
 
 def _execute(plan: Plan, dynamics, state, method, H, proposal, max_work) -> AdvanceResult:
@@ -299,7 +311,7 @@ def _fixed(plan: Plan, dynamics, state, method, H, max_work) -> AdvanceResult:
     if work > max_work:
         raise StepFailure(
             f"the interval {H:g} s needs {n} substeps of {dt:g} s, each of {unknowns(state)} unknowns on the "
-            f"{solver_path(plan).value} path, work {work:.3g}, more than `max_work` = {max_work:.3g} (about 2-3 us per unit); "
+            f"{reported_value(plan)} path, work {work:.3g}, more than `max_work` = {max_work:.3g} (about 2-3 us per unit); "
             "raise `h`, shorten the communication step, or raise `max_work`"
         )
     if plan.compiled:

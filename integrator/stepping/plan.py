@@ -164,9 +164,48 @@ def plan(dynamics, state, method, *, step: float, substeps: int, stepwise: bool 
     None: the mass-spring system's own (:func:`default_history`).
     Reads only; changes nothing.
     """
+    system = getattr(dynamics, "system", None)
+    if system is None:
+        return _plan(dynamics, state, method, step, substeps, stepwise, solver, compiled, tolerance, history)
+    # What a plan reads besides the system; the caller's history only where a linear scene could
+    # take the matrix power, whose plans are therefore made anew each time.
+    key = (dynamics.order, type(method), method.explicit, method.compiled, method.linear_map_available, id(solver),
+           compiled, stepwise, step, substeps, tolerance)
+    memory = system.derived(PlanMemory)
+    found = memory.plans.get(key)
+    if found is not None:
+        return found[0]
+    chosen = _plan(dynamics, state, method, step, substeps, stepwise, solver, compiled, tolerance, history)
+    if not _reads_history(system, method, stepwise, tolerance):
+        memory.keep(key, chosen, solver)
+    return chosen
+
+
+class PlanMemory:
+    """A system's plans, by what else they read (its derived data: a plan costs some 3 us to make,
+    a sizeable part of a small chain's compiled interval)."""
+
+    #: plans kept before all are forgotten (a host varying its step makes a new one per step size)
+    MAX_PLANS = 256
+
+    def __init__(self, system):
+        self.plans: dict[tuple, tuple] = {}
+
+    def keep(self, key: tuple, chosen: Plan, solver) -> None:
+        if len(self.plans) >= self.MAX_PLANS:
+            self.plans.clear()
+        self.plans[key] = (chosen, solver)  # (the policy held: no other object can take its ``id``)
+
+
+def _reads_history(system, method, stepwise: bool, tolerance: float) -> bool:
+    """Whether :func:`plan` weighs the matrix power for ``system`` (and so reads the caller's history)."""
+    return (not stepwise and not tolerance > 0 and method.linear_map_available and system.linear
+            and system.ndof <= LTI_LARGE_MAX_DOFS)
+
+
+def _plan(dynamics, state, method, step, substeps, stepwise, solver, compiled, tolerance, history) -> Plan:
     if takes_closed_form(dynamics, method, tolerance=tolerance, stepwise=stepwise):
         return Plan(IntervalPath.CLOSED_FORM, step, substeps)
-    fixed_interval = not stepwise and not tolerance > 0
     if dynamics.order == 1:
         linear = None if method.explicit else linear_setup(dynamics, state, solver)
         return Plan(IntervalPath.STEPPING, step, substeps, tolerance, linear)
@@ -179,7 +218,7 @@ def plan(dynamics, state, method, *, step: float, substeps: int, stepwise: bool 
         compiled_assembly=(_compiled_allowed(compiled) and system.compiled_assembly_possible
                            and system.n_springs >= COMPILED_ASSEMBLY_MIN_SPRINGS))
     kernel = _kernel(system, method, setup, compiled)
-    if fixed_interval and method.linear_map_available and system.linear and system.ndof <= LTI_LARGE_MAX_DOFS:
+    if _reads_history(system, method, stepwise, tolerance):
         key = interval_key(system, method, setup.policy, step, substeps)
         pays, remember = _lti_power_pays(system, substeps, stepping_compiled=kernel is not None, seen=key in (system.interval_history if history is None else history))
         if pays:
