@@ -30,7 +30,7 @@ class BDF2(Method):
     linearized = True
 
     def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
-        return kernels.bdf2_fixed(y, steps, h, MAX_HALVINGS, drag, scene, layout, _STARTUP.kernel_coefficients(kernels))
+        return kernels.bdf2_fixed(y, steps, h, MAX_HALVINGS, drag, scene, layout, _STARTUP.compiled_coefficients(kernels))
 
     def step(self, dynamics, state, h, memory=None, *, solver=None, error_norm=None) -> StepResult:
         if memory is None:

@@ -95,7 +95,7 @@ class EsdirkMethod(Method):
 
     def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
         return kernels.halving_interval(y, steps, h, MAX_HALVINGS, drag, scene, layout,
-                                        esdirk=self.kernel_coefficients(kernels))
+                                        esdirk=self.compiled_coefficients(kernels))
 
     def step(self, dynamics, state, h, memory=None, *, solver=None, error_norm=None) -> StepResult:
         A, b, e = self.tableau.arrays

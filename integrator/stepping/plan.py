@@ -21,10 +21,9 @@ docs/benchmarks.md ("Solve-path thresholds"), the matrix power's in
 
 from __future__ import annotations
 
-import dataclasses
 import enum
 import importlib.util
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -85,8 +84,7 @@ JACOBI_BEATS_AMG_RTOL = 1e-6
 COMPILED_ASSEMBLY_MIN_SPRINGS = 5000
 
 
-@dataclass(frozen=True)
-class Plan:
+class Plan(NamedTuple):
     """How one interval is advanced: a value that can be printed and compared, made by :func:`plan`.
 
     Attributes
@@ -139,7 +137,7 @@ class Plan:
 
     def on_numpy(self) -> "Plan":
         """The same plan without the compiled call: what runs when the kernels' CG gives up."""
-        return dataclasses.replace(self, kernel=None)
+        return self._replace(kernel=None)
 
 
 def plan(dynamics, state, method, *, step: float, substeps: int, stepwise: bool = False, solver=None,
@@ -162,12 +160,52 @@ def plan(dynamics, state, method, *, step: float, substeps: int, stepwise: bool 
     tested against), ``None`` uses them when numba is installed. The springs
     take the definite Jacobian where the solve is CG (CG needs a symmetric
     positive definite matrix), unless the system was built with a choice.
-    ``history``: the interval keys seen before (:attr:`Plan.remembers`).
+    ``history``: the interval keys seen before (:attr:`Plan.remembers`);
+    None: the mass-spring system's own (:func:`default_history`).
     Reads only; changes nothing.
     """
+    system = getattr(dynamics, "system", None)
+    if system is None:
+        return _plan(dynamics, state, method, step, substeps, stepwise, solver, compiled, tolerance, history)
+    # What a plan reads besides the system; the caller's history only where a linear scene could
+    # take the matrix power, whose plans are therefore made anew each time.
+    key = (dynamics.order, type(method), method.explicit, method.compiled, method.linear_map_available, id(solver),
+           compiled, stepwise, step, substeps, tolerance)
+    memory = system.derived(PlanMemory)
+    found = memory.plans.get(key)
+    if found is not None:
+        return found[0]
+    chosen = _plan(dynamics, state, method, step, substeps, stepwise, solver, compiled, tolerance, history)
+    if not _reads_history(system, method, stepwise, tolerance):
+        memory.keep(key, chosen, solver)
+    return chosen
+
+
+class PlanMemory:
+    """A system's plans, by what else they read (its derived data: a plan costs some 3 us to make,
+    a sizeable part of a small chain's compiled interval)."""
+
+    #: plans kept before all are forgotten (a host varying its step makes a new one per step size)
+    MAX_PLANS = 256
+
+    def __init__(self, system):
+        self.plans: dict[tuple, tuple] = {}
+
+    def keep(self, key: tuple, chosen: Plan, solver) -> None:
+        if len(self.plans) >= self.MAX_PLANS:
+            self.plans.clear()
+        self.plans[key] = (chosen, solver)  # (the policy held: no other object can take its ``id``)
+
+
+def _reads_history(system, method, stepwise: bool, tolerance: float) -> bool:
+    """Whether :func:`plan` weighs the matrix power for ``system`` (and so reads the caller's history)."""
+    return (not stepwise and not tolerance > 0 and method.linear_map_available and system.linear
+            and system.ndof <= LTI_LARGE_MAX_DOFS)
+
+
+def _plan(dynamics, state, method, step, substeps, stepwise, solver, compiled, tolerance, history) -> Plan:
     if takes_closed_form(dynamics, method, tolerance=tolerance, stepwise=stepwise):
         return Plan(IntervalPath.CLOSED_FORM, step, substeps)
-    fixed_interval = not stepwise and not tolerance > 0
     if dynamics.order == 1:
         linear = None if method.explicit else linear_setup(dynamics, state, solver)
         return Plan(IntervalPath.STEPPING, step, substeps, tolerance, linear)
@@ -180,14 +218,20 @@ def plan(dynamics, state, method, *, step: float, substeps: int, stepwise: bool 
         compiled_assembly=(_compiled_allowed(compiled) and system.compiled_assembly_possible
                            and system.n_springs >= COMPILED_ASSEMBLY_MIN_SPRINGS))
     kernel = _kernel(system, method, setup, compiled)
-    if fixed_interval and method.linear_map_available and system.linear and system.ndof <= LTI_LARGE_MAX_DOFS:
+    if _reads_history(system, method, stepwise, tolerance):
         key = interval_key(system, method, setup.policy, step, substeps)
-        pays, remember = _lti_power_pays(system, substeps, stepping_compiled=kernel is not None, seen=key in history)
+        pays, remember = _lti_power_pays(system, substeps, stepping_compiled=kernel is not None, seen=key in (system.interval_history if history is None else history))
         if pays:
             return Plan(IntervalPath.LTI_POWER, step, substeps, interval_key=key, **configuration)
         return Plan(IntervalPath.STEPPING, step, substeps, kernel=kernel, interval_key=key if remember else None,
                     **configuration)
     return Plan(IntervalPath.STEPPING, step, substeps, tolerance, kernel=kernel, **configuration)
+
+
+def default_history(dynamics):
+    """A mass-spring system's own ``interval_history``; dynamics without one remember nothing."""
+    system = getattr(dynamics, "system", None)
+    return set() if system is None else system.interval_history
 
 
 def takes_closed_form(dynamics, method, *, tolerance: float = 0.0, stepwise: bool = False) -> bool:
