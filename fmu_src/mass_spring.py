@@ -194,11 +194,13 @@ class MassSpring(SafeSlave):
         system = plan.system
         dynamics = system.bind(drag)
         interval = plan.interval(step_size, dynamics, self._state, self._solver)
-        if interval.definite_jacobian or interval.compiled_assembly:
-            dynamics = dynamics.configured(definite_jacobian=interval.definite_jacobian,
-                                           compiled_assembly=interval.compiled_assembly)
         result = execute(interval, dynamics, self._state, plan.scheme, step_size, proposal=self._proposal,
                          max_work=plan.max_work, history=system.interval_history)
+        if result.rejected_steps and not interval.adaptive:
+            # (an adaptive controller rejects steps as its work; a fixed step redone is the guard's)
+            self.warn(f"{plan.scheme.name} at h = {plan.h:g} s: {result.rejected_steps} step(s) of the communication "
+                      f"step at t = {current_time:g} s were not physical (energy or linearization check) and were "
+                      "redone in halves; a smaller `h` avoids the extra work")
         self._state, self._proposal = result.state, result.proposal
         self.substeps, self.linear_iterations = result.substeps, result.linear_iterations
         self.solver_path = result.path + (DEFINITE_JACOBIAN_SUFFIX if result.plan.definite_jacobian else "")

@@ -180,7 +180,7 @@ def check_nonlinear_panel(stdout, panel, steps):
         assert cells["rosenbrock", min(steps)]["class"] in ("physical", "redone"), scene["scene"]
         print_line = next(line for line in stdout.splitlines() if line.startswith("rosenbrock"))
         assert len(print_line.split()) == 1 + len(steps)
-    assert "hanging chain:20" in stdout and "falling cloth:10" in stdout
+    assert "hanging chain of 20" in stdout and "falling cloth:10" in stdout
 
 
 def test_stability_map_nonlinear_panel_classifies_every_method_and_step(tmp_path):

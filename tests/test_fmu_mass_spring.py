@@ -257,3 +257,57 @@ def test_the_largest_chain_under_the_default_limit_is_built_and_one_more_is_not(
     assert scenes.estimated_memory(scenes.MAX_CHAIN, scenes.MAX_CHAIN - 1) <= scenes.DEFAULT_MAX_MEMORY_BYTES
     with pytest.raises(scenes.SceneError, match="more than the limit"):
         scenes.load_scene(f"chain:{scenes.MAX_CHAIN + 1}")
+
+
+# -- never silently wrong (issue 22): the guard through a host ----------------------------------
+def hanging_chain_file(tmp_path):
+    from integrator.model.builders import hanging_chain
+
+    setup = hanging_chain(20, stiffness=1e6, damping=1.0)
+    scene = setup.scene
+    data = {"particles": {"position": setup.positions.tolist(), "velocity": setup.velocities.tolist(),
+                          "mass": scene.mass.tolist(), "pinned": np.flatnonzero(scene.pinned).tolist()},
+            "springs": {"pairs": scene.springs.pairs.tolist(), "stiffness": scene.springs.stiffness.tolist(),
+                        "rest_length": scene.springs.rest_length.tolist(), "damping": scene.springs.damping.tolist()},
+            "gravity": scene.gravity.tolist(), "handle": int(scene.handle)}
+    path = tmp_path / "hanging_chain.json"
+    path.write_text(json.dumps(data))
+    return str(path)
+
+
+def hanging_chain_handle(seconds: float):
+    """The hanging chain's handle after ``seconds`` dragged by (1, 0, 0) N, from the library at a tight tolerance."""
+    from integrator.model.builders import hanging_chain
+
+    setup = hanging_chain(20, stiffness=1e6, damping=1.0)
+    system = lib.MassSpringSystem(setup.scene)
+    state = system.initial_state(setup.positions)
+    result = lib.advance(system.bind((1.0, 0.0, 0.0)), state, lib.Rodas4(), seconds, 0.05, tolerance=1e-9)
+    return setup.positions[-1], result.state.x[-3:]
+
+
+@pytest.mark.parametrize("method", ["sdirk2", "rosenbrock"])
+def test_a_stiff_chain_at_a_large_step_stays_physical_and_the_redone_steps_are_warned_of(mass_spring_unzipped,
+                                                                                          tmp_path, method):
+    """Linearized steps of 0.05 s once threw this chain kilometres with OK; the guard redoes them in halves."""
+    fmu = Driven(mass_spring_unzipped, start_values={"scene": hanging_chain_file(tmp_path), "method": method,
+                                                     "h": 0.05, "fx": 1.0})
+    try:
+        for _ in range(4):
+            assert fmu.step(0.05), fmu.refusals
+            assert fmu.get("max_strain") < 1e-3  # the hanging chain's own strain is about 1e-4
+        start, reference = hanging_chain_handle(0.2)
+        handle = np.array([fmu.get("x"), fmu.get("y"), fmu.get("z")])
+        assert np.linalg.norm(handle - reference) <= np.linalg.norm(reference - start)  # within the swing
+        assert fmu.warnings and all(method in text and "redone in halves" in text for text in fmu.warnings)
+    finally:
+        fmu.close()
+
+
+def test_a_step_nothing_redid_is_not_warned_of(mass_spring_unzipped, tmp_path):
+    fmu = Driven(mass_spring_unzipped, start_values={"scene": hanging_chain_file(tmp_path), "method": "sdirk2",
+                                                     "h": 1e-3, "fx": 1.0})
+    try:
+        assert fmu.step(0.05) and fmu.warnings == []
+    finally:
+        fmu.close()

@@ -144,10 +144,10 @@ def test_the_extrapolation_kernel_splits_a_diverging_macro_step_as_the_numpy_pat
 def test_a_kernel_reports_an_explicit_blow_up_as_the_numpy_path():
     system, state = from_setup(chain(12))
     dynamics = system.bind(np.zeros(3))
-    with pytest.raises(lib.StepFailure, match="non-finite state at substep"):
-        lib.advance(dynamics, state, lib.ExplicitEuler(), 10.0, 0.01)  # h w = 2.2: grows 5.8x per step
-    with pytest.raises(lib.StepFailure, match="non-finite state at substep"):
-        lib.advance(dynamics, state, lib.ExplicitEuler(), 10.0, 0.01, compiled=False)
+    # (near overflow the two orders of summation part: the substep may differ, the message not)
+    for compiled in (None, False):
+        with pytest.raises(lib.StepFailure, match=r"substep \d+ of 1000: explicit_euler produced a non-finite state"):
+            lib.advance(dynamics, state, lib.ExplicitEuler(), 10.0, 0.01, compiled=compiled)  # h w = 2.2: grows 5.8x per step
 
 
 def test_pinned_particles_stay_put_in_the_kernel():

@@ -271,7 +271,10 @@ def test_amg_preconditioned_cg_matches_the_direct_solve_on_a_large_cloth():
     state = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(), h, h).state
     auto = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(), h, h, solver=lib.AutoSolver(rtol=1e-12))
     direct = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(), h, h, solver=lib.DirectSolver())
-    assert auto.path == "cg_amg" and auto.linear_iterations < 200
+    # (from the flat cloth, a step of 1/60 s is not physical, 1.5 kJ of stretch from 1 J moved: the guard
+    # redoes it in halves, the same under both solves; multigrid needs under 100 iterations a solve)
+    assert auto.path == "cg_amg" and auto.rejected_steps == direct.rejected_steps
+    assert auto.linear_iterations < 100 * (1 + auto.rejected_steps)
     np.testing.assert_allclose(auto.state.x, direct.state.x, rtol=0, atol=1e-9)
 
 

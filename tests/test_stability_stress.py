@@ -208,14 +208,18 @@ def test_compressed_springs_get_a_positive_definite_system_with_the_definite_jac
 @FAST
 @given(random_scenes(linear=False))
 def test_compressed_springs_with_the_exact_jacobian_give_the_linearized_step_or_a_failure(setup):
-    # advance refuses a non-finite state by itself; a step it returns must also be the step: the
-    # velocity change solves Baraff-Witkin's system with the exact (indefinite under compression)
-    # Jacobian, (M - h df/dv - h^2 df/dx) dv = h (f + h df/dx v0) on the free dofs, and x1 = x0 + h v1
+    # advance refuses a non-finite state by itself; a step it returns in one piece must also be the
+    # step: the velocity change solves Baraff-Witkin's system with the exact (indefinite under
+    # compression) Jacobian, (M - h df/dv - h^2 df/dx) dv = h (f + h df/dx v0) on the free dofs, and
+    # x1 = x0 + h v1. (A step the guard found not physical is redone in halves, rejected_steps > 0:
+    # that state is two linearized steps, tested with the guard.)
     scene, x, v, h = setup
     system = MassSpringSystem(scene)
     try:
         result = advance(system.bind(), SecondOrderState(x, v), LinearizedImplicitEuler(), h, h)
     except StepFailure:
+        return
+    if result.rejected_steps:
         return
     assert not result.plan.definite_jacobian  # a small scene is solved directly, with the exact Jacobian
     after, free = result.state, system.free_dofs
@@ -273,7 +277,7 @@ def test_long_run_times_come_from_the_step_counter_without_drift(steps):
 # kilometres off with OK; a step must now be physical (handle within the swing of a tight reference, strain within
 # 10x the reference's) or be refused.
 
-COMPILED = False
+COMPILED = None  # the kernels, as a host runs them (the numpy path is checked against them in test_kernels)
 SWUNG_CHAIN_STEPS = [0.05, 0.02, 0.01, 0.005]
 SWING_TIME, SWING_OUTPUT = 0.5, 0.05
 IMPLICIT = [name for name, cls in METHODS.items() if not cls.explicit]

@@ -10,27 +10,22 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .control import STEP_SHRINK_MAX, finite, pi_decision, scaled_error
-from .data import NOT_FINITE, NOT_PHYSICAL, OK
+from .control import finite, pi_decision, scaled_error
+from .data import NOT_FINITE, OK
 from .forces import add_forces, unweighted_rate
-from .guard import physical
 
 
 def explicit_fixed(y, steps, h, drag, scene, symplectic):
     """``steps`` steps of ``h`` of explicit (``x += h v0``, ``v += h a0``) or, with ``symplectic``,
     symplectic Euler (``v += h a0``, ``x += h v1``), ``y`` (shape (2 ndof,)) in place.
 
-    Returns ``(status, steps done)``, the status OK, NOT_FINITE or NOT_PHYSICAL (a step
-    that created energy, :func:`.guard.physical`: refused, not halved, as the numpy path).
+    Returns ``(status, steps done)``, the status OK or NOT_FINITE.
     """
     n2 = y.shape[0]
     n = n2 // 2
     mass, free_index = scene.mass, scene.free_index
     f = np.empty(n)
-    before = np.empty(n2)
     for step in range(steps):
-        for k in range(n2):
-            before[k] = y[k]
         add_forces(y[:n], y[n:], drag, scene, f)
         for k in range(n):
             dv = f[k] / mass[k] * h if free_index[k] >= 0 else 0.0
@@ -42,8 +37,6 @@ def explicit_fixed(y, steps, h, drag, scene, symplectic):
                 y[n + k] += dv
         if not finite(y):
             return NOT_FINITE, step
-        if not physical(before, y, h, drag, scene, False):
-            return NOT_PHYSICAL, step
     return OK, steps
 
 
@@ -134,12 +127,10 @@ def explicit_rk_fixed(y, steps, h, drag, scene, tableau):
     y1 = work.y1
     for step in range(steps):
         explicit_rk_step(y, h, drag, scene, tableau, work)
-        if not finite(y1):
-            return NOT_FINITE, step
-        if not physical(y, y1, h, drag, scene, False):
-            return NOT_PHYSICAL, step
         for k in range(n2):
             y[k] = y1[k]
+        if not finite(y):
+            return NOT_FINITE, step
         next_first_stage(y, drag, scene, work)
     return OK, steps
 
@@ -154,8 +145,6 @@ def explicit_rk_attempt(y, trial, error, after_rejection, tolerance, tableau, dr
     n2 = y.shape[0]
     e, stages, estimate, y1 = tableau.e, work.stages, work.estimate, work.y1
     explicit_rk_step(y, trial, drag, scene, tableau, work)
-    if not physical(y, y1, trial, drag, scene, False):
-        return False, trial * STEP_SHRINK_MAX, error, 0
     for k in range(n2):
         total = 0.0
         for i in range(e.shape[0]):

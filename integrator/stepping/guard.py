@@ -1,14 +1,16 @@
 """Never silently wrong: the checks a step must pass before its state is returned.
 
-A step of a mass-spring scene is refused (:class:`~integrator.errors.StepFailure`)
-when its state is not finite or when it created energy: a passive scene
+A step of an implicit method on a mass-spring scene is refused
+(:class:`~integrator.errors.StepFailure`) when its state is not finite or when
+it created energy: a passive scene
 (springs damped along themselves, linear damping, penalty lines, gravity, a
 dragging force held over the step) cannot, so a step that created more than
 :data:`ENERGY_GAIN_LIMIT` of the energy it moved
 (:meth:`~integrator.model.system.MassSpringSystem.energy_balance`) went
-wrong, however finite its numbers. The executor redoes a refused step of an
-implicit method in halves; an explicit method's is refused (its stability
-bound is the lesson it is here to show).
+wrong, however finite its numbers. The executor redoes a refused step in
+halves. An explicit method's step is refused only when it is not finite: its
+stability bound is the lesson it is here to show, and an energy test cannot tell
+its correct first-order drift from a blow-up (:func:`checked_step`).
 
 The closed forms (decoupled and coupled linear scenes) are checked once per
 prepared interval: a passive mode (``lam <= 0``, or ``kappa, gamma <= 0``)
@@ -63,7 +65,13 @@ def checked_step(dynamics, method, state, dt: float, memory=None, solver=None, e
             raise StepFailure(f"{method.name} produced a non-finite state (step {dt:g} s)",
                               linear_iterations=result.stats.linear_iterations,
                               newton_iterations=result.stats.newton_iterations)
-        # every mass-spring system has it; a first-order system may (its protocol, integrator.model.first_order)
+        # every mass-spring system has it; a first-order system may (its protocol, integrator.model.first_order).
+        # Not for explicit methods: explicit Euler's first step from rest creates as much energy as it moves
+        # (first order: the velocity moves, the position not yet) and symplectic Euler's energy swings by
+        # about h w of itself near its bound h w = 2, both correct to their order; an energy test cannot tell
+        # them from a blow-up. Their stability warning is the seed's lesson, the finite check their guard.
+        if method.explicit:
+            return result
         balance = dynamics.energy_balance if dynamics.order == 2 else getattr(dynamics, "energy_balance", None)
         if balance is not None:
             gain, scale = balance(state, new)
