@@ -322,3 +322,20 @@ def test_a_swung_stiff_chain_is_physical_or_refused_at_any_step(swing_reference,
     excursion = float(np.max(np.linalg.norm(reference - reference[0], axis=1)))
     assert float(np.max(np.linalg.norm(handles - reference, axis=1))) <= excursion
     assert strain <= 10.0 * reference_strain
+
+
+@pytest.mark.parametrize("method, h", [("explicit_euler", 0.05), ("symplectic_euler", 0.0167), ("dopri5", 0.05)])
+def test_an_explicit_blow_up_that_stays_finite_is_refused(method, h):
+    """Past their bounds these once returned the swung chain 1e18 m and more off, with OK (finite numbers)."""
+    system, state = swung_chain()
+    with pytest.raises(StepFailure, match="a blow-up past its stability bound"):
+        for _ in range(round(SWING_TIME / SWING_OUTPUT)):
+            state = advance(system.bind((1.0, 0.0, 0.0)), state, make_method(method), SWING_OUTPUT, h).state
+
+
+@pytest.mark.parametrize("method", [name for name, cls in METHODS.items() if cls.explicit])
+def test_a_small_explicit_step_from_rest_is_not_refused(method):
+    """Explicit Euler's first step from rest creates all the energy it moves: correct to first order, not a blow-up."""
+    system, state = swung_chain()
+    result = advance(system.bind((1.0, 0.0, 0.0)), state, make_method(method), 1e-5, 1e-5)
+    assert result.substeps == 1 and result.state.is_finite()

@@ -311,6 +311,29 @@ class MassSpringSystem:
         gain = (kinetic1 - kinetic0) + (elastic1 - elastic0) - work
         return gain, kinetic0 + kinetic1 + elastic0 + elastic1 + moved
 
+    def interval_growth(self, before: SecondOrderState, after: SecondOrderState, seconds: float,
+                        drag=None) -> tuple[float, float]:
+        """``(gain, held)`` of an interval of ``seconds`` from ``before`` to ``after``, the input held, J.
+
+        ``gain``: the energy the interval created, as :meth:`energy_balance` (gravity and the
+        dragging force are constant over it, so their works follow from the end points).
+        ``held``: the energy the scene held at the start, plus those works' magnitude, plus the
+        kinetic energy the loads alone give its particles in ``seconds`` (``m |g|^2 t^2 / 2``, and
+        the dragging force's on the handle): what a correct first-order step from rest may create.
+        """
+        gain, _ = self.energy_balance(before, after, drag)
+        kinetic0, elastic0 = self._kinetic_and_elastic(before)
+        scene = self.scene
+        displacement = (after.x - before.x).reshape(scene.n_particles, scene.dim)
+        works, loads = 0.0, 0.0
+        if scene.gravity is not None:
+            works += float(np.sum(np.abs(scene.mass * (displacement @ scene.gravity))))
+            loads += 0.5 * float(np.sum(scene.mass)) * float(scene.gravity @ scene.gravity) * seconds**2
+        if drag is not None and scene.handle is not None:
+            works += abs(float(np.dot(drag, displacement[scene.handle])))
+            loads += 0.5 * float(np.dot(drag, drag)) / float(scene.mass[scene.handle]) * seconds**2
+        return gain, kinetic0 + elastic0 + works + loads
+
     def linearization_error(self, before: SecondOrderState, after: SecondOrderState, h: float,
                             drag=None) -> tuple[float, float]:
         """``(error, scale)``: how wrong a linear model at ``before`` is about the springs' forces at ``after``, N.
@@ -418,6 +441,10 @@ class BoundMassSpring:
     def energy_balance(self, before: SecondOrderState, after: SecondOrderState) -> tuple[float, float]:
         """``(gain, scale)`` of a step with this input held (:meth:`MassSpringSystem.energy_balance`)."""
         return self.system.energy_balance(before, after, self.drag)
+
+    def interval_growth(self, before: SecondOrderState, after: SecondOrderState, seconds: float) -> tuple[float, float]:
+        """:meth:`MassSpringSystem.interval_growth` with this input held."""
+        return self.system.interval_growth(before, after, seconds, self.drag)
 
     def linearization_error(self, before: SecondOrderState, after: SecondOrderState, h: float) -> tuple[float, float]:
         """:meth:`MassSpringSystem.linearization_error` of a step of ``h`` with this input held."""

@@ -34,7 +34,7 @@ from ..linalg.policies import LinearSolve
 from ..methods.core import flat
 from .closed_form import advance_closed_form, advance_linear_coupled
 from .compiled import CompiledSolveFailure, advance_compiled, advance_compiled_adaptive
-from .guard import checked_step, is_finite_state
+from .guard import check_explicit_interval, checked_step, is_finite_state
 from .plan import IntervalPath, Kernel, Plan, default_history, plan
 
 #: How far above a whole number H / h may be and still count as it, in substeps
@@ -277,6 +277,8 @@ def execute(plan: Plan, dynamics, state, method, H: float, *, proposal: StepProp
         on_numpy = plan.on_numpy()
         result = _execute(on_numpy, _configured(on_numpy, dynamics), state, method, H, proposal, max_work)._replace(
             compiled_failed=True)
+    if method.explicit and plan.interval is IntervalPath.STEPPING and dynamics.order == 2:
+        check_explicit_interval(dynamics, method, state, result.state, H, plan.step)
     if plan.interval_key is not None and plan.remembers is not None:  # (the first test is the cheap one)
         (default_history(dynamics) if history is None else history).add(plan.remembers)
     return result

@@ -8,9 +8,11 @@ dragging force held over the step) cannot, so a step that created more than
 :data:`ENERGY_GAIN_LIMIT` of the energy it moved
 (:meth:`~integrator.model.system.MassSpringSystem.energy_balance`) went
 wrong, however finite its numbers. The executor redoes a refused step in
-halves. An explicit method's step is refused only when it is not finite: its
-stability bound is the lesson it is here to show, and an energy test cannot tell
-its correct first-order drift from a blow-up (:func:`checked_step`).
+halves. An explicit method's step is refused only when it is not finite (an
+energy test cannot tell its correct first-order drift from a blow-up within one
+step, :func:`checked_step`); its whole interval is refused when it created far more
+energy than the scene held and its loads could give (:func:`check_explicit_interval`):
+a blow-up past its stability bound, the lesson it is here to show, with finite numbers.
 
 The closed forms (decoupled and coupled linear scenes) are checked once per
 prepared interval: a passive mode (``lam <= 0``, or ``kappa, gamma <= 0``)
@@ -37,6 +39,11 @@ ENERGY_GAIN_LIMIT = 0.05
 #: (MassSpringSystem.linearization_error): beyond, the step extrapolated a rotation into stretch. Correct
 #: steps on the tests' scenes miss at most a quarter (docs/methods.md).
 LINEARIZATION_LIMIT = 1.0
+#: An explicit method's interval may create at most this multiple of the energy the scene held and its
+#: loads could give (MassSpringSystem.interval_growth): a blow-up past the stability bound passes it
+#: within an interval (explicit Euler at h w = 220 gains 5e4 per step), a correct first-order drift from
+#: rest (1x) or symplectic Euler's energy swing near h w = 2 (up to about 40x at h w = 1.9) does not.
+EXPLICIT_GROWTH_LIMIT = 1e3
 #: The energy limit as an amplitude: a passive linear mode may not grow by more over an interval.
 AMPLITUDE_GROWTH_LIMIT = math.sqrt(1.0 + ENERGY_GAIN_LIMIT)
 
@@ -69,7 +76,7 @@ def checked_step(dynamics, method, state, dt: float, memory=None, solver=None, e
         # Not for explicit methods: explicit Euler's first step from rest creates as much energy as it moves
         # (first order: the velocity moves, the position not yet) and symplectic Euler's energy swings by
         # about h w of itself near its bound h w = 2, both correct to their order; an energy test cannot tell
-        # them from a blow-up. Their stability warning is the seed's lesson, the finite check their guard.
+        # them from a blow-up in one step: the interval's energy is checked instead (check_explicit_interval).
         if method.explicit:
             return result
         balance = dynamics.energy_balance if dynamics.order == 2 else getattr(dynamics, "energy_balance", None)
@@ -87,6 +94,24 @@ def checked_step(dynamics, method, state, dt: float, memory=None, solver=None, e
                         f"{error:.3g} N off the model linear in the step, against forces of {forces:.3g} N",
                         linear_iterations=result.stats.linear_iterations)
     return result
+
+
+def check_explicit_interval(dynamics, method, before, after, seconds: float, step: float) -> None:
+    """Refuse (:class:`StepFailure`) an explicit method's interval that blew up while staying finite.
+
+    An explicit step is checked for a finite state only (:func:`checked_step`); over a whole
+    interval a blow-up past the stability bound creates far more energy than the scene held and
+    its loads could give (:data:`EXPLICIT_GROWTH_LIMIT`, :meth:`~integrator.model.system.MassSpringSystem.interval_growth`).
+    """
+    growth = getattr(dynamics, "interval_growth", None)
+    if growth is None:
+        return
+    gain, held = growth(before, after, seconds)
+    if not gain <= EXPLICIT_GROWTH_LIMIT * held:
+        raise StepFailure(
+            f"{method.name} created {gain:.3g} J over the interval of {seconds:g} s, more than "
+            f"{EXPLICIT_GROWTH_LIMIT:g} times the {held:.3g} J the scene held and its loads could give: a blow-up "
+            f"past its stability bound at steps of {step:g} s, not physical; reduce `h` or use an implicit method")
 
 
 def energy_message(method, gain: float, scale: float, what: str) -> str:
