@@ -59,7 +59,7 @@ DRIVERS = ("halving_interval", "adaptive_interval", "explicit_fixed", "explicit_
 #: Entry points kept per driver before the oldest are forgotten (each pins a scene's arrays).
 MAX_ENTRY_POINTS = 64
 #: The drivers' parameters made once per system or method and never changed (see :class:`RepeatedCall`).
-BUILT_ONCE = frozenset({"scene", "layout", "rosenbrock", "butcher", "extrapolation", "startup", "tableau"})
+BUILT_ONCE = frozenset({"scene", "layout", "rosenbrock", "butcher", "extrapolation", "esdirk", "startup", "tableau"})
 
 
 def cache_folder() -> Path:

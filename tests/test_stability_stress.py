@@ -208,14 +208,18 @@ def test_compressed_springs_get_a_positive_definite_system_with_the_definite_jac
 @FAST
 @given(random_scenes(linear=False))
 def test_compressed_springs_with_the_exact_jacobian_give_the_linearized_step_or_a_failure(setup):
-    # advance refuses a non-finite state by itself; a step it returns must also be the step: the
-    # velocity change solves Baraff-Witkin's system with the exact (indefinite under compression)
-    # Jacobian, (M - h df/dv - h^2 df/dx) dv = h (f + h df/dx v0) on the free dofs, and x1 = x0 + h v1
+    # advance refuses a non-finite state by itself; a step it returns in one piece must also be the
+    # step: the velocity change solves Baraff-Witkin's system with the exact (indefinite under
+    # compression) Jacobian, (M - h df/dv - h^2 df/dx) dv = h (f + h df/dx v0) on the free dofs, and
+    # x1 = x0 + h v1. (A step the guard found not physical is redone in halves, rejected_steps > 0:
+    # that state is two linearized steps, tested with the guard.)
     scene, x, v, h = setup
     system = MassSpringSystem(scene)
     try:
         result = advance(system.bind(), SecondOrderState(x, v), LinearizedImplicitEuler(), h, h)
     except StepFailure:
+        return
+    if result.rejected_steps:
         return
     assert not result.plan.definite_jacobian  # a small scene is solved directly, with the exact Jacobian
     after, free = result.state, system.free_dofs
@@ -263,3 +267,75 @@ def test_long_run_times_come_from_the_step_counter_without_drift(steps):
     for _ in range(steps):
         accumulated += interval
     assert accumulated != times[-1]  # what adding the interval step by step would have given
+
+
+# -- a stiff nonlinear scene at co-simulation-sized steps -------------------------------
+#
+# Issue 22's scene: a chain of 20 light masses (k = 1e6 N/m, damping along the springs) hanging at rest, dragged
+# sideways at its free end. Its motion is a slow swing; the stiff springs only hold their lengths (strain about
+# 1e-4). Linearized steps of 0.01-0.05 s extrapolate the swing's rotation, stretch the springs and returned states
+# kilometres off with OK; a step must now be physical (handle within the swing of a tight reference, strain within
+# 10x the reference's) or be refused.
+
+COMPILED = None  # the kernels, as a host runs them (the numpy path is checked against them in test_kernels)
+SWUNG_CHAIN_STEPS = [0.05, 0.02, 0.01, 0.005]
+SWING_TIME, SWING_OUTPUT = 0.5, 0.05
+IMPLICIT = [name for name, cls in METHODS.items() if not cls.explicit]
+
+
+def swung_chain():
+    from integrator.model.builders import hanging_chain
+
+    setup = hanging_chain(20, stiffness=1e6, damping=1.0)
+    system = MassSpringSystem(setup.scene)
+    return system, system.initial_state(setup.positions)
+
+
+def swing(method, h, *, tolerance=0.0):
+    """The handle every SWING_OUTPUT s and the largest strain, dragged by (1, 0, 0) N."""
+    from integrator.model.builders import max_strain
+
+    system, state = swung_chain()
+    dynamics, stepper = system.bind((1.0, 0.0, 0.0)), make_method(method)
+    handles, strain, proposal = [state.x[-3:]], 0.0, None
+    for _ in range(round(SWING_TIME / SWING_OUTPUT)):
+        result = advance(dynamics, state, stepper, SWING_OUTPUT, h, tolerance=tolerance, proposal=proposal, compiled=COMPILED)
+        state, proposal = result.state, result.proposal
+        handles.append(state.x[-3:])
+        strain = max(strain, max_strain(system.scene, state.x.reshape(-1, 3)))
+    return np.array(handles), strain
+
+
+@pytest.fixture(scope="module")
+def swing_reference():
+    return swing("rosenbrock", SWING_OUTPUT, tolerance=1e-9)
+
+
+@pytest.mark.parametrize("h", SWUNG_CHAIN_STEPS)
+@pytest.mark.parametrize("method", IMPLICIT)
+def test_a_swung_stiff_chain_is_physical_or_refused_at_any_step(swing_reference, method, h):
+    reference, reference_strain = swing_reference
+    try:
+        handles, strain = swing(method, h)
+    except StepFailure:
+        return  # refused with a message: allowed, never a wrong state
+    excursion = float(np.max(np.linalg.norm(reference - reference[0], axis=1)))
+    assert float(np.max(np.linalg.norm(handles - reference, axis=1))) <= excursion
+    assert strain <= 10.0 * reference_strain
+
+
+@pytest.mark.parametrize("method, h", [("explicit_euler", 0.05), ("symplectic_euler", 0.0167), ("dopri5", 0.05)])
+def test_an_explicit_blow_up_that_stays_finite_is_refused(method, h):
+    """Past their bounds these once returned the swung chain 1e18 m and more off, with OK (finite numbers)."""
+    system, state = swung_chain()
+    with pytest.raises(StepFailure, match="a blow-up past its stability bound"):
+        for _ in range(round(SWING_TIME / SWING_OUTPUT)):
+            state = advance(system.bind((1.0, 0.0, 0.0)), state, make_method(method), SWING_OUTPUT, h).state
+
+
+@pytest.mark.parametrize("method", [name for name, cls in METHODS.items() if cls.explicit])
+def test_a_small_explicit_step_from_rest_is_not_refused(method):
+    """Explicit Euler's first step from rest creates all the energy it moves: correct to first order, not a blow-up."""
+    system, state = swung_chain()
+    result = advance(system.bind((1.0, 0.0, 0.0)), state, make_method(method), 1e-5, 1e-5)
+    assert result.substeps == 1 and result.state.is_finite()

@@ -275,33 +275,127 @@ class MassSpringSystem:
 
     def energy(self, state: SecondOrderState) -> tuple[float, float]:
         """Kinetic and potential energy (springs, penalty lines, gravity), J."""
+        kinetic, potential = self._kinetic_and_elastic(state)
+        scene = self.scene
+        if scene.gravity is not None:
+            xs = state.x.reshape(scene.n_particles, scene.dim)
+            potential -= float(np.sum(scene.mass[:, None] * xs * scene.gravity[None, :]))
+        return kinetic, potential
+
+    def energy_balance(self, before: SecondOrderState, after: SecondOrderState, drag=None) -> tuple[float, float]:
+        """``(gain, scale)`` of a step from ``before`` to ``after`` with the dragging force ``drag`` held, J.
+
+        ``gain``: the energy the step created, the change of kinetic and elastic
+        energy (springs, penalty lines) less the work of gravity and of the
+        dragging force over the step's displacements. A passive scene (springs
+        damped along themselves, linear damping, penalty lines, gravity, a
+        constant dragging force) cannot create energy: the exact motion has
+        ``gain <= 0`` (damping dissipates). ``scale``: the energy the step moved,
+        ``KE + V`` before and after plus the magnitudes of the works (gravity's
+        particle by particle), against which a gain is measured. Works are taken
+        from the displacements, not as differences of potentials whose origin is
+        arbitrary.
+        """
+        kinetic0, elastic0 = self._kinetic_and_elastic(before)
+        kinetic1, elastic1 = self._kinetic_and_elastic(after)
+        scene = self.scene
+        displacement = (after.x - before.x).reshape(scene.n_particles, scene.dim)
+        work = 0.0
+        moved = 0.0
+        if scene.gravity is not None:
+            particle_work = scene.mass * (displacement @ scene.gravity)
+            work, moved = float(np.sum(particle_work)), float(np.sum(np.abs(particle_work)))
+        if drag is not None and scene.handle is not None:
+            drag_work = float(np.dot(drag, displacement[scene.handle]))
+            work, moved = work + drag_work, moved + abs(drag_work)
+        gain = (kinetic1 - kinetic0) + (elastic1 - elastic0) - work
+        return gain, kinetic0 + kinetic1 + elastic0 + elastic1 + moved
+
+    def interval_growth(self, before: SecondOrderState, after: SecondOrderState, seconds: float,
+                        drag=None) -> tuple[float, float]:
+        """``(gain, held)`` of an interval of ``seconds`` from ``before`` to ``after``, the input held, J.
+
+        ``gain``: the energy the interval created, as :meth:`energy_balance` (gravity and the
+        dragging force are constant over it, so their works follow from the end points).
+        ``held``: the energy the scene held at the start, plus those works' magnitude, plus the
+        kinetic energy the loads alone give its particles in ``seconds`` (``m |g|^2 t^2 / 2``, and
+        the dragging force's on the handle): what a correct first-order step from rest may create.
+        """
+        gain, _ = self.energy_balance(before, after, drag)
+        kinetic0, elastic0 = self._kinetic_and_elastic(before)
+        scene = self.scene
+        displacement = (after.x - before.x).reshape(scene.n_particles, scene.dim)
+        works, loads = 0.0, 0.0
+        if scene.gravity is not None:
+            works += float(np.sum(np.abs(scene.mass * (displacement @ scene.gravity))))
+            loads += 0.5 * float(np.sum(scene.mass)) * float(scene.gravity @ scene.gravity) * seconds**2
+        if drag is not None and scene.handle is not None:
+            works += abs(float(np.dot(drag, displacement[scene.handle])))
+            loads += 0.5 * float(np.dot(drag, drag)) / float(scene.mass[scene.handle]) * seconds**2
+        return gain, kinetic0 + elastic0 + works + loads
+
+    def linearization_error(self, before: SecondOrderState, after: SecondOrderState, h: float,
+                            drag=None) -> tuple[float, float]:
+        """``(error, scale)``: how wrong a linear model at ``before`` is about the springs' forces at ``after``, N.
+
+        ``error``: the largest ``k |l1 - (l0 + u0 . dd)|`` over the springs, the
+        tension the model linear in the displacement ``dd`` misses (a link
+        turned by ``theta`` and moved straight is ``l0 theta^2 / 2`` longer than
+        the model says: on a stiff spring, a large force). ``scale``: the forces
+        the step involves, the loads (weights and the dragging force), the
+        largest tension at ``before`` and the step's momentum change per
+        second ``sum m |dv| / h``. A step computed with the Jacobian at
+        ``before`` (a linearized method) is only as good as that model.
+        """
+        scene = self.scene
+        dv = (after.v - before.v).reshape(scene.n_particles, scene.dim)
+        scale = float(np.sum(scene.mass * np.linalg.norm(dv, axis=1))) / h
+        if scene.gravity is not None:
+            scale += float(np.sum(scene.mass)) * float(np.linalg.norm(scene.gravity))
+        if drag is not None and scene.handle is not None:
+            scale += float(np.linalg.norm(drag))
+        if not self.n_springs:
+            return 0.0, scale
+        s = scene.springs
+        x0 = before.x.reshape(scene.n_particles, scene.dim)
+        x1 = after.x.reshape(scene.n_particles, scene.dim)
+        d0 = x0[s.pairs[:, 0]] - x0[s.pairs[:, 1]]
+        d1 = x1[s.pairs[:, 0]] - x1[s.pairs[:, 1]]
+        l0, l1 = np.linalg.norm(d0, axis=1), np.linalg.norm(d1, axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            along = np.where(l0 > 0, np.einsum("sa,sa->s", d0, d1 - d0) / l0, 0.0)
+        tension = s.stiffness * np.abs(l0 - s.rest_length)
+        error = s.stiffness * np.abs(l1 - (l0 + along))
+        return float(np.max(error)), scale + float(np.max(tension))
+
+    def _kinetic_and_elastic(self, state: SecondOrderState) -> tuple[float, float]:
         scene = self.scene
         kinetic = 0.5 * float(np.sum(self.mass_per_dof * state.v**2))
-        shape = (scene.n_particles, scene.dim)
-        xs = state.x.reshape(shape)
-        potential = 0.0
-        if scene.springs is not None and scene.springs.pairs.size:
+        xs = state.x.reshape(scene.n_particles, scene.dim)
+        elastic = 0.0
+        if self.n_springs:
             s = scene.springs
             length = np.linalg.norm(xs[s.pairs[:, 0]] - xs[s.pairs[:, 1]], axis=1)
-            potential += 0.5 * float(np.sum(s.stiffness * (length - s.rest_length) ** 2))
+            elastic += 0.5 * float(np.sum(s.stiffness * (length - s.rest_length) ** 2))
         if scene.penalty_lines is not None:
             p = scene.penalty_lines
             offset = xs[p.particles] - p.points
             along = np.einsum("qa,qa->q", offset, p.directions)[:, None] * p.directions
-            potential += 0.5 * float(np.sum(p.stiffness * np.sum((offset - along) ** 2, axis=1)))
-        if scene.gravity is not None:
-            potential -= float(np.sum(scene.mass[:, None] * xs * scene.gravity[None, :]))
-        return kinetic, potential
+            elastic += 0.5 * float(np.sum(p.stiffness * np.sum((offset - along) ** 2, axis=1)))
+        return kinetic, elastic
 
-    def bind(self, drag=None) -> "BoundMassSpring":
+    def bind(self, drag=None, *, definite_jacobian: bool | None = None,
+             compiled_assembly: bool = False) -> "BoundMassSpring":
         """The dynamics with the dragging force held at ``drag`` (shape ``(dim,)``).
 
         Its force evaluation takes the exact spring Jacobian (or the one the
-        constructor's ``definite_jacobian`` fixed) and numpy's assembly; a plan
-        configures it for its solve (:meth:`BoundMassSpring.configured`).
+        constructor's ``definite_jacobian`` fixed) and numpy's assembly unless
+        told otherwise; a plan configures it for its solve
+        (:meth:`BoundMassSpring.configured`, or a plan's choices passed here).
         """
+        definite = bool(self.definite_jacobian_override) if definite_jacobian is None else definite_jacobian
         return BoundMassSpring(self, None if drag is None else np.asarray(drag, dtype=float),
-                               definite_jacobian=bool(self.definite_jacobian_override))
+                               definite_jacobian=definite, compiled_assembly=compiled_assembly)
 
 
 @dataclass(frozen=True)
@@ -343,6 +437,18 @@ class BoundMassSpring:
 
     def free_system_values(self, evaluation: ForceEvaluation, tau: float) -> np.ndarray:
         return self.system.free_system_values(evaluation, tau, compiled_assembly=self.compiled_assembly)
+
+    def energy_balance(self, before: SecondOrderState, after: SecondOrderState) -> tuple[float, float]:
+        """``(gain, scale)`` of a step with this input held (:meth:`MassSpringSystem.energy_balance`)."""
+        return self.system.energy_balance(before, after, self.drag)
+
+    def interval_growth(self, before: SecondOrderState, after: SecondOrderState, seconds: float) -> tuple[float, float]:
+        """:meth:`MassSpringSystem.interval_growth` with this input held."""
+        return self.system.interval_growth(before, after, seconds, self.drag)
+
+    def linearization_error(self, before: SecondOrderState, after: SecondOrderState, h: float) -> tuple[float, float]:
+        """:meth:`MassSpringSystem.linearization_error` of a step of ``h`` with this input held."""
+        return self.system.linearization_error(before, after, h, self.drag)
 
     def free_system_matrix(self, evaluation: ForceEvaluation, tau: float) -> sp.csr_matrix:
         return self.system.free_system_matrix(evaluation, tau, compiled_assembly=self.compiled_assembly)
