@@ -110,7 +110,7 @@ def check_explicit_interval(dynamics, method, before, after, seconds: float, ste
     if not gain <= EXPLICIT_GROWTH_LIMIT * held:
         raise StepFailure(
             f"{method.name} created {gain:.3g} J over the interval of {seconds:g} s, more than "
-            f"{EXPLICIT_GROWTH_LIMIT:g} times the {held:.3g} J the scene held and its loads could give: a blow-up "
+            f"{EXPLICIT_GROWTH_LIMIT:g} times the {held:.3g} J of its start, its loads' work and what they could give: a blow-up "
             f"past its stability bound at steps of {step:g} s, not physical; reduce `h` or use an implicit method")
 
 
