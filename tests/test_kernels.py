@@ -376,3 +376,18 @@ def test_repeated_adaptive_intervals_reuse_their_entry_point(scenes, monkeypatch
     for _ in range(3):
         state = lib.advance(dynamics, state, stepper, 0.01, 0.01, tolerance=1e-6).state
     assert len(misses) == 1
+
+
+def test_the_kernels_interval_growth_is_the_systems(scenes):
+    """An explicit interval's blow-up check (integrator.stepping.guard) decides alike on both paths."""
+    from integrator.stepping.compiled import compiled_interval_growth
+
+    system, state = scenes["chain:12 (dense)"]
+    dynamics = system.bind(drag_for(system))
+    method = lib.SymplecticEuler()
+    chosen = lib.plan(dynamics, state, method, step=1e-3, substeps=20)
+    after = lib.advance(dynamics, state, method, 0.02, 1e-3).state
+    gain, held = dynamics.interval_growth(state, after, 0.02)
+    compiled_gain, compiled_held = compiled_interval_growth(chosen, dynamics, state, after, 0.02)
+    assert held > 0 and abs(compiled_held - held) <= 1e-12 * held
+    assert abs(compiled_gain - gain) <= 1e-10 * held

@@ -36,3 +36,4 @@ from .drivers import adaptive_interval, halving_interval
 from .explicit import explicit_fixed, explicit_rk_fixed, first_same_as_last
 from .factorizations import factor, substitute
 from .forces import add_forces, assemble, assemble_springs, free_system_values, spring_blocks
+from .guard import interval_growth

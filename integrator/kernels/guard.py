@@ -109,3 +109,32 @@ def physical(y0, y1, h, drag, scene, linearized):
         if not error <= scene.guard.linearization * forces:
             return False
     return True
+
+
+def interval_growth(y0, y1, seconds, drag, scene):
+    """``(gain, held)`` of an interval of ``seconds`` from ``y0`` to ``y1``
+    (:meth:`integrator.model.system.MassSpringSystem.interval_growth`, decision for decision)."""
+    gain, _ = energy_balance(y0, y1, drag, scene)
+    n = y0.shape[0] // 2
+    dim, mass, gravity = scene.dim, scene.mass, scene.gravity
+    kinetic0 = 0.0
+    for k in range(n):
+        kinetic0 += mass[k] * y0[n + k] * y0[n + k]
+    held = 0.5 * kinetic0 + elastic_energy(y0, scene)
+    loads = 0.0  # (``gravity`` holds each dof's weight, m g)
+    for p in range(n // dim):
+        particle = weight = 0.0
+        for r in range(dim):
+            particle += gravity[p * dim + r] * (y1[p * dim + r] - y0[p * dim + r])
+            weight += gravity[p * dim + r] * gravity[p * dim + r]
+        held += abs(particle)
+        if weight > 0.0:
+            loads += weight / mass[p * dim]
+    held += 0.5 * loads * seconds * seconds
+    if scene.handle >= 0:
+        dragged = pull = 0.0
+        for r in range(dim):
+            dragged += drag[r] * (y1[scene.handle * dim + r] - y0[scene.handle * dim + r])
+            pull += drag[r] * drag[r]
+        held += abs(dragged) + 0.5 * pull / mass[scene.handle * dim] * seconds * seconds
+    return gain, held

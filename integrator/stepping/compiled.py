@@ -172,6 +172,13 @@ def _run(call, plan, dynamics):
     return outcome, int(counters[k.CG_ITERATIONS]), int(counters[k.CG_FAILURES])
 
 
+def compiled_interval_growth(plan, dynamics, before, after, seconds: float) -> tuple[float, float]:
+    """:meth:`~integrator.model.system.MassSpringSystem.interval_growth` by the kernels (a few us, not numpy's 90)."""
+    scene, _ = scene_arrays(dynamics.system, plan.kernel, plan.linear.policy if plan.linear else None,
+                            definite=plan.definite_jacobian)
+    return kernels().interval_growth(before.flat(), after.flat(), float(seconds), _drag(dynamics), scene)
+
+
 def advance_compiled(plan, dynamics, state, method):
     """The plan's substeps in one kernel call; returns ``(state, rejected, at rest, CG iterations)``.
 

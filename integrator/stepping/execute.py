@@ -33,7 +33,7 @@ from ..methods.control import Decision, ErrorNorm, StepProposal, STEP_SHRINK_MAX
 from ..linalg.policies import LinearSolve
 from ..methods.core import flat
 from .closed_form import advance_closed_form, advance_linear_coupled
-from .compiled import CompiledSolveFailure, advance_compiled, advance_compiled_adaptive
+from .compiled import CompiledSolveFailure, advance_compiled, advance_compiled_adaptive, compiled_interval_growth
 from .guard import check_explicit_interval, checked_step, is_finite_state
 from .plan import IntervalPath, Kernel, Plan, default_history, plan
 
@@ -278,7 +278,9 @@ def execute(plan: Plan, dynamics, state, method, H: float, *, proposal: StepProp
         result = _execute(on_numpy, _configured(on_numpy, dynamics), state, method, H, proposal, max_work)._replace(
             compiled_failed=True)
     if method.explicit and plan.interval is IntervalPath.STEPPING and dynamics.order == 2:
-        check_explicit_interval(dynamics, method, state, result.state, H, plan.step)
+        growth = (compiled_interval_growth(result.plan, dynamics, state, result.state, H) if result.plan.compiled
+                  else dynamics.interval_growth(state, result.state, H))
+        check_explicit_interval(method, *growth, H, plan.step)
     if plan.interval_key is not None and plan.remembers is not None:  # (the first test is the cheap one)
         (default_history(dynamics) if history is None else history).add(plan.remembers)
     return result

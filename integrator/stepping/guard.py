@@ -96,17 +96,14 @@ def checked_step(dynamics, method, state, dt: float, memory=None, solver=None, e
     return result
 
 
-def check_explicit_interval(dynamics, method, before, after, seconds: float, step: float) -> None:
+def check_explicit_interval(method, gain: float, held: float, seconds: float, step: float) -> None:
     """Refuse (:class:`StepFailure`) an explicit method's interval that blew up while staying finite.
 
     An explicit step is checked for a finite state only (:func:`checked_step`); over a whole
-    interval a blow-up past the stability bound creates far more energy than the scene held and
-    its loads could give (:data:`EXPLICIT_GROWTH_LIMIT`, :meth:`~integrator.model.system.MassSpringSystem.interval_growth`).
+    interval a blow-up past the stability bound creates far more energy (``gain``) than the scene
+    held at its start, its loads' work and what they could give (``held``,
+    :meth:`~integrator.model.system.MassSpringSystem.interval_growth`): :data:`EXPLICIT_GROWTH_LIMIT`.
     """
-    growth = getattr(dynamics, "interval_growth", None)
-    if growth is None:
-        return
-    gain, held = growth(before, after, seconds)
     if not gain <= EXPLICIT_GROWTH_LIMIT * held:
         raise StepFailure(
             f"{method.name} created {gain:.3g} J over the interval of {seconds:g} s, more than "
