@@ -35,29 +35,14 @@ def _scene_dofs(instance) -> int:
 
 
 class MassSpringPlan(NamedTuple):
-    """What the parameters decide, checked once per change; ``intervals``: the plan of each communication
-    step size met so far (a plan that depends on the system's history of intervals is made every step)."""
+    """What the parameters decide, checked once per change (each communication step's plan is the
+    system's own, kept by :func:`integrator.stepping.plan.plan` where it reads nothing else)."""
 
     h: float
     scheme: object
     tolerance: float
     max_work: float
     system: MassSpringSystem
-    intervals: dict
-
-    #: Step sizes whose plan is kept; more (a host varying its step) start the collection again.
-    MAX_INTERVALS = 64
-
-    def interval(self, step_size: float, dynamics, state, solver):
-        found = self.intervals.get(step_size)
-        if found is None:
-            found = plan_interval(dynamics, state, self.scheme, step_size, self.h, tolerance=self.tolerance,
-                                  solver=solver, history=self.system.interval_history)
-            if found.interval_key is None:
-                if len(self.intervals) >= self.MAX_INTERVALS:
-                    self.intervals.clear()
-                self.intervals[step_size] = found
-        return found
 
 
 class MassSpring(SafeSlave):
@@ -161,7 +146,7 @@ class MassSpring(SafeSlave):
         if self._restored_history is not None:  # (after a rebuild: the history belongs to the restored parameters)
             self._cached_system.interval_history = set(self._restored_history)
             self._restored_history = None
-        return MassSpringPlan(h, make_method(method), tolerance, max_work, self._cached_system, {})
+        return MassSpringPlan(h, make_method(method), tolerance, max_work, self._cached_system)
 
     def check_restored_variables(self, variables: dict) -> None:
         # the positions belong to the scene this instance loaded (a scene of the same size would pass the shapes)
@@ -193,7 +178,8 @@ class MassSpring(SafeSlave):
             drag = self.checked("fx", "fy", "fz")
         system = plan.system
         dynamics = system.bind(drag)
-        interval = plan.interval(step_size, dynamics, self._state, self._solver)
+        interval = plan_interval(dynamics, self._state, plan.scheme, step_size, plan.h, tolerance=plan.tolerance,
+                                 solver=self._solver, history=system.interval_history)
         result = execute(interval, dynamics, self._state, plan.scheme, step_size, proposal=self._proposal,
                          max_work=plan.max_work, history=system.interval_history)
         if result.rejected_steps and not interval.adaptive:

@@ -238,8 +238,6 @@ def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwis
         state, or the interval needs more than ``max_work``. ``state`` itself is
         untouched, so the caller keeps the last good state.
     """
-    if max_work is not DEFAULT_MAX_WORK:
-        max_work = check_max_work(max_work)
     chosen = plan_interval(dynamics, state, method, H, h, tolerance=tolerance, stepwise=stepwise, solver=solver,
                            compiled=compiled, history=history)
     return execute(chosen, dynamics, state, method, H, proposal=proposal, max_work=max_work, history=history)
