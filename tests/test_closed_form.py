@@ -157,7 +157,7 @@ def test_a_small_linear_scene_with_few_substeps_steps_compiled_and_takes_the_pow
     dynamics, stepper = system.bind((0.4, -0.2, 1.0)), lib.LinearizedImplicitEuler()
     compiled = lib.advance(dynamics, state, stepper, 0.05, 1e-3)   # 50 substeps: a compiled substep beats the build
     on_numpy = lib.advance(dynamics, state, stepper, 0.05, 1e-3, compiled=False)  # a numpy substep does not
-    assert (compiled.path, on_numpy.path) == ("compiled_dense", "lti_power")
+    assert (compiled.path, on_numpy.path) == ("compiled_block_tridiagonal", "lti_power")
     np.testing.assert_allclose(compiled.state.x, on_numpy.state.x, rtol=1e-10, atol=1e-12)
 
 
@@ -165,7 +165,7 @@ def test_nonlinear_scenes_do_not_take_the_matrix_power():
     system = lib.MassSpringSystem(lib.model.builders.chain(4).scene)
     result = lib.advance(system.bind((0.0, 0.0, 0.0)), system.initial_state(lib.model.builders.chain(4).positions),
                          lib.LinearizedImplicitEuler(), 0.01, 1e-3)
-    assert result.path == "compiled_dense"
+    assert result.path == "compiled_block_tridiagonal"
 
 
 def test_a_mid_size_linear_scene_takes_the_matrix_power_from_its_second_interval_with_many_substeps():

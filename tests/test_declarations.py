@@ -108,7 +108,20 @@ def test_a_restored_state_takes_the_step_the_code_that_wrote_it_took(name):
     recorded = json.loads((DATA / f"{name}-next.json").read_text())
     slave, _ = restored(model, int(version))
     assert slave.do_step(recorded["time"], recorded["step"]), slave.log_queue[-1].msg
-    assert {variable: getattr(slave, variable) for variable in recorded["variables"]} == recorded["variables"]
+    taken = {variable: getattr(slave, variable) for variable in recorded["variables"]}
+    # The same step to round-off: since issue 22 a short chain factorizes by particle blocks,
+    # not densely, which changes the last digits and the name of the solve path only.
+    for variable, value in recorded["variables"].items():
+        if isinstance(value, float):
+            assert taken[variable] == pytest.approx(value, rel=ROUND_OFF, abs=ROUND_OFF), variable
+        elif variable != "solver_path":
+            assert taken[variable] == value, variable
+    assert taken.get("solver_path", "").removeprefix("compiled_") in {
+        recorded["variables"].get("solver_path", "").removeprefix("compiled_"), "block_tridiagonal"}
+
+
+#: A restored step's agreement with the step its writing code took: round-off of the state's size.
+ROUND_OFF = 1e-13
 
 
 def test_a_version_2_particle_state_restores_the_state_and_the_step_hint():

@@ -19,7 +19,8 @@ def test_fmpy_validate_finds_no_problem(fmu_dir):
 
 @pytest.mark.parametrize("scene, h, path", [
     ("particle_on_line", 1e-3, "closed_form"),
-    ("chain:10", 1e-3, "compiled_dense"),
+    ("chain:10", 1e-3, "compiled_block_tridiagonal"),
+    ("cloth:4", 1e-2, "compiled_dense"),
     ("chain:60", 1e-3, "compiled_block_tridiagonal"),
     ("cloth:6", 1e-2, "compiled_banded"),
     ("cloth:8", 1e-2, "sparse_lu"),

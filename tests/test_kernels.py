@@ -66,7 +66,7 @@ def from_setup(setup, **options):
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory):
     return {
-        "chain:12 (dense)": from_setup(chain(12)),
+        "cloth:4 (dense)": from_setup(cloth(4)),
         "chain:30 (block tridiagonal)": from_setup(chain(30)),
         "cloth:5 (banded)": from_setup(cloth(5)),
         "cloth:5 damped, definite Jacobian": from_setup(with_spring_stiffness(cloth(5), 0.0, damping=0.2),
@@ -76,7 +76,7 @@ def scenes(tmp_path_factory):
     }
 
 
-SCENES = ["chain:12 (dense)", "chain:30 (block tridiagonal)", "cloth:5 (banded)", "cloth:5 damped, definite Jacobian",
+SCENES = ["cloth:4 (dense)", "chain:30 (block tridiagonal)", "cloth:5 (banded)", "cloth:5 damped, definite Jacobian",
           "scene file", "2-D, damping and penalty lines"]
 
 
@@ -215,7 +215,15 @@ def test_chains_factorize_by_blocks_and_cloth_by_the_band(scenes):
              for name, (system, state) in scenes.items()}
     assert paths["chain:30 (block tridiagonal)"] == "compiled_block_tridiagonal"
     assert paths["cloth:5 (banded)"] == "compiled_banded"
-    assert paths["chain:12 (dense)"] == "compiled_dense"
+    assert paths["cloth:4 (dense)"] == "compiled_dense"
+
+
+@pytest.mark.parametrize("particles", [3, 12])
+def test_a_short_chain_factorizes_by_blocks_too(particles):
+    """Small enough for a dense LU, but from two free particles O(n) blocks beat O(n^3) entries (issue 22)."""
+    system, state = from_setup(chain(particles))
+    chosen = lib.plan(system.bind(drag_for(system)), state, lib.Rodas4(), step=1e-3, substeps=1)
+    assert chosen.kernel.value == "compiled_block_tridiagonal"
 
 
 def block_storage(blocks):
@@ -329,7 +337,7 @@ def counting_misses(monkeypatch, driver):
 
 
 def test_a_repeated_interval_reuses_the_entry_point_and_gets_the_dispatchers_state(scenes, monkeypatch):
-    system, state = scenes["chain:12 (dense)"]
+    system, state = scenes["cloth:4 (dense)"]
     method = lib.Rodas4()
     driver = kernels().halving_interval
     y, *rest = interval_arguments(system, state, method)
@@ -350,7 +358,7 @@ def test_a_repeated_interval_reuses_the_entry_point_and_gets_the_dispatchers_sta
 def test_a_new_scene_or_method_gets_its_own_entry_point(scenes, monkeypatch):
     driver = kernels().halving_interval
     misses = counting_misses(monkeypatch, driver)
-    for name in ("chain:12 (dense)", "chain:30 (block tridiagonal)"):
+    for name in ("cloth:4 (dense)", "chain:30 (block tridiagonal)"):
         system, state = scenes[name]
         for method in (lib.Rodas4(), lib.LinearizedImplicitEuler()):
             y, *rest = interval_arguments(system, state, method)
@@ -369,7 +377,7 @@ def test_arrays_of_different_layouts_get_different_entry_points():
 @pytest.mark.parametrize("method", ADAPTIVE_KERNEL_METHODS)
 def test_repeated_adaptive_intervals_reuse_their_entry_point(scenes, monkeypatch, method):
     """Each adaptive interval builds its own control tuple: it is known by its numbers' types, not its identity."""
-    system, state = scenes["chain:12 (dense)"]
+    system, state = scenes["cloth:4 (dense)"]
     dynamics = system.bind(drag_for(system))
     stepper = lib.make_method(method)
     misses = counting_misses(monkeypatch, kernels().adaptive_interval)
@@ -382,7 +390,7 @@ def test_the_kernels_interval_growth_is_the_systems(scenes):
     """An explicit interval's blow-up check (integrator.stepping.guard) decides alike on both paths."""
     from integrator.stepping.compiled import compiled_interval_growth
 
-    system, state = scenes["chain:12 (dense)"]
+    system, state = scenes["cloth:4 (dense)"]
     dynamics = system.bind(drag_for(system))
     method = lib.SymplecticEuler()
     chosen = lib.plan(dynamics, state, method, step=1e-3, substeps=20)

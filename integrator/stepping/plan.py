@@ -277,8 +277,9 @@ def _kernel(system, method, setup: LinearSetup, compiled: bool | None) -> Kernel
     """The compiled interval for ``method`` on ``system``, or None (see :func:`plan`).
 
     Methods that declare a kernel, and matrices the kernels factorize
-    themselves (dense, banded): wide-band scenes keep SuperLU and CG with
-    pyamg's multigrid on the numpy path. A CG policy keeps the numpy path too.
+    themselves (a chain's particle blocks at any length, else dense or
+    banded): wide-band scenes keep SuperLU and CG with pyamg's multigrid on
+    the numpy path. A CG policy keeps the numpy path too.
     """
     if not (_compiled_allowed(compiled) and method.compiled) or setup.policy.kind == "cg":
         return None
@@ -287,26 +288,34 @@ def _kernel(system, method, setup: LinearSetup, compiled: bool | None) -> Kernel
     solve = setup.solve
     if solve is LinearSolve.CG or (solve is LinearSolve.CG_AMG and setup.policy.rtol >= JACOBI_BEATS_AMG_RTOL):
         return Kernel.CG
+    if solve in (LinearSolve.DENSE, LinearSolve.BANDED) and system.derived(KernelStructure).block_tridiagonal:
+        # a chain, however short: O(n) per factorization instead of the dense LU's O(n^3)
+        # (a RODAS4 step of the 20-particle hanging chain: 24 instead of 50 us)
+        return Kernel.BLOCK_TRIDIAGONAL
     if solve is LinearSolve.DENSE:
         return Kernel.DENSE
     if solve is LinearSolve.BANDED:
-        return Kernel.BLOCK_TRIDIAGONAL if system.derived(KernelStructure).block_tridiagonal else Kernel.BANDED
+        return Kernel.BANDED
     return None  # sparse LU, multigrid-preconditioned CG: from Python
 
 
 class KernelStructure:
     """What the kernel choice needs of a system's structure (the system's :meth:`derived` data).
 
-    ``block_tridiagonal``: the free-dof matrix couples each particle only
-    with its neighbours in the free numbering, so its ``dim x dim`` particle
-    blocks lie on three diagonals (a chain) and the kernels' block LU (2x
-    faster than the pointwise band LU on ``chain:200``) applies.
+    ``block_tridiagonal``: the free-dof matrix couples each of its (at least
+    two) particles only with its neighbours in the free numbering, so its
+    ``dim x dim`` particle blocks lie on three diagonals (a chain) and the
+    kernels' block LU (2x faster than the pointwise band LU on ``chain:200``,
+    and than the dense LU on the 20-particle chain) applies.
     """
 
     def __init__(self, system):
         pattern, dim = system.pattern, system.scene.dim
         rows = np.repeat(np.arange(pattern.n_free), np.diff(pattern.free_indptr))
-        self.block_tridiagonal = bool(pattern.n_free > 0 and np.all(
+        # (from two free particles: one particle's block is as fast to solve densely, and the
+        # pivoted LU keeps the trapezoidal rule's energy to 1e-11 over 200 steps of h w = 1e4,
+        # where the adjugate's inverse lost 1.5e-11)
+        self.block_tridiagonal = bool(pattern.n_free > dim and np.all(
             np.abs(rows // dim - pattern.free_indices // dim) <= 1))
 
 
