@@ -6,8 +6,10 @@
        only (forces, 3x3 spring blocks, block-tridiagonal elimination; numba, no
        generality, no checks), checked against the library's result;
    (b) through the library, compiled (``integrator.advance``) and in numpy (``compiled=False``);
-   (c) through ``MassSpring.fmu`` in fmpy's ``FMU2Slave`` (``fmi2DoStep``).
-   Goal: (c) / (a) at most 3.
+   (c) through ``MassSpring.fmu`` in fmpy's ``FMU2Slave`` (``fmi2DoStep``): per substep
+       (its marginal cost, from communication steps of 100 and of 1 substep) and the
+       fixed cost of a communication step (a step of one substep less that substep).
+   Goals (issue 22): (c)'s substep at most 2x (a), and the fixed cost at most 30 us.
 2. Start-up: a fresh process loads ``MassSpring.fmu`` (``chain:200``) and takes its
    first ``fmi2DoStep``; time from before ``import fmpy`` to the end of that step, with
    the kernels' cache warm (goal: at most 1 s) and cold (a new, empty cache folder:
@@ -46,6 +48,10 @@ from integrator.model.builders import chain, with_spring_stiffness  # noqa: E402
 STIFFNESS = 1e5   # N/m: h w = 2 sqrt(k / m) h = 0.9 at h = 1e-4 for chain:200 (m = 5 g)
 INTERVAL, SUBSTEP = 0.01, 1e-4
 START_UP_GOAL = 1.0  # s, first fmi2DoStep of a fresh process with a warm cache
+SUBSTEP_GOAL = 2.0  # MassSpring.fmu's substep over the minimal kernel's (issue 22)
+FIXED_COST_GOAL = 30e-6  # s, a communication step's cost outside its substeps (issue 22)
+#: One-substep communication steps timed per repeat (each is tens of microseconds)
+SHORT_STEPS = 200
 
 
 @njit(cache=True)
@@ -220,7 +226,16 @@ def main(argv=None) -> int:
         hosted.initialize({"scene": f"chain:{n}", "k": STIFFNESS, "h": SUBSTEP})
         assert hosted.step(INTERVAL), hosted.refusals
         fmu_path_taken = hosted.get("solver_path")
-        fmu_seconds = median_time(lambda: hosted.step(INTERVAL), args.repeats) / substeps
+        long_step = median_time(lambda: hosted.step(INTERVAL), args.repeats)
+        assert hosted.step(SUBSTEP), hosted.refusals
+
+        def short_steps():
+            for _ in range(SHORT_STEPS):
+                hosted.step(SUBSTEP)
+
+        short_step = median_time(short_steps, args.repeats) / SHORT_STEPS
+        fmu_seconds = (long_step - short_step) / (substeps - 1)  # the marginal cost of a substep
+        fixed_seconds = short_step - fmu_seconds
         hosted.close()
         warm, warm_path = start_up(unzipped, n, None)
         cold = None
@@ -234,11 +249,14 @@ def main(argv=None) -> int:
         ("library, numpy (compiled=False)", numpy_seconds),
         (f"MassSpring.fmu, fmi2DoStep ({fmu_path_taken})", fmu_seconds),
     ]
+    fixed_ratio = fixed_seconds / FIXED_COST_GOAL
     result = {
         "machine": machine(), "particles": n, "stiffness": STIFFNESS, "substep": SUBSTEP, "substeps": substeps,
         "minimal_vs_library_max_difference": difference,
         "per_substep_seconds": {name: seconds for name, seconds in rows},
         "fmu_over_minimal": fmu_seconds / minimal_seconds,
+        "fmu_step_seconds": {"one_substep": short_step, f"{substeps}_substeps": long_step, "fixed": fixed_seconds},
+        "goals": {"fmu_over_minimal": SUBSTEP_GOAL, "fixed_seconds": FIXED_COST_GOAL},
         "start_up": {"warm_seconds": warm, "warm_path": warm_path, "cold_seconds": cold, "goal_seconds": START_UP_GOAL},
     }
     write_json(args.out, result)
@@ -248,7 +266,11 @@ def main(argv=None) -> int:
     for name, seconds in rows:
         print(f"{name:<48}{seconds * 1e6:>10.2f}{seconds / minimal_seconds:>12.2f}")
     ratio = result["fmu_over_minimal"]
-    print(f"\ngoal: MassSpring.fmu per substep <= 3x the minimal kernel: {ratio:.2f}x, {'met' if ratio <= 3 else 'NOT met'}")
+    print(f"MassSpring.fmu fmi2DoStep of 1 substep {short_step * 1e6:.1f} us, of {substeps} substeps "
+          f"{long_step * 1e6:.0f} us: fixed cost {fixed_seconds * 1e6:.1f} us")
+    print(f"\ngoals: MassSpring.fmu per substep <= {SUBSTEP_GOAL:g}x the minimal kernel: {ratio:.2f}x, "
+          f"{'met' if ratio <= SUBSTEP_GOAL else 'NOT met'}; a communication step's fixed cost <= "
+          f"{FIXED_COST_GOAL * 1e6:g} us: {fixed_seconds * 1e6:.1f} us, {'met' if fixed_ratio <= 1 else 'NOT met'}")
     print(f"start-up, fresh process to the end of the first fmi2DoStep: warm cache {warm:.2f} s "
           f"(goal <= {START_UP_GOAL:g} s: {'met' if warm <= START_UP_GOAL else 'NOT met'}), "
           + ("cold cache not measured" if cold is None else f"cold cache (every kernel compiles) {cold:.1f} s"))

@@ -13,6 +13,7 @@ from typing import NamedTuple
 from math import isfinite
 
 from integrator import AutoSolver, MassSpringSystem, SolvePath, StepProposal, execute, make_method
+from integrator.stepping.compiled import compiled_observables
 from integrator.stepping.execute import plan_interval
 from integrator.model.builders import DEFAULT_MAX_MEMORY_BYTES, MAX_CHAIN, MAX_CLOTH, load_scene, max_strain, with_spring_stiffness
 
@@ -190,11 +191,14 @@ class MassSpring(SafeSlave):
         self._state, self._proposal = result.state, result.proposal
         self.substeps, self.linear_iterations = result.substeps, result.linear_iterations
         self.solver_path = result.path + (DEFINITE_JACOBIAN_SUFFIX if result.plan.definite_jacobian else "")
-        self._publish(system, result.state)
+        self._publish(system, result.state, result.plan)
 
-    def _publish(self, system, state):
+    def _publish(self, system, state, plan=None):
         handle = system.scene.handle
         self.x, self.y, self.z = state.x[3 * handle:3 * handle + 3].tolist()
         self.vx, self.vy, self.vz = state.v[3 * handle:3 * handle + 3].tolist()
-        self.kinetic_energy, self.potential_energy = system.energy(state)
-        self.max_strain = max_strain(system.scene, state.x.reshape(-1, 3))
+        if plan is not None and plan.kernel is not None:  # (the kernels' arrays exist: a compiled step ran)
+            self.kinetic_energy, self.potential_energy, self.max_strain = compiled_observables(plan, system, state)
+        else:
+            self.kinetic_energy, self.potential_energy = system.energy(state)
+            self.max_strain = max_strain(system.scene, state.x.reshape(-1, 3))

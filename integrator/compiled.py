@@ -56,7 +56,7 @@ _kernels = None
 #: The kernels Python calls, once per interval (the others are called only by kernels):
 #: :class:`RepeatedCall` skips numba's typing of their arguments.
 DRIVERS = ("halving_interval", "adaptive_interval", "explicit_fixed", "explicit_rk_fixed", "bdf2_fixed",
-           "interval_growth")
+           "interval_growth", "observables")
 #: Entry points kept per driver before the oldest are forgotten (each pins a scene's arrays).
 MAX_ENTRY_POINTS = 64
 #: The drivers' parameters made once per system or method and never changed (see :class:`RepeatedCall`).

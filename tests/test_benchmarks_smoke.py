@@ -231,3 +231,14 @@ def test_lti_power_benchmark_reports_every_scene(tmp_path):
     rows = json.loads(out.read_text())["rows"]
     assert [r["path"] for r in rows] == ["lti_power", "lti_power"]
     assert all(r["max_difference"] < 1e-9 and r["ratio"] > 0 for r in rows)
+
+
+def test_compiled_stepping_benchmark_reports_the_substep_and_the_fixed_cost(tmp_path):
+    out = tmp_path / "compiled.json"
+    stdout = run("compiled_stepping.py", "--particles", "20", "--repeats", "1", "--skip-cold", "--out", str(out))
+    result = json.loads(out.read_text())
+    assert result["minimal_vs_library_max_difference"] < 1e-9  # the minimal kernel takes the same steps
+    steps = result["fmu_step_seconds"]
+    assert steps["one_substep"] > 0 and steps["100_substeps"] > steps["one_substep"]
+    assert math.isfinite(steps["fixed"]) and result["fmu_over_minimal"] > 0
+    assert "fixed cost" in stdout and "goals:" in stdout

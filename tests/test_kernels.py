@@ -12,6 +12,7 @@ accepted and rejected steps and orders and agree to 1e-9.
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -22,7 +23,7 @@ import pytest
 
 import integrator as lib
 from integrator.compiled import KERNEL_DIGEST, PACKAGE_NAME, kernels
-from integrator.model.builders import chain, cloth, load_scene, with_spring_stiffness
+from integrator.model.builders import chain, cloth, load_scene, max_strain, with_spring_stiffness
 from integrator.stepping.compiled import scene_arrays
 from integrator.stepping.plan import Kernel
 
@@ -399,3 +400,33 @@ def test_the_kernels_interval_growth_is_the_systems(scenes):
     compiled_gain, compiled_held = compiled_interval_growth(chosen, dynamics, state, after, 0.02)
     assert held > 0 and abs(compiled_held - held) <= 1e-12 * held
     assert abs(compiled_gain - gain) <= 1e-10 * held
+
+
+@pytest.mark.parametrize("scene", SCENES)
+def test_the_kernels_observables_are_the_systems(scenes, scene):
+    """What MassSpring publishes after a compiled step: the system's energies and max_strain, to round-off."""
+    from integrator.stepping.compiled import compiled_observables
+
+    system, state = scenes[scene]
+    dynamics = system.bind(drag_for(system))
+    result = lib.advance(dynamics, state, lib.Rodas4(), 0.02, 1e-3)
+    assert result.plan.kernel is not None
+    kinetic, potential = system.energy(result.state)
+    expected = max_strain(system.scene, result.state.x.reshape(-1, system.scene.dim))
+    scale = abs(kinetic) + abs(potential) + 1.0
+    compiled = compiled_observables(result.plan, system, result.state)
+    assert compiled[0] == pytest.approx(kinetic, rel=0, abs=1e-12 * scale)
+    assert compiled[1] == pytest.approx(potential, rel=0, abs=1e-12 * scale)
+    assert compiled[2] == pytest.approx(expected, rel=1e-12, abs=1e-15)
+
+
+def test_a_non_finite_length_is_an_infinite_strain_in_the_kernels_too(scenes):
+    from integrator.stepping.compiled import compiled_observables
+
+    system, state = scenes["chain:30 (block tridiagonal)"]
+    result = lib.advance(system.bind(drag_for(system)), state, lib.Rodas4(), 0.01, 1e-3)
+    x = result.state.x.copy()
+    x[-1] = np.inf
+    broken = type(result.state)(x, result.state.v)
+    assert max_strain(system.scene, x.reshape(-1, 3)) == math.inf
+    assert compiled_observables(result.plan, system, broken)[2] == math.inf

@@ -16,7 +16,8 @@ By role, each importing only modules listed before it:
 * :mod:`.cg`, :mod:`.factorizations`: Jacobi-CG; dense, band and block-tridiagonal LU, and the
   dispatch on the layout;
 * :mod:`.control`: the scaled error and the PI controller's verdict;
-* :mod:`.guard`: the checks a step must pass (energy, linearization);
+* :mod:`.guard`: the checks a step must pass (energy, linearization), and what a state shows
+  (energies, the largest strain);
 * :mod:`.linear_implicit`: a linearization and its stage solves;
 * :mod:`.rosenbrock`, :mod:`.extrapolation`, :mod:`.esdirk`, :mod:`.explicit`: one step of each method family
   (and explicit Euler's and Runge-Kutta's fixed intervals);
@@ -36,4 +37,4 @@ from .drivers import adaptive_interval, halving_interval
 from .explicit import explicit_fixed, explicit_rk_fixed, first_same_as_last
 from .factorizations import factor, substitute
 from .forces import add_forces, assemble, assemble_springs, free_system_values, spring_blocks
-from .guard import interval_growth
+from .guard import interval_growth, observables

@@ -24,7 +24,14 @@ def add_forces(x, v, drag, scene, f):
     f : ndarray, shape (ndof,)
         Written.
     """
-    pairs, spring, dim = scene.pairs, scene.spring, scene.dim
+    if scene.dim == 3:  # (a constant: see spring_blocks)
+        _add_forces(x, v, drag, scene, f, 3)
+    else:
+        _add_forces(x, v, drag, scene, f, scene.dim)
+
+
+def _add_forces(x, v, drag, scene, f, dim):
+    pairs, spring = scene.pairs, scene.spring
     lines, line_data = scene.line_particles, scene.line_data
     gravity, linear_damping = scene.gravity, scene.linear_damping
     ndof = f.shape[0]
@@ -79,9 +86,14 @@ def spring_blocks(x, v, scene, K, D):
     K, D : ndarray, shape (s, dim, dim)
         Written.
     """
-    pairs, spring, dim, definite = scene.pairs, scene.spring, scene.dim, scene.definite
-    u = np.empty(dim)
-    pw = np.empty(dim)
+    if scene.dim == 3:  # (a constant: the compiler unrolls the particle's loops)
+        _spring_blocks(x, v, scene, K, D, 3)
+    else:
+        _spring_blocks(x, v, scene, K, D, scene.dim)
+
+
+def _spring_blocks(x, v, scene, K, D, dim):
+    pairs, spring, definite = scene.pairs, scene.spring, scene.definite
     for s in range(pairs.shape[0]):
         a = pairs[s, 0] * dim
         b = pairs[s, 1] * dim
@@ -92,35 +104,35 @@ def spring_blocks(x, v, scene, K, D):
             length2 += d * d
         length = math.sqrt(length2)
         inverse = 1.0 / length if length > 0.0 else 0.0
-        for r in range(dim):
-            u[r] = (x[a + r] - x[b + r]) * inverse
         ratio = rest * inverse
         jacobian_ratio = min(ratio, 1.0) if definite else ratio
         transverse = -stiffness * (1.0 - jacobian_ratio)
         along = -stiffness * jacobian_ratio
+        # (the direction u = d / l and the transverse closing speed are recomputed where
+        # used rather than kept in arrays: arrays made per call cost more than the springs)
         if damping == 0.0:
             for r in range(dim):
                 for q in range(dim):
-                    K[s, r, q] = (u[r] * u[q]) * along
+                    K[s, r, q] = ((x[a + r] - x[b + r]) * inverse) * ((x[a + q] - x[b + q]) * inverse) * along
                     D[s, r, q] = 0.0
                 K[s, r, r] += transverse
             continue
         closing = 0.0
         for r in range(dim):
-            closing += u[r] * (v[a + r] - v[b + r])
-        for r in range(dim):
-            pw[r] = (v[a + r] - v[b + r]) - closing * u[r]
+            closing += (x[a + r] - x[b + r]) * inverse * (v[a + r] - v[b + r])
         damp_x = not definite
         c_over_l = damping * inverse
         for r in range(dim):
+            u_r = (x[a + r] - x[b + r]) * inverse
             for q in range(dim):
-                uu = u[r] * u[q]
+                u_q = (x[a + q] - x[b + q]) * inverse
+                uu = u_r * u_q
                 value = uu * along
                 if r == q:
                     value += transverse
                 if damp_x:
                     projector = (1.0 if r == q else 0.0) - uu
-                    value -= c_over_l * (closing * projector + u[r] * pw[q])
+                    value -= c_over_l * (closing * projector + u_r * ((v[a + q] - v[b + q]) - closing * u_q))
                 K[s, r, q] = value
                 D[s, r, q] = -damping * uu
 
@@ -132,7 +144,14 @@ def dfdx_times(w, scene, K, out):
     ----------
     w, out : ndarray, shape (ndof,)
     """
-    pairs, dim = scene.pairs, scene.dim
+    if scene.dim == 3:  # (a constant: see spring_blocks)
+        _dfdx_times(w, scene, K, out, 3)
+    else:
+        _dfdx_times(w, scene, K, out, scene.dim)
+
+
+def _dfdx_times(w, scene, K, out, dim):
+    pairs = scene.pairs
     lines, line_data = scene.line_particles, scene.line_data
     out[:] = 0.0
     for s in range(pairs.shape[0]):
@@ -166,7 +185,14 @@ def assemble(K, D, tau, scene, layout, storage):
     layout : MatrixLayout
     storage : ndarray, shape (layout.size,)
     """
-    dim, mass, linear_damping = scene.dim, scene.mass, scene.linear_damping
+    if scene.dim == 3:  # (a constant: see spring_blocks)
+        _assemble(K, D, tau, scene, layout, storage, 3)
+    else:
+        _assemble(K, D, tau, scene, layout, storage, scene.dim)
+
+
+def _assemble(K, D, tau, scene, layout, storage, dim):
+    mass, linear_damping = scene.mass, scene.linear_damping
     slots, diagonal_slots = scene.spring_slots, scene.diagonal_slots
     lines, line_data, line_slots = scene.line_particles, scene.line_data, scene.line_slots
     # (block tridiagonal: not the fallback copy and band, which the factorization writes)
@@ -233,6 +259,13 @@ def unweighted_rate(y, drag, scene, f, rate):
     for k in range(n):
         rate[k] = y[n + k]
         rate[n + k] = f[k] / mass[k] if free_index[k] >= 0 else 0.0
+
+
+def add_multiple(factor, row, out):
+    """``out += factor row`` (skipped for a zero factor, a tableau's common entry)."""
+    if factor != 0.0:
+        for k in range(out.shape[0]):
+            out[k] += factor * row[k]
 
 
 def weight_into(dy, mass, out):

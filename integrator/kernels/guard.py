@@ -138,3 +138,33 @@ def interval_growth(y0, y1, seconds, drag, scene):
             pull += drag[r] * drag[r]
         held += abs(dragged) + 0.5 * pull / mass[scene.handle * dim] * seconds * seconds
     return gain, held
+
+
+def observables(y, scene):
+    """``(kinetic, potential, max_strain)`` at ``y`` (shape (2 ndof,)): what an FMU publishes after a step.
+
+    :meth:`integrator.model.system.MassSpringSystem.energy` (kinetic; springs,
+    penalty lines and gravity) and :func:`integrator.model.builders.max_strain`
+    (over springs of positive rest length; infinite for a non-finite length)
+    in one pass, for the few microseconds numpy's dozen calls cost many times.
+    """
+    n = y.shape[0] // 2
+    dim, mass, gravity = scene.dim, scene.mass, scene.gravity
+    kinetic = 0.0
+    weight = 0.0  # the work of gravity from the origin, sum of m g . x
+    for k in range(n):
+        kinetic += mass[k] * y[n + k] * y[n + k]
+        weight += gravity[k] * y[k]
+    pairs, spring = scene.pairs, scene.spring
+    strain = 0.0
+    for s in range(pairs.shape[0]):
+        rest = spring[s, 1]
+        if rest > 0.0:
+            a, b = pairs[s, 0] * dim, pairs[s, 1] * dim
+            length2 = 0.0
+            for r in range(dim):
+                d = y[a + r] - y[b + r]
+                length2 += d * d
+            length = math.sqrt(length2)
+            strain = max(strain, abs(length - rest) / rest) if math.isfinite(length) else math.inf
+    return 0.5 * kinetic, elastic_energy(y, scene) - weight, strain

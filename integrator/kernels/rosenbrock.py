@@ -11,7 +11,7 @@ import numpy as np
 
 from .control import STEP_SHRINK_MAX, pi_decision, scaled_error
 from .data import DIVERGED, OK, SINGULAR
-from .forces import assemble, spring_blocks, weight_into, weighted_rate
+from .forces import add_multiple, assemble, spring_blocks, weight_into, weighted_rate
 from .factorizations import factor
 from .guard import physical
 from .linear_implicit import Linearization, linearization, stage_solve
@@ -65,20 +65,20 @@ def rosenbrock_stages(y, h, stages, tableau, drag, scene, layout, work):
     tau = tableau.gamma * h
     solved = False
     weighted_rate(y, drag, scene, work.linear.f, rate)
+    # (the sums over earlier stages run stage by stage, each a streaming loop over the state
+    # that vectorizes, in the same order of additions as stage-innermost loops would)
     for i in range(stages):
         if i > 0 and new_rate[i]:
-            for k in range(n2):
-                total = y[k]
-                for j in range(i):
-                    total += a[i, j] * U[j, k]
-                point[k] = total
+            point[:] = y
+            for j in range(i):
+                add_multiple(a[i, j], U[j], point)
             weighted_rate(point, drag, scene, work.linear.f, rate)
         if coupled[i]:
+            coupling[:] = 0.0
+            for j in range(i):
+                add_multiple(c[i, j], U[j], coupling)
             for k in range(n2):
-                total = 0.0
-                for j in range(i):
-                    total += c[i, j] * U[j, k]
-                coupling[k] = total / h
+                coupling[k] /= h
             weight_into(coupling, scene.mass, weighted)
             for k in range(n2):
                 rhs[k] = tau * (rate[k] + weighted[k])
@@ -114,19 +114,19 @@ def rosenbrock_piece(y, h, tableau, drag, scene, layout, work):
     if factor(linear.storage[0], layout, linear.pivots[0], scene) != OK:
         return SINGULAR, False
     solved = rosenbrock_stages(y, h, stages, tableau, drag, scene, layout, work)
-    size = 0.0
-    for k in range(n2):
-        total = y[k]
+    y1[:] = y
+    for i in range(stages):
+        add_multiple(m[i], U[i], y1)
+    if tableau.guard:
+        estimate = work.estimate
+        estimate[:] = 0.0
         for i in range(stages):
-            total += m[i] * U[i, k]
-        y1[k] = total
-        if tableau.guard:
-            estimate = 0.0
-            for i in range(stages):
-                estimate += e[i] * U[i, k]
-            size = max(size, abs(estimate) / (1.0 + abs(y[k])))
-    if tableau.guard and not (size <= tableau.guard_limit):  # (a NaN estimate counts as too large)
-        return DIVERGED, solved
+            add_multiple(e[i], U[i], estimate)
+        size = 0.0
+        for k in range(n2):
+            size = max(size, abs(estimate[k]) / (1.0 + abs(y[k])))
+        if not (size <= tableau.guard_limit):  # (a NaN estimate counts as too large)
+            return DIVERGED, solved
     for k in range(n2):
         y[k] = y1[k]
     return OK, solved
@@ -149,15 +149,12 @@ def rosenbrock_attempt(y, trial, error, after_rejection, tolerance, tableau, dra
     if factor(linear.storage[0], layout, linear.pivots[0], scene) != OK:
         return False, trial * STEP_SHRINK_MAX, error, 0
     rosenbrock_stages(y, trial, stages, tableau, drag, scene, layout, work)
-    for k in range(n2):
-        total = y[k]
-        for i in range(solution_stages):
-            total += m[i] * U[i, k]
-        y1[k] = total
-        total = 0.0
-        for i in range(stages):
-            total += e[i] * U[i, k]
-        estimate[k] = total
+    y1[:] = y
+    for i in range(solution_stages):
+        add_multiple(m[i], U[i], y1)
+    estimate[:] = 0.0
+    for i in range(stages):
+        add_multiple(e[i], U[i], estimate)
     if not physical(y, y1, trial, drag, scene, True):
         return False, trial * STEP_SHRINK_MAX, error, 0
     if tableau.filter_error:

@@ -179,6 +179,15 @@ def compiled_interval_growth(plan, dynamics, before, after, seconds: float) -> t
     return kernels().interval_growth(before.flat(), after.flat(), float(seconds), _drag(dynamics), scene)
 
 
+def compiled_observables(plan, system, state) -> tuple[float, float, float]:
+    """``(kinetic, potential, max_strain)`` of ``state`` by the kernels, with the arrays of ``plan``'s kernel:
+    :meth:`~integrator.model.system.MassSpringSystem.energy` and
+    :func:`~integrator.model.builders.max_strain` in about 2 us instead of numpy's 60 on ``chain:200``."""
+    scene, _ = scene_arrays(system, plan.kernel, plan.linear.policy if plan.linear else None,
+                            definite=plan.definite_jacobian)
+    return kernels().observables(state.flat(), scene)
+
+
 def advance_compiled(plan, dynamics, state, method):
     """The plan's substeps in one kernel call; returns ``(state, rejected, at rest, CG iterations)``.
 
