@@ -9,6 +9,9 @@
    (c) through ``MassSpring.fmu`` in fmpy's ``FMU2Slave`` (``fmi2DoStep``): per substep
        (its marginal cost, from communication steps of 100 and of 1 substep) and the
        fixed cost of a communication step (a step of one substep less that substep).
+   Each runs a warm-up and then the repeats one communication step after the other from
+   the initial state, so that all take the same steps (restoring a state for each would
+   time the first step after ``fmi2SetFMUstate``, which plans again).
    Goals (issue 22): (c)'s substep at most 2x (a), and the fixed cost at most 30 us.
 2. Start-up: a fresh process loads ``MassSpring.fmu`` (``chain:200``) and takes its
    first ``fmi2DoStep``; time from before ``import fmpy`` to the end of that step, with
@@ -51,7 +54,7 @@ START_UP_GOAL = 1.0  # s, first fmi2DoStep of a fresh process with a warm cache
 SUBSTEP_GOAL = 2.0  # MassSpring.fmu's substep over the minimal kernel's (issue 22)
 FIXED_COST_GOAL = 30e-6  # s, a communication step's cost outside its substeps (issue 22)
 #: One-substep communication steps timed per repeat (each is tens of microseconds)
-SHORT_STEPS = 200
+SHORT_STEPS = 40
 
 
 @njit(cache=True)
@@ -166,6 +169,16 @@ fmu.close()
 """
 
 
+def continuing(dynamics, state, method, **options):
+    """A function advancing a state carried from ``state`` by one communication step per call."""
+    carried = [state]
+
+    def next_step():
+        carried[0] = lib.advance(dynamics, carried[0], method, INTERVAL, SUBSTEP, **options).state
+
+    return next_step
+
+
 def start_up(unzipped: Path, particles: int, cache: str | None) -> tuple[float, str]:
     environment = dict(os.environ)
     if cache is not None:
@@ -209,10 +222,13 @@ def main(argv=None) -> int:
 
     library = lib.advance(dynamics, state, method, INTERVAL, SUBSTEP)
     difference = float(np.max(np.abs(minimal().ravel() - library.state.x)))
-    minimal_seconds = median_time(minimal, args.repeats) / substeps
-    compiled_seconds = median_time(lambda: lib.advance(dynamics, state, method, INTERVAL, SUBSTEP), args.repeats) / substeps
-    numpy_seconds = median_time(lambda: lib.advance(dynamics, state, method, INTERVAL, SUBSTEP, compiled=False),
-                           max(1, args.repeats // 2)) / substeps
+    # each timed below from the initial state on, one communication step after the other, as the FMU
+    positions, velocities = setup.positions.copy(), np.zeros((n, 3))
+    minimal_seconds = median_time(lambda: minimal_chain_implicit_euler(positions, velocities, mass, STIFFNESS, rest,
+                                                                       gravity, drag, SUBSTEP, substeps),
+                                  args.repeats) / substeps
+    compiled_seconds = median_time(continuing(dynamics, state, method), args.repeats) / substeps
+    numpy_seconds = median_time(continuing(dynamics, state, method, compiled=False), max(1, args.repeats // 2)) / substeps
 
     # (c) through the FMU
     with tempfile.TemporaryDirectory() as tmp:
@@ -224,14 +240,14 @@ def main(argv=None) -> int:
 
         hosted = HostedFMU(unzipped, instance_name="bench")
         hosted.initialize({"scene": f"chain:{n}", "k": STIFFNESS, "h": SUBSTEP})
-        assert hosted.step(INTERVAL), hosted.refusals
-        fmu_path_taken = hosted.get("solver_path")
+        # the same communication steps as the library's above (a warm-up, then the repeats, each
+        # from where the last ended: the falling chain's later steps cost more than its first)
         long_step = median_time(lambda: hosted.step(INTERVAL), args.repeats)
-        assert hosted.step(SUBSTEP), hosted.refusals
+        fmu_path_taken = hosted.get("solver_path")
 
         def short_steps():
             for _ in range(SHORT_STEPS):
-                hosted.step(SUBSTEP)
+                assert hosted.step(SUBSTEP), hosted.refusals
 
         short_step = median_time(short_steps, args.repeats) / SHORT_STEPS
         fmu_seconds = (long_step - short_step) / (substeps - 1)  # the marginal cost of a substep

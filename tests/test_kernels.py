@@ -430,3 +430,13 @@ def test_a_non_finite_length_is_an_infinite_strain_in_the_kernels_too(scenes):
     broken = type(result.state)(x, result.state.v)
     assert max_strain(system.scene, x.reshape(-1, 3)) == math.inf
     assert compiled_observables(result.plan, system, broken)[2] == math.inf
+
+
+def test_a_flat_view_is_the_flat_state_and_a_copy_where_it_must_be():
+    y = np.arange(12.0)
+    viewed = lib.SecondOrderState.from_flat(y)
+    assert viewed.flat_view() is y
+    separate = lib.SecondOrderState(np.arange(6.0), np.arange(6.0, 12.0))
+    np.testing.assert_array_equal(separate.flat_view(), y)
+    shifted = lib.SecondOrderState.from_flat(y[2:])  # (views of a vector that is not [x, v] itself)
+    np.testing.assert_array_equal(shifted.flat_view(), y[2:])

@@ -31,6 +31,15 @@ class SecondOrderState:
         """``[x, v]`` as one vector (a copy): the first-order form's state."""
         return np.concatenate([self.x, self.v])
 
+    def flat_view(self) -> np.ndarray:
+        """``[x, v]`` to read: the vector a state made by :meth:`from_flat` views (a compiled step's
+        result), else a copy (:meth:`flat`). Never to be written."""
+        base = self.x.base
+        if base is not None and base is self.v.base and base.ndim == 1 and base.shape[0] == 2 * self.x.shape[0] \
+                and self.x.ctypes.data == base.ctypes.data:
+            return base
+        return self.flat()
+
     @classmethod
     def from_flat(cls, y: np.ndarray) -> "SecondOrderState":
         """The inverse of :meth:`flat` (views of ``y``, first half positions)."""

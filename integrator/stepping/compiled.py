@@ -185,7 +185,7 @@ def compiled_observables(plan, system, state) -> tuple[float, float, float]:
     :func:`~integrator.model.builders.max_strain` in about 2 us instead of numpy's 60 on ``chain:200``."""
     scene, _ = scene_arrays(system, plan.kernel, plan.linear.policy if plan.linear else None,
                             definite=plan.definite_jacobian)
-    return kernels().observables(state.flat(), scene)
+    return kernels().observables(state.flat_view(), scene)
 
 
 def advance_compiled(plan, dynamics, state, method):
