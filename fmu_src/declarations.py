@@ -96,6 +96,19 @@ def require_real(name: str, value, *, minimum: float | None = None, strict: bool
 
 # -- variables ------------------------------------------------------------------
 
+#: The largest fmi2Integer (32-bit): a count past it would wrap, or leave an OverflowError set in pythonfmu
+FMI2_INTEGER_MAX = 2**31 - 1
+
+
+def count_output(count: int) -> int:
+    """A count (substeps, iterations) as an Integer output: saturated at :data:`FMI2_INTEGER_MAX`.
+
+    The closed form takes any number of substeps in one evaluation, so 1e10
+    substeps of 1e-10 s are a valid step; the output then reads 2147483647.
+    """
+    return count if count <= FMI2_INTEGER_MAX else FMI2_INTEGER_MAX
+
+
 class Variable:
     """One FMU variable: its FMI type, causality, variability, default, unit, description and checker."""
 

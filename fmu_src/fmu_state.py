@@ -63,6 +63,8 @@ def decode(blob: bytes, model: str) -> dict:
         state = json.loads(bytes(blob).decode("utf-8"))
     except (UnicodeDecodeError, ValueError) as error:
         raise InvalidState(f"serialized state is not valid UTF-8 JSON (truncated or corrupted?): {error}") from None
+    except RecursionError:  # the parser recurses once per level; the format needs 4
+        raise InvalidState("serialized state nests lists or objects too deeply (the format needs 4 levels)") from None
     check_envelope(state, model)
     return state
 
@@ -104,7 +106,11 @@ def check_value(name: str, value, fmi_type: str):
     if fmi_type == "Real":
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InvalidState(f"FMU state variable {name!r} must be a number, got {value!r}")
-        return float(value)
+        try:
+            return float(value)
+        except OverflowError:  # an integer of hundreds of digits
+            raise InvalidState(f"FMU state variable {name!r} must be a number a Real can hold, got an integer of "
+                               f"{len(str(abs(value)))} digits") from None
     if fmi_type == "Integer":
         if isinstance(value, bool) or not isinstance(value, int) or not -2**31 <= value < 2**31:
             raise InvalidState(f"FMU state variable {name!r} must be a 32-bit integer, got {value!r}")

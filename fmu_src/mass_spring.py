@@ -19,7 +19,7 @@ from integrator.model.builders import DEFAULT_MAX_MEMORY_BYTES, MAX_CHAIN, MAX_C
 
 from .declarations import (CONTINUOUS, DISCRETE, FIXED, LTI_HISTORY_FIELD, PROPOSAL_FIELD, TUNABLE, Input, Output,
                            Parameter, StateField,
-                           VECTOR_FIELD, nullable, real, second_order_state_field)
+                           VECTOR_FIELD, count_output, nullable, real, second_order_state_field)
 from .fmu_state import InvalidState
 from .slave_support import (SafeSlave, max_work_parameter, method_parameter, require_adaptive, step_parameter,
                             tolerance_parameter)
@@ -189,7 +189,7 @@ class MassSpring(SafeSlave):
                       f"step at t = {current_time:g} s were not physical (energy or linearization check) and were "
                       "redone in halves; a smaller `h` avoids the extra work")
         self._state, self._proposal = result.state, result.proposal
-        self.substeps, self.linear_iterations = result.substeps, result.linear_iterations
+        self.substeps, self.linear_iterations = count_output(result.substeps), count_output(result.linear_iterations)
         self.solver_path = result.path + (DEFINITE_JACOBIAN_SUFFIX if result.plan.definite_jacobian else "")
         self._publish(system, result.state, result.plan)
 

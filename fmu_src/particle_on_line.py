@@ -26,7 +26,7 @@ from integrator.stepping.particle import particle_interval
 from integrator.stepping.plan import takes_closed_form
 
 from .declarations import (CONTINUOUS, DISCRETE, FIXED, PROPOSAL_FIELD, TUNABLE, FieldType, Input, Output, Parameter,
-                           StateField, integer_field, nullable, one_of, real, tuple_field)
+                           StateField, count_output, integer_field, nullable, one_of, real, tuple_field)
 from .fmu_state import InvalidState, float_list
 from .slave_support import (ParameterError, SafeSlave, max_work_parameter, method_parameter, require_adaptive,
                             step_parameter, tolerance_parameter)
@@ -202,7 +202,7 @@ class ParticleOnLine(SafeSlave):
             moved, substeps = self._advance_stepping(plan, step_size, fx, fy)
         # Only now, with the step complete and finite, is the state replaced.
         self._take(moved)
-        self.substeps = substeps
+        self.substeps = count_output(substeps)
 
     def _advance_stepping(self, plan: ParticlePlan, step_size: float, fx: float, fy: float):
         """The generic path (adaptive steps, methods without a linear map): :func:`integrator.advance`."""

@@ -498,6 +498,11 @@ class SafeSlave(Fmi2Slave):
 
     # -- lifecycle -----------------------------------------------------
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):
+        # (a start at inf or NaN would let a first step start from any point, issue 26)
+        for name, value in (("startTime", start_time), ("stopTime", stop_time)):
+            if value is not None and not math.isfinite(value):
+                self._reject_call(f"fmi2SetupExperiment refused: {name} = {value!r} is not a finite time.")
+                return
         self._start_time = float(start_time)
 
     def exit_initialization_mode(self):

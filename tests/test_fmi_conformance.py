@@ -168,6 +168,30 @@ def test_reset_returns_to_the_start_time(particle_unzipped):
         fmu.close()
 
 
+@pytest.mark.parametrize("start", [math.inf, math.nan])
+def test_a_non_finite_start_time_is_refused_until_reset(particle_unzipped, start):
+    """Issue 26: a start at inf or NaN was accepted, and a first step then taken from any point."""
+    fmu = Driven(particle_unzipped, start_values=START["ParticleOnLine"], start_time=start)
+    try:
+        fmu.time = 0.0
+        assert not fmu.step(0.1)
+        assert any("startTime" in m and "not a finite time" in m for m in fmu.errors), fmu.errors
+        fmu.reset(START["ParticleOnLine"], start_time=0.0)
+        assert fmu.step(0.1), fmu.refusals
+    finally:
+        fmu.close()
+
+
+def test_a_substep_count_past_fmi2integer_reaches_the_host_saturated(particle_unzipped):
+    """Issue 26: at h = 1e-300 pythonfmu was left an OverflowError, and fmpy raised SystemError."""
+    fmu = Driven(particle_unzipped, start_values=dict(START["ParticleOnLine"], h=1e-300))
+    try:
+        assert fmu.step(1.0), fmu.refusals
+        assert fmu.get("substeps") == 2**31 - 1
+    finally:
+        fmu.close()
+
+
 def test_a_step_after_reset_without_initialization_is_refused_not_initialized(fmu):
     fmu.fmu.reset()
     fmu.time = 0.0

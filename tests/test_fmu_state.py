@@ -110,6 +110,9 @@ BAD_BLOBS = {
     "short position array": lambda b: edited(b, lambda s: s["internal"]["state"].update(x=[0.0])),
     "bad order": lambda b: edited(b, lambda s: s["internal"].update(order=7)),
     "oversized": lambda b: b" " * ((1 << 28) + 1),
+    # issue 26: these were 'internal error' (RecursionError, OverflowError)
+    "nested 100 000 deep": lambda b: b"[" * 100_000 + b"]" * 100_000,
+    "400-digit integer for a real": lambda b: edited(b, lambda s: s["variables"].update(k=10**400)),
 }
 
 

@@ -52,6 +52,14 @@ def test_bad_scene_spec_is_refused_by_name(spec):
         load_scene(spec)
 
 
+@pytest.mark.parametrize("spec", ["chain:" + "9" * 5000, "cloth:" + "1" * 13, "x" * 256, "a\0b", "d/" * 3000])
+def test_a_scene_string_no_file_system_or_integer_can_take_is_refused_as_a_scene(spec):
+    """Issue 26: these were 'internal error' (int()'s digit limit, a file name too long, a NUL byte)."""
+    with pytest.raises(SceneError, match="scene") as error:
+        load_scene(spec)
+    assert len(str(error.value)) < 400  # (the value is shortened, not pasted whole)
+
+
 GOOD = {
     "particles": {"position": [[0, 0, 0], [1, 0, 0], [2, 0, 0]], "mass": 0.5, "pinned": [0]},
     "springs": {"pairs": [[0, 1], [1, 2]], "stiffness": [100, 200], "rest_length": None, "damping": 0.1},

@@ -125,3 +125,25 @@ def test_fuzzed_call_sequences_never_escape_and_never_hit_an_internal_error(slav
         assert not [m for m in messages if "internal error" in m], messages
 
     check()
+
+
+@pytest.mark.parametrize("start, stop", [(math.inf, None), (math.nan, None), (-math.inf, None), (0.0, math.nan),
+                                         (0.0, math.inf)])
+def test_a_non_finite_start_or_stop_time_is_refused_and_no_step_follows(start, stop):
+    """Issue 26: a start at inf or NaN was accepted, and a first step then taken from any point."""
+    slave = ParticleOnLine(instance_name="test")
+    slave.setup_experiment(start, stop, None)
+    assert "fmi2SetupExperiment refused" in slave.log_queue[-1].msg and "not a finite time" in slave.log_queue[-1].msg
+    slave.exit_initialization_mode()  # must not raise
+    for point in (0.0, 1e300, start):
+        assert slave.do_step(point, 0.1) is False
+    assert "earlier call was refused" in slave.log_queue[-1].msg
+
+
+
+@pytest.mark.parametrize("h", [1e-10, 1e-300])
+def test_a_count_past_fmi2integer_reads_its_largest_value(h):
+    """Issue 26: 1e10 closed-form substeps read 1 410 065 408 (wrapped), 1e300 left an OverflowError set."""
+    slave = make_slave(h=h, y0=0.5)
+    assert slave.do_step(0.0, 1.0), slave.log_queue[-1].msg
+    assert slave.substeps == 2**31 - 1

@@ -205,11 +205,23 @@ def cloth(width: int, *, stiffness: float = DEFAULT_STIFFNESS, size: float = 1.0
     return SceneSetup(scene, positions, np.zeros_like(positions), f"cloth:{width}")
 
 
+#: Digits a scene's count may have: more is past any memory (and past the 4300 digits int() reads)
+MAX_COUNT_DIGITS = 12
+
+
 def _count(spec: str, prefix: str) -> int:
     text = spec[len(prefix):]
     if not (text.isascii() and text.isdigit()):  # not '²': a digit to isdigit(), not to int()
-        raise SceneError(f"scene {spec!r}: the count after {prefix!r} must be a positive integer")
+        raise SceneError(f"scene {_shown(spec)}: the count after {prefix!r} must be a positive integer")
+    if len(text) > MAX_COUNT_DIGITS:
+        raise SceneError(f"scene {_shown(spec)}: the count after {prefix!r} has {len(text)} digits, more than the "
+                         f"{MAX_COUNT_DIGITS} of any scene that fits in memory")
     return int(text)
+
+
+def _shown(spec: str, limit: int = 80) -> str:
+    """``spec`` quoted for a message, its middle left out when it is long."""
+    return repr(spec) if len(spec) <= limit else f"{spec[:limit // 2]!r}...{spec[-10:]!r} ({len(spec)} characters)"
 
 
 def load_scene(spec: str, *, max_memory: float = DEFAULT_MAX_MEMORY_BYTES) -> SceneSetup:
@@ -231,9 +243,15 @@ def load_scene(spec: str, *, max_memory: float = DEFAULT_MAX_MEMORY_BYTES) -> Sc
         check_memory(spec, width * width, cloth_springs(width), max_memory)
         return cloth(width)
     path = Path(spec)
-    if not path.is_file():
-        raise SceneError(f"scene {spec!r} is neither a built-in scene (particle_on_line, chain:N, cloth:W) nor a file")
-    size = path.stat().st_size
+    try:
+        is_file = path.is_file()
+        size = path.stat().st_size if is_file else 0
+    except (OSError, ValueError) as error:  # a name too long for the file system, a NUL byte
+        raise SceneError(f"scene {_shown(spec)} is neither a built-in scene (particle_on_line, chain:N, cloth:W) nor "
+                         f"a file the system can open: {getattr(error, 'strerror', None) or error}") from None
+    if not is_file:
+        raise SceneError(f"scene {_shown(spec)} is neither a built-in scene (particle_on_line, chain:N, cloth:W) nor "
+                         "a file")
     if size > MAX_SCENE_FILE_BYTES:
         raise SceneError(f"scene file {spec!r} has {size} bytes, more than the {MAX_SCENE_FILE_BYTES} a scene file may have")
     try:
