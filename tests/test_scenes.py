@@ -399,3 +399,22 @@ def test_fuzzed_scenes_load_or_are_refused_by_name_never_otherwise():
             pass
 
     check()
+
+
+def test_a_scene_file_naming_a_key_twice_is_refused_with_the_key(tmp_path):
+    """Issue 26: json keeps the last of two equal keys silently, so a typo could pass as a scene."""
+    path = tmp_path / "twice.json"
+    path.write_text('{"particles": {"position": [[0, 0, 0], [0.1, 0, 0]], "mass": 1, "mass": 2, "pinned": [0]},'
+                    ' "springs": {"pairs": [[0, 1]], "stiffness": 10}}')
+    with pytest.raises(SceneError, match="'mass' appears twice"):
+        load_scene(str(path))
+
+
+def test_the_smallest_scene_over_the_memory_limit_reads_above_the_limit():
+    """Issue 26: chain:485889 was 'about 2048 MB, more than the limit of 2048 MB'."""
+    from integrator.model.builders import MAX_CHAIN
+
+    with pytest.raises(SceneError) as error:
+        load_scene(f"chain:{MAX_CHAIN + 1}")
+    need = float(str(error.value).split("need about ")[1].split(" MB")[0])
+    assert need > 2048 and "more than the limit of 2048 MB" in str(error.value)

@@ -62,8 +62,17 @@ def check_memory(scene: str, particles: int, springs: int, max_memory: float) ->
     need = estimated_memory(particles, springs)
     if need > max_memory:
         raise SceneError(f"`scene` = {scene!r} ({particles} particles, {springs} springs) would need about "
-                         f"{need / 2**20:.0f} MB, more than the limit of {max_memory / 2**20:.0f} MB; use a smaller "
-                         "scene or raise `max_memory`")
+                         f"{_megabytes(need, max_memory)} MB, more than the limit of {max_memory / 2**20:g} MB; use a "
+                         "smaller scene or raise `max_memory`")
+
+
+def _megabytes(need: float, limit: float) -> str:
+    """``need`` in MB, with as many decimals as it takes to read above ``limit`` (2048.0005, not 2048)."""
+    for decimals in range(7):
+        text = f"{need / 2**20:.{decimals}f}"
+        if float(text) * 2**20 > limit:
+            return text
+    return f"{need / 2**20:.7g}"
 
 
 def cloth_springs(width: int) -> int:
@@ -255,12 +264,23 @@ def load_scene(spec: str, *, max_memory: float = DEFAULT_MAX_MEMORY_BYTES) -> Sc
     if size > MAX_SCENE_FILE_BYTES:
         raise SceneError(f"scene file {spec!r} has {size} bytes, more than the {MAX_SCENE_FILE_BYTES} a scene file may have")
     try:
-        data = json.loads(path.read_text(encoding="utf-8"), parse_constant=_no_constant)
+        data = json.loads(path.read_text(encoding="utf-8"), parse_constant=_no_constant,
+                          object_pairs_hook=_without_duplicate_keys)
     except (OSError, UnicodeDecodeError, ValueError) as error:
         raise SceneError(f"scene file {spec!r} is not readable JSON: {error}") from None
     except RecursionError:  # the parser recurses once per level; the format needs 4
         raise SceneError(f"scene file {spec!r} nests lists or objects too deeply (the format needs 4 levels)") from None
     return scene_from_dict(data, name=str(path), max_memory=max_memory)
+
+
+def _without_duplicate_keys(pairs: list) -> dict:
+    """A JSON object, refused when it names a key twice (json keeps the last silently, issue 26)."""
+    seen = set()
+    for key, _ in pairs:
+        if key in seen:
+            raise ValueError(f"the key {key!r} appears twice in one object")
+        seen.add(key)
+    return dict(pairs)
 
 
 def _no_constant(name: str):
