@@ -13,9 +13,8 @@ from typing import NamedTuple
 from math import isfinite
 
 from integrator import AutoSolver, MassSpringSystem, SolvePath, StepProposal, execute, make_method
-from integrator.stepping.compiled import compiled_observables
-from integrator.stepping.execute import plan_interval
-from integrator.model.builders import DEFAULT_MAX_MEMORY_BYTES, MAX_CHAIN, MAX_CLOTH, load_scene, max_strain, with_spring_stiffness
+from integrator.stepping.execute import observables, plan_interval
+from integrator.model.builders import DEFAULT_MAX_MEMORY_BYTES, MAX_CHAIN, MAX_CLOTH, load_scene, with_spring_stiffness
 
 from .declarations import (CONTINUOUS, DISCRETE, FIXED, LTI_HISTORY_FIELD, PROPOSAL_FIELD, TUNABLE, Input, Output,
                            Parameter, StateField,
@@ -197,8 +196,4 @@ class MassSpring(SafeSlave):
         handle = system.scene.handle
         self.x, self.y, self.z = state.x[3 * handle:3 * handle + 3].tolist()
         self.vx, self.vy, self.vz = state.v[3 * handle:3 * handle + 3].tolist()
-        if plan is not None and plan.kernel is not None:  # (the kernels' arrays exist: a compiled step ran)
-            self.kinetic_energy, self.potential_energy, self.max_strain = compiled_observables(plan, system, state)
-        else:
-            self.kinetic_energy, self.potential_energy = system.energy(state)
-            self.max_strain = max_strain(system.scene, state.x.reshape(-1, 3))
+        self.kinetic_energy, self.potential_energy, self.max_strain = observables(system, state, plan)

@@ -440,3 +440,5 @@ def test_a_flat_view_is_the_flat_state_and_a_copy_where_it_must_be():
     np.testing.assert_array_equal(separate.flat_view(), y)
     shifted = lib.SecondOrderState.from_flat(y[2:])  # (views of a vector that is not [x, v] itself)
     np.testing.assert_array_equal(shifted.flat_view(), y[2:])
+    twice = lib.SecondOrderState(y[:6], y[:6])  # (both halves the same view of a 2n vector)
+    np.testing.assert_array_equal(twice.flat_view(), np.concatenate([y[:6], y[:6]]))

@@ -34,10 +34,11 @@ class SecondOrderState:
     def flat_view(self) -> np.ndarray:
         """``[x, v]`` to read: the vector a state made by :meth:`from_flat` views (a compiled step's
         result), else a copy (:meth:`flat`). Never to be written."""
-        base = self.x.base
-        if base is not None and base is self.v.base and base.ndim == 1 and base.shape[0] == 2 * self.x.shape[0] \
-                and self.x.ctypes.data == base.ctypes.data:
-            return base
+        base, n = self.x.base, self.x.shape[0]
+        if (base is not None and base.ndim == 1 and base.shape[0] == 2 * n and self.x.flags.c_contiguous
+                and self.v.flags.c_contiguous and self.x.ctypes.data == base.ctypes.data
+                and self.v.ctypes.data == base.ctypes.data + n * base.itemsize):
+            return base  # (x and v are exactly its two halves)
         return self.flat()
 
     @classmethod

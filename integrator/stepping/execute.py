@@ -32,8 +32,10 @@ from ..methods.base import MAX_HALVINGS, free_acceleration
 from ..methods.control import Decision, ErrorNorm, StepProposal, STEP_SHRINK_MAX
 from ..linalg.policies import LinearSolve
 from ..methods.core import flat
+from ..model.builders import max_strain
 from .closed_form import advance_closed_form, advance_linear_coupled
-from .compiled import CompiledSolveFailure, advance_compiled, advance_compiled_adaptive, compiled_interval_growth
+from .compiled import (CompiledSolveFailure, advance_compiled, advance_compiled_adaptive, compiled_interval_growth,
+                       compiled_observables)
 from .guard import check_explicit_interval, checked_step, is_finite_state
 from .plan import IntervalPath, Kernel, Plan, default_history, plan
 
@@ -196,6 +198,19 @@ def check_max_work(max_work) -> float:
     if not (isinstance(max_work, (int, float)) and max_work > 0 and not math.isnan(max_work)):
         raise ValueError(f"`max_work` must be a positive number (work units, see DEFAULT_MAX_WORK), got {max_work!r}.")
     return float(max_work)
+
+
+def observables(system, state, plan: Plan | None = None) -> tuple[float, float, float]:
+    """``(kinetic, potential, max_strain)`` of a mass-spring ``state``: what an FMU publishes after a step.
+
+    By the kernels where ``plan`` (the one that made ``state``) ran compiled, its arrays then
+    built; else :meth:`~integrator.model.system.MassSpringSystem.energy` and
+    :func:`~integrator.model.builders.max_strain`, which the kernels are tested equal to.
+    """
+    if plan is not None and plan.compiled:
+        return compiled_observables(plan, system, state)
+    kinetic, potential = system.energy(state)
+    return kinetic, potential, max_strain(system.scene, state.x.reshape(-1, system.scene.dim))
 
 
 def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwise: bool = False,
