@@ -216,6 +216,57 @@ class RepeatedCall:
         self._entries[key] = (compiled.entry_point, self._parameters[len(args):], held)
 
 
+    def prepared(self, **fixed) -> "PreparedCall":
+        """Calls of this driver with the arguments named in ``fixed`` fixed; each call gives the others."""
+        return PreparedCall(self, fixed)
+
+
+class PreparedCall:
+    """One driver's calls with its scene, layout and coefficients fixed, the other arguments given per call.
+
+    A co-simulation steps the same system with the same method every communication step:
+    :class:`RepeatedCall`'s look-up (the fixed arguments' identities, the others'
+    fingerprints, the parameters after the given ones) then costs a few microseconds of
+    Python each time. Here the fixed arguments are placed once, and the entry point found by
+    the first call is called again while the given arguments' fingerprint (numba's own, one
+    C call for their tuple) is the same; any other fingerprint goes through the
+    :class:`RepeatedCall`, so a call never reaches compiled code typed for other arguments.
+
+    A call gives the parameters that are neither fixed nor have a default, in the driver's
+    order. The driver is called as it would be by hand: those and the fixed parameters
+    without a default by position, fixed ones with a default by keyword, the rest left out
+    (numba types a left-out argument apart from one passed as its default).
+    """
+
+    def __init__(self, repeated: RepeatedCall, fixed: dict):
+        parameters = repeated._parameters
+        unknown = set(fixed) - {name for name, _ in parameters}
+        if unknown:
+            raise TypeError(f"{repeated.dispatcher.__name__} has no parameter {sorted(unknown)}")
+        required = [name for name, default in parameters if default is inspect.Parameter.empty]
+        self._repeated = repeated
+        self._template = [fixed.get(name) for name in required]
+        self._slots = [i for i, name in enumerate(required) if name not in fixed]
+        self._keywords = {name: value for name, value in fixed.items() if name not in required}
+        self._fingerprint = self._entry_point = None
+        self._trailing: list = []
+
+    def __call__(self, *given):
+        args = self._template.copy()
+        for slot, value in zip(self._slots, given, strict=True):
+            args[slot] = value
+        fingerprint = self._repeated._fingerprint(given)
+        if fingerprint == self._fingerprint:
+            return self._entry_point(*args, *self._trailing)
+        result = self._repeated(*args, **self._keywords)
+        found = self._repeated._entries.get(self._repeated._key(args, self._keywords))
+        if found is not None:  # (else the dispatcher converted an argument: every call goes through it)
+            self._entry_point, later = found[0], found[1]
+            self._trailing = [self._keywords.get(name, default) for name, default in later]
+            self._fingerprint = fingerprint
+        return result
+
+
 def _picker(indices: list[int]):
     """A function returning the arguments at ``indices`` as a tuple (``itemgetter`` returns one alone bare)."""
     if len(indices) > 1:

@@ -442,3 +442,18 @@ def test_a_flat_view_is_the_flat_state_and_a_copy_where_it_must_be():
     np.testing.assert_array_equal(shifted.flat_view(), y[2:])
     twice = lib.SecondOrderState(y[:6], y[:6])  # (both halves the same view of a 2n vector)
     np.testing.assert_array_equal(twice.flat_view(), np.concatenate([y[:6], y[:6]]))
+
+
+def test_a_prepared_call_with_arguments_of_another_type_goes_through_the_dispatcher():
+    setup = chain(12)
+    system = lib.MassSpringSystem(setup.scene)
+    scene, _ = scene_arrays(system, Kernel.BLOCK_TRIDIAGONAL)
+    y = system.initial_state(setup.positions).flat()
+    prepared = kernels().observables.prepared(scene=scene)
+    expected = kernels().observables.dispatcher(y, scene)
+    assert prepared(y) == expected
+    assert prepared(y) == expected  # (the entry point found by the first call)
+    read_only = y.copy()
+    read_only.flags.writeable = False  # (numba types it apart from a writable array)
+    assert prepared(read_only) == expected
+    assert prepared(y + 0.01) == kernels().observables.dispatcher(y + 0.01, scene)

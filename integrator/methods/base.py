@@ -27,10 +27,11 @@ Contract of a method (what a subclass states and implements):
 5. ``controller``: the step-size controller of an adaptive method
    (:class:`~integrator.methods.control.PIController` from ``error_order`` unless the
    method brings its own).
-6. Methods with ``compiled = True`` give ``run_compiled(kernels, y, steps, h,
-   drag, scene, layout) -> (status, steps done, rejected, at rest)``: the same
-   steps as ``step``, a whole interval in one call of :mod:`integrator.kernels`
-   (tested against ``step``). Adaptive ones name their ``kernel_family`` and
+6. Methods with ``compiled = True`` give ``compiled_interval(kernels, scene,
+   layout)``, a function ``run(y, steps, h, drag) -> (status, steps done,
+   rejected, at rest)`` advancing ``y`` in place by the same steps as ``step``,
+   a whole interval in one call of :mod:`integrator.kernels` (tested against
+   ``step``), made once per scene (:class:`integrator.compiled.PreparedCall`). Adaptive ones name their ``kernel_family`` and
    give ``kernel_coefficients(kernels)``, the named tuple of that family
    (:mod:`integrator.kernels.data`); ``run_compiled_adaptive(...) -> (status,
    accepted, rejected, proposal)`` then runs the kernels' one adaptive driver.
@@ -99,7 +100,7 @@ class Method:
     history: bool = False
     systems: tuple[int, ...] = (1, 2)
     linear_map_available: bool = True
-    #: whether the method has a compiled form for mass-spring scenes (``run_compiled``)
+    #: whether the method has a compiled form for mass-spring scenes (``compiled_interval``)
     compiled: bool = False
     #: whether a step is computed with the Jacobian at its start only (its stages solve linear systems,
     #: not the nonlinear equations): its result is then checked against that linear model's validity

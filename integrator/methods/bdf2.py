@@ -29,8 +29,9 @@ class BDF2(Method):
     compiled = True
     linearized = True
 
-    def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
-        return kernels.bdf2_fixed(y, steps, h, MAX_HALVINGS, drag, scene, layout, _STARTUP.compiled_coefficients(kernels))
+    def compiled_interval(self, kernels, scene, layout):
+        return kernels.bdf2_fixed.prepared(max_halvings=MAX_HALVINGS, scene=scene, layout=layout,
+                                            startup=_STARTUP.compiled_coefficients(kernels))
 
     def step(self, dynamics, state, h, memory=None, *, solver=None, error_norm=None) -> StepResult:
         if memory is None:

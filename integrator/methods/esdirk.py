@@ -94,9 +94,9 @@ class EsdirkMethod(Method):
                                           fixed_tolerance=NEWTON_TOL, newton_fraction=NEWTON_TOL_FRACTION,
                                           divergence=NEWTON_DIVERGENCE, error_order=int(self.error_order))
 
-    def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
-        return kernels.halving_interval(y, steps, h, MAX_HALVINGS, drag, scene, layout,
-                                        esdirk=self.compiled_coefficients(kernels))
+    def compiled_interval(self, kernels, scene, layout):
+        return kernels.halving_interval.prepared(max_halvings=MAX_HALVINGS, scene=scene, layout=layout,
+                                                 esdirk=self.compiled_coefficients(kernels))
 
     def step(self, dynamics, state, h, memory=None, *, solver=None, error_norm=None) -> StepResult:
         A, b, e = self.tableau.arrays

@@ -30,9 +30,13 @@ class ExplicitEuler(Method):
 
     symplectic = False
 
-    def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
-        status, done = kernels.explicit_fixed(y, steps, h, drag, scene, self.symplectic)
-        return status, done, 0, False
+    def compiled_interval(self, kernels, scene, layout):
+        call = kernels.explicit_fixed.prepared(scene=scene, symplectic=self.symplectic)
+
+        def run(y, steps, h, drag):
+            status, done = call(y, steps, h, drag)
+            return status, done, 0, False
+        return run
 
     def step(self, dynamics, state, h, memory=None, *, solver=None, error_norm=None) -> StepResult:
         if dynamics.order == 1:
@@ -69,7 +73,7 @@ class SymplecticEuler(ExplicitEuler):
     a_stable = False
     systems = (2,)
     stability = "h w <= 2 for x'' = -w^2 x (second-order systems only)"
-    symplectic = True  # the kernel's variant (run_compiled is ExplicitEuler's)
+    symplectic = True  # the kernel's variant (compiled_interval is ExplicitEuler's)
 
     def step(self, dynamics, state, h, memory=None, *, solver=None, error_norm=None) -> StepResult:
         self.check_system(dynamics)

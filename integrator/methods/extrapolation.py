@@ -128,11 +128,15 @@ class ExtrapolatedEuler(Method):
                                              jacobian_work=JACOBIAN_WORK, factorization_work=FACTORIZATION_WORK,
                                              substep_work=SUBSTEP_WORK)
 
-    def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
-        # (the kernel does not tell a macro step at rest: the path stays the compiled one)
-        status, done, rejected, _ = kernels.halving_interval(y, steps, h, MAX_HALVINGS, drag, scene, layout,
-                                                             extrapolation=self.compiled_coefficients(kernels))
-        return status, done, rejected, False
+    def compiled_interval(self, kernels, scene, layout):
+        call = kernels.halving_interval.prepared(max_halvings=MAX_HALVINGS, scene=scene, layout=layout,
+                                                 extrapolation=self.compiled_coefficients(kernels))
+
+        def run(y, steps, h, drag):
+            # (the kernel does not tell a macro step at rest: the path stays the compiled one)
+            status, done, rejected, _ = call(y, steps, h, drag)
+            return status, done, rejected, False
+        return run
 
     # -- one row of the table ------------------------------------------------------
     def _row(self, lin, H: float, j: int, norm_scale: np.ndarray | None):

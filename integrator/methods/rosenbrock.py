@@ -184,9 +184,9 @@ class RosenbrockMethod(Method):
             filter_error=bool(t.filter_error), error_order=int(self.error_order or 0),
             guard=bool(t.guards_fixed_steps), guard_limit=GUARD_LIMIT)
 
-    def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
-        return kernels.halving_interval(y, steps, h, MAX_HALVINGS, drag, scene, layout,
-                                        rosenbrock=self.compiled_coefficients(kernels))
+    def compiled_interval(self, kernels, scene, layout):
+        return kernels.halving_interval.prepared(max_halvings=MAX_HALVINGS, scene=scene, layout=layout,
+                                                 rosenbrock=self.compiled_coefficients(kernels))
 
 
 #: A guarded fixed step whose estimate exceeds this multiple of ``1 + |y0|`` fails (and is split in two).

@@ -127,9 +127,13 @@ class ExplicitRungeKutta(Method):
         a, b, e = self.tableau.arrays
         return kernels.ButcherCoefficients(a=a, b=b, e=e, error_order=int(self.error_order or 0))
 
-    def run_compiled(self, kernels, y, steps, h, drag, scene, layout):
-        status, done = kernels.explicit_rk_fixed(y, steps, h, drag, scene, self.compiled_coefficients(kernels))
-        return status, done, 0, False
+    def compiled_interval(self, kernels, scene, layout):
+        call = kernels.explicit_rk_fixed.prepared(scene=scene, tableau=self.compiled_coefficients(kernels))
+
+        def run(y, steps, h, drag):
+            status, done = call(y, steps, h, drag)
+            return status, done, 0, False
+        return run
 
 
 #: (tableau, angle) -> stability boundary along that ray: a few hundred derived R(z) each.

@@ -6,7 +6,7 @@ a step takes a state and returns a new one, and never modifies its input.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -23,6 +23,8 @@ class SecondOrderState:
 
     x: np.ndarray
     v: np.ndarray
+    #: The vector ``x`` and ``v`` are the two halves of, where :meth:`from_flat` made them.
+    _flat: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)
 
     def is_finite(self) -> bool:
         return bool(np.all(np.isfinite(self.x)) and np.all(np.isfinite(self.v)))
@@ -34,15 +36,14 @@ class SecondOrderState:
     def flat_view(self) -> np.ndarray:
         """``[x, v]`` to read: the vector a state made by :meth:`from_flat` views (a compiled step's
         result), else a copy (:meth:`flat`). Never to be written."""
-        base, n = self.x.base, self.x.shape[0]
-        if (base is not None and base.ndim == 1 and base.shape[0] == 2 * n and self.x.flags.c_contiguous
-                and self.v.flags.c_contiguous and self.x.ctypes.data == base.ctypes.data
-                and self.v.ctypes.data == base.ctypes.data + n * base.itemsize):
-            return base  # (x and v are exactly its two halves)
-        return self.flat()
+        # (recorded by from_flat rather than found from the arrays' addresses: numpy's ``ctypes``
+        # attribute costs a few microseconds, more than the copy of a mid-size chain)
+        return self._flat if self._flat is not None else self.flat()
 
     @classmethod
     def from_flat(cls, y: np.ndarray) -> "SecondOrderState":
         """The inverse of :meth:`flat` (views of ``y``, first half positions)."""
         half = y.shape[0] // 2
-        return cls(y[:half], y[half:])
+        state = cls(y[:half], y[half:])
+        object.__setattr__(state, "_flat", y)  # (a frozen dataclass's own field, set once here)
+        return state

@@ -26,11 +26,20 @@ from ..model.state import SecondOrderState
 from .guard import ENERGY_GAIN_LIMIT, LINEARIZATION_LIMIT
 from .plan import Kernel
 
+#: Prepared interval calls kept per system (one per method it was stepped with; more are made again).
+MAX_PREPARED_INTERVALS = 16
+
+
 class KernelArrays:
-    """The kernels' arrays of a system, per kernel, spring Jacobian and CG settings (the system's derived data)."""
+    """The kernels' arrays of a system, per kernel, spring Jacobian and CG settings, and the calls prepared
+    with them (the system's derived data)."""
 
     def __init__(self, system):
         self.arrays: dict[tuple, tuple] = {}
+        #: by the method's ``id``: ``(method, scene arrays, its compiled_interval)``
+        self.intervals: dict[int, tuple] = {}
+        #: by the scene arrays' ``id``: ``(scene arrays, the observables' prepared call)``
+        self.observables: dict[int, tuple] = {}
 
 
 def scene_arrays(system, kernel: Kernel, solver=None, *, definite: bool = False):
@@ -182,10 +191,28 @@ def compiled_interval_growth(plan, dynamics, before, after, seconds: float) -> t
 def compiled_observables(plan, system, state) -> tuple[float, float, float]:
     """``(kinetic, potential, max_strain)`` of ``state`` by the kernels, with the arrays of ``plan``'s kernel:
     :meth:`~integrator.model.system.MassSpringSystem.energy` and
-    :func:`~integrator.model.builders.max_strain` in about 2 us instead of numpy's 60 on ``chain:200``."""
+    :func:`~integrator.model.builders.max_strain` in about 5 us instead of numpy's 60 on ``chain:200``."""
     scene, _ = scene_arrays(system, plan.kernel, plan.linear.policy if plan.linear else None,
                             definite=plan.definite_jacobian)
-    return kernels().observables(state.flat_view(), scene)
+    prepared = system.derived(KernelArrays).observables
+    found = prepared.get(id(scene))
+    if found is None or found[0] is not scene:
+        found = prepared[id(scene)] = (scene, kernels().observables.prepared(scene=scene))
+    return found[1](state.flat_view())
+
+
+def _interval_call(plan, system, method):
+    """``(scene arrays, run)``: ``method``'s compiled interval on ``plan``'s arrays, prepared once per system and
+    method (:meth:`~integrator.methods.base.Method.compiled_interval`)."""
+    scene, layout = scene_arrays(system, plan.kernel, plan.linear.policy if plan.linear else None,
+                                 definite=plan.definite_jacobian)
+    prepared = system.derived(KernelArrays).intervals
+    found = prepared.get(id(method))
+    if found is None or found[0] is not method or found[1] is not scene:
+        if len(prepared) >= MAX_PREPARED_INTERVALS:
+            prepared.clear()
+        found = prepared[id(method)] = (method, scene, method.compiled_interval(kernels(), scene, layout))
+    return scene, found[2]
 
 
 def advance_compiled(plan, dynamics, state, method):
@@ -200,8 +227,11 @@ def advance_compiled(plan, dynamics, state, method):
     y = state.flat()
     k = kernels()
     dt, n = plan.step, plan.substeps
-    (status, done, rejected, at_rest), iterations, cg_failures = _run(
-        lambda scene, layout: method.run_compiled(k, y, n, dt, _drag(dynamics), scene, layout), plan, dynamics)
+    scene, run = _interval_call(plan, dynamics.system, method)
+    counters = scene.counters
+    counters[:] = 0
+    status, done, rejected, at_rest = run(y, n, dt, _drag(dynamics))
+    iterations, cg_failures = int(counters[k.CG_ITERATIONS]), int(counters[k.CG_FAILURES])
     if status != k.OK:
         if plan.kernel is Kernel.CG and (cg_failures or status == k.SINGULAR):
             raise CompiledSolveFailure(f"compiled CG failed at substep {done + 1} of {n}")
