@@ -27,8 +27,15 @@ CREATE TABLE IF NOT EXISTS results (
 """
 
 
-#: The tables a study database has, and only these.
-STUDY_TABLES = {"meta", "results"}
+#: The tables a study database has, and only these, with their columns.
+STUDY_COLUMNS = {"meta": {"key", "value"},
+                 "results": {"point_key", "params", "status", "message", "run_time", "stopped_at", "summaries",
+                             "finished_at"}}
+STUDY_TABLES = set(STUDY_COLUMNS)
+#: How long opening waits for another process's lock on the database, s (then says it is locked).
+OPEN_LOCK_WAIT = 1.5
+#: How long a write waits for another process (an export reading the file) once the study runs, s.
+WRITE_LOCK_WAIT = 30.0
 
 
 class StudyMismatch(ValueError):
@@ -37,6 +44,10 @@ class StudyMismatch(ValueError):
 
 class NotAStudyDatabase(ValueError):
     """The file is not a stiffspring study database (corrupt, or another program's); it is left untouched."""
+
+
+class DatabaseLocked(ValueError):
+    """Another process holds the database's lock (a study writing to it, an open transaction)."""
 
 
 class ResultStore:
@@ -48,7 +59,7 @@ class ResultStore:
             raise FileNotFoundError(f"no study database at {self.path}")
         if not create and self.path.stat().st_size == 0:
             raise NotAStudyDatabase(f"{self.path} is empty, not a study database")
-        self.connection = sqlite3.connect(str(self.path), timeout=30.0)
+        self.connection = sqlite3.connect(str(self.path), timeout=OPEN_LOCK_WAIT)
         try:
             tables = {name for (name,) in self.connection.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
             if not tables and create:
@@ -57,12 +68,41 @@ class ResultStore:
             elif tables != STUDY_TABLES:
                 raise NotAStudyDatabase(f"{self.path} is not a stiffspring study database (its tables: "
                                         f"{', '.join(sorted(tables)) or 'none'}); it was not changed")
+            else:
+                self._check_columns()
+            self.connection.execute(f"PRAGMA busy_timeout = {int(WRITE_LOCK_WAIT * 1000)}")
+        except sqlite3.OperationalError as error:
+            self.connection.close()
+            if "locked" in str(error):
+                raise DatabaseLocked(f"{self.path} is locked by another process (a study or an export using it?); "
+                                     f"it was not changed: try again when that process is done") from None
+            raise NotAStudyDatabase(f"{self.path} is not a readable SQLite database ({error}); it was not changed") from None
         except sqlite3.DatabaseError as error:
             self.connection.close()
             raise NotAStudyDatabase(f"{self.path} is not a readable SQLite database ({error}); it was not changed") from None
         except NotAStudyDatabase:
             self.connection.close()
             raise
+
+    def _check_columns(self) -> None:
+        """NotAStudyDatabase when a table has other columns than a study's (another program's ``meta``)."""
+        for table, expected in STUDY_COLUMNS.items():
+            columns = {row[1] for row in self.connection.execute(f"PRAGMA table_info({table})")}
+            if columns != expected:
+                raise NotAStudyDatabase(
+                    f"{self.path} is not a stiffspring study database: its table {table!r} has the columns "
+                    f"{', '.join(sorted(columns))}, a study's has {', '.join(sorted(expected))}; it was not changed")
+
+    def meta_json(self, meta: dict, key: str, default: str = "[]"):
+        """The JSON value of ``meta[key]``; NotAStudyDatabase naming the file and the field when it is not JSON."""
+        return self._json(meta.get(key, default), f"the meta field {key!r}")
+
+    def _json(self, text, where: str):
+        try:
+            return json.loads(text)
+        except (TypeError, ValueError) as error:
+            raise NotAStudyDatabase(f"{self.path}: {where} is not valid JSON ({error}): {str(text)[:80]!r}; the "
+                                    "database was changed by something else than stiffspring") from None
 
     def close(self):
         self.connection.close()
@@ -115,13 +155,14 @@ class ResultStore:
     def rows(self) -> list[dict]:
         """Every result as a flat record: the swept parameters, the summaries, status, message, run_time."""
         meta = self.meta()
-        swept = json.loads(meta.get("swept", "[]"))
-        columns = json.loads(meta.get("summary_columns", "[]"))
-        order = {key: i for i, key in enumerate(json.loads(meta.get("points", "[]")))}
+        swept = self.meta_json(meta, "swept")
+        columns = self.meta_json(meta, "summary_columns")
+        order = {key: i for i, key in enumerate(self.meta_json(meta, "points"))}
         records = []
         for key, params, status, message, run_time, stopped_at, summaries, finished_at in self.connection.execute(
                 "SELECT point_key, params, status, message, run_time, stopped_at, summaries, finished_at FROM results"):
-            params, summaries = json.loads(params), json.loads(summaries)
+            params = self._json(params, f"the column 'params' of the result {key!r}")
+            summaries = self._json(summaries, f"the column 'summaries' of the result {key!r}")
             record = {name: params.get(name) for name in swept}
             record.update({column: summaries.get(column) for column in columns})
             record.update(status=status, message=message, run_time=run_time, stopped_at=stopped_at,

@@ -12,7 +12,6 @@ re-runs those that failed, timed out or crashed).
 from __future__ import annotations
 
 import csv
-import json
 import math
 import sys
 import time
@@ -120,7 +119,7 @@ def study_status(db) -> dict:
     with ResultStore(db, create=False) as store:
         meta = store.meta()
         stored = store.finished()
-    total = len(json.loads(meta.get("points", "[]")))
+        total = len(store.meta_json(meta, "points"))
     by_status: dict[str, int] = {}
     for status in stored.values():
         by_status[status] = by_status.get(status, 0) + 1
@@ -146,8 +145,8 @@ def results_frame(db):
 def export_columns(db) -> list[str]:
     with ResultStore(db, create=False) as store:
         meta = store.meta()
-    return json.loads(meta.get("swept", "[]")) + json.loads(meta.get("summary_columns", "[]")) + \
-        ["status", "message", "run_time"]
+        return store.meta_json(meta, "swept") + store.meta_json(meta, "summary_columns") + ["status", "message",
+                                                                                              "run_time"]
 
 
 def export_csv(db, out) -> int:

@@ -536,6 +536,9 @@ NOT_STUDY_DATABASES = {
     "truncated": lambda path: path.write_bytes(b"SQLite format 3\x00" + b"\x00" * 40),
     "random bytes": lambda path: path.write_bytes(bytes(range(256)) * 16),
     "another program's": lambda path: sqlite3.connect(str(path)).executescript("CREATE TABLE songs (title TEXT);"),
+    # (issue 26: 9 meta rows were written into these before "no such column: point_key")
+    "another program's meta and results": lambda path: sqlite3.connect(str(path)).executescript(
+        "CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT); CREATE TABLE results (id INTEGER, score REAL);"),
 }
 
 
@@ -553,6 +556,46 @@ def test_a_file_that_is_not_a_study_database_is_refused_in_one_line_and_left_unc
     assert completed.stderr.startswith("stiffspring: error: ") and str(db) in completed.stderr
     assert len(completed.stderr.strip().splitlines()) == 1
     assert db.read_bytes() == before
+
+
+def damaged(issue_study, tmp_path, sql: str) -> Path:
+    """A copy of the issue study's database, changed by ``sql`` as another program could."""
+    _, source, _ = issue_study
+    db = tmp_path / "damaged.sqlite"
+    db.write_bytes(Path(source).read_bytes())
+    with sqlite3.connect(str(db)) as connection:
+        connection.execute(sql)
+    return db
+
+
+def test_a_meta_field_that_is_not_json_is_refused_naming_the_file_and_the_field(issue_study, tmp_path):
+    db = damaged(issue_study, tmp_path, "UPDATE meta SET value = '{oops' WHERE key = 'points'")
+    completed = cli("study", "status", "--db", db)
+    assert completed.returncode == 2 and "Traceback" not in completed.stderr
+    assert str(db) in completed.stderr and "the meta field 'points' is not valid JSON" in completed.stderr
+
+
+def test_a_result_row_that_is_not_json_is_refused_on_export_naming_the_row(issue_study, tmp_path):
+    db = damaged(issue_study, tmp_path, "UPDATE results SET summaries = '' WHERE rowid = 1")
+    completed = cli("study", "export", "--db", db, "--csv", tmp_path / "out.csv")
+    assert completed.returncode == 2 and "Traceback" not in completed.stderr
+    assert str(db) in completed.stderr and "the column 'summaries' of the result" in completed.stderr
+
+
+def test_a_database_locked_by_another_process_is_said_so_at_once(issue_study, tmp_path):
+    """Issue 26: a locked database was waited on for 31 s, then called 'not a readable SQLite database'."""
+    from stiffspring.store import OPEN_LOCK_WAIT, DatabaseLocked, ResultStore
+
+    _, source, _ = issue_study
+    holder = sqlite3.connect(str(source), isolation_level=None)
+    try:
+        holder.execute("BEGIN EXCLUSIVE")
+        with pytest.raises(DatabaseLocked, match="is locked by another process") as refused:
+            ResultStore(source, create=False)
+        assert str(source) in str(refused.value) and OPEN_LOCK_WAIT <= 2.0
+    finally:
+        holder.execute("ROLLBACK")
+        holder.close()
 
 
 def test_status_of_an_empty_file_is_refused_and_writes_nothing(tmp_path):
