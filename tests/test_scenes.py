@@ -418,3 +418,29 @@ def test_the_smallest_scene_over_the_memory_limit_reads_above_the_limit():
         load_scene(f"chain:{MAX_CHAIN + 1}")
     need = float(str(error.value).split("need about ")[1].split(" MB")[0])
     assert need > 2048 and "more than the limit of 2048 MB" in str(error.value)
+
+
+def four_particle_chain(stiffness: list[float]):
+    positions = [[0.0, 0.0, -0.1 * i] for i in range(4)]
+    return scene_from_dict({"particles": {"position": positions, "mass": 1.0, "pinned": [0]},
+                            "springs": {"pairs": [[0, 1], [1, 2], [2, 3]], "stiffness": stiffness, "rest_length": None},
+                            "gravity": [0, 0, -9.81], "handle": 3})
+
+
+def test_a_stiffness_spread_beyond_double_precision_is_refused_naming_the_springs():
+    """Issue 26: springs [1, 1e100, 1] N/m threw the handle to z = +980 m in 0.2 s, with OK."""
+    with pytest.raises(SceneError, match=r"spring 1 has 1e\+100 N/m and spring 0 1 N/m, a ratio of 1e\+100"):
+        four_particle_chain([1.0, 1e100, 1.0])
+
+
+def test_the_largest_stiffness_spread_allowed_steps_as_a_rigid_link():
+    import integrator as lib
+
+    def handle_after(stiffness):
+        setup = four_particle_chain(stiffness)
+        system = lib.MassSpringSystem(setup.scene)
+        state = lib.advance(system.bind(), system.initial_state(setup.positions), lib.LinearizedImplicitEuler(),
+                            0.2, 1e-3).state
+        return state.x[-3:]
+
+    np.testing.assert_allclose(handle_after([1.0, 1e20, 1.0]), handle_after([1.0, 1e10, 1.0]), atol=1e-5)

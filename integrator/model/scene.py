@@ -143,10 +143,34 @@ def particle_index(value, n: int, field: str) -> int:
     return int(value)
 
 
+def _check_spread(stiffness: np.ndarray) -> None:
+    """SceneError naming the stiffest and the softest spring when they are further apart than
+    :data:`STIFFNESS_SPREAD_LIMIT`."""
+    positive = np.flatnonzero(stiffness > 0)
+    if positive.size < 2:
+        return
+    stiffest = int(positive[np.argmax(stiffness[positive])])
+    softest = int(positive[np.argmin(stiffness[positive])])
+    ratio = stiffness[stiffest] / stiffness[softest]
+    if ratio > STIFFNESS_SPREAD_LIMIT:
+        raise SceneError(f"`springs.stiffness` spans more than double precision carries: spring {stiffest} has "
+                         f"{stiffness[stiffest]:g} N/m and spring {softest} {stiffness[softest]:g} N/m, a ratio of "
+                         f"{ratio:.3g}, more than {STIFFNESS_SPREAD_LIMIT:g}; make the stiff springs rigid links of "
+                         "a coarser scene, or the soft ones stiffer")
+
+
 def _set(instance, **fields) -> None:
     """Store checked values on a frozen dataclass: its fields are set once, in ``__post_init__``."""
     for name, value in fields.items():
         object.__setattr__(instance, name, value)
+
+
+#: The largest ratio of the stiffest to the softest (non-zero) spring of a scene. Double precision
+#: carries about 16 digits, and a stiff spring's length is known to about 1e-16 of itself: on a
+#: hanging chain of springs [1, K, 1] N/m (issue 26), the handle and the soft springs' strain were
+#: right to 1e-6 and 0.2% at K = 1e20, 17% off at 1e22, 2 cm and 3.7x off at 1e26; at 1e150 a step
+#: returned a wrong state with OK. Beyond it a scene's answer is its round-off.
+STIFFNESS_SPREAD_LIMIT = 1e20
 
 
 @dataclass(frozen=True)
@@ -176,6 +200,7 @@ class Springs:
         s = pairs.shape[0]
         _set(self, pairs=pairs, **{name: real_array(getattr(self, name), (s,), f"springs.{name}", non_negative=True)
                                    for name in ("stiffness", "rest_length", "damping")})
+        _check_spread(self.stiffness)
 
     @classmethod
     def create(cls, pairs, stiffness, rest_length, damping=0.0) -> "Springs":
