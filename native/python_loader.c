@@ -35,6 +35,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/stat.h>
 
 #include "fmi2Functions.h"
 
@@ -112,6 +113,31 @@ static int file_exists(const char *path)
     FILE *file = fopen(path, "r");
     if (file == NULL) return 0;
     fclose(file);
+    return 1;
+}
+
+static int is_directory(const char *path)
+{
+    struct stat found;
+    return stat(path, &found) == 0 && S_ISDIR(found.st_mode);
+}
+
+/* Whether every folder of the recorded site-packages (a PYTHONPATH, colon-separated) is still there.
+ * Without this check a moved or deleted environment went unnoticed: Python then started on its
+ * own site-packages, where the FMU ran on other package versions or failed at its first step. */
+static int has_recorded_packages(const char *path, const char *config)
+{
+    char folders[VALUE_SIZE];
+    snprintf(folders, sizeof folders, "%s", path);
+    for (char *folder = strtok(folders, ":"); folder != NULL; folder = strtok(NULL, ":")) {
+        if (!is_directory(folder)) {
+            fail("the Python packages this FMU was built with are gone: no folder %s (recorded in %s as its "
+                 "site-packages); the environment was moved or deleted. Rebuild the FMU with build_fmu.py from "
+                 "the environment as it is now, or set PYTHONPATH (or VIRTUAL_ENV) to where its packages are",
+                 folder, config);
+            return 0;
+        }
+    }
     return 1;
 }
 
@@ -199,6 +225,7 @@ static int start_python(const char *binaries, int libpython_loaded)
                 return 0;
             setenv("PYTHONPATH", candidate, 0);
         } else {
+            if (!has_recorded_packages(path, config)) return 0;
             setenv("PYTHONPATH", path, 0);
         }
     }

@@ -173,3 +173,36 @@ def test_a_later_run_in_one_process_needs_no_module_from_a_deleted_fmu_folder(fm
         print("ok")
     """)
     assert completed.returncode == 0 and completed.stdout.strip() == "ok", completed.stderr[-2000:]
+
+
+def test_a_host_python_without_a_dependency_is_told_which_and_how_to_install_it(particle_fmu):
+    """Issue 26: from a venv with only fmpy, instantiate failed with a bare `No module named 'scipy'`."""
+    script = textwrap.dedent(f"""
+        import sys
+        sys.modules["scipy"] = None  # (a host environment without scipy)
+        from fmpy import extract, read_model_description
+        from fmpy.fmi2 import FMU2Slave
+        unzipped = extract({str(particle_fmu)!r})
+        description = read_model_description(unzipped)
+        fmu = FMU2Slave(guid=description.guid, unzipDirectory=unzipped,
+                        modelIdentifier=description.coSimulation.modelIdentifier, instanceName="bare")
+        try:
+            fmu.instantiate()
+        except Exception as error:
+            print("refused:", error)
+    """)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    said = done.stdout + done.stderr
+    assert "refused:" in said, said
+    assert "lacks the package 'scipy'" in said and "the host's Python needs stiffspring's dependencies" in said
+    assert f"{sys.executable} -m pip install" in said and "'scipy>=1.12'" in said
+
+
+def test_the_fmus_runtime_requirements_are_the_projects_dependencies():
+    import tomllib
+    from pathlib import Path
+
+    from stiffspring.build import RUNTIME_REQUIREMENTS
+
+    pyproject = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())
+    assert set(RUNTIME_REQUIREMENTS) <= set(pyproject["project"]["dependencies"])

@@ -226,6 +226,16 @@ def test_recorded_site_packages_are_the_default(native_host, outside_checkout, t
     assert marker.exists()
 
 
+def test_recorded_site_packages_that_are_gone_are_refused_naming_them(native_host, outside_checkout, tmp_path):
+    """Issue 26: with the project's venv moved, Python started on its own site-packages, where cloth:60 then
+    failed at its first step ("internal error ModuleNotFoundError: No module named 'numba'")."""
+    gone = tmp_path / "moved-venv" / "site-packages"
+    broken = copy_with_recorded_python(outside_checkout["ParticleOnLine"], tmp_path / "fmu", path=str(gone))
+    run = run_native(native_host, broken, "ParticleOnLine", loads=1, instances=1)
+    assert run.returncode == 1, run.stderr
+    assert "packages this FMU was built with are gone" in run.stderr and str(gone) in run.stderr
+
+
 def test_missing_recorded_python_is_refused_with_its_file_named(native_host, outside_checkout, tmp_path):
     copy = Path(shutil.copytree(outside_checkout["ParticleOnLine"], tmp_path / "fmu"))
     (copy / build_fmu.PYTHON_CONFIG).unlink()
