@@ -298,14 +298,16 @@ def _read_interval_history(name, value, fields, instance):
 LTI_HISTORY_FIELD = FieldType(_write_interval_history, _read_interval_history)
 
 
-def _read_vector(name, value, fields, instance):
-    if not isinstance(value, list):
-        raise InvalidState(f"FMU state field {name!r} must be a list of numbers or null, got {type(value).__name__}")
-    return np.array(float_list(name, value, len(value)))
-
-
-#: A vector of any length (CG's warm start).
-VECTOR_FIELD = FieldType(lambda value: value.tolist(), _read_vector)
+def vector_field(most: Callable) -> FieldType:
+    """A vector of at most ``most(instance)`` numbers (CG's warm start: a solution on the scene's free dofs)."""
+    def read(name, value, fields, instance):
+        if not isinstance(value, list):
+            raise InvalidState(f"FMU state field {name!r} must be a list of numbers or null, got {type(value).__name__}")
+        if len(value) > most(instance):
+            raise InvalidState(f"FMU state field {name!r} holds {len(value)} numbers, more than the "
+                               f"{most(instance)} degrees of freedom of the instance's scene")
+        return np.array(float_list(name, value, len(value)))
+    return FieldType(lambda value: value.tolist(), read)
 
 
 def tuple_field(length: int) -> FieldType:

@@ -53,12 +53,33 @@ def encode(state: dict) -> bytes:
     return json.dumps(state, separators=(",", ":")).encode("utf-8")
 
 
-def decode(blob: bytes, model: str) -> dict:
-    """Parse and check the envelope of a serialized state; raises InvalidState."""
+#: What a state may take besides its scene's numbers (variables, proposal, planner history), bytes.
+STATE_BYTES_BESIDES_THE_SCENE = 1 << 20
+#: Bytes per number of a scene's dofs a state may take: positions, velocities and CG's warm
+#: start, each number at most 24 characters and a comma, with room to spare.
+STATE_BYTES_PER_DOF = 3 * 32
+
+
+def byte_limit(dofs: int) -> int:
+    """The largest serialized state an instance of ``dofs`` degrees of freedom takes (at most :data:`MAX_STATE_BYTES`)."""
+    return min(MAX_STATE_BYTES, STATE_BYTES_BESIDES_THE_SCENE + STATE_BYTES_PER_DOF * dofs)
+
+
+def checked_blob(blob) -> bytes:
+    """``blob`` as bytes, refused (InvalidState) when it is not bytes or larger than any state."""
     if not isinstance(blob, (bytes, bytearray)):
         raise InvalidState(f"serialized state must be bytes, got {type(blob).__name__}")
     if len(blob) > MAX_STATE_BYTES:
         raise InvalidState(f"serialized state of {len(blob)} bytes exceeds the limit of {MAX_STATE_BYTES}")
+    return bytes(blob)
+
+
+def decode(blob: bytes, model: str, max_bytes: int = MAX_STATE_BYTES) -> dict:
+    """Parse and check the envelope of a serialized state of at most ``max_bytes``; raises InvalidState."""
+    blob = checked_blob(blob)
+    if len(blob) > max_bytes:
+        raise InvalidState(f"serialized state of {len(blob)} bytes is larger than a state of this instance's scene "
+                           f"can be ({max_bytes} bytes): it holds more numbers than the scene has")
     try:
         state = json.loads(bytes(blob).decode("utf-8"))
     except (UnicodeDecodeError, ValueError) as error:

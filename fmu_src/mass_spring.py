@@ -17,9 +17,8 @@ from integrator.stepping.execute import observables, plan_interval
 from integrator.model.builders import DEFAULT_MAX_MEMORY_BYTES, MAX_CHAIN, MAX_CLOTH, load_scene, with_spring_stiffness
 
 from .declarations import (CONTINUOUS, DISCRETE, FIXED, LTI_HISTORY_FIELD, PROPOSAL_FIELD, TUNABLE, Input, Output,
-                           Parameter, StateField,
-                           VECTOR_FIELD, count_output, nullable, real, second_order_state_field)
-from .fmu_state import InvalidState
+                           Parameter, StateField, count_output, nullable, real, second_order_state_field, vector_field)
+from .fmu_state import InvalidState, byte_limit
 from .slave_support import (SafeSlave, max_work_parameter, method_parameter, require_adaptive, step_parameter,
                             tolerance_parameter)
 
@@ -103,7 +102,7 @@ class MassSpring(SafeSlave):
     INTERNAL_STATE = (
         StateField("state", "_state", nullable(second_order_state_field(_scene_dofs))),
         # CG's warm start decides the next solution's round-off: part of the state
-        StateField("warm_start", "_solver.previous_solution", nullable(VECTOR_FIELD)),
+        StateField("warm_start", "_solver.previous_solution", nullable(vector_field(_scene_dofs))),
         StateField("proposal", "_proposal", PROPOSAL_FIELD),
         # which intervals were stepped before: it decides when the matrix power starts
         StateField("lti_history", "_interval_history", LTI_HISTORY_FIELD, added_in_state_version=5, missing=[]),
@@ -147,6 +146,9 @@ class MassSpring(SafeSlave):
             self._cached_system.interval_history = set(self._restored_history)
             self._restored_history = None
         return MassSpringPlan(h, make_method(method), tolerance, max_work, self._cached_system)
+
+    def state_byte_limit(self) -> int:
+        return byte_limit(0 if self._setup is None else self._setup.positions.size)
 
     def check_restored_variables(self, variables: dict) -> None:
         # the positions belong to the scene this instance loaded (a scene of the same size would pass the shapes)

@@ -14,6 +14,14 @@ been seen to segfault the host. So this base class
   pythonfmu returns fmi2OK from a set or get that did not raise, so the
   refusal also stands in the way of every later step until ``fmi2Reset``: a
   host that ignores the log cannot run on with a value it believes it set;
+* follows the FMI 2 state machine (instantiated, initialization mode, step
+  complete, terminated): fmi2SetupExperiment and fmi2EnterInitializationMode
+  once before initialization, fmi2ExitInitializationMode once after the
+  latter, fmi2DoStep and fmi2Terminate only in step complete; a host sets
+  parameters and inputs before initialization, then inputs and tunable
+  parameters, never an output, nothing after fmi2Terminate. A call outside
+  it is refused as a bad reference is (below). Gets are answered in every
+  state (a host may read start values before initializing);
 * tracks the communication point: a ``fmi2DoStep`` from another time than the
   instance's (the end of its last step, the start time, or a restored FMU
   state's time) is refused, as the FMI Reference FMUs do;
@@ -40,6 +48,7 @@ import logging
 import math
 import sys
 from pathlib import Path
+from typing import NamedTuple
 from xml.etree.ElementTree import Element, SubElement
 
 from pythonfmu import Boolean, Fmi2Causality, Fmi2Slave, Fmi2Variability, Integer, Real, String
@@ -53,6 +62,13 @@ from .declarations import (TUNABLE, Parameter, ParameterError, StateField, Varia
                            one_of, read_fields, real, require_real, write_fields)
 
 LOGGER = logging.getLogger("stiffspring.fmu")
+
+# The FMI 2 co-simulation states an instance is in (FMI 2.0.4 section 4.2.4, as the Reference
+# FMUs' ``ASSERT_STATE`` masks read them). fmi2Reset needs none: pythonfmu makes a new Python
+# instance. stepFailed is not kept apart: a refused step leaves the state as it was, so a host
+# may restore a saved state or retry, and stays in step complete.
+INSTANTIATED, INITIALIZATION_MODE, STEP_COMPLETE, TERMINATED = (
+    "instantiated", "initialization mode", "step complete", "terminated")
 
 #: SI base-unit exponents of every unit the slaves use (FMI 2.0 BaseUnit).
 UNIT_DEFINITIONS = {
@@ -202,7 +218,9 @@ class SafeSlave(Fmi2Slave):
         self._restore_refused: str | None = None  # why the last fmi2SetFMUstate left the instance as it was
         self._start_time = 0.0
         self._time: float | None = None  # the communication point; None until initialized
+        self._phase = INSTANTIATED  # the FMI state (changed by the lifecycle calls only, not by a restored state)
         self._accessors_by_type: tuple[dict, dict] | None = None  # see _typed_accessors
+        self._settable_by_phase: dict[str, dict[str, dict]] = {}  # see _settable
         guard_library_exit(self.resources, type(self).__name__)
         for variable in self.declared():
             self.__dict__[variable.name] = variable.default
@@ -256,6 +274,7 @@ class SafeSlave(Fmi2Slave):
             self._units[var.name] = unit
         self.register_variable(var)
         self._accessors_by_type = None
+        self._settable_by_phase = {}
 
     def to_xml(self, model_options=None) -> Element:
         root = super().to_xml(model_options or {})
@@ -327,6 +346,22 @@ class SafeSlave(Fmi2Slave):
                         f"not {fmi_type}; use fmi2{'Set' if call.startswith('fmi2Set') else 'Get'}{found}.")
         return None
 
+    def _setting_problem(self, call: str, vrs) -> str:
+        """Why the first of ``vrs`` that may not be set now cannot be (its causality, variability, the state)."""
+        settable = self._settable()
+        vr = next(vr for vr in vrs if not any(vr in setters for setters in settable.values()))
+        var = self.vars[vr]
+        named = f"`{var.name}` (value reference {vr})"
+        if self._phase is TERMINATED:
+            return (f"{call} refused after fmi2Terminate: {named} cannot be set in a terminated instance; "
+                    "fmi2Reset starts it again.")
+        if var.causality == Fmi2Causality.output:
+            return f"{call} refused: {named} is an output, which only the FMU sets; a host reads it with fmi2Get."
+        if var.causality == Fmi2Causality.parameter and var.variability == Fmi2Variability.fixed:
+            return (f"{call} refused in {self._phase}: {named} is a fixed parameter, settable only before "
+                    "fmi2ExitInitializationMode; fmi2Reset starts the instance again to take another value.")
+        return f"{call} refused in {self._phase}: {named} ({var.causality.name}, {var.variability.name}) cannot be set."
+
     def _reject_call(self, problem: str) -> None:
         self._rejected_call = problem
         self.report_error(f"{problem} Nothing was changed; every later step is refused until fmi2Reset.")
@@ -334,11 +369,11 @@ class SafeSlave(Fmi2Slave):
     # The checks run in the loop of every get and set (these are called for every
     # communication step); the messages are built only for a refused call.
     def _set_values(self, call: str, fmi_type: str, vrs, values) -> None:
-        setters = self._typed_accessors()[1][fmi_type]
+        setters = self._settable()[fmi_type]
         try:
             targets = [setters[vr] for vr in vrs]
-        except KeyError:  # a reference of another type, or none
-            self._reject_call(self._reference_problem(call, vrs, fmi_type))
+        except KeyError:  # a reference of another type, none, or a variable not to be set now
+            self._reject_call(self._reference_problem(call, vrs, fmi_type) or self._setting_problem(call, vrs))
             return
         if fmi_type == "String" and None in values:
             missing = next(vr for vr, value in zip(vrs, values) if value is None)
@@ -367,7 +402,29 @@ class SafeSlave(Fmi2Slave):
                 getters[_fmi_type(var)][vr] = var.getter
                 setters[_fmi_type(var)][vr] = var.setter
             self._accessors_by_type = getters, setters
+            self._settable_by_phase = {}
         return self._accessors_by_type
+
+    def _settable(self) -> dict[str, dict]:
+        """FMI type -> {value reference: setter} of the variables a host may set in the instance's state.
+
+        Parameters and inputs before fmi2ExitInitializationMode, then inputs and tunable
+        parameters, nothing after fmi2Terminate; never an output (FMI 2.0.4 section 2.2.7).
+        """
+        found = self._settable_by_phase.get(self._phase)
+        if found is None:
+            phase, setters = self._phase, self._typed_accessors()[1]
+
+            def allowed(var) -> bool:
+                if phase is TERMINATED or var.causality not in (Fmi2Causality.parameter, Fmi2Causality.input):
+                    return False
+                return (phase is not STEP_COMPLETE or var.causality == Fmi2Causality.input
+                        or var.variability == Fmi2Variability.tunable)
+
+            found = self._settable_by_phase[phase] = {
+                fmi_type: {vr: setter for vr, setter in by_reference.items() if allowed(self.vars[vr])}
+                for fmi_type, by_reference in setters.items()}
+        return found
 
     def set_real(self, vrs, values):
         self._set_values("fmi2SetReal", "Real", vrs, values)
@@ -408,10 +465,19 @@ class SafeSlave(Fmi2Slave):
             self.report_error(message)
             return {"invalid": message}
 
+    def state_byte_limit(self) -> int:
+        """The largest serialized state this instance takes (subclasses with a scene: from its size)."""
+        return fmu_state.byte_limit(0)
+
     def _set_fmu_state(self, state) -> None:
         try:
             if isinstance(state, dict) and "invalid" in state:
                 raise fmu_state.InvalidState(state["invalid"])
+            if isinstance(state, SerializedState):
+                try:
+                    state = fmu_state.decode(state.blob, type(self).__name__, self.state_byte_limit())
+                except fmu_state.InvalidState as error:
+                    raise fmu_state.InvalidState(f"serialized FMU state rejected: {error}") from None
             fmu_state.check_envelope(state, type(self).__name__)
             variables, version = state["variables"], state["version"]
             expected = {var.name: _fmi_type(var) for var in self.vars.values()}
@@ -458,17 +524,21 @@ class SafeSlave(Fmi2Slave):
     @staticmethod
     def _fmu_state_to_bytes(state) -> bytes:
         try:
+            if isinstance(state, SerializedState):  # (deserialized and serialized again, never restored)
+                return state.blob
             return fmu_state.encode(state)
         except Exception:  # noqa: BLE001 -- escaping would be fmi2Fatal; the empty blob will not load
             return b""
 
     @classmethod
-    def _fmu_state_from_bytes(cls, blob) -> dict:
-        # Called on the class by pythonfmu: an error cannot be logged here
-        # (no instance), so it travels in the returned object and is reported
-        # by _set_fmu_state, which leaves the instance unchanged.
+    def _fmu_state_from_bytes(cls, blob):
+        # Called on the class by pythonfmu: an error cannot be logged here (no instance),
+        # so it travels in the returned object and is reported by _set_fmu_state, which
+        # leaves the instance unchanged. Nor is there a scene to size the state by, so the
+        # blob is parsed there, within what the instance's scene can hold (a 65-million-entry
+        # warm start took 77 s and 3.7 GB to parse before it could be refused).
         try:
-            return fmu_state.decode(blob, cls.__name__)
+            return SerializedState(fmu_state.checked_blob(blob))
         except Exception as error:  # noqa: BLE001 -- escaping would be fmi2Fatal
             return {"invalid": f"serialized FMU state rejected: {describe(error)}"}
 
@@ -498,6 +568,10 @@ class SafeSlave(Fmi2Slave):
 
     # -- lifecycle -----------------------------------------------------
     def setup_experiment(self, start_time, stop_time=None, tolerance=None):
+        if self._phase is not INSTANTIATED:
+            self._reject_call(f"fmi2SetupExperiment refused in {self._phase}: it is allowed only before "
+                              "fmi2EnterInitializationMode.")
+            return
         # (a start at inf or NaN would let a first step start from any point, issue 26)
         for name, value in (("startTime", start_time), ("stopTime", stop_time)):
             if value is not None and not math.isfinite(value):
@@ -505,7 +579,20 @@ class SafeSlave(Fmi2Slave):
                 return
         self._start_time = float(start_time)
 
+    def enter_initialization_mode(self):
+        if self._phase is not INSTANTIATED:
+            self._reject_call(f"fmi2EnterInitializationMode refused in {self._phase}: an instance is initialized "
+                              "once; fmi2Reset starts it again.")
+            return
+        self._phase = INITIALIZATION_MODE
+
     def exit_initialization_mode(self):
+        if self._phase is not INITIALIZATION_MODE:
+            again = "" if self._phase is INSTANTIATED else " (an instance is initialized once; fmi2Reset starts it again)"
+            self._reject_call(f"fmi2ExitInitializationMode refused in {self._phase}: it must follow "
+                              f"fmi2EnterInitializationMode{again}.")
+            return
+        self._phase = STEP_COMPLETE
         self._time = self._start_time
         try:
             self._refusal = None
@@ -515,6 +602,12 @@ class SafeSlave(Fmi2Slave):
         except Exception as error:  # noqa: BLE001 -- escaping would be fmi2Fatal
             self._refusal = f"initialization refused: {describe(error)}"
             self.report_error(self._refusal)
+
+    def terminate(self):
+        if self._phase is not STEP_COMPLETE:
+            self._reject_call(f"fmi2Terminate refused in {self._phase}: it is allowed after initialization only.")
+            return
+        self._phase = TERMINATED
 
     def _communication_point_problem(self, current_time: float, step_size: float) -> str | None:
         """Why a step from ``current_time`` cannot start here (not initialized, another point), or None."""
@@ -539,7 +632,7 @@ class SafeSlave(Fmi2Slave):
         # positive finite step (NaN fails every comparison). Anything else takes the
         # checks below, which say what is wrong.
         if current_time == self._time and self._refusal is None and self._rejected_call is None and (
-                0.0 < step_size < math.inf):
+                self._phase is STEP_COMPLETE and 0.0 < step_size < math.inf):
             try:
                 self.advance(current_time, step_size)
                 self._time = current_time + step_size
@@ -550,6 +643,13 @@ class SafeSlave(Fmi2Slave):
 
     def _checked_step(self, current_time: float, step_size: float) -> bool:
         try:
+            if self._phase is TERMINATED:
+                return self.refuse(f"fmi2DoStep refused after fmi2Terminate: a terminated instance takes no step "
+                                   f"(t = {current_time:g} s); fmi2Reset starts it again.")
+            if self._phase is not STEP_COMPLETE:
+                return self.refuse(f"fmi2DoStep refused in {self._phase}: not initialized: call "
+                                   "fmi2SetupExperiment, fmi2EnterInitializationMode and fmi2ExitInitializationMode "
+                                   "before fmi2DoStep (also after fmi2Reset).")
             if self._rejected_call is not None:
                 return self.refuse(f"an earlier call was refused: {self._rejected_call} "
                                    f"(no step taken at t = {current_time:g} s; fmi2Reset clears it)")
@@ -581,6 +681,12 @@ class SafeSlave(Fmi2Slave):
         raise NotImplementedError
 
 
+class SerializedState(NamedTuple):
+    """A deserialized FMU state not parsed yet (see ``SafeSlave._fmu_state_from_bytes``)."""
+
+    blob: bytes
+
+
 def _fmi_type(var) -> str:
     for cls in (Real, Integer, Boolean, String):
         if isinstance(var, cls):
@@ -599,6 +705,14 @@ def describe(error: Exception) -> str:
     """The message of an expected error, or its type and message for an unexpected one."""
     if isinstance(error, (ParameterError, StepFailure, SceneError, fmu_state.InvalidState)):
         return str(error)
+    if isinstance(error, ModuleNotFoundError) and error.name:  # (numba is imported at the first compiled step)
+        package = error.name.partition(".")[0]
+        return (f"the host's Python ({sys.executable}) lacks the package {package!r} that this step needs: the FMU "
+                f"runs in the host's own Python, which needs stiffspring's dependencies; install it there with "
+                f"{sys.executable} -m pip install {package}")
+    if isinstance(error, MemoryError):  # (the estimate let the scene through, the machine did not)
+        return ("out of memory: the scene or its solve needed more memory than the process could get; use a smaller "
+                "scene, or a `max_memory` below this machine's free memory so that such scenes are refused up front")
     return f"internal error {type(error).__name__}: {error}"
 
 

@@ -26,6 +26,7 @@ def initialized(cls, **values):
     for name, value in values.items():
         setattr(slave, name, value)
     slave.setup_experiment(0.0, None, None)
+    slave.enter_initialization_mode()
     slave.exit_initialization_mode()
     assert slave._refusal is None, slave._refusal
     return slave
@@ -183,14 +184,20 @@ def linear_chain(particles: int = 30) -> dict:
             "gravity": [0, 0, -9.81], "handle": particles - 1}
 
 
-def test_initializing_again_with_another_scene_steps_that_scene(tmp_path):
+def test_a_second_initialization_is_refused_and_changes_nothing(tmp_path):
+    """Issue 26: initializing again re-read the scene and reset the counters; FMI 2 allows one initialization
+    per instance (fmi2Reset starts a new one)."""
     light, heavy = scene_file(tmp_path, "light", hanging(0.1)), scene_file(tmp_path, "heavy", hanging(10.0))
     reused = initialized(MassSpring, scene=light)
-    reused.scene = heavy
+    assert reused.do_step(0.0, 0.05)
+    before = (reused.z, reused.substeps, reused._time)
+    reused.scene = heavy  # (in-process, past the FMI setters, which would refuse it)
+    reused.enter_initialization_mode()
     reused.exit_initialization_mode()
-    fresh = initialized(MassSpring, scene=heavy)
-    assert reused.do_step(0.0, 0.05) and fresh.do_step(0.0, 0.05)
-    assert (reused.z, reused.kinetic_energy) == (fresh.z, fresh.kinetic_energy)
+    assert "fmi2EnterInitializationMode refused in step complete" in reused.log_queue[-2].msg
+    assert "fmi2ExitInitializationMode refused in step complete" in reused.log_queue[-1].msg
+    assert (reused.z, reused.substeps, reused._time) == before
+    assert not reused.do_step(0.05, 0.05)  # (a refused call stands in the way of every later step)
 
 
 def test_a_fixed_step_after_adaptive_ones_leaves_no_controller_memory():

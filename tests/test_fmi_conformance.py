@@ -199,6 +199,94 @@ def test_a_step_after_reset_without_initialization_is_refused_not_initialized(fm
     assert "not initialized" in fmu.refusals[-1] and "fmi2ExitInitializationMode" in fmu.refusals[-1]
 
 
+# -- the FMI 2 state machine (issue 26) --------------------------------------------------------
+def first_of(fmu: Driven, causality: str, variability: str | None = None, fmi_type: str = "Real") -> str:
+    return next(name for name, v in fmu.variables.items() if v.causality == causality and v.type == fmi_type
+                and (variability is None or v.variability == variability))
+
+
+@pytest.mark.parametrize("name", FMUS)
+def test_setting_an_output_is_refused_and_it_keeps_the_fmus_value(unzipped, name):
+    fmu = Driven(unzipped[name], start_values=START[name])
+    try:
+        assert fmu.step(0.05), fmu.refusals
+        output = first_of(fmu, "output")
+        value = fmu.get(output)
+        fmu.set(output, 123.0)
+        assert fmu.get(output) == value
+        assert f"`{output}`" in fmu.errors[-1] and "is an output" in fmu.errors[-1]
+        assert not fmu.step(0.05) and "an earlier call was refused" in fmu.refusals[-1]
+    finally:
+        fmu.close()
+
+
+@pytest.mark.parametrize("name, parameter, value", [("MassSpring", "scene", "cloth:3"), ("ParticleOnLine", "order", 2)])
+def test_a_fixed_parameter_set_after_initialization_is_refused_and_keeps_its_value(unzipped, name, parameter, value):
+    fmu = Driven(unzipped[name], start_values=START[name])
+    try:
+        before = fmu.get(parameter)
+        fmu.set(parameter, value)
+        assert fmu.get(parameter) == before
+        assert f"`{parameter}`" in fmu.errors[-1] and "fixed parameter" in fmu.errors[-1]
+    finally:
+        fmu.close()
+
+
+def test_a_tunable_parameter_and_an_input_set_after_initialization_are_taken(fmu):
+    fmu.set("k", 60.0)
+    fmu.set("fy", 3.0)
+    assert (fmu.get("k"), fmu.get("fy")) == (60.0, 3.0) and not fmu.errors
+    assert fmu.step(0.05), fmu.refusals
+
+
+def test_a_step_after_terminate_is_refused(fmu):
+    assert fmu.step(0.05), fmu.refusals
+    fmu.fmu.terminate()
+    assert not fmu.step(0.05) and fmu.last_status == FMI_DISCARD
+    assert "after fmi2Terminate" in fmu.refusals[-1]
+
+
+def test_nothing_is_set_after_terminate(fmu):
+    fmu.fmu.terminate()
+    fmu.set("fy", 3.0)
+    assert fmu.get("fy") == START["ParticleOnLine"]["fy"]
+    assert "`fy`" in fmu.errors[-1] and "after fmi2Terminate" in fmu.errors[-1]
+
+
+def test_a_second_initialization_is_refused_and_the_instance_steps_on_unchanged(fmu):
+    assert fmu.step(0.05), fmu.refusals
+    substeps, y = fmu.get("substeps"), fmu.get("y")
+    fmu.fmu.enterInitializationMode()
+    fmu.fmu.exitInitializationMode()
+    assert "fmi2EnterInitializationMode refused in step complete" in fmu.errors[-2]
+    assert "fmi2ExitInitializationMode refused in step complete" in fmu.errors[-1]
+    assert (fmu.get("substeps"), fmu.get("y")) == (substeps, y)
+
+
+def test_setup_experiment_after_initialization_is_refused(fmu):
+    fmu.fmu.setupExperiment(startTime=5.0)
+    assert "fmi2SetupExperiment refused in step complete" in fmu.errors[-1]
+    assert not fmu.step(0.05) and "an earlier call was refused" in fmu.refusals[-1]
+
+
+def test_an_instance_reset_after_terminate_initializes_and_steps_again(fmu):
+    fmu.fmu.terminate()
+    fmu.reset(START["ParticleOnLine"])
+    assert fmu.step(0.05), fmu.refusals
+
+
+def test_exit_initialization_mode_without_enter_is_refused(particle_unzipped):
+    fmu = Driven(particle_unzipped, start_values=START["ParticleOnLine"])
+    try:
+        fmu.fmu.reset()
+        fmu.fmu.setupExperiment(startTime=0.0)
+        fmu.fmu.exitInitializationMode()
+        assert "must follow fmi2EnterInitializationMode" in fmu.errors[-1]
+        assert not fmu.step(0.05)
+    finally:
+        fmu.close()
+
+
 # -- log statuses and categories ----------------------------------------------------------------
 def test_a_refused_step_logs_with_the_discard_status_and_category(fmu):
     fmu.set("k", -1.0)

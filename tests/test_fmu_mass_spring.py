@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,6 +15,8 @@ from fmpy.validation import validate_fmu
 import integrator as lib
 from integrator.model.builders import load_scene
 from tests.fmu_driver import Driven
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_fmpy_validate_finds_no_problem(fmu_dir):
@@ -250,6 +256,29 @@ def test_a_scene_file_over_the_memory_limit_is_refused_naming_it(mass_spring_unz
         assert str(path) in refusal and "more than the limit of 100 MB" in refusal
     finally:
         fmu.close()
+
+
+def test_a_scene_larger_than_the_process_can_have_is_refused_whatever_max_memory_says(mass_spring_unzipped):
+    """Issue 26: `max_memory` = 1e308 MB (inf in bytes) let chain:5000000 run into a MemoryError at 6.9 GB."""
+    script = textwrap.dedent(f"""
+        import resource, sys
+        resource.setrlimit(resource.RLIMIT_AS, (6900 * 2**20, resource.RLIM_INFINITY))
+        sys.path.insert(0, {str(ROOT)!r})
+        from tests.fmu_driver import Driven
+        fmu = Driven({str(mass_spring_unzipped)!r}, start_values={{"scene": "chain:5000000", "max_memory": 1e308}})
+        print(next(text for text in fmu.refusals if "initialization refused" in text))
+        fmu.close()
+    """)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "more than this process can have (6900 MB" in done.stdout, done.stdout
+
+
+def test_running_out_of_memory_is_said_so_not_as_an_internal_error():
+    from fmu_src.slave_support import describe
+
+    message = describe(MemoryError())
+    assert "out of memory" in message and "internal error" not in message
 
 
 def test_the_largest_chain_under_the_default_limit_is_built_and_one_more_is_not():

@@ -153,3 +153,28 @@ def test_reset_restores_default_parameters(particle_unzipped):
         assert (fmu.get("k"), fmu.get("method")) == (1000.0, "implicit_euler")
     finally:
         fmu.close()
+
+
+def mass_spring_blob(unzipdir, edit) -> bytes:
+    source = Driven(unzipdir, instance_name="source", start_values={"scene": "chain:5"})
+    try:
+        assert source.step(0.01), source.refusals
+        return edited(source.serialized_state(), edit)
+    finally:
+        source.close()
+
+
+@pytest.mark.parametrize("entries, said", [
+    (1_000, "holds 1000 numbers, more than the 15 degrees of freedom"),
+    # (issue 26: a 65-million-entry warm start was parsed, 77 s and 3.7 GB, before anything was checked)
+    (2_000_000, "is larger than a state of this instance's scene can be"),
+])
+def test_a_state_holding_more_numbers_than_its_scene_is_refused(mass_spring_unzipped, entries, said):
+    blob = mass_spring_blob(mass_spring_unzipped, lambda s: s["internal"].update(warm_start=[0.0] * entries))
+    target = Driven(mass_spring_unzipped, instance_name="target", start_values={"scene": "chain:5"})
+    try:
+        target.restore_serialized(blob, 0.0)
+        target.get("x")
+        assert any("FMU state not restored" in e and said in e for e in target.errors), target.errors
+    finally:
+        target.close()

@@ -13,6 +13,7 @@ def make_slave(**values):
     slave = ParticleOnLine(instance_name="test")
     for name, value in values.items():
         setattr(slave, name, value)
+    slave.enter_initialization_mode()
     slave.exit_initialization_mode()
     return slave
 
@@ -31,6 +32,7 @@ def test_an_unexpected_exception_becomes_a_refusal_not_an_escape(monkeypatch):
 def test_an_exception_during_initialization_is_refused_at_the_first_step(monkeypatch):
     slave = ParticleOnLine(instance_name="test")
     monkeypatch.setattr(slave, "initialize", lambda: (_ for _ in ()).throw(RuntimeError("boom")))
+    slave.enter_initialization_mode()
     slave.exit_initialization_mode()  # must not raise
     assert slave.do_step(0.0, 0.1) is False
     assert "initialization refused" in slave.log_queue[-1].msg
@@ -134,6 +136,7 @@ def test_a_non_finite_start_or_stop_time_is_refused_and_no_step_follows(start, s
     slave = ParticleOnLine(instance_name="test")
     slave.setup_experiment(start, stop, None)
     assert "fmi2SetupExperiment refused" in slave.log_queue[-1].msg and "not a finite time" in slave.log_queue[-1].msg
+    slave.enter_initialization_mode()
     slave.exit_initialization_mode()  # must not raise
     for point in (0.0, 1e300, start):
         assert slave.do_step(point, 0.1) is False

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 from typing import NamedTuple
 
@@ -57,9 +58,34 @@ def estimated_memory(particles: int, springs: int) -> int:
     return MEMORY_BASE_BYTES + MEMORY_PER_PARTICLE_BYTES * particles + MEMORY_PER_SPRING_BYTES * springs
 
 
+def physical_memory() -> float:
+    """The memory this process can have, bytes: the machine's, or less under an address-space limit
+    (``ulimit -v``, a study worker's cap); inf where the system does not say."""
+    try:
+        memory = float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, ValueError, OSError):  # pragma: no cover - not POSIX
+        memory = math.inf
+    try:
+        import resource
+
+        soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+        if soft != resource.RLIM_INFINITY:
+            memory = min(memory, float(soft))
+    except (ImportError, ValueError, OSError):  # pragma: no cover - not POSIX
+        pass
+    return memory
+
+
 def check_memory(scene: str, particles: int, springs: int, max_memory: float) -> None:
-    """SceneError naming ``scene``, the estimate and the limit when the scene would need more."""
+    """SceneError naming ``scene``, the estimate and the limit when the scene would need more, or more than
+    this machine has (a ``max_memory`` of 1e308 MB is no reason to start what cannot finish)."""
     need = estimated_memory(particles, springs)
+    machine = physical_memory()
+    if need > machine and need <= max_memory:
+        raise SceneError(f"`scene` = {scene!r} ({particles} particles, {springs} springs) would need about "
+                         f"{_megabytes(need, machine)} MB, more than this process can have "
+                         f"({machine / 2**20:.0f} MB, the machine's memory or the process's limit); use a smaller "
+                         "scene")
     if need > max_memory:
         raise SceneError(f"`scene` = {scene!r} ({particles} particles, {springs} springs) would need about "
                          f"{_megabytes(need, max_memory)} MB, more than the limit of {max_memory / 2**20:g} MB; use a "

@@ -46,6 +46,7 @@ def started(cls, values: dict, start_time: float):
     for name, value in values.items():
         setattr(slave, name, value)
     slave.setup_experiment(start_time, None, None)
+    slave.enter_initialization_mode()
     slave.exit_initialization_mode()
     assert slave._refusal is None, slave._refusal
     return slave
