@@ -176,8 +176,9 @@ def tolerance_parameter() -> Parameter:
 def max_work_parameter() -> Parameter:
     return Parameter("Real", TUNABLE, DEFAULT_MAX_WORK,
                      "most work one communication step may take substep by substep, in units of "
-                     "substeps x (unknowns + 30), / 50 on the compiled paths, x 5 on the numpy CG paths; the "
-                     "closed-form and matrix-power paths are exempt (see docs/fmus.md, The work limit)",
+                     "substeps x (unknowns + 30) x the method's solves per step, / 50 on the compiled paths, plus "
+                     "each conjugate-gradient iteration's (nonzeros + 6 unknowns) / 1000; the closed-form and "
+                     "matrix-power paths are exempt (see docs/fmus.md, The work limit)",
                      unit="1", check=real(minimum=0.0, strict=True), added_in_state_version=4,
                      label="work units per communication step, see its description")
 

@@ -242,3 +242,12 @@ def test_compiled_stepping_benchmark_reports_the_substep_and_the_fixed_cost(tmp_
     assert steps["one_substep"] > 0 and steps["100_substeps"] > steps["one_substep"]
     assert math.isfinite(steps["fixed"]) and result["fmu_over_minimal"] > 0
     assert "fixed cost" in stdout and "goals:" in stdout
+
+
+def test_work_units_benchmark_runs_and_prices_every_path(tmp_path):
+    out = tmp_path / "units.json"
+    stdout = run("work_units.py", "--quick", "--repeats", "1", "--out", str(out))
+    rows = json.loads(out.read_text())["rows"]
+    assert {row["path"] for row in rows} >= {"compiled_cg", "cg"} and len(rows) == 4
+    assert all(row["units"] > 0 and math.isfinite(row["us_per_unit"]) for row in rows)
+    assert "slowest / fastest unit" in stdout

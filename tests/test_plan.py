@@ -59,8 +59,8 @@ def test_a_method_in_its_default_configuration_is_named_by_its_name_alone():
 
 def test_a_compiled_failure_reruns_the_plan_on_numpy_with_the_callers_max_work():
     # compressed springs with the exact Jacobian: an indefinite matrix, on which the kernels'
-    # CG breaks down; the numpy path's CG falls back to SuperLU and costs 250x a compiled
-    # substep, which the caller's max_work does not allow (the default would)
+    # CG breaks down; the numpy path's CG runs to its last iteration before SuperLU takes
+    # over, which the caller's max_work does not allow (the default would)
     setup = cloth(20)
     system = lib.MassSpringSystem(setup.scene, definite_jacobian=False)
     state = system.initial_state(setup.positions * 0.5)
@@ -68,8 +68,10 @@ def test_a_compiled_failure_reruns_the_plan_on_numpy_with_the_callers_max_work()
     assert lib.plan(dynamics, state, method, step=0.05, substeps=2).kernel is Kernel.CG
     fallen = lib.advance(dynamics, state, method, 0.1, 0.05)
     assert fallen.compiled_failed and fallen.plan.kernel is None and fallen.path.startswith("cg")
-    with pytest.raises(lib.StepFailure, match=r"`max_work` = 1e\+03"):
-        lib.advance(dynamics, state, method, 0.1, 0.05, max_work=1000.0)
+    # (2e4 units pay for the compiled CG's iterations up to its breakdown, not for what the numpy
+    # path then needs: its substeps split by the guard)
+    with pytest.raises(lib.StepFailure, match=r"would take more work than `max_work` allows"):
+        lib.advance(dynamics, state, method, 0.1, 0.05, max_work=2e4)
 
 
 def test_a_cg_policy_takes_the_definite_jacobian_on_a_small_scene():
@@ -134,3 +136,48 @@ def test_each_policy_object_gets_its_own_plan():
     direct = lib.plan(dynamics, state, method, step=1e-3, substeps=4, solver=lib.DirectSolver())
     by_cg = lib.plan(dynamics, state, method, step=1e-3, substeps=4, solver=lib.ConjugateGradient())
     assert direct.linear.solve is LinearSolve.DENSE and by_cg.linear.solve is LinearSolve.CG
+
+
+# -- the work limit, priced per path (issue 26) ---------------------------------------------------
+def falling_cloth():
+    setup = cloth(20)
+    system = lib.MassSpringSystem(setup.scene)
+    return system.bind(), system.initial_state(setup.positions)
+
+
+@pytest.mark.parametrize("compiled", [None, False])
+def test_cg_iterations_past_what_max_work_leaves_refuse_the_interval(compiled):
+    """compiled CG on cloth:20 cost 31 us per unit, 10x the price: its iterations were not priced at all."""
+    dynamics, state = falling_cloth()
+    method = lib.LinearizedImplicitEuler()
+    chosen = lib.plan(dynamics, state, method, step=1e-3, substeps=10, compiled=compiled)
+    base = 10 * lib.stepping.execute.work_per_substep(state, chosen.compiled, not chosen.compiled, method=method)
+    with pytest.raises(lib.StepFailure, match="the conjugate gradients took .* iterations, more than the"):
+        lib.advance(dynamics, state, method, 0.01, 1e-3, compiled=compiled, max_work=base + 100.0)
+
+
+@pytest.mark.parametrize("compiled", [None, False])
+def test_cg_iterations_within_what_max_work_leaves_are_taken(compiled):
+    dynamics, state = falling_cloth()
+    result = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(), 0.01, 1e-3, compiled=compiled, max_work=2e5)
+    assert result.linear_iterations > 0 and "cg" in result.path
+
+
+def test_a_step_of_more_stages_is_priced_by_its_stages():
+    """RODAS4 on chain:1000 cost 13.7 us per unit (six solves a step, priced as one)."""
+    setup = chain(100)
+    system = lib.MassSpringSystem(setup.scene)
+    state = system.initial_state(setup.positions)
+    euler_work = 10 * lib.stepping.execute.work_per_substep(state, True, method=lib.LinearizedImplicitEuler())
+    lib.advance(system.bind(), state, lib.LinearizedImplicitEuler(), 0.01, 1e-3, max_work=2 * euler_work)
+    with pytest.raises(lib.StepFailure, match="more than `max_work`"):
+        lib.advance(system.bind(), state, lib.Rodas4(), 0.01, 1e-3, max_work=2 * euler_work)
+
+
+def test_an_adaptive_interval_that_cannot_fit_is_refused_before_its_first_trial():
+    """ParticleOnLine with k = 0.01, tolerance 1e-3, doStep(0, 1e4): refused after 55 s of trials."""
+    system = lib.MassSpringSystem(lib.particle_on_line_scene(k=0.01))
+    state = lib.SecondOrderState(np.array([0.0, 1.0]), np.zeros(2))
+    with pytest.raises(lib.StepFailure, match=r"needs at least 10000000 steps of at most h = 0.001 s") as refused:
+        lib.advance(system.bind((1.0, 0.0)), state, lib.Rodas4(), 1e4, 1e-3, tolerance=1e-3)
+    assert refused.value.linear_iterations == 0

@@ -29,8 +29,9 @@ Nothing allocates per substep but small work arrays made once per call. The Pyth
 """
 
 from .bdf2 import bdf2_fixed
-from .data import (BANDED, BLOCK_TRIDIAGONAL, CG_FAILED, CG_FAILURES, CG_ITERATIONS, CSR, DENSE, DIVERGED,
-                   NOT_FINITE, NOT_PHYSICAL, OK, SINGULAR, STEP_TOO_SMALL, TOO_MANY_STEPS, AdaptiveControl,
+from .data import (BANDED, BLOCK_TRIDIAGONAL, CG_FAILED, CG_FAILURES, CG_ITERATION_BUDGET, CG_ITERATIONS, CSR, DENSE,
+                   DIVERGED, NOT_FINITE, NOT_PHYSICAL, OK, SINGULAR, STEP_TOO_SMALL, TOO_MANY_STEPS, WORK_EXCEEDED,
+                   AdaptiveControl,
                    ButcherCoefficients, CGSettings, EsdirkCoefficients, ExtrapolationSettings, GuardLimits, KernelScene,
                    MatrixLayout, RosenbrockCoefficients)
 from .drivers import adaptive_interval, halving_interval

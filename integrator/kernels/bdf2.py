@@ -3,8 +3,8 @@
 import numpy as np
 
 from .control import finite
-from .data import NOT_FINITE, NOT_PHYSICAL, OK, SINGULAR
-from .drivers import halving_interval
+from .data import NOT_FINITE, NOT_PHYSICAL, OK, SINGULAR, WORK_EXCEEDED
+from .drivers import halving_interval, over_budget
 from .factorizations import factor
 from .forces import assemble, spring_blocks, weight_into, weighted_rate
 from .guard import physical
@@ -74,6 +74,8 @@ def bdf2_fixed(y, steps, h, max_halvings, drag, scene, layout, startup):
         else:
             status, moved = rosenbrock_piece(y, h, startup, drag, scene, layout, work)
             solved = solved or moved
+        if over_budget(scene):
+            return WORK_EXCEEDED, step, rejected, not solved
         if status == OK and not finite(y):
             status = NOT_FINITE
         elif status == OK and not physical(before, y, h, drag, scene, True):

@@ -28,6 +28,8 @@ DIVERGED = 5
 CG_FAILED = 6
 #: the step is not physical (it created energy, or left its linearization: :mod:`.guard`)
 NOT_PHYSICAL = 7
+#: the conjugate-gradient iterations went past the interval's budget (``counters[CG_ITERATION_BUDGET]``)
+WORK_EXCEEDED = 8
 
 # -- storage kinds of the free dofs' implicit matrix (MatrixLayout.kind) ---------------------------
 
@@ -46,6 +48,9 @@ CSR = 3
 CG_ITERATIONS = 0
 #: stage solves whose conjugate gradients failed
 CG_FAILURES = 1
+#: set by the caller: the most conjugate-gradient iterations the interval may take (its share of
+#: the work limit, :func:`integrator.stepping.execute.cg_iteration_budget`); checked after each step
+CG_ITERATION_BUDGET = 2
 
 
 class CGSettings(NamedTuple):
@@ -99,8 +104,9 @@ class KernelScene(NamedTuple):
         The free pattern (CSR storage only; else ``[0]`` and empty).
     cg_settings : CGSettings
     guard : GuardLimits
-    counters : ndarray of int64, shape (2,)
-        Written by the kernels, indexed by :data:`CG_ITERATIONS` and :data:`CG_FAILURES`.
+    counters : ndarray of int64, shape (3,)
+        Written by the kernels, indexed by :data:`CG_ITERATIONS` and :data:`CG_FAILURES`; the
+        caller's budget at :data:`CG_ITERATION_BUDGET`.
     """
 
     pairs: np.ndarray

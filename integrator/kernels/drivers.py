@@ -19,7 +19,8 @@ but a function taking a function as argument is not cached by numba.)
 import numpy as np
 
 from .control import finite
-from .data import CG_FAILURES, DIVERGED, NOT_FINITE, NOT_PHYSICAL, OK, SINGULAR, STEP_TOO_SMALL, TOO_MANY_STEPS
+from .data import (CG_FAILURES, CG_ITERATION_BUDGET, CG_ITERATIONS, DIVERGED, NOT_FINITE, NOT_PHYSICAL, OK, SINGULAR,
+                   STEP_TOO_SMALL, TOO_MANY_STEPS, WORK_EXCEEDED)
 from .esdirk import esdirk_attempt, esdirk_piece, esdirk_workspace
 from .explicit import explicit_rk_attempt, explicit_rk_workspace
 from .extrapolation import extrapolation_attempt, extrapolation_piece, extrapolation_workspace
@@ -42,6 +43,11 @@ def next_step_size(accept, proposed, trial, dt, last, h_max):
     if accept:
         return min(h_max, max(trial, dt if last else 0.0) * (proposed / trial))
     return proposed
+
+
+def over_budget(scene):
+    """Whether the conjugate gradients took more iterations than the caller's budget (see the data module)."""
+    return scene.counters[CG_ITERATIONS] > scene.counters[CG_ITERATION_BUDGET]
 
 
 def halving_interval(y, steps, h, max_halvings, drag, scene, layout, rosenbrock=None, extrapolation=None,
@@ -111,6 +117,8 @@ def halving_interval(y, steps, h, max_halvings, drag, scene, layout, rosenbrock=
                 status = extrapolation_piece(y, piece, extrapolation.order, drag, scene, layout, extrapolation_work)
             if esdirk is not None:
                 status, solved = esdirk_piece(y, piece, esdirk, drag, scene, layout, esdirk_work)
+            if over_budget(scene):
+                return WORK_EXCEEDED, step, rejected, not solved
             if scene.counters[CG_FAILURES] > 0:
                 return SINGULAR, step, rejected, not solved
             if status == OK and not finite(y):
@@ -198,6 +206,8 @@ def adaptive_interval(y, control, drag, scene, layout, rosenbrock=None, butcher=
         if esdirk is not None:
             accept, proposed, error, order = esdirk_attempt(y, trial, error, after_rejection, tolerance, esdirk, drag,
                                                             scene, layout, esdirk_work)
+        if over_budget(scene):
+            return WORK_EXCEEDED, accepted, rejected, dt, error, order
         dt = next_step_size(accept, proposed, trial, dt, last, h_max)
         if accept:
             elapsed = interval if last else elapsed + trial

@@ -108,6 +108,11 @@ class Method:
     #: an adaptive compiled method's family: the argument of the kernels' adaptive driver
     #: (``"rosenbrock"``, ``"butcher"`` or ``"extrapolation"``) its ``kernel_coefficients`` go to
     kernel_family: str | None = None
+    #: what a step costs against one of linearized implicit Euler on the same scene and path, for the
+    #: work limit (:func:`integrator.stepping.execute.work_per_substep`): the linear solves it takes.
+    #: Measured (``chain:1000``, compiled, benchmarks/work_units.py): RODAS4 2.4-5.2, SDIRK2 1.4-2.2,
+    #: the extrapolation of order 2 1.5, ESDIRK4 5-13, the others at most 1.
+    work_factor: float = 1.0
 
     # -- the contract ----------------------------------------------------------
     def step(self, dynamics, state, h: float, memory=None, *, solver=None, error_norm=None) -> StepResult:

@@ -87,6 +87,12 @@ class EsdirkMethod(Method):
     compiled = True
     kernel_family = "esdirk"
 
+    @property
+    def work_factor(self) -> float:
+        """Newton's iterations on each implicit stage, about two (one to three at small and large steps; see
+        :attr:`Method.work_factor`)."""
+        return 2.0 * (self.tableau.stages - 1)
+
     def kernel_coefficients(self, kernels):
         """The method as the kernels' :class:`~integrator.kernels.data.EsdirkCoefficients`."""
         A, _, e = self.tableau.arrays

@@ -115,6 +115,12 @@ class ExtrapolatedEuler(Method):
         return (self.order,)
 
     @property
+    def work_factor(self) -> float:
+        """The table's ``K (K + 1) / 2`` substeps, half a solve's price each: its rows share one
+        Jacobian (see :attr:`Method.work_factor`; the adaptive mode is priced at its first column)."""
+        return 0.25 * self.order * (self.order + 1) if self.order > 1 else 1.0
+
+    @property
     def controller(self):
         return ExtrapolationController()
 

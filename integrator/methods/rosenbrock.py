@@ -172,6 +172,12 @@ class RosenbrockMethod(Method):
     linearized = True
     kernel_family = "rosenbrock"
 
+    @property
+    def work_factor(self) -> float:
+        """One solve per stage of the solution, with one Jacobian (see :attr:`Method.work_factor`; implicit
+        Euler's second stage is its error estimate, taken only when stepping adaptively)."""
+        return float(self.tableau.solution_stages)
+
     def kernel_coefficients(self, kernels):
         """The tableau as the kernels' :class:`~integrator.kernels.data.RosenbrockCoefficients`, with its guard.
 

@@ -141,7 +141,7 @@ def _build(system, kernel: Kernel, cg, definite: bool):
         diagonal_slots=diagonal, line_slots=line_slots, csr_indptr=indptr, csr_indices=indices,
         cg_settings=k.CGSettings(rtol=float(cg[0]), max_iterations=int(cg[1])),
         guard=k.GuardLimits(energy_gain=float(ENERGY_GAIN_LIMIT), linearization=float(LINEARIZATION_LIMIT)),
-        counters=np.zeros(2, dtype=np.int64))
+        counters=np.zeros(3, dtype=np.int64))
     layout = k.MatrixLayout(kind=int(kind), n_free=int(n_free), lower=int(lower), upper=int(upper), size=int(size),
                             values=int(values), dim=int(dim))
     return arrays, layout
@@ -162,6 +162,13 @@ def _reason(k, status: int) -> str:
     return reasons.get(status, f"kernel status {status}")
 
 
+def cg_budget_message(where: str, iterations: int, budget: int) -> str:
+    """The refusal of an interval whose conjugate gradients took more iterations than the work limit pays for."""
+    return (f"{where}: the conjugate gradients took {iterations} iterations, more than the {budget} that `max_work` "
+            "leaves for them (they converge slowly: a stiff or large scene at this step); raise `h`, shorten the "
+            "communication step, or raise `max_work`")
+
+
 def _drag(dynamics) -> np.ndarray:
     dim = dynamics.system.scene.dim
     return np.zeros(dim) if dynamics.drag is None else np.asarray(dynamics.drag, dtype=float)
@@ -171,14 +178,20 @@ class CompiledSolveFailure(StepFailure):
     """The kernels' CG did not converge: the caller steps the interval again on the numpy path (SuperLU fallback)."""
 
 
-def _run(call, plan, dynamics):
+def _count_from_zero(k, scene, cg_budget: int) -> None:
+    """The scene's counters at zero, with the interval's budget of CG iterations."""
+    counters = scene.counters
+    counters[k.CG_ITERATIONS] = counters[k.CG_FAILURES] = 0
+    counters[k.CG_ITERATION_BUDGET] = cg_budget
+
+
+def _run(call, plan, dynamics, cg_budget: int):
     scene, layout = scene_arrays(dynamics.system, plan.kernel, plan.linear.policy if plan.linear else None,
                                  definite=plan.definite_jacobian)
     k = kernels()
-    counters = scene.counters
-    counters[:] = 0
+    _count_from_zero(k, scene, cg_budget)
     outcome = call(scene, layout)
-    return outcome, int(counters[k.CG_ITERATIONS]), int(counters[k.CG_FAILURES])
+    return outcome, int(scene.counters[k.CG_ITERATIONS]), int(scene.counters[k.CG_FAILURES])
 
 
 def compiled_interval_growth(plan, dynamics, before, after, seconds: float) -> tuple[float, float]:
@@ -215,7 +228,7 @@ def _interval_call(plan, system, method):
     return scene, found[2]
 
 
-def advance_compiled(plan, dynamics, state, method):
+def advance_compiled(plan, dynamics, state, method, cg_budget: int):
     """The plan's substeps in one kernel call; returns ``(state, rejected, at rest, CG iterations)``.
 
     Raises
@@ -228,10 +241,11 @@ def advance_compiled(plan, dynamics, state, method):
     k = kernels()
     dt, n = plan.step, plan.substeps
     scene, run = _interval_call(plan, dynamics.system, method)
-    counters = scene.counters
-    counters[:] = 0
+    _count_from_zero(k, scene, cg_budget)
     status, done, rejected, at_rest = run(y, n, dt, _drag(dynamics))
-    iterations, cg_failures = int(counters[k.CG_ITERATIONS]), int(counters[k.CG_FAILURES])
+    iterations, cg_failures = int(scene.counters[k.CG_ITERATIONS]), int(scene.counters[k.CG_FAILURES])
+    if status == k.WORK_EXCEEDED:
+        raise StepFailure(cg_budget_message(f"substep {done + 1} of {n}", iterations, cg_budget))
     if status != k.OK:
         if plan.kernel is Kernel.CG and (cg_failures or status == k.SINGULAR):
             raise CompiledSolveFailure(f"compiled CG failed at substep {done + 1} of {n}")
@@ -244,7 +258,7 @@ def advance_compiled(plan, dynamics, state, method):
 
 
 def advance_compiled_adaptive(plan, dynamics, state, method, H: float, first_step: float, proposal, *,
-                              min_step_fraction: float, max_trials: int):
+                              min_step_fraction: float, max_trials: int, cg_budget: int):
     """An adaptive interval over ``H`` in one kernel call; returns ``(state, accepted, rejected, proposal, CG iterations)``.
 
     Raises StepFailure with the numpy path's messages when the step falls
@@ -257,7 +271,10 @@ def advance_compiled_adaptive(plan, dynamics, state, method, H: float, first_ste
     (status, accepted, rejected, next_proposal), iterations, cg_failures = _run(
         lambda scene, layout: method.run_compiled_adaptive(
             k, y, H, plan.step, first_step, proposal, tolerance, _drag(dynamics), scene, layout,
-            min_step_fraction, max_trials), plan, dynamics)
+            min_step_fraction, max_trials), plan, dynamics, cg_budget)
+    if status == k.WORK_EXCEEDED:
+        raise StepFailure(cg_budget_message(f"adaptive {method.name}, {accepted + rejected} trial steps", iterations,
+                                            cg_budget))
     if status != k.OK and plan.kernel is Kernel.CG and cg_failures:
         raise CompiledSolveFailure(f"compiled CG failed {cg_failures} times in an adaptive interval")
     if status == k.STEP_TOO_SMALL:

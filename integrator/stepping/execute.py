@@ -30,12 +30,12 @@ import numpy as np
 from ..errors import StepFailure
 from ..methods.base import MAX_HALVINGS, free_acceleration
 from ..methods.control import Decision, ErrorNorm, StepProposal, STEP_SHRINK_MAX
-from ..linalg.policies import LinearSolve
+from ..linalg.policies import AMG_MIN_SIZE, LinearSolve
 from ..methods.core import flat
 from ..model.builders import max_strain
 from .closed_form import advance_closed_form, advance_linear_coupled
-from .compiled import (CompiledSolveFailure, advance_compiled, advance_compiled_adaptive, compiled_interval_growth,
-                       compiled_observables)
+from .compiled import (CompiledSolveFailure, advance_compiled, advance_compiled_adaptive, cg_budget_message,
+                       compiled_interval_growth, compiled_observables)
 from .guard import check_explicit_interval, checked_step, is_finite_state
 from .plan import IntervalPath, Kernel, Plan, default_history, plan
 
@@ -46,16 +46,29 @@ SUBSTEP_SLACK = 1e-6
 #: more (``max_work``); beyond it a tiny ``h`` or a huge interval would keep the
 #: caller (an FMU inside a co-simulation) busy for hours. Work is counted, not
 #: timed, so the same call is refused on every machine: each substep costs
-#: ``unknowns + SUBSTEP_OVERHEAD_UNKNOWNS`` units, divided by
-#: ``COMPILED_WORK_DISCOUNT`` on a compiled path and times ``ITERATIVE_WORK_FACTOR``
-#: on the numpy CG paths, so that a unit costs about the same time on every path
-#: (docs/benchmarks.md, "What a unit of work costs"); the default allows about half a minute.
+#: ``unknowns + SUBSTEP_OVERHEAD_UNKNOWNS`` units times the method's ``work_factor``
+#: (its solves per step), divided by ``COMPILED_WORK_DISCOUNT`` on a compiled path, and
+#: conjugate gradients' iterations are charged by the matrix's nonzeros as they are taken,
+#: so that a unit costs about the same time on every path (benchmarks/work_units.py,
+#: docs/benchmarks.md "What a unit of work costs"); the default allows about half a minute.
 #: The closed-form and matrix-power paths are exempt: their cost does not grow
 #: with the substep count.
 DEFAULT_MAX_WORK = 1e7
 SUBSTEP_OVERHEAD_UNKNOWNS = 30
 COMPILED_WORK_DISCOUNT = 50
-ITERATIVE_WORK_FACTOR = 5
+#: A conjugate-gradient iteration's price: ``(nonzeros + 6 unknowns) / CG_PRODUCTS_PER_UNIT`` units
+#: of the free system (one matrix product and the vector updates; measured 2.2-2.8 ns per nonzero
+#: on the compiled path, ``cloth:20`` and ``cloth:40``, so a unit costs the same 2-3 us). CG's
+#: iterations are not known before the solve: they are charged as they are taken, against the
+#: work the substeps' price leaves (:func:`cg_iteration_budget`), and the interval is refused when
+#: they exceed it.
+CG_PRODUCTS_PER_UNIT = 1000
+#: A numpy multigrid substep's price per nonzero of the free system: pyamg's set-up of every
+#: substep and its V-cycles (``cloth:100``, 1.15 million nonzeros: 0.77 s per substep continuing
+#: a fall, 4.2 s for the first from rest).
+AMG_UNITS_PER_NONZERO = 0.5
+#: No budget (paths that take no conjugate-gradient iteration).
+UNLIMITED_ITERATIONS = 2**62
 #: An adaptive step below this fraction of the interval ends the attempt.
 MIN_STEP_FRACTION = 1e-12
 
@@ -186,12 +199,57 @@ def unknowns(state) -> int:
     return int(state.size) if isinstance(state, np.ndarray) else 2 * int(state.x.size)
 
 
-def work_per_substep(state, compiled: bool, iterative: bool = False) -> float:
-    """Work units of one substep on ``state`` (see :data:`DEFAULT_MAX_WORK`); ``iterative``: a numpy CG solve."""
+def work_per_substep(state, compiled: bool, iterative: bool = False, *, method=None, multigrid_nonzeros: int = 0) -> float:
+    """Work units of one substep on ``state`` (see :data:`DEFAULT_MAX_WORK`); ``iterative``: a numpy CG solve.
+
+    ``method``'s :attr:`~integrator.methods.base.Method.work_factor` scales it (a step of RODAS4
+    solves six stages); ``multigrid_nonzeros``: the free system's nonzeros where the numpy CG is
+    preconditioned by multigrid, whose set-up each substep pays (:data:`AMG_UNITS_PER_NONZERO`).
+    """
     units = unknowns(state) + SUBSTEP_OVERHEAD_UNKNOWNS
     if compiled:
-        return units / COMPILED_WORK_DISCOUNT
-    return float(units * ITERATIVE_WORK_FACTOR if iterative else units)
+        units = units / COMPILED_WORK_DISCOUNT
+    elif iterative:
+        units = units + AMG_UNITS_PER_NONZERO * multigrid_nonzeros
+    return float(units * (1.0 if method is None else method.work_factor))
+
+
+def cg_iteration_units(system) -> float:
+    """The price of one conjugate-gradient iteration on ``system``'s free matrix (:data:`CG_PRODUCTS_PER_UNIT`)."""
+    return (system.pattern.free_indices.size + 6 * system.free_dofs.size) / CG_PRODUCTS_PER_UNIT
+
+
+def uses_cg(plan: Plan) -> bool:
+    """Whether ``plan``'s substeps solve by conjugate gradients (compiled or numpy)."""
+    return plan.kernel is Kernel.CG or (plan.kernel is None and plan.linear is not None and plan.linear.solve.iterative)
+
+
+def cg_iteration_budget(plan: Plan, dynamics, left: float) -> int:
+    """The conjugate-gradient iterations the work ``left`` by the substeps' price pays for (on paths without CG:
+    :data:`UNLIMITED_ITERATIONS`)."""
+    system = getattr(dynamics, "system", None)
+    if system is None or not uses_cg(plan):
+        return UNLIMITED_ITERATIONS
+    return int(max(0.0, left) / cg_iteration_units(system))
+
+
+def charged_work(plan: Plan, dynamics, state, method, linear_iterations: int) -> float:
+    """The work units an executed fixed-step interval of ``plan`` was charged against ``max_work``: its substeps'
+    price and its conjugate-gradient iterations' (what benchmarks/work_units.py times)."""
+    iterative = plan.kernel is None and plan.linear is not None and plan.linear.solve.iterative
+    work = plan.substeps * work_per_substep(state, plan.compiled, iterative, method=method,
+                                            multigrid_nonzeros=multigrid_nonzeros(plan, dynamics))
+    if uses_cg(plan):
+        work += linear_iterations * cg_iteration_units(dynamics.system)
+    return work
+
+
+def multigrid_nonzeros(plan: Plan, dynamics) -> int:
+    """The free system's nonzeros where ``plan``'s numpy CG is preconditioned by multigrid, else 0."""
+    system = getattr(dynamics, "system", None)
+    if system is None or plan.kernel is not None or not uses_cg(plan) or system.free_dofs.size < AMG_MIN_SIZE:
+        return 0
+    return int(system.pattern.free_indices.size)
 
 
 def check_max_work(max_work) -> float:
@@ -327,15 +385,17 @@ def _fixed(plan: Plan, dynamics, state, method, H, max_work) -> AdvanceResult:
     """``plan.substeps`` equal substeps: in one compiled call, or one by one on the numpy path."""
     dt, n = plan.step, plan.substeps
     iterative = plan.kernel is None and plan.linear is not None and plan.linear.solve.iterative
-    work = n * work_per_substep(state, plan.compiled, iterative)
+    work = n * work_per_substep(state, plan.compiled, iterative, method=method,
+                                multigrid_nonzeros=multigrid_nonzeros(plan, dynamics))
     if work > max_work:
         raise StepFailure(
             f"the interval {H:g} s needs {n} substeps of {dt:g} s, each of {unknowns(state)} unknowns on the "
-            f"{reported_value(plan)} path, work {work:.3g}, more than `max_work` = {max_work:.3g} (about 2-3 us per unit); "
+            f"{reported_value(plan)} path, work {work:.3g}, more than `max_work` = {max_work:.3g} (about 1-5 us per unit); "
             "raise `h`, shorten the communication step, or raise `max_work`"
         )
+    budget = cg_iteration_budget(plan, dynamics, max_work - work)
     if plan.compiled:
-        new_state, rejected, at_rest, iterations = advance_compiled(plan, dynamics, state, method)
+        new_state, rejected, at_rest, iterations = advance_compiled(plan, dynamics, state, method, budget)
         return _result(plan, new_state, n, iterations, rejected=rejected, at_rest=at_rest)
     counts = _Counts(budget=max_work - work, per_piece=work / n)
     current, memory = state, None  # memory: a multistep method's history within this interval
@@ -346,6 +406,9 @@ def _fixed(plan: Plan, dynamics, state, method, H, max_work) -> AdvanceResult:
             raise StepFailure(f"substep {substep + 1} of {n}: {failure.message}",
                               linear_iterations=counts.linear_iterations,
                               newton_iterations=counts.newton_iterations) from None
+        if counts.linear_iterations > budget:
+            raise StepFailure(cg_budget_message(f"substep {substep + 1} of {n}", counts.linear_iterations, budget),
+                              linear_iterations=counts.linear_iterations)
     return _result(plan, current, n, counts.linear_iterations, counts.newton_iterations, rejected=counts.rejected,
                    at_rest=counts.at_rest, fell_back=counts.fell_back)
 
@@ -421,11 +484,22 @@ def _adaptive(plan: Plan, dynamics, state, method, H, proposal, max_work) -> Adv
     error_norm = ErrorNorm(tolerance)
     previous = proposal if proposal is not None else StepProposal()
     dt = min(previous.step, h_max) if previous.step > 0 else initial_step(dynamics, state, h_max)
-    max_trials = max(1, int(max_work / work_per_substep(state, compiled=plan.compiled)))
+    trial_work = work_per_substep(state, compiled=plan.compiled, iterative=uses_cg(plan) and not plan.compiled,
+                                  method=method, multigrid_nonzeros=multigrid_nonzeros(plan, dynamics))
+    max_trials = max(1, int(max_work / trial_work))
+    # (steps are at most h_max: an interval that needs more of them than the work allows is refused now,
+    # not after every trial it can pay for)
+    fewest = math.ceil(H / h_max * (1.0 - 1e-12))
+    if fewest > max_trials:
+        raise StepFailure(f"adaptive {method.name}: the interval {H:g} s needs at least {fewest} steps of at most "
+                          f"h = {h_max:g} s, more than the {max_trials} that `max_work` = {max_work:.3g} allows; "
+                          "raise `h`, shorten the communication step, or raise `max_work`")
+    # CG's iterations from what the fewest trials leave (the trials themselves stop at max_trials)
+    budget = cg_iteration_budget(plan, dynamics, max_work - fewest * trial_work)
     if plan.compiled:
         new_state, accepted, rejected, next_proposal, iterations = advance_compiled_adaptive(
             plan, dynamics, state, method, H, dt, previous, min_step_fraction=MIN_STEP_FRACTION,
-            max_trials=max_trials)
+            max_trials=max_trials, cg_budget=budget)
         return _result(plan, new_state, accepted, iterations, rejected=rejected, proposal=next_proposal)
     elapsed = 0.0
     accepted = rejected = linear_iterations = 0
@@ -462,6 +536,9 @@ def _adaptive(plan: Plan, dynamics, state, method, H, proposal, max_work) -> Adv
                     f"adaptive {method.name}: the step fell to {dt:g} s after {accepted} accepted and {rejected} "
                     f"rejected steps, {elapsed:g} s into the interval of {H:g} s; the tolerance {tolerance:g} cannot be met",
                     linear_iterations=linear_iterations)
+        if linear_iterations > budget:
+            raise StepFailure(cg_budget_message(f"adaptive {method.name}, {accepted + rejected} trial steps",
+                                                linear_iterations, budget), linear_iterations=linear_iterations)
         if accepted + rejected > max_trials:
             raise StepFailure(f"adaptive {method.name}: more than {max_trials} steps in one interval of {H:g} s at "
                               f"tolerance {tolerance:g} (the work `max_work` = {max_work:.3g} allows); loosen the "
