@@ -64,3 +64,30 @@ def test_jacobi_preconditioning_makes_a_badly_scaled_system_easy():
     A = sp.diags(np.logspace(0, 8, 50), format="csr")
     result = ConjugateGradient(rtol=1e-12).solve(A, np.ones(50))
     assert result.converged and result.iterations <= 2
+
+
+def test_the_envelope_of_a_tridiagonal_matrix_is_one_per_row():
+    from integrator.linalg.factorizations import envelope_flops
+
+    n = 50
+    tridiagonal = sp.diags([-np.ones(n - 1), 2 * np.ones(n), -np.ones(n - 1)], [-1, 0, 1], format="csr")
+    assert envelope_flops(tridiagonal) == n - 1
+
+
+def test_the_envelope_of_a_dense_matrix_is_the_sum_of_squares():
+    from integrator.linalg.factorizations import envelope_flops
+
+    n = 30
+    assert envelope_flops(sp.csr_matrix(np.ones((n, n)))) == sum(i * i for i in range(n))
+
+
+def test_a_fallback_factorization_past_its_work_bound_is_not_tried(monkeypatch):
+    """Issue 26: SuperLU on the matrix of a random graph of 20 000 particles ran for more than 5 minutes."""
+    from integrator.linalg import factorizations
+
+    n = 40
+    indefinite = sp.diags([np.ones(n - 1), -0.5 * np.ones(n), np.ones(n - 1)], [-1, 0, 1], format="csr") + sp.eye(n)
+    monkeypatch.setattr(factorizations, "FALLBACK_FLOP_LIMIT", 10.0)
+    solve = factorizations.ConjugateGradientSolve(indefinite, rtol=1e-10, maxiter=5, multigrid=False, fallback=True)
+    result = solve.solve(np.ones(n))
+    assert not result.converged and not result.fell_back and "SuperLU was not tried" in result.describe()

@@ -38,6 +38,13 @@ from scipy.linalg import lapack
 #: Relative residual above which a direct solve is reported as failed
 #: (a singular or badly conditioned matrix; round-off alone stays far below).
 DIRECT_RESIDUAL_LIMIT = 1e-8
+#: The most floating-point work SuperLU may be given where CG did not converge, as bounded by the
+#: envelope of the matrix in reverse Cuthill-McKee order (``sum of each row's width squared``, an
+#: upper bound of an LU without pivoting): about the default work limit's half minute. Measured
+#: 2026-12-17: ``cloth:100`` 5.5e9 (SuperLU about 1 s), a random graph of 2 000 particles and
+#: 10 000 springs 3.6e10 (SuperLU 12.6 s, fill 118x), one of 20 000 and 100 000 springs some 1000x
+#: that (it ran for more than 5 minutes, issue 26). Past it the solve fails with the reason.
+FALLBACK_FLOP_LIMIT = 1e11
 
 
 class LinearSolveResult(NamedTuple):
@@ -66,13 +73,15 @@ class LinearSolveResult(NamedTuple):
     residual: float
     method: str
     fell_back: bool = False
+    #: why the solve was given up, where it says more than its numbers
+    reason: str = ""
 
     def describe(self) -> str:
         solver = f"{self.method} then sparse_lu" if self.fell_back else self.method
         return (
             f"{solver} solve {'converged' if self.converged else 'did not converge'}: "
             f"{self.iterations} iterations, relative residual {self.residual:.3e}"
-        )
+        ) + (f"; {self.reason}" if self.reason else "")
 
 
 def relative_residual(A, x: np.ndarray, b: np.ndarray) -> float:
@@ -249,6 +258,13 @@ class ConjugateGradientSolve:
         if result.converged or not self.fallback:
             return result
         if self._lu is None:
+            work = envelope_flops(self.matrix)
+            if work > FALLBACK_FLOP_LIMIT:
+                return result._replace(reason=(
+                    f"SuperLU was not tried: its factorization could take about {work:.2g} floating-point "
+                    f"operations (the matrix's envelope), more than {FALLBACK_FLOP_LIMIT:g}; a matrix without "
+                    "the structure of a chain or a mesh (springs between random particles) cannot be solved in "
+                    "bounded time when CG fails on it"))
             self._lu = SparseLU(self.matrix)
         direct = self._lu.solve(b)
         return LinearSolveResult(direct.x, direct.converged, result.iterations, direct.residual, self.method,
@@ -271,6 +287,22 @@ class ConjugateGradientSolve:
         # true residual differ by round-off.
         converged = bool(info == 0 and np.all(np.isfinite(x)) and residual <= 10 * self.rtol)
         return LinearSolveResult(x, converged, iterations, residual, self.method)
+
+
+def envelope_flops(matrix) -> float:
+    """``sum_i w_i^2`` over the rows' widths ``w_i`` (diagonal to the first nonzero) of ``matrix`` in reverse
+    Cuthill-McKee order: a bound of the work of an LU without pivoting, in O(nonzeros)."""
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+    csr = sp.csr_matrix(matrix)
+    order = reverse_cuthill_mckee(csr, symmetric_mode=True)
+    permuted = csr[order][:, order].tocsr()
+    n = permuted.shape[0]
+    rows = np.repeat(np.arange(n), np.diff(permuted.indptr))
+    first = np.arange(n)  # (the diagonal at the latest: an empty row has width 0)
+    np.minimum.at(first, rows, permuted.indices)
+    widths = (np.arange(n) - first).astype(float)
+    return float(np.dot(widths, widths))
 
 
 def _multigrid(matrix):

@@ -67,6 +67,10 @@ AMG_MIN_SIZE = 10_000
 #: CG iterations before the auto policy gives up on CG for a solve (the stiff
 #: 10^4-particle cloth converges in about 500; an indefinite system may never).
 CG_MAX_ITERATIONS = 2000
+#: ... with the multigrid preconditioner, whose V-cycle costs a dozen products: it converged in
+#: 8-31 iterations on cloth (docs/benchmarks.md); one that has not after this many will not, and
+#: 2000 V-cycles on a random graph of 20 000 particles ran for minutes (issue 26).
+AMG_MAX_ITERATIONS = 200
 
 
 # -- policies ---------------------------------------------------------------------
@@ -164,8 +168,9 @@ class AutoSolver:
         return None
 
     def cg_options(self, n: int) -> dict:
-        return dict(rtol=self.rtol, maxiter=CG_MAX_ITERATIONS, multigrid=n >= AMG_MIN_SIZE, fallback=True,
-                    warm_start=self.warm_start)
+        multigrid = n >= AMG_MIN_SIZE
+        return dict(rtol=self.rtol, maxiter=AMG_MAX_ITERATIONS if multigrid else CG_MAX_ITERATIONS,
+                    multigrid=multigrid, fallback=True, warm_start=self.warm_start)
 
     def remember(self, result: LinearSolveResult) -> None:
         if self.keeps_warm_start and result.converged and result.iterations:
