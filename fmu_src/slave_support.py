@@ -220,6 +220,8 @@ class SafeSlave(Fmi2Slave):
         self._start_time = 0.0
         self._time: float | None = None  # the communication point; None until initialized
         self._phase = INSTANTIATED  # the FMI state (changed by the lifecycle calls only, not by a restored state)
+        # in initialization mode: (the parameters and inputs an initialization was made with, its error or None)
+        self._initialized_with: tuple | None = None
         self._accessors_by_type: tuple[dict, dict] | None = None  # see _typed_accessors
         self._settable_by_phase: dict[str, dict[str, dict]] = {}  # see _settable
         guard_library_exit(self.resources, type(self).__name__)
@@ -385,6 +387,8 @@ class SafeSlave(Fmi2Slave):
             setter(value)
 
     def _get_values(self, call: str, fmi_type: str, vrs, convert) -> list:
+        if self._phase is INITIALIZATION_MODE:
+            self._initialize_for_reading()
         getters = self._typed_accessors()[0][fmi_type]
         try:
             if convert is None:
@@ -587,6 +591,26 @@ class SafeSlave(Fmi2Slave):
             return
         self._phase = INITIALIZATION_MODE
 
+    def _settings(self) -> tuple:
+        """The values of the parameters and inputs, which an initialization is made from."""
+        return tuple((type(value), value) for value in
+                     (getattr(self, variable.name) for variable in self.declared()
+                      if variable.causality in (Fmi2Causality.parameter, Fmi2Causality.input)))
+
+    def _initialize_for_reading(self) -> None:
+        """Initialize from the values set so far, once per change of them: what a get in initialization mode
+        reads is then the outputs' initial values, as InitialUnknowns declare them (not their defaults).
+        An error is kept for fmi2ExitInitializationMode to report (it may still be mended by a set)."""
+        settings = self._settings()
+        if self._initialized_with is not None and self._initialized_with[0] == settings:
+            return
+        try:
+            self.initialize()
+            error = None
+        except Exception as failure:  # noqa: BLE001 -- escaping would be fmi2Fatal
+            error = failure
+        self._initialized_with = (settings, error)
+
     def exit_initialization_mode(self):
         if self._phase is not INITIALIZATION_MODE:
             again = "" if self._phase is INSTANTIATED else " (an instance is initialized once; fmi2Reset starts it again)"
@@ -595,11 +619,16 @@ class SafeSlave(Fmi2Slave):
             return
         self._phase = STEP_COMPLETE
         self._time = self._start_time
+        read, self._initialized_with = self._initialized_with, None
         try:
             self._refusal = None
             if self._rejected_call is not None:
                 raise ParameterError(f"an earlier call was refused: {self._rejected_call}")
-            self.initialize()
+            if read is not None and read[0] == self._settings():  # (initialized for a get, nothing set since)
+                if read[1] is not None:
+                    raise read[1]
+            else:
+                self.initialize()
         except Exception as error:  # noqa: BLE001 -- escaping would be fmi2Fatal
             self._refusal = f"initialization refused: {describe(error)}"
             self.report_error(self._refusal)

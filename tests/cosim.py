@@ -76,17 +76,40 @@ def record_libcosim(execution, *, steps, indices=None):
     return np.array(rows)
 
 
+class InInitializationMode(Driven):
+    """An instance left in initialization mode with its start values (``finish`` exits it)."""
+
+    def initialize(self, start_values=None, start_time=0.0):
+        self.fmu.setupExperiment(startTime=start_time)
+        self.fmu.enterInitializationMode()
+        for name, value in (start_values or {}).items():
+            self.set(name, value)
+        self.time = start_time
+
+    def finish(self):
+        self.fmu.exitInitializationMode()
+
+
 def record_fmpy_master(particle_unzipped, cursor_unzipped, particle=PARTICLE, cursor=CURSOR, *, step=0.01, steps):
     """The same pipeline stepped by a tiny master over FMU2Slave, coupled like libcosim's
-    fixed-step algorithm: initialise every FMU, then repeat {pass every output to its
-    connected input (all read before any is set), step every FMU}. Like libcosim, time
-    is an integer count of nanoseconds and each step goes from t_k to t_(k+1), both
-    converted to seconds, so the step sizes carry the same round-off."""
+    fixed-step algorithm. Initialization as its ``initialize``: in initialization mode, as
+    many rounds as there are FMUs of {set what the last round passed on, read every
+    output, pass each to its connected input}, then exit initialization. Then repeat
+    {pass every output to its connected input (all read before any is set), step every
+    FMU}. Like libcosim, time is an integer count of nanoseconds and each step goes from
+    t_k to t_(k+1), both converted to seconds, so the step sizes carry the same round-off."""
     fmus = {
-        "particle": Driven(particle_unzipped, instance_name="particle", start_values=particle),
-        "cursor": Driven(cursor_unzipped, instance_name="cursor", start_values=cursor),
+        "particle": InInitializationMode(particle_unzipped, instance_name="particle", start_values=particle),
+        "cursor": InInitializationMode(cursor_unzipped, instance_name="cursor", start_values=cursor),
     }
     try:
+        passed = []
+        for _ in fmus:
+            for target, input_, value in passed:
+                fmus[target].set(input_, value)
+            passed = [(target, input_, fmus[source].get(output)) for source, output, target, input_ in CONNECTIONS]
+        for fmu in fmus.values():
+            fmu.finish()
         rows = []
         step_ns = round(step * NS)
         for k in range(steps):

@@ -16,6 +16,7 @@ from fmpy import read_model_description
 from fmpy.fmi1 import FMICallException
 
 from stiffspring.fmu_host import FMI_DISCARD, FMI_ERROR, FMI_OK, FMI_WARNING
+from tests.cosim import InInitializationMode
 from tests.fmu_driver import Driven
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -103,6 +104,44 @@ def test_initial_outputs_depend_on_nothing_but_their_declared_dependencies(unzip
         after = initial_outputs({known: value})
         unaffected = [output for output, depends_on in declared.items() if known not in depends_on]
         assert {o: after[o] for o in unaffected} == {o: reference[o] for o in unaffected}, known
+
+
+@pytest.mark.parametrize("name", FMUS)
+def test_outputs_read_in_initialization_mode_are_their_initial_values(unzipped, name):
+    """Issue 27: ParticleOnLine read x = y = vx = vy = 0 there (OMSimulator's first row), 0.3 after."""
+    fmu = InInitializationMode(unzipped[name], start_values=START[name])
+    try:
+        outputs = outputs_of(fmu.description)
+        during = {output: fmu.get(output) for output in outputs}
+        fmu.finish()
+        assert during == {output: fmu.get(output) for output in outputs} and not fmu.refusals, fmu.refusals
+    finally:
+        fmu.close()
+
+
+#: String knowns with another valid value, beside knowns_of's
+OTHER_STRINGS = {"MassSpring": {"scene": "chain:6"}}
+
+
+@pytest.mark.parametrize("name", FMUS)
+def test_a_known_set_in_initialization_mode_moves_only_the_outputs_declaring_it(unzipped, name):
+    description = read_model_description(str(unzipped[name]))
+    declared = {u.variable.name: {d.name for d in u.dependencies} for u in description.initialUnknowns}
+    fmu = InInitializationMode(unzipped[name], start_values=START[name])
+    try:
+        moved = set()
+        for known, value in {**knowns_of(description), **OTHER_STRINGS.get(name, {})}.items():
+            before, was = {output: fmu.get(output) for output in declared}, fmu.get(known)
+            fmu.set(known, value)
+            after = {output: fmu.get(output) for output in declared}
+            fmu.set(known, was)  # (each known changed alone, from START's values)
+            unaffected = [output for output, depends_on in declared.items() if known not in depends_on]
+            assert {o: after[o] for o in unaffected} == {o: before[o] for o in unaffected}, known
+            moved |= {output for output in declared if after[output] != before[output]}
+        # (the values are computed from what was set, not defaults: the particle's whole state moves)
+        assert moved and (name != "ParticleOnLine" or {"x", "y", "vx", "vy"} <= moved), moved
+    finally:
+        fmu.close()
 
 
 # -- the communication point -----------------------------------------------------------------
