@@ -114,6 +114,7 @@ class MassSpring(SafeSlave):
         super().__init__(**kwargs)
         self._setup = None            # the scene as loaded (fixed at initialization)
         self._loaded_scene = None     # the `scene` it was loaded from
+        self._loaded_with = None      # (`scene`, `max_memory`) it was loaded with
         self._state = None
         self._solver = AutoSolver()   # the default policy, with CG's warm start (part of the state)
         self._system_key = None       # (k, c) of _cached_system, which the plan reuses while they are unchanged
@@ -159,10 +160,14 @@ class MassSpring(SafeSlave):
     # -- lifecycle -----------------------------------------------------
     def initialize(self):
         (max_memory,) = self.checked("max_memory")
-        self._setup = load_scene(self.scene, max_memory=max_memory * 2**20)
-        self._loaded_scene = self.scene
+        loaded = (self.scene, max_memory)
+        # (initialized again in initialization mode after an input was set, for a host that reads
+        # there: the same scene is not loaded and built twice; chain:485888 takes 18 s)
+        if self._setup is None or self._loaded_with != loaded:
+            self._setup = load_scene(self.scene, max_memory=max_memory * 2**20)
+            self._system_key = self._cached_system = None  # another scene: the system is rebuilt
+        self._loaded_scene, self._loaded_with = self.scene, loaded
         self._restored_history = None
-        self._system_key = self._cached_system = None  # another scene: the system is rebuilt
         self.invalidate()
         system = self.plan().system
         self._state = system.initial_state(self._setup.positions, self._setup.velocities)

@@ -287,3 +287,23 @@ def test_a_current_state_with_a_time_that_is_not_finite_is_refused(time):
     state["internal"]["time"] = time
     slave._set_fmu_state(state)
     assert "'time' must be finite" in slave._restore_refused
+
+
+def test_a_scene_read_in_initialization_mode_is_loaded_once(monkeypatch):
+    """libcosim reads outputs in initialization mode and then sets inputs: MassSpring initializes again, on the
+    scene it already loaded (chain:485888 takes 18 s to load)."""
+    import fmu_src.mass_spring as module
+
+    loads = []
+    real = module.load_scene
+    monkeypatch.setattr(module, "load_scene", lambda *args, **kwargs: loads.append(args) or real(*args, **kwargs))
+    slave = MassSpring(instance_name="loads")
+    z = next(vr for vr, variable in slave.vars.items() if variable.name == "z")
+    slave.scene = "chain:5"
+    slave.setup_experiment(0.0)
+    slave.enter_initialization_mode()
+    hanging = slave.get_real([z])
+    slave.set_real([next(vr for vr, variable in slave.vars.items() if variable.name == "fx")], [2.0])
+    assert slave.get_real([z]) == hanging
+    slave.exit_initialization_mode()
+    assert len(loads) == 1 and slave._refusal is None and slave.z == hanging[0] < 0

@@ -509,3 +509,4 @@ def test_after_a_fatal_nothing_is_released_twice_and_the_process_exits_cleanly(p
     for _ in range(10):
         run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
         assert run.returncode == 0, run.stderr[-2000:]
+
