@@ -233,12 +233,18 @@ def cg_iteration_budget(plan: Plan, dynamics, left: float) -> int:
     return int(max(0.0, left) / cg_iteration_units(system))
 
 
+def substeps_price(plan: Plan, dynamics, state, method) -> float:
+    """The work units of ``plan``'s fixed substeps, checked against ``max_work`` before the first (CG's
+    iterations come on top, as they are taken)."""
+    iterative = plan.kernel is None and plan.linear is not None and plan.linear.solve.iterative
+    return plan.substeps * work_per_substep(state, plan.compiled, iterative, method=method,
+                                            multigrid_nonzeros=multigrid_nonzeros(plan, dynamics))
+
+
 def charged_work(plan: Plan, dynamics, state, method, linear_iterations: int) -> float:
     """The work units an executed fixed-step interval of ``plan`` was charged against ``max_work``: its substeps'
     price and its conjugate-gradient iterations' (what benchmarks/work_units.py times)."""
-    iterative = plan.kernel is None and plan.linear is not None and plan.linear.solve.iterative
-    work = plan.substeps * work_per_substep(state, plan.compiled, iterative, method=method,
-                                            multigrid_nonzeros=multigrid_nonzeros(plan, dynamics))
+    work = substeps_price(plan, dynamics, state, method)
     if uses_cg(plan):
         work += linear_iterations * cg_iteration_units(dynamics.system)
     return work
@@ -384,9 +390,7 @@ def _execute(plan: Plan, dynamics, state, method, H, proposal, max_work) -> Adva
 def _fixed(plan: Plan, dynamics, state, method, H, max_work) -> AdvanceResult:
     """``plan.substeps`` equal substeps: in one compiled call, or one by one on the numpy path."""
     dt, n = plan.step, plan.substeps
-    iterative = plan.kernel is None and plan.linear is not None and plan.linear.solve.iterative
-    work = n * work_per_substep(state, plan.compiled, iterative, method=method,
-                                multigrid_nonzeros=multigrid_nonzeros(plan, dynamics))
+    work = substeps_price(plan, dynamics, state, method)
     if work > max_work:
         raise StepFailure(
             f"the interval {H:g} s needs {n} substeps of {dt:g} s, each of {unknowns(state)} unknowns on the "
