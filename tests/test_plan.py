@@ -151,7 +151,7 @@ def test_cg_iterations_past_what_max_work_leaves_refuse_the_interval(compiled):
     dynamics, state = falling_cloth()
     method = lib.LinearizedImplicitEuler()
     chosen = lib.plan(dynamics, state, method, step=1e-3, substeps=10, compiled=compiled)
-    base = 10 * lib.stepping.execute.work_per_substep(state, chosen.compiled, not chosen.compiled, method=method)
+    base = 10 * lib.stepping.execute.work_per_substep(state, chosen.compiled, method=method)
     with pytest.raises(lib.StepFailure, match="the conjugate gradients took .* iterations, more than the"):
         lib.advance(dynamics, state, method, 0.01, 1e-3, compiled=compiled, max_work=base + 100.0)
 

@@ -30,7 +30,7 @@ import numpy as np
 from ..errors import StepFailure
 from ..methods.base import MAX_HALVINGS, free_acceleration
 from ..methods.control import Decision, ErrorNorm, StepProposal, STEP_SHRINK_MAX
-from ..linalg.policies import AMG_MIN_SIZE, LinearSolve
+from ..linalg.policies import LinearSolve
 from ..methods.core import flat
 from ..model.builders import max_strain
 from .closed_form import advance_closed_form, advance_linear_coupled
@@ -199,18 +199,15 @@ def unknowns(state) -> int:
     return int(state.size) if isinstance(state, np.ndarray) else 2 * int(state.x.size)
 
 
-def work_per_substep(state, compiled: bool, iterative: bool = False, *, method=None, multigrid_nonzeros: int = 0) -> float:
-    """Work units of one substep on ``state`` (see :data:`DEFAULT_MAX_WORK`); ``iterative``: a numpy CG solve.
+def work_per_substep(state, compiled: bool, *, method=None, multigrid_nonzeros: int = 0) -> float:
+    """Work units of one substep on ``state`` (see :data:`DEFAULT_MAX_WORK`).
 
     ``method``'s :attr:`~integrator.methods.base.Method.work_factor` scales it (a step of RODAS4
     solves six stages); ``multigrid_nonzeros``: the free system's nonzeros where the numpy CG is
     preconditioned by multigrid, whose set-up each substep pays (:data:`AMG_UNITS_PER_NONZERO`).
     """
     units = unknowns(state) + SUBSTEP_OVERHEAD_UNKNOWNS
-    if compiled:
-        units = units / COMPILED_WORK_DISCOUNT
-    elif iterative:
-        units = units + AMG_UNITS_PER_NONZERO * multigrid_nonzeros
+    units = units / COMPILED_WORK_DISCOUNT if compiled else units + AMG_UNITS_PER_NONZERO * multigrid_nonzeros
     return float(units * (1.0 if method is None else method.work_factor))
 
 
@@ -219,9 +216,14 @@ def cg_iteration_units(system) -> float:
     return (system.pattern.free_indices.size + 6 * system.free_dofs.size) / CG_PRODUCTS_PER_UNIT
 
 
+def _numpy_cg(plan: Plan) -> bool:
+    """Whether ``plan``'s substeps solve by conjugate gradients on the numpy path."""
+    return plan.kernel is None and plan.linear is not None and plan.linear.solve.iterative
+
+
 def uses_cg(plan: Plan) -> bool:
     """Whether ``plan``'s substeps solve by conjugate gradients (compiled or numpy)."""
-    return plan.kernel is Kernel.CG or (plan.kernel is None and plan.linear is not None and plan.linear.solve.iterative)
+    return plan.kernel is Kernel.CG or _numpy_cg(plan)
 
 
 def cg_iteration_budget(plan: Plan, dynamics, left: float) -> int:
@@ -233,12 +235,15 @@ def cg_iteration_budget(plan: Plan, dynamics, left: float) -> int:
     return int(max(0.0, left) / cg_iteration_units(system))
 
 
+def substep_price(plan: Plan, dynamics, state, method) -> float:
+    """The work units of one of ``plan``'s substeps (or adaptive trials), before any CG iteration."""
+    return work_per_substep(state, plan.compiled, method=method, multigrid_nonzeros=multigrid_nonzeros(plan, dynamics))
+
+
 def substeps_price(plan: Plan, dynamics, state, method) -> float:
     """The work units of ``plan``'s fixed substeps, checked against ``max_work`` before the first (CG's
     iterations come on top, as they are taken)."""
-    iterative = plan.kernel is None and plan.linear is not None and plan.linear.solve.iterative
-    return plan.substeps * work_per_substep(state, plan.compiled, iterative, method=method,
-                                            multigrid_nonzeros=multigrid_nonzeros(plan, dynamics))
+    return plan.substeps * substep_price(plan, dynamics, state, method)
 
 
 def charged_work(plan: Plan, dynamics, state, method, linear_iterations: int) -> float:
@@ -253,7 +258,7 @@ def charged_work(plan: Plan, dynamics, state, method, linear_iterations: int) ->
 def multigrid_nonzeros(plan: Plan, dynamics) -> int:
     """The free system's nonzeros where ``plan``'s numpy CG is preconditioned by multigrid, else 0."""
     system = getattr(dynamics, "system", None)
-    if system is None or plan.kernel is not None or not uses_cg(plan) or system.free_dofs.size < AMG_MIN_SIZE:
+    if system is None or not _numpy_cg(plan) or plan.linear.solve is not LinearSolve.CG_AMG:
         return 0
     return int(system.pattern.free_indices.size)
 
@@ -488,8 +493,7 @@ def _adaptive(plan: Plan, dynamics, state, method, H, proposal, max_work) -> Adv
     error_norm = ErrorNorm(tolerance)
     previous = proposal if proposal is not None else StepProposal()
     dt = min(previous.step, h_max) if previous.step > 0 else initial_step(dynamics, state, h_max)
-    trial_work = work_per_substep(state, compiled=plan.compiled, iterative=uses_cg(plan) and not plan.compiled,
-                                  method=method, multigrid_nonzeros=multigrid_nonzeros(plan, dynamics))
+    trial_work = substep_price(plan, dynamics, state, method)
     max_trials = max(1, int(max_work / trial_work))
     # (steps are at most h_max: an interval that needs more of them than the work allows is refused now,
     # not after every trial it can pay for)
