@@ -183,6 +183,22 @@ class Output(Variable):
         super().__init__(fmi_type, variability, kwargs.pop("default", default), description, **kwargs)
 
 
+class ObservedOutput(Output):
+    """An output computed from the state only when a host reads it (an energy is a pass over every spring,
+    which a host that reads only the handle should not pay for at every step).
+
+    The instance forgets the value when it publishes a new state (removes it from its
+    ``__dict__``); the next read finds this descriptor, and ``instance.observe()`` sets every
+    observed output from the state published last. A value once read stays until then.
+    """
+
+    def __get__(self, instance, owner=None):
+        if instance is None:
+            return self
+        instance.observe()
+        return instance.__dict__[self.name]
+
+
 def declared_variables(cls) -> tuple[Variable, ...]:
     """The variables a slave class declares, base classes' first, each in declaration order."""
     found: dict[str, Variable] = {}

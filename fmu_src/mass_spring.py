@@ -16,13 +16,15 @@ from integrator import AutoSolver, MassSpringSystem, SolvePath, StepProposal, ex
 from integrator.stepping.execute import observables, plan_interval
 from integrator.model.builders import DEFAULT_MAX_MEMORY_BYTES, MAX_CHAIN, MAX_CLOTH, load_scene, with_spring_stiffness
 
-from .declarations import (CONTINUOUS, DISCRETE, FIXED, LTI_HISTORY_FIELD, PROPOSAL_FIELD, TUNABLE, Input, Output,
-                           Parameter, StateField, count_output, nullable, real, second_order_state_field, vector_field)
+from .declarations import (CONTINUOUS, DISCRETE, FIXED, LTI_HISTORY_FIELD, PROPOSAL_FIELD, TUNABLE, Input,
+                           ObservedOutput, Output, Parameter, StateField, count_output, nullable, real, second_order_state_field, vector_field)
 from .fmu_state import InvalidState, byte_limit
 from .slave_support import (SafeSlave, max_work_parameter, method_parameter, require_adaptive, step_parameter,
                             tolerance_parameter)
 
 HANDLE_OUTPUTS = ("x", "y", "z", "vx", "vy", "vz")
+#: The outputs computed from the whole scene's state, only when read (ObservedOutput).
+SCENE_OUTPUTS = ("kinetic_energy", "potential_energy", "max_strain")
 #: ``solver_path`` names the definite spring Jacobian, which the plan takes where the scene is solved by CG.
 DEFINITE_JACOBIAN_SUFFIX = "_definite_jacobian"
 
@@ -81,9 +83,11 @@ class MassSpring(SafeSlave):
     vx = Output("Real", CONTINUOUS, "handle particle velocity, x", unit="m/s")
     vy = Output("Real", CONTINUOUS, "handle particle velocity, y", unit="m/s")
     vz = Output("Real", CONTINUOUS, "handle particle velocity, z", unit="m/s")
-    kinetic_energy = Output("Real", CONTINUOUS, "kinetic energy of the scene", unit="J")
-    potential_energy = Output("Real", CONTINUOUS, "potential energy of springs, penalty lines and gravity", unit="J")
-    max_strain = Output("Real", CONTINUOUS, "largest |length - rest length| / rest length over the springs", unit="1")
+    kinetic_energy = ObservedOutput("Real", CONTINUOUS, "kinetic energy of the scene", unit="J")
+    potential_energy = ObservedOutput("Real", CONTINUOUS, "potential energy of springs, penalty lines and gravity",
+                                      unit="J")
+    max_strain = ObservedOutput("Real", CONTINUOUS, "largest |length - rest length| / rest length over the springs",
+                                unit="1")
     substeps = Output("Integer", DISCRETE, "internal steps in the last communication step")
     linear_iterations = Output("Integer", DISCRETE,
                                "linear-solver iterations in the last communication step (0 for direct solves)")
@@ -121,6 +125,7 @@ class MassSpring(SafeSlave):
         self._cached_system = None
         self._proposal = StepProposal()  # adaptive stepping: where the controller left off
         self._restored_history = None  # a restored interval history, given to the system at the next plan
+        self._published = None  # (system, state, plan) published last, which the SCENE_OUTPUTS are computed from
 
     @property
     def _interval_history(self) -> set:
@@ -179,9 +184,10 @@ class MassSpring(SafeSlave):
 
     def advance(self, current_time, step_size):
         plan = self._plan or self.plan()
-        drag = self.fx, self.fy, self.fz
+        drag = fx, fy, fz = self.fx, self.fy, self.fz
         # finite floats, tested inline (this is every step's path); anything else goes to the checker
-        if not all(type(force) is float and isfinite(force) for force in drag):
+        # (a sum of finite forces that overflows goes there too, and passes)
+        if not (type(fx) is float and type(fy) is float and type(fz) is float and isfinite(fx + fy + fz)):
             drag = self.checked("fx", "fy", "fz")
         system = plan.system
         dynamics = system.bind(drag)
@@ -203,4 +209,11 @@ class MassSpring(SafeSlave):
         handle = system.scene.handle
         self.x, self.y, self.z = state.x[3 * handle:3 * handle + 3].tolist()
         self.vx, self.vy, self.vz = state.v[3 * handle:3 * handle + 3].tolist()
-        self.kinetic_energy, self.potential_energy, self.max_strain = observables(system, state, plan)
+        self._published = system, state, plan
+        values = self.__dict__
+        for name in SCENE_OUTPUTS:  # (computed when read: observe)
+            values.pop(name, None)
+
+    def observe(self):
+        """Set the scene outputs from the state published last (ObservedOutput: when a host reads one)."""
+        self.kinetic_energy, self.potential_energy, self.max_strain = observables(*self._published)

@@ -307,3 +307,37 @@ def test_a_scene_read_in_initialization_mode_is_loaded_once(monkeypatch):
     assert slave.get_real([z]) == hanging
     slave.exit_initialization_mode()
     assert len(loads) == 1 and slave._refusal is None and slave.z == hanging[0] < 0
+
+
+def stepped_chain(monkeypatch):
+    """A MassSpring on chain:5 past initialization, and the list its scene-output computations append to."""
+    import fmu_src.mass_spring as module
+
+    computed = []
+    real = module.observables
+    monkeypatch.setattr(module, "observables", lambda *args: computed.append(args) or real(*args))
+    slave = MassSpring(instance_name="observed")
+    slave.scene = "chain:5"
+    slave.setup_experiment(0.0)
+    slave.enter_initialization_mode()
+    slave.exit_initialization_mode()
+    return slave, computed
+
+
+def test_steps_compute_no_scene_output_until_a_host_reads_one(monkeypatch):
+    slave, computed = stepped_chain(monkeypatch)
+    for step in range(3):
+        assert slave.do_step(0.01 * step, 0.01)
+    assert computed == []
+    energies = [slave.kinetic_energy, slave.potential_energy, slave.max_strain]
+    assert len(computed) == 1 and energies[0] > 0  # (one pass for the three; the chain falls)
+
+
+def test_a_refused_step_leaves_the_scene_outputs_of_the_last_state(monkeypatch):
+    slave, computed = stepped_chain(monkeypatch)
+    assert slave.do_step(0.0, 0.01)
+    last = slave._state
+    slave.fx = float("nan")
+    assert not slave.do_step(0.01, 0.01)
+    kinetic, potential = slave._published[0].energy(last)
+    assert (slave.kinetic_energy, slave.potential_energy) == pytest.approx((kinetic, potential), rel=1e-12)

@@ -13,7 +13,7 @@ import pytest
 from fmpy.validation import validate_fmu
 
 import integrator as lib
-from integrator.model.builders import load_scene
+from integrator.model.builders import load_scene, max_strain
 from tests.fmu_driver import Driven
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,7 +29,7 @@ def test_fmpy_validate_finds_no_problem(fmu_dir):
     ("cloth:4", 1e-2, "compiled_dense"),
     ("chain:60", 1e-3, "compiled_block_tridiagonal"),
     ("cloth:6", 1e-2, "compiled_banded"),
-    ("cloth:8", 1e-2, "sparse_lu"),
+    ("cloth:8", 1e-2, "compiled_banded"),  # (SuperLU on the numpy path: a band of 101)
     ("cloth:20", 1 / 60, "compiled_cg_definite_jacobian"),
     ("cloth:40", 1 / 60, "compiled_cg_definite_jacobian"),  # 9 202 springs
 ])
@@ -63,6 +63,37 @@ def test_fmu_chain_equals_the_library(mass_spring_unzipped):
     finally:
         fmu.close()
     np.testing.assert_allclose(zs, library_chain_run(12, sizes, h=2e-3, drag=(0.3, 0.0, -1.0)), rtol=1e-13)
+
+
+def library_chain_scene_outputs(n, sizes, *, h, drag):
+    """``(kinetic, potential, max_strain)`` of the library's chain after each step of ``sizes``."""
+    setup = load_scene(f"chain:{n}")
+    system = lib.MassSpringSystem(setup.scene)
+    state = system.initial_state(setup.positions)
+    outputs = []
+    for size in sizes:
+        state = lib.advance(system.bind(drag), state, lib.LinearizedImplicitEuler(), size, h).state
+        outputs.append((*system.energy(state), max_strain(setup.scene, state.x.reshape(-1, 3))))
+    return outputs
+
+
+def test_the_scene_outputs_are_those_of_the_last_state_also_when_earlier_steps_were_not_read(mass_spring_unzipped):
+    """The energies and the strain are computed when read (a host reading only the handle does not pay for them):
+    read after some steps and not after others, each read is the state's of that step."""
+    sizes = [0.01, 0.02, 0.005, 0.01, 0.01]
+    read_after = [True, False, False, True, True]
+    fmu = Driven(mass_spring_unzipped, start_values=dict(scene="chain:12", h=2e-3, fx=0.3, fz=-1.0))
+    try:
+        read = []
+        for size, reading in zip(sizes, read_after):
+            assert fmu.step(size), fmu.refusals
+            if reading:
+                read.append([fmu.get(name) for name in ("kinetic_energy", "potential_energy", "max_strain")])
+    finally:
+        fmu.close()
+    expected = [row for row, reading in zip(library_chain_scene_outputs(12, sizes, h=2e-3, drag=(0.3, 0.0, -1.0)),
+                                            read_after) if reading]
+    np.testing.assert_allclose(read, expected, rtol=1e-12)
 
 
 def test_particle_scene_matches_particle_on_line_order_2(mass_spring_unzipped, particle_unzipped):

@@ -31,7 +31,8 @@ class SecondOrderState:
 
     def flat(self) -> np.ndarray:
         """``[x, v]`` as one vector (a copy): the first-order form's state."""
-        return np.concatenate([self.x, self.v])
+        # (one copy of the vector a compiled step made: a few microseconds less than concatenating)
+        return self._flat.copy() if self._flat is not None else np.concatenate([self.x, self.v])
 
     def flat_view(self) -> np.ndarray:
         """``[x, v]`` to read: the vector a state made by :meth:`from_flat` views (a compiled step's

@@ -9,7 +9,7 @@ classes and the status codes are the loaded kernel package's
 (:func:`integrator.compiled.kernels`), the ones its compiled code knows.
 Which methods have a compiled form is declared by the
 method (``compiled``); the method calls its own kernel
-(``run_compiled`` / ``run_compiled_adaptive``). The numpy path stays the
+(``compiled_interval`` / ``run_compiled_adaptive``). The numpy path stays the
 readable reference: the tests compare every kernel with it.
 """
 
@@ -40,6 +40,8 @@ class KernelArrays:
         self.intervals: dict[int, tuple] = {}
         #: by the scene arrays' ``id``: ``(scene arrays, the observables' prepared call)``
         self.observables: dict[int, tuple] = {}
+        #: by the plan's ``id``: its :class:`CompiledFixedInterval`
+        self.fixed_intervals: dict[int, CompiledFixedInterval] = {}
 
 
 def scene_arrays(system, kernel: Kernel, solver=None, *, definite: bool = False):
@@ -228,33 +230,70 @@ def _interval_call(plan, system, method):
     return scene, found[2]
 
 
-def advance_compiled(plan, dynamics, state, method, cg_budget: int):
-    """The plan's substeps in one kernel call; returns ``(state, rejected, at rest, CG iterations)``.
+class CompiledFixedInterval:
+    """A plan's fixed substeps in one kernel call, with what does not change between calls worked out once.
 
-    Raises
-    ------
-    StepFailure
-        With the substep and the reason, as the numpy path; ``state`` is untouched.
-        :class:`CompiledSolveFailure` when the kernels' CG failed.
+    A co-simulation steps the same system with the same method and communication step every
+    time: the scene arrays, the prepared call, the interval's price in work units and the CG
+    iterations left to it under ``max_work`` are then the same (kept per system,
+    :func:`compiled_fixed_interval`), and a call only hands the state over.
     """
-    y = state.flat()
-    k = kernels()
-    dt, n = plan.step, plan.substeps
-    scene, run = _interval_call(plan, dynamics.system, method)
-    _count_from_zero(k, scene, cg_budget)
-    status, done, rejected, at_rest = run(y, n, dt, _drag(dynamics))
+
+    def __init__(self, plan, system, method, max_work: float, work: float, cg_budget: int):
+        self.plan, self.method, self.max_work = plan, method, max_work
+        self.work, self.cg_budget = work, cg_budget
+        self.scene, self.run = _interval_call(plan, system, method)
+        self.uses_cg = plan.kernel is Kernel.CG
+        self.no_drag = np.zeros(system.scene.dim)
+
+    def __call__(self, state, drag):
+        """``(state, rejected, at rest, CG iterations)`` after the plan's substeps from ``state`` under ``drag``
+        (an array, or None).
+
+        Raises
+        ------
+        StepFailure
+            With the substep and the reason, as the numpy path; ``state`` is untouched.
+            :class:`CompiledSolveFailure` when the kernels' CG failed.
+        """
+        y = state.flat()
+        k = kernels()
+        counters = self.scene.counters
+        counters[k.CG_ITERATIONS] = counters[k.CG_FAILURES] = 0
+        counters[k.CG_ITERATION_BUDGET] = self.cg_budget
+        plan = self.plan
+        status, done, rejected, at_rest = self.run(y, plan.substeps, plan.step, self.no_drag if drag is None else drag)
+        if status != k.OK:
+            _raise_for(k, status, done, plan, self.method, self.scene, self.cg_budget)
+        return SecondOrderState.from_flat(y), rejected, bool(at_rest), int(counters[k.CG_ITERATIONS])
+
+
+def compiled_fixed_interval(plan, system, method, max_work: float, price) -> CompiledFixedInterval:
+    """The :class:`CompiledFixedInterval` of ``plan`` and ``method`` on ``system`` under ``max_work``, made
+    once (plans are the system's own, so the same plan object comes back while nothing changed).
+    ``price()`` gives ``(work, CG budget)`` for a new one."""
+    prepared = system.derived(KernelArrays).fixed_intervals
+    found = prepared.get(id(plan))
+    if found is None or found.plan is not plan or found.method is not method or found.max_work != max_work:
+        if len(prepared) >= MAX_PREPARED_INTERVALS:
+            prepared.clear()
+        found = prepared[id(plan)] = CompiledFixedInterval(plan, system, method, max_work, *price())
+    return found
+
+
+def _raise_for(k, status: int, done: int, plan, method, scene, cg_budget: int):
+    """The StepFailure of a compiled fixed interval that stopped with ``status`` after ``done`` substeps."""
+    n, dt = plan.substeps, plan.step
     iterations, cg_failures = int(scene.counters[k.CG_ITERATIONS]), int(scene.counters[k.CG_FAILURES])
     if status == k.WORK_EXCEEDED:
         raise StepFailure(cg_budget_message(f"substep {done + 1} of {n}", iterations, cg_budget))
-    if status != k.OK:
-        if plan.kernel is Kernel.CG and (cg_failures or status == k.SINGULAR):
-            raise CompiledSolveFailure(f"compiled CG failed at substep {done + 1} of {n}")
-        if status == k.NOT_FINITE:
-            raise StepFailure(f"substep {done + 1} of {n}: {method.name} produced a non-finite state (step {dt:g} s)")
-        where = "" if method.explicit else f", even in {2 ** MAX_HALVINGS} pieces"
-        raise StepFailure(f"substep {done + 1} of {n}: {_reason(k, status)} ({method.name}, step {dt:g} s{where}); "
-                          "reduce `h`")
-    return SecondOrderState.from_flat(y), rejected, bool(at_rest), iterations
+    if plan.kernel is Kernel.CG and (cg_failures or status == k.SINGULAR):
+        raise CompiledSolveFailure(f"compiled CG failed at substep {done + 1} of {n}")
+    if status == k.NOT_FINITE:
+        raise StepFailure(f"substep {done + 1} of {n}: {method.name} produced a non-finite state (step {dt:g} s)")
+    where = "" if method.explicit else f", even in {2 ** MAX_HALVINGS} pieces"
+    raise StepFailure(f"substep {done + 1} of {n}: {_reason(k, status)} ({method.name}, step {dt:g} s{where}); "
+                      "reduce `h`")
 
 
 def advance_compiled_adaptive(plan, dynamics, state, method, H: float, first_step: float, proposal, *,

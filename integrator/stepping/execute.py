@@ -34,7 +34,7 @@ from ..linalg.policies import LinearSolve
 from ..methods.core import flat
 from ..model.builders import max_strain
 from .closed_form import advance_closed_form, advance_linear_coupled
-from .compiled import (CompiledSolveFailure, advance_compiled, advance_compiled_adaptive, cg_budget_message,
+from .compiled import (CompiledSolveFailure, advance_compiled_adaptive, compiled_fixed_interval, cg_budget_message,
                        compiled_interval_growth, compiled_observables)
 from .guard import check_explicit_interval, checked_step, is_finite_state
 from .plan import IntervalPath, Kernel, Plan, default_history, plan
@@ -395,16 +395,24 @@ def _execute(plan: Plan, dynamics, state, method, H, proposal, max_work) -> Adva
 def _fixed(plan: Plan, dynamics, state, method, H, max_work) -> AdvanceResult:
     """``plan.substeps`` equal substeps: in one compiled call, or one by one on the numpy path."""
     dt, n = plan.step, plan.substeps
-    work = substeps_price(plan, dynamics, state, method)
+
+    def priced() -> tuple[float, int]:
+        price = substeps_price(plan, dynamics, state, method)
+        return price, cg_iteration_budget(plan, dynamics, max_work - price)
+
+    if plan.compiled:  # (every communication step of a co-simulation: the price is worked out once)
+        interval = compiled_fixed_interval(plan, dynamics.system, method, max_work, priced)
+        work, budget = interval.work, interval.cg_budget
+    else:
+        interval, (work, budget) = None, priced()
     if work > max_work:
         raise StepFailure(
             f"the interval {H:g} s needs {n} substeps of {dt:g} s, each of {unknowns(state)} unknowns on the "
             f"{reported_value(plan)} path, work {work:.3g}, more than `max_work` = {max_work:.3g} (about 1-5 us per unit); "
             "raise `h`, shorten the communication step, or raise `max_work`"
         )
-    budget = cg_iteration_budget(plan, dynamics, max_work - work)
-    if plan.compiled:
-        new_state, rejected, at_rest, iterations = advance_compiled(plan, dynamics, state, method, budget)
+    if interval is not None:
+        new_state, rejected, at_rest, iterations = interval(state, dynamics.drag)
         return _result(plan, new_state, n, iterations, rejected=rejected, at_rest=at_rest)
     counts = _Counts(budget=max_work - work, per_piece=work / n)
     current, memory = state, None  # memory: a multistep method's history within this interval
