@@ -181,3 +181,35 @@ def test_an_adaptive_interval_that_cannot_fit_is_refused_before_its_first_trial(
     with pytest.raises(lib.StepFailure, match=r"needs at least 10000000 steps of at most h = 0.001 s") as refused:
         lib.advance(system.bind((1.0, 0.0)), state, lib.Rodas4(), 1e4, 1e-3, tolerance=1e-3)
     assert refused.value.linear_iterations == 0
+
+
+# -- the kernels' banded LU where the numpy path takes SuperLU ----------------------------------
+def cloth_plan(width, solver=None, method=None):
+    setup = cloth(width)
+    system = lib.MassSpringSystem(setup.scene)
+    state = system.initial_state(setup.positions)
+    return lib.plan(system.bind(), state, method or lib.LinearizedImplicitEuler(), step=1e-3, substeps=2,
+                    solver=solver)
+
+
+@pytest.mark.parametrize("width", [8, 18])  # bands of 101 and 221 diagonals: SuperLU on the numpy path
+def test_a_band_up_to_the_compiled_limit_runs_on_the_kernels_banded_lu(width):
+    chosen = cloth_plan(width)
+    assert (chosen.linear.solve, chosen.kernel) == (LinearSolve.SPARSE_LU, Kernel.BANDED)
+
+
+def test_a_wider_band_stays_with_superlu():
+    """cloth:19 (band 233) under the direct policy (the auto policy takes CG from 1000 unknowns)."""
+    chosen = cloth_plan(19, solver=lib.DirectSolver())
+    assert (chosen.linear.solve, chosen.kernel) == (LinearSolve.SPARSE_LU, None)
+
+
+def test_the_compiled_banded_lu_steps_a_superlu_scene_as_the_numpy_path():
+    setup = cloth(8)
+    system = lib.MassSpringSystem(setup.scene)
+    state = system.initial_state(setup.positions)
+    dynamics, method = system.bind((0.5, 0.0, 0.0)), lib.Rodas4()
+    compiled = lib.advance(dynamics, state, method, 0.02, 5e-3)
+    reference = lib.advance(dynamics, state, method, 0.02, 5e-3, compiled=False)
+    assert (compiled.path, reference.path) == ("compiled_banded", "sparse_lu")
+    np.testing.assert_allclose(compiled.state.flat(), reference.state.flat(), rtol=0, atol=1e-11)

@@ -28,7 +28,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..linalg.policies import LinearSetup, LinearSolve, cg_settings, policy_of
-from ..methods.core import linear_setup, system_setup
+from ..methods.core import LinearCache, linear_setup, system_setup
 
 
 class IntervalPath(str, enum.Enum):
@@ -79,6 +79,13 @@ LTI_MIN_SUBSTEPS_COMPILED = 512
 #: policy would take multigrid: loose tolerances need few iterations and pyamg's
 #: set-up dominates; at tight ones multigrid wins (benchmarks/cloth_scaling.py).
 JACOBI_BEATS_AMG_RTOL = 1e-6
+#: Where the auto policy's direct solve is SuperLU (bands wider than
+#: BANDED_WIDTH_LIMIT, below CG_MIN_SIZE unknowns), the kernels' banded LU up to
+#: this band width: on cloth:8 (band 101) to cloth:18 (221, the widest the auto
+#: policy solves directly) with k = 1e4 at h = 5 ms, implicit Euler's compiled
+#: step took 477 against 1599 us and 12.3 against 13.4 ms, RODAS4's 614
+#: against 2560 us and 12.7 against 14.5 ms (docs/benchmarks.md).
+COMPILED_BANDED_WIDTH_LIMIT = 221
 #: Scenes with at least this many springs assemble them with the compiled
 #: kernel (integrator.compiled); below, numpy is fast enough and nothing compiles.
 COMPILED_ASSEMBLY_MIN_SPRINGS = 5000
@@ -278,8 +285,9 @@ def _kernel(system, method, setup: LinearSetup, compiled: bool | None) -> Kernel
 
     Methods that declare a kernel, and matrices the kernels factorize
     themselves (a chain's particle blocks at any length, else dense or
-    banded): wide-band scenes keep SuperLU and CG with pyamg's multigrid on
-    the numpy path. A CG policy keeps the numpy path too.
+    banded, also where the numpy path would take SuperLU for a band up to
+    :data:`COMPILED_BANDED_WIDTH_LIMIT`): wider bands keep SuperLU and CG with
+    pyamg's multigrid on the numpy path. A CG policy keeps the numpy path too.
     """
     if not (_compiled_allowed(compiled) and method.compiled) or setup.policy.kind == "cg":
         return None
@@ -294,9 +302,10 @@ def _kernel(system, method, setup: LinearSetup, compiled: bool | None) -> Kernel
         return Kernel.BLOCK_TRIDIAGONAL
     if solve is LinearSolve.DENSE:
         return Kernel.DENSE
-    if solve is LinearSolve.BANDED:
+    if solve is LinearSolve.BANDED or (solve is LinearSolve.SPARSE_LU and system.derived(LinearCache).band_layout.width
+                                       <= COMPILED_BANDED_WIDTH_LIMIT):
         return Kernel.BANDED
-    return None  # sparse LU, multigrid-preconditioned CG: from Python
+    return None  # wider sparse LU, multigrid-preconditioned CG: from Python
 
 
 class KernelStructure:
