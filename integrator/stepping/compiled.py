@@ -236,7 +236,7 @@ class CompiledFixedInterval:
     A co-simulation steps the same system with the same method and communication step every
     time: the scene arrays, the prepared call, the interval's price in work units and the CG
     iterations left to it under ``max_work`` are then the same (kept per system,
-    :func:`compiled_fixed_interval`), and a call only hands the state over.
+    :func:`prepared_fixed_interval`), and a call only hands the state over.
     """
 
     def __init__(self, plan, system, method, max_work: float, work: float, cg_budget: int):
@@ -268,16 +268,21 @@ class CompiledFixedInterval:
         return SecondOrderState.from_flat(y), rejected, bool(at_rest), int(counters[k.CG_ITERATIONS])
 
 
-def compiled_fixed_interval(plan, system, method, max_work: float, price) -> CompiledFixedInterval:
-    """The :class:`CompiledFixedInterval` of ``plan`` and ``method`` on ``system`` under ``max_work``, made
-    once (plans are the system's own, so the same plan object comes back while nothing changed).
-    ``price()`` gives ``(work, CG budget)`` for a new one."""
-    prepared = system.derived(KernelArrays).fixed_intervals
-    found = prepared.get(id(plan))
+def prepared_fixed_interval(plan, system, method, max_work: float) -> CompiledFixedInterval | None:
+    """The :class:`CompiledFixedInterval` of ``plan`` and ``method`` on ``system`` under ``max_work`` made before
+    (plans are the system's own, so the same plan object comes back while nothing changed), or None."""
+    found = system.derived(KernelArrays).fixed_intervals.get(id(plan))
     if found is None or found.plan is not plan or found.method is not method or found.max_work != max_work:
-        if len(prepared) >= MAX_PREPARED_INTERVALS:
-            prepared.clear()
-        found = prepared[id(plan)] = CompiledFixedInterval(plan, system, method, max_work, *price())
+        return None
+    return found
+
+
+def prepare_fixed_interval(plan, system, method, max_work: float, work: float, cg_budget: int) -> CompiledFixedInterval:
+    """A new :class:`CompiledFixedInterval`, kept with ``system`` for :func:`prepared_fixed_interval`."""
+    prepared = system.derived(KernelArrays).fixed_intervals
+    if len(prepared) >= MAX_PREPARED_INTERVALS:
+        prepared.clear()
+    found = prepared[id(plan)] = CompiledFixedInterval(plan, system, method, max_work, work, cg_budget)
     return found
 
 

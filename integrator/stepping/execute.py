@@ -34,8 +34,8 @@ from ..linalg.policies import LinearSolve
 from ..methods.core import flat
 from ..model.builders import max_strain
 from .closed_form import advance_closed_form, advance_linear_coupled
-from .compiled import (CompiledSolveFailure, advance_compiled_adaptive, compiled_fixed_interval, cg_budget_message,
-                       compiled_interval_growth, compiled_observables)
+from .compiled import (CompiledSolveFailure, advance_compiled_adaptive, cg_budget_message, compiled_interval_growth,
+                       compiled_observables, prepare_fixed_interval, prepared_fixed_interval)
 from .guard import check_explicit_interval, checked_step, is_finite_state
 from .plan import IntervalPath, Kernel, Plan, default_history, plan
 
@@ -395,16 +395,14 @@ def _execute(plan: Plan, dynamics, state, method, H, proposal, max_work) -> Adva
 def _fixed(plan: Plan, dynamics, state, method, H, max_work) -> AdvanceResult:
     """``plan.substeps`` equal substeps: in one compiled call, or one by one on the numpy path."""
     dt, n = plan.step, plan.substeps
-
-    def priced() -> tuple[float, int]:
-        price = substeps_price(plan, dynamics, state, method)
-        return price, cg_iteration_budget(plan, dynamics, max_work - price)
-
     if plan.compiled:  # (every communication step of a co-simulation: the price is worked out once)
-        interval = compiled_fixed_interval(plan, dynamics.system, method, max_work, priced)
+        interval = prepared_fixed_interval(plan, dynamics.system, method, max_work)
+        if interval is None:
+            interval = prepare_fixed_interval(plan, dynamics.system, method, max_work,
+                                              *_priced(plan, dynamics, state, method, max_work))
         work, budget = interval.work, interval.cg_budget
     else:
-        interval, (work, budget) = None, priced()
+        interval, (work, budget) = None, _priced(plan, dynamics, state, method, max_work)
     if work > max_work:
         raise StepFailure(
             f"the interval {H:g} s needs {n} substeps of {dt:g} s, each of {unknowns(state)} unknowns on the "
@@ -428,6 +426,12 @@ def _fixed(plan: Plan, dynamics, state, method, H, max_work) -> AdvanceResult:
                               linear_iterations=counts.linear_iterations)
     return _result(plan, current, n, counts.linear_iterations, counts.newton_iterations, rejected=counts.rejected,
                    at_rest=counts.at_rest, fell_back=counts.fell_back)
+
+
+def _priced(plan: Plan, dynamics, state, method, max_work: float) -> tuple[float, int]:
+    """``(work units, CG iterations left)`` of ``plan``'s fixed substeps under ``max_work``."""
+    price = substeps_price(plan, dynamics, state, method)
+    return price, cg_iteration_budget(plan, dynamics, max_work - price)
 
 
 class _Counts:
