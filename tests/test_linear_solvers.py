@@ -91,3 +91,43 @@ def test_a_fallback_factorization_past_its_work_bound_is_not_tried(monkeypatch):
     solve = factorizations.ConjugateGradientSolve(indefinite, rtol=1e-10, maxiter=5, multigrid=False, fallback=True)
     result = solve.solve(np.ones(n))
     assert not result.converged and not result.fell_back and "SuperLU was not tried" in result.describe()
+
+
+# -- the scene's kept multigrid hierarchy -------------------------------------------------------
+def cloth_matrices(width=20, tau=1 / 60):
+    """The free-dof matrices of cloth:W at rest and after a step, and the system's kept hierarchy for ``tau``."""
+    import integrator as lib
+    from integrator.methods.core import LinearCache
+    from integrator.model.builders import cloth
+
+    setup = cloth(width)
+    system = lib.MassSpringSystem(setup.scene, definite_jacobian=True)
+    dynamics = system.bind((0.0, 0.0, 1.0))
+    state = system.initial_state(setup.positions)
+    later = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(), 0.05, tau / 4).state
+    matrices = [system.free_system_matrix(system.evaluate(s.x, s.v, definite=True), tau) for s in (state, later)]
+    return matrices, system.derived(LinearCache).multigrid_hierarchy(tau)
+
+
+def test_the_kept_multigrid_v_cycle_is_a_symmetric_positive_definite_preconditioner():
+    """CG needs it: a smoother set again without its symmetric sweep made CG diverge (CLOTH-NOTES)."""
+    (_, deformed), hierarchy = cloth_matrices()
+    cycle = hierarchy.preconditioner(deformed)
+    rng = np.random.default_rng(5)
+    u, w = rng.standard_normal((2, deformed.shape[0]))
+    assert u @ cycle.matvec(w) == pytest.approx(w @ cycle.matvec(u), rel=1e-10)
+    assert u @ cycle.matvec(u) > 0
+
+
+def test_a_solve_after_another_matrix_used_the_hierarchy_solves_its_own_matrix():
+    from integrator.linalg.factorizations import ConjugateGradientSolve
+
+    (rest, deformed), hierarchy = cloth_matrices()
+    options = dict(rtol=1e-10, maxiter=200, multigrid=True, fallback=False, hierarchy=lambda: hierarchy)
+    first, second = ConjugateGradientSolve(rest, **options), ConjugateGradientSolve(deformed, **options)
+    b = np.ones(rest.shape[0])
+    before = first.solve(b)
+    second.solve(b)
+    again = first.solve(b)
+    assert before.converged and again.converged and again.iterations == before.iterations
+    assert np.linalg.norm(rest @ again.x - b) <= 1e-9 * np.linalg.norm(b)

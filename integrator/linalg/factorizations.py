@@ -13,8 +13,9 @@ step size for the whole run.
   narrow cloth (the band is ``lower + upper + 1`` diagonals wide);
 * :class:`SparseLU` -- SuperLU;
 * :class:`ConjugateGradientSolve` -- preconditioned CG (Jacobi or pyamg's
-  smoothed aggregation, the hierarchy built once per matrix), with a
-  SuperLU fallback when CG does not converge.
+  smoothed aggregation: a scene's :class:`MultigridHierarchy`, built once and
+  refreshed per matrix, or one built for the matrix alone), with a SuperLU
+  fallback when CG does not converge.
 
 Each solve returns a :class:`LinearSolveResult`. The first solve with a new
 factorization checks the *true* relative residual ``|b - A x| / |b|``: a
@@ -225,11 +226,13 @@ def band_layout_of(matrix) -> BandLayout | None:
 class ConjugateGradientSolve:
     """Preconditioned conjugate gradients on one matrix, with an optional SuperLU fallback.
 
-    The Jacobi diagonal or the multigrid hierarchy is built once, when the
+    The Jacobi diagonal or the multigrid preconditioner is made once, when the
     matrix is, and serves every solve with it (the stages of a step, the
-    substeps of an extrapolation row): rebuilt from the next step's matrix,
-    not reused across steps, where a stale hierarchy measured 5x the
-    iterations. ``warm_start(b)`` gives an initial guess or None.
+    substeps of an extrapolation row). The multigrid is the scene's
+    ``hierarchy()`` (a :class:`MultigridHierarchy`, its levels refreshed for
+    this matrix) where the caller gives one, else pyamg's set-up for this
+    matrix alone; a hierarchy reused unchanged from another step's matrix
+    measured 5x the iterations. ``warm_start(b)`` gives an initial guess or None.
 
     Valid for symmetric positive definite matrices, which the Baraff-Witkin
     system ``M - h df/dv - h^2 df/dx`` is for springs under tension with
@@ -239,7 +242,8 @@ class ConjugateGradientSolve:
     and the result says so (``fell_back``).
     """
 
-    def __init__(self, matrix, *, rtol: float, maxiter: int, multigrid: bool, fallback: bool, warm_start=None):
+    def __init__(self, matrix, *, rtol: float, maxiter: int, multigrid: bool, fallback: bool, warm_start=None,
+                 hierarchy=None):
         self.matrix = sp.csr_matrix(matrix)
         self.n = self.matrix.shape[0]
         self.rtol, self.maxiter, self.fallback = rtol, maxiter, fallback
@@ -249,7 +253,9 @@ class ConjugateGradientSolve:
         # Jacobi needs a positive diagonal; an SPD matrix always has one.
         self.definite_diagonal = bool(np.all(diagonal > 0) and np.all(np.isfinite(diagonal)))
         self.preconditioner = None
-        if self.definite_diagonal:
+        #: the scene's kept MultigridHierarchy (refreshed for this matrix), where the caller has one
+        self._hierarchy = hierarchy() if multigrid and hierarchy is not None and self.definite_diagonal else None
+        if self.definite_diagonal and self._hierarchy is None:
             self.preconditioner = _multigrid(self.matrix) if multigrid else sp.diags(1.0 / diagonal)
         self._lu = None
 
@@ -274,6 +280,8 @@ class ConjugateGradientSolve:
         if not self.definite_diagonal:
             return _failed(self.n, self.method)
         x0 = self.warm_start(self.matrix, b) if self.warm_start is not None else None
+        if self._hierarchy is not None:  # (refreshed again if another matrix used it since)
+            self.preconditioner = self._hierarchy.preconditioner(self.matrix)
         iterations = 0
 
         def count(_xk):
@@ -315,7 +323,73 @@ def _multigrid(matrix):
     import pyamg  # only large scenes need it, and it takes 0.3 s to import
 
     n = matrix.shape[0]
-    near_null = np.kron(np.ones((n // 3, 1)), np.eye(3)) if n % 3 == 0 else None
-    hierarchy = pyamg.smoothed_aggregation_solver(matrix, B=near_null, strength=("symmetric", {"theta": 0.0}),
+    hierarchy = pyamg.smoothed_aggregation_solver(matrix, B=_translations(n), strength=("symmetric", {"theta": 0.0}),
                                                   max_coarse=500)
     return hierarchy.aspreconditioner(cycle="V")
+
+
+def _translations(n: int) -> np.ndarray | None:
+    """The rigid translations of ``n / 3`` particles in 3-D, shape (n, 3) (None where ``n`` is not a multiple of 3)."""
+    return np.kron(np.ones((n // 3, 1)), np.eye(3)) if n % 3 == 0 else None
+
+
+#: The smoother of :class:`MultigridHierarchy`, before and after the coarse correction: symmetric, so that the
+#: V-cycle is a symmetric preconditioner, as CG needs (pyamg's ``rebuild_smoother`` drops the ``sweep``: the
+#: smoothers are set again with ``change_smoothers`` instead).
+BLOCK_SMOOTHER = ("block_gauss_seidel", {"sweep": "symmetric"})
+
+
+class MultigridHierarchy:
+    """Smoothed aggregation built once for a scene and step size, refreshed for each new matrix.
+
+    The aggregates and prolongations come from ``surrogate``, the isotropic matrix ``M + tau^2 K``
+    of the springs' stiffness along every axis alike (:meth:`from_springs`): it depends only on
+    which particles are connected, so it does not age as the scene deforms, where a hierarchy
+    built from one step's matrix went from 13 to 69 iterations in ten steps
+    (docs/benchmarks.md). Each new matrix then sets level 0, the Galerkin products ``R A P`` of
+    the coarser levels, the smoothers and the coarse solver (which caches its pseudo-inverse):
+    about a fifth of pyamg's set-up from scratch. Particles are 3x3 blocks (BSR) throughout,
+    smoothed by block Gauss-Seidel; the three translations are the near-null space.
+
+    One hierarchy serves one matrix at a time: :meth:`preconditioner` refreshes it when it was
+    last refreshed for another (a CG solve checks before each solve).
+    """
+
+    def __init__(self, surrogate):
+        import pyamg  # only large scenes need it, and it takes 0.3 s to import
+
+        blocked = sp.bsr_matrix(surrogate, blocksize=(3, 3))
+        self._solver = pyamg.smoothed_aggregation_solver(
+            blocked, B=_translations(blocked.shape[0]), strength=("symmetric", {"theta": 0.0}), max_coarse=500,
+            keep=True, presmoother=BLOCK_SMOOTHER, postsmoother=BLOCK_SMOOTHER)
+        self._matrix = None  # the matrix the levels hold now
+        self._operator = None
+
+    @classmethod
+    def from_springs(cls, pairs, stiffness, mass_per_dof, free, tau: float) -> "MultigridHierarchy":
+        """The hierarchy of ``M + tau^2 (L (x) I3)`` on the free dofs, ``L`` the springs' stiffness-weighted graph
+        Laplacian (``pairs`` of particles, shape (s, 2); ``free``: the free dofs)."""
+        particles = mass_per_dof.size // 3
+        i, j = pairs[:, 0], pairs[:, 1]
+        laplacian = sp.coo_matrix((np.concatenate([stiffness, stiffness, -stiffness, -stiffness]),
+                                   (np.concatenate([i, j, i, j]), np.concatenate([i, j, j, i]))),
+                                  shape=(particles, particles)).tocsr()
+        full = sp.diags(mass_per_dof) + tau * tau * sp.kron(laplacian, sp.eye(3), format="csr")
+        return cls(full.tocsr()[free][:, free])
+
+    def preconditioner(self, matrix):
+        """The V-cycle for ``matrix`` (CSR, the surrogate's size and particle layout), as a LinearOperator."""
+        if self._matrix is not matrix:
+            from pyamg.multilevel import coarse_grid_solver
+            from pyamg.relaxation.smoothing import change_smoothers
+
+            levels = self._solver.levels
+            levels[0].A = sp.bsr_matrix(matrix, blocksize=(3, 3))
+            for fine, coarse in zip(levels[:-1], levels[1:]):
+                product = fine.R @ fine.A @ fine.P
+                coarse.A = sp.bsr_matrix(product, blocksize=(3, 3)) if product.shape[0] % 3 == 0 else product.tocsr()
+            change_smoothers(self._solver, BLOCK_SMOOTHER, BLOCK_SMOOTHER)
+            self._solver.coarse_solver = coarse_grid_solver("pinv")
+            self._operator = self._solver.aspreconditioner(cycle="V")
+            self._matrix = matrix
+        return self._operator

@@ -236,11 +236,13 @@ class LinearSetup(NamedTuple):
 
 # -- carrying it out ----------------------------------------------------------------
 
-def factorize(solve: LinearSolve, A, policy=None, *, layout: BandLayout | None = None):
+def factorize(solve: LinearSolve, A, policy=None, *, layout: BandLayout | None = None, multigrid=None):
     """A factorization of the matrix ``A`` (CSR or dense) for ``solve``; its ``solve(b)`` gives a result.
 
     ``layout`` is the band layout of ``A``'s CSR structure when the caller
-    has it cached (banded solve).
+    has it cached (banded solve); ``multigrid()`` the scene's kept
+    :class:`~integrator.linalg.factorizations.MultigridHierarchy` for a
+    multigrid-preconditioned CG (called only there).
     """
     if solve is LinearSolve.DENSE:
         return DenseLU(A.toarray() if sp.issparse(A) else A)
@@ -250,7 +252,7 @@ def factorize(solve: LinearSolve, A, policy=None, *, layout: BandLayout | None =
         return BandedLU(layout.bands(csr.data), layout.lower, layout.upper, csr)
     if solve is LinearSolve.SPARSE_LU:
         return SparseLU(A)
-    return ConjugateGradientSolve(A, **policy_of(policy).cg_options(A.shape[0]))
+    return ConjugateGradientSolve(A, **policy_of(policy).cg_options(A.shape[0]), hierarchy=multigrid)
 
 
 def solve_linear(A, b: np.ndarray, policy=None) -> LinearSolveResult:

@@ -38,7 +38,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import StepFailure
-from ..linalg.factorizations import BandedLU, BandLayout
+from ..linalg.factorizations import BandedLU, BandLayout, MultigridHierarchy
 from ..linalg.policies import DENSE_SIZE_LIMIT, LinearSetup, LinearSolve, factorize, linear_solve_for, matrix_solve, policy_of
 from ..model.state import SecondOrderState
 from .base import StepStats
@@ -53,12 +53,16 @@ class LinearCache:
     * ``setups``: the solve and whether it is factorized once, per policy kind;
     * ``factorizations``: a linear scene's constant free-dof matrix, factorized
       once per step ``tau`` (at most :data:`MAX_CACHED_FACTORIZATIONS`);
+    * ``multigrid``: the multigrid hierarchy of the scene's springs, built once per
+      step ``tau`` and refreshed for each matrix (:meth:`multigrid_hierarchy`);
     * the band layout of the free-dof pattern.
     """
 
     def __init__(self, system):
         self.setups: dict[str, tuple[LinearSolve, bool]] = {}
         self.factorizations: dict[float, object] = {}
+        self.multigrid: dict[float, MultigridHierarchy] = {}
+        self._system = system
         pattern = system.pattern
         self.band_layout = BandLayout(pattern.free_indptr, pattern.free_indices, pattern.n_free)
 
@@ -70,6 +74,23 @@ class LinearCache:
                 self.factorizations.clear()
             factors = self.factorizations[tau] = build()
         return factors
+
+
+    def multigrid_hierarchy(self, tau: float) -> MultigridHierarchy | None:
+        """The scene's multigrid for the matrices of ``tau``, built at first use (None for a scene that is
+        not particles of three free dofs each, which gets pyamg's set-up per matrix)."""
+        hierarchy = self.multigrid.get(tau)
+        if hierarchy is None:
+            system = self._system
+            springs, free = system.scene.springs, system.free_dofs
+            if (system.scene.dim != 3 or springs is None or free.size % 3
+                    or np.any(free.reshape(-1, 3) % 3 != np.arange(3))):
+                return None
+            if len(self.multigrid) >= MAX_CACHED_FACTORIZATIONS:
+                self.multigrid.clear()
+            hierarchy = self.multigrid[tau] = MultigridHierarchy.from_springs(
+                springs.pairs.astype(np.int64), springs.stiffness, system.mass_per_dof, free, tau)
+        return hierarchy
 
 
 def system_setup(system, solver=None) -> LinearSetup:
@@ -272,7 +293,8 @@ class SecondOrderLinearization(Linearization):
             pattern = self.system.pattern
             return BandedLU(layout.bands(values), layout.lower, layout.upper,
                             _MatVec(lambda u: pattern.free_times(values, u)))
-        return factorize(solve, self.dynamics.free_system_matrix(self.evaluation, tau), self.policy)
+        return factorize(solve, self.dynamics.free_system_matrix(self.evaluation, tau), self.policy,
+                         multigrid=lambda: self.system.derived(LinearCache).multigrid_hierarchy(tau))
 
 
 class _MatVec:
