@@ -333,6 +333,10 @@ def plot(result: dict, path: Path) -> None:
         axis.axis("off")
     figure.colorbar(image, ax=axes.ravel().tolist(), shrink=0.6,
                     label=f"log10 energy ratio after {result['steps']} steps (x: blow-up)")
+    figure.suptitle(f"Energy after {result['steps']} steps over the energy at the start, per step h and stiffness k: "
+                    "blue, energy lost (the deeper, the more the method damps the oscillation); white, energy kept; "
+                    f"red, energy created; x, a blow-up (a ratio above {result['blow_up_ratio']:g} or not finite); "
+                    "black line, the method's stated stability bound", fontsize=8, wrap=True)
     figure.savefig(path, dpi=110)
     plt.close(figure)
 

@@ -1024,16 +1024,20 @@ def plot(problems_: list, path: Path, *, families=FAMILIES, levels=PLOTTED_LEVEL
     columns = min(3, len(problems_))
     rows = math.ceil(len(problems_) / columns)
     figure, axes = plt.subplots(rows, columns, figsize=(5.2 * columns, 4.2 * rows), squeeze=False)
-    palette = plt.get_cmap("tab10")  # per panel (each has its legend): no two curves of a panel share a colour
+    # one colour per contestant in every panel (a method keeps its colour from scene to scene)
+    drawn_anywhere = list(dict.fromkeys(name for problem in problems_
+                                        for name in plotted(problem.points, families, levels)))
+    palette = plt.get_cmap("tab20")
+    colour = {name: palette(index % 20) for index, name in enumerate(drawn_anywhere)}
     for axis, problem in zip(axes.flat, problems_):
-        for index, contestant in enumerate(plotted(problem.points, families, levels)):
+        for contestant in plotted(problem.points, families, levels):
             mine = [p for p in problem.points if p["contestant"] == contestant]
             # errors below 1e-12 are round-off (exact discrete solutions): drawn at the floor
             pts = sorted((p["seconds"], max(p["max_error"], ERROR_FLOOR)) for p in mine
                          if "seconds" in p and p["max_error"] < 1e3)
             if pts:
                 axis.loglog([s for s, _ in pts], [e for _, e in pts], STYLES[mine[0]["family"]], marker=".",
-                            label=contestant, linewidth=1.2, color=palette(index % 10))
+                            label=contestant, linewidth=1.2, color=colour[contestant])
         axis.set_ylim(ERROR_FLOOR / 3, 1e2)
         axis.set_title(problem.name, fontsize=9)
         axis.set_xlabel("run time [s]", fontsize=8)
@@ -1064,6 +1068,7 @@ def plot_summary(comparison: list[dict], path: Path) -> None:
     scenes = list(dict.fromkeys(row["scene"] for row in comparison))
     levels = sorted({row["level"] for row in comparison}, reverse=True)
     ratio = {(row["scene"], row["level"]): row["compiled_over_ours"] for row in comparison}
+    winner = {(row["scene"], row["level"]): row["best_ours"] for row in comparison}
     figure, axis = plt.subplots(figsize=(9.5, 4.2))
     width = 0.8 / len(levels)
     colours = plt.get_cmap("viridis")
@@ -1072,6 +1077,12 @@ def plot_summary(comparison: list[dict], path: Path) -> None:
         values = [ratio.get((scene, level)) or float("nan") for scene in scenes]
         bars = axis.bar(xs, values, width * 0.95, label=f"max error {level:g}", color=colours(0.15 + 0.35 * k))
         axis.bar_label(bars, labels=[f"{v:.1f}" if v == v else "" for v in values], fontsize=7, padding=1)
+        # the method of ours that won each bar, written up the bar (the winners are often explicit ones)
+        for x, value, scene in zip(xs, values, scenes):
+            if value == value and winner.get((scene, level)):
+                inside = value >= 2.0  # (a short bar has no room: the name goes above its value)
+                axis.text(x, 0.85 if inside else value * 1.25, winner[(scene, level)], rotation=90, ha="center",
+                          va="bottom", fontsize=5.5, color="white" if inside and k < len(levels) - 1 else "black")
     axis.axhline(1.0, color="black", linewidth=0.8)
     axis.text(-0.45, 1.04, "1: as fast as the peer", fontsize=7, ha="left", va="bottom")
     axis.set_yscale("log")
