@@ -1,4 +1,4 @@
-"""Build stiffspring's FMUs and the SSP into ``dist/``: ``python build_fmu.py [--dest DIR] [FMU ...]``.
+"""Build stiffspring's FMUs and the SSP into ``dist/``: ``python build_fmu.py [--out DIR] [FMU ...]``.
 
 The build itself is :mod:`stiffspring.build` (also ``stiffspring build`` once the
 package is installed); this script runs it from a checkout.

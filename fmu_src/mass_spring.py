@@ -18,7 +18,7 @@ from integrator.model.builders import DEFAULT_MAX_MEMORY_BYTES, MAX_CHAIN, MAX_C
 
 from .declarations import (CONTINUOUS, DISCRETE, FIXED, LTI_HISTORY_FIELD, PROPOSAL_FIELD, TUNABLE, Input,
                            ObservedOutput, Output, Parameter, StateField, count_output, nullable, real, second_order_state_field, vector_field)
-from .fmu_state import InvalidState, byte_limit
+from .fmu_state import STATE_VERSION, InvalidState, byte_limit
 from .slave_support import (SafeSlave, max_work_parameter, method_parameter, require_adaptive, step_parameter,
                             tolerance_parameter)
 
@@ -27,6 +27,61 @@ HANDLE_OUTPUTS = ("x", "y", "z", "vx", "vy", "vz")
 SCENE_OUTPUTS = ("kinetic_energy", "potential_energy", "max_strain")
 #: ``solver_path`` names the definite spring Jacobian, which the plan takes where the scene is solved by CG.
 DEFINITE_JACOBIAN_SUFFIX = "_definite_jacobian"
+
+#: ``solver_path_code``: each ``solver_path`` value's Integer code (fmpy records no String output).
+#: The numbers are part of the FMU's interface, kept in this table rather than derived from
+#: SolvePath's order (a path added or reordered there would renumber every later one): a new path
+#: takes the next free number, and a path retired from SolvePath keeps its entry, so that old FMU
+#: states still decode. tests/test_fmu_solve_path_code.py pins the numbers.
+SOLVE_PATH_CODES = {
+    "none": 0,  # before the first step
+    "closed_form": 1,
+    "lti_power": 2,
+    "explicit": 3,
+    "at_rest": 4,
+    "dense": 5,
+    "banded": 6,
+    "sparse_lu": 7,
+    "factorized_once": 8,
+    "cg": 9,
+    "cg_amg": 10,
+    "cg_then_sparse_lu": 11,
+    "cg_amg_then_sparse_lu": 12,
+    "compiled_dense": 13,
+    "compiled_banded": 14,
+    "compiled_block_tridiagonal": 15,
+    "compiled_cg": 16,
+    "compiled_explicit": 17,
+}
+#: Added to the path's code where ``solver_path`` ends in DEFINITE_JACOBIAN_SUFFIX: a decimal digit
+#: of its own (116 is compiled_cg with the definite Jacobian), read as ``code // 100`` and ``code % 100``;
+#: a flag rather than a code per combination, so a new path needs one entry, not two.
+DEFINITE_JACOBIAN_CODE = 100
+
+
+def solve_path_code(solver_path: str) -> int:
+    """The ``solver_path_code`` of a ``solver_path`` value; KeyError for a value not in :data:`SOLVE_PATH_CODES`."""
+    path = solver_path.removesuffix(DEFINITE_JACOBIAN_SUFFIX)
+    if path == solver_path:
+        return SOLVE_PATH_CODES[path]
+    if path == "none":  # (no step, no Jacobian)
+        raise KeyError(solver_path)
+    return SOLVE_PATH_CODES[path] + DEFINITE_JACOBIAN_CODE
+
+
+def solver_path_of_code(code: int) -> str:
+    """The ``solver_path`` a ``solver_path_code`` stands for (what a script reading fmpy's results decodes with)."""
+    paths = {number: path for path, number in SOLVE_PATH_CODES.items()}
+    definite, number = divmod(code, DEFINITE_JACOBIAN_CODE)
+    if number not in paths or definite not in (0, 1) or (definite and number == SOLVE_PATH_CODES["none"]):
+        raise ValueError(f"`solver_path_code` = {code!r} is not a code of this FMU; see docs/scenes.md, Solve path codes")
+    return paths[number] + (DEFINITE_JACOBIAN_SUFFIX if definite else "")
+
+
+def _code_description() -> str:
+    listed = ", ".join(f"{number} {path}" for path, number in SOLVE_PATH_CODES.items())
+    return (f"solver_path as a number, for hosts that record no String outputs (fmpy): {listed}; "
+            f"plus {DEFINITE_JACOBIAN_CODE} with {DEFINITE_JACOBIAN_SUFFIX} (see docs/scenes.md, Solve path codes)")
 
 
 def _scene_dofs(instance) -> int:
@@ -47,12 +102,14 @@ class MassSpringPlan(NamedTuple):
 
 
 class MassSpring(SafeSlave):
-    """Particles and springs from a scene, integrated with linearized implicit Euler by default."""
+    """Particles and springs from a scene, dragged at the handle particle, integrated by the method that
+    `method` names (linearized implicit Euler by default) on the cheapest exact solve path."""
 
     author = "stiffspring"
     description = (
         "Mass-spring scene (particle_on_line, chain:N, cloth:W or a JSON scene file) dragged at its handle "
-        "particle, integrated with linearized implicit Euler (Baraff-Witkin) on the cheapest exact solve path."
+        "particle, integrated by the method the `method` parameter chooses (default: linearized implicit Euler, "
+        "Baraff-Witkin) on the cheapest exact solve path."
     )
 
     # the scene's initial state; the potential energy also from the stiffness (k) and damping-free springs
@@ -64,6 +121,7 @@ class MassSpring(SafeSlave):
         "substeps": (),
         "linear_iterations": (),
         "solver_path": (),
+        "solver_path_code": (),
     }
 
     scene = Parameter("String", FIXED, "chain:10", "particle_on_line, chain:N, cloth:W, or the path of a JSON scene file")
@@ -99,9 +157,11 @@ class MassSpring(SafeSlave):
                          default="none")
     max_work = max_work_parameter()
     max_memory = Parameter("Real", FIXED, DEFAULT_MAX_MEMORY_BYTES / 2**20,
-                           "largest memory the scene may need, MB, estimated from its particles and springs before "
-                           f"it is built (2048 allows up to chain:{MAX_CHAIN}, cloth:{MAX_CLOTH})", unit="1",
+                           "largest memory the scene may need, estimated from its particles and springs before "
+                           f"it is built (2048 allows up to chain:{MAX_CHAIN}, cloth:{MAX_CLOTH})", unit="MiB",
                            check=real(minimum=0.0, strict=True), added_in_state_version=4)
+    # (declared last: a variable's place is its value reference, which hosts and older states know)
+    solver_path_code = Output("Integer", DISCRETE, _code_description(), added_in_state_version=6)
 
     INTERNAL_STATE = (
         StateField("state", "_state", nullable(second_order_state_field(_scene_dofs))),
@@ -161,6 +221,26 @@ class MassSpring(SafeSlave):
         if self._setup is not None and variables.get("scene", self._loaded_scene) != self._loaded_scene:
             raise InvalidState(f"FMU state of `scene` = {variables['scene']!r} cannot be restored into an instance "
                                f"initialized with `scene` = {self._loaded_scene!r}")
+        # the code is the path's (a state before version 6 has no code: it is derived on restoring)
+        path = variables.get("solver_path", self.solver_path)
+        try:
+            code = solve_path_code(path)
+        except KeyError:
+            raise InvalidState(f"FMU state variable 'solver_path' = {path!r:.80} is not a solve path of this FMU "
+                               f"(valid: {', '.join(SOLVE_PATH_CODES)}, each path also with {DEFINITE_JACOBIAN_SUFFIX})") from None
+        if variables.get("solver_path_code", code) != code:
+            raise InvalidState(f"FMU state variable 'solver_path_code' = {variables['solver_path_code']!r} is not the "
+                               f"code of its 'solver_path' = {path!r} ({code})")
+
+    def check_internal_state(self, internal: dict, version: int = STATE_VERSION):
+        apply = super().check_internal_state(internal, version)
+
+        def apply_with_code():
+            apply()
+            # (the variables are restored by now; check_restored_variables checked that the path has a code)
+            self.solver_path_code = solve_path_code(self.solver_path)
+
+        return apply_with_code
 
     # -- lifecycle -----------------------------------------------------
     def initialize(self):
@@ -178,7 +258,7 @@ class MassSpring(SafeSlave):
         self._state = system.initial_state(self._setup.positions, self._setup.velocities)
         self._proposal = StepProposal()
         self.substeps = self.linear_iterations = 0
-        self.solver_path = "none"
+        self.solver_path, self.solver_path_code = "none", SOLVE_PATH_CODES["none"]
         self.checked("fx", "fy", "fz")
         self._publish(system, self._state)
 
@@ -202,7 +282,11 @@ class MassSpring(SafeSlave):
                       "redone in halves; a smaller `h` avoids the extra work")
         self._state, self._proposal = result.state, result.proposal
         self.substeps, self.linear_iterations = count_output(result.substeps), count_output(result.linear_iterations)
-        self.solver_path = result.path + (DEFINITE_JACOBIAN_SUFFIX if result.plan.definite_jacobian else "")
+        if result.plan.definite_jacobian:
+            self.solver_path = result.path + DEFINITE_JACOBIAN_SUFFIX
+            self.solver_path_code = SOLVE_PATH_CODES[result.path] + DEFINITE_JACOBIAN_CODE
+        else:
+            self.solver_path, self.solver_path_code = result.path, SOLVE_PATH_CODES[result.path]
         self._publish(system, result.state, result.plan)
 
     def _publish(self, system, state, plan=None):

@@ -70,7 +70,7 @@ LOGGER = logging.getLogger("stiffspring.fmu")
 INSTANTIATED, INITIALIZATION_MODE, STEP_COMPLETE, TERMINATED = (
     "instantiated", "initialization mode", "step complete", "terminated")
 
-#: SI base-unit exponents of every unit the slaves use (FMI 2.0 BaseUnit).
+#: SI base-unit exponents (and a factor where one is needed) of every unit the slaves use (FMI 2.0 BaseUnit).
 UNIT_DEFINITIONS = {
     "m": {"m": 1},
     "m/s": {"m": 1, "s": -1},
@@ -82,6 +82,9 @@ UNIT_DEFINITIONS = {
     "rad": {"rad": 1},
     "J": {"kg": 1, "m": 2, "s": -2},
     "1": {},  # dimensionless
+    # memory (max_memory): FMI 2.0 has no base unit for information, so a byte counts as dimensionless
+    # and a mebibyte is 2**20 of them (load_scene takes max_memory * 2**20 bytes)
+    "MiB": {"factor": 2**20},
 }
 
 

@@ -1,6 +1,6 @@
 """Build stiffspring's FMUs (and the SSP of the dragged particle): ``stiffspring build [--out DIR]``.
 
-The same as ``python build_fmu.py [--dest DIR]`` in a checkout. From a checkout
+The same as ``python build_fmu.py [--out DIR]`` in a checkout (``--dest`` is the older name of ``--out``). From a checkout
 the sources are the checkout's and the default folder its ``dist/``; from an
 installed package they are the installed ``integrator`` and ``fmu_src``
 packages and the loader and SSD that pip put under ``<prefix>/share/stiffspring``,
@@ -243,20 +243,28 @@ def build_ssp(ssp_name: str, dest: Path) -> Path:
     return target
 
 
+#: What ``--help`` says the command does (plain text: the module docstring's first line is reST).
+DESCRIPTION = ("Build stiffspring's FMUs (and the SSP of the dragged particle, once both of its FMUs are in the "
+               "folder).")
+
+
 def main(argv=None, prog=None) -> int:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
-    parser.add_argument("--dest", "--out", type=Path, default=fmu_folder(),
+    parser = argparse.ArgumentParser(prog=prog, description=DESCRIPTION)
+    parser.add_argument("--out", metavar="DIR", type=Path, default=fmu_folder(),
                         help=f"output folder (default: {fmu_folder()}; $STIFFSPRING_FMU_DIR sets it)")
-    parser.add_argument("fmus", nargs="*", default=list(FMUS), help=f"FMUs to build (default: {', '.join(FMUS)})")
+    # the name build_fmu.py had first, still accepted; left out of the help, which names one option
+    parser.add_argument("--dest", dest="out", type=Path, default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+    parser.add_argument("fmus", nargs="*", default=list(FMUS), metavar="FMU",
+                        help=f"FMUs to build (default: all, {', '.join(FMUS)})")
     args = parser.parse_args(argv)
-    args.dest.mkdir(parents=True, exist_ok=True)
+    args.out.mkdir(parents=True, exist_ok=True)
     for name in args.fmus:
         if name not in FMUS:
             parser.error(f"unknown FMU {name!r}; known: {', '.join(FMUS)}")
-        print(f"built {build(name, args.dest)}")
+        print(f"built {build(name, args.out)}")
     for name, (_, needed) in SSPS.items():
-        if all((args.dest / f"{fmu}.fmu").exists() for fmu in needed):
-            print(f"built {build_ssp(name, args.dest)}")
+        if all((args.out / f"{fmu}.fmu").exists() for fmu in needed):
+            print(f"built {build_ssp(name, args.out)}")
     return 0
 
 

@@ -75,3 +75,31 @@ def test_a_snippet_prints_what_its_comment_promises(workdir, index):
         assert len(printed) == 1 and printed[0] <= expected, printed
     else:
         assert printed == pytest.approx(expected, rel=1e-6, abs=1e-6), printed
+
+
+def snippet_with(text: str) -> int:
+    """The index of the one snippet that contains ``text``."""
+    found = [index for index, snippet in enumerate(SNIPPETS) if text in snippet]
+    assert len(found) == 1, f"{len(found)} snippets contain {text!r}"
+    return found[0]
+
+
+LIBCOSIM_SNIPPETS = [index for index, snippet in enumerate(SNIPPETS) if "libcosimpy" in snippet]
+
+
+@pytest.mark.parametrize("index", LIBCOSIM_SNIPPETS)
+def test_a_libcosim_snippet_prints_only_its_result(workdir, index):
+    """libcosim logs its set-up at debug level (67 lines before the result) unless the snippet lowers it."""
+    assert len(run_snippet(workdir, index).splitlines()) == 1
+
+
+def test_the_fmpy_recipe_reports_the_refused_step_and_its_reason(workdir):
+    printed = run_snippet(workdir, snippet_with("logStatusDiscard")).splitlines()
+    assert printed[0].startswith("the run stopped at t = 0.5 s of 1 s: ParticleOnLine instance")
+    assert "`fy` must be finite, got nan" in printed[0]
+    assert printed[1:] == ["0.5"]
+
+
+def test_the_solve_path_code_snippet_decodes_fmpys_column(workdir):
+    printed = run_snippet(workdir, snippet_with("solver_path_of_code")).splitlines()
+    assert printed == ["['compiled_cg_definite_jacobian', 'none']"]

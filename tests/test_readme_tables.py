@@ -1,5 +1,6 @@
 """Each FMU's variables, declared once in its slave class: the built model description states
-exactly the declarations, and the docs' variable tables are the declarations' rendering.
+exactly the declarations, and the docs' variable tables are the declarations' rendering (and the
+table of solve path codes is SOLVE_PATH_CODES's).
 
 Run ``python -m tests.test_readme_tables`` to rewrite the docs' tables after changing a declaration.
 """
@@ -14,7 +15,7 @@ from fmpy import read_model_description
 
 from fmu_src.declarations import declared_variables, variable_table
 from fmu_src.drag_controller import DragController
-from fmu_src.mass_spring import MassSpring
+from fmu_src.mass_spring import SOLVE_PATH_CODES, MassSpring
 from fmu_src.particle_on_line import ParticleOnLine
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -24,11 +25,23 @@ TABLE_PAGES = {ParticleOnLine: "docs/fmus.md", DragController: "docs/pipelines.m
 SLAVES = tuple(TABLE_PAGES)
 
 
-def page_table(path: Path) -> tuple[list[str], int, int]:
-    """The page's lines and the start and end line of its one variable table."""
+#: The table of ``solver_path_code`` values, on MassSpring's page.
+CODE_HEADER = "| `solver_path_code` | `solver_path` |"
+CODE_PAGE = "docs/scenes.md"
+
+
+def code_table() -> str:
+    """The docs' table of solve path codes (each path's code; the definite Jacobian's 100 is in the text)."""
+    rows = [CODE_HEADER, "| --- | --- |"]
+    rows += [f"| {code} | `{path}` |" for path, code in sorted(SOLVE_PATH_CODES.items(), key=lambda item: item[1])]
+    return "\n".join(rows)
+
+
+def page_table(path: Path, header: str = HEADER) -> tuple[list[str], int, int]:
+    """The page's lines and the start and end line of its one table that begins with ``header``."""
     lines = path.read_text().splitlines()
-    starts = [index for index, line in enumerate(lines) if line.strip() == HEADER]
-    assert len(starts) == 1, f"{path} should hold exactly one variable table"
+    starts = [index for index, line in enumerate(lines) if line.strip() == header]
+    assert len(starts) == 1, f"{path} should hold exactly one table headed {header}"
     end = starts[0]
     while end < len(lines) and lines[end].startswith("|"):
         end += 1
@@ -36,10 +49,11 @@ def page_table(path: Path) -> tuple[list[str], int, int]:
 
 
 def rewrite_tables() -> None:
-    for slave, page in TABLE_PAGES.items():
-        lines, start, end = page_table(ROOT / page)
-        lines[start:end] = variable_table(slave).splitlines()
-        (ROOT / page).write_text("\n".join(lines) + "\n")
+    tables = [(ROOT / page, HEADER, variable_table(slave)) for slave, page in TABLE_PAGES.items()]
+    for path, header, table in [*tables, (ROOT / CODE_PAGE, CODE_HEADER, code_table())]:
+        lines, start, end = page_table(path, header)
+        lines[start:end] = table.splitlines()
+        path.write_text("\n".join(lines) + "\n")
 
 
 @pytest.mark.parametrize("slave", SLAVES, ids=lambda slave: slave.__name__)
@@ -47,6 +61,12 @@ def test_the_docs_table_is_the_rendering_of_the_declarations(slave):
     lines, start, end = page_table(ROOT / TABLE_PAGES[slave])
     assert "\n".join(lines[start:end]) == variable_table(slave), (
         f"{TABLE_PAGES[slave]} differs from {slave.__name__}'s declarations; run `python -m tests.test_readme_tables`")
+
+
+def test_the_docs_table_of_solve_path_codes_is_the_rendering_of_the_codes():
+    lines, start, end = page_table(ROOT / CODE_PAGE, CODE_HEADER)
+    assert "\n".join(lines[start:end]) == code_table(), (
+        f"{CODE_PAGE}'s solve path codes differ from SOLVE_PATH_CODES; run `python -m tests.test_readme_tables`")
 
 
 @pytest.mark.parametrize("slave", SLAVES, ids=lambda slave: slave.__name__)
