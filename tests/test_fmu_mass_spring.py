@@ -269,7 +269,7 @@ def test_a_scene_over_the_memory_limit_is_refused_before_it_is_built(mass_spring
     fmu = Driven(mass_spring_unzipped, start_values={"scene": scene})
     try:
         refusal = next(text for text in fmu.refusals if "initialization refused" in text)
-        assert all(part in refusal for part in [f"`scene` = '{scene}'", "MB, more than the limit of 2048 MB",
+        assert all(part in refusal for part in [f"`scene` = '{scene}'", "MiB, more than the limit of 2048 MiB",
                                                 "`max_memory`"]), refusal
     finally:
         fmu.close()
@@ -284,7 +284,7 @@ def test_a_scene_file_over_the_memory_limit_is_refused_naming_it(mass_spring_unz
     fmu = Driven(mass_spring_unzipped, start_values={"scene": str(path), "max_memory": 100.0})
     try:
         refusal = next(text for text in fmu.refusals if "initialization refused" in text)
-        assert str(path) in refusal and "more than the limit of 100 MB" in refusal
+        assert str(path) in refusal and "more than the limit of 100 MiB" in refusal
     finally:
         fmu.close()
 
@@ -302,7 +302,7 @@ def test_a_scene_larger_than_the_process_can_have_is_refused_whatever_max_memory
     """)
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
-    assert "more than this process can have (6900 MB" in done.stdout, done.stdout
+    assert "more than this process can have (6900 MiB" in done.stdout, done.stdout
 
 
 def test_running_out_of_memory_is_said_so_not_as_an_internal_error():

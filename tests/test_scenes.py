@@ -416,8 +416,8 @@ def test_the_smallest_scene_over_the_memory_limit_reads_above_the_limit():
 
     with pytest.raises(SceneError) as error:
         load_scene(f"chain:{MAX_CHAIN + 1}")
-    need = float(str(error.value).split("need about ")[1].split(" MB")[0])
-    assert need > 2048 and "more than the limit of 2048 MB" in str(error.value)
+    need = float(str(error.value).split("need about ")[1].split(" MiB")[0])
+    assert need > 2048 and "more than the limit of 2048 MiB" in str(error.value)
 
 
 def four_particle_chain(stiffness: list[float]):

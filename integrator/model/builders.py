@@ -83,17 +83,17 @@ def check_memory(scene: str, particles: int, springs: int, max_memory: float) ->
     machine = physical_memory()
     if need > machine and need <= max_memory:
         raise SceneError(f"`scene` = {scene!r} ({particles} particles, {springs} springs) would need about "
-                         f"{_megabytes(need, machine)} MB, more than this process can have "
-                         f"({machine / 2**20:.0f} MB, the machine's memory or the process's limit); use a smaller "
+                         f"{_megabytes(need, machine)} MiB, more than this process can have "
+                         f"({machine / 2**20:.0f} MiB, the machine's memory or the process's limit); use a smaller "
                          "scene")
     if need > max_memory:
         raise SceneError(f"`scene` = {scene!r} ({particles} particles, {springs} springs) would need about "
-                         f"{_megabytes(need, max_memory)} MB, more than the limit of {max_memory / 2**20:g} MB; use a "
+                         f"{_megabytes(need, max_memory)} MiB, more than the limit of {max_memory / 2**20:g} MiB; use a "
                          "smaller scene or raise `max_memory`")
 
 
 def _megabytes(need: float, limit: float) -> str:
-    """``need`` in MB, with as many decimals as it takes to read above ``limit`` (2048.0005, not 2048)."""
+    """``need`` in MiB, with as many decimals as it takes to read above ``limit`` (2048.0005, not 2048)."""
     for decimals in range(7):
         text = f"{need / 2**20:.{decimals}f}"
         if float(text) * 2**20 > limit:
