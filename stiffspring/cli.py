@@ -8,9 +8,13 @@ import sqlite3
 import sys
 
 from .executors import WorkerStartupError
-from .spec import SpecError
+from .spec import DEFAULT_TIMEOUT, SpecError
 from .store import StudyMismatch
 
+
+DB_HELP = "the study's results database (SQLite), as written by `stiffspring study run --db`"
+#: Exit status of `study run` when every run of the call failed (2: refused before running, 130: interrupted).
+ALL_RUNS_FAILED = 1
 
 #: One example per study action, shown by ``stiffspring --help`` and ``stiffspring study --help``.
 STUDY_EXAMPLES = """examples:
@@ -39,22 +43,27 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per core)")
     run.add_argument("--scheduler", default=None, help="address of a Dask distributed scheduler (tcp://host:port)")
     run.add_argument("--retry-failed", action="store_true", help="also re-run points that failed before")
+    run.add_argument("--timeout", type=float, default=None, metavar="SECONDS",
+                     help=f"seconds per run before it is stopped and stored as timeout (default: the spec's "
+                          f"`timeout`, else {DEFAULT_TIMEOUT:g})")
     run.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     status = actions.add_parser("status", help="what a study database holds")
-    status.add_argument("--db", required=True)
+    status.add_argument("--db", required=True, help=DB_HELP)
 
     export = actions.add_parser("export", help="one row per parameter point, as CSV")
-    export.add_argument("--db", required=True)
+    export.add_argument("--db", required=True, help=DB_HELP)
     export.add_argument("--csv", required=True, help="the CSV file to write")
 
     plot = actions.add_parser("plot", help="heat map of a summary over two swept parameters (PNG)")
-    plot.add_argument("--db", required=True)
+    plot.add_argument("--db", required=True, help=DB_HELP)
     plot.add_argument("--x", required=True, help="swept parameter on the x axis (e.g. h)")
     plot.add_argument("--y", required=True, help="swept parameter on the y axis (e.g. k)")
     plot.add_argument("--value", required=True, help="summary column (e.g. constraint_error_max)")
     plot.add_argument("--facet", default=None, help="one panel per value of this swept parameter (e.g. method)")
     plot.add_argument("--linear", action="store_true", help="linear colour scale (default: logarithmic)")
+    plot.add_argument("--threshold", type=float, default=None, metavar="VALUE",
+                      help="the question's bound (e.g. 1e-3): cells at or below it are outlined")
     plot.add_argument("--out", required=True, help="the PNG to write")
     return parser
 
@@ -71,14 +80,19 @@ def main(argv=None) -> int:
     try:
         if args.action == "run":
             report = study.run_study(args.spec, args.db, workers=args.workers, scheduler=args.scheduler,
-                                     progress=not args.no_progress, retry_failed=args.retry_failed)
+                                     progress=not args.no_progress, retry_failed=args.retry_failed,
+                                     timeout=args.timeout)
             state = "interrupted" if report.interrupted else "finished"
+            extended = f" (this spec added {report.added} points)" if report.added else ""
             print(f"study {state}: {report.computed} runs now ({report.failed} failed), {report.already_done} "
-                  f"stored before, {report.remaining} remaining of {report.total}; {report.seconds:.1f} s")
+                  f"stored before{extended}, {report.remaining} remaining of {report.total}; {report.seconds:.1f} s")
+            if report.failed:
+                print(("stiffspring: every run failed: " if report.all_failed else "") + report.failure_summary(),
+                      file=sys.stderr)
             if report.interrupted:
                 print("run the same command again to resume: finished points are kept", file=sys.stderr)
                 return 130
-            return 0
+            return ALL_RUNS_FAILED if report.all_failed else 0
         if args.action == "status":
             print(json.dumps(study.study_status(args.db), indent=2))
             return 0
@@ -87,7 +101,7 @@ def main(argv=None) -> int:
             print(f"{rows} rows written to {args.csv}")
             return 0
         out = study.plot_heatmap(args.db, x=args.x, y=args.y, value=args.value, out=args.out, facet=args.facet,
-                                 log=not args.linear)
+                                 log=not args.linear, threshold=args.threshold)
         print(f"written: {out}")
         return 0
     except (SpecError, StudyMismatch, WorkerStartupError, FileNotFoundError, ValueError) as error:

@@ -14,8 +14,11 @@ run's own cooperative check) is killed, recorded as ``timeout`` and replaced.
 On Dask the FMU's bytes are scattered to every worker once (no shared file
 system needed); a worker that dies takes its task to another worker up to
 the scheduler's ``allowed-failures``, then the point is recorded as
-``crashed`` (KilledWorker). Workers should run one thread each
-(``nthreads=1``): the GIL serialises pythonfmu instances anyway.
+``crashed`` (KilledWorker). Workers must run one thread each
+(``nthreads=1``): the FMUs are not thread-safe within a process (pythonfmu
+instances share its interpreter, and the runs' warnings are caught in
+process-wide state), so a cluster with a worker of more threads is refused
+before any run (:class:`WorkerThreadsError`).
 """
 
 from __future__ import annotations
@@ -36,6 +39,23 @@ TIMEOUT_GRACE = 5.0
 
 class WorkerStartupError(RuntimeError):
     """Local worker processes die before they can take a run: nothing was run or stored."""
+
+
+class WorkerThreadsError(ValueError):
+    """A Dask worker runs more than one thread: two runs would share one process. Nothing was run."""
+
+
+def check_one_thread_per_worker(workers: dict) -> None:
+    """``workers``: ``Client.scheduler_info()["workers"]`` (address -> info with ``nthreads``)."""
+    threaded = {address: info.get("nthreads") for address, info in workers.items() if info.get("nthreads", 1) > 1}
+    if threaded:
+        address, nthreads = next(iter(threaded.items()))
+        raise WorkerThreadsError(
+            f"the Dask worker {address} has nthreads = {nthreads} (threads_per_worker = {nthreads}"
+            + (f"; {len(threaded)} such workers" if len(threaded) > 1 else "") + "); a study needs one thread per "
+            "worker, as the FMUs are not thread-safe within a process. Start the workers with one thread each: "
+            "`dask worker ADDRESS --nthreads 1 --nworkers N`, or LocalCluster(n_workers=N, threads_per_worker=1); "
+            "nothing was run")
 
 
 def _die_with_coordinator(coordinator_pid: int) -> None:
@@ -172,7 +192,8 @@ def run_local(tasks, digest, fmu_path, config, on_result, *, workers: int | None
                               "message": f"the worker process running this point {_exit_reason(worker.process.exitcode)}"}
                 elif elapsed > limit:
                     result = {"status": "timeout", "run_time": elapsed, "summaries": {},
-                              "message": f"killed after {elapsed:.1f} s (timeout {config['timeout']:g} s per run)"}
+                              "message": f"killed after {elapsed:.1f} s (timeout {config['timeout']:g} s per run: "
+                                         "`timeout` in the spec or --timeout)"}
                 else:
                     continue
                 worker.stop(kill=True)
@@ -200,6 +221,9 @@ def run_dask(tasks, digest, fmu_path, config, on_result, *, scheduler: str) -> N
     if not tasks:
         return
     with Client(scheduler, timeout=30) as client:
+        # the workers there now; one that joins later with more threads is not seen (the scheduler's
+        # `dask worker --nthreads` is the place to fix that)
+        check_one_thread_per_worker(client.scheduler_info()["workers"])
         fmu_bytes = client.scatter(Path(fmu_path).read_bytes(), broadcast=True)
         futures = {}
         for key, point in tasks:

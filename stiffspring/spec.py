@@ -61,6 +61,8 @@ STATISTICS = ("final", "max", "min", "max_abs", "rms")
 BUILT_IN_FMUS = ("ParticleOnLine", "MassSpring", "DragController")
 SWEEP_KINDS = ("grid", "list", "random", "latin_hypercube")
 TOP_LEVEL_KEYS = {"fmu", "stop_time", "step", "timeout", "start_values", "sweep", "input", "summary"}
+#: Seconds one run may take before it is stopped (status "timeout") when neither the spec's ``timeout`` nor
+#: ``--timeout`` says otherwise: long enough for a cloth:20 run at high stiffness (measured up to 584 s).
 DEFAULT_TIMEOUT = 600.0
 
 
@@ -122,6 +124,19 @@ class StudySpec:
         return {"stop_time": self.stop_time, "step": self.step, "timeout": self.timeout,
                 "start_values": dict(self.start_values), "inputs": [dataclasses.asdict(s) for s in self.inputs],
                 "summary": {k: list(v) for k, v in self.summary.items()}}
+
+    def identity(self) -> dict:
+        """What a stored result depends on besides its point: a database may take another spec only when this
+        is equal (its points may then differ: a grid extended). Not the timeout: it limits runs, and changing
+        it (``--timeout``) for a resumed study changes no result that finished."""
+        identity = {"fmu": self.fmu.name, "stop_time": self.stop_time, "step": self.step,
+                    "start_values": dict(self.start_values), "inputs": [dataclasses.asdict(s) for s in self.inputs],
+                    "summary": {k: list(v) for k, v in self.summary.items()}, "swept": sorted(self.swept)}
+        return json.loads(json.dumps(identity))  # as stored (tuples as lists): compared with a stored one
+
+    def with_timeout(self, timeout) -> "StudySpec":
+        """This spec with another per-run ``timeout`` (s), checked as the spec's own field is."""
+        return dataclasses.replace(self, timeout=_number("--timeout", timeout, positive=True))
 
     def digest(self) -> str:
         """Hash of everything that decides the results (not the FMU's bytes: a rebuild keeps the study)."""
@@ -295,6 +310,15 @@ def load_spec(path) -> StudySpec:
     except tomllib.TOMLDecodeError as error:
         raise SpecError(f"the spec {path} is not valid TOML: {error}") from None
     return parse_spec(raw, path)
+
+
+def spec_from_text(text: str, path) -> StudySpec:
+    """The spec of TOML ``text`` as if read from ``path`` (a database keeps its spec's text and path)."""
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise SpecError(f"the spec text stored for {path} is not valid TOML: {error}") from None
+    return parse_spec(raw, Path(path))
 
 
 def parse_spec(raw: dict, path: Path) -> StudySpec:
