@@ -5,7 +5,7 @@ import pytest
 import scipy.sparse as sp
 
 from integrator import ConjugateGradient, DirectSolver
-from integrator.linalg.policies import DENSE_SIZE_LIMIT
+from integrator.linalg.policies import DENSE_SIZE_LIMIT, LinearSolve
 
 
 def laplacian_spd(n, shift=0.1):
@@ -131,3 +131,36 @@ def test_a_solve_after_another_matrix_used_the_hierarchy_solves_its_own_matrix()
     again = first.solve(b)
     assert before.converged and again.converged and again.iterations == before.iterations
     assert np.linalg.norm(rest @ again.x - b) <= 1e-9 * np.linalg.norm(b)
+
+
+def random_spring_graph(particles=20000, springs=100000, seed=1):
+    rng = np.random.default_rng(seed)
+    pairs = rng.integers(0, particles, (springs, 2))
+    return pairs[pairs[:, 0] != pairs[:, 1]]
+
+
+def particle_graph(particles, pairs):
+    return sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(particles, particles)).tocsr()
+
+
+def test_a_clothlike_graph_coarsens_sparsely_and_a_random_one_does_not():
+    """pyamg's set-up on a random graph of 20 000 particles ran for more than 100 s (issue 26): its coarse levels are dense."""
+    from integrator.linalg.factorizations import coarsening_stays_sparse
+    from integrator.model.builders import cloth
+
+    scene = cloth(100).scene
+    assert coarsening_stays_sparse(particle_graph(scene.n_particles, scene.springs.pairs))
+    assert not coarsening_stays_sparse(particle_graph(20000, random_spring_graph()))
+
+
+def test_a_random_spring_graph_is_solved_by_jacobi_cg_where_multigrid_would_fill_in():
+    import integrator as lib
+    from integrator.methods.core import system_setup
+    from integrator.model.scene import Scene, Springs
+
+    particles, pairs = 20000, random_spring_graph()
+    pinned = np.zeros(particles, dtype=bool)
+    pinned[0] = True
+    scene = Scene(mass=np.ones(particles), pinned=pinned, dim=3, springs=Springs(
+        pairs=pairs, stiffness=np.full(len(pairs), 1e3), rest_length=np.full(len(pairs), 0.5)))
+    assert system_setup(lib.MassSpringSystem(scene)).solve is LinearSolve.CG

@@ -213,3 +213,25 @@ def test_the_compiled_banded_lu_steps_a_superlu_scene_as_the_numpy_path():
     reference = lib.advance(dynamics, state, method, 0.02, 5e-3, compiled=False)
     assert (compiled.path, reference.path) == ("compiled_banded", "sparse_lu")
     np.testing.assert_allclose(compiled.state.flat(), reference.state.flat(), rtol=0, atol=1e-11)
+
+
+def test_a_substep_redone_in_pieces_is_refused_once_its_cg_iterations_pass_the_budget(monkeypatch):
+    """A random spring graph's substep, halved down to 2**10 pieces of capped CG solves, ran for hours (issue 26):
+    the iterations are counted after every piece, not at the end of the substep."""
+    from integrator.stepping import execute
+
+    pieces = []
+
+    def failing(*args, **kwargs):
+        pieces.append(args)
+        raise lib.StepFailure("not physical (simulated)", linear_iterations=1000)
+
+    monkeypatch.setattr(execute, "checked_step", failing)
+    dynamics, state = falling_cloth()
+    method = lib.LinearizedImplicitEuler()
+    chosen = lib.plan(dynamics, state, method, step=1e-3, substeps=1, compiled=False)
+    base = lib.stepping.execute.work_per_substep(state, False, method=method)
+    units = execute.cg_iteration_units(dynamics.system)
+    with pytest.raises(lib.StepFailure, match="a piece of .* the conjugate gradients took 3000 iterations"):
+        lib.advance(dynamics, state, method, 1e-3, 1e-3, compiled=False, max_work=base + 2500 * units + 1e3)
+    assert chosen.linear.solve.iterative and len(pieces) == 3

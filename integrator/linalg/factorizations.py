@@ -255,6 +255,8 @@ class ConjugateGradientSolve:
         self.preconditioner = None
         #: the scene's kept MultigridHierarchy (refreshed for this matrix), where the caller has one
         self._hierarchy = hierarchy() if multigrid and hierarchy is not None and self.definite_diagonal else None
+        if multigrid and self._hierarchy is None and self.definite_diagonal and not coarsening_stays_sparse(self.matrix):
+            multigrid, self.method = False, "cg"  # (Jacobi: a set-up that fills in does not end in bounded time)
         if self.definite_diagonal and self._hierarchy is None:
             self.preconditioner = _multigrid(self.matrix) if multigrid else sp.diags(1.0 / diagonal)
         self._lu = None
@@ -331,6 +333,32 @@ def _multigrid(matrix):
 def _translations(n: int) -> np.ndarray | None:
     """The rigid translations of ``n / 3`` particles in 3-D, shape (n, 3) (None where ``n`` is not a multiple of 3)."""
     return np.kron(np.ones((n // 3, 1)), np.eye(3)) if n % 3 == 0 else None
+
+
+#: Smoothed aggregation is built only where its first coarse level keeps the fine graph's sparsity: at most this
+#: many of the fine level's nonzeros (cloth 0.09; random graphs of 20 000 particles 4.4-6.5: their coarse levels
+#: are dense, and pyamg's set-up of one ran for more than 100 s, issue 26) ...
+COARSE_FILL_LIMIT = 0.5
+#: ... checked only where the smoothed prolongator's rows reach at most this many aggregates two edges away
+#: (cloth 6, random graphs 14-86): beyond, the check itself would cost what it guards against.
+NEIGHBOURHOOD_LIMIT = 64
+
+
+def coarsening_stays_sparse(graph) -> bool:
+    """Whether smoothed aggregation on ``graph`` (a square sparse matrix; its pattern is what counts) gives a first
+    coarse level within :data:`COARSE_FILL_LIMIT` of its nonzeros: the pattern of ``P^T G P`` with ``P = (I + G) T``
+    the smoothed prolongator of pyamg's standard aggregation, computed on patterns in O(nonzeros x neighbourhood)."""
+    from pyamg.aggregation.aggregate import standard_aggregation
+
+    pattern = sp.csr_matrix(graph, dtype=float, copy=True)
+    pattern.data[:] = 1.0
+    pattern = (pattern + sp.eye(pattern.shape[0], format="csr")).tocsr()
+    aggregates, _ = standard_aggregation(pattern)
+    prolongator = pattern @ aggregates.tocsr().astype(float)
+    reach = pattern @ prolongator
+    if reach.nnz > NEIGHBOURHOOD_LIMIT * pattern.shape[0]:
+        return False
+    return (prolongator.T @ reach).nnz <= COARSE_FILL_LIMIT * pattern.nnz
 
 
 #: The smoother of :class:`MultigridHierarchy`, before and after the coarse correction: symmetric, so that the

@@ -38,7 +38,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import StepFailure
-from ..linalg.factorizations import BandedLU, BandLayout, MultigridHierarchy
+from ..linalg.factorizations import BandedLU, BandLayout, MultigridHierarchy, coarsening_stays_sparse
 from ..linalg.policies import DENSE_SIZE_LIMIT, LinearSetup, LinearSolve, factorize, linear_solve_for, matrix_solve, policy_of
 from ..model.state import SecondOrderState
 from .base import StepStats
@@ -63,6 +63,7 @@ class LinearCache:
         self.factorizations: dict[float, object] = {}
         self.multigrid: dict[float, MultigridHierarchy] = {}
         self._system = system
+        self._coarsens_sparsely: bool | None = None  # see coarsens_sparsely
         pattern = system.pattern
         self.band_layout = BandLayout(pattern.free_indptr, pattern.free_indices, pattern.n_free)
 
@@ -76,6 +77,20 @@ class LinearCache:
         return factors
 
 
+    @property
+    def coarsens_sparsely(self) -> bool:
+        """Whether multigrid suits the scene's spring graph (:func:`~integrator.linalg.factorizations.
+        coarsening_stays_sparse` on the particles), decided once."""
+        if self._coarsens_sparsely is None:
+            system = self._system
+            springs, n = system.scene.springs, system.scene.n_particles
+            pairs = np.zeros((0, 2), dtype=np.int64) if springs is None else springs.pairs.astype(np.int64)
+            graph = sp.coo_matrix((np.ones(2 * len(pairs)), (np.concatenate([pairs[:, 0], pairs[:, 1]]),
+                                                              np.concatenate([pairs[:, 1], pairs[:, 0]]))),
+                                  shape=(n, n)).tocsr()
+            self._coarsens_sparsely = coarsening_stays_sparse(graph)
+        return self._coarsens_sparsely
+
     def multigrid_hierarchy(self, tau: float) -> MultigridHierarchy | None:
         """The scene's multigrid for the matrices of ``tau``, built at first use (None for a scene that is
         not particles of three free dofs each, which gets pyamg's set-up per matrix)."""
@@ -83,7 +98,7 @@ class LinearCache:
         if hierarchy is None:
             system = self._system
             springs, free = system.scene.springs, system.free_dofs
-            if (system.scene.dim != 3 or springs is None or free.size % 3
+            if (system.scene.dim != 3 or springs is None or free.size % 3 or not self.coarsens_sparsely
                     or np.any(free.reshape(-1, 3) % 3 != np.arange(3))):
                 return None
             if len(self.multigrid) >= MAX_CACHED_FACTORIZATIONS:
@@ -106,6 +121,8 @@ def system_setup(system, solver=None) -> LinearSetup:
     if found is None:
         size = system.pattern.n_free
         solve = linear_solve_for(size, cache.band_layout.width, policy)
+        if solve is LinearSolve.CG_AMG and not cache.coarsens_sparsely:
+            solve = LinearSolve.CG  # (a spring graph whose multigrid fills in: Jacobi, bounded by the work limit)
         once = system.linear and size > DENSE_SIZE_LIMIT and solve in (LinearSolve.BANDED, LinearSolve.SPARSE_LU)
         found = cache.setups[policy.kind] = (solve, once)
     return LinearSetup(policy, *found)

@@ -412,7 +412,7 @@ def _fixed(plan: Plan, dynamics, state, method, H, max_work) -> AdvanceResult:
     if interval is not None:
         new_state, rejected, at_rest, iterations = interval(state, dynamics.drag)
         return _result(plan, new_state, n, iterations, rejected=rejected, at_rest=at_rest)
-    counts = _Counts(budget=max_work - work, per_piece=work / n)
+    counts = _Counts(budget=max_work - work, per_piece=work / n, cg_budget=budget)
     current, memory = state, None  # memory: a multistep method's history within this interval
     for substep in range(n):
         try:
@@ -437,10 +437,18 @@ def _priced(plan: Plan, dynamics, state, method, max_work: float) -> tuple[float
 class _Counts:
     """What the substeps of a fixed interval did, and the work left for the pieces of split ones."""
 
-    def __init__(self, *, budget: float, per_piece: float):
+    def __init__(self, *, budget: float, per_piece: float, cg_budget: int = UNLIMITED_ITERATIONS):
         self.linear_iterations = self.newton_iterations = self.rejected = 0
         self.at_rest = self.fell_back = False
-        self.budget, self.per_piece = budget, per_piece
+        self.budget, self.per_piece, self.cg_budget = budget, per_piece, cg_budget
+
+    def check_cg_budget(self, dt: float) -> None:
+        """Refuse the interval once its CG iterations pass what ``max_work`` left them: checked after every
+        piece, since a substep redone in halves down to 2**MAX_HALVINGS pieces could otherwise take
+        thousands of capped solves before its end (a random spring graph's step ran for hours, issue 26)."""
+        if self.linear_iterations > self.cg_budget:
+            raise StepFailure(cg_budget_message(f"a piece of {dt:g} s", self.linear_iterations, self.cg_budget),
+                              linear_iterations=self.linear_iterations)
 
     def add(self, stats) -> None:
         self.linear_iterations += stats.linear_iterations
@@ -463,6 +471,7 @@ def _substep(plan: Plan, dynamics, method, state, dt: float, memory, counts: _Co
     except StepFailure as failure:
         counts.linear_iterations += failure.linear_iterations
         counts.newton_iterations += failure.newton_iterations
+        counts.check_cg_budget(dt)
         if method.explicit:
             raise
         if depth >= MAX_HALVINGS:
@@ -475,6 +484,7 @@ def _substep(plan: Plan, dynamics, method, state, dt: float, memory, counts: _Co
         half, _ = _substep(plan, dynamics, method, state, 0.5 * dt, None, counts, depth + 1)
         return _substep(plan, dynamics, method, half, 0.5 * dt, None, counts, depth + 1)[0], None
     counts.add(result.stats)
+    counts.check_cg_budget(dt)
     return result.state, result.memory
 
 
