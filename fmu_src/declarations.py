@@ -229,6 +229,8 @@ def variable_table(cls) -> str:
 
 
 def _format_default(value) -> str:
+    if value == "":
+        return "empty"  # (two backticks with nothing between render as nothing)
     if isinstance(value, str):
         return f"`{value}`"
     if isinstance(value, float):

@@ -6,7 +6,7 @@ Serialized, it is UTF-8 JSON in this documented, versioned format::
 
     {
       "format": "stiffspring-fmu-state",
-      "version": 6,
+      "version": 7,
       "model": "ParticleOnLine",
       "variables": {"k": 1000.0, "method": "implicit_euler", "order": 1, ...},
       "internal": {"refusal": null, "time": 0.5, ...}   # the communication point, then model-specific fields
@@ -33,11 +33,12 @@ STATE_FORMAT = "stiffspring-fmu-state"
 #: controller's whole proposal (step, order, error), for the PI and extrapolation controllers;
 #: 4: the instance's communication point `time` (a restore moves the instance there);
 #: 5: MassSpring's planner history `lti_history` (which intervals it has seen once);
-#: 6: MassSpring's output `solver_path_code` (derived from `solver_path` when restoring an older state).
-STATE_VERSION = 6
+#: 6: MassSpring's output `solver_path_code` (derived from `solver_path` when restoring an older state);
+#: 7: MassSpring's parameter `record` (a restore keeps the instance's own, see fmu_src.recording).
+STATE_VERSION = 7
 #: Older versions this FMU still loads, upgraded by :func:`upgrade` (variables added
 #: since keep the instance's values; see ``added_in_state_version`` in fmu_src.declarations).
-READABLE_VERSIONS = (2, 3, 4, 5, 6)
+READABLE_VERSIONS = (2, 3, 4, 5, 6, 7)
 #: The communication point of a state written before version 4 recorded it: the
 #: restored instance takes the host's next point as its own.
 TIME_NOT_RECORDED = float("nan")

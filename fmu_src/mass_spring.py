@@ -10,17 +10,19 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-from math import isfinite
+from math import isfinite, isnan
 
 from integrator import AutoSolver, MassSpringSystem, SolvePath, StepProposal, execute, make_method
 from integrator.stepping.execute import observables, plan_interval
 from integrator.model.builders import DEFAULT_MAX_MEMORY_BYTES, MAX_CHAIN, MAX_CLOTH, load_scene, with_spring_stiffness
 
 from .declarations import (CONTINUOUS, DISCRETE, FIXED, LTI_HISTORY_FIELD, PROPOSAL_FIELD, TUNABLE, Input,
-                           ObservedOutput, Output, Parameter, StateField, count_output, nullable, real, second_order_state_field, vector_field)
+                           ObservedOutput, Output, Parameter, ParameterError, StateField, count_output, nullable, real,
+                           second_order_state_field, vector_field)
 from .fmu_state import STATE_VERSION, InvalidState, byte_limit
-from .slave_support import (SafeSlave, max_work_parameter, method_parameter, require_adaptive, step_parameter,
-                            tolerance_parameter)
+from .recording import Recorder, RecordingError
+from .slave_support import (TERMINATED, SafeSlave, max_work_parameter, method_parameter, require_adaptive,
+                            step_parameter, tolerance_parameter)
 
 HANDLE_OUTPUTS = ("x", "y", "z", "vx", "vy", "vz")
 #: The outputs computed from the whole scene's state, only when read (ObservedOutput).
@@ -162,6 +164,11 @@ class MassSpring(SafeSlave):
                            check=real(minimum=0.0, strict=True), added_in_state_version=4)
     # (declared last: a variable's place is its value reference, which hosts and older states know)
     solver_path_code = Output("Integer", DISCRETE, _code_description(), added_in_state_version=6)
+    record = Parameter("String", FIXED, "",
+                       "file the FMU writes every particle's position and velocity to, at the initial state and "
+                       "after each communication step, with the scene's springs and pinned particles once "
+                       "('': no recording; see docs/scenes.md, Recording and animating a run)",
+                       added_in_state_version=7)
 
     INTERNAL_STATE = (
         StateField("state", "_state", nullable(second_order_state_field(_scene_dofs))),
@@ -186,6 +193,7 @@ class MassSpring(SafeSlave):
         self._proposal = StepProposal()  # adaptive stepping: where the controller left off
         self._restored_history = None  # a restored interval history, given to the system at the next plan
         self._published = None  # (system, state, plan) published last, which the SCENE_OUTPUTS are computed from
+        self._recorder = None  # the recording `record` names (None: no recording; nothing is paid per step)
 
     @property
     def _interval_history(self) -> set:
@@ -234,13 +242,31 @@ class MassSpring(SafeSlave):
 
     def check_internal_state(self, internal: dict, version: int = STATE_VERSION):
         apply = super().check_internal_state(internal, version)
+        # `record` is where this instance writes, fixed at its initialization, not part of the run's
+        # physics: a state (perhaps of an instance that recorded elsewhere, or not at all) leaves it
+        record = self.record
 
         def apply_with_code():
             apply()
             # (the variables are restored by now; check_restored_variables checked that the path has a code)
             self.solver_path_code = solve_path_code(self.solver_path)
+            self.record = record
+            self._record_restored()
 
         return apply_with_code
+
+    def _record_restored(self) -> None:
+        """Record the restored state at its time: the frames at and after it go (see fmu_src.recording)."""
+        recorder = self._recorder
+        # (a state of format 2 or 3 has no time: the next step's frame replaces what it must)
+        if recorder is None or recorder.closed or self._state is None or self._time is None or isnan(self._time):
+            return
+        try:
+            recorder.write(self._time, self._state.x, self._state.v)
+        except RecordingError as error:
+            # (the restore cannot be refused any more: every later step is, so the file has no gap)
+            self._refusal = f"recording stopped: {error}"
+            self.report_error(self._refusal)
 
     # -- lifecycle -----------------------------------------------------
     def initialize(self):
@@ -261,6 +287,31 @@ class MassSpring(SafeSlave):
         self.solver_path, self.solver_path_code = "none", SOLVE_PATH_CODES["none"]
         self.checked("fx", "fy", "fz")
         self._publish(system, self._state)
+        self._start_recording()
+
+    def _start_recording(self) -> None:
+        """Write the scene and the initial state to `record` (a new file per initialization), unless it is ''."""
+        if self._recorder is not None:  # (initialized again in initialization mode, or after a reset)
+            self._recorder.close()
+            self._recorder = None
+        if self.record == "":
+            return
+        if not isinstance(self.record, str):
+            raise ParameterError(f"`record` must be a file name or '', got {self.record!r:.80}")
+        recorder = Recorder(self.record, self._setup.scene, start_time=self._start_time,
+                            meta={"model": type(self).__name__, "scene": self.scene})
+        try:
+            recorder.open()
+            recorder.write(self._start_time, self._state.x, self._state.v)
+        except RecordingError as error:
+            recorder.close()
+            raise ParameterError(str(error)) from None
+        self._recorder = recorder
+
+    def terminate(self):
+        super().terminate()
+        if self._phase is TERMINATED and self._recorder is not None:
+            self._recorder.close()  # (every frame is on disk already: flushed as it was written)
 
     def advance(self, current_time, step_size):
         plan = self._plan or self.plan()
@@ -280,6 +331,11 @@ class MassSpring(SafeSlave):
             self.warn(f"{plan.scheme.name} at h = {plan.h:g} s: {result.rejected_steps} step(s) of the communication "
                       f"step at t = {current_time:g} s were not physical (energy or linearization check) and were "
                       "redone in halves; a smaller `h` avoids the extra work")
+        if self._recorder is not None:  # (before anything changes: a frame that cannot be written refuses the step)
+            try:
+                self._recorder.write(current_time + step_size, result.state.x, result.state.v)
+            except RecordingError as error:
+                raise ParameterError(str(error)) from None
         self._state, self._proposal = result.state, result.proposal
         self.substeps, self.linear_iterations = count_output(result.substeps), count_output(result.linear_iterations)
         if result.plan.definite_jacobian:

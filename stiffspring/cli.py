@@ -28,11 +28,15 @@ STUDY_EXAMPLES = """examples:
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stiffspring", description="stiffspring tools",
                                      epilog="commands:\n  build    build the FMUs and the SSP, e.g. stiffspring build "
-                                            "--out fmus\n  study    parameter studies over an FMU\n\n" + STUDY_EXAMPLES,
+                                            "--out fmus\n  study    parameter studies over an FMU\n  animate  draw a "
+                                            "recorded run (MassSpring's `record`) as a GIF or mp4, e.g. stiffspring "
+                                            "animate run.npys --out run.gif\n\n" + STUDY_EXAMPLES,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     commands = parser.add_subparsers(dest="command", required=True)
     # listed for --help only: main() hands `build ...` to stiffspring.build before parsing
     commands.add_parser("build", help="build the FMUs and the SSP (default folder: dist/)", add_help=False)
+    commands.add_parser("animate", help="draw a recorded run as a GIF or mp4 (stiffspring animate --help)",
+                        add_help=False)
     study = commands.add_parser("study", help="parameter studies over an FMU", epilog=STUDY_EXAMPLES,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     actions = study.add_subparsers(dest="action", required=True)
@@ -74,6 +78,10 @@ def main(argv=None) -> int:
         from .build import main as build_main
 
         return build_main(argv[1:], prog="stiffspring build")
+    if argv[:1] == ["animate"]:  # (its own options, as build's)
+        from .animate import main as animate_main
+
+        return animate_main(argv[1:])
     args = _parser().parse_args(argv)
     from . import study
 
