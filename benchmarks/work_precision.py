@@ -1080,7 +1080,7 @@ def plot_summary(comparison: list[dict], path: Path) -> None:
         # the method of ours that won each bar, written up the bar (the winners are often explicit ones)
         for x, value, scene in zip(xs, values, scenes):
             if value == value and winner.get((scene, level)):
-                inside = value >= 2.0  # (a short bar has no room: the name goes above its value)
+                inside = value >= 5.0  # (a short bar has no room: the name goes above its value)
                 axis.text(x, 0.85 if inside else value * 1.25, winner[(scene, level)], rotation=90, ha="center",
                           va="bottom", fontsize=5.5, color="white" if inside and k < len(levels) - 1 else "black")
     axis.axhline(1.0, color="black", linewidth=0.8)

@@ -236,7 +236,7 @@ class CompiledFixedInterval:
     A co-simulation steps the same system with the same method and communication step every
     time: the scene arrays, the prepared call, the interval's price in work units and the CG
     iterations left to it under ``max_work`` are then the same (kept per system,
-    :func:`prepared_fixed_interval`), and a call only hands the state over.
+    :func:`kept_fixed_interval`), and a call only hands the state over.
     """
 
     def __init__(self, plan, system, method, max_work: float, work: float, cg_budget: int):
@@ -264,11 +264,11 @@ class CompiledFixedInterval:
         plan = self.plan
         status, done, rejected, at_rest = self.run(y, plan.substeps, plan.step, self.no_drag if drag is None else drag)
         if status != k.OK:
-            _raise_for(k, status, done, plan, self.method, self.scene, self.cg_budget)
+            _raise_interval_failure(k, status, done, plan, self.method, self.scene, self.cg_budget)
         return SecondOrderState.from_flat(y), rejected, bool(at_rest), int(counters[k.CG_ITERATIONS])
 
 
-def prepared_fixed_interval(plan, system, method, max_work: float) -> CompiledFixedInterval | None:
+def kept_fixed_interval(plan, system, method, max_work: float) -> CompiledFixedInterval | None:
     """The :class:`CompiledFixedInterval` of ``plan`` and ``method`` on ``system`` under ``max_work`` made before
     (plans are the system's own, so the same plan object comes back while nothing changed), or None."""
     found = system.derived(KernelArrays).fixed_intervals.get(id(plan))
@@ -277,8 +277,8 @@ def prepared_fixed_interval(plan, system, method, max_work: float) -> CompiledFi
     return found
 
 
-def prepare_fixed_interval(plan, system, method, max_work: float, work: float, cg_budget: int) -> CompiledFixedInterval:
-    """A new :class:`CompiledFixedInterval`, kept with ``system`` for :func:`prepared_fixed_interval`."""
+def keep_fixed_interval(plan, system, method, max_work: float, work: float, cg_budget: int) -> CompiledFixedInterval:
+    """A new :class:`CompiledFixedInterval`, kept with ``system`` for :func:`kept_fixed_interval`."""
     prepared = system.derived(KernelArrays).fixed_intervals
     if len(prepared) >= MAX_PREPARED_INTERVALS:
         prepared.clear()
@@ -286,7 +286,7 @@ def prepare_fixed_interval(plan, system, method, max_work: float, work: float, c
     return found
 
 
-def _raise_for(k, status: int, done: int, plan, method, scene, cg_budget: int):
+def _raise_interval_failure(k, status: int, done: int, plan, method, scene, cg_budget: int):
     """The StepFailure of a compiled fixed interval that stopped with ``status`` after ``done`` substeps."""
     n, dt = plan.substeps, plan.step
     iterations, cg_failures = int(scene.counters[k.CG_ITERATIONS]), int(scene.counters[k.CG_FAILURES])

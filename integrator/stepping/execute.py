@@ -35,7 +35,7 @@ from ..methods.core import flat
 from ..model.builders import max_strain
 from .closed_form import advance_closed_form, advance_linear_coupled
 from .compiled import (CompiledSolveFailure, advance_compiled_adaptive, cg_budget_message, compiled_interval_growth,
-                       compiled_observables, prepare_fixed_interval, prepared_fixed_interval)
+                       compiled_observables, keep_fixed_interval, kept_fixed_interval)
 from .guard import check_explicit_interval, checked_step, is_finite_state
 from .plan import IntervalPath, Kernel, Plan, default_history, plan
 
@@ -396,9 +396,9 @@ def _fixed(plan: Plan, dynamics, state, method, H, max_work) -> AdvanceResult:
     """``plan.substeps`` equal substeps: in one compiled call, or one by one on the numpy path."""
     dt, n = plan.step, plan.substeps
     if plan.compiled:  # (every communication step of a co-simulation: the price is worked out once)
-        interval = prepared_fixed_interval(plan, dynamics.system, method, max_work)
+        interval = kept_fixed_interval(plan, dynamics.system, method, max_work)
         if interval is None:
-            interval = prepare_fixed_interval(plan, dynamics.system, method, max_work,
+            interval = keep_fixed_interval(plan, dynamics.system, method, max_work,
                                               *_priced(plan, dynamics, state, method, max_work))
         work, budget = interval.work, interval.cg_budget
     else:
