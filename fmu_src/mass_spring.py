@@ -284,7 +284,8 @@ class MassSpring(SafeSlave):
         self._state = system.initial_state(self._setup.positions, self._setup.velocities)
         self._proposal = StepProposal()
         self.substeps = self.linear_iterations = 0
-        self.solver_path, self.solver_path_code = "none", SOLVE_PATH_CODES["none"]
+        self.solver_path = "none"
+        self.solver_path_code = solve_path_code(self.solver_path)
         self.checked("fx", "fy", "fz")
         self._publish(system, self._state)
         self._start_recording()
@@ -338,11 +339,8 @@ class MassSpring(SafeSlave):
                 raise ParameterError(str(error)) from None
         self._state, self._proposal = result.state, result.proposal
         self.substeps, self.linear_iterations = count_output(result.substeps), count_output(result.linear_iterations)
-        if result.plan.definite_jacobian:
-            self.solver_path = result.path + DEFINITE_JACOBIAN_SUFFIX
-            self.solver_path_code = SOLVE_PATH_CODES[result.path] + DEFINITE_JACOBIAN_CODE
-        else:
-            self.solver_path, self.solver_path_code = result.path, SOLVE_PATH_CODES[result.path]
+        self.solver_path = result.path + (DEFINITE_JACOBIAN_SUFFIX if result.plan.definite_jacobian else "")
+        self.solver_path_code = solve_path_code(self.solver_path)
         self._publish(system, result.state, result.plan)
 
     def _publish(self, system, state, plan=None):

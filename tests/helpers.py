@@ -5,6 +5,19 @@ from __future__ import annotations
 import numpy as np
 
 
+def initialized(cls, *, instance_name: str = "test", **values):
+    """A slave of class ``cls`` set to ``values`` and past fmi2ExitInitializationMode, in-process, as every
+    host calls it (setup, enter, exit); fails if the initialization was refused."""
+    slave = cls(instance_name=instance_name)
+    for name, value in values.items():
+        setattr(slave, name, value)
+    slave.setup_experiment(0.0, None, None)
+    slave.enter_initialization_mode()
+    slave.exit_initialization_mode()
+    assert slave._refusal is None, slave._refusal
+    return slave
+
+
 def finite_difference_jacobian(function, z: np.ndarray, eps: float = 1e-6) -> np.ndarray:
     """Central differences of ``function`` (R^n -> R^m) at ``z``: shape (m, n)."""
     columns = []

@@ -15,6 +15,7 @@ from PIL import Image
 from fmu_src.mass_spring import MassSpring
 from stiffspring import animate
 from stiffspring.recording import load
+from tests.helpers import initialized
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = 7
@@ -22,14 +23,7 @@ STEPS = 7
 
 def recorded(path: Path, scene: str, **values) -> Path:
     """A run of ``scene`` recorded in-process: the initial state and STEPS steps of 0.01 s."""
-    slave = MassSpring(instance_name="animated")
-    slave.scene, slave.record, slave.h = scene, str(path), 0.005
-    for name, value in values.items():
-        setattr(slave, name, value)
-    slave.setup_experiment(0.0, None, None)
-    slave.enter_initialization_mode()
-    slave.exit_initialization_mode()
-    assert slave._refusal is None, slave._refusal
+    slave = initialized(MassSpring, instance_name="animated", scene=scene, record=str(path), h=0.005, **values)
     for step in range(STEPS):
         assert slave.do_step(step * 0.01, 0.01), slave.log_queue[-1].msg
     slave.terminate()

@@ -16,20 +16,10 @@ from fmu_src.drag_controller import DragController
 from fmu_src.fmu_state import READABLE_VERSIONS
 from fmu_src.mass_spring import MassSpring
 from fmu_src.particle_on_line import ParticleOnLine
+from tests.helpers import initialized
 
 DATA = Path(__file__).resolve().parent / "data"
 SLAVES = {"ParticleOnLine": ParticleOnLine, "MassSpring": MassSpring, "DragController": DragController}
-
-
-def initialized(cls, **values):
-    slave = cls(instance_name="declared")
-    for name, value in values.items():
-        setattr(slave, name, value)
-    slave.setup_experiment(0.0, None, None)
-    slave.enter_initialization_mode()
-    slave.exit_initialization_mode()
-    assert slave._refusal is None, slave._refusal
-    return slave
 
 
 def old_blob(model: str, version: int = 2) -> bytes:
@@ -316,12 +306,7 @@ def stepped_chain(monkeypatch):
     computed = []
     real = module.observables
     monkeypatch.setattr(module, "observables", lambda *args: computed.append(args) or real(*args))
-    slave = MassSpring(instance_name="observed")
-    slave.scene = "chain:5"
-    slave.setup_experiment(0.0)
-    slave.enter_initialization_mode()
-    slave.exit_initialization_mode()
-    return slave, computed
+    return initialized(MassSpring, scene="chain:5"), computed
 
 
 def test_steps_compute_no_scene_output_until_a_host_reads_one(monkeypatch):

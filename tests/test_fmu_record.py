@@ -15,6 +15,7 @@ from fmu_src.recording import SCENE_ARRAYS, Recorder
 from integrator.model.builders import load_scene
 from stiffspring.fmu_host import FMI_ERROR
 from stiffspring.recording import RecordingError, load
+from tests import helpers
 from tests.fmu_driver import Driven
 
 SIZES = [0.01, 0.02, 0.005, 0.01]
@@ -170,14 +171,7 @@ def test_a_restored_state_replaces_the_frames_from_its_time_on(mass_spring_unzip
 
 # -- in-process: the slave and the format --------------------------------------------------------
 def initialized(**values) -> MassSpring:
-    slave = MassSpring(instance_name="recorded")
-    for name, value in values.items():
-        setattr(slave, name, value)
-    slave.setup_experiment(0.0, None, None)
-    slave.enter_initialization_mode()
-    slave.exit_initialization_mode()
-    assert slave._refusal is None, slave._refusal
-    return slave
+    return helpers.initialized(MassSpring, instance_name="recorded", **values)
 
 
 def test_no_recording_costs_no_recorder():

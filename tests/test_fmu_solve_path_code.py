@@ -14,6 +14,7 @@ import integrator as lib
 from fmu_src.mass_spring import (DEFINITE_JACOBIAN_CODE, DEFINITE_JACOBIAN_SUFFIX, SOLVE_PATH_CODES, MassSpring,
                                  solve_path_code, solver_path_of_code)
 from tests.fmu_driver import Driven
+from tests.helpers import initialized
 
 DATA = Path(__file__).resolve().parent / "data"
 
@@ -55,14 +56,7 @@ def test_a_code_that_stands_for_no_path_is_refused_by_name(code):
 
 
 def started(**values) -> MassSpring:
-    slave = MassSpring(instance_name="codes")
-    for name, value in values.items():
-        setattr(slave, name, value)
-    slave.setup_experiment(0.0, None, None)
-    slave.enter_initialization_mode()
-    slave.exit_initialization_mode()
-    assert slave._refusal is None, slave._refusal
-    return slave
+    return initialized(MassSpring, instance_name="codes", **values)
 
 
 def test_before_the_first_step_the_code_is_that_of_none():

@@ -253,12 +253,16 @@ class ConjugateGradientSolve:
         # Jacobi needs a positive diagonal; an SPD matrix always has one.
         self.definite_diagonal = bool(np.all(diagonal > 0) and np.all(np.isfinite(diagonal)))
         self.preconditioner = None
-        #: the scene's kept MultigridHierarchy (refreshed for this matrix), where the caller has one
-        self._hierarchy = hierarchy() if multigrid and hierarchy is not None and self.definite_diagonal else None
-        if multigrid and self._hierarchy is None and self.definite_diagonal and not coarsening_stays_sparse(self.matrix):
-            multigrid, self.method = False, "cg"  # (Jacobi: a set-up that fills in does not end in bounded time)
+        #: the multigrid, refreshed for this matrix before each solve: the scene's (``hierarchy()``, which
+        #: is None where its spring graph's coarse levels would fill in), or this matrix's own
+        self._hierarchy = None
+        if multigrid and self.definite_diagonal:
+            self._hierarchy = hierarchy() if hierarchy is not None else (
+                MatrixMultigrid() if coarsening_stays_sparse(self.matrix) else None)
+            if self._hierarchy is None:
+                self.method = "cg"  # (Jacobi: a set-up that fills in does not end in bounded time)
         if self.definite_diagonal and self._hierarchy is None:
-            self.preconditioner = _multigrid(self.matrix) if multigrid else sp.diags(1.0 / diagonal)
+            self.preconditioner = sp.diags(1.0 / diagonal)
         self._lu = None
 
     def solve(self, b: np.ndarray) -> LinearSolveResult:
@@ -359,6 +363,19 @@ def coarsening_stays_sparse(graph) -> bool:
     if reach.nnz > NEIGHBOURHOOD_LIMIT * pattern.shape[0]:
         return False
     return (prolongator.T @ reach).nnz <= COARSE_FILL_LIMIT * pattern.nnz
+
+
+class MatrixMultigrid:
+    """pyamg's set-up for each matrix alone (where no kept :class:`MultigridHierarchy` applies): the same
+    ``preconditioner(matrix)`` as the hierarchy's, made again when another matrix used it since."""
+
+    def __init__(self):
+        self._matrix = self._operator = None
+
+    def preconditioner(self, matrix):
+        if self._matrix is not matrix:
+            self._operator, self._matrix = _multigrid(matrix), matrix
+        return self._operator
 
 
 #: The smoother of :class:`MultigridHierarchy`, before and after the coarse correction: symmetric, so that the

@@ -38,7 +38,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import StepFailure
-from ..linalg.factorizations import BandedLU, BandLayout, MultigridHierarchy, coarsening_stays_sparse
+from ..linalg.factorizations import (BandedLU, BandLayout, MatrixMultigrid, MultigridHierarchy,
+                                     coarsening_stays_sparse)
 from ..linalg.policies import DENSE_SIZE_LIMIT, LinearSetup, LinearSolve, factorize, linear_solve_for, matrix_solve, policy_of
 from ..model.state import SecondOrderState
 from .base import StepStats
@@ -61,7 +62,7 @@ class LinearCache:
     def __init__(self, system):
         self.setups: dict[str, tuple[LinearSolve, bool]] = {}
         self.factorizations: dict[float, object] = {}
-        self.multigrid: dict[float, MultigridHierarchy] = {}
+        self.multigrid: dict[float, MultigridHierarchy | MatrixMultigrid] = {}
         self._system = system
         self._coarsens_sparsely: bool | None = None  # see coarsens_sparsely
         pattern = system.pattern
@@ -91,20 +92,24 @@ class LinearCache:
             self._coarsens_sparsely = coarsening_stays_sparse(graph)
         return self._coarsens_sparsely
 
-    def multigrid_hierarchy(self, tau: float) -> MultigridHierarchy | None:
-        """The scene's multigrid for the matrices of ``tau``, built at first use (None for a scene that is
-        not particles of three free dofs each, which gets pyamg's set-up per matrix)."""
+    def multigrid_hierarchy(self, tau: float) -> MultigridHierarchy | MatrixMultigrid | None:
+        """The scene's multigrid for the matrices of ``tau``, built at first use: None where its spring graph's
+        coarse levels would fill in (Jacobi then); pyamg's set-up per matrix for a scene that is not
+        particles of three free dofs each."""
+        if not self.coarsens_sparsely:
+            return None
         hierarchy = self.multigrid.get(tau)
         if hierarchy is None:
             system = self._system
             springs, free = system.scene.springs, system.free_dofs
-            if (system.scene.dim != 3 or springs is None or free.size % 3 or not self.coarsens_sparsely
-                    or np.any(free.reshape(-1, 3) % 3 != np.arange(3))):
-                return None
             if len(self.multigrid) >= MAX_CACHED_FACTORIZATIONS:
                 self.multigrid.clear()
-            hierarchy = self.multigrid[tau] = MultigridHierarchy.from_springs(
-                springs.pairs.astype(np.int64), springs.stiffness, system.mass_per_dof, free, tau)
+            if (system.scene.dim != 3 or springs is None or free.size % 3
+                    or np.any(free.reshape(-1, 3) % 3 != np.arange(3))):
+                hierarchy = self.multigrid[tau] = MatrixMultigrid()
+            else:
+                hierarchy = self.multigrid[tau] = MultigridHierarchy.from_springs(
+                    springs.pairs.astype(np.int64), springs.stiffness, system.mass_per_dof, free, tau)
         return hierarchy
 
 

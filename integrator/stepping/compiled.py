@@ -243,7 +243,6 @@ class CompiledFixedInterval:
         self.plan, self.method, self.max_work = plan, method, max_work
         self.work, self.cg_budget = work, cg_budget
         self.scene, self.run = _interval_call(plan, system, method)
-        self.uses_cg = plan.kernel is Kernel.CG
         self.no_drag = np.zeros(system.scene.dim)
 
     def __call__(self, state, drag):
@@ -258,14 +257,12 @@ class CompiledFixedInterval:
         """
         y = state.flat()
         k = kernels()
-        counters = self.scene.counters
-        counters[k.CG_ITERATIONS] = counters[k.CG_FAILURES] = 0
-        counters[k.CG_ITERATION_BUDGET] = self.cg_budget
+        _count_from_zero(k, self.scene, self.cg_budget)
         plan = self.plan
         status, done, rejected, at_rest = self.run(y, plan.substeps, plan.step, self.no_drag if drag is None else drag)
         if status != k.OK:
             _raise_interval_failure(k, status, done, plan, self.method, self.scene, self.cg_budget)
-        return SecondOrderState.from_flat(y), rejected, bool(at_rest), int(counters[k.CG_ITERATIONS])
+        return SecondOrderState.from_flat(y), rejected, bool(at_rest), int(self.scene.counters[k.CG_ITERATIONS])
 
 
 def kept_fixed_interval(plan, system, method, max_work: float) -> CompiledFixedInterval | None:

@@ -421,9 +421,6 @@ def _fixed(plan: Plan, dynamics, state, method, H, max_work) -> AdvanceResult:
             raise StepFailure(f"substep {substep + 1} of {n}: {failure.message}",
                               linear_iterations=counts.linear_iterations,
                               newton_iterations=counts.newton_iterations) from None
-        if counts.linear_iterations > budget:
-            raise StepFailure(cg_budget_message(f"substep {substep + 1} of {n}", counts.linear_iterations, budget),
-                              linear_iterations=counts.linear_iterations)
     return _result(plan, current, n, counts.linear_iterations, counts.newton_iterations, rejected=counts.rejected,
                    at_rest=counts.at_rest, fell_back=counts.fell_back)
 
