@@ -15,6 +15,7 @@ from stiffspring.build import (  # noqa: F401 -- the names the tests and benchma
     PYTHON_CONFIG,
     SSPS,
     build,
+    build_scene,
     build_ssp,
     c_compiler,
     main,

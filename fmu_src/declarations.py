@@ -200,12 +200,18 @@ class ObservedOutput(Output):
 
 
 def declared_variables(cls) -> tuple[Variable, ...]:
-    """The variables a slave class declares, base classes' first, each in declaration order."""
+    """The variables a slave class declares, base classes' first, each in declaration order.
+
+    A subclass attribute of a base's variable's name that is not a variable hides it (an FMU
+    exported per scene has no `scene` parameter: its scene is in its resources).
+    """
     found: dict[str, Variable] = {}
     for klass in reversed(cls.__mro__):
         for name, value in vars(klass).items():
             if isinstance(value, Variable):
                 found[name] = value
+            elif name in found:
+                del found[name]
     return tuple(found.values())
 
 

@@ -12,6 +12,8 @@ from typing import NamedTuple
 
 from math import isfinite, isnan
 
+import numpy as np
+
 from integrator import AutoSolver, MassSpringSystem, SolvePath, StepProposal, execute, make_method
 from integrator.stepping.execute import observables, plan_interval
 from integrator.model.builders import DEFAULT_MAX_MEMORY_BYTES, MAX_CHAIN, MAX_CLOTH, load_scene, with_spring_stiffness
@@ -194,6 +196,7 @@ class MassSpring(SafeSlave):
         self._restored_history = None  # a restored interval history, given to the system at the next plan
         self._published = None  # (system, state, plan) published last, which the SCENE_OUTPUTS are computed from
         self._recorder = None  # the recording `record` names (None: no recording; nothing is paid per step)
+        self._handle = None  # the particle fx, fy, fz drag (see _handle_of)
 
     @property
     def _interval_history(self) -> set:
@@ -281,14 +284,44 @@ class MassSpring(SafeSlave):
         self._restored_history = None
         self.invalidate()
         system = self.plan().system
-        self._state = system.initial_state(self._setup.positions, self._setup.velocities)
+        self._handle = self._handle_of(system.scene)
+        self._state = self.start_state(system, system.initial_state(self._setup.positions, self._setup.velocities))
         self._proposal = StepProposal()
         self.substeps = self.linear_iterations = 0
         self.solver_path = "none"
         self.solver_path_code = solve_path_code(self.solver_path)
-        self.checked("fx", "fy", "fz")
+        self.loads(system)  # (the inputs checked: a bad one refuses the initialization)
         self._publish(system, self._state)
         self._start_recording()
+
+    def _handle_of(self, scene) -> int:
+        """The particle fx, fy, fz drag and x .. vz publish: the scene's handle, or its first force port."""
+        if scene.handle is not None:
+            return scene.handle
+        loaded = scene.loaded_particles
+        if not loaded.size:
+            raise ParameterError(f"`scene` = {self.scene!r:.200} has no handle or force port for fx, fy, fz to drag; "
+                                 "export a scene with ports as its own FMU (stiffspring build --scene FILE --name NAME)")
+        return int(loaded[0])
+
+    def loads(self, system):
+        """The force on each of the scene's loaded particles (fx, fy, fz on the handle; the other force
+        ports of a scene with ports get none here), checked."""
+        drag = fx, fy, fz = self.fx, self.fy, self.fz
+        # finite floats, tested inline (this is every step's path); anything else goes to the checker
+        # (a sum of finite forces that overflows goes there too, and passes)
+        if not (type(fx) is float and type(fy) is float and type(fz) is float and isfinite(fx + fy + fz)):
+            drag = self.checked("fx", "fy", "fz")
+        loaded = system.scene.loaded_particles
+        if loaded.size == 1:
+            return drag
+        forces = np.zeros((loaded.size, 3))
+        forces[np.flatnonzero(loaded == self._handle)] = drag
+        return forces
+
+    def start_state(self, system, state):
+        """The state a communication step starts from: ``state``, with what the inputs prescribe (subclasses)."""
+        return state
 
     def _start_recording(self) -> None:
         """Write the scene and the initial state to `record` (a new file per initialization), unless it is ''."""
@@ -316,16 +349,13 @@ class MassSpring(SafeSlave):
 
     def advance(self, current_time, step_size):
         plan = self._plan or self.plan()
-        drag = fx, fy, fz = self.fx, self.fy, self.fz
-        # finite floats, tested inline (this is every step's path); anything else goes to the checker
-        # (a sum of finite forces that overflows goes there too, and passes)
-        if not (type(fx) is float and type(fy) is float and type(fz) is float and isfinite(fx + fy + fz)):
-            drag = self.checked("fx", "fy", "fz")
         system = plan.system
+        drag = self.loads(system)
+        start = self.start_state(system, self._state)
         dynamics = system.bind(drag)
-        interval = plan_interval(dynamics, self._state, plan.scheme, step_size, plan.h, tolerance=plan.tolerance,
+        interval = plan_interval(dynamics, start, plan.scheme, step_size, plan.h, tolerance=plan.tolerance,
                                  solver=self._solver, history=system.interval_history)
-        result = execute(interval, dynamics, self._state, plan.scheme, step_size, proposal=self._proposal,
+        result = execute(interval, dynamics, start, plan.scheme, step_size, proposal=self._proposal,
                          max_work=plan.max_work, history=system.interval_history)
         if result.rejected_steps and not interval.adaptive:
             # (an adaptive controller rejects steps as its work; a fixed step redone is the guard's)
@@ -341,12 +371,18 @@ class MassSpring(SafeSlave):
         self.substeps, self.linear_iterations = count_output(result.substeps), count_output(result.linear_iterations)
         self.solver_path = result.path + (DEFINITE_JACOBIAN_SUFFIX if result.plan.definite_jacobian else "")
         self.solver_path_code = solve_path_code(self.solver_path)
-        self._publish(system, result.state, result.plan)
+        self._publish(system, result.state, result.plan, (start, step_size, dynamics.drag))
 
-    def _publish(self, system, state, plan=None):
-        handle = system.scene.handle
+    def _publish(self, system, state, plan=None, step=None):
+        """Set the outputs from ``state``, reached by ``plan`` over ``step`` = (start state, H, loads)
+        (both None for the initial state)."""
+        handle = self._handle
         self.x, self.y, self.z = state.x[3 * handle:3 * handle + 3].tolist()
         self.vx, self.vy, self.vz = state.v[3 * handle:3 * handle + 3].tolist()
+        self._publish_scene(system, state, plan)
+
+    def _publish_scene(self, system, state, plan):
+        """Forget the scene outputs of the state published before (computed when read: observe)."""
         self._published = system, state, plan
         values = self.__dict__
         for name in SCENE_OUTPUTS:  # (computed when read: observe)

@@ -48,3 +48,20 @@ def drag_unzipped(fmu_dir, tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def mass_spring_unzipped(fmu_dir, tmp_path_factory) -> Path:
     return unzipped(fmu_dir, "MassSpring", tmp_path_factory)
+
+
+#: The scene file with ports the tests export as its own FMU (issue 23).
+TETHER_SCENE = Path(__file__).resolve().parent.parent / "pipelines" / "tether.json"
+
+
+@pytest.fixture(scope="session")
+def tether_dir(tmp_path_factory) -> Path:
+    """``Tether.fmu`` and its OSP-IS description, exported from pipelines/tether.json."""
+    dest = tmp_path_factory.mktemp("scene_dist")
+    build_fmu.build_scene(TETHER_SCENE, "Tether", dest)
+    return dest
+
+
+@pytest.fixture(scope="session")
+def tether_unzipped(tether_dir, tmp_path_factory) -> Path:
+    return unzipped(tether_dir, "Tether", tmp_path_factory)

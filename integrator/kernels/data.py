@@ -90,8 +90,11 @@ class KernelScene(NamedTuple):
     free_index : ndarray of int64, shape (ndof,)
         Each dof's row in the free system, -1 when pinned.
     dim : int
-    handle : int
-        The particle the drag pulls, -1 for none.
+    loaded : ndarray of int64, shape (l,)
+        The particles the drag pulls (the handle, or the force ports), in the drag's order.
+    drive_springs : ndarray of int64
+        The springs with a prescribed end (a pinned particle or a motion port), through which a
+        moving prescribed particle's driver does work (:func:`.guard.drive_work`).
     linear_damping : float
         ``f -= linear_damping v`` on every dof.
     definite : bool
@@ -117,7 +120,8 @@ class KernelScene(NamedTuple):
     gravity: np.ndarray
     free_index: np.ndarray
     dim: int
-    handle: int
+    loaded: np.ndarray
+    drive_springs: np.ndarray
     linear_damping: float
     definite: bool
     spring_slots: np.ndarray

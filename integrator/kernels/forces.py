@@ -18,8 +18,8 @@ def add_forces(x, v, drag, scene, f):
     Parameters
     ----------
     x, v : ndarray, shape (ndof,)
-    drag : ndarray, shape (dim,)
-        The force on the scene's handle (none without one).
+    drag : ndarray, shape (l dim,)
+        The force on each of the scene's loaded particles (the handle, or the force ports).
     scene : KernelScene
     f : ndarray, shape (ndof,)
         Written.
@@ -66,9 +66,10 @@ def _add_forces(x, v, drag, scene, f, dim):
         for r in range(dim):
             offset = x[p + r] - line_data[q, r] - along * line_data[q, dim + r]
             f[p + r] -= stiffness * offset
-    if scene.handle >= 0:
+    loaded = scene.loaded
+    for j in range(loaded.shape[0]):
         for r in range(dim):
-            f[scene.handle * dim + r] += drag[r]
+            f[loaded[j] * dim + r] += drag[j * dim + r]
 
 
 def spring_blocks(x, v, scene, K, D):

@@ -22,20 +22,64 @@ def energy_balance(y0, y1, drag, scene):
     kinetic0, kinetic1 = 0.5 * kinetic0, 0.5 * kinetic1
     elastic0, elastic1 = elastic_energy(y0, scene), elastic_energy(y1, scene)
     work = moved = 0.0
+    free_index = scene.free_index
     for p in range(n // dim):
+        if free_index[p * dim] < 0:  # (a prescribed particle's weight is its driver's to carry)
+            continue
         particle = 0.0
         for r in range(dim):
             particle += gravity[p * dim + r] * (y1[p * dim + r] - y0[p * dim + r])
         work += particle
         moved += abs(particle)
-    if scene.handle >= 0:
-        dragged = 0.0
-        for r in range(dim):
-            dragged += drag[r] * (y1[scene.handle * dim + r] - y0[scene.handle * dim + r])
-        work += dragged
-        moved += abs(dragged)
+    dragged = load_work(y0, y1, drag, scene)
+    driven = drive_work(y0, y1, scene)
+    work += dragged + driven
+    moved += abs(dragged) + abs(driven)
     gain = (kinetic1 - kinetic0) + (elastic1 - elastic0) - work
     return gain, kinetic0 + kinetic1 + elastic0 + elastic1 + moved
+
+
+def load_work(y0, y1, drag, scene):
+    """The work of the drag (held over the step) over the loaded particles' displacements."""
+    loaded, dim = scene.loaded, scene.dim
+    work = 0.0
+    for j in range(loaded.shape[0]):
+        for r in range(dim):
+            work += drag[j * dim + r] * (y1[loaded[j] * dim + r] - y0[loaded[j] * dim + r])
+    return work
+
+
+def drive_work(y0, y1, scene):
+    """The work the drivers of moving prescribed particles did over a step
+    (:meth:`integrator.model.system.MassSpringSystem.drive_work`: minus the springs' force on the
+    prescribed end, by the trapezoidal rule, times its displacement)."""
+    n = y0.shape[0] // 2
+    pairs, spring, dim, free_index = scene.pairs, scene.spring, scene.dim, scene.free_index
+    work = 0.0
+    for j in range(scene.drive_springs.shape[0]):
+        s = scene.drive_springs[j]
+        a, b = pairs[s, 0] * dim, pairs[s, 1] * dim
+        moved_a = moved_b = 0.0  # the springs' mean force on each end, dotted with that end's displacement
+        for y in (y0, y1):
+            length2 = closing = 0.0
+            for r in range(dim):
+                d = y[b + r] - y[a + r]
+                length2 += d * d
+                closing += d * (y[n + b + r] - y[n + a + r])
+            length = math.sqrt(length2)
+            if length > 0.0:
+                scale = spring[s, 0] * (1.0 - spring[s, 1] / length) + spring[s, 2] * closing / length2
+            else:
+                scale = spring[s, 0]
+            for r in range(dim):
+                on_a = 0.5 * scale * (y[b + r] - y[a + r])
+                moved_a += on_a * (y1[a + r] - y0[a + r])
+                moved_b -= on_a * (y1[b + r] - y0[b + r])
+        if free_index[a] < 0:
+            work -= moved_a
+        if free_index[b] < 0:
+            work -= moved_b
+    return work
 
 
 def elastic_energy(y, scene):
@@ -76,10 +120,11 @@ def linearization_error(y0, y1, h, drag, scene):
             change += dv * dv
             weight += gravity[p * dim + r] * gravity[p * dim + r]
         scale += mass[p * dim] * math.sqrt(change) / h + math.sqrt(weight)
-    if scene.handle >= 0:
+    loaded = scene.loaded
+    for j in range(loaded.shape[0]):
         pull = 0.0
         for r in range(dim):
-            pull += drag[r] * drag[r]
+            pull += drag[j * dim + r] * drag[j * dim + r]
         scale += math.sqrt(pull)
     pairs, spring = scene.pairs, scene.spring
     error = tension = 0.0
@@ -131,12 +176,13 @@ def interval_growth(y0, y1, seconds, drag, scene):
         if weight > 0.0:
             loads += weight / mass[p * dim]
     held += 0.5 * loads * seconds * seconds
-    if scene.handle >= 0:
-        dragged = pull = 0.0
+    held += abs(load_work(y0, y1, drag, scene)) + abs(drive_work(y0, y1, scene))
+    loaded = scene.loaded
+    for j in range(loaded.shape[0]):
+        pull = 0.0
         for r in range(dim):
-            dragged += drag[r] * (y1[scene.handle * dim + r] - y0[scene.handle * dim + r])
-            pull += drag[r] * drag[r]
-        held += abs(dragged) + 0.5 * pull / mass[scene.handle * dim] * seconds * seconds
+            pull += drag[j * dim + r] * drag[j * dim + r]
+        held += 0.5 * pull / mass[loaded[j] * dim] * seconds * seconds
     return gain, held
 
 

@@ -8,9 +8,12 @@ where a list is allowed means the same value for all)::
                    "mass": [m, ...] | m, "pinned": [i, ...]},
      "springs": {"pairs": [[i, j], ...], "stiffness": [k, ...] | k,
                  "rest_length": [L, ...] | null, "damping": [c, ...] | c},
-     "gravity": [gx, gy, gz], "handle": i}
+     "gravity": [gx, gy, gz], "handle": i,
+     "ports": [{"name": "top", "particle": i, "drive": "motion" | "force"}, ...],
+     "probes": [{"name": "mid", "particle": i}, ...]}
 
-``velocity``, ``pinned``, ``damping`` and ``gravity`` are optional;
+``velocity``, ``pinned``, ``damping``, ``gravity``, ``ports`` and ``probes`` are optional;
+``handle`` too where ports or probes are given (it must then be a force port's particle);
 ``rest_length: null`` means the initial distances. Spring force
 ``k (|d| - L) d / |d|``, damping along the spring. A malformed file raises
 :class:`SceneError` naming the field and the problem; the values are checked
@@ -24,6 +27,7 @@ velocities (state, kept apart from the scene).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -33,7 +37,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..errors import SceneError
-from .scene import PenaltyLines, Scene, Springs, index_array, particle_index, real_array
+from .scene import PROBE, PenaltyLines, Port, Scene, Springs, index_array, particle_index, real_array
 
 #: The stiffness of built-in scenes' springs and penalty line, N/m.
 DEFAULT_STIFFNESS = 1000.0
@@ -127,7 +131,9 @@ MAX_CLOTH = _largest(lambda w: estimated_memory(w * w, cloth_springs(w)) <= DEFA
 MAX_SCENE_FILE_BYTES = 64 * 2**20
 #: The fields of each object of the format.
 SCENE_FIELDS = {
-    "scene": ("particles", "springs", "gravity", "handle"),
+    "scene": ("particles", "springs", "gravity", "handle", "ports", "probes"),
+    "ports": ("name", "particle", "drive"),
+    "probes": ("name", "particle"),
     "particles": ("position", "velocity", "mass", "pinned"),
     "springs": ("pairs", "stiffness", "rest_length", "damping"),
 }
@@ -203,8 +209,7 @@ def hanging_chain(n: int, *, stiffness: float = DEFAULT_STIFFNESS, damping: floa
     stretched = spacing + weight * (n - 1 - np.arange(n - 1)) / stiffness  # spring i carries n - 1 - i particles
     positions = np.zeros((n, 3))
     positions[1:, 2] = -np.cumsum(stretched)
-    hanging = Scene(mass=scene.mass, pinned=scene.pinned, dim=3, springs=springs, gravity=scene.gravity,
-                    handle=scene.handle)
+    hanging = dataclasses.replace(scene, springs=springs)
     return SceneSetup(hanging, positions, np.zeros((n, 3)), f"hanging chain of {n}")
 
 
@@ -382,11 +387,27 @@ def scene_from_dict(data: dict, *, name: str = "scene", max_memory: float = DEFA
                                  _initial_distances(positions, pairs) if rest is None else rest,
                                  _field(spring_data, "damping", "springs", required=False, default=0.0))
 
-    # the format requires a handle (the MassSpring FMU drags it); a Scene may have none
-    handle = particle_index(_field(data, "handle", "scene"), n, "handle")
+    ports = _ports(data)
+    # the format requires a handle where it has no ports (the MassSpring FMU drags it); a Scene may have none
+    handle = _field(data, "handle", "scene", required=not ports)
+    handle = None if handle is None else particle_index(handle, n, "handle")
     scene = Scene(mass=_field(particles, "mass", "particles"), pinned=pinned, dim=3, springs=springs,
-                  gravity=_field(data, "gravity", "scene", required=False), handle=handle)
+                  gravity=_field(data, "gravity", "scene", required=False), handle=handle, ports=ports)
     return SceneSetup(scene, positions, velocities, name)
+
+
+def _ports(data: dict) -> tuple:
+    """The format's ``ports`` and ``probes`` as :class:`Port` s (the scene checks their particles)."""
+    ports = []
+    for key in ("ports", "probes"):
+        listed = _field(data, key, "scene", required=False, default=[])
+        if not isinstance(listed, list):
+            raise SceneError(f"`{key}` must be a list of objects, got {listed!r:.80}")
+        for entry in listed:
+            _check_fields(entry, key)
+            drive = _field(entry, "drive", key) if key == "ports" else PROBE
+            ports.append(Port(_field(entry, "name", key), _field(entry, "particle", key), drive))
+    return tuple(ports)
 
 
 def with_spring_stiffness(setup: SceneSetup, k: float, damping: float | None = None) -> SceneSetup:
@@ -401,8 +422,7 @@ def with_spring_stiffness(setup: SceneSetup, k: float, damping: float | None = N
         lines = PenaltyLines.create(lines.particles, lines.points, lines.directions, k)
     if springs is scene.springs and lines is scene.penalty_lines:
         return setup
-    new_scene = Scene(mass=scene.mass, pinned=scene.pinned, dim=scene.dim, springs=springs, penalty_lines=lines,
-                      gravity=scene.gravity, linear_damping=scene.linear_damping, handle=scene.handle)
+    new_scene = dataclasses.replace(scene, springs=springs, penalty_lines=lines)
     return setup._replace(scene=new_scene)
 
 

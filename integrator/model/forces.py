@@ -231,9 +231,11 @@ def gravity_forces(mass, gravity) -> ForceTerms:
     return ForceTerms(mass[:, None] * gravity[None, :])
 
 
-def handle_forces(n: int, handle: int, drag) -> ForceTerms:
-    """The external dragging force ``drag`` (shape ``(dim,)``) on particle ``handle``."""
-    drag = np.asarray(drag, dtype=float)
-    force = np.zeros((n, drag.shape[0]))
-    force[handle] = drag
+def handle_forces(n: int, loaded, drag) -> ForceTerms:
+    """The external forces ``drag`` (shape ``(len(loaded), dim)``, or ``(dim,)`` for one particle) on the
+    particles ``loaded`` (the handle, or the force ports)."""
+    loaded = np.atleast_1d(np.asarray(loaded, dtype=np.int64))
+    drag = np.asarray(drag, dtype=float).reshape(loaded.size, -1)
+    force = np.zeros((n, drag.shape[1]))
+    force[loaded] = drag
     return ForceTerms(force)

@@ -19,6 +19,7 @@ arrays of the checked shapes.
 from __future__ import annotations
 
 import numbers
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -254,6 +255,43 @@ class PenaltyLines:
 #: The spatial dimensions a scene may have.
 DIMENSIONS = (2, 3)
 
+#: How a port couples its particle to the outside (:class:`Port`).
+FORCE, MOTION, PROBE = "force", "motion", "probe"
+PORT_KINDS = (FORCE, MOTION, PROBE)
+#: A port's name: it becomes the first part of FMI structured names (``top.fx``), so letters, digits and
+#: ``_``, starting with a letter.
+PORT_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]*")
+#: The longest port name (a variable's name is the port's, a dot and the quantity).
+PORT_NAME_LIMIT = 64
+
+
+@dataclass(frozen=True)
+class Port:
+    """A named point where a scene meets the outside; checked at construction (its particle by the scene).
+
+    * ``force``: a force acts on the particle (an input, held over a communication step); its
+      position and velocity are published. The handle of a scene without ports is one.
+    * ``motion``: the particle follows a prescribed motion, a degree of freedom the solve does not
+      have (like a pinned particle's, but moving), and the force the scene pulls it with is
+      published. Its mass is the driver's: it takes no part in the scene's dynamics.
+    * ``probe``: nothing acts; the particle's position and velocity are published.
+    """
+
+    name: str
+    particle: int
+    kind: str = FORCE
+
+    def __post_init__(self):
+        if not (isinstance(self.name, str) and len(self.name) <= PORT_NAME_LIMIT and PORT_NAME.fullmatch(self.name)):
+            raise SceneError(f"`ports.name` must be a name of letters, digits and _ starting with a letter (at most "
+                             f"{PORT_NAME_LIMIT} characters: it starts the FMU's variable names), got {self.name!r:.80}")
+        if not _is_index(self.particle) or self.particle < 0:
+            raise SceneError(f"`ports.particle` of port {self.name!r} must be a particle index, got {self.particle!r:.80}")
+        if self.kind not in PORT_KINDS:
+            raise SceneError(f"`ports.drive` of port {self.name!r} must be one of {', '.join(PORT_KINDS[:2])}, got "
+                             f"{self.kind!r:.80}")
+        _set(self, particle=int(self.particle))
+
 
 @dataclass(frozen=True)
 class Scene:
@@ -274,7 +312,14 @@ class Scene:
     linear_damping : float
         Damping of every particle's velocity, ``f = -c v``, N s/m.
     handle : int or None
-        Particle the dragging force acts on (a free one).
+        Particle the dragging force acts on (a free one). A scene with ports has none, or a force
+        port's particle: the generic MassSpring FMU drags it.
+    ports : tuple of Port
+        Named force ports, motion ports and probes, each on its own free particle (see :class:`Port`);
+        ``()``: the handle alone is the scene's force port.
+
+    Derived: :attr:`prescribed`, the particles whose motion is not solved for (pinned or motion
+    ports), and :attr:`loaded_particles`, those the force inputs act on.
     """
 
     mass: np.ndarray
@@ -285,6 +330,7 @@ class Scene:
     gravity: np.ndarray | None = None
     linear_damping: float = 0.0
     handle: int | None = None
+    ports: tuple = ()
 
     def __post_init__(self):
         pinned = np.asarray(self.pinned)
@@ -292,7 +338,10 @@ class Scene:
             raise SceneError(f"`pinned` must be a non-empty bool mask over the particles, got {self.pinned!r:.80}")
         n = pinned.shape[0]
         mass = real_array(self.mass, (n,), "particles.mass")
-        free_mass = mass[~pinned]
+        ports = self._checked_ports(pinned)
+        solved = ~pinned
+        solved[[p.particle for p in ports if p.kind == MOTION]] = False  # (a motion port's mass is its driver's)
+        free_mass = mass[solved]
         if np.any(free_mass <= 0):
             raise SceneError(f"`particles.mass` must be positive for free particles, got {float(free_mass.min())!r}")
         if not (_is_index(self.dim) and self.dim in DIMENSIONS):
@@ -314,7 +363,46 @@ class Scene:
         if handle is not None and pinned[handle]:
             raise SceneError(f"`handle` = {handle} is pinned (in `particles.pinned`): the dragging force would move "
                              "nothing")
-        _set(self, mass=mass, pinned=pinned.copy(), gravity=gravity, linear_damping=linear_damping, handle=handle)
+        if ports and handle is not None and handle not in [p.particle for p in ports if p.kind == FORCE]:
+            raise SceneError(f"`handle` = {handle} is not a force port's particle; a scene with `ports` is driven "
+                             "through them (leave `handle` out, or name a force port's particle)")
+        _set(self, mass=mass, pinned=pinned.copy(), gravity=gravity, linear_damping=linear_damping, handle=handle,
+             ports=ports)
+
+    def _checked_ports(self, pinned: np.ndarray) -> tuple:
+        if not isinstance(self.ports, (list, tuple)) or not all(isinstance(p, Port) for p in self.ports):
+            raise SceneError(f"`ports` must be a list of ports, got {self.ports!r:.80}")
+        names, particles = {}, {}
+        for port in self.ports:
+            particle_index(port.particle, pinned.shape[0], f"ports.particle` of port `{port.name}")
+            if pinned[port.particle]:
+                raise SceneError(f"`ports.particle` of port {port.name!r} is particle {port.particle}, which is pinned "
+                                 "(in `particles.pinned`): a pinned particle neither moves with a force nor follows "
+                                 "a motion")
+            if port.name in names:
+                raise SceneError(f"`ports.name` {port.name!r} is given twice")
+            if port.particle in particles:
+                raise SceneError(f"`ports.particle` {port.particle} has two ports, {particles[port.particle]!r} and "
+                                 f"{port.name!r}; a particle has at most one")
+            names[port.name], particles[port.particle] = port, port.name
+        return tuple(self.ports)
+
+    @property
+    def prescribed(self) -> np.ndarray:
+        """The particles whose motion is not solved for: the pinned ones and the motion ports' (a new array)."""
+        prescribed = self.pinned.copy()
+        prescribed[[p.particle for p in self.ports if p.kind == MOTION]] = True
+        return prescribed
+
+    @property
+    def loaded_particles(self) -> np.ndarray:
+        """The particles the force inputs act on, in the order of the inputs: the force ports', or the handle."""
+        if self.ports:
+            return np.array([p.particle for p in self.ports if p.kind == FORCE], dtype=np.int64)
+        return np.array([] if self.handle is None else [self.handle], dtype=np.int64)
+
+    def ports_of(self, kind: str) -> tuple:
+        return tuple(port for port in self.ports if port.kind == kind)
 
     @property
     def n_particles(self) -> int:

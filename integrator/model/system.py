@@ -53,7 +53,8 @@ class MassSpringSystem:
         self.scene = scene
         self.ndof = scene.n_particles * scene.dim
         self.mass_per_dof = np.repeat(scene.mass, scene.dim)
-        self.free_dofs = np.flatnonzero(~np.repeat(scene.pinned, scene.dim))
+        self.free_dofs = np.flatnonzero(~np.repeat(scene.prescribed, scene.dim))
+        self._loaded = scene.loaded_particles
         self.linear = self._has_constant_jacobians()
         self.definite_jacobian_override = definite_jacobian
         springs = scene.springs
@@ -73,6 +74,9 @@ class MassSpringSystem:
                                else (scene.mass[:, None] * scene.gravity[None, :]).ravel())
         self._spring_scatter = (None if not self.n_springs else F.spring_scatter(springs.pairs, scene.dim))
         self._springs_damped = springs is not None and bool(np.any(springs.damping != 0))
+        #: the springs with a prescribed end, through which a driver's motion does work on the scene
+        self._drive_springs = (np.zeros(0, dtype=np.int64) if not self.n_springs else
+                               np.flatnonzero(scene.prescribed[springs.pairs].any(axis=1)))
         self._derived: dict = {}
         #: The intervals a caller has stepped on this system, as plain keys (the
         #: stepping layer's memory; see :func:`integrator.stepping.execute.advance`).
@@ -141,7 +145,7 @@ class MassSpringSystem:
                 diagonal = np.diagonal(projector[line])
                 kappa[dofs] -= p.stiffness[line] * diagonal
                 constant[dofs] += p.stiffness[line] * diagonal * p.points[line]
-        pinned = np.repeat(scene.pinned, scene.dim)
+        pinned = np.repeat(scene.prescribed, scene.dim)
         coefficients = tuple((float(kp), -float(scene.linear_damping), None if pin else float(m))
                              for kp, m, pin in zip(kappa, self.mass_per_dof, pinned))
         return coefficients, tuple(constant.tolist())
@@ -149,15 +153,16 @@ class MassSpringSystem:
     def initial_state(self, positions, velocities=None) -> SecondOrderState:
         """The state at ``positions`` and ``velocities`` (each shape ``(n, dim)``; velocities default to rest).
 
-        Pinned particles get zero velocity: the steppers never change a pinned
-        velocity, so a nonzero one would drag the pin along. A wrong shape or
+        Pinned particles and motion ports get zero velocity: the steppers never change a
+        prescribed velocity, so a nonzero one would drag the pin along (a motion port's is the
+        driver's to set, :func:`integrator.stepping.ports.driven`). A wrong shape or
         a non-finite value raises :class:`~integrator.errors.SceneError`
         naming the argument (the scene's checks, :func:`integrator.model.scene.real_array`).
         """
         shape = (self.scene.n_particles, self.scene.dim)
         x = real_array(positions, shape, "positions").ravel()
         v = np.zeros(self.ndof) if velocities is None else real_array(velocities, shape, "velocities").ravel()
-        v[np.repeat(self.scene.pinned, self.scene.dim)] = 0.0
+        v[np.repeat(self.scene.prescribed, self.scene.dim)] = 0.0
         return SecondOrderState(x, v)
 
     def force_terms(self, x: np.ndarray, v: np.ndarray, drag=None, *, springs: bool = True,
@@ -178,8 +183,8 @@ class MassSpringSystem:
             terms.append(F.viscous_forces(vs, scene.linear_damping))
         if scene.gravity is not None:
             terms.append(F.gravity_forces(scene.mass, scene.gravity))
-        if drag is not None and scene.handle is not None:
-            terms.append(F.handle_forces(scene.n_particles, scene.handle, drag))
+        if drag is not None and self._loaded.size:
+            terms.append(F.handle_forces(scene.n_particles, self._loaded, drag))
         return terms
 
     def evaluate(self, x: np.ndarray, v: np.ndarray, drag=None, *, definite: bool = False,
@@ -218,9 +223,8 @@ class MassSpringSystem:
             f -= scene.linear_damping * v
         if self._gravity_force is not None:
             f += self._gravity_force
-        if drag is not None and scene.handle is not None:
-            first = scene.handle * scene.dim
-            f[first:first + scene.dim] += drag
+        if drag is not None and self._loaded.size:
+            f.reshape(shape)[self._loaded] += np.reshape(drag, (-1, scene.dim))
         return f
 
     def _evaluate_compiled(self, x, v, drag, definite: bool) -> ForceEvaluation:
@@ -303,13 +307,57 @@ class MassSpringSystem:
         work = 0.0
         moved = 0.0
         if scene.gravity is not None:
-            particle_work = scene.mass * (displacement @ scene.gravity)
+            # (a prescribed particle's weight is its driver's to carry)
+            particle_work = np.where(scene.prescribed, 0.0, scene.mass * (displacement @ scene.gravity))
             work, moved = float(np.sum(particle_work)), float(np.sum(np.abs(particle_work)))
-        if drag is not None and scene.handle is not None:
-            drag_work = float(np.dot(drag, displacement[scene.handle]))
-            work, moved = work + drag_work, moved + abs(drag_work)
+        for part in (self._load_work(drag, displacement), self.drive_work(before, after)):
+            work, moved = work + part, moved + abs(part)
         gain = (kinetic1 - kinetic0) + (elastic1 - elastic0) - work
         return gain, kinetic0 + kinetic1 + elastic0 + elastic1 + moved
+
+    def _load_work(self, drag, displacement: np.ndarray) -> float:
+        """The work of the force inputs (held over the step) over the loaded particles' displacements."""
+        if drag is None or not self._loaded.size:
+            return 0.0
+        return float(np.sum(np.reshape(drag, (-1, self.scene.dim)) * displacement[self._loaded]))
+
+    def drive_work(self, before: SecondOrderState, after: SecondOrderState) -> float:
+        """The work the drivers of prescribed particles did on the scene over a step, J.
+
+        A prescribed particle moves at its constant velocity over a step, and its driver holds it
+        there against the springs joined to it: the driver's force is minus theirs, ``-f_e``, and
+        its work ``-f_e . dx_e``, with ``f_e`` by the trapezoidal rule over the step's ends (the
+        step's own error). Zero where nothing prescribed moves (a pinned particle).
+        """
+        if not self._drive_springs.size:
+            return 0.0
+        scene = self.scene
+        shape = (scene.n_particles, scene.dim)
+        moved = (after.x - before.x).reshape(shape)
+        mean = 0.5 * (self.end_forces(before, self._drive_springs) + self.end_forces(after, self._drive_springs))
+        pairs = scene.springs.pairs[self._drive_springs]
+        work = 0.0
+        for end in (0, 1):
+            ends = pairs[:, end]
+            on_prescribed = scene.prescribed[ends]
+            work -= float(np.sum(mean[on_prescribed, end] * moved[ends[on_prescribed]]))
+        return work
+
+    def end_forces(self, state: SecondOrderState, springs: np.ndarray) -> np.ndarray:
+        """The force each of ``springs`` (indices) exerts on each of its two ends, elastic and damping,
+        shape ``(len(springs), 2, dim)`` (the second end's is minus the first's)."""
+        scene = self.scene
+        s = scene.springs
+        shape = (scene.n_particles, scene.dim)
+        xs, vs = state.x.reshape(shape), state.v.reshape(shape)
+        a, b = s.pairs[springs, 0], s.pairs[springs, 1]
+        d = xs[b] - xs[a]
+        length = np.linalg.norm(d, axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.where(length[:, None] > 0, d / length[:, None], 0.0)
+        along = np.einsum("sa,sa->s", vs[b] - vs[a], u)
+        on_a = (s.stiffness[springs] * (length - s.rest_length[springs]) + s.damping[springs] * along)[:, None] * u
+        return np.stack([on_a, -on_a], axis=1)
 
     def interval_growth(self, before: SecondOrderState, after: SecondOrderState, seconds: float,
                         drag=None) -> tuple[float, float]:
@@ -329,9 +377,10 @@ class MassSpringSystem:
         if scene.gravity is not None:
             works += float(np.sum(np.abs(scene.mass * (displacement @ scene.gravity))))
             loads += 0.5 * float(np.sum(scene.mass)) * float(scene.gravity @ scene.gravity) * seconds**2
-        if drag is not None and scene.handle is not None:
-            works += abs(float(np.dot(drag, displacement[scene.handle])))
-            loads += 0.5 * float(np.dot(drag, drag)) / float(scene.mass[scene.handle]) * seconds**2
+        works += abs(self._load_work(drag, displacement)) + abs(self.drive_work(before, after))
+        if drag is not None and self._loaded.size:
+            pulls = np.reshape(drag, (-1, scene.dim))
+            loads += 0.5 * float(np.sum(np.sum(pulls**2, axis=1) / scene.mass[self._loaded])) * seconds**2
         return gain, kinetic0 + elastic0 + works + loads
 
     def linearization_error(self, before: SecondOrderState, after: SecondOrderState, h: float,
@@ -352,8 +401,8 @@ class MassSpringSystem:
         scale = float(np.sum(scene.mass * np.linalg.norm(dv, axis=1))) / h
         if scene.gravity is not None:
             scale += float(np.sum(scene.mass)) * float(np.linalg.norm(scene.gravity))
-        if drag is not None and scene.handle is not None:
-            scale += float(np.linalg.norm(drag))
+        if drag is not None and self._loaded.size:
+            scale += float(np.sum(np.linalg.norm(np.reshape(drag, (-1, scene.dim)), axis=1)))
         if not self.n_springs:
             return 0.0, scale
         s = scene.springs
@@ -394,7 +443,12 @@ class MassSpringSystem:
         (:meth:`BoundMassSpring.configured`, or a plan's choices passed here).
         """
         definite = bool(self.definite_jacobian_override) if definite_jacobian is None else definite_jacobian
-        return BoundMassSpring(self, None if drag is None else np.asarray(drag, dtype=float),
+        if drag is not None:
+            drag = np.asarray(drag, dtype=float).ravel()
+            if drag.size != self._loaded.size * self.scene.dim:
+                raise ValueError(f"`drag` must hold a {self.scene.dim}-D force for each of the "
+                                 f"{self._loaded.size} loaded particle(s), got {drag.size} numbers")
+        return BoundMassSpring(self, drag,
                                definite_jacobian=definite, compiled_assembly=compiled_assembly)
 
 
@@ -485,10 +539,9 @@ class BoundMassSpring:
             return None
         coefficients, constant = decoupled
         scene = self.system.scene
-        if self.drag is None or scene.handle is None:
+        loaded = scene.loaded_particles
+        if self.drag is None or not loaded.size:
             return "second", coefficients, constant
-        inputs = list(constant)
-        first = scene.handle * scene.dim
-        for axis, force in enumerate(self.drag.tolist()):
-            inputs[first + axis] += force
-        return "second", coefficients, inputs
+        inputs = np.array(constant)
+        inputs.reshape(-1, scene.dim)[loaded] += self.drag.reshape(loaded.size, scene.dim)
+        return "second", coefficients, tuple(inputs.tolist())

@@ -275,33 +275,34 @@ def advance_linear_coupled(dynamics, state, method, plan):
     state, or ``False`` when it is not finite.
     """
     system = dynamics.system
-    ndof, dim, dt, n = system.ndof, system.scene.dim, plan.step, plan.substeps
+    ndof, dt, n = system.ndof, plan.step, plan.substeps
+    inputs = system.scene.loaded_particles.size * system.scene.dim  # (the force on each loaded particle)
     cache = system.derived(PowerCache)
     powered = cache.affine_powers.get(plan.interval_key)
     if powered is None:
         size = 2 * ndof
-        zero_input = dataclasses.replace(dynamics, drag=np.zeros(dim))
+        zero_input = dataclasses.replace(dynamics, drag=np.zeros(inputs))
 
         def step(z, dynamics_=zero_input):
             new = method.step(dynamics_, type(state)(z[:ndof].copy(), z[ndof:].copy()), dt, solver=plan.linear).state
             return new.flat()
 
         offset = step(np.zeros(size))
-        augmented = np.zeros((size + 1 + dim, size + 1 + dim))
+        augmented = np.zeros((size + 1 + inputs, size + 1 + inputs))
         for column in range(size):
             basis = np.zeros(size)
             basis[column] = 1.0
             augmented[:size, column] = step(basis) - offset
         augmented[:size, size] = offset
-        for axis in range(dim):
-            unit = np.zeros(dim)
+        for axis in range(inputs):
+            unit = np.zeros(inputs)
             unit[axis] = 1.0
             augmented[:size, size + 1 + axis] = step(np.zeros(size), dataclasses.replace(dynamics, drag=unit)) - offset
-        augmented[size:, size:] = np.eye(1 + dim)
+        augmented[size:, size:] = np.eye(1 + inputs)
         with np.errstate(over="ignore", invalid="ignore"):  # an unstable method overflows: reported below
             powered = _matrix_power(augmented, n)[:size]
         cache.remember(plan.interval_key, powered)
-    drag = np.zeros(dim) if dynamics.drag is None else dynamics.drag
+    drag = np.zeros(inputs) if dynamics.drag is None else dynamics.drag
     with np.errstate(over="ignore", invalid="ignore"):
         z = powered @ np.concatenate([state.x, state.v, [1.0], drag])
     if not np.all(np.isfinite(z)):

@@ -130,7 +130,9 @@ def _build(system, kernel: Kernel, cg, definite: bool):
     diagonal = slot(free_index, free_index).astype(np.int64)
     gravity = (np.zeros(ndof) if scene.gravity is None
                else (scene.mass[:, None] * scene.gravity[None, :]).ravel())
-    handle = -1 if scene.handle is None else int(scene.handle)
+    loaded = scene.loaded_particles.astype(np.int64)
+    drive_springs = (np.zeros(0, dtype=np.int64) if scene.springs is None else
+                     np.flatnonzero(scene.prescribed[scene.springs.pairs].any(axis=1)).astype(np.int64))
     if kind == k.CSR:
         indptr, indices = system.pattern.free_indptr.astype(np.int64), system.pattern.free_indices.astype(np.int64)
     else:
@@ -138,7 +140,7 @@ def _build(system, kernel: Kernel, cg, definite: bool):
     arrays = k.KernelScene(
         pairs=pairs, spring=np.ascontiguousarray(spring), line_particles=line_particles,
         line_data=np.ascontiguousarray(line_data), mass=system.mass_per_dof.astype(float), gravity=gravity,
-        free_index=free_index, dim=int(dim), handle=handle,
+        free_index=free_index, dim=int(dim), loaded=loaded, drive_springs=drive_springs,
         linear_damping=float(scene.linear_damping), definite=bool(definite), spring_slots=slots,
         diagonal_slots=diagonal, line_slots=line_slots, csr_indptr=indptr, csr_indices=indices,
         cg_settings=k.CGSettings(rtol=float(cg[0]), max_iterations=int(cg[1])),
@@ -172,8 +174,8 @@ def cg_budget_message(where: str, iterations: int, budget: int) -> str:
 
 
 def _drag(dynamics) -> np.ndarray:
-    dim = dynamics.system.scene.dim
-    return np.zeros(dim) if dynamics.drag is None else np.asarray(dynamics.drag, dtype=float)
+    scene = dynamics.system.scene
+    return np.zeros(scene.loaded_particles.size * scene.dim) if dynamics.drag is None else dynamics.drag
 
 
 class CompiledSolveFailure(StepFailure):
@@ -243,7 +245,7 @@ class CompiledFixedInterval:
         self.plan, self.method, self.max_work = plan, method, max_work
         self.work, self.cg_budget = work, cg_budget
         self.scene, self.run = _interval_call(plan, system, method)
-        self.no_drag = np.zeros(system.scene.dim)
+        self.no_drag = np.zeros(system.scene.loaded_particles.size * system.scene.dim)
 
     def __call__(self, state, drag):
         """``(state, rejected, at rest, CG iterations)`` after the plan's substeps from ``state`` under ``drag``
