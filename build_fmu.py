@@ -13,6 +13,7 @@ from stiffspring.build import (  # noqa: F401 -- the names the tests and benchma
     FMUS,
     NATIVE_LOADER,
     PYTHON_CONFIG,
+    SCENES,
     SSPS,
     build,
     build_scene,

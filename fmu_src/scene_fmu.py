@@ -12,16 +12,13 @@ of the handle's fx .. vz, variables named per port with FMI 2's structured names
   momentum across the coupling), and ``P.fx_end .. P.fz_end``, the force at the step's end;
 * a probe ``P``: outputs ``P.x .. P.vz``.
 
-:func:`osp_model_description` writes the ports as OSP-IS variable groups (a
-``LinearMechanicalPort`` of force and velocity per force or motion port, and the position as a
-``LinearDisplacement``), which libcosim reads from ``<Model>_OspModelDescription.xml`` beside
-the FMU.
+Its ``OSP_PORTS`` are what :func:`fmu_src.osp.osp_model_description` writes as OSP-IS variable
+groups, which libcosim reads from ``<Model>_OspModelDescription.xml`` beside the FMU.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from xml.etree.ElementTree import Element, SubElement, tostring
 
 import numpy as np
 
@@ -31,6 +28,7 @@ from integrator.model.scene import FORCE, MOTION, PROBE
 
 from .declarations import CONTINUOUS, Input, Output
 from .mass_spring import HANDLE_OUTPUTS, MassSpring
+from .osp import MECHANICAL, OBSERVED
 
 AXES = ("x", "y", "z")
 #: A port's position and velocity variables, then its force's, by the axes.
@@ -39,10 +37,6 @@ FORCE_NAMES = tuple(f"f{axis}" for axis in AXES)
 END_FORCE_NAMES = tuple(f"f{axis}_end" for axis in AXES)
 #: The resource an exported FMU's scene is kept in.
 SCENE_RESOURCE = "scene.json"
-#: The OSP-IS namespace libcosim reads.
-OSP_NAMESPACE = "https://open-simulation-platform.com/OspModelDescription/1.0.1"
-#: The units of the OSP-IS description, by the FMU's unit names.
-OSP_UNITS = {"N": {"kg": "1", "m": "1", "s": "-2"}, "m": {"m": "1"}, "m/s": {"m": "1", "s": "-1"}}
 
 
 def _port_variables(port, position: np.ndarray, velocity: np.ndarray) -> dict:
@@ -192,6 +186,7 @@ def _made(name: str, scene_file: Path) -> type:
     setup = load_scene(str(scene_file))
     ports = setup.scene.ports
     namespace = {"SCENE_FILE": Path(scene_file), "PORTS": ports,
+                 "OSP_PORTS": tuple((p.name, OBSERVED if p.kind == PROBE else MECHANICAL) for p in ports),
                  "description": f"Mass-spring scene {name} ({len(ports)} port(s): "
                                 f"{', '.join(f'{p.name} by {p.kind}' for p in ports)}), integrated by the method "
                                 "the `method` parameter chooses",
@@ -199,32 +194,3 @@ def _made(name: str, scene_file: Path) -> type:
     for port in ports:
         namespace.update(_port_variables(port, setup.positions[port.particle], setup.velocities[port.particle]))
     return type(name, (PortedScene,), namespace)
-
-
-def osp_model_description(slave_class: type) -> bytes:
-    """The OSP-IS description of ``slave_class``'s ports (libcosim's VariableGroupConnections pair them)."""
-    root = Element("OspModelDescription", xmlns=OSP_NAMESPACE, version="1.0")
-    units = SubElement(root, "UnitDefinitions")
-    for unit, base in OSP_UNITS.items():
-        SubElement(SubElement(units, "Unit", name=unit), "BaseUnit", base)
-    groups = SubElement(root, "VariableGroups")
-
-    def group(parent, kind: str, group_name: str, variables, unit: str):
-        element = SubElement(parent, kind, name=group_name)
-        for variable in variables:
-            SubElement(element, "Variable", ref=variable, unit=unit)
-
-    for port in slave_class.PORTS:
-        p = port.name
-        position = [f"{p}.{axis}" for axis in POSITION]
-        velocity = [f"{p}.{axis}" for axis in VELOCITY]
-        if port.kind == PROBE:
-            group(groups, "LinearDisplacement", f"{p}_position", position, "m")
-            group(groups, "LinearVelocity", f"{p}_velocity", velocity, "m/s")
-            continue
-        # (nested groups are found by name across the file in libcosim: each name is the port's own)
-        mechanical = SubElement(groups, "LinearMechanicalPort", name=p)
-        group(mechanical, "Force", f"{p}_force", [f"{p}.{force}" for force in FORCE_NAMES], "N")
-        group(mechanical, "LinearVelocity", f"{p}_velocity", velocity, "m/s")
-        group(groups, "LinearDisplacement", f"{p}_position", position, "m")
-    return b'<?xml version="1.0" encoding="utf-8"?>\n' + tostring(root)

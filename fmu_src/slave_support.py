@@ -79,6 +79,7 @@ UNIT_DEFINITIONS = {
     "N": {"kg": 1, "m": 1, "s": -2},
     "N/m": {"kg": 1, "s": -2},
     "N.s/m": {"kg": 1, "s": -1},
+    "N.s": {"kg": 1, "m": 1, "s": -1},
     "rad": {"rad": 1},
     "J": {"kg": 1, "m": 2, "s": -2},
     "1": {},  # dimensionless

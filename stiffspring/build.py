@@ -76,11 +76,15 @@ FMUS = {
     "ParticleOnLine": ("particle_on_line", "ParticleOnLine"),
     "DragController": ("drag_controller", "DragController"),
     "MassSpring": ("mass_spring", "MassSpring"),
+    "CraneTip": ("crane_tip", "CraneTip"),
 }
+#: Scene files exported as FMUs of their own by the default build: FMU name -> scene file in pipelines/.
+SCENES = {"Tether": "tether.json"}
 
 #: SSP archives: name -> (system structure in pipelines/, FMUs it references).
 SSPS = {
     "DraggedParticle": ("DraggedParticle.ssd", ("ParticleOnLine", "DragController")),
+    "TetheredLoad": ("TetheredLoad.ssd", ("CraneTip", "Tether")),
 }
 
 #: The loader that lets native hosts run the FMUs, and the FMI 2.0 headers it is compiled with.
@@ -126,6 +130,9 @@ def build(fmu_name: str, dest: Path) -> Path:
     return _build(fmu_name, module, source_digest(), f"from {{bundle}}.fmu_src.{module} import {class_name}", (), dest)
 
 
+#: The OSP-IS description beside an FMU with ports: libcosim reads ``<model>_OspModelDescription.xml``.
+OSP_SUFFIX = "_OspModelDescription.xml"
+
 #: An exported scene's FMU name: a Python class name and an FMI model identifier (a C symbol prefix).
 FMU_NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,63}")
 
@@ -147,16 +154,11 @@ def build_scene(scene: Path, fmu_name: str, dest: Path) -> Path:
     with tempfile.TemporaryDirectory(prefix="stiffspring_scene_") as tmp:
         scene_copy = Path(tmp) / resource
         scene_copy.write_bytes(bundle_scene)
-        description = Path(tmp) / f"{fmu_name}_OspModelDescription.xml"
-        fmu = _build(fmu_name, fmu_name.lower(), digest,
-                     f"from {{bundle}}.fmu_src.scene_fmu import osp_model_description, scene_slave\n"
-                     f"from pathlib import Path\n"
-                     f"{fmu_name} = scene_slave({fmu_name!r}, Path(__file__).with_name({resource!r}))",
-                     (scene_copy,), dest, describe=(description, "osp_model_description"))
-        shutil.copy(description, dest / description.name)
-        with zipfile.ZipFile(fmu, "a", zipfile.ZIP_DEFLATED) as archive:
-            archive.write(description, f"resources/{description.name}")
-    return fmu
+        return _build(fmu_name, fmu_name.lower(), digest,
+                      f"from {{bundle}}.fmu_src.scene_fmu import scene_slave\n"
+                      f"from pathlib import Path\n"
+                      f"{fmu_name} = scene_slave({fmu_name!r}, Path(__file__).with_name({resource!r}))",
+                      (scene_copy,), dest)
 
 
 def _checked_scene(scene: Path) -> bytes:
@@ -173,11 +175,10 @@ def _checked_scene(scene: Path) -> bytes:
     return Path(scene).read_bytes()
 
 
-def _build(fmu_name: str, module: str, digest: str, slave_import: str, resources, dest: Path, *,
-           describe=None) -> Path:
+def _build(fmu_name: str, module: str, digest: str, slave_import: str, resources, dest: Path) -> Path:
     """Build ``dest/<fmu_name>.fmu`` from a slave module importing its class by ``slave_import`` (with
-    ``{bundle}`` for the bundled packages), ``resources`` beside it; ``describe`` = (path, function)
-    writes ``function(class)`` of the bundled scene_fmu to ``path`` while the class is importable."""
+    ``{bundle}`` for the bundled packages), ``resources`` beside it. A class with ports (``OSP_PORTS``)
+    also gets its OSP-IS description, beside the FMU (where libcosim looks) and in its resources."""
     bundle_name = f"stiffspring_{module.replace('_', '')}_{digest}"
     with tempfile.TemporaryDirectory(prefix="stiffspring_build_") as tmp:
         staging = Path(tmp)
@@ -215,10 +216,13 @@ hold_loader_reference(globals())
                 canGetAndSetFMUstate=True,
                 canSerializeFMUstate=True,
             )
-            if describe is not None:
-                path, function = describe
-                module_ = sys.modules[script.stem]
-                path.write_bytes(getattr(module_, function)(getattr(module_, fmu_name)))
+            slave_class = getattr(sys.modules[script.stem], fmu_name)
+            if getattr(slave_class, "OSP_PORTS", None):
+                osp = importlib.import_module(f"{bundle_name}.fmu_src.osp")
+                description = dest / f"{fmu_name}{OSP_SUFFIX}"
+                description.write_bytes(osp.osp_model_description(slave_class))
+            else:
+                description = None
         finally:
             # The builder imported the staged modules from this temporary folder;
             # left in sys.modules they would shadow the FMU's own copy in this
@@ -226,6 +230,9 @@ hold_loader_reference(globals())
             for name in [m for m in sys.modules if m.split(".")[0] in (bundle_name, script.stem)]:
                 del sys.modules[name]
     add_native_loader(Path(fmu), fmu_name)
+    if description is not None:
+        with zipfile.ZipFile(fmu, "a", zipfile.ZIP_DEFLATED) as archive:
+            archive.write(description, f"resources/{description.name}")
     return Path(fmu)
 
 
@@ -306,11 +313,6 @@ def build_ssp(ssp_name: str, dest: Path) -> Path:
     return target
 
 
-def argv_fmus(args) -> bool:
-    """Whether FMU names were given besides --scene (their default is every FMU)."""
-    return args.fmus != list(FMUS)
-
-
 #: What ``--help`` says the command does (plain text: the module docstring's first line is reST).
 DESCRIPTION = ("Build stiffspring's FMUs (and the SSP of the dragged particle, once both of its FMUs are in the "
                "folder), or export a scene file with ports as its own FMU (--scene FILE --name NAME).")
@@ -322,24 +324,27 @@ def main(argv=None, prog=None) -> int:
                         help=f"output folder (default: {fmu_folder()}; $STIFFSPRING_FMU_DIR sets it)")
     # the name build_fmu.py had first, still accepted; left out of the help, which names one option
     parser.add_argument("--dest", dest="out", type=Path, default=argparse.SUPPRESS, help=argparse.SUPPRESS)
-    parser.add_argument("fmus", nargs="*", default=list(FMUS), metavar="FMU",
-                        help=f"FMUs to build (default: all, {', '.join(FMUS)})")
+    parser.add_argument("fmus", nargs="*", default=[*FMUS, *SCENES], metavar="FMU",
+                        help=f"FMUs to build (default: all, {', '.join([*FMUS, *SCENES])})")
     parser.add_argument("--scene", metavar="FILE", type=Path,
-                        help="export this scene file, with its ports (docs/scenes.md, Ports), as its own FMU "
+                        help="export this scene file, with its ports (docs/ports.md), as its own FMU "
                              "instead (with --name)")
     parser.add_argument("--name", metavar="NAME", help="the exported scene's FMU name (with --scene): NAME.fmu")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     if args.scene is not None or args.name is not None:
-        if args.scene is None or args.name is None or argv_fmus(args):
+        if args.scene is None or args.name is None or args.fmus != [*FMUS, *SCENES]:
             parser.error("--scene FILE and --name NAME go together, without FMU names")
         print(f"built {build_scene(args.scene, args.name, args.out)}")
-        print(f"wrote {args.out / (args.name + '_OspModelDescription.xml')}")
+        print(f"wrote {args.out / (args.name + OSP_SUFFIX)}")
         return 0
     for name in args.fmus:
-        if name not in FMUS:
-            parser.error(f"unknown FMU {name!r}; known: {', '.join(FMUS)}")
-        print(f"built {build(name, args.out)}")
+        if name in FMUS:
+            print(f"built {build(name, args.out)}")
+        elif name in SCENES:
+            print(f"built {build_scene(DATA / 'pipelines' / SCENES[name], name, args.out)}")
+        else:
+            parser.error(f"unknown FMU {name!r}; known: {', '.join([*FMUS, *SCENES])}")
     for name, (_, needed) in SSPS.items():
         if all((args.out / f"{fmu}.fmu").exists() for fmu in needed):
             print(f"built {build_ssp(name, args.out)}")

@@ -9,12 +9,18 @@ from fmpy import extract
 
 import build_fmu
 
+PIPELINES = Path(__file__).resolve().parent.parent / "pipelines"
+#: The scene file with ports the tests export as its own FMU (issue 23).
+TETHER_SCENE = PIPELINES / "tether.json"
+
 
 @pytest.fixture(scope="session")
 def fmu_dir(tmp_path_factory) -> Path:
     dest = tmp_path_factory.mktemp("dist")
     for name in build_fmu.FMUS:
         build_fmu.build(name, dest)
+    for name, scene in build_fmu.SCENES.items():
+        build_fmu.build_scene(PIPELINES / scene, name, dest)
     for name in build_fmu.SSPS:
         build_fmu.build_ssp(name, dest)
     return dest
@@ -50,18 +56,17 @@ def mass_spring_unzipped(fmu_dir, tmp_path_factory) -> Path:
     return unzipped(fmu_dir, "MassSpring", tmp_path_factory)
 
 
-#: The scene file with ports the tests export as its own FMU (issue 23).
-TETHER_SCENE = Path(__file__).resolve().parent.parent / "pipelines" / "tether.json"
-
-
 @pytest.fixture(scope="session")
-def tether_dir(tmp_path_factory) -> Path:
-    """``Tether.fmu`` and its OSP-IS description, exported from pipelines/tether.json."""
-    dest = tmp_path_factory.mktemp("scene_dist")
-    build_fmu.build_scene(TETHER_SCENE, "Tether", dest)
-    return dest
+def tether_dir(fmu_dir) -> Path:
+    """Where ``Tether.fmu`` and its OSP-IS description are, exported from pipelines/tether.json."""
+    return fmu_dir
 
 
 @pytest.fixture(scope="session")
 def tether_unzipped(tether_dir, tmp_path_factory) -> Path:
     return unzipped(tether_dir, "Tether", tmp_path_factory)
+
+
+@pytest.fixture(scope="session")
+def crane_unzipped(fmu_dir, tmp_path_factory) -> Path:
+    return unzipped(fmu_dir, "CraneTip", tmp_path_factory)

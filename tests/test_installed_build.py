@@ -59,7 +59,8 @@ def test_stiffspring_build_from_the_installed_package_writes_fmus_that_run(insta
     built = run(installed, "-m", "stiffspring.cli", "build", "--out", "fmus", cwd=tmp_path)
     assert built.returncode == 0, built.stderr
     assert {p.name for p in (tmp_path / "fmus").iterdir()} == {
-        "ParticleOnLine.fmu", "DragController.fmu", "MassSpring.fmu", "DraggedParticle.ssp"}
+        "ParticleOnLine.fmu", "DragController.fmu", "MassSpring.fmu", "DraggedParticle.ssp", "CraneTip.fmu",
+        "Tether.fmu", "TetheredLoad.ssp", "CraneTip_OspModelDescription.xml", "Tether_OspModelDescription.xml"}
     if c_compiler() is not None:  # the native loader was compiled from the installed source
         names = zipfile.ZipFile(tmp_path / "fmus" / "ParticleOnLine.fmu").namelist()
         assert "binaries/linux64/ParticleOnLine-pythonfmu.so" in names and "resources/stiffspring-python.cfg" in names

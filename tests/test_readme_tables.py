@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 from fmpy import read_model_description
 
+from fmu_src.crane_tip import CraneTip
 from fmu_src.declarations import declared_variables, variable_table
 from fmu_src.drag_controller import DragController
 from fmu_src.mass_spring import SOLVE_PATH_CODES, MassSpring
@@ -26,8 +27,14 @@ HEADER = "| name | causality / variability | meaning |"
 #: (the exported tether is the example of docs/ports.md, built by the tether_dir fixture)
 TETHER = scene_slave("Tether", TETHER_SCENE)
 TABLE_PAGES = {ParticleOnLine: "docs/fmus.md", DragController: "docs/pipelines.md", MassSpring: "docs/scenes.md",
-               TETHER: "docs/ports.md"}
+               TETHER: "docs/ports.md", CraneTip: "docs/ports.md"}
 SLAVES = tuple(TABLE_PAGES)
+#: A page with two tables marks each with a comment line before it.
+MARKED = {TETHER, CraneTip}
+
+
+def marker(slave) -> str | None:
+    return f"<!-- variables of {slave.__name__} -->" if slave in MARKED else None
 
 
 @pytest.fixture
@@ -51,10 +58,16 @@ def code_table() -> str:
     return "\n".join(rows)
 
 
-def page_table(path: Path, header: str = HEADER) -> tuple[list[str], int, int]:
-    """The page's lines and the start and end line of its one table that begins with ``header``."""
+def page_table(path: Path, header: str = HEADER, mark: str | None = None) -> tuple[list[str], int, int]:
+    """The page's lines and the start and end line of its one table that begins with ``header`` (the first
+    after the line ``mark``, where given)."""
     lines = path.read_text().splitlines()
-    starts = [index for index, line in enumerate(lines) if line.strip() == header]
+    if mark is not None:
+        assert lines.count(mark) == 1, f"{path} should hold the line {mark} once"
+        after = lines.index(mark)
+        starts = [index for index, line in enumerate(lines) if index > after and line.strip() == header][:1]
+    else:
+        starts = [index for index, line in enumerate(lines) if line.strip() == header]
     assert len(starts) == 1, f"{path} should hold exactly one table headed {header}"
     end = starts[0]
     while end < len(lines) and lines[end].startswith("|"):
@@ -63,16 +76,16 @@ def page_table(path: Path, header: str = HEADER) -> tuple[list[str], int, int]:
 
 
 def rewrite_tables() -> None:
-    tables = [(ROOT / page, HEADER, variable_table(slave)) for slave, page in TABLE_PAGES.items()]
-    for path, header, table in [*tables, (ROOT / CODE_PAGE, CODE_HEADER, code_table())]:
-        lines, start, end = page_table(path, header)
+    tables = [(ROOT / page, HEADER, variable_table(slave), marker(slave)) for slave, page in TABLE_PAGES.items()]
+    for path, header, table, mark in [*tables, (ROOT / CODE_PAGE, CODE_HEADER, code_table(), None)]:
+        lines, start, end = page_table(path, header, mark)
         lines[start:end] = table.splitlines()
         path.write_text("\n".join(lines) + "\n")
 
 
 @pytest.mark.parametrize("slave", SLAVES, ids=lambda slave: slave.__name__)
 def test_the_docs_table_is_the_rendering_of_the_declarations(slave):
-    lines, start, end = page_table(ROOT / TABLE_PAGES[slave])
+    lines, start, end = page_table(ROOT / TABLE_PAGES[slave], HEADER, marker(slave))
     assert "\n".join(lines[start:end]) == variable_table(slave), (
         f"{TABLE_PAGES[slave]} differs from {slave.__name__}'s declarations; run `python -m tests.test_readme_tables`")
 

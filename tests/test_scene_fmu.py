@@ -15,7 +15,8 @@ from fmpy import read_model_description, simulate_fmu
 
 import build_fmu
 from fmu_src.mass_spring import MassSpring
-from fmu_src.scene_fmu import osp_model_description, scene_slave
+from fmu_src.osp import osp_model_description
+from fmu_src.scene_fmu import scene_slave
 from tests.conftest import TETHER_SCENE
 from tests.fmu_driver import Driven
 from tests.helpers import initialized
