@@ -57,3 +57,19 @@ def test_a_zero_slew_time_is_refused_naming_it(caplog):
     crane.enter_initialization_mode()
     crane.exit_initialization_mode()
     assert "`slew_time` must be > 0" in crane._refusal
+
+
+def test_the_crane_tips_state_continues_bit_for_bit(crane_unzipped):
+    from tests.fmu_driver import Driven
+
+    driven = Driven(crane_unzipped, start_values={"heave": 0.8})
+    driven.set("tip.fz", -500.0)
+    driven.run([0.1] * 3)
+    blob, time = driven.serialized_state(), driven.time
+    reference = driven.run([0.1] * 3)
+    fresh = Driven(crane_unzipped, instance_name="fresh")
+    fresh.restore_serialized(blob, time)
+    assert fresh.get("impulse_z") == pytest.approx(-150.0, rel=1e-12)  # (the impulse is in the state)
+    assert fresh.run([0.1] * 3) == reference
+    driven.close()
+    fresh.close()
