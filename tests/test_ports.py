@@ -285,3 +285,24 @@ def test_the_shipped_tether_hangs_at_rest():
     force = system.forces(state.x, state.v)
     assert np.abs(force[system.free_dofs]).max() < 1e-8
     assert json.loads(open("pipelines/tether.json").read())["ports"][0]["drive"] == "motion"
+
+
+def test_a_driven_linear_scene_steps_its_intervals_rather_than_powering_them():
+    """The matrix power would take a whole interval as one step, and the driver's work over it by the
+    trapezoidal rule of its ends is no bound on the energy: a linear scene with a motion port is stepped."""
+    n = 8
+    positions = np.zeros((n, 3))
+    positions[:, 2] = -0.1 * np.arange(n)
+    scene = Scene(mass=np.full(n, 0.1), pinned=np.zeros(n, bool), dim=3,
+                  springs=Springs.create([[i, i + 1] for i in range(n - 1)], 500.0, 0.0), gravity=[0, 0, -9.81],
+                  linear_damping=0.05, ports=(Port("top", 0, "motion"),))
+    system = MassSpringSystem(scene)
+    assert system.linear
+    state, t = system.initial_state(positions), 0.0
+    for _ in range(10):
+        start = driven(system, state, [state.x[:3]], [[2.0 * np.cos(t), 0.0, np.sin(3 * t)]])
+        dynamics, scheme = system.bind(), make_method("implicit_euler")
+        plan = plan_interval(dynamics, start, scheme, 1.0, 1e-3, history=system.interval_history)
+        result = execute(plan, dynamics, start, scheme, 1.0, history=system.interval_history)
+        assert result.path != "lti_power" and result.rejected_steps == 0
+        state, t = result.state, t + 1.0

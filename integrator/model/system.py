@@ -27,7 +27,7 @@ import scipy.sparse as sp
 from ..compiled import assemble_springs, free_system_values
 from . import forces as F
 from .assembly import ForceEvaluation, pattern_of, summed_values, triplet_slots
-from .scene import Scene, real_array
+from .scene import MOTION, Scene, real_array
 from .state import SecondOrderState
 
 
@@ -56,6 +56,9 @@ class MassSpringSystem:
         self.free_dofs = np.flatnonzero(~np.repeat(scene.prescribed, scene.dim))
         self._loaded = scene.loaded_particles
         self.linear = self._has_constant_jacobians()
+        #: motion ports move prescribed particles: the input is then a motion, whose work the guard takes
+        #: by the trapezoidal rule over each step (not over a whole interval at once, as the matrix power would)
+        self.driven = any(port.kind == MOTION for port in scene.ports)
         self.definite_jacobian_override = definite_jacobian
         springs = scene.springs
         self.n_springs = 0 if springs is None else int(springs.pairs.shape[0])

@@ -207,7 +207,7 @@ class PlanMemory:
 def _reads_history(system, method, stepwise: bool, tolerance: float) -> bool:
     """Whether :func:`plan` weighs the matrix power for ``system`` (and so reads the caller's history)."""
     return (not stepwise and not tolerance > 0 and method.linear_map_available and system.linear
-            and system.ndof <= LTI_LARGE_MAX_DOFS)
+            and not system.driven and system.ndof <= LTI_LARGE_MAX_DOFS)
 
 
 def _plan(dynamics, state, method, step, substeps, stepwise, solver, compiled, tolerance, history) -> Plan:
