@@ -444,3 +444,27 @@ def test_the_largest_stiffness_spread_allowed_steps_as_a_rigid_link():
         return state.x[-3:]
 
     np.testing.assert_allclose(handle_after([1.0, 1e20, 1.0]), handle_after([1.0, 1e10, 1.0]), atol=1e-5)
+
+
+@pytest.mark.parametrize("method", ["implicit_euler", "implicit_euler_newton"])  # (compiled, and numpy's dense)
+def test_a_scene_stiff_beyond_double_precision_everywhere_is_refused_saying_so(method):
+    """Issue 26: springs of 1e21 N/m all along are refused at any step; the refusal said "reduce `h`",
+    which cannot help: the springs' round-off (k l eps) is far more than the weights (9.81 N)."""
+    import integrator as lib
+
+    setup = four_particle_chain([1e21, 1e21, 1e21])
+    system = lib.MassSpringSystem(setup.scene)
+    with pytest.raises(lib.StepFailure) as refused:
+        lib.advance(system.bind([0.0, 0.0, 0.0]), system.initial_state(setup.positions), lib.make_method(method),
+                    0.01, 1e-3)
+    message = str(refused.value)
+    assert "the springs' round-off is larger than the forces that move the scene" in message
+    assert "against loads of 9.81 N" in message and "reduce `h`" not in message
+
+
+def test_a_scene_refused_for_its_step_is_still_told_to_reduce_it():
+    import integrator as lib
+
+    setup = four_particle_chain([1e3, 1e3, 1e3])
+    system = lib.MassSpringSystem(setup.scene)
+    assert system.roundoff_note(system.initial_state(setup.positions)) is None

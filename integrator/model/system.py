@@ -324,6 +324,33 @@ class MassSpringSystem:
             return 0.0
         return float(np.sum(np.reshape(drag, (-1, self.scene.dim)) * displacement[self._loaded]))
 
+    def roundoff_note(self, state: SecondOrderState, drag=None) -> str | None:
+        """Why no step can be physical, where that is the springs' round-off (else None).
+
+        A spring's length is known to about ``eps`` of itself, so its force to about ``k l eps``.
+        Where that is more than a tenth of the loads (the heaviest weight, the largest force input),
+        the guard sees the round-off as created energy or a left linearization at any step, and
+        halving cannot help: the scene is stiffer than double precision carries for its loads.
+        """
+        scene = self.scene
+        if not self.n_springs:
+            return None
+        s = scene.springs
+        xs = state.x.reshape(scene.n_particles, scene.dim)
+        length = np.maximum(np.linalg.norm(xs[s.pairs[:, 0]] - xs[s.pairs[:, 1]], axis=1), s.rest_length)
+        noise = s.stiffness * length * np.finfo(float).eps
+        worst = int(np.argmax(noise))
+        free = ~scene.prescribed
+        loads = 0.0 if scene.gravity is None else float(np.max(scene.mass[free]) * np.linalg.norm(scene.gravity))
+        if drag is not None and self._loaded.size:
+            loads = max(loads, float(np.max(np.linalg.norm(np.reshape(drag, (-1, scene.dim)), axis=1))))
+        if not noise[worst] > 0.1 * loads:
+            return None
+        return (f"the springs' round-off is larger than the forces that move the scene: spring {worst} of "
+                f"{s.stiffness[worst]:g} N/m and {length[worst]:g} m is known to {length[worst] * np.finfo(float).eps:.2g} m, "
+                f"a force of {noise[worst]:.3g} N, against loads of {loads:.3g} N; double precision cannot carry "
+                "these springs at any step: make them softer, or rigid links of a coarser scene")
+
     def drive_work(self, before: SecondOrderState, after: SecondOrderState) -> float:
         """The work the drivers of prescribed particles did on the scene over a step, J.
 

@@ -23,7 +23,7 @@ from ..linalg.policies import CG_MAX_ITERATIONS, policy_of
 from ..methods.base import MAX_HALVINGS
 from ..methods.core import LinearCache
 from ..model.state import SecondOrderState
-from .guard import ENERGY_GAIN_LIMIT, LINEARIZATION_LIMIT
+from .guard import ENERGY_GAIN_LIMIT, LINEARIZATION_LIMIT, halving_advice
 from .plan import Kernel
 
 #: Prepared interval calls kept per system (one per method it was stepped with; more are made again).
@@ -245,6 +245,7 @@ class CompiledFixedInterval:
         self.plan, self.method, self.max_work = plan, method, max_work
         self.work, self.cg_budget = work, cg_budget
         self.scene, self.run = _interval_call(plan, system, method)
+        self.system = system
         self.no_drag = np.zeros(system.scene.loaded_particles.size * system.scene.dim)
 
     def __call__(self, state, drag):
@@ -263,8 +264,14 @@ class CompiledFixedInterval:
         plan = self.plan
         status, done, rejected, at_rest = self.run(y, plan.substeps, plan.step, self.no_drag if drag is None else drag)
         if status != k.OK:
-            _raise_interval_failure(k, status, done, plan, self.method, self.scene, self.cg_budget)
+            _raise_interval_failure(k, status, done, plan, self.method, self.scene, self.cg_budget,
+                                    advice=lambda: halving_advice(self.dynamics_of(drag), state))
         return SecondOrderState.from_flat(y), rejected, bool(at_rest), int(self.scene.counters[k.CG_ITERATIONS])
+
+
+    def dynamics_of(self, drag):
+        """The dynamics a refusal's advice is worked out on (only then: not on every step's path)."""
+        return self.system.bind(drag)
 
 
 def kept_fixed_interval(plan, system, method, max_work: float) -> CompiledFixedInterval | None:
@@ -285,8 +292,9 @@ def keep_fixed_interval(plan, system, method, max_work: float, work: float, cg_b
     return found
 
 
-def _raise_interval_failure(k, status: int, done: int, plan, method, scene, cg_budget: int):
-    """The StepFailure of a compiled fixed interval that stopped with ``status`` after ``done`` substeps."""
+def _raise_interval_failure(k, status: int, done: int, plan, method, scene, cg_budget: int, advice=None):
+    """The StepFailure of a compiled fixed interval that stopped with ``status`` after ``done`` substeps
+    (``advice()``: what to do about a step refused in its smallest pieces, :func:`.guard.halving_advice`)."""
     n, dt = plan.substeps, plan.step
     iterations, cg_failures = int(scene.counters[k.CG_ITERATIONS]), int(scene.counters[k.CG_FAILURES])
     if status == k.WORK_EXCEEDED:
@@ -297,7 +305,7 @@ def _raise_interval_failure(k, status: int, done: int, plan, method, scene, cg_b
         raise StepFailure(f"substep {done + 1} of {n}: {method.name} produced a non-finite state (step {dt:g} s)")
     where = "" if method.explicit else f", even in {2 ** MAX_HALVINGS} pieces"
     raise StepFailure(f"substep {done + 1} of {n}: {_reason(k, status)} ({method.name}, step {dt:g} s{where}); "
-                      "reduce `h`")
+                      + ("reduce `h`" if advice is None or method.explicit else advice()))
 
 
 def advance_compiled_adaptive(plan, dynamics, state, method, H: float, first_step: float, proposal, *,

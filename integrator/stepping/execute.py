@@ -36,7 +36,7 @@ from ..model.builders import max_strain
 from .closed_form import advance_closed_form, advance_linear_coupled
 from .compiled import (CompiledSolveFailure, advance_compiled_adaptive, cg_budget_message, compiled_interval_growth,
                        compiled_observables, keep_fixed_interval, kept_fixed_interval)
-from .guard import check_explicit_interval, checked_step, is_finite_state
+from .guard import check_explicit_interval, checked_step, halving_advice, is_finite_state
 from .plan import IntervalPath, Kernel, Plan, default_history, plan
 
 #: How far above a whole number H / h may be and still count as it, in substeps
@@ -472,7 +472,8 @@ def _substep(plan: Plan, dynamics, method, state, dt: float, memory, counts: _Co
         if method.explicit:
             raise
         if depth >= MAX_HALVINGS:
-            raise StepFailure(f"{failure.message} (even in {2 ** depth} pieces of {dt:g} s)") from None
+            raise StepFailure(f"{failure.message} (even in {2 ** depth} pieces of {dt:g} s); "
+                              f"{halving_advice(dynamics, state)}") from None
         if counts.budget < 2 * counts.per_piece:
             raise StepFailure(f"{failure.message}; splitting the step would take more work than `max_work` "
                               "allows") from None

@@ -143,3 +143,12 @@ def growth_message(method, growth: float, n: int, dt: float) -> str:
     factor = f"{math.exp(growth):.3g}" if growth < 700 else f"e^{growth:.3g}"
     return (f"{method.name} grows a decaying mode by {factor} in {n} substeps of {dt:g} s "
             "(a passive scene's modes do not grow): not physical")
+
+
+def halving_advice(dynamics, state) -> str:
+    """What to do about a step refused even in its smallest pieces: reduce ``h``, unless the scene's springs
+    are stiffer than double precision carries (then halving cannot help, and the refusal says why)."""
+    system = getattr(dynamics, "system", None)
+    note = None if system is None or not hasattr(system, "roundoff_note") else system.roundoff_note(
+        state, getattr(dynamics, "drag", None))
+    return "reduce `h`" if note is None else note
