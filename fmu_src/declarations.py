@@ -75,7 +75,7 @@ class one_of(Checker):
 
     def __call__(self, variable, value):
         if type(value) is bool or value not in self.choices:
-            raise ParameterError(f"`{variable.name}` = {value!r} is not a known {self.kind}; "
+            raise ParameterError(f"`{variable.name}` = {value!r:.80} is not a known {self.kind}; "
                                  f"valid {self.kind}s: {', '.join(map(str, self.choices))}.")
         return value
 
@@ -85,12 +85,12 @@ def require_real(name: str, value, *, minimum: float | None = None, strict: bool
     try:
         number = float(value)
     except (TypeError, ValueError):
-        raise ParameterError(f"`{name}` must be a number, got {value!r}{what}.") from None
+        raise ParameterError(f"`{name}` must be a number, got {value!r:.80}{what}.") from None
     if not math.isfinite(number):
-        raise ParameterError(f"`{name}` must be finite, got {number!r}{what}.")
+        raise ParameterError(f"`{name}` must be finite, got {number!r:.80}{what}.")
     if minimum is not None and (number < minimum or (strict and number == minimum)):
         relation = ">" if strict else ">="
-        raise ParameterError(f"`{name}` must be {relation} {minimum:g}, got {number!r}{what}.")
+        raise ParameterError(f"`{name}` must be {relation} {minimum:g}, got {number!r:.80}{what}.")
     return number
 
 
@@ -285,7 +285,7 @@ def integer_field(*choices: int) -> FieldType:
     def read(name, value, fields, instance):
         number = check_value(name, value, "Integer")
         if number not in choices:
-            raise InvalidState(f"FMU state field {name!r} must be one of {', '.join(map(str, choices))}, got {number!r}")
+            raise InvalidState(f"FMU state field {name!r} must be one of {', '.join(map(str, choices))}, got {number!r:.80}")
         return number
     return FieldType(lambda value: value, read)
 
@@ -339,7 +339,7 @@ def tuple_field(length: int) -> FieldType:
     def read(name, value, fields, instance):
         if not (isinstance(value, list) and len(value) == length
                 and all(isinstance(item, (str, int, float)) for item in value)):
-            raise InvalidState(f"FMU state field {name!r} must be null or a list of {length} values, got {value!r}")
+            raise InvalidState(f"FMU state field {name!r} must be null or a list of {length} values, got {value!r:.80}")
         return tuple(value)
     return FieldType(list, read)
 
@@ -348,7 +348,7 @@ def second_order_state_field(size: Callable) -> FieldType:
     """``{"x": [...], "v": [...]}`` of ``size(instance)`` numbers each, as a SecondOrderState."""
     def read(name, value, fields, instance):
         if not isinstance(value, dict) or set(value) != {"x", "v"}:
-            raise InvalidState(f"FMU state field {name!r} must be an object with x and v, got {value!r}")
+            raise InvalidState(f"FMU state field {name!r} must be an object with x and v, got {value!r:.80}")
         length = size(instance)
         return SecondOrderState(np.array(float_list("x", value["x"], length)),
                                 np.array(float_list("v", value["v"], length)))

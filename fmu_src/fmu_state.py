@@ -96,13 +96,13 @@ def check_envelope(state, model: str) -> None:
     if not isinstance(state, dict):
         raise InvalidState(f"FMU state must be a JSON object, got {type(state).__name__}")
     if state.get("format") != STATE_FORMAT:
-        raise InvalidState(f"not a stiffspring FMU state (format {state.get('format')!r}, expected {STATE_FORMAT!r})")
+        raise InvalidState(f"not a stiffspring FMU state (format {state.get('format')!r:.80}, expected {STATE_FORMAT!r})")
     version = state.get("version")
     if type(version) is not int or version not in READABLE_VERSIONS:
         readable = ", ".join(map(str, READABLE_VERSIONS))
-        raise InvalidState(f"unsupported FMU state version {version!r} (this FMU reads versions {readable})")
+        raise InvalidState(f"unsupported FMU state version {version!r:.80} (this FMU reads versions {readable})")
     if state.get("model") != model:
-        raise InvalidState(f"FMU state of model {state.get('model')!r} cannot be loaded into {model!r}")
+        raise InvalidState(f"FMU state of model {state.get('model')!r:.80} cannot be loaded into {model!r}")
     for key in ("variables", "internal"):
         if not isinstance(state.get(key), dict):
             raise InvalidState(f"FMU state field {key!r} must be an object")
@@ -128,7 +128,7 @@ def check_value(name: str, value, fmi_type: str):
     """Return ``value`` checked against its FMI type; raises InvalidState."""
     if fmi_type == "Real":
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise InvalidState(f"FMU state variable {name!r} must be a number, got {value!r}")
+            raise InvalidState(f"FMU state variable {name!r} must be a number, got {value!r:.80}")
         try:
             return float(value)
         except OverflowError:  # an integer of hundreds of digits
@@ -136,21 +136,21 @@ def check_value(name: str, value, fmi_type: str):
                                f"{len(str(abs(value)))} digits") from None
     if fmi_type == "Integer":
         if isinstance(value, bool) or not isinstance(value, int) or not -2**31 <= value < 2**31:
-            raise InvalidState(f"FMU state variable {name!r} must be a 32-bit integer, got {value!r}")
+            raise InvalidState(f"FMU state variable {name!r} must be a 32-bit integer, got {value!r:.80}")
         return value
     if fmi_type == "Boolean":
         if not isinstance(value, bool):
-            raise InvalidState(f"FMU state variable {name!r} must be true or false, got {value!r}")
+            raise InvalidState(f"FMU state variable {name!r} must be true or false, got {value!r:.80}")
         return value
     if not isinstance(value, str):
-        raise InvalidState(f"FMU state variable {name!r} must be a string, got {value!r}")
+        raise InvalidState(f"FMU state variable {name!r} must be a string, got {value!r:.80}")
     return value
 
 
 def float_list(name: str, value, length: int) -> list[float]:
     """A list of ``length`` numbers (finite or not), checked; raises InvalidState."""
     if not isinstance(value, list) or len(value) != length:
-        raise InvalidState(f"FMU state field {name!r} must be a list of {length} numbers, got {value!r}")
+        raise InvalidState(f"FMU state field {name!r} must be a list of {length} numbers, got {value!r:.80}")
     return [check_value(f"{name}[{i}]", item, "Real") for i, item in enumerate(value)]
 
 
@@ -167,13 +167,13 @@ def check_proposal(value) -> tuple[float, int, float]:
     error, finite and >= 0.
     """
     if not isinstance(value, dict) or set(value) != {"step", "order", "error"}:
-        raise InvalidState(f"FMU state field 'proposal' must be an object with step, order, error; got {value!r}")
+        raise InvalidState(f"FMU state field 'proposal' must be an object with step, order, error; got {value!r:.80}")
     step = check_value("proposal.step", value["step"], "Real")
     order = check_value("proposal.order", value["order"], "Integer")
     error = check_value("proposal.error", value["error"], "Real")
     for name, number in (("step", step), ("error", error)):
         if not (number >= 0 and number < float("inf")):
-            raise InvalidState(f"FMU state field 'proposal.{name}' must be a finite number >= 0, got {number!r}")
+            raise InvalidState(f"FMU state field 'proposal.{name}' must be a finite number >= 0, got {number!r:.80}")
     if not 0 <= order <= 32:
-        raise InvalidState(f"FMU state field 'proposal.order' must be 0..32, got {order!r}")
+        raise InvalidState(f"FMU state field 'proposal.order' must be 0..32, got {order!r:.80}")
     return step, order, error

@@ -43,7 +43,7 @@ def _read_particle_state(name, value, fields, instance):
     keys = {"X"} if fields["order"] == 1 else {"x", "v"}
     if not isinstance(value, dict) or set(value) != keys:
         raise InvalidState(f"FMU state field {name!r} of order {fields['order']} must be an object with "
-                           f"{', '.join(sorted(keys))}, got {value!r}")
+                           f"{', '.join(sorted(keys))}, got {value!r:.80}")
     if fields["order"] == 1:
         return float_list("X", value["X"], 2)
     return float_list("x", value["x"], 2) + float_list("v", value["v"], 2)
