@@ -26,13 +26,18 @@ class StepFailure(IntegratorError):
         What went wrong, naming the quantity and its value.
     linear_iterations, newton_iterations : int
         Work done before the failure (for diagnostics).
+    not_physical : bool
+        The guard refused the step: it created energy or left its linearization
+        (:mod:`integrator.stepping.guard`), rather than failing to be computed.
     """
 
-    def __init__(self, message: str, *, linear_iterations: int = 0, newton_iterations: int = 0):
+    def __init__(self, message: str, *, linear_iterations: int = 0, newton_iterations: int = 0,
+                 not_physical: bool = False):
         super().__init__(message)
         self.message = message
         self.linear_iterations = linear_iterations
         self.newton_iterations = newton_iterations
+        self.not_physical = not_physical
 
 
 class SceneError(ValueError):

@@ -305,7 +305,7 @@ def _raise_interval_failure(k, status: int, done: int, plan, method, scene, cg_b
         raise StepFailure(f"substep {done + 1} of {n}: {method.name} produced a non-finite state (step {dt:g} s)")
     where = "" if method.explicit else f", even in {2 ** MAX_HALVINGS} pieces"
     raise StepFailure(f"substep {done + 1} of {n}: {_reason(k, status)} ({method.name}, step {dt:g} s{where}); "
-                      + ("reduce `h`" if advice is None or method.explicit else advice()))
+                      + ("reduce `h`" if advice is None or method.explicit or status != k.NOT_PHYSICAL else advice()))
 
 
 def advance_compiled_adaptive(plan, dynamics, state, method, H: float, first_step: float, proposal, *,

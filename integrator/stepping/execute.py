@@ -472,8 +472,8 @@ def _substep(plan: Plan, dynamics, method, state, dt: float, memory, counts: _Co
         if method.explicit:
             raise
         if depth >= MAX_HALVINGS:
-            raise StepFailure(f"{failure.message} (even in {2 ** depth} pieces of {dt:g} s); "
-                              f"{halving_advice(dynamics, state)}") from None
+            advice = f"; {halving_advice(dynamics, state)}" if failure.not_physical else ""
+            raise StepFailure(f"{failure.message} (even in {2 ** depth} pieces of {dt:g} s){advice}") from None
         if counts.budget < 2 * counts.per_piece:
             raise StepFailure(f"{failure.message}; splitting the step would take more work than `max_work` "
                               "allows") from None

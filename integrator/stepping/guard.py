@@ -85,14 +85,14 @@ def checked_step(dynamics, method, state, dt: float, memory=None, solver=None, e
             if not gain <= ENERGY_GAIN_LIMIT * scale:
                 raise StepFailure(energy_message(method, gain, scale, f"one step of {dt:g} s"),
                                   linear_iterations=result.stats.linear_iterations,
-                                  newton_iterations=result.stats.newton_iterations)
+                                  newton_iterations=result.stats.newton_iterations, not_physical=True)
             if method.linearized and dynamics.order == 2:
                 error, forces = dynamics.linearization_error(state, new, dt)
                 if not error <= LINEARIZATION_LIMIT * forces:
                     raise StepFailure(
                         f"{method.name}'s step of {dt:g} s left its linearization: a spring's tension is "
                         f"{error:.3g} N off the model linear in the step, against forces of {forces:.3g} N",
-                        linear_iterations=result.stats.linear_iterations)
+                        linear_iterations=result.stats.linear_iterations, not_physical=True)
     return result
 
 
