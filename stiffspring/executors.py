@@ -76,6 +76,10 @@ def _die_with_coordinator(coordinator_pid: int) -> None:
         os._exit(1)
 
 
+#: What a worker sends back: how far a run got (its fraction of the stop time), or its result.
+PROGRESS, RESULT = "progress", "result"
+
+
 def _worker_main(connection, coordinator_pid: int) -> None:
     """A local worker: say it is ready, then run what arrives on ``connection`` until told to stop (None)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the coordinator's to handle
@@ -89,7 +93,9 @@ def _worker_main(connection, coordinator_pid: int) -> None:
         if task is None:
             return
         key, digest, fmu_path, point, config = task
-        connection.send((key, run_point(digest, point, config, fmu_path=fmu_path)))
+        result = run_point(digest, point, config, fmu_path=fmu_path,
+                           progress=lambda fraction, key=key: connection.send((PROGRESS, key, fraction)))
+        connection.send((RESULT, key, result))
 
 
 def _exit_reason(exitcode) -> str:
@@ -141,8 +147,9 @@ class _Worker:
         self.connection.close()
 
 
-def run_local(tasks, digest, fmu_path, config, on_result, *, workers: int | None = None) -> None:
-    """Run ``tasks`` on ``workers`` local processes (default: one per core)."""
+def run_local(tasks, digest, fmu_path, config, on_result, *, workers: int | None = None, on_progress=None) -> None:
+    """Run ``tasks`` on ``workers`` local processes (default: one per core); ``on_progress(key, fraction)``
+    hears how far each running run got (see :func:`stiffspring.runner.run_point`)."""
     workers = max(1, min(workers or os.cpu_count() or 1, len(tasks)))
     if not tasks:
         return
@@ -177,10 +184,7 @@ def run_local(tasks, digest, fmu_path, config, on_result, *, workers: int | None
                     continue
                 key, point = worker.task
                 if worker.connection in ready:
-                    try:
-                        _, result = worker.connection.recv()
-                    except (EOFError, OSError):
-                        result = None
+                    result = _received(worker, key, on_progress)
                     if result is not None:
                         worker.task = None
                         on_result(key, point, result)
@@ -203,6 +207,21 @@ def run_local(tasks, digest, fmu_path, config, on_result, *, workers: int | None
     finally:
         for worker in pool:
             worker.stop(kill=worker.task is not None)
+
+
+def _received(worker, key, on_progress):
+    """Read what ``worker`` sent: its progress reports (passed on), then its result, or None for none yet
+    (a broken connection is None too: the process's end is then seen as a crash)."""
+    try:
+        while worker.connection.poll():
+            kind, _, value = worker.connection.recv()
+            if kind == RESULT:
+                return value
+            if on_progress is not None:
+                on_progress(key, value)
+    except (EOFError, OSError):
+        return None
+    return None
 
 
 def _dask_run(fmu_bytes, digest, point, config):

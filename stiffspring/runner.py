@@ -129,18 +129,27 @@ def _try_once(digest: str, fmu_path: str, start_values: dict) -> str | None:
             pass
 
 
+#: A run reports how far it got at most this often (s): the coordinator's bar then moves within long runs.
+PROGRESS_INTERVAL = 1.0
+
+
 def run_point(digest: str, point: dict, config: dict, *, fmu_path: str | None = None,
-              fmu_bytes: bytes | None = None) -> dict:
+              fmu_bytes: bytes | None = None, progress=None) -> dict:
     """Run one parameter point; never raises. Returns ``status`` (ok, failed, timeout, error), ``message``,
-    ``run_time`` (s), ``stopped_at`` (s), ``summaries`` (empty unless ok) and ``warnings`` (text)."""
+    ``run_time`` (s), ``stopped_at`` (s), ``summaries`` (empty unless ok) and ``warnings`` (text).
+
+    ``progress(fraction)``, where given, is called with the fraction of the stop time reached, at most
+    every ``config["progress_interval"]`` s (default :data:`PROGRESS_INTERVAL`); an error in it is ignored.
+    """
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")  # every one recorded (counted), none printed
-        result = _run_point(digest, point, config, fmu_path=fmu_path, fmu_bytes=fmu_bytes)
+        result = _run_point(digest, point, config, fmu_path=fmu_path, fmu_bytes=fmu_bytes, progress=progress)
     result["warnings"] = warnings_text(caught)
     return result
 
 
-def _run_point(digest: str, point: dict, config: dict, *, fmu_path: str | None, fmu_bytes: bytes | None) -> dict:
+def _run_point(digest: str, point: dict, config: dict, *, fmu_path: str | None, fmu_bytes: bytes | None,
+               progress=None) -> dict:
     from integrator import substep_count
 
     from .fmu_host import HostedFMU
@@ -169,6 +178,8 @@ def _run_point(digest: str, point: dict, config: dict, *, fmu_path: str | None, 
         # counted as the library counts substeps: a stop time within round-off of a
         # whole number of steps takes that number, not one more of a sliver
         n_steps = substep_count(stop_time, step)
+        interval = config.get("progress_interval", PROGRESS_INTERVAL)
+        reported = time.perf_counter()
         for i in range(n_steps):
             t0 = fmu.time  # the host's: where the previous step ended, on the grid
             t1 = stop_time if i == n_steps - 1 else (i + 1) * step
@@ -181,6 +192,12 @@ def _run_point(digest: str, point: dict, config: dict, *, fmu_path: str | None, 
                 break
             stopped_at = t1
             sample()
+            if progress is not None and i < n_steps - 1 and time.perf_counter() - reported >= interval:
+                reported = time.perf_counter()
+                try:
+                    progress(t1 / stop_time)
+                except Exception:  # (the coordinator gone or slow: the run goes on)
+                    pass
             if time.perf_counter() - started > config["timeout"]:
                 status = "timeout"
                 message = (f"stopped at t = {t1:g} s after {time.perf_counter() - started:.1f} s (timeout "

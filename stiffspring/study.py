@@ -69,6 +69,7 @@ class _Progress:
 
     def __init__(self, total: int, done: int, failed: int, enabled: bool):
         self.failed = failed
+        self.running: dict = {}  # key -> the fraction of a running run the bar already shows
         self.bar = None
         if enabled:
             from tqdm import tqdm
@@ -78,15 +79,23 @@ class _Progress:
             self._postfix()
 
     def _postfix(self):
-        remaining = self.bar.total - self.bar.n
-        self.bar.set_postfix_str(f"done {self.bar.n}, failed {self.failed}, remaining {remaining}")
+        done = round(self.bar.n - sum(self.running.values()))
+        self.bar.set_postfix_str(f"done {done}, failed {self.failed}, running {len(self.running)}, "
+                                 f"remaining {self.bar.total - done}")
 
-    def update(self, status: str):
+    def update(self, status: str, key=None):
+        """A run ended (``key``: the one whose progress was shown)."""
         if status != "ok":
             self.failed += 1
         if self.bar is not None:
-            self.bar.update(1)
+            self.bar.update(1 - self.running.pop(key, 0.0))
             self._postfix()
+
+    def advance(self, key, fraction: float):
+        """A running run reached ``fraction`` of its stop time: the bar moves by what it gained."""
+        if self.bar is not None and 0.0 <= fraction < 1.0:
+            self.bar.update(fraction - self.running.get(key, 0.0))
+            self.running[key] = fraction
 
     def close(self):
         if self.bar is not None:
@@ -178,14 +187,15 @@ def run_study(spec_path, db, *, workers: int | None = None, scheduler: str | Non
                 reason = f"{result['status']}: {result['message']}"
                 if len(reasons) < MAX_REASONS and reason not in reasons:
                     reasons.append(reason)
-            bar.update(result["status"])
+            bar.update(result["status"], key)
 
         interrupted = False
         try:
             if scheduler:
                 run_dask(tasks, digest, str(spec.fmu), spec.run_config(), on_result, scheduler=scheduler)
             else:
-                run_local(tasks, digest, str(spec.fmu), spec.run_config(), on_result, workers=workers)
+                run_local(tasks, digest, str(spec.fmu), spec.run_config(), on_result, workers=workers,
+                          on_progress=bar.advance)
         except KeyboardInterrupt:
             interrupted = True
         finally:

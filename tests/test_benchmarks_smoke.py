@@ -251,3 +251,14 @@ def test_work_units_benchmark_runs_and_prices_every_path(tmp_path):
     assert {row["path"] for row in rows} >= {"compiled_cg", "cg"} and len(rows) == 4
     assert all(row["units"] > 0 and math.isfinite(row["us_per_unit"]) for row in rows)
     assert "slowest / fastest unit" in stdout
+
+
+def test_step_cost_benchmark_reports_every_scene_and_stiffness(tmp_path):
+    out = tmp_path / "cost.json"
+    stdout = run("step_cost.py", "--scenes", "chain:10", "cloth:4", "--stiffness", "1e2", "1e6", "--steps", "1",
+                 "--json", str(out))
+    rows = json.loads(out.read_text())["rows"]
+    assert [(row["scene"], row["k"]) for row in rows] == [("chain:10", 1e2), ("chain:10", 1e6), ("cloth:4", 1e2),
+                                                          ("cloth:4", 1e6)]
+    assert all(row["seconds"] > 0 and row["path"] for row in rows)
+    assert stdout.count("| `") == 4

@@ -463,7 +463,7 @@ def test_cli_run_shows_progress_and_export_writes_the_csv(tmp_path, particle_fmu
     db, out = tmp_path / "cli.sqlite", tmp_path / "cli.csv"
     completed = cli("study", "run", spec, "--db", db, "--workers", "2")
     assert completed.returncode == 0, completed.stderr
-    assert "done 6, failed 2, remaining 0" in completed.stderr
+    assert "done 6, failed 2, running 0, remaining 0" in completed.stderr
     assert "6 runs now (2 failed)" in completed.stdout
     status = json.loads(cli("study", "status", "--db", db).stdout)
     assert status["done"] == 6
@@ -679,3 +679,34 @@ def test_a_script_without_the_main_guard_gets_a_clear_error_and_nothing_stored(t
     assert completed.returncode != 0
     assert "WorkerStartupError" in completed.stderr and "__main__" in completed.stderr
     assert stored_count(db) == 0
+
+
+# -- progress within a run ---------------------------------------------------------------------
+
+def test_a_running_run_reports_how_far_it_got(tmp_path, particle_fmu):
+    from stiffspring.executors import run_local
+    from stiffspring.runner import file_digest
+    from stiffspring.spec import load_spec, point_key
+
+    spec = load_spec(slow_spec(tmp_path, particle_fmu, points=1, stop_time=20.0))
+    config = {**spec.run_config(), "progress_interval": 0.0}
+    heard, results = [], []
+    run_local([(point_key(spec.points[0]), spec.points[0])], file_digest(spec.fmu), str(spec.fmu), config,
+              lambda key, point, result: results.append(result), workers=1,
+              on_progress=lambda key, fraction: heard.append(fraction))
+    assert results and results[0]["status"] == "ok"
+    assert len(heard) > 10 and heard == sorted(heard) and 0 < heard[0] and heard[-1] < 1
+
+
+def test_the_bar_counts_a_running_runs_fraction_and_then_the_whole_run():
+    bar = study._Progress(total=3, done=0, failed=0, enabled=True)
+    try:
+        bar.advance("a", 0.25)
+        bar.advance("a", 0.5)
+        bar.advance("b", 0.1)
+        assert bar.bar.n == pytest.approx(0.6)
+        bar.update("ok", "a")
+        assert bar.bar.n == pytest.approx(1.1) and bar.running == {"b": 0.1}
+        assert "done 1, failed 0, running 1, remaining 2" in str(bar.bar)
+    finally:
+        bar.close()
