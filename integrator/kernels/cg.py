@@ -2,7 +2,8 @@
 
 import math
 
-from .data import CG_FAILED, CG_ITERATIONS, OK
+from .data import (CG_FAILED, CG_ITERATIONS, CG_LOCAL_ERROR, CG_NEWEST_TAU, CG_OLDER_TAU, CG_REMEMBERED,
+                   CG_SOLUTIONS, OK)
 
 
 def csr_times(storage, indptr, indices, vector, offset, out, out_offset, n):
@@ -46,15 +47,29 @@ def jacobi_preconditioner(storage, n, nnz, scene):
     return OK
 
 
-def jacobi_cg(storage, n, nnz, scene, b):
-    """Jacobi-preconditioned CG on the CSR matrix ``storage[:nnz]``, in place on ``b``: OK or CG_FAILED.
+def jacobi_cg(storage, n, nnz, scene, b, tau):
+    """Jacobi-preconditioned CG on the CSR matrix ``storage[:nnz]`` (at ``tau``), in place on ``b``: OK or
+    CG_FAILED.
 
     Work space after the values: the inverse diagonal (made by
     :func:`jacobi_preconditioner`), then ``r``, ``z``, ``p``, ``q`` and a copy
-    of ``b``. Starts from zero; stops when the recursive residual is below
-    ``rtol |b|`` (the scene's :class:`CGSettings`), then checks the true
-    residual, which can drift from the recursive one, to ``10 rtol``. Adds its
-    iterations to the scene's counters.
+    of ``b``. Stops when the recursive residual is below the target, then checks
+    the true residual, which can drift from the recursive one, to 10 times the
+    target. Adds its iterations to the scene's counters.
+
+    The target is ``rtol |b|`` (the scene's :class:`CGSettings`), and CG starts
+    from zero, unless the caller set ``scene.cg_memory[CG_LOCAL_ERROR]`` (a linearized
+    implicit Euler step, first order): then a solve is only as exact as the step.
+    The solution is the step's velocity change ``dv``, and implicit Euler's own
+    error in ``v`` over a step is about half the change of ``dv`` from one step to
+    the next, ``|dv_n - dv_{n-1}| / 2``. The residual bounds the solve's error by
+    ``|e| <= |r| / m_min`` (the matrix ``M - tau D - tau^2 K`` is at least the
+    mass, ``K`` and ``D`` definite), so with two solutions of the same ``tau``
+    remembered, CG stops at ``|r| <= fraction m_min |dv_n - dv_{n-1}| / 2`` if
+    that is looser than ``rtol |b|``: the solve then errs by at most ``fraction``
+    of the step's own error. It starts from the remembered solutions' linear
+    extrapolation (one of the same ``tau``: from it), the warm start. The memory
+    is the interval's: the caller clears it at the interval's start.
 
     Parameters
     ----------
@@ -63,20 +78,64 @@ def jacobi_cg(storage, n, nnz, scene, b):
     scene : KernelScene
     b : ndarray, shape (n,)
         The right-hand side, replaced by the solution.
+    tau : float
     """
-    indptr, indices, counters = scene.csr_indptr, scene.csr_indices, scene.counters
+    indptr, indices, counters, memory = scene.csr_indptr, scene.csr_indices, scene.counters, scene.cg_memory
     rtol, maxiter = scene.cg_settings.rtol, scene.cg_settings.max_iterations
-    inverse = nnz
-    r, z, p, q, original = nnz + n, nnz + 2 * n, nnz + 3 * n, nnz + 4 * n, nnz + 5 * n
+    r, q, original = nnz + n, nnz + 4 * n, nnz + 5 * n
+    remembering = memory[CG_LOCAL_ERROR] > 0.0
+    known = 0  # remembered solutions of this tau: 0, 1 or 2
+    if remembering and memory[CG_REMEMBERED] >= 1 and memory[CG_NEWEST_TAU] == tau:
+        known = 2 if memory[CG_REMEMBERED] >= 2 and memory[CG_OLDER_TAU] == tau else 1
+    newest, older = CG_SOLUTIONS, CG_SOLUTIONS + n
     norm_b = 0.0
+    change = 0.0
     for i in range(n):
         value = b[i]
         norm_b += value * value
-        storage[r + i] = value
         storage[original + i] = value
-        b[i] = 0.0
+        if known == 2:
+            difference = memory[newest + i] - memory[older + i]
+            change += difference * difference
+            b[i] = memory[newest + i] + difference
+        elif known == 1:
+            b[i] = memory[newest + i]
+        else:
+            b[i] = 0.0
     norm_b = math.sqrt(norm_b)
     if norm_b == 0.0:
+        for i in range(n):
+            b[i] = 0.0
+        return OK
+    target = rtol * norm_b
+    if known == 2:
+        target = max(target, memory[CG_LOCAL_ERROR] * math.sqrt(change))
+    if known:  # r = b - A x0
+        csr_times(storage, indptr, indices, b, 0, storage, q, n)
+        for i in range(n):
+            storage[r + i] = storage[original + i] - storage[q + i]
+    else:
+        for i in range(n):
+            storage[r + i] = storage[original + i]
+    status = _iterate(storage, n, nnz, indptr, indices, counters, maxiter, target, b)
+    if status == OK and remembering:
+        for i in range(n):
+            memory[older + i] = memory[newest + i]
+            memory[newest + i] = b[i]
+        memory[CG_OLDER_TAU] = memory[CG_NEWEST_TAU]
+        memory[CG_NEWEST_TAU] = tau
+        memory[CG_REMEMBERED] = min(memory[CG_REMEMBERED] + 1.0, 2.0)
+    return status
+
+
+def _iterate(storage, n, nnz, indptr, indices, counters, maxiter, target, b):
+    """The CG iterations from the guess in ``b`` and its residual in the work space (:func:`jacobi_cg`)."""
+    inverse = nnz
+    r, z, p, q, original = nnz + n, nnz + 2 * n, nnz + 3 * n, nnz + 4 * n, nnz + 5 * n
+    norm_r = 0.0
+    for i in range(n):
+        norm_r += storage[r + i] * storage[r + i]
+    if math.sqrt(norm_r) <= target:
         return OK
     rz = 0.0
     for i in range(n):
@@ -84,7 +143,6 @@ def jacobi_cg(storage, n, nnz, scene, b):
         storage[z + i] = value
         storage[p + i] = value
         rz += storage[r + i] * value
-    target = rtol * norm_b
     for iteration in range(maxiter):
         csr_times(storage, indptr, indices, storage, p, storage, q, n)
         pq = 0.0

@@ -52,6 +52,19 @@ CG_FAILURES = 1
 #: the work limit, :func:`integrator.stepping.execute.cg_iteration_budget`); checked after each step
 CG_ITERATION_BUDGET = 2
 
+# -- KernelScene.cg_memory: CG's memory of the last solutions, for a solve only as exact as the step --
+
+#: set by the caller: the mass scale of the step's own error, ``fraction * (smallest free mass) / 2``
+#: (0: every solve to ``rtol``; :func:`.cg.jacobi_cg`)
+CG_LOCAL_ERROR = 0
+#: how many solutions are remembered (0 to 2; set to 0 by the caller at an interval's start)
+CG_REMEMBERED = 1
+#: the ``tau`` of the newest and of the older remembered solution
+CG_NEWEST_TAU = 2
+CG_OLDER_TAU = 3
+#: where the newest solution starts; the older follows it
+CG_SOLUTIONS = 4
+
 
 class CGSettings(NamedTuple):
     """Jacobi-CG's stopping rule: the recursive residual below ``rtol |b|``, at most ``max_iterations``."""
@@ -110,6 +123,8 @@ class KernelScene(NamedTuple):
     counters : ndarray of int64, shape (3,)
         Written by the kernels, indexed by :data:`CG_ITERATIONS` and :data:`CG_FAILURES`; the
         caller's budget at :data:`CG_ITERATION_BUDGET`.
+    cg_memory : ndarray, shape (4 + 2 n_free,) for CSR storage, else (4,)
+        CG's last two solutions and their ``tau`` (:data:`CG_LOCAL_ERROR` .. :data:`CG_SOLUTIONS`).
     """
 
     pairs: np.ndarray
@@ -132,6 +147,7 @@ class KernelScene(NamedTuple):
     cg_settings: CGSettings
     guard: GuardLimits
     counters: np.ndarray
+    cg_memory: np.ndarray
 
 
 class MatrixLayout(NamedTuple):

@@ -422,8 +422,9 @@ def copy_blocks_into_band(blocks, count, dim, kl, ku, band):
                     band[column * ldab + kl + ku + row - column] = blocks[(i * 3 + w) * size + r * dim + c]
 
 
-def substitute(storage, layout, pivots, scene, b):
-    """Solve with the factorization of :func:`factor`, in place on ``b`` (shape (n_free,)); OK, or CG_FAILED for CG."""
+def substitute(storage, layout, pivots, scene, b, tau):
+    """Solve with the factorization of :func:`factor` (of the matrix at ``tau``), in place on ``b`` (shape
+    (n_free,)); OK, or CG_FAILED for CG."""
     kind, n, kl, ku = layout.kind, layout.n_free, layout.lower, layout.upper
     if kind == BANDED:
         band_solve(storage, n, kl, ku, pivots, b)
@@ -433,7 +434,7 @@ def substitute(storage, layout, pivots, scene, b):
         else:
             block_solve(storage, n // layout.dim, layout.dim, b)
     elif kind == CSR:
-        return jacobi_cg(storage, n, layout.values, scene, b)
+        return jacobi_cg(storage, n, layout.values, scene, b, tau)
     else:
         dense_solve(storage, n, pivots, b)
     return OK

@@ -83,7 +83,7 @@ def stage_solve(W, tau, storage, pivots, scene, layout, linear, out):
             free[i] = value
             if value != 0.0:
                 nonzero = True
-    if nonzero and substitute(storage, layout, pivots, scene, free) != OK:
+    if nonzero and substitute(storage, layout, pivots, scene, free, tau) != OK:
         # CG failed: say so in the counters and poison the stage, so that a fixed step
         # fails (the Python side then takes the numpy path, which falls back to SuperLU)
         # and an adaptive one is rejected and retried smaller

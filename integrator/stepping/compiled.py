@@ -145,7 +145,8 @@ def _build(system, kernel: Kernel, cg, definite: bool):
         diagonal_slots=diagonal, line_slots=line_slots, csr_indptr=indptr, csr_indices=indices,
         cg_settings=k.CGSettings(rtol=float(cg[0]), max_iterations=int(cg[1])),
         guard=k.GuardLimits(energy_gain=float(ENERGY_GAIN_LIMIT), linearization=float(LINEARIZATION_LIMIT)),
-        counters=np.zeros(3, dtype=np.int64))
+        counters=np.zeros(3, dtype=np.int64),
+        cg_memory=np.zeros(k.CG_SOLUTIONS + (2 * n_free if kind == k.CSR else 0)))
     layout = k.MatrixLayout(kind=int(kind), n_free=int(n_free), lower=int(lower), upper=int(upper), size=int(size),
                             values=int(values), dim=int(dim))
     return arrays, layout
@@ -182,11 +183,31 @@ class CompiledSolveFailure(StepFailure):
     """The kernels' CG did not converge: the caller steps the interval again on the numpy path (SuperLU fallback)."""
 
 
-def _count_from_zero(k, scene, cg_budget: int) -> None:
-    """The scene's counters at zero, with the interval's budget of CG iterations."""
+def _count_from_zero(k, scene, cg_budget: int, local_error: float = 0.0) -> None:
+    """The scene's counters at zero, with the interval's budget of CG iterations; CG's memory cleared, and
+    ``local_error`` (its mass scale, :func:`lightest_solved_mass`; 0: every solve to CG's ``rtol``) set."""
     counters = scene.counters
     counters[k.CG_ITERATIONS] = counters[k.CG_FAILURES] = 0
     counters[k.CG_ITERATION_BUDGET] = cg_budget
+    scene.cg_memory[k.CG_LOCAL_ERROR] = local_error
+    scene.cg_memory[k.CG_REMEMBERED] = 0.0
+
+
+#: A linearized implicit Euler step's CG solve may err by this fraction of the step's own error
+#: (:func:`integrator.kernels.cg.jacobi_cg`): a tenth keeps the result within the method's error of a
+#: tight solve (tests/test_kernels.py) while CG stops as soon as it is there.
+CG_LOCAL_ERROR_FRACTION = 0.1
+
+
+def lightest_solved_mass(plan, system, method) -> float:
+    """The smallest free mass, where CG's stopping rule may follow ``method``'s own error on ``plan``: the solve
+    is CG and the method linearized implicit Euler (first order, one solve a step); else 0 (every solve to
+    ``rtol``). The rule's mass scale is ``CG_LOCAL_ERROR_FRACTION`` times half of it (:func:`jacobi_cg`)."""
+    if plan.kernel is not Kernel.CG or getattr(method, "name", None) != "implicit_euler":
+        return 0.0
+    free_mass = system.mass_per_dof[system.free_dofs]
+    lightest = float(free_mass.min()) if free_mass.size else 0.0
+    return lightest if lightest > 0 else 0.0
 
 
 def _run(call, plan, dynamics, cg_budget: int):
@@ -246,6 +267,7 @@ class CompiledFixedInterval:
         self.work, self.cg_budget = work, cg_budget
         self.scene, self.run = _interval_call(plan, system, method)
         self.system = system
+        self.lightest = lightest_solved_mass(plan, system, method)
         self.no_drag = np.zeros(system.scene.loaded_particles.size * system.scene.dim)
 
     def __call__(self, state, drag):
@@ -260,7 +282,7 @@ class CompiledFixedInterval:
         """
         y = state.flat()
         k = kernels()
-        _count_from_zero(k, self.scene, self.cg_budget)
+        _count_from_zero(k, self.scene, self.cg_budget, 0.5 * CG_LOCAL_ERROR_FRACTION * self.lightest)
         plan = self.plan
         status, done, rejected, at_rest = self.run(y, plan.substeps, plan.step, self.no_drag if drag is None else drag)
         if status != k.OK:
