@@ -268,7 +268,7 @@ def cg_cloth():
 
 def test_the_cg_kernel_takes_the_numpy_cg_paths_steps(cg_cloth, monkeypatch):
     # (every solve to rtol, as the numpy path's: the stopping rule that follows the step's error is the kernel's)
-    monkeypatch.setattr("integrator.stepping.compiled.CG_LOCAL_ERROR_FRACTION", 0.0)
+    monkeypatch.setattr("integrator.linalg.factorizations.CG_LOCAL_ERROR_FRACTION", 0.0)
     system, state = cg_cloth
     dynamics = system.bind(np.array([0.0, 0.0, 0.5]))
     compiled = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(), 1 / 30, 1 / 60, solver=lib.AutoSolver(rtol=1e-12))
@@ -461,33 +461,42 @@ def test_a_prepared_call_with_arguments_of_another_type_goes_through_the_dispatc
     assert prepared(y + 0.01) == kernels().observables.dispatcher(y + 0.01, scene)
 
 
-def cloth_handle(h, *, stiffness=1e4, seconds=0.2, fraction=None, monkeypatch=None):
-    """cloth:20's handle after ``seconds`` of fixed implicit Euler steps of ``h`` (compiled CG), and the CG
-    iterations; ``fraction``: CG_LOCAL_ERROR_FRACTION for the run."""
+def cloth_handle(h, *, stiffness=1e4, seconds=0.2, fraction=None, monkeypatch=None, compiled=None):
+    """cloth:20's handle after ``seconds`` of fixed implicit Euler steps of ``h`` (compiled CG, or numpy's with
+    ``compiled=False``), and the CG iterations; ``fraction``: CG_LOCAL_ERROR_FRACTION for the run."""
     if fraction is not None:
-        monkeypatch.setattr("integrator.stepping.compiled.CG_LOCAL_ERROR_FRACTION", fraction)
+        monkeypatch.setattr("integrator.linalg.factorizations.CG_LOCAL_ERROR_FRACTION", fraction)
     system, state = from_setup(with_spring_stiffness(cloth(20), stiffness))
     dynamics, method, iterations = system.bind(np.array([0.0, 0.0, 0.5])), lib.LinearizedImplicitEuler(), 0
     for _ in range(round(seconds / 0.01)):
-        result = lib.advance(dynamics, state, method, 0.01, h)
-        assert result.path == "compiled_cg"
+        result = lib.advance(dynamics, state, method, 0.01, h, compiled=compiled)
+        assert result.path == ("cg" if compiled is False else "compiled_cg")
         state, iterations = result.state, iterations + result.linear_iterations
     handle = system.scene.handle
     return state.x[3 * handle:3 * handle + 3], iterations
 
 
-def test_a_solve_only_as_exact_as_the_step_stays_within_the_methods_own_error(monkeypatch):
+@pytest.mark.parametrize("compiled", [None, False], ids=["compiled", "numpy"])
+def test_a_solve_only_as_exact_as_the_step_stays_within_the_methods_own_error(monkeypatch, compiled):
     """Issue 24: CG stops when its error is a tenth of implicit Euler's own; the handle is then within a
     hundredth of the method's error (h = 1 ms against h = 0.25 ms) of a solve to rtol 1e-10."""
-    loose, _ = cloth_handle(1e-3, fraction=0.1, monkeypatch=monkeypatch)
-    tight, _ = cloth_handle(1e-3, fraction=0.0, monkeypatch=monkeypatch)
-    finer, _ = cloth_handle(2.5e-4, fraction=0.0, monkeypatch=monkeypatch)
+    loose, _ = cloth_handle(1e-3, fraction=0.1, monkeypatch=monkeypatch, compiled=compiled)
+    tight, _ = cloth_handle(1e-3, fraction=0.0, monkeypatch=monkeypatch, compiled=compiled)
+    finer, _ = cloth_handle(2.5e-4, fraction=0.0, monkeypatch=monkeypatch, compiled=compiled)
     method_error = np.abs(tight - finer).max()
     assert method_error > 1e-4
     assert np.abs(loose - tight).max() < 0.01 * method_error
 
 
-def test_a_solve_only_as_exact_as_the_step_takes_fewer_iterations(monkeypatch):
-    _, loose = cloth_handle(1e-3, fraction=0.1, monkeypatch=monkeypatch)
-    _, tight = cloth_handle(1e-3, fraction=0.0, monkeypatch=monkeypatch)
+@pytest.mark.parametrize("compiled", [None, False], ids=["compiled", "numpy"])
+def test_a_solve_only_as_exact_as_the_step_takes_fewer_iterations(monkeypatch, compiled):
+    _, loose = cloth_handle(1e-3, fraction=0.1, monkeypatch=monkeypatch, compiled=compiled)
+    _, tight = cloth_handle(1e-3, fraction=0.0, monkeypatch=monkeypatch, compiled=compiled)
     assert loose < 0.6 * tight
+
+
+def test_the_compiled_and_the_numpy_rule_agree_within_the_tolerance_they_allow(monkeypatch):
+    compiled, _ = cloth_handle(1e-3, fraction=0.1, monkeypatch=monkeypatch)
+    numpy_path, _ = cloth_handle(1e-3, fraction=0.1, monkeypatch=monkeypatch, compiled=False)
+    tight, _ = cloth_handle(1e-3, fraction=0.0, monkeypatch=monkeypatch)
+    assert np.abs(compiled - numpy_path).max() < 2 * (np.abs(compiled - tight).max() + np.abs(numpy_path - tight).max())

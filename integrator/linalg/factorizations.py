@@ -223,6 +223,40 @@ def band_layout_of(matrix) -> BandLayout | None:
     return BandLayout(matrix.indptr, matrix.indices, matrix.shape[0])
 
 
+#: A linearized implicit Euler step's CG solve may err by this fraction of the step's own error
+#: (:class:`StepErrorMemory`, and its compiled twin :func:`integrator.kernels.cg.jacobi_cg`): a tenth keeps
+#: the result within the method's error of a tight solve (tests/test_kernels.py) while CG stops as soon
+#: as it is there.
+CG_LOCAL_ERROR_FRACTION = 0.1
+
+
+class StepErrorMemory:
+    """CG's last two solutions of one interval, for a solve only as exact as implicit Euler's step.
+
+    The numpy twin of the kernels' ``cg_memory`` (:func:`integrator.kernels.cg.jacobi_cg` says why):
+    with two solutions of the same ``tau`` remembered, a solve starts from their extrapolation and may
+    stop at ``|r| <= scale |dv_n - dv_(n-1)|`` where that is looser than ``rtol |b|``; ``scale`` is
+    ``CG_LOCAL_ERROR_FRACTION`` times half the lightest free mass. One solution of the same ``tau``
+    only warm-starts. Made afresh for each interval (:func:`integrator.stepping.execute.advance`).
+    """
+
+    def __init__(self, scale: float):
+        self.scale = scale
+        self.solutions: list[tuple[float, np.ndarray]] = []  # (tau, solution), the newest last
+
+    def guess_and_floor(self, tau: float):
+        """``(x0 or None, atol)`` for a solve at ``tau``."""
+        same = [x for t, x in self.solutions if t == tau]
+        if len(same) == 2:
+            older, newest = same
+            change = newest - older
+            return newest + change, self.scale * float(np.linalg.norm(change))
+        return (same[-1], 0.0) if same else (None, 0.0)
+
+    def remember(self, tau: float, x: np.ndarray) -> None:
+        self.solutions = [*self.solutions[-1:], (tau, x.copy())]
+
+
 class ConjugateGradientSolve:
     """Preconditioned conjugate gradients on one matrix, with an optional SuperLU fallback.
 
@@ -243,7 +277,10 @@ class ConjugateGradientSolve:
     """
 
     def __init__(self, matrix, *, rtol: float, maxiter: int, multigrid: bool, fallback: bool, warm_start=None,
-                 hierarchy=None):
+                 hierarchy=None, step_memory: StepErrorMemory | None = None, tau: float = 0.0):
+        """``step_memory``: solve only as exactly as implicit Euler's step needs (:class:`StepErrorMemory`),
+        this being the matrix at ``tau``."""
+        self.step_memory, self.tau = step_memory, tau
         self.matrix = sp.csr_matrix(matrix)
         self.n = self.matrix.shape[0]
         self.rtol, self.maxiter, self.fallback = rtol, maxiter, fallback
@@ -286,6 +323,10 @@ class ConjugateGradientSolve:
         if not self.definite_diagonal:
             return _failed(self.n, self.method)
         x0 = self.warm_start(self.matrix, b) if self.warm_start is not None else None
+        atol = 0.0
+        if self.step_memory is not None:
+            guess, atol = self.step_memory.guess_and_floor(self.tau)
+            x0 = guess if guess is not None else x0
         if self._hierarchy is not None:  # (refreshed again if another matrix used it since)
             self.preconditioner = self._hierarchy.preconditioner(self.matrix)
         iterations = 0
@@ -294,12 +335,16 @@ class ConjugateGradientSolve:
             nonlocal iterations
             iterations += 1
 
-        x, info = spla.cg(self.matrix, b, x0=x0, rtol=self.rtol, atol=0.0, maxiter=self.maxiter,
+        x, info = spla.cg(self.matrix, b, x0=x0, rtol=self.rtol, atol=atol, maxiter=self.maxiter,
                           M=self.preconditioner, callback=count)
         residual = relative_residual(self.matrix, x, b)
-        # A little slack over rtol: the recursive residual CG stops on and the
+        # A little slack over the target: the recursive residual CG stops on and the
         # true residual differ by round-off.
-        converged = bool(info == 0 and np.all(np.isfinite(x)) and residual <= 10 * self.rtol)
+        norm_b = float(np.linalg.norm(b))
+        target = max(self.rtol, atol / norm_b) if norm_b > 0 else self.rtol
+        converged = bool(info == 0 and np.all(np.isfinite(x)) and residual <= 10 * target)
+        if converged and self.step_memory is not None:
+            self.step_memory.remember(self.tau, x)
         return LinearSolveResult(x, converged, iterations, residual, self.method)
 
 

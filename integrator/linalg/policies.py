@@ -236,13 +236,15 @@ class LinearSetup(NamedTuple):
 
 # -- carrying it out ----------------------------------------------------------------
 
-def factorize(solve: LinearSolve, A, policy=None, *, layout: BandLayout | None = None, multigrid=None):
+def factorize(solve: LinearSolve, A, policy=None, *, layout: BandLayout | None = None, multigrid=None,
+              step_memory=None, tau: float = 0.0):
     """A factorization of the matrix ``A`` (CSR or dense) for ``solve``; its ``solve(b)`` gives a result.
 
     ``layout`` is the band layout of ``A``'s CSR structure when the caller
     has it cached (banded solve); ``multigrid()`` the scene's kept
     :class:`~integrator.linalg.factorizations.MultigridHierarchy` for a
-    multigrid-preconditioned CG (called only there).
+    multigrid-preconditioned CG (called only there); ``step_memory`` and
+    ``tau`` a CG solve only as exact as the step (:class:`StepErrorMemory`).
     """
     if solve is LinearSolve.DENSE:
         return DenseLU(A.toarray() if sp.issparse(A) else A)
@@ -252,7 +254,8 @@ def factorize(solve: LinearSolve, A, policy=None, *, layout: BandLayout | None =
         return BandedLU(layout.bands(csr.data), layout.lower, layout.upper, csr)
     if solve is LinearSolve.SPARSE_LU:
         return SparseLU(A)
-    return ConjugateGradientSolve(A, **policy_of(policy).cg_options(A.shape[0]), hierarchy=multigrid)
+    return ConjugateGradientSolve(A, **policy_of(policy).cg_options(A.shape[0]), hierarchy=multigrid,
+                                  step_memory=step_memory, tau=tau)
 
 
 def solve_linear(A, b: np.ndarray, policy=None) -> LinearSolveResult:

@@ -63,6 +63,9 @@ class LinearCache:
         self.setups: dict[str, tuple[LinearSolve, bool]] = {}
         self.factorizations: dict[float, object] = {}
         self.multigrid: dict[float, MultigridHierarchy | MatrixMultigrid] = {}
+        #: the interval's CG memory while an interval of fixed implicit Euler steps solves by CG, else None
+        #: (set and cleared by the executor: :class:`~integrator.linalg.factorizations.StepErrorMemory`)
+        self.step_memory = None
         self._system = system
         self._coarsens_sparsely: bool | None = None  # see coarsens_sparsely
         pattern = system.pattern
@@ -315,8 +318,9 @@ class SecondOrderLinearization(Linearization):
             pattern = self.system.pattern
             return BandedLU(layout.bands(values), layout.lower, layout.upper,
                             _MatVec(lambda u: pattern.free_times(values, u)))
+        cache = self.system.derived(LinearCache)
         return factorize(solve, self.dynamics.free_system_matrix(self.evaluation, tau), self.policy,
-                         multigrid=lambda: self.system.derived(LinearCache).multigrid_hierarchy(tau))
+                         multigrid=lambda: cache.multigrid_hierarchy(tau), step_memory=cache.step_memory, tau=tau)
 
 
 class _MatVec:

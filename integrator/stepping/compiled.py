@@ -19,6 +19,7 @@ import numpy as np
 
 from ..compiled import kernels
 from ..errors import StepFailure
+from ..linalg import factorizations
 from ..linalg.policies import CG_MAX_ITERATIONS, policy_of
 from ..methods.base import MAX_HALVINGS
 from ..methods.core import LinearCache
@@ -193,17 +194,12 @@ def _count_from_zero(k, scene, cg_budget: int, local_error: float = 0.0) -> None
     scene.cg_memory[k.CG_REMEMBERED] = 0.0
 
 
-#: A linearized implicit Euler step's CG solve may err by this fraction of the step's own error
-#: (:func:`integrator.kernels.cg.jacobi_cg`): a tenth keeps the result within the method's error of a
-#: tight solve (tests/test_kernels.py) while CG stops as soon as it is there.
-CG_LOCAL_ERROR_FRACTION = 0.1
-
-
 def lightest_solved_mass(plan, system, method) -> float:
     """The smallest free mass, where CG's stopping rule may follow ``method``'s own error on ``plan``: the solve
-    is CG and the method linearized implicit Euler (first order, one solve a step); else 0 (every solve to
-    ``rtol``). The rule's mass scale is ``CG_LOCAL_ERROR_FRACTION`` times half of it (:func:`jacobi_cg`)."""
-    if plan.kernel is not Kernel.CG or getattr(method, "name", None) != "implicit_euler":
+    is CG (compiled, or numpy's) and the method linearized implicit Euler (first order, one solve a step);
+    else 0 (every solve to ``rtol``). The rule's mass scale is
+    :data:`~integrator.linalg.factorizations.CG_LOCAL_ERROR_FRACTION` times half of it (:func:`jacobi_cg`)."""
+    if getattr(method, "name", None) != "implicit_euler" or (plan.compiled and plan.kernel is not Kernel.CG):
         return 0.0
     free_mass = system.mass_per_dof[system.free_dofs]
     lightest = float(free_mass.min()) if free_mass.size else 0.0
@@ -282,7 +278,7 @@ class CompiledFixedInterval:
         """
         y = state.flat()
         k = kernels()
-        _count_from_zero(k, self.scene, self.cg_budget, 0.5 * CG_LOCAL_ERROR_FRACTION * self.lightest)
+        _count_from_zero(k, self.scene, self.cg_budget, 0.5 * factorizations.CG_LOCAL_ERROR_FRACTION * self.lightest)
         plan = self.plan
         status, done, rejected, at_rest = self.run(y, plan.substeps, plan.step, self.no_drag if drag is None else drag)
         if status != k.OK:

@@ -30,12 +30,14 @@ import numpy as np
 from ..errors import StepFailure
 from ..methods.base import MAX_HALVINGS, free_acceleration
 from ..methods.control import Decision, ErrorNorm, StepProposal, STEP_SHRINK_MAX
+from ..linalg import factorizations
+from ..linalg.factorizations import StepErrorMemory
 from ..linalg.policies import LinearSolve
-from ..methods.core import flat
+from ..methods.core import LinearCache, flat
 from ..model.builders import max_strain
 from .closed_form import advance_closed_form, advance_linear_coupled
 from .compiled import (CompiledSolveFailure, advance_compiled_adaptive, cg_budget_message, compiled_interval_growth,
-                       compiled_observables, keep_fixed_interval, kept_fixed_interval)
+                       compiled_observables, keep_fixed_interval, kept_fixed_interval, lightest_solved_mass)
 from .guard import check_explicit_interval, checked_step, halving_advice, is_finite_state
 from .plan import IntervalPath, Kernel, Plan, default_history, plan
 
@@ -414,15 +416,33 @@ def _fixed(plan: Plan, dynamics, state, method, H, max_work) -> AdvanceResult:
         return _result(plan, new_state, n, iterations, rejected=rejected, at_rest=at_rest)
     counts = _Counts(budget=max_work - work, per_piece=work / n, cg_budget=budget)
     current, memory = state, None  # memory: a multistep method's history within this interval
-    for substep in range(n):
-        try:
-            current, memory = _substep(plan, dynamics, method, current, dt, memory, counts, 0)
-        except StepFailure as failure:
-            raise StepFailure(f"substep {substep + 1} of {n}: {failure.message}",
-                              linear_iterations=counts.linear_iterations,
-                              newton_iterations=counts.newton_iterations) from None
+    cache = _step_error_cache(plan, dynamics, method)
+    try:
+        for substep in range(n):
+            try:
+                current, memory = _substep(plan, dynamics, method, current, dt, memory, counts, 0)
+            except StepFailure as failure:
+                raise StepFailure(f"substep {substep + 1} of {n}: {failure.message}",
+                                  linear_iterations=counts.linear_iterations,
+                                  newton_iterations=counts.newton_iterations) from None
+    finally:
+        if cache is not None:
+            cache.step_memory = None
     return _result(plan, current, n, counts.linear_iterations, counts.newton_iterations, rejected=counts.rejected,
                    at_rest=counts.at_rest, fell_back=counts.fell_back)
+
+
+def _step_error_cache(plan: Plan, dynamics, method):
+    """Where an interval of fixed implicit Euler steps solved by CG keeps its :class:`StepErrorMemory` (set
+    here, for the interval only), or None for any other interval: the numpy twin of the compiled CG's rule."""
+    system = getattr(dynamics, "system", None)
+    lightest = lightest_solved_mass(plan, system, method) if system is not None and plan.linear is not None and (
+        plan.linear.solve.iterative) else 0.0
+    if not lightest > 0:
+        return None
+    cache = system.derived(LinearCache)
+    cache.step_memory = StepErrorMemory(0.5 * factorizations.CG_LOCAL_ERROR_FRACTION * lightest)
+    return cache
 
 
 def _priced(plan: Plan, dynamics, state, method, max_work: float) -> tuple[float, int]:
