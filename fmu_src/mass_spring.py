@@ -312,7 +312,7 @@ class MassSpring(SafeSlave):
         # (a sum of finite forces that overflows goes there too, and passes)
         if not (type(fx) is float and type(fy) is float and type(fz) is float and isfinite(fx + fy + fz)):
             drag = self.checked("fx", "fy", "fz")
-        loaded = system.scene.loaded_particles
+        loaded = system.loaded_particles
         if loaded.size == 1:
             return drag
         forces = np.zeros((loaded.size, 3))

@@ -106,8 +106,8 @@ class KernelScene(NamedTuple):
     loaded : ndarray of int64, shape (l,)
         The particles the drag pulls (the handle, or the force ports), in the drag's order.
     drive_springs : ndarray of int64
-        The springs with a prescribed end (a pinned particle or a motion port), through which a
-        moving prescribed particle's driver does work (:func:`.guard.drive_work`).
+        The springs with a motion port's particle at an end, through which its driver does work
+        (:func:`.guard.drive_work`; a pinned particle never moves).
     linear_damping : float
         ``f -= linear_damping v`` on every dof.
     definite : bool

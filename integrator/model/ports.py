@@ -137,7 +137,7 @@ class PortLedger:
         known = np.zeros(dim)
         if scene.gravity is not None:
             known += H * float(np.sum(self.free_mass)) * scene.gravity
-        if drag is not None and scene.loaded_particles.size:
+        if drag is not None and self.system.loaded_particles.size:
             known += H * np.reshape(drag, (-1, dim)).sum(axis=0)
         if scene.linear_damping:
             known -= scene.linear_damping * ((after.x - before.x).reshape(shape)[self.free]).sum(axis=0)

@@ -31,6 +31,15 @@ from .scene import MOTION, Scene, real_array
 from .state import SecondOrderState
 
 
+def driven_springs(scene: Scene) -> np.ndarray:
+    """The springs with a motion port's particle at an end (int64 indices): those a driver moves."""
+    moving = np.zeros(scene.n_particles, dtype=bool)
+    moving[[port.particle for port in scene.ports if port.kind == MOTION]] = True
+    if scene.springs is None or not moving.any():
+        return np.zeros(0, dtype=np.int64)
+    return np.flatnonzero(moving[scene.springs.pairs].any(axis=1)).astype(np.int64)
+
+
 class MassSpringSystem:
     """A scene plus the data derived from it.
 
@@ -54,7 +63,8 @@ class MassSpringSystem:
         self.ndof = scene.n_particles * scene.dim
         self.mass_per_dof = np.repeat(scene.mass, scene.dim)
         self.free_dofs = np.flatnonzero(~np.repeat(scene.prescribed, scene.dim))
-        self._loaded = scene.loaded_particles
+        #: the particles the force inputs act on, in the inputs' order (the scene's, computed once)
+        self.loaded_particles = self._loaded = scene.loaded_particles
         self.linear = self._has_constant_jacobians()
         #: motion ports move prescribed particles: the input is then a motion, whose work the guard takes
         #: by the trapezoidal rule over each step (not over a whole interval at once, as the matrix power would)
@@ -77,9 +87,9 @@ class MassSpringSystem:
                                else (scene.mass[:, None] * scene.gravity[None, :]).ravel())
         self._spring_scatter = (None if not self.n_springs else F.spring_scatter(springs.pairs, scene.dim))
         self._springs_damped = springs is not None and bool(np.any(springs.damping != 0))
-        #: the springs with a prescribed end, through which a driver's motion does work on the scene
-        self._drive_springs = (np.zeros(0, dtype=np.int64) if not self.n_springs else
-                               np.flatnonzero(scene.prescribed[springs.pairs].any(axis=1)))
+        #: the springs with a motion port's particle at an end, through which a driver's motion does work on
+        #: the scene (a pinned particle never moves: its springs do no such work)
+        self._drive_springs = driven_springs(scene)
         self._derived: dict = {}
         #: The intervals a caller has stepped on this system, as plain keys (the
         #: stepping layer's memory; see :func:`integrator.stepping.execute.advance`).
@@ -569,7 +579,7 @@ class BoundMassSpring:
             return None
         coefficients, constant = decoupled
         scene = self.system.scene
-        loaded = scene.loaded_particles
+        loaded = self.system.loaded_particles
         if self.drag is None or not loaded.size:
             return "second", coefficients, constant
         inputs = np.array(constant)

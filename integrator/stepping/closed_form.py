@@ -276,7 +276,7 @@ def advance_linear_coupled(dynamics, state, method, plan):
     """
     system = dynamics.system
     ndof, dt, n = system.ndof, plan.step, plan.substeps
-    inputs = system.scene.loaded_particles.size * system.scene.dim  # (the force on each loaded particle)
+    inputs = system.loaded_particles.size * system.scene.dim  # (the force on each loaded particle)
     cache = system.derived(PowerCache)
     powered = cache.affine_powers.get(plan.interval_key)
     if powered is None:

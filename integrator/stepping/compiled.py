@@ -24,6 +24,7 @@ from ..linalg.policies import CG_MAX_ITERATIONS, policy_of
 from ..methods.base import MAX_HALVINGS
 from ..methods.core import LinearCache
 from ..model.state import SecondOrderState
+from ..model.system import driven_springs
 from .guard import ENERGY_GAIN_LIMIT, LINEARIZATION_LIMIT, halving_advice
 from .plan import Kernel
 
@@ -132,8 +133,7 @@ def _build(system, kernel: Kernel, cg, definite: bool):
     gravity = (np.zeros(ndof) if scene.gravity is None
                else (scene.mass[:, None] * scene.gravity[None, :]).ravel())
     loaded = scene.loaded_particles.astype(np.int64)
-    drive_springs = (np.zeros(0, dtype=np.int64) if scene.springs is None else
-                     np.flatnonzero(scene.prescribed[scene.springs.pairs].any(axis=1)).astype(np.int64))
+    drive_springs = driven_springs(scene)
     if kind == k.CSR:
         indptr, indices = system.pattern.free_indptr.astype(np.int64), system.pattern.free_indices.astype(np.int64)
     else:
@@ -177,7 +177,7 @@ def cg_budget_message(where: str, iterations: int, budget: int) -> str:
 
 def _drag(dynamics) -> np.ndarray:
     scene = dynamics.system.scene
-    return np.zeros(scene.loaded_particles.size * scene.dim) if dynamics.drag is None else dynamics.drag
+    return np.zeros(dynamics.system.loaded_particles.size * scene.dim) if dynamics.drag is None else dynamics.drag
 
 
 class CompiledSolveFailure(StepFailure):
