@@ -1,4 +1,4 @@
-"""Build stiffspring's FMUs (and the SSP of the dragged particle): ``stiffspring build [--out DIR]``.
+"""Build stiffspring's FMUs and SSPs: ``stiffspring build [--out DIR]``; export a scene: ``--scene F --name N``.
 
 The same as ``python build_fmu.py [--out DIR]`` in a checkout (``--dest`` is the older name of ``--out``). From a checkout
 the sources are the checkout's and the default folder its ``dist/``; from an
@@ -314,8 +314,8 @@ def build_ssp(ssp_name: str, dest: Path) -> Path:
 
 
 #: What ``--help`` says the command does (plain text: the module docstring's first line is reST).
-DESCRIPTION = ("Build stiffspring's FMUs (and the SSP of the dragged particle, once both of its FMUs are in the "
-               "folder), or export a scene file with ports as its own FMU (--scene FILE --name NAME).")
+DESCRIPTION = ("Build stiffspring's FMUs (and the SSPs of the dragged particle and the tethered load, once their "
+               "FMUs are in the folder), or export a scene file with ports as its own FMU (--scene FILE --name NAME).")
 
 
 def main(argv=None, prog=None) -> int:
