@@ -492,7 +492,7 @@ def test_a_solve_only_as_exact_as_the_step_stays_within_the_methods_own_error(mo
 def test_a_solve_only_as_exact_as_the_step_takes_fewer_iterations(monkeypatch, compiled):
     _, loose = cloth_handle(1e-3, fraction=0.1, monkeypatch=monkeypatch, compiled=compiled)
     _, tight = cloth_handle(1e-3, fraction=0.0, monkeypatch=monkeypatch, compiled=compiled)
-    assert loose < 0.6 * tight
+    assert loose < 0.75 * tight
 
 
 def test_the_compiled_and_the_numpy_rule_agree_within_the_tolerance_they_allow(monkeypatch):

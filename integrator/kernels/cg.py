@@ -66,8 +66,10 @@ def jacobi_cg(storage, n, nnz, scene, b, tau):
     ``|e| <= |r| / m_min`` (the matrix ``M - tau D - tau^2 K`` is at least the
     mass, ``K`` and ``D`` definite), so with two solutions of the same ``tau``
     remembered, CG stops at ``|r| <= fraction m_min |dv_n - dv_{n-1}| / 2`` if
-    that is looser than ``rtol |b|``: the solve then errs by at most ``fraction``
-    of the step's own error. It starts from the remembered solutions' linear
+    that is looser than ``rtol |b|`` (but no looser than ``loosest |b|``, the scene's
+    :class:`CGSettings`: the step's error is over every mode, and a stiff scene's fast
+    ones would leave CG's error in the slow ones): the solve then errs by at most
+    ``fraction`` of the step's own error. It starts from the remembered solutions' linear
     extrapolation (one of the same ``tau``: from it), the warm start. The memory
     is the interval's: the caller clears it at the interval's start.
 
@@ -109,7 +111,7 @@ def jacobi_cg(storage, n, nnz, scene, b, tau):
         return OK
     target = rtol * norm_b
     if known == 2:
-        target = max(target, memory[CG_LOCAL_ERROR] * math.sqrt(change))
+        target = max(target, min(memory[CG_LOCAL_ERROR] * math.sqrt(change), scene.cg_settings.loosest * norm_b))
     if known:  # r = b - A x0
         csr_times(storage, indptr, indices, b, 0, storage, q, n)
         for i in range(n):

@@ -67,10 +67,12 @@ CG_SOLUTIONS = 4
 
 
 class CGSettings(NamedTuple):
-    """Jacobi-CG's stopping rule: the recursive residual below ``rtol |b|``, at most ``max_iterations``."""
+    """Jacobi-CG's stopping rule: the recursive residual below ``rtol |b|``, at most ``max_iterations``; a
+    solve only as exact as the step (:func:`.cg.jacobi_cg`) stops no later than at ``loosest |b|``."""
 
     rtol: float
     max_iterations: int
+    loosest: float
 
 
 class GuardLimits(NamedTuple):

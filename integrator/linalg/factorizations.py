@@ -228,6 +228,11 @@ def band_layout_of(matrix) -> BandLayout | None:
 #: the result within the method's error of a tight solve (tests/test_kernels.py) while CG stops as soon
 #: as it is there.
 CG_LOCAL_ERROR_FRACTION = 0.1
+#: ... and stops no later than at this relative residual: the step's error is measured over every mode,
+#: and a stiff scene's fast modes (which implicit Euler damps, changing ``dv`` a lot from step to step)
+#: would otherwise let CG leave its error in the slow ones that matter (a stiff 30-particle chain at
+#: h = 10 ms: half the method's own error at 0.1 without this bound; tests/test_steppers.py).
+CG_LOOSEST_RTOL = 1e-6
 
 
 class StepErrorMemory:
@@ -235,8 +240,8 @@ class StepErrorMemory:
 
     The numpy twin of the kernels' ``cg_memory`` (:func:`integrator.kernels.cg.jacobi_cg` says why):
     with two solutions of the same ``tau`` remembered, a solve starts from their extrapolation and may
-    stop at ``|r| <= scale |dv_n - dv_(n-1)|`` where that is looser than ``rtol |b|``; ``scale`` is
-    ``CG_LOCAL_ERROR_FRACTION`` times half the lightest free mass. One solution of the same ``tau``
+    stop at ``|r| <= scale |dv_n - dv_(n-1)|`` where that is looser than ``rtol |b|`` (but no looser than
+    ``CG_LOOSEST_RTOL |b|``); ``scale`` is ``CG_LOCAL_ERROR_FRACTION`` times half the lightest free mass. One solution of the same ``tau``
     only warm-starts. Made afresh for each interval (:func:`integrator.stepping.execute.advance`).
     """
 
@@ -252,6 +257,11 @@ class StepErrorMemory:
             change = newest - older
             return newest + change, self.scale * float(np.linalg.norm(change))
         return (same[-1], 0.0) if same else (None, 0.0)
+
+    @staticmethod
+    def bounded(atol: float, norm_b: float) -> float:
+        """``atol`` no looser than :data:`CG_LOOSEST_RTOL` of ``|b|``."""
+        return min(atol, CG_LOOSEST_RTOL * norm_b)
 
     def remember(self, tau: float, x: np.ndarray) -> None:
         self.solutions = [*self.solutions[-1:], (tau, x.copy())]
@@ -326,6 +336,7 @@ class ConjugateGradientSolve:
         atol = 0.0
         if self.step_memory is not None:
             guess, atol = self.step_memory.guess_and_floor(self.tau)
+            atol = self.step_memory.bounded(atol, float(np.linalg.norm(b)))
             x0 = guess if guess is not None else x0
         if self._hierarchy is not None:  # (refreshed again if another matrix used it since)
             self.preconditioner = self._hierarchy.preconditioner(self.matrix)

@@ -144,7 +144,8 @@ def _build(system, kernel: Kernel, cg, definite: bool):
         free_index=free_index, dim=int(dim), loaded=loaded, drive_springs=drive_springs,
         linear_damping=float(scene.linear_damping), definite=bool(definite), spring_slots=slots,
         diagonal_slots=diagonal, line_slots=line_slots, csr_indptr=indptr, csr_indices=indices,
-        cg_settings=k.CGSettings(rtol=float(cg[0]), max_iterations=int(cg[1])),
+        cg_settings=k.CGSettings(rtol=float(cg[0]), max_iterations=int(cg[1]),
+                                 loosest=float(max(cg[0], factorizations.CG_LOOSEST_RTOL))),
         guard=k.GuardLimits(energy_gain=float(ENERGY_GAIN_LIMIT), linearization=float(LINEARIZATION_LIMIT)),
         counters=np.zeros(3, dtype=np.int64),
         cg_memory=np.zeros(k.CG_SOLUTIONS + (2 * n_free if kind == k.CSR else 0)))
@@ -196,11 +197,13 @@ def _count_from_zero(k, scene, cg_budget: int, local_error: float = 0.0) -> None
 
 def lightest_solved_mass(plan, system, method) -> float:
     """The smallest free mass, where CG's stopping rule may follow ``method``'s own error on ``plan``: the solve
-    is CG (compiled, or numpy's) and the method linearized implicit Euler (first order, one solve a step);
-    else 0 (every solve to ``rtol``). The rule's mass scale is
+    is CG (compiled, or numpy's) under the default policy and the method linearized implicit Euler (first
+    order, one solve a step); else 0 (every solve to ``rtol``). The rule's mass scale is
     :data:`~integrator.linalg.factorizations.CG_LOCAL_ERROR_FRACTION` times half of it (:func:`jacobi_cg`)."""
     if getattr(method, "name", None) != "implicit_euler" or (plan.compiled and plan.kernel is not Kernel.CG):
         return 0.0
+    if plan.linear is None or policy_of(plan.linear.policy).kind != "auto":
+        return 0.0  # (a caller's own CG policy gets the tolerance it asked for)
     free_mass = system.mass_per_dof[system.free_dofs]
     lightest = float(free_mass.min()) if free_mass.size else 0.0
     return lightest if lightest > 0 else 0.0
