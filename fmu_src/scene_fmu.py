@@ -93,23 +93,23 @@ class PortedScene(MassSpring):
     def _handle_of(self, scene) -> int:
         return -1  # (no handle: every force input is a port's)
 
-    def loads(self, system):
-        """The force on each force port's particle, from its inputs, checked."""
-        names = self._force_inputs
+    def _inputs(self, names) -> np.ndarray:
+        """The named inputs' values, checked: finite floats tested inline (every step's path), anything else
+        by the checker (which refuses naming the first bad one)."""
         values = [self.__dict__[name] for name in names]
         if not all(type(value) is float for value in values) or not np.isfinite(sum(values)):
             values = self.checked(*names)
         return np.array(values, dtype=float)
 
+    def loads(self, system):
+        """The force on each force port's particle, from its inputs."""
+        return self._inputs(self._force_inputs)
+
     def start_state(self, system, state):
         """``state`` with each motion port's particle at its driver's position and velocity (the inputs)."""
-        names = self._motion_inputs
-        if not names:
+        if not self._motion_inputs:
             return state
-        values = [self.__dict__[name] for name in names]
-        if not all(type(value) is float for value in values) or not np.isfinite(sum(values)):
-            values = self.checked(*names)
-        values = np.reshape(values, (-1, 2, 3))
+        values = self._inputs(self._motion_inputs).reshape(-1, 2, 3)
         return driven(system, state, values[:, 0], values[:, 1])
 
     def _publish(self, system, state, plan=None, step=None):

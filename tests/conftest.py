@@ -57,14 +57,9 @@ def mass_spring_unzipped(fmu_dir, tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
-def tether_dir(fmu_dir) -> Path:
-    """Where ``Tether.fmu`` and its OSP-IS description are, exported from pipelines/tether.json."""
-    return fmu_dir
-
-
-@pytest.fixture(scope="session")
-def tether_unzipped(tether_dir, tmp_path_factory) -> Path:
-    return unzipped(tether_dir, "Tether", tmp_path_factory)
+def tether_unzipped(fmu_dir, tmp_path_factory) -> Path:
+    """``Tether.fmu``, exported from pipelines/tether.json by the build with the other FMUs."""
+    return unzipped(fmu_dir, "Tether", tmp_path_factory)
 
 
 @pytest.fixture(scope="session")

@@ -4,6 +4,8 @@ step, a restored state, fmi2Terminate, fmi2FreeInstance nor fmi2Reset loses or c
 
 from __future__ import annotations
 
+import contextlib
+
 import json
 
 import numpy as np
@@ -27,6 +29,16 @@ def chain_values(path, **values) -> dict:
     return dict(scene=f"chain:{CHAIN}", h=H, fx=DRAG[0], fz=DRAG[2], record=str(path), **values)
 
 
+@contextlib.contextmanager
+def recording_chain(unzipped, path, **values):
+    """The chain recording to ``path``, initialized; closed (terminate, free) at the end of the block."""
+    fmu = Driven(unzipped, start_values=chain_values(path, **values))
+    try:
+        yield fmu
+    finally:
+        fmu.close()
+
+
 def library_states(sizes) -> list:
     """The library's chain from its initial state, after each step of ``sizes`` (the initial state first)."""
     setup = load_scene(f"chain:{CHAIN}")
@@ -44,14 +56,11 @@ def state_x_v(fmu: Driven) -> tuple[np.ndarray, np.ndarray]:
 
 def test_the_recorded_frames_are_the_fmu_states_of_the_run(mass_spring_unzipped, tmp_path):
     path = tmp_path / "chain.npys"
-    fmu = Driven(mass_spring_unzipped, start_values=chain_values(path))
-    try:
+    with recording_chain(mass_spring_unzipped, path) as fmu:
         states = [state_x_v(fmu)]
         for size in SIZES:
             assert fmu.step(size), fmu.refusals
             states.append(state_x_v(fmu))
-    finally:
-        fmu.close()
     run = load(path)
     np.testing.assert_array_equal(run.times, np.cumsum([0.0, *SIZES]))
     np.testing.assert_array_equal(run.positions, [x for x, _ in states])
@@ -60,11 +69,8 @@ def test_the_recorded_frames_are_the_fmu_states_of_the_run(mass_spring_unzipped,
 
 def test_the_recorded_frames_are_the_librarys_states(mass_spring_unzipped, tmp_path):
     path = tmp_path / "chain.npys"
-    fmu = Driven(mass_spring_unzipped, start_values=chain_values(path))
-    try:
+    with recording_chain(mass_spring_unzipped, path) as fmu:
         assert all(fmu.step(size) for size in SIZES), fmu.refusals
-    finally:
-        fmu.close()
     run, states = load(path), library_states(SIZES)
     np.testing.assert_allclose(run.positions, [state.x.reshape(-1, 3) for state in states], rtol=1e-13, atol=1e-15)
     np.testing.assert_allclose(run.velocities, [state.v.reshape(-1, 3) for state in states], rtol=1e-12,
@@ -107,8 +113,7 @@ def test_an_unwritable_path_is_refused_at_initialization_naming_record_and_the_p
 
 def test_a_refused_step_records_nothing_and_the_file_stays_readable(mass_spring_unzipped, tmp_path):
     path = tmp_path / "chain.npys"
-    fmu = Driven(mass_spring_unzipped, start_values=chain_values(path))
-    try:
+    with recording_chain(mass_spring_unzipped, path) as fmu:
         assert fmu.step(0.01) and fmu.step(0.01)
         before = path.read_bytes()
         fmu.set("fx", float("nan"))
@@ -118,8 +123,6 @@ def test_a_refused_step_records_nothing_and_the_file_stays_readable(mass_spring_
         fmu.set("fx", DRAG[0])
         assert fmu.step(0.01), fmu.refusals
         np.testing.assert_array_equal(load(path).times, [0.0, 0.01, 0.02, 0.03])
-    finally:
-        fmu.close()
 
 
 def test_terminate_and_free_leave_a_complete_file(mass_spring_unzipped, tmp_path):
@@ -139,22 +142,18 @@ def test_terminate_and_free_leave_a_complete_file(mass_spring_unzipped, tmp_path
 
 def test_a_reset_keeps_the_file_until_the_instance_is_initialized_again(mass_spring_unzipped, tmp_path):
     path = tmp_path / "chain.npys"
-    fmu = Driven(mass_spring_unzipped, start_values=chain_values(path))
-    try:
+    with recording_chain(mass_spring_unzipped, path) as fmu:
         assert all(fmu.step(size) for size in SIZES)
         fmu.fmu.reset()
         assert len(load(path).times) == len(SIZES) + 1
         fmu.initialize(chain_values(path), start_time=1.0)  # a new run: a new file
         np.testing.assert_array_equal(load(path).times, [1.0])
-    finally:
-        fmu.close()
 
 
 def test_a_restored_state_replaces_the_frames_from_its_time_on(mass_spring_unzipped, tmp_path):
     """The recording is the history that led to the state and onward: times strictly increasing."""
     path = tmp_path / "chain.npys"
-    fmu = Driven(mass_spring_unzipped, start_values=chain_values(path))
-    try:
+    with recording_chain(mass_spring_unzipped, path) as fmu:
         assert fmu.step(0.01) and fmu.step(0.01)
         saved, saved_at = fmu.serialized_state(), fmu.time
         assert fmu.step(0.01) and fmu.step(0.01)
@@ -162,8 +161,6 @@ def test_a_restored_state_replaces_the_frames_from_its_time_on(mass_spring_unzip
         fmu.restore_serialized(saved, saved_at)
         np.testing.assert_array_equal(load(path).times, [0.0, 0.01, 0.02])
         assert fmu.step(0.01) and fmu.step(0.01)
-    finally:
-        fmu.close()
     run = load(path)
     np.testing.assert_array_equal(run.times, straight.times)
     np.testing.assert_array_equal(run.positions, straight.positions)  # (a restored instance continues bit for bit)

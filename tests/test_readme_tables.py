@@ -24,7 +24,7 @@ from tests.conftest import TETHER_SCENE
 ROOT = Path(__file__).resolve().parents[1]
 HEADER = "| name | causality / variability | meaning |"
 #: The page holding each FMU's variable table.
-#: (the exported tether is the example of docs/ports.md, built by the tether_dir fixture)
+#: (the exported tether is the example of docs/ports.md; the build exports it with the other FMUs)
 TETHER = scene_slave("Tether", TETHER_SCENE)
 TABLE_PAGES = {ParticleOnLine: "docs/fmus.md", DragController: "docs/pipelines.md", MassSpring: "docs/scenes.md",
                TETHER: "docs/ports.md", CraneTip: "docs/ports.md"}
@@ -35,15 +35,6 @@ MARKED = {TETHER, CraneTip}
 
 def marker(slave) -> str | None:
     return f"<!-- variables of {slave.__name__} -->" if slave in MARKED else None
-
-
-@pytest.fixture
-def built(fmu_dir, request):
-    """The built FMU of a slave class (the exported tether from its own folder)."""
-    def path(slave) -> str:
-        folder = request.getfixturevalue("tether_dir") if slave is TETHER else fmu_dir
-        return str(folder / f"{slave.__name__}.fmu")
-    return path
 
 
 #: The table of ``solver_path_code`` values, on MassSpring's page.
@@ -97,8 +88,8 @@ def test_the_docs_table_of_solve_path_codes_is_the_rendering_of_the_codes():
 
 
 @pytest.mark.parametrize("slave", SLAVES, ids=lambda slave: slave.__name__)
-def test_the_model_description_states_exactly_the_declarations(built, slave):
-    described = read_model_description(built(slave)).modelVariables
+def test_the_model_description_states_exactly_the_declarations(fmu_dir, slave):
+    described = read_model_description(str(fmu_dir / f"{slave.__name__}.fmu")).modelVariables
     found = [(v.name, v.causality, v.variability, v.type, v.unit, v.description) for v in described]
     declared = [(d.name, d.causality.name, d.variability.name, d.fmi_type, d.unit, d.description)
                 for d in declared_variables(slave)]
@@ -106,8 +97,8 @@ def test_the_model_description_states_exactly_the_declarations(built, slave):
 
 
 @pytest.mark.parametrize("slave", SLAVES, ids=lambda slave: slave.__name__)
-def test_every_start_value_is_the_declared_default(built, slave):
-    described = {v.name: v for v in read_model_description(built(slave)).modelVariables}
+def test_every_start_value_is_the_declared_default(fmu_dir, slave):
+    described = {v.name: v for v in read_model_description(str(fmu_dir / f"{slave.__name__}.fmu")).modelVariables}
     for declaration in declared_variables(slave):
         if declaration.causality.name == "output":
             continue  # calculated: no start value

@@ -92,29 +92,29 @@ def test_mass_spring_refuses_a_scene_it_cannot_drag(tmp_path):
 
 # -- the exported FMU --------------------------------------------------------------
 
-def test_the_exported_fmu_validates(tether_dir):
+def test_the_exported_fmu_validates(fmu_dir):
     from fmpy.validation import validate_fmu
-    assert validate_fmu(str(tether_dir / "Tether.fmu")) == []
+    assert validate_fmu(str(fmu_dir / "Tether.fmu")) == []
 
 
-def test_the_exported_fmu_holds_its_scene_and_description(tether_dir):
-    with zipfile.ZipFile(tether_dir / "Tether.fmu") as archive:
+def test_the_exported_fmu_holds_its_scene_and_description(fmu_dir):
+    with zipfile.ZipFile(fmu_dir / "Tether.fmu") as archive:
         assert archive.read("resources/Tether_scene.json") == TETHER_SCENE.read_bytes()
         assert archive.read("resources/Tether_OspModelDescription.xml") == (
-            tether_dir / "Tether_OspModelDescription.xml").read_bytes()
+            fmu_dir / "Tether_OspModelDescription.xml").read_bytes()
 
 
-def test_the_exported_fmu_uses_structured_names(tether_dir):
-    description = read_model_description(str(tether_dir / "Tether.fmu"))
+def test_the_exported_fmu_uses_structured_names(fmu_dir):
+    description = read_model_description(str(fmu_dir / "Tether.fmu"))
     assert description.variableNamingConvention == "structured"
     units = {v.name: v.unit for v in description.modelVariables}
     assert units["top.fx"] == "N" and units["top.vx"] == "m/s" and units["load.z"] == "m"
 
 
-def test_the_osp_description_pairs_force_and_velocity_of_each_port(tether_dir):
-    description = read_model_description(str(tether_dir / "Tether.fmu"))
+def test_the_osp_description_pairs_force_and_velocity_of_each_port(fmu_dir):
+    description = read_model_description(str(fmu_dir / "Tether.fmu"))
     causality = {v.name: v.causality for v in description.modelVariables}
-    root = ET.parse(tether_dir / "Tether_OspModelDescription.xml").getroot()
+    root = ET.parse(fmu_dir / "Tether_OspModelDescription.xml").getroot()
     ns = {"osp": root.tag[1:].split("}")[0]}
     port = root.find("osp:VariableGroups/osp:LinearMechanicalPort[@name='top']", ns)
     force = [v.get("ref") for v in port.find("osp:Force", ns)]
@@ -123,16 +123,16 @@ def test_the_osp_description_pairs_force_and_velocity_of_each_port(tether_dir):
     assert {causality[name] for name in force} == {"output"} and {causality[name] for name in velocity} == {"input"}
 
 
-def test_every_variable_the_osp_description_names_exists(tether_dir, tether_class):
-    names = {v.name for v in read_model_description(str(tether_dir / "Tether.fmu")).modelVariables}
+def test_every_variable_the_osp_description_names_exists(fmu_dir, tether_class):
+    names = {v.name for v in read_model_description(str(fmu_dir / "Tether.fmu")).modelVariables}
     refs = {element.get("ref") for element in ET.fromstring(osp_model_description(tether_class)).iter()
             if element.get("ref")}
     assert refs and refs <= names
 
 
-def test_the_exported_fmu_runs_in_fmpy_as_in_process(tether_dir, tether_class):
+def test_the_exported_fmu_runs_in_fmpy_as_in_process(fmu_dir, tether_class):
     inputs = np.array([(0.0, 1.0, 0.0), (1.0, 1.0, 1.0)], dtype=[("time", float), ("top.vx", float), ("top.x", float)])
-    result = simulate_fmu(str(tether_dir / "Tether.fmu"), stop_time=0.5, output_interval=0.05, input=inputs,
+    result = simulate_fmu(str(fmu_dir / "Tether.fmu"), stop_time=0.5, output_interval=0.05, input=inputs,
                           start_values={"h": 1e-3}, output=["top.fx", "load.x"])
     slave = initialized(tether_class, h=1e-3)
     t = 0.0

@@ -249,19 +249,14 @@ class StepErrorMemory:
         self.scale = scale
         self.solutions: list[tuple[float, np.ndarray]] = []  # (tau, solution), the newest last
 
-    def guess_and_floor(self, tau: float):
-        """``(x0 or None, atol)`` for a solve at ``tau``."""
+    def guess_and_floor(self, tau: float, norm_b: float):
+        """``(x0 or None, atol)`` for a solve at ``tau`` of a right-hand side of norm ``norm_b``."""
         same = [x for t, x in self.solutions if t == tau]
         if len(same) == 2:
             older, newest = same
             change = newest - older
-            return newest + change, self.scale * float(np.linalg.norm(change))
+            return newest + change, min(self.scale * float(np.linalg.norm(change)), CG_LOOSEST_RTOL * norm_b)
         return (same[-1], 0.0) if same else (None, 0.0)
-
-    @staticmethod
-    def bounded(atol: float, norm_b: float) -> float:
-        """``atol`` no looser than :data:`CG_LOOSEST_RTOL` of ``|b|``."""
-        return min(atol, CG_LOOSEST_RTOL * norm_b)
 
     def remember(self, tau: float, x: np.ndarray) -> None:
         self.solutions = [*self.solutions[-1:], (tau, x.copy())]
@@ -335,8 +330,7 @@ class ConjugateGradientSolve:
         x0 = self.warm_start(self.matrix, b) if self.warm_start is not None else None
         atol = 0.0
         if self.step_memory is not None:
-            guess, atol = self.step_memory.guess_and_floor(self.tau)
-            atol = self.step_memory.bounded(atol, float(np.linalg.norm(b)))
+            guess, atol = self.step_memory.guess_and_floor(self.tau, float(np.linalg.norm(b)))
             x0 = guess if guess is not None else x0
         if self._hierarchy is not None:  # (refreshed again if another matrix used it since)
             self.preconditioner = self._hierarchy.preconditioner(self.matrix)

@@ -89,10 +89,14 @@ class PortLedger:
             np.add.at(self.stiffness, self.contact, springs.stiffness[self.crossing])
         if self.lines_on_free.size:
             self.stiffness[-1] = float(np.sum(lines.stiffness[self.lines_on_free]))
-        # the springs between two motion ports' particles, or a port and an anchor: their force on the
-        # port is part of its reaction, though it is no part of the scene's momentum
-        both = prescribed_end.all(axis=1)
-        self.between = np.flatnonzero(both & np.isin(pairs, self.motion_particles).any(axis=1))
+        # every spring end on a motion port's particle: (spring, which end, which port), for the springs'
+        # force on the ports; those of springs whose other end is prescribed too (another port, an
+        # anchor) are part of a reaction, though no part of the scene's momentum
+        port_of_particle = np.full(scene.n_particles, -1, dtype=np.int64)
+        port_of_particle[self.motion_particles] = np.arange(len(self.motion_particles))
+        spring_index, end_index = np.nonzero(port_of_particle[pairs] >= 0)
+        self.port_ends = (spring_index, end_index, port_of_particle[pairs[spring_index, end_index]])
+        self.between_ends = prescribed_end[spring_index].all(axis=1)
         self.free_mass = scene.mass * self.free
 
     def contact_forces(self, state: SecondOrderState) -> np.ndarray:
@@ -111,20 +115,16 @@ class PortLedger:
                                              lines.directions[chosen], lines.stiffness[chosen]).force.sum(axis=0)
         return forces
 
-    def port_forces(self, state: SecondOrderState) -> np.ndarray:
-        """The force the springs exert on each motion port's particle at ``state``, shape (m, dim)."""
-        scene, dim = self.scene, self.scene.dim
-        forces = np.zeros((self.motion_particles.size, dim))
-        if scene.springs is None or not self.motion_particles.size:
-            return forces
-        on_port = np.isin(scene.springs.pairs, self.motion_particles)
-        touching = np.flatnonzero(on_port.any(axis=1))
-        on_ends = self.system.end_forces(state, touching)
-        index = {int(p): i for i, p in enumerate(self.motion_particles)}
-        for row, spring in enumerate(touching):
-            for end in (0, 1):
-                if on_port[spring, end]:
-                    forces[index[int(scene.springs.pairs[spring, end])]] += on_ends[row, end]
+    def port_forces(self, state: SecondOrderState, between_only: bool = False) -> np.ndarray:
+        """The force the springs exert on each motion port's particle at ``state``, shape (m, dim)
+        (``between_only``: of the springs whose both ends are prescribed)."""
+        forces = np.zeros((self.motion_particles.size, self.scene.dim))
+        springs, ends, ports = self.port_ends
+        if between_only:
+            springs, ends, ports = springs[self.between_ends], ends[self.between_ends], ports[self.between_ends]
+        if springs.size:
+            on_ends = self.system.end_forces(state, springs)
+            np.add.at(forces, ports, on_ends[np.arange(springs.size), ends])
         return forces
 
     def contact_impulses(self, before: SecondOrderState, after: SecondOrderState, H: float, drag=None) -> np.ndarray:
@@ -157,18 +157,6 @@ class PortLedger:
         if not m:
             return end, end
         mean = -self.contact_impulses(before, after, H, drag)[:m] / H
-        if self.between.size:  # (springs whose both ends are prescribed: the trapezoidal rule)
-            mean += 0.5 * (self._between_forces(before) + self._between_forces(after))
+        if self.between_ends.any():  # (springs whose both ends are prescribed: the trapezoidal rule)
+            mean += 0.5 * (self.port_forces(before, between_only=True) + self.port_forces(after, between_only=True))
         return mean, end
-
-    def _between_forces(self, state: SecondOrderState) -> np.ndarray:
-        scene = self.scene
-        forces = np.zeros((self.motion_particles.size, scene.dim))
-        on_ends = self.system.end_forces(state, self.between)
-        index = {int(p): i for i, p in enumerate(self.motion_particles)}
-        for row, spring in enumerate(self.between):
-            for end in (0, 1):
-                particle = int(scene.springs.pairs[spring, end])
-                if particle in index:
-                    forces[index[particle]] += on_ends[row, end]
-        return forces

@@ -286,13 +286,8 @@ class CompiledFixedInterval:
         status, done, rejected, at_rest = self.run(y, plan.substeps, plan.step, self.no_drag if drag is None else drag)
         if status != k.OK:
             _raise_interval_failure(k, status, done, plan, self.method, self.scene, self.cg_budget,
-                                    advice=lambda: halving_advice(self.dynamics_of(drag), state))
+                                    advice=lambda: halving_advice(self.system.bind(drag), state))
         return SecondOrderState.from_flat(y), rejected, bool(at_rest), int(self.scene.counters[k.CG_ITERATIONS])
-
-
-    def dynamics_of(self, drag):
-        """The dynamics a refusal's advice is worked out on (only then: not on every step's path)."""
-        return self.system.bind(drag)
 
 
 def kept_fixed_interval(plan, system, method, max_work: float) -> CompiledFixedInterval | None:
