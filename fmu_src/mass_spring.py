@@ -8,14 +8,15 @@ which also picks the cheapest exact solve path (reported in ``solver_path``).
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 from math import isfinite, isnan
 
 import numpy as np
 
-from integrator import AutoSolver, MassSpringSystem, SolvePath, StepProposal, execute, make_method
-from integrator.stepping.execute import observables, plan_interval
+from integrator import Advancer, AutoSolver, MassSpringSystem, SolvePath, StepProposal, make_method
+from integrator.stepping.execute import observables
 from integrator.model.builders import DEFAULT_MAX_MEMORY_BYTES, MAX_CHAIN, MAX_CLOTH, load_scene, with_spring_stiffness
 
 from .declarations import (CONTINUOUS, DISCRETE, FIXED, LTI_HISTORY_FIELD, PROPOSAL_FIELD, TUNABLE, Input,
@@ -63,6 +64,14 @@ SOLVE_PATH_CODES = {
 DEFINITE_JACOBIAN_CODE = 100
 
 
+@functools.cache
+def reported_path(path: str, definite_jacobian: bool) -> tuple[str, int]:
+    """``(solver_path, solver_path_code)`` of an interval's path (:attr:`AdvanceResult.path`) taken with or without
+    the definite Jacobian (a few paths: worked out once each, not at every communication step)."""
+    solver_path = path + (DEFINITE_JACOBIAN_SUFFIX if definite_jacobian else "")
+    return solver_path, solve_path_code(solver_path)
+
+
 def solve_path_code(solver_path: str) -> int:
     """The ``solver_path_code`` of a ``solver_path`` value; KeyError for a value not in :data:`SOLVE_PATH_CODES`."""
     path = solver_path.removesuffix(DEFINITE_JACOBIAN_SUFFIX)
@@ -103,6 +112,8 @@ class MassSpringPlan(NamedTuple):
     tolerance: float
     max_work: float
     system: MassSpringSystem
+    #: every communication step's advance with these settings (keeps what it planned once)
+    advance: Advancer
 
 
 class MassSpring(SafeSlave):
@@ -222,7 +233,9 @@ class MassSpring(SafeSlave):
         if self._restored_history is not None:  # (after a rebuild: the history belongs to the restored parameters)
             self._cached_system.interval_history = set(self._restored_history)
             self._restored_history = None
-        return MassSpringPlan(h, make_method(method), tolerance, max_work, self._cached_system)
+        scheme, system = make_method(method), self._cached_system
+        advancer = Advancer(system, scheme, h, tolerance=tolerance, solver=self._solver, max_work=max_work)
+        return MassSpringPlan(h, scheme, tolerance, max_work, system, advancer)
 
     def state_byte_limit(self) -> int:
         return byte_limit(0 if self._setup is None else self._setup.positions.size)
@@ -352,12 +365,8 @@ class MassSpring(SafeSlave):
         system = plan.system
         drag = self.loads(system)
         start = self.start_state(system, self._state)
-        dynamics = system.bind(drag)
-        interval = plan_interval(dynamics, start, plan.scheme, step_size, plan.h, tolerance=plan.tolerance,
-                                 solver=self._solver, history=system.interval_history)
-        result = execute(interval, dynamics, start, plan.scheme, step_size, proposal=self._proposal,
-                         max_work=plan.max_work, history=system.interval_history)
-        if result.rejected_steps and not interval.adaptive:
+        result = plan.advance(start, drag, step_size, self._proposal)
+        if result.rejected_steps and not result.plan.adaptive:
             # (an adaptive controller rejects steps as its work; a fixed step redone is the guard's)
             self.warn(f"{plan.scheme.name} at h = {plan.h:g} s: {result.rejected_steps} step(s) of the communication "
                       f"step at t = {current_time:g} s were not physical (energy or linearization check) and were "
@@ -369,9 +378,8 @@ class MassSpring(SafeSlave):
                 raise ParameterError(str(error)) from None
         self._state, self._proposal = result.state, result.proposal
         self.substeps, self.linear_iterations = count_output(result.substeps), count_output(result.linear_iterations)
-        self.solver_path = result.path + (DEFINITE_JACOBIAN_SUFFIX if result.plan.definite_jacobian else "")
-        self.solver_path_code = solve_path_code(self.solver_path)
-        self._publish(system, result.state, result.plan, (start, step_size, dynamics.drag))
+        self.solver_path, self.solver_path_code = reported_path(result.path, result.plan.definite_jacobian)
+        self._publish(system, result.state, result.plan, (start, step_size, drag))
 
     def _publish(self, system, state, plan=None, step=None):
         """Set the outputs from ``state``, reached by ``plan`` over ``step`` = (start state, H, loads)

@@ -30,7 +30,7 @@ from .model.scene import PenaltyLines, Scene, Springs
 from .model.state import SecondOrderState
 from .model.system import MassSpringSystem
 from .methods.control import ErrorNorm, PIController, StepProposal
-from .stepping.execute import DEFAULT_MAX_WORK, AdvanceResult, SolvePath, advance, execute, simulate, substep_count
+from .stepping.execute import DEFAULT_MAX_WORK, AdvanceResult, Advancer, SolvePath, advance, execute, simulate, substep_count
 from .stepping.plan import Plan, plan
 from .methods import (
     ADAPTIVE_METHODS,
@@ -53,7 +53,7 @@ from .methods import (
 )
 
 __all__ = [
-    "AdvanceResult", "DEFAULT_MAX_WORK", "advance", "execute", "simulate", "substep_count",
+    "AdvanceResult", "Advancer", "DEFAULT_MAX_WORK", "advance", "execute", "simulate", "substep_count",
     "ErrorNorm", "PIController", "StepProposal",
     "IntegratorError", "StepFailure",
     "Decay", "ParticleOnLineFirstOrder", "ParticleOnLineSecondOrder",

@@ -399,7 +399,7 @@ def test_the_kernels_interval_growth_is_the_systems(scenes):
     chosen = lib.plan(dynamics, state, method, step=1e-3, substeps=20)
     after = lib.advance(dynamics, state, method, 0.02, 1e-3).state
     gain, held = dynamics.interval_growth(state, after, 0.02)
-    compiled_gain, compiled_held = compiled_interval_growth(chosen, dynamics, state, after, 0.02)
+    compiled_gain, compiled_held = compiled_interval_growth(chosen, system, dynamics.drag, state, after, 0.02)
     assert held > 0 and abs(compiled_held - held) <= 1e-12 * held
     assert abs(compiled_gain - gain) <= 1e-10 * held
 

@@ -45,6 +45,9 @@ class SecondOrderState:
     def from_flat(cls, y: np.ndarray) -> "SecondOrderState":
         """The inverse of :meth:`flat` (views of ``y``, first half positions)."""
         half = y.shape[0] // 2
-        state = cls(y[:half], y[half:])
-        object.__setattr__(state, "_flat", y)  # (a frozen dataclass's own field, set once here)
+        # (the fields written as the frozen dataclass's __init__ would, without its three guarded
+        # setattr calls: this is every compiled interval's result, half a microsecond less)
+        state = object.__new__(cls)
+        fields = state.__dict__
+        fields["x"], fields["v"], fields["_flat"] = y[:half], y[half:], y
         return state

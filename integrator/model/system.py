@@ -483,13 +483,24 @@ class MassSpringSystem:
         (:meth:`BoundMassSpring.configured`, or a plan's choices passed here).
         """
         definite = bool(self.definite_jacobian_override) if definite_jacobian is None else definite_jacobian
-        if drag is not None:
-            drag = np.asarray(drag, dtype=float).ravel()
-            if drag.size != self._loaded.size * self.scene.dim:
-                raise ValueError(f"`drag` must hold a {self.scene.dim}-D force for each of the "
-                                 f"{self._loaded.size} loaded particle(s), got {drag.size} numbers")
-        return BoundMassSpring(self, drag,
+        return BoundMassSpring(self, self.checked_drag(drag),
                                definite_jacobian=definite, compiled_assembly=compiled_assembly)
+
+    def checked_drag(self, drag) -> np.ndarray | None:
+        """``drag`` as the flat float array the dynamics hold (None stays None: no input force).
+
+        Raises
+        ------
+        ValueError
+            If it does not hold one ``dim``-D force per loaded particle.
+        """
+        if drag is None:
+            return None
+        drag = np.asarray(drag, dtype=float).ravel()
+        if drag.size != self._loaded.size * self.scene.dim:
+            raise ValueError(f"`drag` must hold a {self.scene.dim}-D force for each of the "
+                             f"{self._loaded.size} loaded particle(s), got {drag.size} numbers")
+        return drag
 
 
 @dataclass(frozen=True)

@@ -177,8 +177,12 @@ def cg_budget_message(where: str, iterations: int, budget: int) -> str:
 
 
 def _drag(dynamics) -> np.ndarray:
-    scene = dynamics.system.scene
-    return np.zeros(dynamics.system.loaded_particles.size * scene.dim) if dynamics.drag is None else dynamics.drag
+    return _kernel_drag(dynamics.system, dynamics.drag)
+
+
+def _kernel_drag(system, drag: np.ndarray | None) -> np.ndarray:
+    """The flat force array the kernels take: ``drag``, or zeros for no input force."""
+    return np.zeros(system.loaded_particles.size * system.scene.dim) if drag is None else drag
 
 
 class CompiledSolveFailure(StepFailure):
@@ -218,11 +222,13 @@ def _run(call, plan, dynamics, cg_budget: int):
     return outcome, int(scene.counters[k.CG_ITERATIONS]), int(scene.counters[k.CG_FAILURES])
 
 
-def compiled_interval_growth(plan, dynamics, before, after, seconds: float) -> tuple[float, float]:
-    """:meth:`~integrator.model.system.MassSpringSystem.interval_growth` by the kernels (a few us, not numpy's 90)."""
-    scene, _ = scene_arrays(dynamics.system, plan.kernel, plan.linear.policy if plan.linear else None,
+def compiled_interval_growth(plan, system, drag, before, after, seconds: float) -> tuple[float, float]:
+    """:meth:`~integrator.model.system.MassSpringSystem.interval_growth` under ``drag`` (a checked flat array, or
+    None) by the kernels (a few us, not numpy's 90)."""
+    scene, _ = scene_arrays(system, plan.kernel, plan.linear.policy if plan.linear else None,
                             definite=plan.definite_jacobian)
-    return kernels().interval_growth(before.flat(), after.flat(), float(seconds), _drag(dynamics), scene)
+    return kernels().interval_growth(before.flat_view(), after.flat_view(), float(seconds),
+                                     _kernel_drag(system, drag), scene)
 
 
 def compiled_observables(plan, system, state) -> tuple[float, float, float]:

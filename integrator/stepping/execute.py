@@ -39,7 +39,7 @@ from .closed_form import advance_closed_form, advance_linear_coupled
 from .compiled import (CompiledSolveFailure, advance_compiled_adaptive, cg_budget_message, compiled_interval_growth,
                        compiled_observables, keep_fixed_interval, kept_fixed_interval, lightest_solved_mass)
 from .guard import check_explicit_interval, checked_step, halving_advice, is_finite_state
-from .plan import IntervalPath, Kernel, Plan, default_history, plan
+from .plan import IntervalPath, Kernel, Plan, default_history, plan, reads_history
 
 #: How far above a whole number H / h may be and still count as it, in substeps
 #: (far above the division's round-off, ~1e-16 H / h, up to H / h ~ 1e9).
@@ -329,6 +329,74 @@ def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwis
     return execute(chosen, dynamics, state, method, H, proposal=proposal, max_work=max_work, history=history)
 
 
+class Advancer:
+    """A mass-spring system advanced with one method and one set of settings, interval after interval: what a
+    co-simulation's communication steps call.
+
+    :func:`advance` binds the input, plans and dispatches anew at every call: some 10 us of
+    Python on a 200-particle chain (a quarter of a compiled substep), about twice that
+    where it runs after a kernel that evicted the interpreter's caches. Where the plan of
+    an interval length is a compiled fixed interval that reads neither the state nor the
+    caller's history (:func:`~integrator.stepping.plan.reads_history`; :func:`plan` then
+    keeps it, so it is the same plan every call), the compiled call :func:`execute` made
+    for it is kept here per length and called directly, with :func:`execute`'s checks
+    and result; anything else goes through :func:`plan_interval` and :func:`execute`.
+    Calls give the same results as :func:`advance` with these settings, bit for bit.
+
+    Parameters
+    ----------
+    system : MassSpringSystem
+    method : Method
+    h : float
+        The largest substep, s (as :func:`advance`'s ``h``).
+    tolerance, solver, max_work
+        As :func:`advance`'s; the history is the system's own ``interval_history``.
+    """
+
+    #: Interval lengths kept before all are forgotten (a host varying its step keeps one per length)
+    MAX_KEPT = 256
+
+    def __init__(self, system, method, h: float, *, tolerance: float = 0.0, solver=None,
+                 max_work: float = DEFAULT_MAX_WORK):
+        self.system, self.method, self.h, self.tolerance, self.solver = system, method, h, tolerance, solver
+        self.max_work = max_work if max_work is DEFAULT_MAX_WORK else check_max_work(max_work)
+        self._kept: dict[float, tuple] = {}  # interval length -> (plan, CompiledFixedInterval)
+        self._keeps = method.compiled and not tolerance > 0 and not reads_history(system, method, False, tolerance)
+
+    def __call__(self, state, drag, H: float, proposal: StepProposal | None = None) -> AdvanceResult:
+        """``state`` advanced over ``H`` under ``drag`` (one force per loaded particle, or None), as
+        :func:`advance` would. Raises :class:`StepFailure` as it does, ``state`` untouched."""
+        kept = self._kept.get(H)
+        if kept is None:
+            return self._planned(state, drag, H, proposal)
+        chosen, interval = kept
+        drag = self.system.checked_drag(drag)
+        try:
+            new_state, rejected, at_rest, iterations = interval(state, drag)
+        except CompiledSolveFailure:  # (as execute: the same plan again on the numpy path)
+            return execute(chosen.on_numpy(), self.system.bind(drag), state, self.method, H, proposal=proposal,
+                           max_work=self.max_work, history=self.system.interval_history)._replace(compiled_failed=True)
+        if self.method.explicit:
+            growth = compiled_interval_growth(chosen, self.system, drag, state, new_state, H)
+            check_explicit_interval(self.method, *growth, H, chosen.step)
+        return _result(chosen, new_state, chosen.substeps, iterations, rejected=rejected, at_rest=at_rest)
+
+    def _planned(self, state, drag, H: float, proposal) -> AdvanceResult:
+        dynamics = self.system.bind(drag)
+        history = self.system.interval_history
+        chosen = plan_interval(dynamics, state, self.method, H, self.h, tolerance=self.tolerance,
+                               solver=self.solver, history=history)
+        result = execute(chosen, dynamics, state, self.method, H, proposal=proposal, max_work=self.max_work,
+                         history=history)
+        if self._keeps and chosen.compiled and chosen.interval is IntervalPath.STEPPING and not result.compiled_failed:
+            interval = kept_fixed_interval(chosen, self.system, self.method, self.max_work)
+            if interval is not None:
+                if len(self._kept) >= self.MAX_KEPT:
+                    self._kept.clear()
+                self._kept[H] = (chosen, interval)
+        return result
+
+
 def plan_interval(dynamics, state, method, H: float, h: float, *, tolerance: float = 0.0, stepwise: bool = False,
                   solver=None, compiled: bool | None = None, history=()) -> Plan:
     """The :func:`plan` of the interval ``H`` with substeps of at most ``h`` (``ceil(H / h)`` equal ones, or
@@ -362,8 +430,8 @@ def execute(plan: Plan, dynamics, state, method, H: float, *, proposal: StepProp
         result = _execute(on_numpy, _configured(on_numpy, dynamics), state, method, H, proposal, max_work)._replace(
             compiled_failed=True)
     if method.explicit and plan.interval is IntervalPath.STEPPING and dynamics.order == 2:
-        growth = (compiled_interval_growth(result.plan, dynamics, state, result.state, H) if result.plan.compiled
-                  else dynamics.interval_growth(state, result.state, H))
+        growth = (compiled_interval_growth(result.plan, dynamics.system, dynamics.drag, state, result.state, H)
+                  if result.plan.compiled else dynamics.interval_growth(state, result.state, H))
         check_explicit_interval(method, *growth, H, plan.step)
     if plan.interval_key is not None and plan.remembers is not None:  # (the first test is the cheap one)
         (default_history(dynamics) if history is None else history).add(plan.remembers)

@@ -183,7 +183,7 @@ def plan(dynamics, state, method, *, step: float, substeps: int, stepwise: bool 
     if found is not None:
         return found[0]
     chosen = _plan(dynamics, state, method, step, substeps, stepwise, solver, compiled, tolerance, history)
-    if not _reads_history(system, method, stepwise, tolerance):
+    if not reads_history(system, method, stepwise, tolerance):
         memory.keep(key, chosen, solver)
     return chosen
 
@@ -204,8 +204,9 @@ class PlanMemory:
         self.plans[key] = (chosen, solver)  # (the policy held: no other object can take its ``id``)
 
 
-def _reads_history(system, method, stepwise: bool, tolerance: float) -> bool:
-    """Whether :func:`plan` weighs the matrix power for ``system`` (and so reads the caller's history)."""
+def reads_history(system, method, stepwise: bool, tolerance: float) -> bool:
+    """Whether :func:`plan` weighs the matrix power for ``system`` (and so reads the caller's history): where it
+    does not, a mass-spring system's plan depends only on what :func:`plan`'s memory keys it by."""
     return (not stepwise and not tolerance > 0 and method.linear_map_available and system.linear
             and not system.driven and system.ndof <= LTI_LARGE_MAX_DOFS)
 
@@ -225,7 +226,7 @@ def _plan(dynamics, state, method, step, substeps, stepwise, solver, compiled, t
         compiled_assembly=(_compiled_allowed(compiled) and system.compiled_assembly_possible
                            and system.n_springs >= COMPILED_ASSEMBLY_MIN_SPRINGS))
     kernel = _kernel(system, method, setup, compiled)
-    if _reads_history(system, method, stepwise, tolerance):
+    if reads_history(system, method, stepwise, tolerance):
         key = interval_key(system, method, setup.policy, step, substeps)
         pays, remember = _lti_power_pays(system, substeps, stepping_compiled=kernel is not None, seen=key in (system.interval_history if history is None else history))
         if pays:
