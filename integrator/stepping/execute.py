@@ -188,8 +188,12 @@ class AdvanceResult(NamedTuple):
     compiled_failed: bool = False
 
 
+#: A fixed-step interval's proposal: no controller memory.
+_NO_PROPOSAL = StepProposal()
+
+
 def _result(plan: Plan, state, substeps: int, linear_iterations: int = 0, newton_iterations: int = 0, *,
-            rejected: int = 0, proposal: StepProposal = StepProposal(), at_rest: bool = False,
+            rejected: int = 0, proposal: StepProposal = _NO_PROPOSAL, at_rest: bool = False,
             fell_back: bool = False) -> AdvanceResult:
     path = reported_value(plan, at_rest=at_rest, fell_back=fell_back)
     return AdvanceResult(state, substeps, linear_iterations, newton_iterations, path, plan, rejected, proposal,
@@ -369,7 +373,7 @@ class Advancer:
         kept = self._kept.get(H)
         if kept is None:
             return self._planned(state, drag, H, proposal)
-        chosen, interval = kept
+        chosen, interval, paths = kept
         drag = self.system.checked_drag(drag)
         try:
             new_state, rejected, at_rest, iterations = interval(state, drag)
@@ -379,7 +383,9 @@ class Advancer:
         if self.method.explicit:
             growth = compiled_interval_growth(chosen, self.system, drag, state, new_state, H)
             check_explicit_interval(self.method, *growth, H, chosen.step)
-        return _result(chosen, new_state, chosen.substeps, iterations, rejected=rejected, at_rest=at_rest)
+        # (execute's _result with the plan's two reports worked out when it was kept)
+        return AdvanceResult(new_state, chosen.substeps, iterations, 0, paths[at_rest], chosen, rejected,
+                             _NO_PROPOSAL, at_rest)
 
     def _planned(self, state, drag, H: float, proposal) -> AdvanceResult:
         dynamics = self.system.bind(drag)
@@ -393,7 +399,7 @@ class Advancer:
             if interval is not None:
                 if len(self._kept) >= self.MAX_KEPT:
                     self._kept.clear()
-                self._kept[H] = (chosen, interval)
+                self._kept[H] = (chosen, interval, {rest: reported_value(chosen, at_rest=rest) for rest in (False, True)})
         return result
 
 
