@@ -21,7 +21,8 @@ memory-map the frames), and it needs nothing but numpy, which the FMU already ru
 host's Python. The alternatives: ``.npz`` is a zip archive, not appendable (its directory sits at
 the end); HDF5 needs h5py in the host's Python, and a process killed with the file open can leave
 the whole file unreadable (unless SWMR mode); a VTK time series (``.vtp`` per step and a ``.pvd``
-index) opens in ParaView, but is a folder of files per run and an index rewritten at every step.
+index) opens in ParaView, but is a folder of files per run and an index rewritten at every step
+(``stiffspring export-vtk`` makes one from a recording, after the run).
 
 A frame replaces every frame at or after its time (see :meth:`Recorder.write`): after an FMU
 state is restored, the recording is the history that led to the restored state and onward, its
@@ -244,17 +245,39 @@ def load(path, *, mmap: bool = False) -> Recording:
                      handle=None if handle is None else int(handle), meta=meta, **arrays)
 
 
+def spring_strain(positions: np.ndarray, pairs: np.ndarray, rest_length: np.ndarray, *,
+                  signed: bool = False) -> np.ndarray:
+    """Each spring's strain at ``positions``: ``|l - L| / L``, or ``(l - L) / L`` if ``signed`` (L: its rest length).
+
+    Parameters
+    ----------
+    positions : ndarray, shape (..., particles, 3)
+        One frame, or several (the leading axes are kept).
+    pairs : ndarray of int, shape (springs, 2)
+    rest_length : ndarray, shape (springs,)
+    signed : bool
+        Keep the sign: negative where a spring is compressed (what a VTK export colours on a
+        diverging scale); the default is the size of the stretch, which the animation colours.
+
+    Returns
+    -------
+    ndarray, shape (..., springs)
+        A spring of rest length 0 has no strain in this sense: its entry is its length, m.
+    """
+    ends = positions[..., pairs[:, 0], :] - positions[..., pairs[:, 1], :]
+    length = np.linalg.norm(ends, axis=-1)
+    stretched = rest_length > 0
+    relative = (length - rest_length) / np.where(stretched, rest_length, 1.0)
+    return np.where(stretched, relative if signed else np.abs(relative), length)
+
+
 def strain(recording: Recording) -> np.ndarray:
     """Each spring's strain ``|l - L| / L`` in every frame, shape (frames, springs) (L: its rest length).
 
     A spring of rest length 0 has no strain in this sense: its entry is its length, m.
     """
-    ends = recording.positions[:, recording.pairs[:, 0]] - recording.positions[:, recording.pairs[:, 1]]
-    length = np.linalg.norm(ends, axis=-1)
-    rest = recording.rest_length
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(rest > 0, np.abs(length - rest) / np.where(rest > 0, rest, 1.0), length)
+    return spring_strain(recording.positions, recording.pairs, recording.rest_length)
 
 
-__all__ = ["Recorder", "Recording", "RecordingError", "load", "strain", "frame_dtype", "RECORDING_FORMAT",
-           "RECORDING_VERSION"]
+__all__ = ["Recorder", "Recording", "RecordingError", "load", "strain", "spring_strain", "frame_dtype",
+           "RECORDING_FORMAT", "RECORDING_VERSION"]

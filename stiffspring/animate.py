@@ -7,7 +7,8 @@ for the whole run; pinned particles are black squares, the handle a red dot, the
 The view: a scene that stays in a plane for the whole run (a chain dragged in x, hanging along z)
 is drawn in that plane, its axes to scale; any other (a cloth falling) in 3-D, with the axes' box
 in proportion to the run's extent. A GIF is written with Pillow (matplotlib's PillowWriter), an mp4
-with ffmpeg (FFMpegWriter), which must be on PATH.
+with ffmpeg (FFMpegWriter): the one on PATH (or at matplotlib's ``animation.ffmpeg_path``), else the
+one the package imageio-ffmpeg ships (in the ``plot`` extra), so an mp4 needs no program installed.
 
 Run as ``python -m stiffspring.animate FILE --out X``.
 """
@@ -59,21 +60,43 @@ def _bounds(positions: np.ndarray, margin: float = 0.05) -> tuple[np.ndarray, np
     return low - pad, high + pad
 
 
+def ffmpeg_program(out: Path) -> str:
+    """The ffmpeg program to write ``out`` with; RecordingError naming both places looked in when there is none.
+
+    First matplotlib's ``animation.ffmpeg_path`` (by default `ffmpeg` on PATH: a program the user
+    chose, perhaps with more codecs), else the binary the package imageio-ffmpeg ships.
+    """
+    import matplotlib
+
+    found = shutil.which(matplotlib.rcParams["animation.ffmpeg_path"])
+    if found is not None:
+        return found
+    try:
+        import imageio_ffmpeg
+
+        return imageio_ffmpeg.get_ffmpeg_exe()
+    except ImportError:
+        missing = "the package imageio-ffmpeg is not installed"
+    except RuntimeError:  # (installed, but no binary for this platform, and none at IMAGEIO_FFMPEG_EXE)
+        missing = "the package imageio-ffmpeg found none"
+    raise RecordingError(f"writing {str(out)!r} (mp4) needs the program `ffmpeg`: none on PATH, and {missing}; "
+                         "pip install imageio-ffmpeg (or 'stiffspring[plot]'), install ffmpeg, or write a .gif")
+
+
 def animate(recording: Recording, out: Path, *, fps: float = 25.0, every: int = 1) -> int:
     """Write the animation of ``recording`` to ``out`` (.gif or .mp4); returns the number of frames written."""
     # (imported here: the reader is usable without matplotlib, which is the `plot` extra)
-    from matplotlib import animation, colormaps
+    from matplotlib import animation, colormaps, rc_context
     from matplotlib.collections import LineCollection
     from matplotlib.colors import Normalize
     from matplotlib.figure import Figure
 
     suffix = out.suffix.lower()
+    settings = {}  # matplotlib's rcParams for this call only: the caller's stay as they were
     if suffix == ".gif":
         writer = animation.PillowWriter(fps=fps)
     elif suffix == ".mp4":
-        if shutil.which("ffmpeg") is None:
-            raise RecordingError(f"writing {str(out)!r} (mp4) needs the program `ffmpeg` on PATH, which was not "
-                                 "found; install ffmpeg, or write a .gif")
+        settings["animation.ffmpeg_path"] = ffmpeg_program(out)
         writer = animation.FFMpegWriter(fps=fps)
     else:
         raise RecordingError(f"`--out` = {str(out)!r}: the animation is written as .gif or .mp4, by its suffix")
@@ -123,7 +146,7 @@ def animate(recording: Recording, out: Path, *, fps: float = 25.0, every: int = 
         getattr(axes, f"set_{name}label")(f"{AXIS_NAMES[axis]} (m)")
     scene = recording.meta.get("scene", "")
     drawn = frames_to_draw(len(recording.times), every)
-    with writer.saving(figure, str(out), dpi=DPI):
+    with rc_context(settings), writer.saving(figure, str(out), dpi=DPI):
         for frame in drawn:
             shown = positions[frame][:, list(axes_shown)]
             lines.set_segments(np.stack([shown[pairs[:, 0]], shown[pairs[:, 1]]], axis=1))
@@ -160,7 +183,8 @@ def parser() -> argparse.ArgumentParser:
                     "pinned particles and the handle marked, the time in the title.")
     commands.add_argument("file", type=Path, help="the recording the FMU wrote")
     commands.add_argument("--out", type=Path, required=True,
-                          help="the animation to write: .gif (Pillow) or .mp4 (needs ffmpeg on PATH)")
+                          help="the animation to write: .gif (Pillow) or .mp4 (ffmpeg: the one on PATH, else "
+                               "imageio-ffmpeg's)")
     commands.add_argument("--fps", type=positive_float, default=25.0, help="frames per second (default 25)")
     commands.add_argument("--every", type=positive_int, default=1,
                           help="draw every K-th recorded frame, from the first (default 1: all)")

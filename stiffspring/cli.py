@@ -1,4 +1,4 @@
-"""The ``stiffspring`` command: ``stiffspring study run|status|export|plot``."""
+"""The ``stiffspring`` command: ``stiffspring build``, ``study run|status|export|plot``, ``animate``, ``export-vtk``."""
 
 from __future__ import annotations
 
@@ -25,18 +25,28 @@ STUDY_EXAMPLES = """examples:
                                                                        heat map of a summary"""
 
 
+#: The commands, each with an example, shown by ``stiffspring --help``.
+COMMANDS = """commands:
+  build       build the FMUs and the SSP, e.g. stiffspring build --out fmus
+  study       parameter studies over an FMU
+  animate     draw a recorded run (MassSpring's `record`) as a GIF or mp4, e.g.
+              stiffspring animate run.npys --out run.gif
+  export-vtk  write a recorded run as a VTK time series for ParaView, e.g.
+              stiffspring export-vtk run.npys --out run_vtk
+"""
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="stiffspring", description="stiffspring tools",
-                                     epilog="commands:\n  build    build the FMUs and the SSP, e.g. stiffspring build "
-                                            "--out fmus\n  study    parameter studies over an FMU\n  animate  draw a "
-                                            "recorded run (MassSpring's `record`) as a GIF or mp4, e.g. stiffspring "
-                                            "animate run.npys --out run.gif\n\n" + STUDY_EXAMPLES,
+                                     epilog=COMMANDS + "\n" + STUDY_EXAMPLES,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     commands = parser.add_subparsers(dest="command", required=True)
     # listed for --help only: main() hands `build ...` to stiffspring.build before parsing
     commands.add_parser("build", help="build the FMUs and the SSP (default folder: dist/)", add_help=False)
     commands.add_parser("animate", help="draw a recorded run as a GIF or mp4 (stiffspring animate --help)",
                         add_help=False)
+    commands.add_parser("export-vtk", help="write a recorded run as a VTK time series for ParaView (stiffspring "
+                                           "export-vtk --help)", add_help=False)
     study = commands.add_parser("study", help="parameter studies over an FMU", epilog=STUDY_EXAMPLES,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     actions = study.add_subparsers(dest="action", required=True)
@@ -82,6 +92,10 @@ def main(argv=None) -> int:
         from .animate import main as animate_main
 
         return animate_main(argv[1:])
+    if argv[:1] == ["export-vtk"]:
+        from .vtk_export import main as export_vtk_main
+
+        return export_vtk_main(argv[1:])
     args = _parser().parse_args(argv)
     from . import study
 

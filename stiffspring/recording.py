@@ -12,6 +12,6 @@ See docs/scenes.md, "Recording and animating a run".
 
 from __future__ import annotations
 
-from fmu_src.recording import Recording, RecordingError, load, strain
+from fmu_src.recording import Recording, RecordingError, load, spring_strain, strain
 
-__all__ = ["Recording", "RecordingError", "load", "strain"]
+__all__ = ["Recording", "RecordingError", "load", "spring_strain", "strain"]

@@ -1,5 +1,6 @@
-"""`stiffspring.animate`: a recorded run drawn as a GIF of the frames asked for, the view chosen from the run,
-mp4 refused naming ffmpeg where it is missing."""
+"""`stiffspring.animate`: a recorded run drawn as a GIF or an mp4 of the frames asked for, the view chosen from
+the run; an mp4 written with imageio-ffmpeg's program where no ffmpeg is on PATH, refused naming both where
+neither is."""
 
 from __future__ import annotations
 
@@ -8,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import imageio_ffmpeg
+import matplotlib
 import numpy as np
 import pytest
 from PIL import Image
@@ -54,10 +57,56 @@ def test_a_chain_dragged_in_its_plane_is_drawn_in_that_plane_and_a_cloth_in_3d(c
     assert animate.plane_axes(load(cloth).positions) is None
 
 
-def test_mp4_without_ffmpeg_is_refused_naming_the_program(chain, tmp_path, monkeypatch, capsys):
-    monkeypatch.setenv("PATH", str(tmp_path))  # (a folder without ffmpeg)
+@pytest.fixture
+def no_ffmpeg_on_path(tmp_path, monkeypatch):
+    """PATH a folder without ffmpeg (as on a clean machine), and no IMAGEIO_FFMPEG_EXE."""
+    monkeypatch.setenv("PATH", str(tmp_path))
+    monkeypatch.delenv("IMAGEIO_FFMPEG_EXE", raising=False)
+
+
+def mp4_of(chain: Path, out: Path, every: int = 1) -> Path:
+    assert animate.main([str(chain), "--out", str(out), "--every", str(every)]) == 0
+    return out
+
+
+def test_without_ffmpeg_on_path_the_mp4_is_an_mp4_file(chain, tmp_path, no_ffmpeg_on_path):
+    """An ISO base media file: its first box, at bytes 4 to 8, is 'ftyp'."""
+    assert mp4_of(chain, tmp_path / "movie.mp4").read_bytes()[4:8] == b"ftyp"
+
+
+@pytest.mark.parametrize("every", [1, 3])
+def test_the_mp4_has_one_frame_per_frame_drawn(chain, tmp_path, no_ffmpeg_on_path, every):
+    frames, _ = imageio_ffmpeg.count_frames_and_secs(str(mp4_of(chain, tmp_path / "movie.mp4", every)))
+    assert frames == math.ceil((STEPS + 1) / every)
+
+
+def test_the_mp4_leaves_matplotlibs_ffmpeg_path_as_it_was(chain, tmp_path, no_ffmpeg_on_path):
+    before = matplotlib.rcParams["animation.ffmpeg_path"]
+    mp4_of(chain, tmp_path / "movie.mp4")
+    assert matplotlib.rcParams["animation.ffmpeg_path"] == before
+
+
+def test_an_ffmpeg_on_path_is_chosen_before_imageio_ffmpegs(tmp_path, no_ffmpeg_on_path):
+    program = tmp_path / "ffmpeg"
+    program.write_text("#!/bin/sh\n")
+    program.chmod(0o755)
+    assert animate.ffmpeg_program(tmp_path / "movie.mp4") == str(program)
+
+
+def no_binary():
+    raise RuntimeError("No ffmpeg exe could be found.")
+
+
+@pytest.mark.parametrize("case", ["not installed", "no binary"])
+def test_mp4_without_any_ffmpeg_is_refused_naming_both(chain, tmp_path, no_ffmpeg_on_path, monkeypatch, capsys,
+                                                       case):
+    if case == "not installed":
+        monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)  # (import imageio_ffmpeg raises ImportError)
+    else:
+        monkeypatch.setattr(imageio_ffmpeg, "get_ffmpeg_exe", no_binary)
     assert animate.main([str(chain), "--out", str(tmp_path / "movie.mp4")]) == 1
-    assert "`ffmpeg` on PATH" in capsys.readouterr().err
+    error = capsys.readouterr().err
+    assert "`ffmpeg`: none on PATH" in error and "imageio-ffmpeg" in error
     assert not (tmp_path / "movie.mp4").exists()
 
 
