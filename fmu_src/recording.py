@@ -123,6 +123,9 @@ class Recorder:
         if kept and times[-1] >= time - SAME_TIME * abs(time):
             kept = bisect_left(times, time - SAME_TIME * abs(time))
         frame = self._frame
+        if x.size != frame["x"].size or v.size != frame["v"].size:  # (.flat would repeat a short vector silently)
+            raise RecordingError(f"`record` = {self.path!r:.300}: a frame of {x.size} positions and {v.size} "
+                                 f"velocities, not the scene's {frame['x'].size}")
         frame["time"] = time
         frame["x"].flat = x
         frame["v"].flat = v

@@ -245,3 +245,12 @@ def test_a_recorder_without_a_scene_file_refuses_to_write(tmp_path):
     recorder = Recorder(str(tmp_path / "x.npys"), load_scene("chain:3").scene, start_time=0.0, meta={})
     with pytest.raises(RecordingError, match="closed"):
         recorder.write(0.0, np.zeros(9), np.zeros(9))
+
+
+def test_a_frame_of_another_size_than_the_scenes_is_refused_not_repeated(tmp_path):
+    path = tmp_path / "x.npys"
+    recorder = Recorder(str(path), load_scene("chain:3").scene, start_time=0.0, meta={})
+    recorder.open()
+    with pytest.raises(RecordingError, match="6 positions and 6 velocities, not the scene's 9"):
+        recorder.write(0.0, np.zeros(6), np.zeros(6))  # (a 2-D scene's vector: .flat would repeat it)
+    recorder.close()

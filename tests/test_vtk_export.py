@@ -164,8 +164,8 @@ def test_ascii_writes_every_number_as_text(recorded, tmp_path):
 
 
 def test_vtks_own_reader_reads_the_points_and_the_strain(exported, run):
-    """(where the vtk package is installed: it is not a dependency, the export needs none)"""
-    vtk = pytest.importorskip("vtk")
+    """(vtk is in the test extra only: the export itself needs none)"""
+    import vtk
     from vtk.util.numpy_support import vtk_to_numpy
 
     reader = vtk.vtkXMLPolyDataReader()
