@@ -36,6 +36,7 @@ import numpy as np
 from pythonfmu import Fmi2Causality, Fmi2Variability, Integer, Real, String
 
 from integrator import METHODS, SecondOrderState, StepProposal
+from integrator.linalg.factorizations import SolveMemory
 
 from .fmu_state import InvalidState, check_proposal, check_value, float_list, proposal_fields
 
@@ -332,6 +333,25 @@ def vector_field(most: Callable) -> FieldType:
                                f"{most(instance)} degrees of freedom of the instance's scene")
         return np.array(float_list(name, value, len(value)))
     return FieldType(lambda value: value.tolist(), read)
+
+
+def solve_memory_field(size: Callable) -> FieldType:
+    """CG's last solutions, ``{"taus": [...], "solutions": [[...], ...]}`` (one or two, each of ``size(instance)``
+    numbers, the newest last), as an :class:`integrator.linalg.factorizations.SolveMemory`."""
+    def read(name, value, fields, instance):
+        if not isinstance(value, dict) or set(value) != {"taus", "solutions"}:
+            raise InvalidState(f"FMU state field {name!r} must be null or an object with taus and solutions, "
+                               f"got {value!r:.80}")
+        taus, solutions = value["taus"], value["solutions"]
+        if not (isinstance(taus, list) and isinstance(solutions, list) and 1 <= len(taus) == len(solutions) <= 2):
+            raise InvalidState(f"FMU state field {name!r} must hold one or two taus and as many solutions, got "
+                               f"{value!r:.80}")
+        length = size(instance)
+        return SolveMemory(tuple(check_value(f"{name}.taus[{i}]", tau, "Real") for i, tau in enumerate(taus)),
+                           tuple(np.array(float_list(f"{name}.solutions[{i}]", solution, length))
+                                 for i, solution in enumerate(solutions)))
+    return FieldType(lambda memory: {"taus": list(memory.taus), "solutions": [x.tolist() for x in memory.solutions]},
+                     read)
 
 
 def tuple_field(length: int) -> FieldType:

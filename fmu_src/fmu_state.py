@@ -34,11 +34,12 @@ STATE_FORMAT = "stiffspring-fmu-state"
 #: 4: the instance's communication point `time` (a restore moves the instance there);
 #: 5: MassSpring's planner history `lti_history` (which intervals it has seen once);
 #: 6: MassSpring's output `solver_path_code` (derived from `solver_path` when restoring an older state);
-#: 7: MassSpring's parameter `record` (a restore keeps the instance's own, see fmu_src.recording).
-STATE_VERSION = 7
+#: 7: MassSpring's parameter `record` (a restore keeps the instance's own, see fmu_src.recording);
+#: 8: MassSpring's CG memory `solve_memory` (the last solutions, which the next step's first solves start from).
+STATE_VERSION = 8
 #: Older versions this FMU still loads, upgraded by :func:`upgrade` (variables added
 #: since keep the instance's values; see ``added_in_state_version`` in fmu_src.declarations).
-READABLE_VERSIONS = (2, 3, 4, 5, 6, 7)
+READABLE_VERSIONS = (2, 3, 4, 5, 6, 7, 8)
 #: The communication point of a state written before version 4 recorded it: the
 #: restored instance takes the host's next point as its own.
 TIME_NOT_RECORDED = float("nan")
@@ -57,9 +58,9 @@ def encode(state: dict) -> bytes:
 
 #: What a state may take besides its scene's numbers (variables, proposal, planner history), bytes.
 STATE_BYTES_BESIDES_THE_SCENE = 1 << 20
-#: Bytes per number of a scene's dofs a state may take: positions, velocities and CG's warm
-#: start, each number at most 24 characters and a comma, with room to spare.
-STATE_BYTES_PER_DOF = 3 * 32
+#: Bytes per number of a scene's dofs a state may take: positions, velocities, CG's warm
+#: start and its two last solutions, each number at most 24 characters and a comma, with room to spare.
+STATE_BYTES_PER_DOF = 5 * 32
 
 
 def byte_limit(dofs: int) -> int:

@@ -21,7 +21,7 @@ from integrator.model.builders import DEFAULT_MAX_MEMORY_BYTES, MAX_CHAIN, MAX_C
 
 from .declarations import (CONTINUOUS, DISCRETE, FIXED, LTI_HISTORY_FIELD, PROPOSAL_FIELD, TUNABLE, Input,
                            ObservedOutput, Output, Parameter, ParameterError, StateField, count_output, nullable, real,
-                           second_order_state_field, vector_field)
+                           second_order_state_field, solve_memory_field, vector_field)
 from .fmu_state import STATE_VERSION, InvalidState, byte_limit
 from .recording import Recorder, RecordingError
 from .slave_support import (TERMINATED, SafeSlave, max_work_parameter, method_parameter, require_adaptive,
@@ -101,6 +101,13 @@ def _scene_dofs(instance) -> int:
     if instance._setup is None:
         raise InvalidState("FMU state 'state' needs an initialized instance with the same scene")
     return instance._setup.positions.size
+
+
+def _free_dofs(instance) -> int:
+    """The dofs the scene's solves have (not pinned, not driven by a motion port)."""
+    _scene_dofs(instance)  # (initialized, with the same scene)
+    scene = instance._setup.scene
+    return int(np.count_nonzero(~np.repeat(scene.prescribed, scene.dim)))
 
 
 class MassSpringPlan(NamedTuple):
@@ -190,6 +197,8 @@ class MassSpring(SafeSlave):
         StateField("proposal", "_proposal", PROPOSAL_FIELD),
         # which intervals were stepped before: it decides when the matrix power starts
         StateField("lti_history", "_interval_history", LTI_HISTORY_FIELD, added_in_state_version=5, missing=[]),
+        # CG's last solutions, which the next communication step's first solves start from and are measured by
+        StateField("solve_memory", "_solve_memory", nullable(solve_memory_field(_free_dofs)), added_in_state_version=8),
     )
 
     STATE_FIELD = "state"
@@ -204,6 +213,7 @@ class MassSpring(SafeSlave):
         self._system_key = None       # (k, c) of _cached_system, which the plan reuses while they are unchanged
         self._cached_system = None
         self._proposal = StepProposal()  # adaptive stepping: where the controller left off
+        self._solve_memory = None  # CG's last solutions (AdvanceResult.solve_memory), for the next step's solves
         self._restored_history = None  # a restored interval history, given to the system at the next plan
         self._published = None  # (system, state, plan) published last, which the SCENE_OUTPUTS are computed from
         self._recorder = None  # the recording `record` names (None: no recording; nothing is paid per step)
@@ -299,7 +309,7 @@ class MassSpring(SafeSlave):
         system = self.plan().system
         self._handle = self._handle_of(system.scene)
         self._state = self.start_state(system, system.initial_state(self._setup.positions, self._setup.velocities))
-        self._proposal = StepProposal()
+        self._proposal, self._solve_memory = StepProposal(), None
         self.substeps = self.linear_iterations = 0
         self.solver_path = "none"
         self.solver_path_code = solve_path_code(self.solver_path)
@@ -365,7 +375,7 @@ class MassSpring(SafeSlave):
         system = plan.system
         drag = self.loads(system)
         start = self.start_state(system, self._state)
-        result = plan.advance(start, drag, step_size, self._proposal)
+        result = plan.advance(start, drag, step_size, self._proposal, self._solve_memory)
         if result.rejected_steps and not result.plan.adaptive:
             # (an adaptive controller rejects steps as its work; a fixed step redone is the guard's)
             self.warn(f"{plan.scheme.name} at h = {plan.h:g} s: {result.rejected_steps} step(s) of the communication "
@@ -376,7 +386,7 @@ class MassSpring(SafeSlave):
                 self._recorder.write(current_time + step_size, result.state.x, result.state.v)
             except RecordingError as error:
                 raise ParameterError(str(error)) from None
-        self._state, self._proposal = result.state, result.proposal
+        self._state, self._proposal, self._solve_memory = result.state, result.proposal, result.solve_memory
         self.substeps, self.linear_iterations = count_output(result.substeps), count_output(result.linear_iterations)
         self.solver_path, self.solver_path_code = reported_path(result.path, result.plan.definite_jacobian)
         self._publish(system, result.state, result.plan, (start, step_size, drag))

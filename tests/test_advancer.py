@@ -84,3 +84,18 @@ def test_a_kept_explicit_interval_past_the_stability_bound_is_refused_as_advance
     with pytest.raises(lib.StepFailure) as reference:
         lib.advance(system.bind(no_drag), state, method, 0.1, 0.01)
     assert str(kept.value) == str(reference.value)
+
+
+def test_an_advancer_carries_cgs_memory_as_advance_does():
+    setup = cloth(20)
+    system = lib.MassSpringSystem(setup.scene)
+    state = expected = system.initial_state(setup.positions)
+    method, memory, expected_memory = lib.LinearizedImplicitEuler(), None, None
+    advancer = lib.Advancer(system, method, INTERVAL)
+    for _ in range(4):
+        result = advancer(state, DRAG, INTERVAL, None, memory)
+        reference = lib.advance(system.bind(DRAG), expected, method, INTERVAL, INTERVAL, solve_memory=expected_memory)
+        assert result.path == "compiled_cg" and result.solve_memory is not None
+        np.testing.assert_array_equal(result.state.x, reference.state.x)
+        assert result.linear_iterations == reference.linear_iterations
+        state, memory, expected, expected_memory = result.state, result.solve_memory, reference.state, reference.solve_memory

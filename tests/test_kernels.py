@@ -500,3 +500,43 @@ def test_the_compiled_and_the_numpy_rule_agree_within_the_tolerance_they_allow(m
     numpy_path, _ = cloth_handle(1e-3, fraction=0.1, monkeypatch=monkeypatch, compiled=False)
     tight, _ = cloth_handle(1e-3, fraction=0.0, monkeypatch=monkeypatch)
     assert np.abs(compiled - numpy_path).max() < 2 * (np.abs(compiled - tight).max() + np.abs(numpy_path - tight).max())
+
+
+def carried_cloth(compiled, *, carry: bool, intervals: int = 6, h: float = 0.01):
+    """cloth:20 after ``intervals`` communication steps of one implicit Euler substep each, CG's memory carried
+    from each to the next (``carry``) or not, and the CG iterations."""
+    system, state = from_setup(with_spring_stiffness(cloth(20), 1e4))
+    dynamics, method, memory, iterations = system.bind(np.array([0.0, 0.0, 0.5])), lib.LinearizedImplicitEuler(), None, 0
+    for _ in range(intervals):
+        result = lib.advance(dynamics, state, method, h, h, compiled=compiled, solve_memory=memory)
+        state, iterations = result.state, iterations + result.linear_iterations
+        memory = result.solve_memory if carry else None
+    return state, iterations
+
+
+@pytest.mark.parametrize("compiled", [None, False], ids=["compiled", "numpy"])
+def test_intervals_carrying_cgs_memory_reach_the_state_of_one_interval_bit_for_bit(compiled):
+    """Issue 24: CG's memory (its last solutions) passed from interval to interval continues the solves as
+    within one interval: six communication steps of one substep are one interval of six substeps."""
+    carried, carried_iterations = carried_cloth(compiled, carry=True)
+    system, state = from_setup(with_spring_stiffness(cloth(20), 1e4))
+    whole = lib.advance(system.bind(np.array([0.0, 0.0, 0.5])), state, lib.LinearizedImplicitEuler(), 0.06, 0.01,
+                        compiled=compiled)
+    np.testing.assert_array_equal(carried.x, whole.state.x)
+    np.testing.assert_array_equal(carried.v, whole.state.v)
+    assert carried_iterations == whole.linear_iterations
+
+
+@pytest.mark.parametrize("compiled", [None, False], ids=["compiled", "numpy"])
+def test_carrying_cgs_memory_saves_iterations_where_each_interval_takes_one_substep(compiled):
+    # (0.69 measured over these 20 steps of the falling cloth: a warm start and, from the third, the step's tolerance)
+    _, carried = carried_cloth(compiled, carry=True, intervals=20)
+    _, cold = carried_cloth(compiled, carry=False, intervals=20)
+    assert carried < 0.8 * cold
+
+
+def test_a_solve_memory_of_another_scene_is_refused_naming_it():
+    system, state = from_setup(with_spring_stiffness(cloth(20), 1e4))
+    foreign = lib.linalg.SolveMemory((1e-4,), (np.zeros(5),))
+    with pytest.raises(ValueError, match="`solve_memory` must hold one or two solutions of the scene's"):
+        lib.advance(system.bind(np.zeros(3)), state, lib.LinearizedImplicitEuler(), 0.01, 0.01, solve_memory=foreign)

@@ -30,7 +30,7 @@ Nothing allocates per substep but small work arrays made once per call. The Pyth
 
 from .bdf2 import bdf2_fixed
 from .data import (BANDED, BLOCK_TRIDIAGONAL, CG_FAILED, CG_FAILURES, CG_ITERATION_BUDGET, CG_ITERATIONS, CG_LOCAL_ERROR,
-                   CG_REMEMBERED, CG_SOLUTIONS, CSR, DENSE,
+                   CG_NEWEST_TAU, CG_OLDER_TAU, CG_REMEMBERED, CG_SOLUTIONS, CSR, DENSE,
                    DIVERGED, NOT_FINITE, NOT_PHYSICAL, OK, SINGULAR, STEP_TOO_SMALL, TOO_MANY_STEPS, WORK_EXCEEDED,
                    AdaptiveControl,
                    ButcherCoefficients, CGSettings, EsdirkCoefficients, ExtrapolationSettings, GuardLimits, KernelScene,

@@ -235,19 +235,59 @@ CG_LOCAL_ERROR_FRACTION = 0.1
 CG_LOOSEST_RTOL = 1e-6
 
 
+class SolveMemory(NamedTuple):
+    """CG's last solutions (at most two, the newest last) of a fixed-step implicit Euler interval and the ``tau`` of
+    each: what the next interval's first solves start from and measure the step's error by.
+
+    An interval starts with the memory its caller gives (:func:`integrator.stepping.execute.advance`'s
+    ``solve_memory``, the last interval's :attr:`~integrator.stepping.execute.AdvanceResult.solve_memory`)
+    or none; without it the first two substeps of every interval solve to CG's ``rtol`` from a cold start,
+    which is every substep where a communication step takes one (1.4x the iterations on a falling
+    ``cloth:30`` at ``h = H = 0.01 s``).
+    """
+
+    taus: tuple
+    solutions: tuple
+
+    def checked(self, free: int) -> "SolveMemory":
+        """This memory, if it holds one or two solutions of ``free`` unknowns, each with its ``tau``.
+
+        Raises
+        ------
+        ValueError
+            Naming what it holds.
+        """
+        if len(self.taus) != len(self.solutions) or not 1 <= len(self.taus) <= 2 or any(
+                np.shape(solution) != (free,) for solution in self.solutions):
+            raise ValueError(f"`solve_memory` must hold one or two solutions of the scene's {free} free dofs, each "
+                             f"with its tau, got {len(self.taus)} taus and shapes "
+                             f"{[np.shape(solution) for solution in self.solutions]}")
+        return self
+
+
 class StepErrorMemory:
-    """CG's last two solutions of one interval, for a solve only as exact as implicit Euler's step.
+    """CG's last two solutions, for a solve only as exact as implicit Euler's step.
 
     The numpy twin of the kernels' ``cg_memory`` (:func:`integrator.kernels.cg.jacobi_cg` says why):
     with two solutions of the same ``tau`` remembered, a solve starts from their extrapolation and may
     stop at ``|r| <= scale |dv_n - dv_(n-1)|`` where that is looser than ``rtol |b|`` (but no looser than
     ``CG_LOOSEST_RTOL |b|``); ``scale`` is ``CG_LOCAL_ERROR_FRACTION`` times half the lightest free mass. One solution of the same ``tau``
-    only warm-starts. Made afresh for each interval (:func:`integrator.stepping.execute.advance`).
+    only warm-starts. Made for each interval (:func:`integrator.stepping.execute.advance`) from the
+    caller's :class:`SolveMemory` (``start``), if any; :meth:`kept` is what it leaves the next one.
     """
 
-    def __init__(self, scale: float):
+    def __init__(self, scale: float, start: SolveMemory | None = None):
         self.scale = scale
-        self.solutions: list[tuple[float, np.ndarray]] = []  # (tau, solution), the newest last
+        # (tau, solution), the newest last
+        self.solutions: list[tuple[float, np.ndarray]] = [] if start is None else list(zip(start.taus,
+                                                                                          start.solutions))
+
+    def kept(self) -> SolveMemory | None:
+        """What the next interval starts from (None: nothing solved yet)."""
+        if not self.solutions:
+            return None
+        taus, solutions = zip(*self.solutions)
+        return SolveMemory(tuple(taus), tuple(solutions))
 
     def guess_and_floor(self, tau: float, norm_b: float):
         """``(x0 or None, atol)`` for a solve at ``tau`` of a right-hand side of norm ``norm_b``."""

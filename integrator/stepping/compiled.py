@@ -20,6 +20,7 @@ import numpy as np
 from ..compiled import kernels
 from ..errors import StepFailure
 from ..linalg import factorizations
+from ..linalg.factorizations import SolveMemory
 from ..linalg.policies import CG_MAX_ITERATIONS, policy_of
 from ..methods.base import MAX_HALVINGS
 from ..methods.core import LinearCache
@@ -189,14 +190,45 @@ class CompiledSolveFailure(StepFailure):
     """The kernels' CG did not converge: the caller steps the interval again on the numpy path (SuperLU fallback)."""
 
 
-def _count_from_zero(k, scene, cg_budget: int, local_error: float = 0.0) -> None:
-    """The scene's counters at zero, with the interval's budget of CG iterations; CG's memory cleared, and
-    ``local_error`` (its mass scale, :func:`lightest_solved_mass`; 0: every solve to CG's ``rtol``) set."""
+def _count_from_zero(k, scene, cg_budget: int, local_error: float = 0.0, memory: SolveMemory | None = None) -> None:
+    """The scene's counters at zero, with the interval's budget of CG iterations; CG's memory set to ``memory``
+    (None: cleared), and ``local_error`` (its mass scale, :func:`lightest_solved_mass`; 0: every solve to CG's
+    ``rtol``) set.
+
+    Raises
+    ------
+    ValueError
+        If ``memory``'s solutions are not vectors of the scene's free dofs.
+    """
     counters = scene.counters
     counters[k.CG_ITERATIONS] = counters[k.CG_FAILURES] = 0
     counters[k.CG_ITERATION_BUDGET] = cg_budget
-    scene.cg_memory[k.CG_LOCAL_ERROR] = local_error
-    scene.cg_memory[k.CG_REMEMBERED] = 0.0
+    cg = scene.cg_memory
+    cg[k.CG_LOCAL_ERROR] = local_error
+    cg[k.CG_REMEMBERED] = 0.0
+    if memory is None or not local_error > 0:
+        return
+    free = (cg.shape[0] - k.CG_SOLUTIONS) // 2
+    memory.checked(free)
+    newest, older = k.CG_SOLUTIONS, k.CG_SOLUTIONS + free
+    cg[k.CG_NEWEST_TAU], cg[newest:older] = memory.taus[-1], memory.solutions[-1]
+    if len(memory.taus) == 2:
+        cg[k.CG_OLDER_TAU], cg[older:] = memory.taus[0], memory.solutions[0]
+    cg[k.CG_REMEMBERED] = float(len(memory.taus))
+
+
+def _kept_memory(k, scene) -> SolveMemory | None:
+    """The CG memory an interval left in the scene's arrays (:func:`_count_from_zero` reads it back in)."""
+    cg = scene.cg_memory
+    remembered = int(cg[k.CG_REMEMBERED])
+    if not cg[k.CG_LOCAL_ERROR] > 0 or remembered == 0:
+        return None
+    free = (cg.shape[0] - k.CG_SOLUTIONS) // 2
+    newest, older = k.CG_SOLUTIONS, k.CG_SOLUTIONS + free
+    if remembered == 1:
+        return SolveMemory((float(cg[k.CG_NEWEST_TAU]),), (cg[newest:older].copy(),))
+    return SolveMemory((float(cg[k.CG_OLDER_TAU]), float(cg[k.CG_NEWEST_TAU])),
+                       (cg[older:].copy(), cg[newest:older].copy()))
 
 
 def lightest_solved_mass(plan, system, method) -> float:
@@ -275,9 +307,9 @@ class CompiledFixedInterval:
         self.lightest = lightest_solved_mass(plan, system, method)
         self.no_drag = np.zeros(system.scene.loaded_particles.size * system.scene.dim)
 
-    def __call__(self, state, drag):
-        """``(state, rejected, at rest, CG iterations)`` after the plan's substeps from ``state`` under ``drag``
-        (an array, or None).
+    def __call__(self, state, drag, memory: SolveMemory | None = None):
+        """``(state, rejected, at rest, CG iterations, CG's memory)`` after the plan's substeps from ``state`` under
+        ``drag`` (an array, or None), CG starting from ``memory`` (the last interval's; None: a cold start).
 
         Raises
         ------
@@ -287,13 +319,16 @@ class CompiledFixedInterval:
         """
         y = state.flat()
         k = kernels()
-        _count_from_zero(k, self.scene, self.cg_budget, 0.5 * factorizations.CG_LOCAL_ERROR_FRACTION * self.lightest)
+        _count_from_zero(k, self.scene, self.cg_budget, 0.5 * factorizations.CG_LOCAL_ERROR_FRACTION * self.lightest,
+                         memory)
         plan = self.plan
         status, done, rejected, at_rest = self.run(y, plan.substeps, plan.step, self.no_drag if drag is None else drag)
         if status != k.OK:
             _raise_interval_failure(k, status, done, plan, self.method, self.scene, self.cg_budget,
                                     advice=lambda: halving_advice(self.system.bind(drag), state))
-        return SecondOrderState.from_flat(y), rejected, bool(at_rest), int(self.scene.counters[k.CG_ITERATIONS])
+        kept = _kept_memory(k, self.scene) if self.lightest > 0 else None
+        return (SecondOrderState.from_flat(y), rejected, bool(at_rest), int(self.scene.counters[k.CG_ITERATIONS]),
+                kept)
 
 
 def kept_fixed_interval(plan, system, method, max_work: float) -> CompiledFixedInterval | None:

@@ -31,7 +31,7 @@ from ..errors import StepFailure
 from ..methods.base import MAX_HALVINGS, free_acceleration
 from ..methods.control import Decision, ErrorNorm, StepProposal, STEP_SHRINK_MAX
 from ..linalg import factorizations
-from ..linalg.factorizations import StepErrorMemory
+from ..linalg.factorizations import SolveMemory, StepErrorMemory
 from ..linalg.policies import LinearSolve
 from ..methods.core import LinearCache, flat
 from ..model.builders import max_strain
@@ -172,7 +172,10 @@ class AdvanceResult(NamedTuple):
     adaptive controller proposes for the next interval (its step, order and
     memory); pass it back as ``proposal=`` to continue seamlessly.
     ``at_rest``, ``fell_back``: what the last linear solve met (nothing to
-    solve; CG not converging, SuperLU finishing).
+    solve; CG not converging, SuperLU finishing). ``solve_memory``: CG's last
+    solutions where the interval's solves are only as exact as the step (fixed
+    implicit Euler steps solved by CG under the default policy), else None;
+    pass it back as ``solve_memory=`` to continue seamlessly.
     """
 
     state: object
@@ -186,6 +189,7 @@ class AdvanceResult(NamedTuple):
     at_rest: bool = False
     fell_back: bool = False
     compiled_failed: bool = False
+    solve_memory: SolveMemory | None = None
 
 
 #: A fixed-step interval's proposal: no controller memory.
@@ -194,10 +198,10 @@ _NO_PROPOSAL = StepProposal()
 
 def _result(plan: Plan, state, substeps: int, linear_iterations: int = 0, newton_iterations: int = 0, *,
             rejected: int = 0, proposal: StepProposal = _NO_PROPOSAL, at_rest: bool = False,
-            fell_back: bool = False) -> AdvanceResult:
+            fell_back: bool = False, solve_memory: SolveMemory | None = None) -> AdvanceResult:
     path = reported_value(plan, at_rest=at_rest, fell_back=fell_back)
     return AdvanceResult(state, substeps, linear_iterations, newton_iterations, path, plan, rejected, proposal,
-                         at_rest, fell_back)
+                         at_rest, fell_back, False, solve_memory)
 
 
 def unknowns(state) -> int:
@@ -290,7 +294,7 @@ def observables(system, state, plan: Plan | None = None) -> tuple[float, float, 
 
 def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwise: bool = False,
             tolerance: float = 0.0, proposal: StepProposal | None = None, compiled: bool | None = None,
-            max_work: float = DEFAULT_MAX_WORK, history=None) -> AdvanceResult:
+            max_work: float = DEFAULT_MAX_WORK, history=None, solve_memory: SolveMemory | None = None) -> AdvanceResult:
     """Advance ``state`` of ``dynamics`` over ``H`` with substeps of at most ``h``: :func:`plan`, then :func:`execute`.
 
     Parameters
@@ -310,6 +314,11 @@ def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwis
         adaptive methods.
     proposal : StepProposal
         Adaptive stepping: where the previous interval's controller left off.
+    solve_memory : SolveMemory, optional
+        CG's last solutions from the previous interval (its result's
+        ``solve_memory``), where ``state`` is that interval's end: the first
+        solves start from them and are only as exact as the step (without,
+        they solve to CG's ``rtol`` from a cold start).
     compiled : bool or None
         ``False``: step in Python (the numpy reference of the kernels);
         ``None``: the compiled interval where the plan has one.
@@ -330,7 +339,8 @@ def advance(dynamics, state, method, H: float, h: float, *, solver=None, stepwis
     """
     chosen = plan_interval(dynamics, state, method, H, h, tolerance=tolerance, stepwise=stepwise, solver=solver,
                            compiled=compiled, history=history)
-    return execute(chosen, dynamics, state, method, H, proposal=proposal, max_work=max_work, history=history)
+    return execute(chosen, dynamics, state, method, H, proposal=proposal, max_work=max_work, history=history,
+                   solve_memory=solve_memory)
 
 
 class Advancer:
@@ -367,33 +377,36 @@ class Advancer:
         self._kept: dict[float, tuple] = {}  # interval length -> (plan, CompiledFixedInterval)
         self._keeps = method.compiled and not tolerance > 0 and not reads_history(system, method, False, tolerance)
 
-    def __call__(self, state, drag, H: float, proposal: StepProposal | None = None) -> AdvanceResult:
+    def __call__(self, state, drag, H: float, proposal: StepProposal | None = None,
+                 solve_memory: SolveMemory | None = None) -> AdvanceResult:
         """``state`` advanced over ``H`` under ``drag`` (one force per loaded particle, or None), as
-        :func:`advance` would. Raises :class:`StepFailure` as it does, ``state`` untouched."""
+        :func:`advance` would with ``proposal`` and ``solve_memory``. Raises :class:`StepFailure` as it does,
+        ``state`` untouched."""
         kept = self._kept.get(H)
         if kept is None:
-            return self._planned(state, drag, H, proposal)
+            return self._planned(state, drag, H, proposal, solve_memory)
         chosen, interval, paths = kept
         drag = self.system.checked_drag(drag)
         try:
-            new_state, rejected, at_rest, iterations = interval(state, drag)
+            new_state, rejected, at_rest, iterations, memory = interval(state, drag, solve_memory)
         except CompiledSolveFailure:  # (as execute: the same plan again on the numpy path)
             return execute(chosen.on_numpy(), self.system.bind(drag), state, self.method, H, proposal=proposal,
-                           max_work=self.max_work, history=self.system.interval_history)._replace(compiled_failed=True)
+                           max_work=self.max_work, history=self.system.interval_history,
+                           solve_memory=solve_memory)._replace(compiled_failed=True)
         if self.method.explicit:
             growth = compiled_interval_growth(chosen, self.system, drag, state, new_state, H)
             check_explicit_interval(self.method, *growth, H, chosen.step)
         # (execute's _result with the plan's two reports worked out when it was kept)
         return AdvanceResult(new_state, chosen.substeps, iterations, 0, paths[at_rest], chosen, rejected,
-                             _NO_PROPOSAL, at_rest)
+                             _NO_PROPOSAL, at_rest, False, False, memory)
 
-    def _planned(self, state, drag, H: float, proposal) -> AdvanceResult:
+    def _planned(self, state, drag, H: float, proposal, solve_memory) -> AdvanceResult:
         dynamics = self.system.bind(drag)
         history = self.system.interval_history
         chosen = plan_interval(dynamics, state, self.method, H, self.h, tolerance=self.tolerance,
                                solver=self.solver, history=history)
         result = execute(chosen, dynamics, state, self.method, H, proposal=proposal, max_work=self.max_work,
-                         history=history)
+                         history=history, solve_memory=solve_memory)
         if self._keeps and chosen.compiled and chosen.interval is IntervalPath.STEPPING and not result.compiled_failed:
             interval = kept_fixed_interval(chosen, self.system, self.method, self.max_work)
             if interval is not None:
@@ -419,7 +432,7 @@ def plan_interval(dynamics, state, method, H: float, h: float, *, tolerance: flo
 
 
 def execute(plan: Plan, dynamics, state, method, H: float, *, proposal: StepProposal | None = None,
-            max_work: float = DEFAULT_MAX_WORK, history=None) -> AdvanceResult:
+            max_work: float = DEFAULT_MAX_WORK, history=None, solve_memory: SolveMemory | None = None) -> AdvanceResult:
     """Carry out ``plan`` over the interval ``H`` from ``state``: the one function that executes a plan.
 
     A compiled interval whose CG gives up (an indefinite matrix) is executed
@@ -430,11 +443,11 @@ def execute(plan: Plan, dynamics, state, method, H: float, *, proposal: StepProp
     if max_work is not DEFAULT_MAX_WORK:
         max_work = check_max_work(max_work)
     try:
-        result = _execute(plan, _configured(plan, dynamics), state, method, H, proposal, max_work)
+        result = _execute(plan, _configured(plan, dynamics), state, method, H, proposal, max_work, solve_memory)
     except CompiledSolveFailure:
         on_numpy = plan.on_numpy()
-        result = _execute(on_numpy, _configured(on_numpy, dynamics), state, method, H, proposal, max_work)._replace(
-            compiled_failed=True)
+        result = _execute(on_numpy, _configured(on_numpy, dynamics), state, method, H, proposal, max_work,
+                          solve_memory)._replace(compiled_failed=True)
     if method.explicit and plan.interval is IntervalPath.STEPPING and dynamics.order == 2:
         growth = (compiled_interval_growth(result.plan, dynamics.system, dynamics.drag, state, result.state, H)
                   if result.plan.compiled else dynamics.interval_growth(state, result.state, H))
@@ -452,7 +465,7 @@ def _configured(plan: Plan, dynamics):
     return dynamics.configured(definite_jacobian=plan.definite_jacobian, compiled_assembly=plan.compiled_assembly)
 
 
-def _execute(plan: Plan, dynamics, state, method, H, proposal, max_work) -> AdvanceResult:
+def _execute(plan: Plan, dynamics, state, method, H, proposal, max_work, solve_memory) -> AdvanceResult:
     if plan.interval is IntervalPath.CLOSED_FORM or plan.interval is IntervalPath.LTI_POWER:
         dt, n = plan.step, plan.substeps
         # (the closed form runs on Python floats, the matrix power silences its own overflow)
@@ -465,10 +478,10 @@ def _execute(plan: Plan, dynamics, state, method, H, proposal, max_work) -> Adva
         return _result(plan, jumped, n)
     if plan.adaptive:
         return _adaptive(plan, dynamics, state, method, H, proposal, max_work)
-    return _fixed(plan, dynamics, state, method, H, max_work)
+    return _fixed(plan, dynamics, state, method, H, max_work, solve_memory)
 
 
-def _fixed(plan: Plan, dynamics, state, method, H, max_work) -> AdvanceResult:
+def _fixed(plan: Plan, dynamics, state, method, H, max_work, solve_memory) -> AdvanceResult:
     """``plan.substeps`` equal substeps: in one compiled call, or one by one on the numpy path."""
     dt, n = plan.step, plan.substeps
     if plan.compiled:  # (every communication step of a co-simulation: the price is worked out once)
@@ -486,11 +499,11 @@ def _fixed(plan: Plan, dynamics, state, method, H, max_work) -> AdvanceResult:
             "raise `h`, shorten the communication step, or raise `max_work`"
         )
     if interval is not None:
-        new_state, rejected, at_rest, iterations = interval(state, dynamics.drag)
-        return _result(plan, new_state, n, iterations, rejected=rejected, at_rest=at_rest)
+        new_state, rejected, at_rest, iterations, memory = interval(state, dynamics.drag, solve_memory)
+        return _result(plan, new_state, n, iterations, rejected=rejected, at_rest=at_rest, solve_memory=memory)
     counts = _Counts(budget=max_work - work, per_piece=work / n, cg_budget=budget)
     current, memory = state, None  # memory: a multistep method's history within this interval
-    cache = _step_error_cache(plan, dynamics, method)
+    cache = _step_error_cache(plan, dynamics, method, solve_memory)
     try:
         for substep in range(n):
             try:
@@ -499,23 +512,26 @@ def _fixed(plan: Plan, dynamics, state, method, H, max_work) -> AdvanceResult:
                 raise StepFailure(f"substep {substep + 1} of {n}: {failure.message}",
                                   linear_iterations=counts.linear_iterations,
                                   newton_iterations=counts.newton_iterations) from None
+        kept = None if cache is None else cache.step_memory.kept()
     finally:
         if cache is not None:
             cache.step_memory = None
     return _result(plan, current, n, counts.linear_iterations, counts.newton_iterations, rejected=counts.rejected,
-                   at_rest=counts.at_rest, fell_back=counts.fell_back)
+                   at_rest=counts.at_rest, fell_back=counts.fell_back, solve_memory=kept)
 
 
-def _step_error_cache(plan: Plan, dynamics, method):
+def _step_error_cache(plan: Plan, dynamics, method, start: SolveMemory | None = None):
     """Where an interval of fixed implicit Euler steps solved by CG keeps its :class:`StepErrorMemory` (set
-    here, for the interval only), or None for any other interval: the numpy twin of the compiled CG's rule."""
+    here from the caller's ``start``, for the interval only), or None for any other interval: the numpy twin of
+    the compiled CG's rule."""
     system = getattr(dynamics, "system", None)
     lightest = lightest_solved_mass(plan, system, method) if system is not None and plan.linear is not None and (
         plan.linear.solve.iterative) else 0.0
     if not lightest > 0:
         return None
     cache = system.derived(LinearCache)
-    cache.step_memory = StepErrorMemory(0.5 * factorizations.CG_LOCAL_ERROR_FRACTION * lightest)
+    start = None if start is None else start.checked(system.free_dofs.size)
+    cache.step_memory = StepErrorMemory(0.5 * factorizations.CG_LOCAL_ERROR_FRACTION * lightest, start)
     return cache
 
 

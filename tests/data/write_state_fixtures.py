@@ -9,7 +9,8 @@ ask for the same next step bit for bit. Run once per version, from a copy of tha
     PYTHONPATH=/tmp/v4 STIFFSPRING_CACHE_DIR=/tmp/v4-cache python tests/data/write_state_fixtures.py tests/data
 
 Versions 3 (``eeacde6^``), 4 (``aa96211^``), 5 (``1d6a481``), 6 (``5f175b2``, which added
-MassSpring's ``solver_path_code``) and 7 (the commit of issue 25 that added MassSpring's ``record``)
+MassSpring's ``solver_path_code``), 7 (the commit of issue 25 that added MassSpring's ``record``) and 8 (the
+commit of issue 24 that added MassSpring's ``solve_memory``)
 were written so. Version 2's states
 (``4bda63d^``) came first, from other setups and without a continuation: that code's next step is
 not today's to the bit (its MassSpring had no compiled path, and its kinetic energy came out 1 ulp
