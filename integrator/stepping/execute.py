@@ -38,7 +38,7 @@ from ..model.builders import max_strain
 from .closed_form import advance_closed_form, advance_linear_coupled
 from .compiled import (CompiledSolveFailure, advance_compiled_adaptive, cg_budget_message, compiled_interval_growth,
                        compiled_observables, keep_fixed_interval, kept_fixed_interval, lightest_solved_mass)
-from .guard import check_explicit_interval, checked_step, halving_advice, is_finite_state
+from .guard import check_explicit_interval, checked_step, halving_advice
 from .plan import IntervalPath, Kernel, Plan, default_history, plan, reads_history
 
 #: How far above a whole number H / h may be and still count as it, in substeps
@@ -374,7 +374,7 @@ class Advancer:
                  max_work: float = DEFAULT_MAX_WORK):
         self.system, self.method, self.h, self.tolerance, self.solver = system, method, h, tolerance, solver
         self.max_work = max_work if max_work is DEFAULT_MAX_WORK else check_max_work(max_work)
-        self._kept: dict[float, tuple] = {}  # interval length -> (plan, CompiledFixedInterval)
+        self._kept: dict[float, tuple] = {}  # interval length -> (plan, CompiledFixedInterval, reports by at_rest)
         self._keeps = method.compiled and not tolerance > 0 and not reads_history(system, method, False, tolerance)
 
     def __call__(self, state, drag, H: float, proposal: StepProposal | None = None,
