@@ -8,7 +8,9 @@
    (b) through the library, compiled (``integrator.advance``) and in numpy (``compiled=False``);
    (c) through ``MassSpring.fmu`` in fmpy's ``FMU2Slave`` (``fmi2DoStep``): per substep
        (its marginal cost, from communication steps of 100 and of 1 substep) and the
-       fixed cost of a communication step (a step of one substep less that substep).
+       fixed cost of a communication step (a step of one substep less that substep), and
+       of that step's time the part outside the kernel call (the call timed from Python,
+       its entry and the first substep's cold caches inside it).
    Each runs a warm-up and then the repeats one communication step after the other from
    the initial state, so that all take the same steps (restoring a state for each would
    time the first step after ``fmi2SetFMUstate``, which plans again).
@@ -32,9 +34,11 @@ for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_variable, "1")  # single-threaded BLAS: must precede the numpy import
 
 import argparse  # noqa: E402
+import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
+import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -193,6 +197,30 @@ def start_up(unzipped: Path, particles: int, cache: str | None) -> tuple[float, 
     return float(seconds), path
 
 
+def outside_the_kernel(steps, count: int) -> float | None:
+    """Per step, the time of ``steps()`` (``count`` communication steps) outside the kernels' calls, or None
+    where the FMU's calls did not go through this process's :class:`integrator.compiled.PreparedCall`."""
+    from integrator.compiled import PreparedCall
+
+    inside, original = [], PreparedCall.__call__
+
+    def timed(self, *given):
+        started = time.perf_counter()
+        try:
+            return original(self, *given)
+        finally:
+            inside.append(time.perf_counter() - started)
+
+    PreparedCall.__call__ = timed
+    try:
+        started = time.perf_counter()
+        steps()
+        total = time.perf_counter() - started
+    finally:
+        PreparedCall.__call__ = original
+    return (total - sum(inside)) / count if len(inside) == count else None
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
@@ -250,6 +278,8 @@ def main(argv=None) -> int:
                 assert hosted.step(SUBSTEP), hosted.refusals
 
         short_step = median_time(short_steps, args.repeats) / SHORT_STEPS
+        outside = [outside_the_kernel(short_steps, SHORT_STEPS) for _ in range(args.repeats)]
+        outside_seconds = None if None in outside else statistics.median(outside)
         fmu_seconds = (long_step - short_step) / (substeps - 1)  # the marginal cost of a substep
         fixed_seconds = short_step - fmu_seconds
         hosted.close()
@@ -271,7 +301,8 @@ def main(argv=None) -> int:
         "minimal_vs_library_max_difference": difference,
         "per_substep_seconds": {name: seconds for name, seconds in rows},
         "fmu_over_minimal": fmu_seconds / minimal_seconds,
-        "fmu_step_seconds": {"one_substep": short_step, f"{substeps}_substeps": long_step, "fixed": fixed_seconds},
+        "fmu_step_seconds": {"one_substep": short_step, f"{substeps}_substeps": long_step, "fixed": fixed_seconds,
+                             "one_substep_outside_the_kernel": outside_seconds},
         "goals": {"fmu_over_minimal": SUBSTEP_GOAL, "fixed_seconds": FIXED_COST_GOAL},
         "start_up": {"warm_seconds": warm, "warm_path": warm_path, "cold_seconds": cold, "goal_seconds": START_UP_GOAL},
     }
@@ -283,7 +314,9 @@ def main(argv=None) -> int:
         print(f"{name:<48}{seconds * 1e6:>10.2f}{seconds / minimal_seconds:>12.2f}")
     ratio = result["fmu_over_minimal"]
     print(f"MassSpring.fmu fmi2DoStep of 1 substep {short_step * 1e6:.1f} us, of {substeps} substeps "
-          f"{long_step * 1e6:.0f} us: fixed cost {fixed_seconds * 1e6:.1f} us")
+          f"{long_step * 1e6:.0f} us: fixed cost {fixed_seconds * 1e6:.1f} us; of the step of 1 substep, outside the "
+          "kernel call: " + ("not measured (the FMU's kernels are not this process's)" if outside_seconds is None
+                             else f"{outside_seconds * 1e6:.1f} us"))
     print(f"\ngoals: MassSpring.fmu per substep <= {SUBSTEP_GOAL:g}x the minimal kernel: {ratio:.2f}x, "
           f"{'met' if ratio <= SUBSTEP_GOAL else 'NOT met'}; a communication step's fixed cost <= "
           f"{FIXED_COST_GOAL * 1e6:g} us: {fixed_seconds * 1e6:.1f} us, {'met' if fixed_ratio <= 1 else 'NOT met'}")

@@ -241,7 +241,16 @@ def test_compiled_stepping_benchmark_reports_the_substep_and_the_fixed_cost(tmp_
     steps = result["fmu_step_seconds"]
     assert steps["one_substep"] > 0 and steps["100_substeps"] > steps["one_substep"]
     assert math.isfinite(steps["fixed"]) and result["fmu_over_minimal"] > 0
+    assert 0 < steps["one_substep_outside_the_kernel"] < steps["one_substep"]  # (the FMU's kernels are this process's)
     assert "fixed cost" in stdout and "goals:" in stdout
+
+
+def test_parallel_instances_benchmark_times_one_and_two_instances(tmp_path):
+    out = tmp_path / "parallel.json"
+    stdout = run("parallel_instances.py", "--scene", "chain:30", "--steps", "2", "--repeats", "1", "--out", str(out))
+    result = json.loads(out.read_text())
+    assert result["seconds"]["2"] > 0 and result["seconds"]["1"] > 0 and math.isfinite(result["ratio"])
+    assert "goal <= 0.6" in stdout
 
 
 def test_work_units_benchmark_runs_and_prices_every_path(tmp_path):
