@@ -34,7 +34,6 @@ for _variable in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_variable, "1")  # single-threaded BLAS: must precede the numpy import
 
 import argparse  # noqa: E402
-import statistics  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
@@ -197,9 +196,9 @@ def start_up(unzipped: Path, particles: int, cache: str | None) -> tuple[float, 
     return float(seconds), path
 
 
-def outside_the_kernel(steps, count: int) -> float | None:
-    """Per step, the time of ``steps()`` (``count`` communication steps) outside the kernels' calls, or None
-    where the FMU's calls did not go through this process's :class:`integrator.compiled.PreparedCall`."""
+def outside_the_kernel(steps, count: int) -> tuple[float, float] | None:
+    """Per step, ``(time, time outside the kernels' calls)`` of ``steps()`` (``count`` communication steps), or
+    None where the FMU's calls did not go through this process's :class:`integrator.compiled.PreparedCall`."""
     from integrator.compiled import PreparedCall
 
     inside, original = [], PreparedCall.__call__
@@ -218,7 +217,7 @@ def outside_the_kernel(steps, count: int) -> float | None:
         total = time.perf_counter() - started
     finally:
         PreparedCall.__call__ = original
-    return (total - sum(inside)) / count if len(inside) == count else None
+    return (total / count, (total - sum(inside)) / count) if len(inside) == count else None
 
 
 def main(argv=None) -> int:
@@ -278,8 +277,9 @@ def main(argv=None) -> int:
                 assert hosted.step(SUBSTEP), hosted.refusals
 
         short_step = median_time(short_steps, args.repeats) / SHORT_STEPS
-        outside = [outside_the_kernel(short_steps, SHORT_STEPS) for _ in range(args.repeats)]
-        outside_seconds = None if None in outside else statistics.median(outside)
+        timed = [outside_the_kernel(short_steps, SHORT_STEPS) for _ in range(args.repeats)]
+        # (the run of median time, and the part of it outside the kernel)
+        timed_step, outside_seconds = (None, None) if None in timed else sorted(timed)[len(timed) // 2]
         fmu_seconds = (long_step - short_step) / (substeps - 1)  # the marginal cost of a substep
         fixed_seconds = short_step - fmu_seconds
         hosted.close()
@@ -302,7 +302,7 @@ def main(argv=None) -> int:
         "per_substep_seconds": {name: seconds for name, seconds in rows},
         "fmu_over_minimal": fmu_seconds / minimal_seconds,
         "fmu_step_seconds": {"one_substep": short_step, f"{substeps}_substeps": long_step, "fixed": fixed_seconds,
-                             "one_substep_outside_the_kernel": outside_seconds},
+                             "one_substep_kernel_timed": timed_step, "one_substep_outside_the_kernel": outside_seconds},
         "goals": {"fmu_over_minimal": SUBSTEP_GOAL, "fixed_seconds": FIXED_COST_GOAL},
         "start_up": {"warm_seconds": warm, "warm_path": warm_path, "cold_seconds": cold, "goal_seconds": START_UP_GOAL},
     }
@@ -316,7 +316,7 @@ def main(argv=None) -> int:
     print(f"MassSpring.fmu fmi2DoStep of 1 substep {short_step * 1e6:.1f} us, of {substeps} substeps "
           f"{long_step * 1e6:.0f} us: fixed cost {fixed_seconds * 1e6:.1f} us; of the step of 1 substep, outside the "
           "kernel call: " + ("not measured (the FMU's kernels are not this process's)" if outside_seconds is None
-                             else f"{outside_seconds * 1e6:.1f} us"))
+                             else f"{outside_seconds * 1e6:.1f} of {timed_step * 1e6:.1f} us"))
     print(f"\ngoals: MassSpring.fmu per substep <= {SUBSTEP_GOAL:g}x the minimal kernel: {ratio:.2f}x, "
           f"{'met' if ratio <= SUBSTEP_GOAL else 'NOT met'}; a communication step's fixed cost <= "
           f"{FIXED_COST_GOAL * 1e6:g} us: {fixed_seconds * 1e6:.1f} us, {'met' if fixed_ratio <= 1 else 'NOT met'}")

@@ -241,7 +241,8 @@ def test_compiled_stepping_benchmark_reports_the_substep_and_the_fixed_cost(tmp_
     steps = result["fmu_step_seconds"]
     assert steps["one_substep"] > 0 and steps["100_substeps"] > steps["one_substep"]
     assert math.isfinite(steps["fixed"]) and result["fmu_over_minimal"] > 0
-    assert 0 < steps["one_substep_outside_the_kernel"] < steps["one_substep"]  # (the FMU's kernels are this process's)
+    # (the FMU's kernels are this process's, so their calls were timed)
+    assert 0 < steps["one_substep_outside_the_kernel"] < steps["one_substep_kernel_timed"]
     assert "fixed cost" in stdout and "goals:" in stdout
 
 
