@@ -307,7 +307,8 @@ class ExtrapolationController:
         if outcome.unstable or not outcome.errors:
             return Decision(False, StepProposal(0.5 * H, outcome.target, 0.0))
         steps = self._steps(H, outcome.errors)
-        per_time = {c: self.work(c) / step for c, step in steps.items()}
+        # (a step of 5e-324 s shrunk by the controller underflows to 0: infinitely dear, never chosen)
+        per_time = {c: self.work(c) / step if step > 0 else math.inf for c, step in steps.items()}
         accepted = outcome.column > 0
         column = outcome.column if accepted else min(outcome.target, max(steps))
         choice = column

@@ -96,6 +96,7 @@ class ParticleOnLineFirstOrder(NamedTuple):
     def energy_balance(self, before: np.ndarray, after: np.ndarray) -> tuple[float, float]:
         """The penalty energy ``k y^2 / 2`` less the input's work ``f . dX``: a gradient flow's, it never grows
         along the exact motion (its rate is ``-(fx^2 + (fy - k y)^2)``)."""
-        energy0, energy1 = 0.5 * self.k * float(before[1]) ** 2, 0.5 * self.k * float(after[1]) ** 2
+        y0, y1 = float(before[1]), float(after[1])
+        energy0, energy1 = 0.5 * self.k * y0 * y0, 0.5 * self.k * y1 * y1  # (inf past 1e154: ** raises instead)
         work_x, work_y = self.fx * float(after[0] - before[0]), self.fy * float(after[1] - before[1])
         return (energy1 - energy0) - (work_x + work_y), energy0 + energy1 + abs(work_x) + abs(work_y)

@@ -242,7 +242,13 @@ def cg_iteration_budget(plan: Plan, dynamics, left: float) -> int:
     system = getattr(dynamics, "system", None)
     if system is None or not uses_cg(plan):
         return UNLIMITED_ITERATIONS
-    return int(max(0.0, left) / cg_iteration_units(system))
+    return bounded_count(max(0.0, left) / cg_iteration_units(system))
+
+
+def bounded_count(value: float) -> int:
+    """``int(value)``, at most :data:`UNLIMITED_ITERATIONS`: a count the kernels take as an int64 (a ``max_work``
+    of 1e300, or inf, allows that many iterations or trials, and no more can be taken anyway)."""
+    return UNLIMITED_ITERATIONS if not value < UNLIMITED_ITERATIONS else int(value)
 
 
 def substep_price(plan: Plan, dynamics, state, method) -> float:
@@ -624,14 +630,16 @@ def _adaptive(plan: Plan, dynamics, state, method, H, proposal, max_work) -> Adv
     previous = proposal if proposal is not None else StepProposal()
     dt = min(previous.step, h_max) if previous.step > 0 else initial_step(dynamics, state, h_max)
     trial_work = substep_price(plan, dynamics, state, method)
-    max_trials = max(1, int(max_work / trial_work))
+    max_trials = max(1, bounded_count(max_work / trial_work))
     # (steps are at most h_max: an interval that needs more of them than the work allows is refused now,
     # not after every trial it can pay for)
-    fewest = math.ceil(H / h_max * (1.0 - 1e-12))
-    if fewest > max_trials:
+    at_least = H / h_max * (1.0 - 1e-12)
+    if not at_least <= max_trials:  # (also where H / h overflows, as for h = 5e-324)
+        fewest = f"{math.ceil(at_least)}" if math.isfinite(at_least) else "more than can be counted"
         raise StepFailure(f"adaptive {method.name}: the interval {H:g} s needs at least {fewest} steps of at most "
                           f"h = {h_max:g} s, more than the {max_trials} that `max_work` = {max_work:.3g} allows; "
                           "raise `h`, shorten the communication step, or raise `max_work`")
+    fewest = math.ceil(at_least)
     # CG's iterations from what the fewest trials leave (the trials themselves stop at max_trials)
     budget = cg_iteration_budget(plan, dynamics, max_work - fewest * trial_work)
     if plan.compiled:
