@@ -267,6 +267,9 @@ class MassSpring(SafeSlave):
                                f"code of its 'solver_path' = {path!r} ({code})")
 
     def check_internal_state(self, internal: dict, version: int = STATE_VERSION):
+        if self._handle is None:  # (set last by a successful initialization: the instance's scene is not whole)
+            raise InvalidState("the instance is not initialized (its initialization was refused or not taken): "
+                               "initialize it with values it accepts, then restore the state")
         apply = super().check_internal_state(internal, version)
         # `record` is where this instance writes, fixed at its initialization, not part of the run's
         # physics: a state (perhaps of an instance that recorded elsewhere, or not at all) leaves it

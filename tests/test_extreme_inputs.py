@@ -46,3 +46,24 @@ def test_an_extrapolation_step_shrunk_below_the_smallest_float_is_refused_not_di
     for time in (0.0, 5e-324):
         slave.do_step(time, 5e-324)
         assert "internal error" not in last_message(slave), last_message(slave)
+
+
+def test_a_state_is_not_restored_into_an_instance_whose_initialization_was_refused():
+    # the attacks' sequence: a state saved, fmi2Reset (a new instance), an initialization refused (bdf2 has no
+    # error estimate for `tolerance`), the state restored: it was taken, cleared the refusal, and the next
+    # step ended in "internal error TypeError" after changing `substeps`
+    from fmu_src.mass_spring import MassSpring
+
+    saved = initialized(MassSpring)
+    assert saved.do_step(0.0, 0.01)
+    state = saved._get_fmu_state()
+    slave = MassSpring(instance_name="reset")
+    slave.method, slave.tolerance = "bdf2", 1e-3
+    slave.setup_experiment(0.0, None, None)
+    slave.enter_initialization_mode()
+    slave.exit_initialization_mode()
+    assert slave._refusal is not None
+    slave._set_fmu_state(state)
+    assert "the instance is not initialized" in slave._restore_refused
+    assert not slave.do_step(0.01, 0.01)
+    assert "internal error" not in last_message(slave) and slave.substeps == 0
