@@ -8,7 +8,9 @@
 * :func:`stiff_cloth`: ``cloth:8`` with k = 1e5 and damping along the springs,
   falling from flat and dragged at its handle corner;
 * :func:`falling_cloth`: ``cloth:10`` with k = 1e4, falling from flat (no
-  damping: the built-in cloth's).
+  damping: the built-in cloth's);
+* :func:`large_cloth` (issue 25): ``cloth:100``, 10^4 particles, at the
+  MassSpring FMU's defaults (k = 1e3, undamped), falling from flat.
 
 Each returns an :class:`integrator.SceneSetup` (scene, positions, velocities,
 name); the drag is the caller's (:data:`DRAG`).
@@ -37,6 +39,10 @@ STIFF_CLOTH_DAMPING = 1.0  # along the springs, N s/m
 FALLING_CLOTH_WIDTH = 10
 FALLING_CLOTH_STIFFNESS = 1e4  # N/m
 
+#: 10^4 particles of 1e-4 kg: the FMU's default springs (k = 1e3 N/m) already put the fastest mode near
+#: w = 1e4 rad/s, an explicit step of at most about 2e-4 s, 250 of them per 0.05 s communication step
+LARGE_CLOTH_WIDTH = 100
+
 
 def hanging_chain(n: int = CHAIN_PARTICLES, *, stiffness: float = CHAIN_STIFFNESS, damping: float = CHAIN_DAMPING,
                   rest_length: float = CHAIN_REST_LENGTH, total_mass: float = CHAIN_MASS) -> lib.SceneSetup:
@@ -53,6 +59,11 @@ def stiff_cloth(width: int = STIFF_CLOTH_WIDTH, *, stiffness: float = STIFF_CLOT
 def falling_cloth(width: int = FALLING_CLOTH_WIDTH, *, stiffness: float = FALLING_CLOTH_STIFFNESS) -> lib.SceneSetup:
     """``cloth:W`` (flat, two corners pinned, undamped) with the structural and shear springs at ``stiffness``."""
     return _scaled_cloth(width, stiffness, None, "falling")
+
+
+def large_cloth(width: int = LARGE_CLOTH_WIDTH) -> lib.SceneSetup:
+    """``cloth:W`` (flat, two corners pinned) as the MassSpring FMU runs it by default: k = 1e3, undamped."""
+    return cloth(width)._replace(name=f"large cloth:{width}")
 
 
 def _scaled_cloth(width: int, stiffness: float, damping: float | None, kind: str) -> lib.SceneSetup:

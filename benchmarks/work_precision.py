@@ -28,6 +28,30 @@ falling from flat and dragged at its handle corner, 0.5 s); ``--quick``:
 (Radau at that tolerance takes minutes on them), checked against compiled
 CVODE BDF at 1e-12 (the discrepancy is in the JSON and the printed header).
 
+Issue 25's ``large_cloth``, run only when named (``--scenes large_cloth``,
+27 minutes at ``--budget 20``, 12 at 10; see ``OPTIONAL_SCENES``): ``cloth:100``
+(10^4 particles, 6e4 states, 59 002 springs) at the MassSpring FMU's defaults
+(k = 1e3 N/m, bend springs 1e2, undamped), falling from flat and dragged at
+its handle by (1, 0, 0) N for 0.2 s, observed every 0.05 s on the handle's
+position like the stiff scenes (``--quick``: cloth:20, 0.1 s). The default
+stiffness, not a stiffer one: with particles of 1e-4 kg it already puts the
+fastest mode near 1e4 rad/s, an explicit step of at most about 2e-4 s, 250 of
+them per communication step, which is the question at this size; it is also
+what the FMU runs. Reference: scipy DOP853 at rtol = atol = 1e-10 on the
+compiled right-hand side (at 1e-12 on the library's numpy one it took 14
+min), checked against our compiled dopri5 adaptive at 1e-9. Contestants: ours
+only, each on the plan's path (the explicit methods compiled; the implicit ones
+on CG with multigrid, which has no kernel), ``LARGE_CLOTH_METHODS`` at fixed
+steps ``h = 0.05 / m`` (``LARGE_CLOTH_SUBSTEPS``, from the communication step
+to past the explicit bounds) and dopri5 adaptive, with ``max_work`` raised
+(``LARGE_CLOTH_MAX_WORK``); no /numpy reruns and no peers: CVODE's interleaved
+band (lband 1205, uband 1199) makes each band LU of its 6e4 unknowns about
+1.7e11 flops after 2 405 right-hand sides of difference quotients, and its
+analytic-Jacobian variant needs a dense 6e4 x 6e4 buffer (29 GB); scipy's
+LSODA factors densely; Radau and BDF (SuperLU on 6e4 unknowns) were not
+tried; scipy DOP853, explicit, is the reference.
+Goal (d) is therefore not measured there, (c) is.
+
 Contestants, all on the same forces-only right-hand side
 (``dynamics.rhs``, ``dynamics.first_order_rhs``) and, where they take one,
 the library's analytic Jacobian (``dynamics.first_order_jacobian``):
@@ -72,7 +96,9 @@ Timing: single-threaded BLAS (set before numpy loads), one warm-up run, then
 the median of ``--repeats`` runs, all in one process (a warm-up longer than
 ``--budget`` is the point's time by itself). A sweep goes coarse to fine and
 stops once a run exceeds ``--budget`` seconds or the error is below 1e-10; a
-run is abandoned after :data:`RUN_LIMIT_FACTOR` budgets (recorded as failed).
+run is abandoned after :data:`RUN_LIMIT_FACTOR` budgets (recorded as failed;
+checked after every output, every peer's right-hand side and, through
+:class:`DeadlineSolver`, every linear solve of ours on the numpy path).
 
 Output: ``out/work_precision.json`` (every point), ``out/work_precision.png``
 (log-log error against time, one panel per scene; ours solid, Python-side
@@ -101,6 +127,7 @@ CVODE's time (ratio >= 3). Either is met where ours reaches a level the
 other does not reach within its budget.
 
 Usage: python benchmarks/work_precision.py [--quick] [--scenes KEY ...] [--repeats 3] [--budget 1.0] [--out-dir out]
+       python benchmarks/work_precision.py --scenes large_cloth --budget 20   # issue 25's large cloth
        python benchmarks/work_precision.py --replot out/work_precision.json
 """
 
@@ -130,7 +157,8 @@ sys.path.insert(0, str(ROOT))
 
 import integrator as lib  # noqa: E402
 from benchmarks.common import machine, write_json  # noqa: E402
-from benchmarks.stiff_scenes import DRAG, handle_dofs, hanging_chain, stiff_cloth  # noqa: E402
+from benchmarks.stiff_scenes import (DRAG, LARGE_CLOTH_WIDTH, handle_dofs, hanging_chain, large_cloth,  # noqa: E402
+                                     stiff_cloth)
 
 LEVELS = (1e-2, 1e-4, 1e-6)  # the error levels of the tables and goals
 TOLERANCES = tuple(10.0 ** -e for e in range(2, 11))  # rtol = atol of the peers and of our adaptive runs
@@ -141,7 +169,8 @@ EXTRAPOLATION_ORDERS = (4, 6)  # fixed orders of the extrapolated Euler, besides
 SMALLEST_ERROR = 1e-10  # a sweep stops below this error
 INTERPOLATION_SPAN = 100.0  # the time to reach a level interpolates from a point at most this far above it
 ERROR_FLOOR = 1e-12  # the plot's lowest error
-RUN_LIMIT_FACTOR = 10.0  # a run taking this many budgets is abandoned (checked per output or right-hand side)
+#: a run taking this many budgets is abandoned (checked per output, right-hand side or linear solve)
+RUN_LIMIT_FACTOR = 10.0
 CVODE_MAX_STEPS = 100_000  # CVODE's max_num_steps per output interval (the run limit usually stops it first)
 DENSE_MAX_STATES = 600  # cvode BDF dense only up to this many states (an N^3 / 3 factorization per Jacobian)
 REFERENCE_TOLERANCE = 1e-12  # rtol = atol of the numerical reference and its check
@@ -159,6 +188,45 @@ STIFF_SECONDS = {"hanging_chain": (2.0, 0.2), "stiff_particle": (2.0, 0.2), "sti
 #: than that on it, below every error level
 STIFF_PARTICLE = dict(k=1e6, m=1.0, c=1.0, y0=0.0, fx=1.0, fy=0.1)
 FAMILIES = ("ours", "ours, numpy", "peer", "compiled peer")
+#: issue 25's large cloth (``--scenes large_cloth``, not in the default run: 12 minutes at --budget 10, 27 at
+#: --budget 20): the width of its cloth:W and its t_end, full and --quick
+LARGE_CLOTH_WIDTHS = (LARGE_CLOTH_WIDTH, 20)
+LARGE_CLOTH_SECONDS = (0.2, 0.1)
+#: its contestants, all on the plan's path (no /numpy reruns): the default (implicit Euler, CG), the
+#: higher-order implicit methods and the explicit ones. bdf2 and sdirk2 are left out: at the communication
+#: step each took minutes (208 and 300 s over 0.2 s, 52 and 49 steps redone by the guards), against
+#: 9-10 s for implicit Euler; the rest of lib.METHODS to keep the run under half an hour.
+LARGE_CLOTH_METHODS = ("implicit_euler", "rosenbrock", "esdirk4", "symplectic_euler", "dopri5")
+LARGE_CLOTH_ADAPTIVE = ("dopri5",)
+#: its fixed steps, h = OBSERVATION_INTERVAL / m for these m (full, --quick): from the communication step
+#: itself to past the explicit methods' stability bounds (about 2e-4 s), about 1.6x apart, denser than
+#: STEP_COUNTS' half decades where the explicit methods' bound sits
+LARGE_CLOTH_SUBSTEPS = ((1, 2, 3, 5, 8, 12, 20, 30, 50, 80, 120, 160, 200, 250, 300, 400, 500, 800, 1200, 2000,
+                         3000, 5000, 8000), (1, 3, 10, 30, 60, 100, 200, 400))
+#: its runs may do this much work per communication step (work units, see integrator.DEFAULT_MAX_WORK): the
+#: default 1e7 refuses implicit Euler at h = 0.05 / 16 s (1.02e7) and RODAS4 and ESDIRK4 at 0.05 / 4 s, and
+#: the benchmark asks what each setting costs, not whether the default allows it (every run the tables name
+#: as the cheapest also runs at the default); a finite number: the adaptive path does not take inf
+#: (int(max_work / trial_work) in integrator/stepping/execute.py)
+LARGE_CLOTH_MAX_WORK = 1e15
+#: its reference: scipy DOP853 on the compiled right-hand side at this rtol = atol (2.8 min on a busy machine;
+#: 4.6 at 1e-12), checked against our compiled dopri5, adaptive at this tolerance (1.4 min; 5.5 at 1e-11):
+#: 8.8e-12 m apart; against DOP853 at 1e-12 on the library's numpy right-hand side (14 min) 5.6e-12 and 3.4e-12 m
+LARGE_REFERENCE_TOLERANCE, LARGE_CHECK_TOLERANCE = 1e-10, 1e-9
+
+
+class Contest(NamedTuple):
+    """Who runs on a scene and at which settings; the default: everyone, at the default sweeps."""
+
+    methods: tuple[str, ...] | None = None   # fixed-step methods of ours (None: lib.METHODS and the extrapolations)
+    adaptive: tuple[str, ...] | None = None  # adaptive methods of ours (None: lib.ADAPTIVE_METHODS)
+    substeps: tuple[int, ...] | None = None  # fixed steps OBSERVATION_INTERVAL / m (None: t_end / STEP_COUNTS)
+    numpy_path: bool = True                  # the /numpy reruns, where the scene steps compiled
+    peers: bool = True                       # CVODE and scipy (Python-side and compiled)
+    max_work: float = lib.DEFAULT_MAX_WORK   # our runs' max_work per output interval
+
+    def describe(self) -> dict:
+        return dict(self._asdict(), max_work=float(self.max_work))
 
 
 class RunLimit(Exception):
@@ -174,6 +242,19 @@ class Deadline:
     def check(cls) -> None:
         if time.perf_counter() > cls.at:
             raise RunLimit(f"abandoned after {RUN_LIMIT_FACTOR:g} budgets")
+
+
+class DeadlineSolver(lib.AutoSolver):
+    """The default policy, checking :class:`Deadline` after every linear solve on the numpy path.
+
+    One output interval can outlast the run limit many times: RODAS4 at the communication step on the
+    large cloth took 18 minutes over 0.2 s (96 steps redone). The compiled paths own whole intervals and
+    call no Python; their intervals are short on every scene here.
+    """
+
+    def remember(self, result) -> None:
+        super().remember(result)
+        Deadline.check()
 
 
 @dataclass
@@ -194,9 +275,11 @@ class Problem:
     ndof: int = 0               # positions measured (second order)
     observed: np.ndarray | None = None    # the flat state's entries measured instead (the handle's position)
     stiff: bool = False                   # one of issue 22's stiff scenes: its goals are measured here
-    #: how a numerical reference is computed: "radau" (scipy Radau, checked by DOP853) or "dop853"
-    #: (scipy DOP853, checked by compiled CVODE BDF: Radau at 1e-12 takes minutes on the stiff scenes)
+    #: how a numerical reference is computed: "radau" (scipy Radau, checked by DOP853), "dop853"
+    #: (scipy DOP853, checked by compiled CVODE BDF: Radau at 1e-12 takes minutes on the stiff scenes) or
+    #: "large" (scipy DOP853 on the compiled right-hand side, checked by our dopri5: the large cloth)
     reference_by: str = "radau"
+    contest: Contest = Contest()
     reference: np.ndarray | None = None   # shape (outputs + 1, measured)
     reference_check: float | None = None  # |reference - check| when the reference is numerical
     order: np.ndarray | None = None
@@ -315,6 +398,26 @@ def stiff_problem(key: str, quick: bool) -> Problem:
                                stiff=True, reference_by="dop853")
 
 
+def large_cloth_problem(quick: bool) -> Problem:
+    """Issue 25's large cloth: cloth:100 at the FMU defaults (k = 1e3, undamped), falling from flat, dragged.
+
+    Observed every :data:`OBSERVATION_INTERVAL` on the handle's position like the stiff scenes; only the
+    contestants of :data:`LARGE_CLOTH_METHODS` run, at :data:`LARGE_CLOTH_SUBSTEPS`, and no peer.
+    """
+    which = 1 if quick else 0
+    t_end = LARGE_CLOTH_SECONDS[which]
+    setup = large_cloth(LARGE_CLOTH_WIDTHS[which])
+    contest = Contest(methods=LARGE_CLOTH_METHODS, adaptive=LARGE_CLOTH_ADAPTIVE,
+                      substeps=LARGE_CLOTH_SUBSTEPS[which], numpy_path=False, peers=False,
+                      max_work=LARGE_CLOTH_MAX_WORK)
+    return mass_spring_problem("large_cloth", setup, t_end=t_end, outputs=int(round(t_end / OBSERVATION_INTERVAL)),
+                               observed=handle_dofs(setup.scene), stiff=True, reference_by="large", contest=contest)
+
+
+#: Scenes run only when named (``--scenes``): key -> factory of ``quick``
+OPTIONAL_SCENES = {"large_cloth": large_cloth_problem}
+
+
 def catalogue(quick: bool) -> dict[str, Callable[[], Problem]]:
     """The default scenes by key, in order: name -> factory."""
     outputs = 10 if quick else 20
@@ -333,8 +436,8 @@ def catalogue(quick: bool) -> dict[str, Callable[[], Problem]]:
 
 
 def select(keys: list[str] | None, quick: bool) -> list[Problem]:
-    """The scenes named by key (``decay``, ``particle1``, ``particle2``, ``hanging_chain``, ...), full name, or any
-    ``chain:N`` / ``cloth:W``."""
+    """The scenes named by key (``decay``, ``particle1``, ``particle2``, ``hanging_chain``, ..., or one of
+    :data:`OPTIONAL_SCENES`), full name, or any ``chain:N`` / ``cloth:W``; without keys the default ones."""
     scenes = catalogue(quick)
     if not keys:
         return [make() for make in scenes.values()]
@@ -342,22 +445,26 @@ def select(keys: list[str] | None, quick: bool) -> list[Problem]:
     for key in keys:
         if key in scenes:
             found.append(scenes[key]())
+        elif key in OPTIONAL_SCENES:
+            found.append(OPTIONAL_SCENES[key](quick))
         elif key.startswith(("chain:", "cloth:")):
             found.append(scene_problem(key, t_end=0.1 if quick else 0.5, outputs=10 if quick else 20))
         else:
             by_name = {problem.name: problem for problem in (make() for make in scenes.values())}
             if key not in by_name:
-                raise SystemExit(f"unknown scene {key!r}; valid: {', '.join(scenes)}, chain:N, cloth:W, "
-                                 f"or a full name ({', '.join(by_name)})")
+                raise SystemExit(f"unknown scene {key!r}; valid: {', '.join([*scenes, *OPTIONAL_SCENES])}, "
+                                 f"chain:N, cloth:W, or a full name ({', '.join(by_name)})")
             found.append(by_name[key])
     return found
 
 
-def scipy_reference(problem: Problem, method: str) -> np.ndarray:
-    """scipy's ``method`` at rtol = atol = :data:`REFERENCE_TOLERANCE` over the grid (Radau with the analytic Jacobian)."""
+def scipy_reference(problem: Problem, method: str, *, rhs: Callable | None = None,
+                    tolerance: float = REFERENCE_TOLERANCE) -> np.ndarray:
+    """scipy's ``method`` at rtol = atol = ``tolerance`` over the grid (Radau with the analytic Jacobian), on
+    ``rhs(t, y)`` (default: the library's right-hand side)."""
     options = {"jac": problem.jacobian} if method == "Radau" else {}
-    solution = solve_ivp(problem.rhs, (0.0, problem.t_end), problem.y0, method=method, t_eval=problem.grid,
-                         rtol=REFERENCE_TOLERANCE, atol=REFERENCE_TOLERANCE, **options)
+    solution = solve_ivp(problem.rhs if rhs is None else rhs, (0.0, problem.t_end), problem.y0, method=method,
+                         t_eval=problem.grid, rtol=tolerance, atol=tolerance, **options)
     if not solution.success:
         raise RuntimeError(f"{problem.name}: reference {method} failed: {solution.message}")
     return solution.y.T
@@ -367,6 +474,24 @@ def compiled_cvode_reference(problem: Problem) -> np.ndarray:
     return cvode_run(problem, problem.compiled.rhsfn, REFERENCE_TOLERANCE, "BDF", "band", None)
 
 
+def compiled_dop853_reference(problem: Problem) -> np.ndarray:
+    """scipy DOP853 at :data:`LARGE_REFERENCE_TOLERANCE` on the compiled right-hand side (2.2 ms a call on
+    cloth:100 against the library's 5-6 ms on the numpy path, which made DOP853 at 1e-12 take 14 min)."""
+    rhsfn, order, back = problem.compiled.rhsfn, problem.order, problem.back
+    interleaved = np.empty(problem.size)
+
+    def rhs(t, y):
+        rhsfn(t, y[order], interleaved)
+        return interleaved[back]
+
+    return scipy_reference(problem, "DOP853", rhs=rhs, tolerance=LARGE_REFERENCE_TOLERANCE)
+
+
+def dopri5_reference(problem: Problem) -> np.ndarray:
+    """Our compiled dopri5, adaptive at :data:`LARGE_CHECK_TOLERANCE`, over the grid."""
+    return ours(problem, lambda: lib.make_method("dopri5"), 0.0, LARGE_CHECK_TOLERANCE, False).trajectory
+
+
 #: ``Problem.reference_by`` -> (reference, its check): labels and trajectories, shape (outputs + 1, states)
 REFERENCES = {
     "radau": (f"scipy Radau rtol=atol={REFERENCE_TOLERANCE:g}", f"scipy DOP853 rtol=atol={REFERENCE_TOLERANCE:g}",
@@ -374,6 +499,9 @@ REFERENCES = {
     "dop853": (f"scipy DOP853 rtol=atol={REFERENCE_TOLERANCE:g}",
                f"compiled CVODE BDF band rtol=atol={REFERENCE_TOLERANCE:g}",
                lambda problem: scipy_reference(problem, "DOP853"), compiled_cvode_reference),
+    "large": (f"scipy DOP853 rtol=atol={LARGE_REFERENCE_TOLERANCE:g} on the compiled right-hand side",
+              f"our compiled dopri5 adaptive tolerance={LARGE_CHECK_TOLERANCE:g}",
+              compiled_dop853_reference, dopri5_reference),
 }
 
 
@@ -557,14 +685,17 @@ class CompiledScene:
     """
 
     rhsfn: Callable
-    jacfn: Callable
+    jacfn: Callable | None  # None where no peer runs (its check needs a dense N x N matrix, 29 GB on cloth:100)
     rhs_discrepancy: float
-    jacobian_discrepancy: float
+    jacobian_discrepancy: float | None
     compile_seconds: float
 
 
 def compile_scene(problem: Problem) -> CompiledScene:
-    """Compile the scene's right-hand side and Jacobian and check them against the library's; SystemExit if they differ."""
+    """Compile the scene's right-hand side and Jacobian and check them against the library's; SystemExit if they differ.
+
+    The Jacobian only where the peers run (CVODE is its only user; the check fills a dense matrix).
+    """
     from numba import njit
 
     started = time.perf_counter()
@@ -619,6 +750,12 @@ def compile_scene(problem: Problem) -> CompiledScene:
     yp.setflags(write=False)
     expected = problem.rhs(0.0, y)[problem.order]
     rhs_discrepancy = float(np.max(np.abs(yp - expected)) / max(1.0, np.max(np.abs(expected))))
+    if not problem.contest.peers:
+        if not rhs_discrepancy <= KERNEL_TOLERANCE:
+            raise SystemExit(f"{problem.name}: the compiled right-hand side does not match the library's (relative "
+                             f"discrepancy {rhs_discrepancy:.1e}, allowed {KERNEL_TOLERANCE:g}); fix the kernel in "
+                             "benchmarks/work_precision.py before comparing against it")
+        return CompiledScene(rhsfn, None, rhs_discrepancy, None, time.perf_counter() - started)
     JJ = np.full((problem.size, problem.size), np.nan)  # the kernel must write the whole band and nothing else
     jacfn(0.0, interleaved, yp, JJ)
     size = problem.size
@@ -652,17 +789,19 @@ def ours(problem: Problem, make_method: Callable, h: float, tolerance: float, st
     """Our method over the output grid, interval by interval, carrying the controller's proposal.
 
     ``compiled=False``: the numpy path (family "ours, numpy"), where a scene would otherwise step compiled.
+    Each interval may do the scene's ``contest.max_work``.
     A step the method refuses raises :class:`integrator.StepFailure` (the sweep records the point as failed).
     """
     scheme = make_method()
-    solver = lib.AutoSolver()
+    solver = DeadlineSolver()
     grid = problem.grid
     state, proposal = problem.state, lib.StepProposal()
     trajectory = [problem.flat(state)]
     rejected = 0
     for start, end in zip(grid[:-1], grid[1:]):
         result = lib.advance(problem.dynamics, state, scheme, end - start, h, solver=solver, stepwise=stepwise,
-                             tolerance=tolerance, proposal=proposal, compiled=compiled)
+                             tolerance=tolerance, proposal=proposal, compiled=compiled,
+                             max_work=problem.contest.max_work)
         state, proposal = result.state, result.proposal
         rejected += result.rejected_steps
         trajectory.append(problem.flat(state))
@@ -783,6 +922,8 @@ def sweep(problem: Problem, contestant: str, family: str, settings, run, repeats
 
 def our_contestants(problem: Problem) -> list[tuple[str, Callable]]:
     """Fixed-step contestants of ours: ``(label, method factory)``."""
+    if problem.contest.methods is not None:
+        return [(name, lambda name=name: lib.make_method(name)) for name in problem.contest.methods]
     found = [(name, lambda name=name: lib.make_method(name)) for name in lib.METHODS
              if problem.second_order or name != "symplectic_euler"]
     found += [(f"extrapolated_euler/order{k}", lambda k=k: lib.ExtrapolatedEuler(k)) for k in EXTRAPOLATION_ORDERS]
@@ -820,18 +961,26 @@ def peer_contestants(problem: Problem) -> list[tuple[str, str, Callable]]:
     return found
 
 
+def fixed_steps(problem: Problem, quick: bool) -> list[float]:
+    """Our fixed steps, coarse to fine: ``t_end / n`` over the step counts, or the scene's own substeps."""
+    if problem.contest.substeps is not None:
+        return [OBSERVATION_INTERVAL / m for m in problem.contest.substeps]
+    return [problem.t_end / n for n in (QUICK_STEP_COUNTS if quick else STEP_COUNTS)]
+
+
 def measure(problem: Problem, repeats: int, budget: float, quick: bool) -> None:
-    steps = [problem.t_end / n for n in (QUICK_STEP_COUNTS if quick else STEP_COUNTS)]
+    steps = fixed_steps(problem, quick)
     tolerances = QUICK_TOLERANCES if quick else TOLERANCES
+    contest = problem.contest
     for label, make in our_contestants(problem):
         sweep(problem, label, "ours", steps, lambda h, make=make: ours(problem, make, h, 0.0, False), repeats, budget)
         if problem.closed_form:
             sweep(problem, f"{label}/stepwise", "ours", steps,
                   lambda h, make=make: ours(problem, make, h, 0.0, True), repeats, budget)
-    for name in lib.ADAPTIVE_METHODS:
+    for name in (lib.ADAPTIVE_METHODS if contest.adaptive is None else contest.adaptive):
         sweep(problem, f"{name}/adaptive", "ours", tolerances,
               lambda tol, name=name: ours(problem, lambda: lib.make_method(name), 0.0, tol, False), repeats, budget)
-    if problem.second_order and not problem.closed_form:
+    if problem.second_order and not problem.closed_form and contest.numpy_path:
         # the numpy path where the scene steps compiled: issue "Method core"'s goal is for it
         for label, make in numpy_contestants():
             sweep(problem, f"{label}/numpy", "ours, numpy", steps,
@@ -840,8 +989,9 @@ def measure(problem: Problem, repeats: int, budget: float, quick: bool) -> None:
             sweep(problem, f"{name}/adaptive/numpy", "ours, numpy", tolerances,
                   lambda tol, name=name: ours(problem, lambda: lib.make_method(name), 0.0, tol, False, compiled=False),
                   repeats, budget)
-    for label, family, run in peer_contestants(problem):
-        sweep(problem, label, family, tolerances, run, repeats, budget)
+    if contest.peers:
+        for label, family, run in peer_contestants(problem):
+            sweep(problem, label, family, tolerances, run, repeats, budget)
 
 
 # -- tables and goals ---------------------------------------------------------------
@@ -955,13 +1105,20 @@ STIFF_GOALS = (("(c) best implicit of ours faster than best explicit", "explicit
 
 
 def goals(problems_: list[Problem]) -> list[dict]:
-    """The issues' goals, measured at every level: (a), (b) on every chain, (c), (d) on every stiff scene."""
+    """The issues' goals, measured at every level: (a), (b) on every chain, (c), (d) on every stiff scene.
+
+    Not where one side did not run (no peers on the large cloth): it would count as met.
+    """
     found = []
     for problem in problems_:
         wanted = CHAIN_GOALS if is_goal_scene(problem.name) else STIFF_GOALS if problem.stiff else ()
+        ran = {"ours": True, "implicit": True, "explicit": True, "numpy": problem.contest.numpy_path,
+               "peer": problem.contest.peers, "compiled": problem.contest.peers}
         for row in problem.comparison:
             key = f"{row['level']:g}"
             for label, field_, target, relation, mine, other in wanted:
+                if not (ran[mine] and ran[other]):
+                    continue
                 value = row[field_]
                 if value is not None:
                     met = value > target if relation == ">" else value >= target
@@ -1128,8 +1285,8 @@ def main(argv=None) -> int:
     parser.add_argument("--quick", action="store_true",
                         help="a short but real run (small scenes, coarse sweeps, every family)")
     parser.add_argument("--scenes", nargs="+", default=None,
-                        help="scene keys (decay particle1 particle2 hanging_chain stiff_particle stiff_cloth), "
-                             "names, or chain:N / cloth:W")
+                        help="scene keys (decay particle1 particle2 hanging_chain stiff_particle stiff_cloth; "
+                             "large_cloth only when named), names, or chain:N / cloth:W")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--budget", type=float, default=1.0, help="stop a sweep after a run longer than this, s")
     parser.add_argument("--out-dir", type=Path, default=ROOT / "out")
@@ -1165,7 +1322,8 @@ def main(argv=None) -> int:
               "total_seconds": total, "goals": measured_goals,
               "comparison": [row for p in found for row in p.comparison],
               "scenes": [dict(name=p.name, t_end=p.t_end, outputs=p.outputs, states=p.size, band=list(p.band),
-                              error_on=p.error_on, stiff=p.stiff, reference=p.reference_label,
+                              error_on=p.error_on, stiff=p.stiff, contest=p.contest.describe(),
+                              reference=p.reference_label,
                               reference_check=p.check_label, reference_discrepancy=p.reference_check,
                               compiled_check=dict(rhs=p.compiled.rhs_discrepancy,
                                                   jacobian=p.compiled.jacobian_discrepancy,

@@ -131,11 +131,31 @@ def test_work_precision_stiff_scenes_measure_the_handle_and_issue_22s_goals(tmp_
     check_stiff_goals(result, stdout, scenes)
 
 
+def test_work_precision_large_cloth_runs_ours_only_against_its_own_reference(tmp_path):
+    # --quick's large cloth is cloth:20 over 0.1 s: the same contest as cloth:100's, no peers
+    stdout, result, scenes = work_precision(tmp_path, "--scenes", "large_cloth")
+    scene = scenes["large_cloth"]
+    assert scene["states"] == 2 * 3 * 400 and scene["error_on"] == "handle position" and scene["outputs"] == 2
+    assert {p["contestant"] for p in scene["points"]} == {"implicit_euler", "rosenbrock", "esdirk4",
+                                                          "symplectic_euler", "dopri5", "dopri5/adaptive"}
+    assert {p["family"] for p in scene["points"]} == {"ours"} and not scene["contest"]["peers"]
+    finished = [p for p in scene["points"] if "seconds" in p]
+    assert finished and all(isinstance(p["rejected_steps"], int) for p in finished)
+    assert scene["reference"].startswith("scipy DOP853") and "dopri5" in scene["reference_check"]
+    assert scene["reference_discrepancy"] < 1e-8
+    # the right-hand side kernel (the reference's) checked; the Jacobian's serves CVODE only, which does not run
+    assert scene["compiled_check"]["rhs"] <= 1e-12 and scene["compiled_check"]["jacobian"] is None
+    assert any(row["best_ours"] for row in scene["comparison"])
+    # (c) at every level; not (d), which would count as met against a CVODE that did not run
+    measured = {g["goal"].rsplit(" at ", 1)[0] for g in result["goals"] if g["scene"] == "large_cloth"}
+    assert measured == {"(c) best implicit of ours faster than best explicit"}
+
+
 @pytest.mark.slow
 def test_work_precision_quick_runs_every_scene_and_every_goal(tmp_path):
     stdout, result, scenes = work_precision(tmp_path)
     assert set(scenes) == {"decay, k=1e4", "particle, 1st order, k=1e6", "particle, 2nd order, k=1e6", "chain:10",
-                           "cloth:4", *STIFF_SCENES}
+                           "cloth:4", *STIFF_SCENES}  # not the large cloth: only when named
     for scene in scenes.values():
         check_work_precision_scene(scene)
     assert scenes["stiff_cloth"]["states"] == 2 * 3 * 64 and scenes["stiff_cloth"]["error_on"] == "handle position"
