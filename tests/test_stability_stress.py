@@ -339,3 +339,46 @@ def test_a_small_explicit_step_from_rest_is_not_refused(method):
     system, state = swung_chain()
     result = advance(system.bind((1.0, 0.0, 0.0)), state, make_method(method), 1e-5, 1e-5)
     assert result.substeps == 1 and result.state.is_finite()
+
+
+# -- a higher-order explicit method just past its bound ---------------------------------------------
+
+FALLING_CLOTH_WIDTH = 20  # cloth:20 at the FMU defaults (k = 1e3, undamped): dopri5's bound lies near h = 1.2e-3
+FALLING_CLOTH_OUTPUT = 0.05  # s
+
+
+def falling_cloth_energies(h: float) -> list[float]:
+    """Kinetic plus elastic energy after each of four intervals of fixed-step dopri5 at ``h``, until one is refused."""
+    from integrator.model.builders import cloth
+    setup = cloth(FALLING_CLOTH_WIDTH)
+    system = MassSpringSystem(setup.scene)
+    state = system.initial_state(setup.positions, setup.velocities)
+    energies = []
+    for _ in range(4):
+        try:
+            state = advance(system.bind((1.0, 0.0, 0.0)), state, make_method("dopri5"), FALLING_CLOTH_OUTPUT, h).state
+        except StepFailure as failure:
+            assert "a blow-up past its stability bound" in str(failure)
+            break
+        energies.append(sum(system._kinetic_and_elastic(state)))
+    return energies
+
+
+@pytest.fixture(scope="module")
+def falling_cloth_reference():
+    return falling_cloth_energies(5e-4)
+
+
+def test_dopri5_just_past_its_bound_is_refused_before_its_energy_leaves_the_motions(falling_cloth_reference):
+    """At h = 1.3e-3 its blow-up starts slowly: the third interval once created 17 % of the energy, the fourth 20x
+    it, both with OK, the first-order methods' allowance (1000x the energy held) letting them through."""
+    energies = falling_cloth_energies(1.3e-3)
+    assert len(energies) < 4
+    for energy, reference in zip(energies, falling_cloth_reference):
+        assert abs(energy - reference) <= 0.01 * reference
+
+
+def test_dopri5_just_inside_its_bound_is_not_refused(falling_cloth_reference):
+    energies = falling_cloth_energies(1.1e-3)
+    assert len(energies) == 4
+    np.testing.assert_allclose(energies, falling_cloth_reference, rtol=1e-3)

@@ -401,7 +401,7 @@ class Advancer:
                            solve_memory=solve_memory)._replace(compiled_failed=True)
         if self.method.explicit:
             growth = compiled_interval_growth(chosen, self.system, drag, state, new_state, H)
-            check_explicit_interval(self.method, *growth, H, chosen.step)
+            check_explicit_interval(self.method, *growth, H, chosen.step, driven=self.system.driven)
         # (execute's _result with the plan's two reports worked out when it was kept)
         return AdvanceResult(new_state, chosen.substeps, iterations, 0, paths[at_rest], chosen, rejected,
                              _NO_PROPOSAL, at_rest, False, False, memory)
@@ -457,7 +457,7 @@ def execute(plan: Plan, dynamics, state, method, H: float, *, proposal: StepProp
     if method.explicit and plan.interval is IntervalPath.STEPPING and dynamics.order == 2:
         growth = (compiled_interval_growth(result.plan, dynamics.system, dynamics.drag, state, result.state, H)
                   if result.plan.compiled else dynamics.interval_growth(state, result.state, H))
-        check_explicit_interval(method, *growth, H, plan.step)
+        check_explicit_interval(method, *growth, H, plan.step, driven=dynamics.system.driven)
     if plan.interval_key is not None and plan.remembers is not None:  # (the first test is the cheap one)
         (default_history(dynamics) if history is None else history).add(plan.remembers)
     return result

@@ -39,11 +39,18 @@ ENERGY_GAIN_LIMIT = 0.05
 #: (MassSpringSystem.linearization_error): beyond, the step extrapolated a rotation into stretch. Correct
 #: steps on the tests' scenes miss at most a quarter (docs/methods.md).
 LINEARIZATION_LIMIT = 1.0
-#: An explicit method's interval may create at most this multiple of the energy the scene held and its
-#: loads could give (MassSpringSystem.interval_growth): a blow-up past the stability bound passes it
+#: A first-order explicit method's interval may create at most this multiple of the energy the scene held
+#: and its loads could give (MassSpringSystem.interval_growth): a blow-up past the stability bound passes it
 #: within an interval (explicit Euler at h w = 220 gains 5e4 per step), a correct first-order drift from
 #: rest (1x) or symplectic Euler's energy swing near h w = 2 (up to about 40x at h w = 1.9) does not.
 EXPLICIT_GROWTH_LIMIT = 1e3
+#: The same for an explicit method of higher order (dopri5), which has neither that drift nor that swing:
+#: its correct intervals create about 1e-7 of it (cloth:100 at h = 1.5e-4) and its blow-ups just past the
+#: bound start slowly (cloth:100 at h = 2e-4: 2e-6, 1e-4, 0.019, then 4.3 in the fourth 0.05 s; at
+#: 2.5e-4: 4.8 in the first), so the implicit methods' step limit holds it (docs/methods.md). Not on a
+#: scene with motion ports: their drivers' work over an interval is the trapezoidal rule's over its ends
+#: (MassSpringSystem.drive_work), which misses several percent of it on a swinging tether.
+HIGHER_ORDER_GROWTH_LIMIT = ENERGY_GAIN_LIMIT
 #: The energy limit as an amplitude: a passive linear mode may not grow by more over an interval.
 AMPLITUDE_GROWTH_LIMIT = math.sqrt(1.0 + ENERGY_GAIN_LIMIT)
 
@@ -96,19 +103,29 @@ def checked_step(dynamics, method, state, dt: float, memory=None, solver=None, e
     return result
 
 
-def check_explicit_interval(method, gain: float, held: float, seconds: float, step: float) -> None:
+def check_explicit_interval(method, gain: float, held: float, seconds: float, step: float, *,
+                            driven: bool = False) -> None:
     """Refuse (:class:`StepFailure`) an explicit method's interval that blew up while staying finite.
 
     An explicit step is checked for a finite state only (:func:`checked_step`); over a whole
     interval a blow-up past the stability bound creates far more energy (``gain``) than the scene
     held at its start, its loads' work and what they could give (``held``,
-    :meth:`~integrator.model.system.MassSpringSystem.interval_growth`): :data:`EXPLICIT_GROWTH_LIMIT`.
+    :meth:`~integrator.model.system.MassSpringSystem.interval_growth`): :func:`explicit_growth_limit`
+    (``driven``: the scene has motion ports).
     """
-    if not gain <= EXPLICIT_GROWTH_LIMIT * held:
+    limit = explicit_growth_limit(method, driven)
+    if not gain <= limit * held:
         raise StepFailure(
             f"{method.name} created {gain:.3g} J over the interval of {seconds:g} s, more than "
-            f"{EXPLICIT_GROWTH_LIMIT:g} times the {held:.3g} J of its start, its loads' work and what they could give: a blow-up "
+            f"{limit:g} times the {held:.3g} J of its start, its loads' work and what they could give: a blow-up "
             f"past its stability bound at steps of {step:g} s, not physical; reduce `h` or use an implicit method")
+
+
+def explicit_growth_limit(method, driven: bool = False) -> float:
+    """How much of the energy held an explicit method's interval may create: :data:`EXPLICIT_GROWTH_LIMIT` for the
+    first-order methods (their drift and swing are correct) and on a ``driven`` scene (motion ports: the drivers'
+    work over the interval is only estimated), :data:`HIGHER_ORDER_GROWTH_LIMIT` otherwise."""
+    return EXPLICIT_GROWTH_LIMIT if method.order < 2 or driven else HIGHER_ORDER_GROWTH_LIMIT
 
 
 def energy_message(method, gain: float, scale: float, what: str) -> str:
