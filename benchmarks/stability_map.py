@@ -37,9 +37,11 @@ tolerance 1e-10) from what a co-simulation sees at the communication points:
 
 Why 10% (``--handle-fraction`` changes it): the least accurate correct
 method here, implicit Euler solved exactly (``implicit_euler_newton``), stays
-within 8% of the excursion at every ``h`` of the grid on both scenes (7.7% on
-the chain, 8.1% on the cloth at the largest step it takes; 2026-12-17), so
-any method whose steps are right passes; the linearized methods at the same
+within 8% of the excursion at every ``h`` of the grid on the chain (7.7%) and from
+1/60 s down on the cloth (8.1%); at 0.025 and 0.05 s on the cloth it is 10.4% and
+15.8% off with strains below the reference's, correct steps too coarse for the
+classifier, which calls them wrong (2026-12-18); so a method whose steps are right
+passes wherever implicit Euler's accuracy does; the linearized methods at the same
 steps were off by 10% to 1e6 of the excursion, most of them with strains far
 beyond 10x. Between 10% and about 30% with physical strains lie the
 linearized first- and second-order methods at 0.005-0.025 s: their

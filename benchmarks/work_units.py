@@ -14,6 +14,7 @@ the few tens of microseconds a communication step costs besides.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -29,7 +30,7 @@ from integrator.stepping.execute import DEFAULT_MAX_WORK, charged_work  # noqa: 
 
 from benchmarks.common import machine, write_json  # noqa: E402
 
-#: (scene, builder, method, interval, step, compiled)
+#: (scene, builder, method, interval, step, compiled[, tolerance])
 CASES = [
     ("chain:10", lambda: chain(10), "implicit_euler", 1.0, 1e-3, None),
     ("chain:1000", lambda: with_spring_stiffness(chain(1000), 1e5), "implicit_euler", 0.01, 1e-3, None),
@@ -45,32 +46,47 @@ CASES = [
     ("cloth:20", lambda: cloth(20), "implicit_euler", 0.01, 1e-3, None),
     ("cloth:40", lambda: cloth(40), "implicit_euler", 0.01, 1e-3, None),
     ("cloth:100", lambda: cloth(100), "implicit_euler", 0.01, 1e-2, None),
+    # adaptive trials (issue 26: priced below their cost on small scenes); h caps the step only
+    ("chain:2", lambda: chain(2), "implicit_euler", 0.1, 0.1, None, 1e-10),
+    ("chain:2", lambda: chain(2), "implicit_euler", 0.1, 0.1, False, 1e-10),
+    ("chain:20", lambda: chain(20), "implicit_euler", 0.1, 0.1, None, 1e-10),
+    ("chain:20", lambda: chain(20), "extrapolated_euler", 0.1, 0.1, None, 1e-10),
+    ("chain:20", lambda: chain(20), "extrapolated_euler", 0.1, 0.1, False, 1e-10),
+    ("chain:20", lambda: chain(20), "dopri5", 0.1, 0.1, False, 1e-10),
+    ("chain:200", lambda: chain(200), "rosenbrock", 0.1, 0.1, None, 1e-10),
+    ("chain:200", lambda: chain(200), "extrapolated_euler", 0.1, 0.1, None, 1e-10),
 ]
 QUICK = [
     ("chain:10", lambda: chain(10), "implicit_euler", 0.1, 1e-3, None),
     ("chain:100", lambda: chain(100), "rosenbrock", 0.01, 1e-3, None),
     ("cloth:20", lambda: cloth(20), "implicit_euler", 0.01, 1e-3, None),
     ("cloth:20", lambda: cloth(20), "implicit_euler", 0.01, 1e-3, False),
+    ("chain:20", lambda: chain(20), "implicit_euler", 0.1, 0.1, None, 1e-8),
 ]
 
 
-def measure(scene, build, method_name, interval, step, compiled, repeats):
+def measure(scene, build, method_name, interval, step, compiled, tolerance=0.0, *, repeats):
+    """One row: the median of ``repeats`` intervals (adaptive at ``tolerance`` > 0, the controller carried on)."""
     setup = build()
     system = lib.MassSpringSystem(setup.scene)
     state = system.initial_state(setup.positions)
     dynamics = system.bind(np.zeros(setup.scene.dim))
     method = lib.make_method(method_name)
-    result = lib.advance(dynamics, state, method, interval, step, compiled=compiled)  # (compiles, plans)
+    result = lib.advance(dynamics, state, method, interval, step, compiled=compiled, tolerance=tolerance,
+                         max_work=math.inf)  # (compiles, plans)
     times, units = [], []
     for _ in range(repeats):
         before = result.state
         started = time.perf_counter()
-        result = lib.advance(dynamics, before, method, interval, step, compiled=compiled)
+        result = lib.advance(dynamics, before, method, interval, step, compiled=compiled, tolerance=tolerance,
+                             proposal=result.proposal, max_work=math.inf)
         times.append(time.perf_counter() - started)
-        units.append(charged_work(result.plan, dynamics, before, method, result.linear_iterations))
+        units.append(charged_work(result.plan, dynamics, before, method, result.linear_iterations,
+                                  trials=result.substeps + result.rejected_steps))
     order = np.argsort(times)[len(times) // 2]
     seconds, work = times[order], units[order]
-    return {"scene": scene, "method": method_name, "path": result.path, "substeps": result.substeps,
+    return {"scene": scene, "method": method_name + (f" tol {tolerance:g}" if tolerance else ""),
+            "path": result.path, "substeps": result.substeps,
             "linear_iterations": result.linear_iterations, "seconds": seconds, "units": work,
             "us_per_unit": seconds / work * 1e6, "default_limit_seconds": seconds / work * DEFAULT_MAX_WORK}
 
@@ -84,9 +100,9 @@ def main(argv=None) -> int:
     rows = [measure(*case, repeats=args.repeats) for case in (QUICK if args.quick else CASES)]
     write_json(args.out, {"machine": machine(), "rows": rows})
     print(f"machine: {machine()}")
-    print(f"{'scene':<12}{'method':<24}{'path':<30}{'units':>12}{'time':>12}{'us/unit':>10}{'1e7 units':>12}")
+    print(f"{'scene':<12}{'method':<32}{'path':<30}{'units':>12}{'time':>12}{'us/unit':>10}{'1e7 units':>12}")
     for row in rows:
-        print(f"{row['scene']:<12}{row['method']:<24}{row['path']:<30}{row['units']:>12.4g}"
+        print(f"{row['scene']:<12}{row['method']:<32}{row['path']:<30}{row['units']:>12.4g}"
               f"{row['seconds'] * 1e3:>10.2f}ms{row['us_per_unit']:>10.2f}{row['default_limit_seconds']:>11.0f}s")
     spread = max(r["us_per_unit"] for r in rows) / min(r["us_per_unit"] for r in rows)
     print(f"\nslowest / fastest unit: {spread:.1f}x")

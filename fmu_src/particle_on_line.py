@@ -176,7 +176,11 @@ class ParticleOnLine(SafeSlave):
         state = start[:2] if self._order == 1 else start
         self.substeps = 0
         self._proposal = StepProposal()
-        self._take((state, *particle_velocity(self._order, plan.k, state, fx, fy)))
+        moved = (state, *particle_velocity(self._order, plan.k, state, fx, fy))
+        problem = self._unrepresentable(moved, plan)
+        if problem:
+            raise ParameterError(f"the initial state {problem} (`x0`, `y0`, `vx0`, `vy0`)")
+        self._take(moved)
 
     def advance(self, current_time, step_size):
         plan = self._plan or self.plan()
@@ -200,6 +204,9 @@ class ParticleOnLine(SafeSlave):
                                   f"{substep:g} s{plan.stability_note(substep)}")
         else:
             moved, substeps = self._advance_stepping(plan, step_size, fx, fy)
+        problem = self._unrepresentable(moved, plan)
+        if problem:
+            raise StepFailure(f"{plan.scheme.name}'s state after {step_size:g} s {problem}")
         # Only now, with the step complete and finite, is the state replaced.
         self._take(moved)
         self.substeps = count_output(substeps)
@@ -217,6 +224,17 @@ class ParticleOnLine(SafeSlave):
         self._proposal = result.proposal
         new = (result.state if plan.order == 1 else result.state.flat()).tolist()
         return (new, *particle_velocity(plan.order, plan.k, new, fx, fy)), result.substeps
+
+    def _unrepresentable(self, moved: tuple, plan: ParticlePlan) -> str:
+        """Why the outputs of ``moved`` = ``(state, vx, vy)`` cannot be given ('' when they can): order 1
+        publishes the rate ``f(X) = (fx, fy - k y)``, which overflows where ``k y`` does though ``y`` is finite."""
+        _, vx, vy = moved
+        if isfinite(vx) and isfinite(vy):
+            return ""
+        if plan.order == 1:
+            return (f"has a rate f(X) beyond double precision (vy = fy - k y with y = {moved[0][1]:.3g} m and `k` = "
+                    f"{plan.k:g} N/m): the loads or the state are too large for the line")
+        return f"has a velocity beyond double precision ({vx:.3g}, {vy:.3g}) m/s"
 
     def _take(self, moved: tuple) -> None:
         """The new flat state and the outputs from ``(state, vx, vy)`` (a closed form's result, or stepping's)."""

@@ -278,7 +278,8 @@ def test_work_units_benchmark_runs_and_prices_every_path(tmp_path):
     out = tmp_path / "units.json"
     stdout = run("work_units.py", "--quick", "--repeats", "1", "--out", str(out))
     rows = json.loads(out.read_text())["rows"]
-    assert {row["path"] for row in rows} >= {"compiled_cg", "cg"} and len(rows) == 4
+    assert {row["path"] for row in rows} >= {"compiled_cg", "cg"} and len(rows) == 5
+    assert any("tol" in row["method"] for row in rows)  # (an adaptive row)
     assert all(row["units"] > 0 and math.isfinite(row["us_per_unit"]) for row in rows)
     assert "slowest / fastest unit" in stdout
 

@@ -67,3 +67,50 @@ def test_a_state_is_not_restored_into_an_instance_whose_initialization_was_refus
     assert "the instance is not initialized" in slave._restore_refused
     assert not slave.do_step(0.01, 0.01)
     assert "internal error" not in last_message(slave) and slave.substeps == 0
+
+
+# -- outputs beyond double precision: refused, never OK with an infinite output (issue 26, rule 5) -----------
+
+def refusal_of_initialization(cls, **values) -> str:
+    slave = cls(instance_name="extreme")
+    for name, value in values.items():
+        setattr(slave, name, value)
+    slave.setup_experiment(0.0, None, None)
+    slave.enter_initialization_mode()
+    slave.exit_initialization_mode()
+    assert slave._refusal is not None, "the initialization was taken"
+    return slave._refusal
+
+
+def test_a_rate_beyond_double_precision_refuses_the_initialization_naming_the_start():
+    # order 1 publishes vy = fy - k y: at y0 = 1e306, k = 1e3 it was -inf, with OK
+    refusal = refusal_of_initialization(ParticleOnLine, y0=1e306)
+    assert "`y0`" in refusal and "double precision" in refusal
+
+
+def test_a_velocity_beyond_double_precision_refuses_a_scene_files_initialization(tmp_path):
+    # a scene file's velocity of 1e200 m/s: the kinetic energy read inf before any step
+    scene = tmp_path / "fast.json"
+    scene.write_text('{"particles": {"position": [[0, 0, 0], [0, 0, -1]], "velocity": [[0, 0, 0], [0, 0, 1e200]], '
+                     '"mass": 1, "pinned": [0]}, "springs": {"pairs": [[0, 1]], "stiffness": 1e3, "rest_length": null}, '
+                     '"handle": 1}')
+    refusal = refusal_of_initialization(MassSpring, scene=str(scene))
+    assert "particles.velocity" in refusal and "kinetic energy" in refusal
+
+
+def test_a_denormal_rest_length_is_refused_naming_the_spring(tmp_path):
+    # 5e-324 m made every strain infinite (max_strain = inf with OK)
+    scene = tmp_path / "short.json"
+    scene.write_text('{"particles": {"position": [[0, 0, 0], [0, 0, -1]], "mass": 1, "pinned": [0]}, '
+                     '"springs": {"pairs": [[0, 1]], "stiffness": 1e3, "rest_length": 5e-324}, "handle": 1}')
+    refusal = refusal_of_initialization(MassSpring, scene=str(scene))
+    assert "springs.rest_length" in refusal and "5e-324" in refusal
+
+
+def test_a_closed_form_step_whose_energy_overflows_is_refused_and_the_state_kept():
+    # particle_on_line's closed form at fx = 1e300 N: v = 1e299 m/s is finite, its kinetic energy was inf, with OK
+    slave = initialized(MassSpring, scene="particle_on_line", fx=1e300)
+    assert not slave.do_step(0.0, 0.1)
+    assert "double precision" in last_message(slave)
+    slave.observe()
+    assert (slave.x, slave.vx, slave.kinetic_energy) == (0.0, 0.0, 0.0)

@@ -114,6 +114,11 @@ class Method:
     #: the extrapolation of order 2 1.5, ESDIRK4 5-13, the others at most 1.
     work_factor: float = 1.0
 
+    @property
+    def adaptive_work_factor(self) -> float:
+        """:attr:`work_factor` for a trial of adaptive stepping (the same, unless the adaptive mode solves more)."""
+        return self.work_factor
+
     # -- the contract ----------------------------------------------------------
     def step(self, dynamics, state, h: float, memory=None, *, solver=None, error_norm=None) -> StepResult:
         raise NotImplementedError  # pragma: no cover - abstract

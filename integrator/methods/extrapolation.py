@@ -120,6 +120,16 @@ class ExtrapolatedEuler(Method):
         Jacobian (see :attr:`Method.work_factor`; the adaptive mode is priced at its first column)."""
         return 0.25 * self.order * (self.order + 1) if self.order > 1 else 1.0
 
+    #: The column an adaptive trial is priced at: its order control moves between columns, mostly up
+    #: from the first (an adaptive trial on chain:20 cost 2-3x the first column's price, issue 26).
+    ADAPTIVE_PRICE_COLUMN = 3
+
+    @property
+    def adaptive_work_factor(self) -> float:
+        """An adaptive trial priced at column :data:`ADAPTIVE_PRICE_COLUMN`'s table (see :attr:`work_factor`)."""
+        column = self.ADAPTIVE_PRICE_COLUMN
+        return 0.25 * column * (column + 1)
+
     @property
     def controller(self):
         return ExtrapolationController()

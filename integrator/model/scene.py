@@ -172,6 +172,10 @@ def _set(instance, **fields) -> None:
 #: right to 1e-6 and 0.2% at K = 1e20, 17% off at 1e22, 2 cm and 3.7x off at 1e26; at 1e150 a step
 #: returned a wrong state with OK. Beyond it a scene's answer is its round-off.
 STIFFNESS_SPREAD_LIMIT = 1e20
+#: The shortest positive rest length, m: a spring's strain is measured against its rest length, and one of
+#: 5e-324 m (a denormal) made every strain infinite; at this one a spring stretched to 1e200 m has a finite
+#: strain. (A rest length of 0, a spring that pulls its ends together, has no strain and stays allowed.)
+MIN_REST_LENGTH = 1e-100
 
 
 @dataclass(frozen=True)
@@ -202,6 +206,11 @@ class Springs:
         _set(self, pairs=pairs, **{name: real_array(getattr(self, name), (s,), f"springs.{name}", non_negative=True)
                                    for name in ("stiffness", "rest_length", "damping")})
         _check_spread(self.stiffness)
+        too_short = np.flatnonzero((self.rest_length > 0) & (self.rest_length < MIN_REST_LENGTH))
+        if too_short.size:
+            spring = int(too_short[0])
+            raise SceneError(f"`springs.rest_length` must be 0 or at least {MIN_REST_LENGTH:g} m (strains are measured "
+                             f"against it), got {float(self.rest_length[spring])!r} (spring {spring})")
 
     @classmethod
     def create(cls, pairs, stiffness, rest_length, damping=0.0) -> "Springs":

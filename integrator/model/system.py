@@ -18,6 +18,7 @@ provides them. Pinned particles are eliminated from the implicit systems
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -25,6 +26,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..compiled import assemble_springs, free_system_values
+from ..errors import SceneError
 from . import forces as F
 from .assembly import ForceEvaluation, pattern_of, summed_values, triplet_slots
 from .scene import MOTION, Scene, real_array
@@ -176,7 +178,27 @@ class MassSpringSystem:
         x = real_array(positions, shape, "positions").ravel()
         v = np.zeros(self.ndof) if velocities is None else real_array(velocities, shape, "velocities").ravel()
         v[np.repeat(self.scene.prescribed, self.scene.dim)] = 0.0
-        return SecondOrderState(x, v)
+        state = SecondOrderState(x, v)
+        self.check_representable(state, "the initial state")
+        return state
+
+    def check_representable(self, state: SecondOrderState, what: str) -> None:
+        """SceneError when ``state``'s kinetic or elastic energy overflows double precision: its outputs
+        (the energies, the strains) could not be given, and no step from it could be checked.
+
+        Finite positions and velocities can still be beyond what a scene carries: velocities of
+        1e200 m/s square to infinity (issue 26's scene file read an infinite kinetic energy before any step).
+        """
+        with np.errstate(over="ignore", invalid="ignore"):
+            kinetic, elastic = self._kinetic_and_elastic(state)
+        if not math.isfinite(kinetic):
+            speed = float(np.max(np.abs(state.v)))
+            raise SceneError(f"{what} has a kinetic energy beyond double precision (a velocity of {speed:.3g} m/s; "
+                             "`velocities`, `particles.velocity` in a scene file)")
+        if not math.isfinite(elastic):
+            raise SceneError(f"{what} has an elastic energy beyond double precision (positions up to "
+                             f"{float(np.max(np.abs(state.x))):.3g} m; `positions`, `particles.position` in a scene "
+                             "file, or the stiffness)")
 
     def force_terms(self, x: np.ndarray, v: np.ndarray, drag=None, *, springs: bool = True,
                     definite: bool = False) -> list[F.ForceTerms]:

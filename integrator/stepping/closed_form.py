@@ -177,7 +177,9 @@ def second_order_interval(method, dt: float, n: int, coefficients: tuple):
     ``coefficients[i] = (kappa, gamma, m)``, ``m = None`` for a pinned dof
     (it does not move). Returns ``interval(positions, velocities, inputs)``:
     the new ``(positions, velocities)`` as lists of floats, or None when a
-    value is not finite; ``interval.growth`` as :func:`first_order_interval`'s.
+    value is not finite or a dof's energy ``m v^2 - kappa p^2`` overflows (finite
+    velocities of 1e299 m/s square to infinity: no energy output, no check could
+    follow); ``interval.growth`` as :func:`first_order_interval`'s.
     """
     powers = []
     growth = 0.0
@@ -189,7 +191,7 @@ def second_order_interval(method, dt: float, n: int, coefficients: tuple):
             one_step = second_order_map(method, dt, kappa, gamma, mass)
             growth = max(growth, second_order_growth(one_step[0], kappa, gamma, n))
             ((s00, s01), (s10, s11)), (g0, g1) = affine_power(*one_step, n)
-            powers.append((s00, s01, s10, s11, g0, g1))
+            powers.append((s00, s01, s10, s11, g0, g1, mass, kappa))
     except (OverflowError, ValueError):  # (ValueError: the log of a non-finite radius)
         return _diverged
     isfinite = math.isfinite
@@ -199,10 +201,11 @@ def second_order_interval(method, dt: float, n: int, coefficients: tuple):
         for dof, (b, powered) in enumerate(zip(inputs, powers)):
             if powered is None:
                 continue
-            s00, s01, s10, s11, g0, g1 = powered
+            s00, s01, s10, s11, g0, g1, mass, kappa = powered
             p, v = positions[dof], velocities[dof]
             p, v = s00 * p + s01 * v + b * g0, s10 * p + s11 * v + b * g1
-            if not (isfinite(p) and isfinite(v)):
+            # (squared first, as the energy outputs square them; also false where p or v is not finite)
+            if not isfinite(v * v * mass - p * p * kappa if kappa else v * v * mass + p):
                 return None
             positions[dof], velocities[dof] = p, v
         return positions, velocities

@@ -58,6 +58,12 @@ SUBSTEP_SLACK = 1e-6
 DEFAULT_MAX_WORK = 1e7
 SUBSTEP_OVERHEAD_UNKNOWNS = 30
 COMPILED_WORK_DISCOUNT = 50
+#: An adaptive trial's price on top of a substep's, as unknowns (discounted on a compiled path like
+#: them): its error estimate, norm and controller, which cost about as much as the step itself on a
+#: small scene (issue 26: a trial of adaptive implicit Euler on chain:2 took 660 us on the numpy path
+#: and 4.3 us compiled, priced at 42 and 0.84 units, 16 and 5 us per unit against the 1-3 elsewhere;
+#: ParticleOnLine at tolerance 1e-12 ran 78 s before the limit refused it).
+ADAPTIVE_TRIAL_OVERHEAD_UNKNOWNS = 150
 #: A conjugate-gradient iteration's price: ``(nonzeros + 6 unknowns) / CG_PRODUCTS_PER_UNIT`` units
 #: of the free system (one matrix product and the vector updates; measured 2.2-2.8 ns per nonzero
 #: on the compiled path, ``cloth:20`` and ``cloth:40``, so a unit costs the same 2-3 us). CG's
@@ -209,16 +215,25 @@ def unknowns(state) -> int:
     return int(state.size) if isinstance(state, np.ndarray) else 2 * int(state.x.size)
 
 
-def work_per_substep(state, compiled: bool, *, method=None, multigrid_nonzeros: int = 0) -> float:
-    """Work units of one substep on ``state`` (see :data:`DEFAULT_MAX_WORK`).
+def work_per_substep(state, compiled: bool, *, method=None, multigrid_nonzeros: int = 0,
+                     adaptive: bool = False) -> float:
+    """Work units of one substep on ``state`` (see :data:`DEFAULT_MAX_WORK`), or of an ``adaptive`` trial.
 
     ``method``'s :attr:`~integrator.methods.base.Method.work_factor` scales it (a step of RODAS4
-    solves six stages); ``multigrid_nonzeros``: the free system's nonzeros where the numpy CG is
-    preconditioned by multigrid, whose set-up each substep pays (:data:`AMG_UNITS_PER_NONZERO`).
+    solves six stages; an adaptive trial its ``adaptive_work_factor``); ``multigrid_nonzeros``: the
+    free system's nonzeros where the numpy CG is preconditioned by multigrid, whose set-up each
+    substep pays (:data:`AMG_UNITS_PER_NONZERO`). An adaptive trial adds
+    :data:`ADAPTIVE_TRIAL_OVERHEAD_UNKNOWNS`.
     """
-    units = unknowns(state) + SUBSTEP_OVERHEAD_UNKNOWNS
-    units = units / COMPILED_WORK_DISCOUNT if compiled else units + AMG_UNITS_PER_NONZERO * multigrid_nonzeros
-    return float(units * (1.0 if method is None else method.work_factor))
+    factor = 1.0 if method is None else method.adaptive_work_factor if adaptive else method.work_factor
+    units = (unknowns(state) + SUBSTEP_OVERHEAD_UNKNOWNS) * factor
+    if compiled:
+        units /= COMPILED_WORK_DISCOUNT
+    else:
+        units += AMG_UNITS_PER_NONZERO * multigrid_nonzeros * factor
+    if adaptive:
+        units += ADAPTIVE_TRIAL_OVERHEAD_UNKNOWNS / (COMPILED_WORK_DISCOUNT if compiled else 1)
+    return float(units)
 
 
 def cg_iteration_units(system) -> float:
@@ -253,7 +268,8 @@ def bounded_count(value: float) -> int:
 
 def substep_price(plan: Plan, dynamics, state, method) -> float:
     """The work units of one of ``plan``'s substeps (or adaptive trials), before any CG iteration."""
-    return work_per_substep(state, plan.compiled, method=method, multigrid_nonzeros=multigrid_nonzeros(plan, dynamics))
+    return work_per_substep(state, plan.compiled, method=method, multigrid_nonzeros=multigrid_nonzeros(plan, dynamics),
+                            adaptive=plan.adaptive)
 
 
 def substeps_price(plan: Plan, dynamics, state, method) -> float:
@@ -262,10 +278,12 @@ def substeps_price(plan: Plan, dynamics, state, method) -> float:
     return plan.substeps * substep_price(plan, dynamics, state, method)
 
 
-def charged_work(plan: Plan, dynamics, state, method, linear_iterations: int) -> float:
-    """The work units an executed fixed-step interval of ``plan`` was charged against ``max_work``: its substeps'
-    price and its conjugate-gradient iterations' (what benchmarks/work_units.py times)."""
-    work = substeps_price(plan, dynamics, state, method)
+def charged_work(plan: Plan, dynamics, state, method, linear_iterations: int, trials: int = 0) -> float:
+    """The work units an executed interval of ``plan`` was charged against ``max_work``: its substeps' price
+    (an adaptive one's: its ``trials``, accepted and rejected) and its conjugate-gradient iterations' (what
+    benchmarks/work_units.py times)."""
+    work = trials * substep_price(plan, dynamics, state, method) if plan.adaptive else substeps_price(
+        plan, dynamics, state, method)
     if uses_cg(plan):
         work += linear_iterations * cg_iteration_units(dynamics.system)
     return work
@@ -480,7 +498,9 @@ def _execute(plan: Plan, dynamics, state, method, H, proposal, max_work, solve_m
         else:
             jumped = advance_linear_coupled(dynamics, state, method, plan)
         if jumped is False:
-            raise StepFailure(f"{method.name} produced a non-finite state within {n} substeps of {dt:g} s")
+            raise StepFailure(f"{method.name} produced a non-finite state, or one whose energy overflows double "
+                              f"precision, within {n} substeps of {dt:g} s: the loads or the state are too large for "
+                              "the scene")
         return _result(plan, jumped, n)
     if plan.adaptive:
         return _adaptive(plan, dynamics, state, method, H, proposal, max_work)
