@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 
-from .declarations import CONTINUOUS, REAL_FIELD, TUNABLE, Input, Output, Parameter, StateField, real
+from .declarations import CONTINUOUS, TIME_FIELD, TUNABLE, Input, Output, Parameter, StateField, real
 from .osp import MECHANICAL
 from .slave_support import ParameterError, SafeSlave
 
@@ -75,7 +75,7 @@ class CraneTip(SafeSlave):
                                                unit="N.s") for axis in AXES})
     hook_load = Output("Real", CONTINUOUS, "magnitude of the last force read", unit="N")
 
-    INTERNAL_STATE = (StateField("start_time", "_start_time", REAL_FIELD),)
+    INTERNAL_STATE = (StateField("start_time", "_start_time", TIME_FIELD),)
 
     def make_plan(self) -> dict:
         return dict(zip(self.PATH, self.checked(*self.PATH)))

@@ -282,6 +282,17 @@ def nullable(field_type: FieldType) -> FieldType:
 REAL_FIELD = FieldType(lambda value: value, lambda name, value, fields, instance: check_value(name, value, "Real"))
 
 
+def _read_time(name, value, fields, instance) -> float:
+    time = check_value(name, value, "Real")
+    if not math.isfinite(time):  # (issue 26: a start time of -inf was taken, and the paths' phase with it)
+        raise InvalidState(f"FMU state field {name!r} must be a finite time, got {time!r}")
+    return time
+
+
+#: A time in seconds: a finite Real.
+TIME_FIELD = FieldType(lambda value: value, _read_time)
+
+
 def integer_field(*choices: int) -> FieldType:
     def read(name, value, fields, instance):
         number = check_value(name, value, "Integer")

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 
-from .declarations import CONTINUOUS, REAL_FIELD, TUNABLE, Input, Output, Parameter, StateField, one_of, real
+from .declarations import CONTINUOUS, TIME_FIELD, TUNABLE, Input, Output, Parameter, StateField, one_of, real
 from .slave_support import ParameterError, SafeSlave
 
 PATHS = ("point", "line", "circle")
@@ -76,7 +76,7 @@ class DragController(SafeSlave):
     cursor_x = Output("Real", CONTINUOUS, "cursor position, x", unit="m")
     cursor_y = Output("Real", CONTINUOUS, "cursor position, y", unit="m")
 
-    INTERNAL_STATE = (StateField("start_time", "_start_time", REAL_FIELD),)
+    INTERNAL_STATE = (StateField("start_time", "_start_time", TIME_FIELD),)
 
     def make_plan(self) -> dict:
         kc, cc, path, target_x, target_y, direction, speed, radius = self.checked(

@@ -358,6 +358,10 @@ class MassSpring(SafeSlave):
             return
         if not isinstance(self.record, str):
             raise ParameterError(f"`record` must be a file name or '', got {self.record!r:.80}")
+        if not self.record.strip() or any(ord(character) < 32 or ord(character) == 127 for character in self.record):
+            # (issue 26: " ", a tab and "point\x01" made files of those names in the host's working directory)
+            raise ParameterError(f"`record` must be a file name or '', got {self.record!r:.80}: blank, or with a "
+                                 "control character")
         recorder = Recorder(self.record, self._setup.scene, start_time=self._start_time,
                             meta={"model": type(self).__name__, "scene": self.scene})
         try:

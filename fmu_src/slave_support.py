@@ -11,9 +11,11 @@ been seen to segfault the host. So this base class
 * overrides pythonfmu's ``set_*``/``get_*``, which raise (so go fatal) on an
   unknown value reference or one of another type: such a call is refused
   whole with a logged error naming the reference, the instance unchanged.
-  pythonfmu returns fmi2OK from a set or get that did not raise, so the
-  refusal also stands in the way of every later step until ``fmi2Reset``: a
-  host that ignores the log cannot run on with a value it believes it set;
+  pythonfmu returns fmi2OK from a set or get that did not raise; the FMU's
+  binary (native/python_loader.c) returns fmi2Error for a call that logged
+  an error, and the refusal also stands in the way of every later step until
+  ``fmi2Reset``: a host that ignores the status cannot run on with a value it
+  believes it set;
 * follows the FMI 2 state machine (instantiated, initialization mode, step
   complete, terminated): fmi2SetupExperiment and fmi2EnterInitializationMode
   once before initialization, fmi2ExitInitializationMode once after the
@@ -332,7 +334,7 @@ class SafeSlave(Fmi2Slave):
         return False
 
     def report_error(self, message: str) -> None:
-        """Report a call that was refused although pythonfmu will return fmi2OK for it (status fmi2Error)."""
+        """Report a refused call (status fmi2Error): pythonfmu returns fmi2OK for it, the FMU's binary fmi2Error."""
         self._report(message, Fmi2Status.error, logging.ERROR)
 
     def warn(self, message: str) -> None:

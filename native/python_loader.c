@@ -304,29 +304,92 @@ __attribute__((destructor)) static void unload_pythonfmu(void)
 
 #define READY (real_library != NULL)
 
-/* Each live instance's name and logger, for the refusals made here rather than in Python. */
+#define MAX_CATEGORIES 16
+#define CATEGORY_SIZE 64
+
+/* Each live instance's name and logger, for the refusals made here rather than in Python, and the
+ * logger pythonfmu is given instead of the host's (relay_log). */
 typedef struct Instance {
     fmi2Component component;
     fmi2CallbackFunctions callbacks; /* a copy: the host's struct need not outlive fmi2Instantiate */
+    fmi2CallbackFunctions relayed;   /* pythonfmu's: the host's with relay_log (pythonfmu keeps a pointer to it) */
     char name[256];
     int fatal; /* a call returned fmi2Fatal: see fatal_guard */
+    int host_logging; /* loggingOn as the host last set it (pythonfmu always logs to relay_log) */
+    size_t categories; /* the host's categories (0: all) */
+    char category[MAX_CATEGORIES][CATEGORY_SIZE];
+    int error_logged; /* the current call logged a message with status fmi2Error or fmi2Fatal */
     struct Instance *next;
 } Instance;
 
 static Instance *instances = NULL;
 static pthread_mutex_t instances_lock = PTHREAD_MUTEX_INITIALIZER;
 
-static void remember_instance(fmi2Component component, fmi2String name, const fmi2CallbackFunctions *callbacks)
+static void remember_instance(Instance *instance, fmi2Component component)
 {
-    Instance *instance = calloc(1, sizeof *instance);
-    if (instance == NULL) return; /* only the logging of this loader's own refusals is lost */
     instance->component = component;
-    if (callbacks != NULL) instance->callbacks = *callbacks;
-    snprintf(instance->name, sizeof instance->name, "%s", name != NULL ? name : "");
     pthread_mutex_lock(&instances_lock);
     instance->next = instances;
     instances = instance;
     pthread_mutex_unlock(&instances_lock);
+}
+
+static Instance *find_instance(fmi2Component component)
+{
+    Instance *found = NULL;
+    pthread_mutex_lock(&instances_lock);
+    for (Instance *instance = instances; instance != NULL; instance = instance->next)
+        if (instance->component == component) {
+            found = instance;
+            break;
+        }
+    pthread_mutex_unlock(&instances_lock);
+    return found;
+}
+
+/* The logger pythonfmu calls. pythonfmu returns fmi2OK from every call whose Python returned (an
+ * exception would be fmi2Fatal), so the slave refuses an illegal call (a set of an output, a fixed
+ * parameter after initialization, a call out of the FMI state machine, a refused initialization) by
+ * logging it with status fmi2Error: remembered here, the call then returns fmi2Error (end_call).
+ * The message goes on to the host's logger as pythonfmu would pass it (only when the host turned
+ * logging on, only its categories), as text: pythonfmu passes it as the format. */
+static void relay_log(fmi2ComponentEnvironment environment, fmi2String name, fmi2Status status,
+                      fmi2String category, fmi2String message, ...)
+{
+    Instance *instance = environment;
+    if (status == fmi2Error || status == fmi2Fatal) instance->error_logged = 1;
+    if (!instance->host_logging || instance->callbacks.logger == NULL) return;
+    if (instance->categories > 0) {
+        size_t i = 0;
+        while (i < instance->categories && (category == NULL || strcmp(instance->category[i], category) != 0)) i++;
+        if (i == instance->categories) return;
+    }
+    instance->callbacks.logger(instance->callbacks.componentEnvironment, name, status, category, "%s",
+                               message != NULL ? message : "");
+}
+
+static void set_host_logging(Instance *instance, fmi2Boolean loggingOn, size_t n, const fmi2String categories[])
+{
+    instance->host_logging = loggingOn ? 1 : 0;
+    instance->categories = 0;
+    if (!loggingOn || categories == NULL) return;
+    for (size_t i = 0; i < n && instance->categories < MAX_CATEGORIES; i++)
+        if (categories[i] != NULL)
+            snprintf(instance->category[instance->categories++], CATEGORY_SIZE, "%s", categories[i]);
+}
+
+/* Before a forwarded call: nothing logged yet. (Calls on one instance are not concurrent, FMI 2.0 2.1.4.) */
+static Instance *begin_call(fmi2Component component)
+{
+    Instance *instance = find_instance(component);
+    if (instance != NULL) instance->error_logged = 0;
+    return instance;
+}
+
+/* After it: fmi2OK becomes fmi2Error where the slave logged an error (relay_log). */
+static fmi2Status end_call(Instance *instance, fmi2Status status)
+{
+    return status == fmi2OK && instance != NULL && instance->error_logged ? fmi2Error : status;
 }
 
 static void forget_instance(fmi2Component component)
@@ -431,11 +494,28 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
                               fmi2Boolean visible, fmi2Boolean loggingOn)
 {
     if (READY) {
-        fmi2Component instance = real.fmi2Instantiate(instanceName, fmuType, fmuGUID, fmuResourceLocation, functions,
-                                                      visible, loggingOn);
+        Instance *instance = calloc(1, sizeof *instance);
+        if (instance == NULL) {
+            if (functions != NULL && functions->logger != NULL)
+                functions->logger(functions->componentEnvironment, instanceName, fmi2Error, "logStatusError", "%s",
+                                  "fmi2Instantiate: out of memory");
+            return NULL;
+        }
+        if (functions != NULL) instance->callbacks = instance->relayed = *functions;
+        instance->relayed.logger = relay_log;
+        instance->relayed.componentEnvironment = instance;
+        snprintf(instance->name, sizeof instance->name, "%s", instanceName != NULL ? instanceName : "");
+        set_host_logging(instance, loggingOn, 0, NULL);
+        /* pythonfmu logs only with logging on: always on, relay_log filters as the host asked */
+        fmi2Component component = real.fmi2Instantiate(instanceName, fmuType, fmuGUID, fmuResourceLocation,
+                                                       &instance->relayed, visible, fmi2True);
         restore_host_interrupt();
-        if (instance != NULL) remember_instance(instance, instanceName, functions);
-        return instance;
+        if (component == NULL) {
+            free(instance);
+            return NULL;
+        }
+        remember_instance(instance, component);
+        return component;
     }
     if (functions != NULL && functions->logger != NULL)
         functions->logger(functions->componentEnvironment, instanceName, fmi2Error, "logStatusError", "%s", failure);
@@ -446,8 +526,8 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
 void fmi2FreeInstance(fmi2Component c)
 {
     int fatal = is_fatal(c);
+    if (READY && !fatal) real.fmi2FreeInstance(c); /* (first: it may still log, through the instance's relay) */
     forget_instance(c);
-    if (READY && !fatal) real.fmi2FreeInstance(c);
 }
 
 /* Checked here because pythonfmu converts each string to Python before any slave code
@@ -466,26 +546,48 @@ fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t 
             return fmi2Error;
         }
     }
-    return fatal_guard(c, real.fmi2SetString(c, vr, nvr, value));
+    Instance *instance = begin_call(c);
+    return end_call(instance, fatal_guard(c, real.fmi2SetString(c, vr, nvr, value)));
+}
+
+/* The host's logging switch is kept here (relay_log filters by it); pythonfmu's stays on. */
+fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nCategories,
+                               const fmi2String categories[])
+{
+    if (!READY) return fmi2Error;
+    if (is_fatal(c)) return fmi2Fatal;
+    Instance *instance = begin_call(c);
+    if (instance != NULL) set_host_logging(instance, loggingOn, nCategories, categories);
+    return end_call(instance, fatal_guard(c, real.fmi2SetDebugLogging(c, fmi2True, 0, NULL)));
 }
 
 /* The forwarders of every call that takes an instance: fmi2Error when nothing could be loaded,
- * fmi2Fatal without calling pythonfmu once the instance went fatal. */
-#define FORWARD(name, parameters, arguments)                      \
-    fmi2Status name parameters                                    \
-    {                                                             \
-        if (!READY) return fmi2Error;                             \
-        if (is_fatal(c)) return fmi2Fatal;                        \
-        return fatal_guard(c, real.name arguments);               \
+ * fmi2Fatal without calling pythonfmu once the instance went fatal, fmi2Error for a call the slave
+ * refused by logging an error (end_call). */
+#define FORWARD(name, parameters, arguments)                            \
+    fmi2Status name parameters                                          \
+    {                                                                   \
+        if (!READY) return fmi2Error;                                   \
+        if (is_fatal(c)) return fmi2Fatal;                              \
+        Instance *instance = begin_call(c);                             \
+        return end_call(instance, fatal_guard(c, real.name arguments)); \
     }
 
-FORWARD(fmi2SetDebugLogging, (fmi2Component c, fmi2Boolean loggingOn, size_t nCategories,
-                              const fmi2String categories[]), (c, loggingOn, nCategories, categories))
 FORWARD(fmi2SetupExperiment, (fmi2Component c, fmi2Boolean toleranceDefined, fmi2Real tolerance,
                               fmi2Real startTime, fmi2Boolean stopTimeDefined, fmi2Real stopTime),
         (c, toleranceDefined, tolerance, startTime, stopTimeDefined, stopTime))
 FORWARD(fmi2EnterInitializationMode, (fmi2Component c), (c))
-FORWARD(fmi2ExitInitializationMode, (fmi2Component c), (c))
+
+/* Forwarded with pythonfmu's status: a refused initialization (a parameter's value refused) returns
+ * fmi2OK, logged with fmi2Error, and the refusal reaches the host as fmi2Discard at the first step.
+ * libcosim (libcosimpy 0.0.6) aborted the host process on an fmi2Error from this call (measured
+ * 2026-12-18: SIGABRT in simulate_until), while it stops cleanly on a refused step. */
+fmi2Status fmi2ExitInitializationMode(fmi2Component c)
+{
+    if (!READY) return fmi2Error;
+    if (is_fatal(c)) return fmi2Fatal;
+    return fatal_guard(c, real.fmi2ExitInitializationMode(c));
+}
 FORWARD(fmi2Terminate, (fmi2Component c), (c))
 FORWARD(fmi2Reset, (fmi2Component c), (c))
 FORWARD(fmi2GetReal, (fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Real value[]),

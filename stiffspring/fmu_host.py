@@ -89,11 +89,17 @@ class HostedFMU:
         return [m.text for m in self.messages if m.status == FMI_WARNING]
 
     def initialize(self, start_values=None, start_time=0.0):
-        self.fmu.setupExperiment(startTime=start_time)
-        self.fmu.enterInitializationMode()
-        for name, value in (start_values or {}).items():
-            self.set(name, value)
-        self.fmu.exitInitializationMode()
+        """Set up, set ``start_values`` and initialize, as every host does. A refused call on the way
+        (fmi2Error: a start time or a value refused, an initialization refused; the reasons in
+        :attr:`errors`) is not raised, and the rest is called: the instance then refuses every step,
+        naming the first reason (fmi2Discard)."""
+        calls = [lambda: self.fmu.setupExperiment(startTime=start_time), self.fmu.enterInitializationMode]
+        calls += [lambda name=name, value=value: self.set(name, value) for name, value in (start_values or {}).items()]
+        for call in calls + [self.fmu.exitInitializationMode]:
+            try:
+                call()
+            except FMICallException as error:
+                self.last_status = error.status
         self.time = start_time
 
     def set(self, name, value):
@@ -142,8 +148,11 @@ class HostedFMU:
         return True
 
     def close(self):
+        """Terminate (refused with fmi2Error where the instance was never initialized: nothing to end) and free."""
         try:
             self.fmu.terminate()
+        except FMICallException:
+            pass
         finally:
             self.fmu.freeInstance()
             RECORDERS.pop(self.instance_name, None)

@@ -3,7 +3,9 @@ recorded FMI log) plus what the tests need on top: FMU state, reset, a run over 
 
 from __future__ import annotations
 
-from stiffspring.fmu_host import HostedFMU
+from fmpy.fmi1 import FMICallException
+
+from stiffspring.fmu_host import FMI_OK, HostedFMU
 
 
 class Driven(HostedFMU):
@@ -20,6 +22,15 @@ class Driven(HostedFMU):
         """``fmi2Reset``, then initialise again."""
         self.fmu.reset()
         self.initialize(start_values, start_time)
+
+    @staticmethod
+    def status(call, *arguments) -> int:
+        """The FMI status ``call(*arguments)`` returned: FMI_OK, or the status fmpy raised for (fmi2Error, ...)."""
+        try:
+            call(*arguments)
+        except FMICallException as error:
+            return error.status
+        return FMI_OK
 
     def run(self, sizes) -> list[dict]:
         """Step through ``sizes``; the outputs after each step (stops at a refused step)."""
@@ -40,6 +51,8 @@ class Driven(HostedFMU):
     def restore_serialized(self, blob: bytes, time: float) -> None:
         """``fmi2DeSerializeFMUstate`` + ``fmi2SetFMUstate``, continuing from ``time``."""
         state = self.fmu.deSerializeFMUstate(blob)
-        self.fmu.setFMUstate(state)
-        self.fmu.freeFMUstate(state)
-        self.time = time
+        try:
+            self.fmu.setFMUstate(state)  # (a refused state: fmi2Error, raised, the time kept)
+            self.time = time
+        finally:
+            self.fmu.freeFMUstate(state)

@@ -114,3 +114,19 @@ def test_a_closed_form_step_whose_energy_overflows_is_refused_and_the_state_kept
     assert "double precision" in last_message(slave)
     slave.observe()
     assert (slave.x, slave.vx, slave.kinetic_energy) == (0.0, 0.0, 0.0)
+
+
+@pytest.mark.parametrize("record", [" ", "\t", "point\x01"])
+def test_a_blank_record_name_or_one_with_a_control_character_is_refused(record):
+    # these made files of those names in the host's working directory
+    refusal = refusal_of_initialization(MassSpring, record=record)
+    assert "`record`" in refusal
+
+
+def test_a_state_with_a_start_time_of_minus_infinity_is_refused():
+    from fmu_src.drag_controller import DragController
+    slave = initialized(DragController)
+    state = slave._get_fmu_state()
+    state["internal"]["start_time"] = float("-inf")
+    slave._set_fmu_state(state)
+    assert slave._restore_refused is not None and "start_time" in slave._restore_refused

@@ -191,7 +191,8 @@ def test_a_step_after_a_refused_restore_names_the_refused_restore(fmu):
     blob = bytearray(fmu.serialized_state())
     fmu.run([0.2])
     blob[len(blob) // 2] ^= 0xFF
-    fmu.restore_serialized(bytes(blob), time=0.1)
+    assert fmu.status(fmu.restore_serialized, bytes(blob), 0.1) == FMI_ERROR  # (the refused restore's own status)
+    fmu.time = 0.1
     assert not fmu.step(0.1)
     message = fmu.refusals[-1]
     assert "t = 0.3" in message and "fmi2SetFMUstate was refused" in message
@@ -212,6 +213,7 @@ def test_a_non_finite_start_time_is_refused_until_reset(particle_unzipped, start
     """Issue 26: a start at inf or NaN was accepted, and a first step then taken from any point."""
     fmu = Driven(particle_unzipped, start_values=START["ParticleOnLine"], start_time=start)
     try:
+        assert fmu.last_status == FMI_ERROR  # (fmi2SetupExperiment's)
         fmu.time = 0.0
         assert not fmu.step(0.1)
         assert any("startTime" in m and "not a finite time" in m for m in fmu.errors), fmu.errors
@@ -251,7 +253,7 @@ def test_setting_an_output_is_refused_and_it_keeps_the_fmus_value(unzipped, name
         assert fmu.step(0.05), fmu.refusals
         output = first_of(fmu, "output")
         value = fmu.get(output)
-        fmu.set(output, 123.0)
+        assert fmu.status(fmu.set, output, 123.0) == FMI_ERROR
         assert fmu.get(output) == value
         assert f"`{output}`" in fmu.errors[-1] and "is an output" in fmu.errors[-1]
         assert not fmu.step(0.05) and "an earlier call was refused" in fmu.refusals[-1]
@@ -264,7 +266,7 @@ def test_a_fixed_parameter_set_after_initialization_is_refused_and_keeps_its_val
     fmu = Driven(unzipped[name], start_values=START[name])
     try:
         before = fmu.get(parameter)
-        fmu.set(parameter, value)
+        assert fmu.status(fmu.set, parameter, value) == FMI_ERROR
         assert fmu.get(parameter) == before
         assert f"`{parameter}`" in fmu.errors[-1] and "fixed parameter" in fmu.errors[-1]
     finally:
@@ -287,7 +289,7 @@ def test_a_step_after_terminate_is_refused(fmu):
 
 def test_nothing_is_set_after_terminate(fmu):
     fmu.fmu.terminate()
-    fmu.set("fy", 3.0)
+    assert fmu.status(fmu.set, "fy", 3.0) == FMI_ERROR
     assert fmu.get("fy") == START["ParticleOnLine"]["fy"]
     assert "`fy`" in fmu.errors[-1] and "after fmi2Terminate" in fmu.errors[-1]
 
@@ -295,15 +297,15 @@ def test_nothing_is_set_after_terminate(fmu):
 def test_a_second_initialization_is_refused_and_the_instance_steps_on_unchanged(fmu):
     assert fmu.step(0.05), fmu.refusals
     substeps, y = fmu.get("substeps"), fmu.get("y")
-    fmu.fmu.enterInitializationMode()
-    fmu.fmu.exitInitializationMode()
+    assert fmu.status(fmu.fmu.enterInitializationMode) == FMI_ERROR
+    fmu.fmu.exitInitializationMode()  # (fmi2OK, its refusal logged: see test_a_refused_initialization_...)
     assert "fmi2EnterInitializationMode refused in step complete" in fmu.errors[-2]
     assert "fmi2ExitInitializationMode refused in step complete" in fmu.errors[-1]
     assert (fmu.get("substeps"), fmu.get("y")) == (substeps, y)
 
 
 def test_setup_experiment_after_initialization_is_refused(fmu):
-    fmu.fmu.setupExperiment(startTime=5.0)
+    assert fmu.status(fmu.fmu.setupExperiment, None, 0.0, 5.0) == FMI_ERROR
     assert "fmi2SetupExperiment refused in step complete" in fmu.errors[-1]
     assert not fmu.step(0.05) and "an earlier call was refused" in fmu.refusals[-1]
 
@@ -338,6 +340,8 @@ def test_a_refused_initialization_logs_with_the_error_status_and_category(partic
     try:
         refusal = next(m for m in fmu.messages if "initialization refused" in m.text)
         assert refusal.status == FMI_ERROR and refusal.category == "logStatusError"
+        # fmi2OK itself, the refusal then at every step: libcosim aborted its host on an fmi2Error here
+        assert fmu.last_status == FMI_OK and not fmu.step(0.1) and fmu.last_status == FMI_DISCARD
     finally:
         fmu.close()
 
@@ -373,16 +377,17 @@ WRONG_CALLS = {  # name -> (call, variable or None for an unknown reference, val
 }
 
 
-def wrong_call(fmu: Driven, call: str, variable: str | None, value):
+def wrong_call(fmu: Driven, call: str, variable: str | None, value) -> int:
+    """The call, made; the status it returned."""
     vr = 9999 if variable is None else value_reference(fmu, variable)
     method = getattr(fmu.fmu, call)
-    return method([vr]) if call.startswith("get") else method([vr], [value])
+    return fmu.status(method, [vr]) if call.startswith("get") else fmu.status(method, [vr], [value])
 
 
 @pytest.mark.parametrize("case", WRONG_CALLS)
 def test_a_call_of_the_wrong_type_is_refused_with_a_logged_error_naming_the_reference(fmu, case):
     call, variable, value = WRONG_CALLS[case]
-    wrong_call(fmu, call, variable, value)
+    assert wrong_call(fmu, call, variable, value) == FMI_ERROR
     error = fmu.messages[-1]
     vr = 9999 if variable is None else value_reference(fmu, variable)
     assert error.status == FMI_ERROR and error.category == "logStatusError"
@@ -400,7 +405,8 @@ def test_a_refused_set_changes_nothing(fmu, case):
 
 @pytest.mark.parametrize("case", WRONG_CALLS)
 def test_after_a_refused_call_steps_are_refused_until_reset(fmu, case):
-    """pythonfmu returns fmi2OK from the refused call, so the refusal shows at the next step."""
+    """The refused call returns fmi2Error (the FMU's loader turns the error the slave logs into it: pythonfmu
+    returns fmi2OK); a host that goes on anyway has every step refused, naming the call."""
     call, variable, value = WRONG_CALLS[case]
     wrong_call(fmu, call, variable, value)
     assert not fmu.step(0.1) and fmu.last_status == FMI_DISCARD
@@ -410,8 +416,11 @@ def test_after_a_refused_call_steps_are_refused_until_reset(fmu, case):
 
 
 def test_a_refused_get_returns_placeholders_of_the_right_length(fmu):
-    values = fmu.fmu.getReal([value_reference(fmu, "method"), value_reference(fmu, "k")])
-    assert len(values) == 2 and all(math.isnan(v) for v in values)
+    """Read past fmpy (which raises on fmi2Error): the host's buffer is filled with NaN, not left as it was."""
+    references = (ctypes.c_uint * 2)(value_reference(fmu, "method"), value_reference(fmu, "k"))
+    values = (ctypes.c_double * 2)(1.0, 2.0)
+    status = fmu.status(fmu.fmu.fmi2GetReal, fmu.fmu.component, references, 2, values)
+    assert status == FMI_ERROR and all(math.isnan(v) for v in values)
 
 
 def set_raw_string(fmu: Driven, vr: int, raw: bytes) -> int:
@@ -510,3 +519,16 @@ def test_after_a_fatal_nothing_is_released_twice_and_the_process_exits_cleanly(p
         run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
         assert run.returncode == 0, run.stderr[-2000:]
 
+
+
+def test_a_refused_call_returns_error_with_logging_off_and_logs_only_what_the_host_asked_for(fmu):
+    """The FMU's binary keeps pythonfmu's logging on to see each call's errors, and passes on to the host
+    only what its fmi2SetDebugLogging asked for."""
+    fmu.fmu.setDebugLogging(False, [])
+    logged = len(fmu.messages)
+    assert fmu.status(fmu.set, "x", 1.0) == FMI_ERROR and len(fmu.messages) == logged
+    fmu.fmu.setDebugLogging(True, ["logStatusWarning"])
+    assert fmu.status(fmu.set, "y", 1.0) == FMI_ERROR and len(fmu.messages) == logged
+    fmu.fmu.setDebugLogging(True, ["logStatusError"])
+    assert fmu.status(fmu.set, "vx", 1.0) == FMI_ERROR
+    assert len(fmu.messages) == logged + 1 and "`vx`" in fmu.messages[-1].text

@@ -9,6 +9,7 @@ import pickle
 import pytest
 from fmpy import read_model_description
 
+from stiffspring.fmu_host import FMI_ERROR
 from tests.fmu_driver import Driven
 
 STEPS = [0.01] * 4 + [0.003, 0.02]
@@ -124,8 +125,7 @@ def test_a_bad_blob_is_refused_and_leaves_the_instance_as_it_was(particle_unzipp
     try:
         target.run([0.01, 0.01])
         twin.run([0.01, 0.01])
-        target.restore_serialized(blob, target.time)
-        target.get("y")  # pythonfmu 0.7.0 passes queued log messages on at the next get/set/step call
+        assert target.status(target.restore_serialized, blob, target.time) == FMI_ERROR
         assert any("FMU state not restored, the instance is unchanged" in e for e in target.errors), target.errors
         assert target.run(STEPS) == twin.run(STEPS)
     finally:
@@ -173,8 +173,7 @@ def test_a_state_holding_more_numbers_than_its_scene_is_refused(mass_spring_unzi
     blob = mass_spring_blob(mass_spring_unzipped, lambda s: s["internal"].update(warm_start=[0.0] * entries))
     target = Driven(mass_spring_unzipped, instance_name="target", start_values={"scene": "chain:5"})
     try:
-        target.restore_serialized(blob, 0.0)
-        target.get("x")
+        assert target.status(target.restore_serialized, blob, 0.0) == FMI_ERROR
         assert any("FMU state not restored" in e and said in e for e in target.errors), target.errors
     finally:
         target.close()
