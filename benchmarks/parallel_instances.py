@@ -11,6 +11,15 @@ overlap on two cores while their substeps run. This times ``--steps`` communicat
 from a fresh execution each, and prints the ratio (2) / (2 x (1)): 0.5 is perfect overlap, 1.0
 none. Issue 24's goal: at most 0.6 on 2 cores, for two ``chain:2000`` instances.
 
+libcosim's fixed-step algorithm steps the slaves on a pool of ``hardware_concurrency() - 1``
+threads (src/cosim/algorithm/fixed_step_algorithm.cpp, ``max_threads_``; libcosimpy does not
+expose the count): one worker on a 2-core machine, which steps the two slaves one after the
+other whatever they release. So the same is also timed under a threaded master of its own: two
+fmpy ``FMU2Slave`` instances, each stepped by its own Python thread (ctypes releases the
+interpreter's lock for the call, pythonfmu takes it for the step's Python, the kernels release
+it), as libcosim does on a machine with 3 cores or more, or a threaded Dask worker running two
+runs of a study.
+
 Timing: the median of ``--repeats`` runs after a warm-up run (which also compiles or loads the
 kernels); each run builds its execution anew (not timed) and times only the steps.
 
@@ -65,6 +74,50 @@ def timed_steps(fmu: Path, instances: int, args) -> float:
     return time.perf_counter() - started
 
 
+def threaded_steps(fmu: Path, instances: int, args) -> float:
+    """``args.steps`` communication steps of ``instances`` fmpy instances, each stepped by its own thread."""
+    import threading
+
+    from fmpy import read_model_description
+    from fmpy.fmi2 import FMU2Slave
+    from fmpy import extract
+
+    unzipped = extract(str(fmu))
+    description = read_model_description(unzipped)
+    references = {v.name: v.valueReference for v in description.modelVariables}
+    slaves = []
+    for number in range(instances):
+        slave = FMU2Slave(guid=description.guid, unzipDirectory=unzipped, instanceName=f"thread{number}",
+                          modelIdentifier=description.coSimulation.modelIdentifier)
+        slave.instantiate()
+        slave.setupExperiment(startTime=0.0)
+        slave.enterInitializationMode()
+        slave.setString([references["scene"], references["method"]], [args.scene, args.method])
+        slave.setReal([references["h"], references["fx"]], [args.h, 1.0])
+        slave.exitInitializationMode()
+        slave.doStep(currentCommunicationPoint=0.0, communicationStepSize=args.step)  # (the first plan: not timed)
+        slaves.append(slave)
+    start = threading.Barrier(instances + 1)
+
+    def run(slave):
+        start.wait()
+        for k in range(1, args.steps + 1):
+            slave.doStep(currentCommunicationPoint=k * args.step, communicationStepSize=args.step)
+
+    threads = [threading.Thread(target=run, args=(slave,)) for slave in slaves]
+    for thread in threads:
+        thread.start()
+    start.wait()
+    started = time.perf_counter()
+    for thread in threads:
+        thread.join()
+    elapsed = time.perf_counter() - started
+    for slave in slaves:
+        slave.terminate()
+        slave.freeInstance()
+    return elapsed
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scene", default="chain:2000")
@@ -84,18 +137,26 @@ def main(argv=None) -> int:
             fmu = build_fmu.build("MassSpring", Path(scratch))
         else:
             fmu = args.fmu_dir / "MassSpring.fmu"
-        times = {}
+        times, threaded = {}, {}
         for instances in (1, 2):
             timed_steps(fmu, instances, args)  # warm-up
             times[instances] = statistics.median(timed_steps(fmu, instances, args) for _ in range(args.repeats))
+            threaded[instances] = statistics.median(threaded_steps(fmu, instances, args) for _ in range(args.repeats))
     ratio = times[2] / (2 * times[1])
+    threaded_ratio = threaded[2] / (2 * threaded[1])
     print(f"machine: {machine()}; {args.scene}, {args.method}, h = {args.h:g} s, {args.steps} communication steps "
-          f"of {args.step:g} s, os.cpu_count() = {os.cpu_count()}")
-    print(f"one instance {times[1] * 1e3:.1f} ms, two instances in one execution {times[2] * 1e3:.1f} ms: "
+          f"of {args.step:g} s, os.cpu_count() = {os.cpu_count()} (libcosim's pool: {max(os.cpu_count() - 1, 1)} "
+          "worker thread(s))")
+    print(f"libcosim: one instance {times[1] * 1e3:.1f} ms, two instances in one execution {times[2] * 1e3:.1f} ms: "
           f"{ratio:.2f} of running them one after the other (goal <= {GOAL}: {'met' if ratio <= GOAL else 'NOT met'})")
+    print(f"a thread per instance (fmpy): one {threaded[1] * 1e3:.1f} ms, two {threaded[2] * 1e3:.1f} ms: "
+          f"{threaded_ratio:.2f} of one after the other (goal <= {GOAL}: "
+          f"{'met' if threaded_ratio <= GOAL else 'NOT met'})")
     write_json(args.out, {"machine": machine(), "scene": args.scene, "method": args.method, "h": args.h,
                           "steps": args.steps, "step": args.step, "seconds": {str(k): v for k, v in times.items()},
-                          "ratio": ratio, "goal": GOAL})
+                          "ratio": ratio, "goal": GOAL,
+                          "threaded_seconds": {str(k): v for k, v in threaded.items()},
+                          "threaded_ratio": threaded_ratio})
     return 0
 
 

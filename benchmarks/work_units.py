@@ -47,9 +47,9 @@ CASES = [
     ("cloth:40", lambda: cloth(40), "implicit_euler", 0.01, 1e-3, None),
     ("cloth:100", lambda: cloth(100), "implicit_euler", 0.01, 1e-2, None),
     # adaptive trials (issue 26: priced below their cost on small scenes); h caps the step only
-    ("chain:2", lambda: chain(2), "implicit_euler", 0.1, 0.1, None, 1e-10),
-    ("chain:2", lambda: chain(2), "implicit_euler", 0.1, 0.1, False, 1e-10),
-    ("chain:20", lambda: chain(20), "implicit_euler", 0.1, 0.1, None, 1e-10),
+    ("chain:2", lambda: chain(2), "implicit_euler", 0.1, 0.1, None, 1e-8),
+    ("chain:2", lambda: chain(2), "implicit_euler", 0.1, 0.1, False, 1e-6),
+    ("chain:20", lambda: chain(20), "implicit_euler", 0.1, 0.1, None, 1e-8),
     ("chain:20", lambda: chain(20), "extrapolated_euler", 0.1, 0.1, None, 1e-10),
     ("chain:20", lambda: chain(20), "extrapolated_euler", 0.1, 0.1, False, 1e-10),
     ("chain:20", lambda: chain(20), "dopri5", 0.1, 0.1, False, 1e-10),

@@ -204,9 +204,8 @@ class ParticleOnLine(SafeSlave):
                                   f"{substep:g} s{plan.stability_note(substep)}")
         else:
             moved, substeps = self._advance_stepping(plan, step_size, fx, fy)
-        problem = self._unrepresentable(moved, plan)
-        if problem:
-            raise StepFailure(f"{plan.scheme.name}'s state after {step_size:g} s {problem}")
+        if not (isfinite(moved[1]) and isfinite(moved[2])):  # (every step's path: the test inline)
+            raise StepFailure(f"{plan.scheme.name}'s state after {step_size:g} s {self._unrepresentable(moved, plan)}")
         # Only now, with the step complete and finite, is the state replaced.
         self._take(moved)
         self.substeps = count_output(substeps)

@@ -271,7 +271,8 @@ def test_parallel_instances_benchmark_times_one_and_two_instances(tmp_path):
     stdout = run("parallel_instances.py", "--scene", "chain:30", "--steps", "2", "--repeats", "1", "--out", str(out))
     result = json.loads(out.read_text())
     assert result["seconds"]["2"] > 0 and result["seconds"]["1"] > 0 and math.isfinite(result["ratio"])
-    assert "goal <= 0.6" in stdout
+    assert result["threaded_seconds"]["2"] > 0 and math.isfinite(result["threaded_ratio"])
+    assert "goal <= 0.6" in stdout and "a thread per instance" in stdout
 
 
 def test_work_units_benchmark_runs_and_prices_every_path(tmp_path):

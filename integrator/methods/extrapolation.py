@@ -120,9 +120,11 @@ class ExtrapolatedEuler(Method):
         Jacobian (see :attr:`Method.work_factor`; the adaptive mode is priced at its first column)."""
         return 0.25 * self.order * (self.order + 1) if self.order > 1 else 1.0
 
-    #: The column an adaptive trial is priced at: its order control moves between columns, mostly up
-    #: from the first (an adaptive trial on chain:20 cost 2-3x the first column's price, issue 26).
-    ADAPTIVE_PRICE_COLUMN = 3
+    #: The column an adaptive trial is priced at: its order control moves between columns 2 and 8,
+    #: higher at tighter tolerances (issue 26: priced at the fixed order's column 2, a trial on chain:20
+    #: cost 2-3x its price; priced at column 3, at tolerance 1e-10 on chain:20 and chain:200 a unit
+    #: still cost 5.7-6.0 us against 0.7-1.5 for the other adaptive methods, benchmarks/work_units.py).
+    ADAPTIVE_PRICE_COLUMN = 5
 
     @property
     def adaptive_work_factor(self) -> float:
