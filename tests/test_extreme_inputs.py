@@ -130,3 +130,19 @@ def test_a_state_with_a_start_time_of_minus_infinity_is_refused():
     state["internal"]["start_time"] = float("-inf")
     slave._set_fmu_state(state)
     assert slave._restore_refused is not None and "start_time" in slave._restore_refused
+
+
+def test_gravity_whose_energies_overflow_is_refused_at_initialization_naming_it(tmp_path):
+    # gravity of 1e300 m/s^2 was refused at every step with "not physical ... reduce `h`", which could not help
+    scene = tmp_path / "heavy.json"
+    scene.write_text('{"particles": {"position": [[0, 0, 0], [0, 0, -1]], "mass": 1, "pinned": [0]}, '
+                     '"springs": {"pairs": [[0, 1]], "stiffness": 1e3, "rest_length": null}, "handle": 1, '
+                     '"gravity": [0, 0, -1e300]}')
+    refusal = refusal_of_initialization(MassSpring, scene=str(scene))
+    assert "gravity" in refusal and "double precision" in refusal
+
+
+def test_a_force_input_whose_energy_overflows_is_refused_naming_it():
+    slave = initialized(MassSpring, scene="chain:3", fx=1e300)
+    assert not slave.do_step(0.0, 0.01)
+    assert "force input of 1e+300 N" in last_message(slave)

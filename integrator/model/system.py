@@ -182,13 +182,40 @@ class MassSpringSystem:
         self.check_representable(state, "the initial state")
         return state
 
+    def overflowing_loads(self, drag=None) -> str | None:
+        """Why no step can be checked, where a load's energy overflows double precision (else None).
+
+        A particle of mass ``m`` under gravity ``g`` gains ``m |g|^2 t^2 / 2`` of kinetic energy in ``t``
+        seconds, under a force ``F`` ``|F|^2 t^2 / (2 m)``: where ``m |g|^2`` or ``|F|^2 / m`` is beyond
+        double precision, every step's energy is (issue 26: gravity of 1e300 m/s^2 was refused with
+        "reduce `h`", which could not help).
+        """
+        scene = self.scene
+        with np.errstate(over="ignore"):
+            if scene.gravity is not None:
+                per_second = float(np.max(scene.mass)) * float(scene.gravity @ scene.gravity)
+                if not math.isfinite(per_second):
+                    return (f"gravity of {float(np.max(np.abs(scene.gravity))):.3g} m/s^2 gives energies beyond double "
+                            "precision (m |g|^2 overflows): no step can be checked; `gravity` must be smaller")
+            if drag is not None and self._loaded.size:
+                pulls = np.reshape(drag, (-1, scene.dim))
+                per_second = float(np.max(np.sum(pulls**2, axis=1) / scene.mass[self._loaded]))
+                if not math.isfinite(per_second):
+                    return (f"a force input of {float(np.max(np.abs(pulls))):.3g} N gives energies "
+                            "beyond double precision (|F|^2 / m overflows): no step can be checked")
+        return None
+
     def check_representable(self, state: SecondOrderState, what: str) -> None:
-        """SceneError when ``state``'s kinetic or elastic energy overflows double precision: its outputs
-        (the energies, the strains) could not be given, and no step from it could be checked.
+        """SceneError when ``state``'s kinetic or elastic energy overflows double precision, or gravity's
+        (:meth:`overflowing_loads`): its outputs (the energies, the strains) could not be given, and no step
+        from it could be checked.
 
         Finite positions and velocities can still be beyond what a scene carries: velocities of
         1e200 m/s square to infinity (issue 26's scene file read an infinite kinetic energy before any step).
         """
+        overflowing = self.overflowing_loads()
+        if overflowing is not None:
+            raise SceneError(overflowing)
         with np.errstate(over="ignore", invalid="ignore"):
             kinetic, elastic = self._kinetic_and_elastic(state)
         if not math.isfinite(kinetic):
@@ -363,7 +390,11 @@ class MassSpringSystem:
         Where that is more than a tenth of the loads (the heaviest weight, the largest force input),
         the guard sees the round-off as created energy or a left linearization at any step, and
         halving cannot help: the scene is stiffer than double precision carries for its loads.
+        Before that, loads whose energies overflow (:meth:`overflowing_loads`).
         """
+        overflowing = self.overflowing_loads(drag)
+        if overflowing is not None:
+            return overflowing
         scene = self.scene
         if not self.n_springs:
             return None
