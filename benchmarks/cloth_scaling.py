@@ -119,10 +119,13 @@ def measure(width: int, steps: int, rtol: float) -> dict:
     for label, tolerance in (("equal", rtol), ("default", LIBRARY_RTOL)):
         solver = AutoSolver(rtol=tolerance)
         state = system.initial_state(setup.positions)
-        state = lib.advance(dynamics, state, method, H, H, solver=solver).state  # warm-up (and compilation)
+        # (no work limit: the first step from flat takes thousands of CG iterations at 10^5 particles, more
+        # than the FMU's default `max_work` pays for; this times the steps, the limit is another question)
+        state = lib.advance(dynamics, state, method, H, H, solver=solver, max_work=math.inf).state  # warm-up
         times, iterations = [], []
         for _ in range(steps):
-            seconds, result = timed(lambda: lib.advance(dynamics, state, method, H, H, solver=solver))
+            seconds, result = timed(lambda: lib.advance(dynamics, state, method, H, H, solver=solver,
+                                                        max_work=math.inf))
             times.append(seconds)
             iterations.append(result.linear_iterations)
             state = result.state
