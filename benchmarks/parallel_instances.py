@@ -78,9 +78,8 @@ def threaded_steps(fmu: Path, instances: int, args) -> float:
     """``args.steps`` communication steps of ``instances`` fmpy instances, each stepped by its own thread."""
     import threading
 
-    from fmpy import read_model_description
+    from fmpy import extract, read_model_description
     from fmpy.fmi2 import FMU2Slave
-    from fmpy import extract
 
     unzipped = extract(str(fmu))
     description = read_model_description(unzipped)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from fmu_src.mass_spring import MassSpring
@@ -82,6 +84,20 @@ def refusal_of_initialization(cls, **values) -> str:
     return slave._refusal
 
 
+def pendulum_file(folder, *, velocity=None, rest_length=None, gravity=None) -> str:
+    """A scene file of one particle hanging 1 m below a pinned one on a spring, with the extreme value given."""
+    particles = {"position": [[0, 0, 0], [0, 0, -1]], "mass": 1, "pinned": [0]}
+    if velocity is not None:
+        particles["velocity"] = velocity
+    scene = {"particles": particles, "springs": {"pairs": [[0, 1]], "stiffness": 1e3, "rest_length": rest_length},
+             "handle": 1}
+    if gravity is not None:
+        scene["gravity"] = gravity
+    path = folder / "pendulum.json"
+    path.write_text(json.dumps(scene))
+    return str(path)
+
+
 def test_a_rate_beyond_double_precision_refuses_the_initialization_naming_the_start():
     # order 1 publishes vy = fy - k y: at y0 = 1e306, k = 1e3 it was -inf, with OK
     refusal = refusal_of_initialization(ParticleOnLine, y0=1e306)
@@ -90,20 +106,15 @@ def test_a_rate_beyond_double_precision_refuses_the_initialization_naming_the_st
 
 def test_a_velocity_beyond_double_precision_refuses_a_scene_files_initialization(tmp_path):
     # a scene file's velocity of 1e200 m/s: the kinetic energy read inf before any step
-    scene = tmp_path / "fast.json"
-    scene.write_text('{"particles": {"position": [[0, 0, 0], [0, 0, -1]], "velocity": [[0, 0, 0], [0, 0, 1e200]], '
-                     '"mass": 1, "pinned": [0]}, "springs": {"pairs": [[0, 1]], "stiffness": 1e3, "rest_length": null}, '
-                     '"handle": 1}')
-    refusal = refusal_of_initialization(MassSpring, scene=str(scene))
+    scene = pendulum_file(tmp_path, velocity=[[0, 0, 0], [0, 0, 1e200]])
+    refusal = refusal_of_initialization(MassSpring, scene=scene)
     assert "particles.velocity" in refusal and "kinetic energy" in refusal
 
 
 def test_a_denormal_rest_length_is_refused_naming_the_spring(tmp_path):
     # 5e-324 m made every strain infinite (max_strain = inf with OK)
-    scene = tmp_path / "short.json"
-    scene.write_text('{"particles": {"position": [[0, 0, 0], [0, 0, -1]], "mass": 1, "pinned": [0]}, '
-                     '"springs": {"pairs": [[0, 1]], "stiffness": 1e3, "rest_length": 5e-324}, "handle": 1}')
-    refusal = refusal_of_initialization(MassSpring, scene=str(scene))
+    scene = pendulum_file(tmp_path, rest_length=5e-324)
+    refusal = refusal_of_initialization(MassSpring, scene=scene)
     assert "springs.rest_length" in refusal and "5e-324" in refusal
 
 
@@ -134,11 +145,8 @@ def test_a_state_with_a_start_time_of_minus_infinity_is_refused():
 
 def test_gravity_whose_energies_overflow_is_refused_at_initialization_naming_it(tmp_path):
     # gravity of 1e300 m/s^2 was refused at every step with "not physical ... reduce `h`", which could not help
-    scene = tmp_path / "heavy.json"
-    scene.write_text('{"particles": {"position": [[0, 0, 0], [0, 0, -1]], "mass": 1, "pinned": [0]}, '
-                     '"springs": {"pairs": [[0, 1]], "stiffness": 1e3, "rest_length": null}, "handle": 1, '
-                     '"gravity": [0, 0, -1e300]}')
-    refusal = refusal_of_initialization(MassSpring, scene=str(scene))
+    scene = pendulum_file(tmp_path, gravity=[0, 0, -1e300])
+    refusal = refusal_of_initialization(MassSpring, scene=scene)
     assert "gravity" in refusal and "double precision" in refusal
 
 

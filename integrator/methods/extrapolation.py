@@ -71,6 +71,12 @@ FIRST_COLUMN = 4
 JACOBIAN_WORK, FACTORIZATION_WORK, SUBSTEP_WORK = 3.0, 1.5, 2.0
 
 
+def table_work_factor(columns: int) -> float:
+    """The :attr:`~integrator.methods.base.Method.work_factor` of a table of ``columns`` rows: its ``K (K + 1) / 2``
+    substeps at half a solve's price each (the rows share one Jacobian); one row is implicit Euler's step."""
+    return 0.25 * columns * (columns + 1) if columns > 1 else 1.0
+
+
 def substeps_of_row(j: int) -> int:
     """The harmonic sequence ``n_j = j``."""
     return j
@@ -117,8 +123,8 @@ class ExtrapolatedEuler(Method):
     @property
     def work_factor(self) -> float:
         """The table's ``K (K + 1) / 2`` substeps, half a solve's price each: its rows share one
-        Jacobian (see :attr:`Method.work_factor`; the adaptive mode is priced at its first column)."""
-        return 0.25 * self.order * (self.order + 1) if self.order > 1 else 1.0
+        Jacobian (see :attr:`Method.work_factor`; the adaptive mode: :attr:`adaptive_work_factor`)."""
+        return table_work_factor(self.order)
 
     #: The column an adaptive trial is priced at: its order control moves between columns 2 and 8,
     #: higher at tighter tolerances (issue 26: priced at the fixed order's column 2, a trial on chain:20
@@ -129,8 +135,7 @@ class ExtrapolatedEuler(Method):
     @property
     def adaptive_work_factor(self) -> float:
         """An adaptive trial priced at column :data:`ADAPTIVE_PRICE_COLUMN`'s table (see :attr:`work_factor`)."""
-        column = self.ADAPTIVE_PRICE_COLUMN
-        return 0.25 * column * (column + 1)
+        return table_work_factor(self.ADAPTIVE_PRICE_COLUMN)
 
     @property
     def controller(self):
