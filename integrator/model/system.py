@@ -24,6 +24,7 @@ from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
 
 from ..compiled import assemble_springs, free_system_values
 from ..errors import SceneError
@@ -31,6 +32,85 @@ from . import forces as F
 from .assembly import ForceEvaluation, pattern_of, summed_values, triplet_slots
 from .scene import MOTION, Scene, real_array
 from .state import SecondOrderState
+
+
+#: How far the springs' entries in a step's implicit matrix may outweigh the masses they move. A
+#: cluster of springs joined to the rest of a scene only by its particles' masses (or by much softer
+#: springs) moves as a rigid body carried by those masses; in ``M - h df/dv - h^2 df/dx`` they sit beside
+#: entries of ``h^2 k + h c``, which are known to about eps of themselves, so at a ratio ``rho`` of
+#: entries to masses the masses, and the rigid motion with them, are known to about ``rho eps``; from
+#: ``1 / eps`` (4.5e15) they are lost and the matrix is singular. Measured (issue 26) on two 1 kg
+#: particles joined by a spring of K N/m and hung from a pin by one of 0 N/m, their fall over 0.2 s at
+#: h = 1e-3 with the six linearized methods, against K = 1e10: off by up to 4e-4 of it for rho up to
+#: 1e13, 3e-3 up to 5e13, 1.3% at 1e14, 5% at 5e14 and 34% at 1.6e15, every step with OK (a damping of
+#: 1e18 N s/m instead, h c / m = 5e14: 5.5%). 2**46 (7.0e13, 1/64 of 1/eps; at it, the fall was off
+#: by up to 0.3%) keeps the widest stiffness spread allowed, springs [1, 1e20, 1] N/m on 1 kg particles
+#: at h = 1e-3 (rho = 5e13), and refuses the dumbbell of 1e21 N/m at that step. The Newton methods are
+#: not held to it: their iterations correct the solve against the residual, where the masses are exact
+#: (ESDIRK4's dumbbell fell right to 1e-9 m at rho = 5e19).
+MASS_RESOLUTION_LIMIT = 2.0**46
+
+
+@dataclass(frozen=True)
+class StiffCluster:
+    """Springs whose entries in a step's implicit matrix outweigh the masses they move by more than
+    :data:`MASS_RESOLUTION_LIMIT` (:meth:`MassSpringSystem.stiff_cluster`): the motion those masses carry
+    is lost in the matrix's round-off at that step.
+
+    Attributes
+    ----------
+    step : float
+        The step, s.
+    spring : int
+        The cluster's spring that most outweighs its own ends (the one its refusal names), of ``stiffness``
+        N/m and ``damping`` N s/m, between the particles ``ends``.
+    springs, particles : int
+        How many springs join how many particles in the cluster.
+    mass : float
+        Its particles' masses, kg.
+    ratio : float
+        Its springs' entries ``h^2 k + h c`` over what holds it (its masses and the springs to the rest).
+    softening : float
+        The factor on the cluster's stiffness and damping at which none of its springs outweighs its own
+        ends at this step (the cluster is then no longer one).
+    needed_step : float
+        The step at which none of its springs outweighs its own ends, s.
+    """
+
+    step: float
+    spring: int
+    ends: tuple[int, int]
+    stiffness: float
+    damping: float
+    springs: int
+    particles: int
+    mass: float
+    ratio: float
+    softening: float
+    needed_step: float
+
+    def description(self) -> str:
+        """What is wrong, naming the spring, its stiffness and the ratio (for a refusal)."""
+        damped = f" and {self.damping:g} N s/m" if self.damping else ""
+        joined = "" if self.springs == 1 else f"; one of {self.springs} springs joining {self.particles} particles"
+        stiffer = "stiffer and more damped" if self.damping else "stiffer"
+        return (f"spring {self.spring} of {self.stiffness:g} N/m{damped} (particles {self.ends[0]}-{self.ends[1]}"
+                f"{joined}) is {stiffer} than double precision carries beside the {self.mass:.3g} kg it moves: "
+                f"at steps of {self.step:g} s its entries in the implicit matrix (h^2 k + h c) are {self.ratio:.3g} "
+                f"times the masses and springs that hold it, more than {MASS_RESOLUTION_LIMIT:.3g}, so the masses, "
+                "and the motion they carry, are lost in the matrix's round-off")
+
+    def softer(self) -> str:
+        """The stiffness (and damping) at which this step would carry the cluster."""
+        damped = f" and {at_most(self.damping * self.softening):g} N s/m" if self.damping else ""
+        others = "" if self.springs == 1 else ", the cluster's other springs by the same factor"
+        return f"at most {at_most(self.stiffness * self.softening):g} N/m{damped} at this step{others}"
+
+
+def at_most(value: float) -> float:
+    """``value`` to three significant digits, rounded down (within 0.5%): a limit a refusal names, so that the
+    number as printed still passes (1.1863e-7 s is told as 1.18e-07, not 1.19e-07)."""
+    return float(f"{0.995 * value:.3g}")
 
 
 def driven_springs(scene: Scene) -> np.ndarray:
@@ -93,6 +173,7 @@ class MassSpringSystem:
         #: the scene (a pinned particle never moves: its springs do no such work)
         self._drive_springs = driven_springs(scene)
         self._derived: dict = {}
+        self._stiff_clusters: dict[float, StiffCluster | None] = {}  # by step (stiff_cluster)
         #: The intervals a caller has stepped on this system, as plain keys (the
         #: stepping layer's memory; see :func:`integrator.stepping.execute.advance`).
         self.interval_history: set[tuple] = set()
@@ -226,6 +307,105 @@ class MassSpringSystem:
             raise SceneError(f"{what} has an elastic energy beyond double precision (positions up to "
                              f"{float(np.max(np.abs(state.x))):.3g} m; `positions`, `particles.position` in a scene "
                              "file, or the stiffness)")
+
+    #: Steps whose :meth:`stiff_cluster` is kept (a host varying its step keeps one per step)
+    MAX_KEPT_STEPS = 256
+
+    @cached_property
+    def _spring_mass_ratios(self) -> tuple[float, float]:
+        """The largest ``k / (m_a + m_b)`` and ``c / (m_a + m_b)`` over the springs between free particles, 1/s^2
+        and 1/s: a step ``h`` below which no spring outweighs its ends' masses, the test every step pays."""
+        scene = self.scene
+        if not self.n_springs:
+            return 0.0, 0.0
+        s = scene.springs
+        a, b = s.pairs[:, 0], s.pairs[:, 1]
+        free = ~scene.prescribed[a] & ~scene.prescribed[b]
+        if not free.any():
+            return 0.0, 0.0
+        with np.errstate(over="ignore"):
+            ends = scene.mass[a[free]] + scene.mass[b[free]]
+            return float(np.max(s.stiffness[free] / ends)), float(np.max(s.damping[free] / ends))
+
+    def stiff_cluster(self, step: float) -> StiffCluster | None:
+        """The springs that a step of ``step`` s cannot carry beside the masses they move (the worst cluster of
+        them), or None.
+
+        In the step's matrix ``M - h df/dv - h^2 df/dx`` a spring between free particles adds entries of
+        about ``e = h^2 k + h c`` to its ends' masses. A spring with ``e`` beyond
+        :data:`MASS_RESOLUTION_LIMIT` times its ends' masses (and the viscous damping's ``h c``, which
+        enters as mass does) joins them into a cluster that moves rigidly; the cluster's rigid motion is
+        held by its masses and by the springs that tie it to the rest of the scene (one to a pinned or
+        prescribed particle by its ``e``, one to a free particle by ``e`` in series with what holds that
+        particle: its mass and its other springs). Where the cluster's entries are more than the limit times
+        what holds it, that motion is round-off. A cluster held by a stiff spring to a pin (a hanging
+        chain of equal springs) is not one: its entries are resolved against that spring's, and what
+        double precision cannot carry there is the springs' force (:meth:`roundoff_note`).
+
+        State-independent; kept per step.
+        """
+        if not self.n_springs or not step > 0:
+            return None
+        stiffness_ratio, damping_ratio = self._spring_mass_ratios
+        with np.errstate(over="ignore"):
+            if step * step * stiffness_ratio + step * damping_ratio <= MASS_RESOLUTION_LIMIT:
+                return None  # (no spring outweighs its own ends: the test every step takes)
+        kept = self._stiff_clusters
+        if step not in kept:
+            if len(kept) >= self.MAX_KEPT_STEPS:
+                kept.clear()
+            kept[step] = self._worst_cluster(float(step))
+        return kept[step]
+
+    def _worst_cluster(self, step: float) -> StiffCluster | None:
+        scene, s = self.scene, self.scene.springs
+        n = scene.n_particles
+        a, b = s.pairs[:, 0], s.pairs[:, 1]
+        free = ~scene.prescribed
+        with np.errstate(over="ignore", invalid="ignore"):
+            entries = step * step * s.stiffness + step * s.damping
+            hold = np.where(free, scene.mass + step * scene.linear_damping, 0.0)
+            stiff = free[a] & free[b] & (entries > MASS_RESOLUTION_LIMIT * (hold[a] + hold[b]))
+            if not stiff.any():
+                return None
+            _, labels = connected_components(sp.coo_matrix((np.ones(int(stiff.sum())), (a[stiff], b[stiff])),
+                                                           shape=(n, n)), directed=False)
+            clustered = np.zeros(n, dtype=bool)
+            clustered[a[stiff]] = clustered[b[stiff]] = True
+            label = np.where(clustered, labels, -1)  # -1: in no cluster
+            count = int(labels.max()) + 1
+            internal = (label[a] >= 0) & (label[a] == label[b])
+            entries_in = np.bincount(label[a][internal], weights=entries[internal], minlength=count)
+            masses = np.bincount(label[clustered], weights=hold[clustered], minlength=count)
+            # what each spring at a particle adds to its row, so that a free particle's hold is its mass and the others
+            at_particle = np.bincount(a, weights=entries, minlength=n) + np.bincount(b, weights=entries, minlength=n)
+            held = np.zeros(count)
+            for end, other in ((a, b), (b, a)):
+                tied = (label[end] >= 0) & ~internal
+                other_hold = np.where(free[other], hold[other] + np.maximum(at_particle[other] - entries, 0.0), np.inf)
+                in_series = np.where(np.isinf(other_hold), entries, entries * other_hold / (entries + other_hold))
+                held += np.bincount(label[end][tied], weights=np.nan_to_num(in_series[tied]), minlength=count)
+            ratio = np.where(np.isnan(entries_in), np.inf, entries_in) / (masses + held)
+        ratio = np.where(np.isin(np.arange(count), label[clustered]), np.nan_to_num(ratio, nan=np.inf), 0.0)
+        worst = int(np.argmax(ratio))
+        if not ratio[worst] > MASS_RESOLUTION_LIMIT:
+            return None
+        members = np.flatnonzero(internal & (label[a] == worst))
+        ends = scene.mass[a[members]] + scene.mass[b[members]]
+        with np.errstate(over="ignore", invalid="ignore"):
+            outweighs = entries[members] / (hold[a[members]] + hold[b[members]])
+            # the step at which no spring of the cluster outweighs its ends: h^2 k / m + h c / m = limit
+            k_ratio, c_ratio = float(np.max(s.stiffness[members] / ends)), float(np.max(s.damping[members] / ends))
+            needed = 2.0 * MASS_RESOLUTION_LIMIT / (
+                c_ratio + math.hypot(c_ratio, 2.0 * math.sqrt(k_ratio) * math.sqrt(MASS_RESOLUTION_LIMIT)))
+        named = int(np.argmax(outweighs))
+        spring = int(members[named])
+        particles = np.flatnonzero(label == worst)
+        return StiffCluster(step=step, spring=spring, ends=(int(a[spring]), int(b[spring])),
+                            stiffness=float(s.stiffness[spring]), damping=float(s.damping[spring]),
+                            springs=int(members.size), particles=int(particles.size),
+                            mass=float(np.sum(scene.mass[particles])), ratio=float(ratio[worst]),
+                            softening=float(MASS_RESOLUTION_LIMIT / outweighs[named]), needed_step=float(needed))
 
     def force_terms(self, x: np.ndarray, v: np.ndarray, drag=None, *, springs: bool = True,
                     definite: bool = False) -> list[F.ForceTerms]:

@@ -325,7 +325,8 @@ class CompiledFixedInterval:
         status, done, rejected, at_rest = self.run(y, plan.substeps, plan.step, self.no_drag if drag is None else drag)
         if status != k.OK:
             _raise_interval_failure(k, status, done, plan, self.method, self.scene, self.cg_budget,
-                                    advice=lambda: halving_advice(self.system.bind(drag), state))
+                                    advice=lambda smallest, not_physical: halving_advice(
+                                        self.system.bind(drag), state, smallest, not_physical=not_physical))
         kept = _kept_memory(k, self.scene) if self.lightest > 0 else None
         return (SecondOrderState.from_flat(y), rejected, bool(at_rest), int(self.scene.counters[k.CG_ITERATIONS]),
                 kept)
@@ -351,7 +352,8 @@ def keep_fixed_interval(plan, system, method, max_work: float, work: float, cg_b
 
 def _raise_interval_failure(k, status: int, done: int, plan, method, scene, cg_budget: int, advice=None):
     """The StepFailure of a compiled fixed interval that stopped with ``status`` after ``done`` substeps
-    (``advice()``: what to do about a step refused in its smallest pieces, :func:`.guard.halving_advice`)."""
+    (``advice(smallest piece, not physical)``: what to do about a step refused in its smallest pieces,
+    :func:`.guard.halving_advice`)."""
     n, dt = plan.substeps, plan.step
     iterations, cg_failures = int(scene.counters[k.CG_ITERATIONS]), int(scene.counters[k.CG_FAILURES])
     if status == k.WORK_EXCEEDED:
@@ -361,8 +363,11 @@ def _raise_interval_failure(k, status: int, done: int, plan, method, scene, cg_b
     if status == k.NOT_FINITE:
         raise StepFailure(f"substep {done + 1} of {n}: {method.name} produced a non-finite state (step {dt:g} s)")
     where = "" if method.explicit else f", even in {2 ** MAX_HALVINGS} pieces"
+    told = None
+    if advice is not None and not method.explicit and status in (k.NOT_PHYSICAL, k.SINGULAR):
+        told = advice(dt / 2 ** MAX_HALVINGS, status == k.NOT_PHYSICAL)
     raise StepFailure(f"substep {done + 1} of {n}: {_reason(k, status)} ({method.name}, step {dt:g} s{where}); "
-                      + ("reduce `h`" if advice is None or method.explicit or status != k.NOT_PHYSICAL else advice()))
+                      + ("reduce `h`" if told is None else told))
 
 
 def advance_compiled_adaptive(plan, dynamics, state, method, H: float, first_step: float, proposal, *,

@@ -35,6 +35,7 @@ from ..linalg.factorizations import SolveMemory, StepErrorMemory
 from ..linalg.policies import LinearSolve
 from ..methods.core import LinearCache, flat
 from ..model.builders import max_strain
+from ..model.system import at_most
 from .closed_form import advance_closed_form, advance_linear_coupled
 from .compiled import (CompiledSolveFailure, advance_compiled_adaptive, cg_budget_message, compiled_interval_growth,
                        compiled_observables, keep_fixed_interval, kept_fixed_interval, lightest_solved_mass)
@@ -466,6 +467,7 @@ def execute(plan: Plan, dynamics, state, method, H: float, *, proposal: StepProp
     """
     if max_work is not DEFAULT_MAX_WORK:
         max_work = check_max_work(max_work)
+    check_masses_carried(plan, dynamics, state, method, H, max_work)
     try:
         result = _execute(plan, _configured(plan, dynamics), state, method, H, proposal, max_work, solve_memory)
     except CompiledSolveFailure:
@@ -479,6 +481,39 @@ def execute(plan: Plan, dynamics, state, method, H: float, *, proposal: StepProp
     if plan.interval_key is not None and plan.remembers is not None:  # (the first test is the cheap one)
         (default_history(dynamics) if history is None else history).add(plan.remembers)
     return result
+
+
+def check_masses_carried(plan: Plan, dynamics, state, method, H: float, max_work: float) -> None:
+    """Refuse (:class:`StepFailure`) an interval of a linearized implicit method whose steps a cluster of the
+    scene's springs outweighs the masses it moves at
+    (:meth:`~integrator.model.system.MassSpringSystem.stiff_cluster`), before any substep is taken.
+
+    Such a step is not wrong by its own checks: its solve loses the cluster's masses in round-off and
+    returns the motion they carry wrong, with OK (a dumbbell of 1e21 N/m hung on a spring of 0 fell 3% off
+    in 0.2 s at h = 1e-3, of 1e24 N/m 2-46% by method; from about 1e28 N/m the matrix is singular at any
+    piece, and "reduce `h`" was the only advice). The refusal names the spring and says whether a shorter
+    step would carry it within ``max_work`` or whether no step the work limit pays for can. The Newton
+    methods correct their solves against the residual and are not refused here (their failures get the
+    same note, :func:`~.guard.halving_advice`); a closed form has no springs.
+    """
+    if not method.linearized or method.explicit or plan.interval is IntervalPath.CLOSED_FORM:
+        return
+    system = getattr(dynamics, "system", None)
+    cluster = None if system is None or dynamics.order != 2 else system.stiff_cluster(plan.step)
+    if cluster is None:
+        return
+    needed = at_most(cluster.needed_step)
+    with np.errstate(over="ignore", divide="ignore"):
+        substeps = math.ceil(H / needed) if needed > 0 and math.isfinite(H / needed) else math.inf
+    work = substeps * substep_price(plan, dynamics, state, method)
+    if work <= max_work:
+        remedy = (f"reduce `h` to {needed:g} s or less ({substeps} substeps in this step of {H:g} s), or make it "
+                  f"softer ({cluster.softer()})")
+    else:
+        remedy = (f"make it softer ({cluster.softer()}) or a rigid link of a coarser scene: steps short enough for it "
+                  f"({needed:g} s or less) would take {float(substeps):.3g} substeps in this step of {H:g} s, more "
+                  f"work than `max_work` = {max_work:.3g} allows")
+    raise StepFailure(f"{cluster.description()}; {remedy}")
 
 
 def _configured(plan: Plan, dynamics):
@@ -608,7 +643,8 @@ def _substep(plan: Plan, dynamics, method, state, dt: float, memory, counts: _Co
         if method.explicit:
             raise
         if depth >= MAX_HALVINGS:
-            advice = f"; {halving_advice(dynamics, state)}" if failure.not_physical else ""
+            advice = halving_advice(dynamics, state, dt, not_physical=failure.not_physical)
+            advice = "" if advice is None else f"; {advice}"
             raise StepFailure(f"{failure.message} (even in {2 ** depth} pieces of {dt:g} s){advice}") from None
         if counts.budget < 2 * counts.per_piece:
             raise StepFailure(f"{failure.message}; splitting the step would take more work than `max_work` "

@@ -162,10 +162,20 @@ def growth_message(method, growth: float, n: int, dt: float) -> str:
             "(a passive scene's modes do not grow): not physical")
 
 
-def halving_advice(dynamics, state) -> str:
-    """What to do about a step refused even in its smallest pieces: reduce ``h``, unless the scene's springs
-    are stiffer than double precision carries (then halving cannot help, and the refusal says why)."""
+def halving_advice(dynamics, state, step: float | None = None, *, not_physical: bool = True) -> str | None:
+    """What to do about a step refused even in its smallest pieces (of ``step`` s): reduce ``h``, unless the
+    scene's springs are stiffer than double precision carries, beside their masses at that step
+    (:meth:`~integrator.model.system.MassSpringSystem.stiff_cluster`) or against its loads at any step
+    (:meth:`~integrator.model.system.MassSpringSystem.roundoff_note`): then halving cannot help, and the
+    refusal says why. A step refused for another reason than ``not_physical`` (a linear solve that
+    failed, a singular matrix) gets only the first note, else None."""
     system = getattr(dynamics, "system", None)
+    cluster = None if step is None or system is None or not hasattr(system, "stiff_cluster") else (
+        system.stiff_cluster(step))
+    if cluster is not None:
+        return f"{cluster.description()}; make it softer ({cluster.softer()}) or a rigid link of a coarser scene"
+    if not not_physical:
+        return None
     note = None if system is None or not hasattr(system, "roundoff_note") else system.roundoff_note(
         state, getattr(dynamics, "drag", None))
     return "reduce `h`" if note is None else note
