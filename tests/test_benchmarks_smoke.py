@@ -49,8 +49,9 @@ def test_cloth_benchmark_runs_and_reports_every_column(tmp_path):
     rows = json.loads(out.read_text())["rows"]
     assert [r["particles"] for r in rows] == [36, 144]
     for key in ("step_seconds_equal", "step_seconds_default", "assembly_seconds", "spmv_seconds",
-                "baseline_step_seconds"):
+                "baseline_step_seconds", "handle_error_ours", "handle_error_baseline"):
         assert all(math.isfinite(r[key]) and r[key] > 0 for r in rows), key
+    assert all(r["baseline_cg_iterations"] > 0 and r["redone_default"] >= 0 for r in rows)
     assert "growth_vs_particle_ratio" in rows[1] and "growth_vs_particle_ratio_overall" in rows[1]
 
 

@@ -119,6 +119,14 @@ def test_the_kept_multigrid_v_cycle_is_a_symmetric_positive_definite_preconditio
     assert u @ cycle.matvec(u) > 0
 
 
+def test_the_kept_v_cycle_is_pyamgs_v_cycle_on_the_same_levels():
+    (_, deformed), hierarchy = cloth_matrices()
+    ours = hierarchy.preconditioner(deformed)
+    w = np.random.default_rng(6).standard_normal(deformed.shape[0])
+    pyamg_cycle = hierarchy._solver.aspreconditioner(cycle="V")  # (the levels just refreshed for `deformed`)
+    np.testing.assert_allclose(ours.matvec(w), pyamg_cycle.matvec(w), rtol=1e-12, atol=1e-14)
+
+
 def test_a_solve_after_another_matrix_used_the_hierarchy_solves_its_own_matrix():
     from integrator.linalg.factorizations import ConjugateGradientSolve
 
@@ -131,6 +139,100 @@ def test_a_solve_after_another_matrix_used_the_hierarchy_solves_its_own_matrix()
     again = first.solve(b)
     assert before.converged and again.converged and again.iterations == before.iterations
     assert np.linalg.norm(rest @ again.x - b) <= 1e-9 * np.linalg.norm(b)
+
+
+def cg_iterations_with(hierarchy, matrix):
+    from integrator.linalg.factorizations import ConjugateGradientSolve
+
+    solve = ConjugateGradientSolve(matrix, rtol=1e-10, maxiter=200, multigrid=True, fallback=False,
+                                   hierarchy=lambda: hierarchy)
+    b = np.random.default_rng(3).standard_normal(matrix.shape[0])  # (every mode, the slow ones too)
+    result = solve.solve(b)
+    assert result.converged and np.linalg.norm(matrix @ result.x - b) <= 1e-9 * np.linalg.norm(b)
+    return result.iterations
+
+
+def test_a_hierarchy_for_another_tau_preconditions_as_well_as_one_set_up_for_it():
+    """A step redone in halves needs the matrices of tau / 2, tau / 4, ...: the sibling of the hierarchy of
+    tau (its aggregates and prolongations) is as good a V-cycle for them as pyamg's own set-up."""
+    from integrator.linalg.factorizations import MultigridHierarchy
+
+    (_, _), hierarchy = cloth_matrices(width=40, tau=1 / 60)
+    (_, deformed_at_eighth), own = cloth_matrices(width=40, tau=1 / 480)
+    assert cg_iterations_with(hierarchy.sibling(), deformed_at_eighth) <= cg_iterations_with(own, deformed_at_eighth) + 1
+    assert isinstance(hierarchy.sibling(), MultigridHierarchy)
+
+
+def test_a_sibling_refreshed_for_its_matrix_leaves_the_original_hierarchy_as_it_was():
+    (rest, deformed), hierarchy = cloth_matrices()
+    w = np.random.default_rng(2).standard_normal(rest.shape[0])
+    before = hierarchy.preconditioner(rest).matvec(w)
+    hierarchy.sibling().preconditioner(deformed).matvec(w)
+    np.testing.assert_array_equal(hierarchy.preconditioner(rest).matvec(w), before)
+
+
+def test_the_scene_sets_multigrid_up_once_for_every_tau(monkeypatch):
+    from integrator.linalg import factorizations
+    from integrator.methods.core import LinearCache
+
+    set_ups = []
+    original = factorizations.MultigridHierarchy.__init__
+
+    def counted(self, surrogate):
+        set_ups.append(surrogate.shape)
+        original(self, surrogate)
+
+    monkeypatch.setattr(factorizations.MultigridHierarchy, "__init__", counted)
+    import integrator as lib
+    from integrator.model.builders import cloth
+
+    system = lib.MassSpringSystem(cloth(20).scene, definite_jacobian=True)
+    cache = system.derived(LinearCache)
+    hierarchies = [cache.multigrid_hierarchy(1 / 60 / 2 ** k) for k in range(12)]  # (past the cache's 8 entries)
+    assert len(set_ups) == 1 and len({id(h) for h in hierarchies}) == 12
+
+
+def test_the_compiled_block_smoother_is_pyamgs_symmetric_block_gauss_seidel():
+    from pyamg.relaxation.relaxation import block_gauss_seidel
+
+    from integrator.linalg.factorizations import BlockSmoother
+
+    (_, deformed), _ = cloth_matrices()
+    A = sp.bsr_matrix(deformed, blocksize=(3, 3))
+    A.sort_indices()
+    rng = np.random.default_rng(4)
+    b, start = rng.standard_normal((2, A.shape[0]))
+    ours, theirs = start.copy(), start.copy()
+    BlockSmoother(A)(A, ours, b)
+    block_gauss_seidel(A, theirs, b, iterations=1, sweep="symmetric", blocksize=3)
+    np.testing.assert_allclose(ours, theirs, rtol=1e-12, atol=1e-12 * np.abs(theirs).max())
+
+
+def test_a_diagonal_block_that_is_singular_gives_a_non_finite_smoothing_not_an_exception():
+    from integrator.linalg.factorizations import BlockSmoother
+
+    A = sp.bsr_matrix(sp.block_diag([np.eye(3), np.zeros((3, 3))]).tocsr(), blocksize=(3, 3))
+    x = np.zeros(6)
+    BlockSmoother(A)(A, x, np.ones(6))
+    assert np.all(x[:3] == 1.0) and not np.any(np.isfinite(x[3:]))
+
+
+def test_the_coarse_solve_is_exact_on_a_definite_level():
+    from integrator.linalg.factorizations import CoarseSolve
+
+    A = laplacian_spd(50)
+    x = np.cos(np.arange(50.0))
+    np.testing.assert_allclose(CoarseSolve()(A, A @ x), x, rtol=1e-10)
+
+
+def test_the_coarse_solve_of_a_level_that_is_not_definite_is_its_pseudo_inverse():
+    from integrator.linalg.factorizations import CoarseSolve
+
+    A = laplacian_spd(50, shift=0.0).tolil()
+    A[0, 0] = -1.0  # (indefinite: CG fails on such a matrix anyway, but the V-cycle must not raise)
+    A = A.tocsr()
+    b = np.sin(np.arange(50.0))
+    np.testing.assert_allclose(CoarseSolve()(A, b), np.linalg.pinv(A.toarray()) @ b, rtol=1e-8, atol=1e-10)
 
 
 def random_spring_graph(particles=20000, springs=100000, seed=1):

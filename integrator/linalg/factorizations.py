@@ -470,21 +470,70 @@ class MatrixMultigrid:
 
 #: The smoother of :class:`MultigridHierarchy`, before and after the coarse correction: symmetric, so that the
 #: V-cycle is a symmetric preconditioner, as CG needs (pyamg's ``rebuild_smoother`` drops the ``sweep``: the
-#: smoothers are set again with ``change_smoothers`` instead).
+#: smoothers are set again with ``change_smoothers`` instead). Levels of 3x3 blocks get the same sweep compiled
+#: (:class:`BlockSmoother`); this one serves the others.
 BLOCK_SMOOTHER = ("block_gauss_seidel", {"sweep": "symmetric"})
 
 
+class BlockSmoother:
+    """A symmetric block Gauss-Seidel sweep (forward, then backward) on a BSR matrix of 3x3 blocks: pyamg's
+    ``BLOCK_SMOOTHER``, compiled (:mod:`integrator.kernels.multigrid`, about 4x faster), as a level's
+    ``presmoother`` and ``postsmoother``. The diagonal blocks are inverted once, for the matrix it is made for."""
+
+    def __init__(self, matrix):
+        from ..compiled import kernels
+
+        self._kernels = kernels()
+        self._pattern = (matrix.indptr, matrix.indices, matrix.data)
+        self._inverse = np.empty((matrix.shape[0] // 3, 3, 3))
+        self._kernels.inverse_diagonal_blocks(*self._pattern, self._inverse)
+
+    def __call__(self, A, x, b):
+        """Smooth ``x`` in place (pyamg's smoother signature; ``A`` is the matrix this one was made for)."""
+        flat = x.reshape(-1)  # (a view: pyamg's vectors are contiguous)
+        right = np.ascontiguousarray(b, dtype=float).reshape(-1)
+        sweep = self._kernels.block_gauss_seidel
+        sweep(*self._pattern, self._inverse, flat, right, True)
+        sweep(*self._pattern, self._inverse, flat, right, False)
+
+
+class CoarseSolve:
+    """The coarsest level's solve: a dense Cholesky factorization of it, made at the first solve.
+
+    That level is ``R A P`` of a definite ``A``, so definite itself; pyamg's default, the pseudo-inverse,
+    costs an SVD (972 unknowns at cloth:316: seconds for each new matrix). Where round-off or an
+    indefinite ``A`` (CG then fails anyway) leaves it not definite, the pseudo-inverse after all."""
+
+    def __init__(self):
+        self._cholesky = self._pseudo_inverse = None
+
+    def __call__(self, A, b):
+        import scipy.linalg
+
+        if self._cholesky is None and self._pseudo_inverse is None:
+            dense = A.toarray()
+            try:
+                self._cholesky = scipy.linalg.cho_factor(dense)
+            except np.linalg.LinAlgError:
+                self._pseudo_inverse = scipy.linalg.pinv(dense)
+        if self._cholesky is not None:
+            return scipy.linalg.cho_solve(self._cholesky, b)
+        return self._pseudo_inverse @ b
+
+
 class MultigridHierarchy:
-    """Smoothed aggregation built once for a scene and step size, refreshed for each new matrix.
+    """Smoothed aggregation set up once for a scene (other step sizes get its :meth:`sibling`), refreshed for
+    each new matrix.
 
     The aggregates and prolongations come from ``surrogate``, the isotropic matrix ``M + tau^2 K``
     of the springs' stiffness along every axis alike (:meth:`from_springs`): it depends only on
     which particles are connected, so it does not age as the scene deforms, where a hierarchy
     built from one step's matrix went from 13 to 69 iterations in ten steps
     (docs/benchmarks.md). Each new matrix then sets level 0, the Galerkin products ``R A P`` of
-    the coarser levels, the smoothers and the coarse solver (which caches its pseudo-inverse):
+    the coarser levels, the smoothers and the coarse solve (:class:`CoarseSolve`):
     about a fifth of pyamg's set-up from scratch. Particles are 3x3 blocks (BSR) throughout,
-    smoothed by block Gauss-Seidel; the three translations are the near-null space.
+    smoothed by block Gauss-Seidel (compiled, :class:`BlockSmoother`) in a V-cycle of this
+    class's own (:meth:`v_cycle`); the three translations are the near-null space.
 
     One hierarchy serves one matrix at a time: :meth:`preconditioner` refreshes it when it was
     last refreshed for another (a CG solve checks before each solve).
@@ -499,6 +548,25 @@ class MultigridHierarchy:
             keep=True, presmoother=BLOCK_SMOOTHER, postsmoother=BLOCK_SMOOTHER)
         self._matrix = None  # the matrix the levels hold now
         self._operator = None
+
+    def sibling(self) -> "MultigridHierarchy":
+        """A hierarchy on the same aggregates and prolongations, for the matrices of another ``tau``.
+
+        pyamg's set-up is most of a hierarchy's cost (3.2 s for cloth:316), and a step redone in halves
+        needs one for each new ``tau``. The prolongations carry over: the aggregates depend only on
+        which particles are connected (every connection is strong), and the prolongator is smoothed
+        with ``D^-1 A`` of the surrogate, which does not change with ``tau`` where ``tau^2 k`` is well
+        above the masses and is close to the identity's where it is not, when CG needs few iterations
+        whatever the preconditioner. On cloth:40, deformed, rtol 1e-10: 19, 17, 11 and 2 iterations at
+        tau = h, h / 2, h / 8 and h / 128 (h = 1/60 s) with the hierarchy set up for each, and the same
+        with the siblings of h's."""
+        import copy
+
+        twin = copy.copy(self)
+        twin._solver = copy.copy(self._solver)
+        twin._solver.levels = [copy.copy(level) for level in self._solver.levels]
+        twin._matrix = twin._operator = None
+        return twin
 
     @classmethod
     def from_springs(cls, pairs, stiffness, mass_per_dof, free, tau: float) -> "MultigridHierarchy":
@@ -515,7 +583,6 @@ class MultigridHierarchy:
     def preconditioner(self, matrix):
         """The V-cycle for ``matrix`` (CSR, the surrogate's size and particle layout), as a LinearOperator."""
         if self._matrix is not matrix:
-            from pyamg.multilevel import coarse_grid_solver
             from pyamg.relaxation.smoothing import change_smoothers
 
             levels = self._solver.levels
@@ -523,8 +590,29 @@ class MultigridHierarchy:
             for fine, coarse in zip(levels[:-1], levels[1:]):
                 product = fine.R @ fine.A @ fine.P
                 coarse.A = sp.bsr_matrix(product, blocksize=(3, 3)) if product.shape[0] % 3 == 0 else product.tocsr()
-            change_smoothers(self._solver, BLOCK_SMOOTHER, BLOCK_SMOOTHER)
-            self._solver.coarse_solver = coarse_grid_solver("pinv")
-            self._operator = self._solver.aspreconditioner(cycle="V")
+            # pyamg's smoother only where a level is not of 3x3 blocks (its set-up inverts the blocks too)
+            compiled = [sp.issparse(level.A) and level.A.format == "bsr" and level.A.blocksize == (3, 3)
+                        for level in levels[:-1]]
+            smoothers = [None if is_compiled else BLOCK_SMOOTHER for is_compiled in compiled]
+            change_smoothers(self._solver, smoothers, smoothers)
+            for level, is_compiled in zip(levels[:-1], compiled):
+                if is_compiled:
+                    level.presmoother = level.postsmoother = BlockSmoother(level.A)
+            self._solver.coarse_solver = CoarseSolve()
+            n = matrix.shape[0]
+            self._operator = spla.LinearOperator((n, n), matvec=lambda b: self.v_cycle(0, np.ravel(b)), dtype=float)
             self._matrix = matrix
         return self._operator
+
+    def v_cycle(self, index: int, b: np.ndarray) -> np.ndarray:
+        """One V-cycle from zero for level ``index``'s matrix and ``b``: pyamg's (``aspreconditioner``) without
+        its residual norms before and after, which cost two products of the finest matrix per cycle."""
+        levels = self._solver.levels
+        if index == len(levels) - 1:
+            return self._solver.coarse_solver(levels[index].A, b)
+        level = levels[index]
+        x = np.zeros_like(b)
+        level.presmoother(level.A, x, b)
+        x += level.P @ self.v_cycle(index + 1, level.R @ (b - level.A @ x))
+        level.postsmoother(level.A, x, b)
+        return x

@@ -105,11 +105,15 @@ class LinearCache:
         if hierarchy is None:
             system = self._system
             springs, free = system.scene.springs, system.free_dofs
+            # the first one built: the others are its siblings (MultigridHierarchy.sibling, pyamg's set-up once)
+            first = next(iter(self.multigrid.values()), None)
             if len(self.multigrid) >= MAX_CACHED_FACTORIZATIONS:
-                self.multigrid.clear()
+                self.multigrid = {kept: h for kept, h in self.multigrid.items() if h is first}
             if (system.scene.dim != 3 or springs is None or free.size % 3
                     or np.any(free.reshape(-1, 3) % 3 != np.arange(3))):
                 hierarchy = self.multigrid[tau] = MatrixMultigrid()
+            elif first is not None:
+                hierarchy = self.multigrid[tau] = first.sibling()
             else:
                 hierarchy = self.multigrid[tau] = MultigridHierarchy.from_springs(
                     springs.pairs.astype(np.int64), springs.stiffness, system.mass_per_dof, free, tau)

@@ -75,10 +75,6 @@ LTI_MIN_SUBSTEPS = 32
 #: substeps, at any size (the matrix-vector product of a 63-dof scene is
 #: slower than its compiled substep).
 LTI_MIN_SUBSTEPS_COMPILED = 512
-#: From this CG tolerance on, the kernels' Jacobi-CG is used also where the auto
-#: policy would take multigrid: loose tolerances need few iterations and pyamg's
-#: set-up dominates; at tight ones multigrid wins (benchmarks/cloth_scaling.py).
-JACOBI_BEATS_AMG_RTOL = 1e-6
 #: Where the auto policy's direct solve is SuperLU (bands wider than
 #: BANDED_WIDTH_LIMIT, below CG_MIN_SIZE unknowns), the kernels' banded LU up to
 #: this band width: on cloth:8 (band 101) to cloth:18 (221, the widest the auto
@@ -295,7 +291,7 @@ def _kernel(system, method, setup: LinearSetup, compiled: bool | None) -> Kernel
     if method.explicit:
         return Kernel.EXPLICIT
     solve = setup.solve
-    if solve is LinearSolve.CG or (solve is LinearSolve.CG_AMG and setup.policy.rtol >= JACOBI_BEATS_AMG_RTOL):
+    if solve is LinearSolve.CG:
         return Kernel.CG
     if solve in (LinearSolve.DENSE, LinearSolve.BANDED) and system.derived(KernelStructure).block_tridiagonal:
         # a chain, however short: O(n) per factorization instead of the dense LU's O(n^3)
