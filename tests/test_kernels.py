@@ -535,6 +535,33 @@ def test_carrying_cgs_memory_saves_iterations_where_each_interval_takes_one_subs
     assert carried < 0.8 * cold
 
 
+def after_halves(compiled, monkeypatch, fraction, h=1 / 60):
+    """The falling cloth:20 after three communication steps of one implicit Euler substep ``h`` each (CG's memory
+    carried), the first redone in halves; the handle, and the CG iterations of the two steps after the halves."""
+    monkeypatch.setattr("integrator.linalg.factorizations.CG_LOCAL_ERROR_FRACTION", fraction)
+    setup = cloth(20)
+    system = lib.MassSpringSystem(setup.scene)
+    dynamics, state, memory, iterations = system.bind(np.array([0.0, 0.0, 0.5])), system.initial_state(setup.positions), None, 0
+    for step in range(3):
+        result = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(), 1 / 60, h, compiled=compiled,
+                             solve_memory=memory)
+        assert step or h < 1 / 60 or result.rejected_steps > 0  # (the memory the next steps meet: the halves')
+        state, memory = result.state, result.solve_memory
+        iterations += result.linear_iterations if step else 0
+    handle = setup.scene.handle
+    return state.x[3 * handle:3 * handle + 3], iterations
+
+
+@pytest.mark.parametrize("compiled", [None, False], ids=["compiled", "numpy"])
+def test_after_a_step_redone_in_halves_the_solves_are_only_as_exact_as_the_step(monkeypatch, compiled):
+    """Issue 24: the step after halves meets solutions of another tau; their accelerations measure its error."""
+    loose, loose_iterations = after_halves(compiled, monkeypatch, 0.1)
+    tight, tight_iterations = after_halves(compiled, monkeypatch, 0.0)
+    finer, _ = after_halves(compiled, monkeypatch, 0.0, h=1 / 240)
+    assert loose_iterations < 0.8 * tight_iterations
+    assert np.abs(loose - tight).max() < 0.01 * np.abs(tight - finer).max()
+
+
 def test_a_solve_memory_of_another_scene_is_refused_naming_it():
     system, state = from_setup(with_spring_stiffness(cloth(20), 1e4))
     foreign = lib.linalg.SolveMemory((1e-4,), (np.zeros(5),))

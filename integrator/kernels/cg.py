@@ -70,8 +70,14 @@ def jacobi_cg(storage, n, nnz, scene, b, tau):
     :class:`CGSettings`: the step's error is over every mode, and a stiff scene's fast
     ones would leave CG's error in the slow ones): the solve then errs by at most
     ``fraction`` of the step's own error. It starts from the remembered solutions' linear
-    extrapolation (one of the same ``tau``: from it), the warm start. The memory
-    is the interval's: the caller clears it at the interval's start.
+    extrapolation (one of the same ``tau``: from it), the warm start. Solutions of
+    other ``tau`` (a step redone in halves, and the step after them) measure the
+    error too, by the change of the mean accelerations ``a = dv / tau`` between
+    them: implicit Euler's error in ``v`` over a step ``tau`` is ``tau^2 |a'| / 2``
+    with ``a'`` about ``|a_n - a_{n-1}| / ((tau_n + tau_{n-1}) / 2)``, which is the
+    rule above where all three ``tau`` are equal; CG then starts from the newest
+    solution scaled to ``tau`` (``tau a_n``). The memory is the interval's: the
+    caller clears it at the interval's start, or sets it to the last interval's.
 
     Parameters
     ----------
@@ -86,9 +92,16 @@ def jacobi_cg(storage, n, nnz, scene, b, tau):
     rtol, maxiter = scene.cg_settings.rtol, scene.cg_settings.max_iterations
     r, q, original = nnz + n, nnz + 4 * n, nnz + 5 * n
     remembering = memory[CG_LOCAL_ERROR] > 0.0
-    known = 0  # remembered solutions of this tau: 0, 1 or 2
-    if remembering and memory[CG_REMEMBERED] >= 1 and memory[CG_NEWEST_TAU] == tau:
-        known = 2 if memory[CG_REMEMBERED] >= 2 and memory[CG_OLDER_TAU] == tau else 1
+    remembered = memory[CG_REMEMBERED] if remembering else 0.0
+    newest_tau, older_tau = memory[CG_NEWEST_TAU], memory[CG_OLDER_TAU]
+    # the start: 0 (zero), 1 (the newest solution times `scale`) or 2 (the extrapolation of two of this tau)
+    known, scale = 0, 1.0
+    if remembered >= 1:
+        if newest_tau == tau:
+            known = 2 if remembered >= 2 and older_tau == tau else 1
+        else:
+            known, scale = 1, tau / newest_tau
+    across_taus = known != 2 and remembered >= 2  # (the error measured by the accelerations' change)
     newest, older = CG_SOLUTIONS, CG_SOLUTIONS + n
     norm_b = 0.0
     change = 0.0
@@ -100,10 +113,11 @@ def jacobi_cg(storage, n, nnz, scene, b, tau):
             difference = memory[newest + i] - memory[older + i]
             change += difference * difference
             b[i] = memory[newest + i] + difference
-        elif known == 1:
-            b[i] = memory[newest + i]
         else:
-            b[i] = 0.0
+            if across_taus:
+                difference = memory[newest + i] / newest_tau - memory[older + i] / older_tau
+                change += difference * difference
+            b[i] = scale * memory[newest + i] if known == 1 else 0.0
     norm_b = math.sqrt(norm_b)
     if norm_b == 0.0:
         for i in range(n):
@@ -112,6 +126,9 @@ def jacobi_cg(storage, n, nnz, scene, b, tau):
     target = rtol * norm_b
     if known == 2:
         target = max(target, min(memory[CG_LOCAL_ERROR] * math.sqrt(change), scene.cg_settings.loosest * norm_b))
+    elif across_taus:
+        error = 2.0 * tau * tau / (newest_tau + older_tau) * math.sqrt(change)
+        target = max(target, min(memory[CG_LOCAL_ERROR] * error, scene.cg_settings.loosest * norm_b))
     if known:  # r = b - A x0
         csr_times(storage, indptr, indices, b, 0, storage, q, n)
         for i in range(n):

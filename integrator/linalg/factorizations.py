@@ -271,8 +271,10 @@ class StepErrorMemory:
     The numpy twin of the kernels' ``cg_memory`` (:func:`integrator.kernels.cg.jacobi_cg` says why):
     with two solutions of the same ``tau`` remembered, a solve starts from their extrapolation and may
     stop at ``|r| <= scale |dv_n - dv_(n-1)|`` where that is looser than ``rtol |b|`` (but no looser than
-    ``CG_LOOSEST_RTOL |b|``); ``scale`` is ``CG_LOCAL_ERROR_FRACTION`` times half the lightest free mass. One solution of the same ``tau``
-    only warm-starts. Made for each interval (:func:`integrator.stepping.execute.advance`) from the
+    ``CG_LOOSEST_RTOL |b|``); ``scale`` is ``CG_LOCAL_ERROR_FRACTION`` times half the lightest free mass. Two of
+    other ``tau`` (a step redone in halves, the step after them) measure the error by their mean accelerations
+    ``a = x / tau``, as ``2 tau^2 / (tau_n + tau_(n-1)) |a_n - a_(n-1)|`` in place of ``|dv_n - dv_(n-1)|``, and the
+    solve starts from the newest scaled to ``tau``; one solution only warm-starts (scaled so). Made for each interval (:func:`integrator.stepping.execute.advance`) from the
     caller's :class:`SolveMemory` (``start``), if any; :meth:`kept` is what it leaves the next one.
     """
 
@@ -291,12 +293,18 @@ class StepErrorMemory:
 
     def guess_and_floor(self, tau: float, norm_b: float):
         """``(x0 or None, atol)`` for a solve at ``tau`` of a right-hand side of norm ``norm_b``."""
-        same = [x for t, x in self.solutions if t == tau]
-        if len(same) == 2:
-            older, newest = same
-            change = newest - older
+        if not self.solutions:
+            return None, 0.0
+        newest_tau, newest = self.solutions[-1]
+        if len(self.solutions) == 2 and all(t == tau for t, _ in self.solutions):
+            change = newest - self.solutions[0][1]
             return newest + change, min(self.scale * float(np.linalg.norm(change)), CG_LOOSEST_RTOL * norm_b)
-        return (same[-1], 0.0) if same else (None, 0.0)
+        guess = newest if newest_tau == tau else (tau / newest_tau) * newest
+        if len(self.solutions) < 2:
+            return guess, 0.0
+        older_tau, older = self.solutions[0]
+        error = 2.0 * tau * tau / (newest_tau + older_tau) * float(np.linalg.norm(newest / newest_tau - older / older_tau))
+        return guess, min(self.scale * error, CG_LOOSEST_RTOL * norm_b)
 
     def remember(self, tau: float, x: np.ndarray) -> None:
         self.solutions = [*self.solutions[-1:], (tau, x.copy())]

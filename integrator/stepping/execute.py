@@ -588,7 +588,7 @@ def _step_error_cache(plan: Plan, dynamics, method, start: SolveMemory | None = 
     system = getattr(dynamics, "system", None)
     lightest = lightest_solved_mass(plan, system, method) if system is not None and plan.linear is not None and (
         plan.linear.solve.iterative) else 0.0
-    if not lightest > 0:
+    if not lightest * factorizations.CG_LOCAL_ERROR_FRACTION > 0:  # (as the kernels: no rule, no memory)
         return None
     cache = system.derived(LinearCache)
     start = None if start is None else start.checked(system.free_dofs.size)
