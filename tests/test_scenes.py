@@ -236,8 +236,11 @@ def test_nonlinear_scene_is_not_treated_as_linear():
     assert (result.path, in_python.path) == ("compiled_block_tridiagonal", "banded")
 
 
-def test_auto_solver_uses_cg_on_large_cloth_and_matches_the_direct_path():
+def test_auto_solver_uses_cg_on_large_cloth_and_matches_the_direct_path(monkeypatch):
     # CG takes the definite spring Jacobian; a direct solve of the system with that Jacobian agrees
+    # (every solve to rtol: the rule that stops CG at the step's own error, which applies once pieces of a step
+    # redone in halves are remembered, is tested in test_kernels.py)
+    monkeypatch.setattr("integrator.linalg.factorizations.CG_LOCAL_ERROR_FRACTION", 0.0)
     setup = cloth(20)
     system = lib.MassSpringSystem(setup.scene)
     state = system.initial_state(setup.positions)
@@ -271,7 +274,8 @@ def test_auto_solver_solves_small_systems_directly():
     assert lib.AutoSolver().solve(A, np.ones(10)).method == "dense"
 
 
-def test_amg_preconditioned_cg_matches_the_direct_solve_on_a_large_cloth():
+def test_amg_preconditioned_cg_matches_the_direct_solve_on_a_large_cloth(monkeypatch):
+    monkeypatch.setattr("integrator.linalg.factorizations.CG_LOCAL_ERROR_FRACTION", 0.0)  # (as the test above)
     setup = cloth(60)  # 10 794 unknowns: above the planner's AMG_MIN_SIZE
     system = lib.MassSpringSystem(setup.scene, definite_jacobian=True)
     dynamics, h = system.bind((0.0, 0.0, 1.0)), 1 / 60

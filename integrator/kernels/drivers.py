@@ -19,8 +19,8 @@ but a function taking a function as argument is not cached by numba.)
 import numpy as np
 
 from .control import finite
-from .data import (CG_FAILURES, CG_ITERATION_BUDGET, CG_ITERATIONS, DIVERGED, NOT_FINITE, NOT_PHYSICAL, OK, SINGULAR,
-                   STEP_TOO_SMALL, TOO_MANY_STEPS, WORK_EXCEEDED)
+from .data import (CG_FAILURES, CG_ITERATION_BUDGET, CG_ITERATIONS, CG_LOCAL_ERROR, DIVERGED, NOT_FINITE, NOT_PHYSICAL,
+                   OK, SINGULAR, STEP_TOO_SMALL, TOO_MANY_STEPS, WORK_EXCEEDED)
 from .esdirk import esdirk_attempt, esdirk_piece, esdirk_workspace
 from .explicit import explicit_rk_attempt, explicit_rk_workspace
 from .extrapolation import extrapolation_attempt, extrapolation_piece, extrapolation_workspace
@@ -59,8 +59,9 @@ def halving_interval(y, steps, h, max_halvings, drag, scene, layout, rosenbrock=
     method's own check: RODAS4's estimate, the extrapolation's table, ESDIRK's Newton
     iteration), its matrix is singular, or its state is not finite or not physical
     (:func:`.guard.physical`, with the linearization's check for the linearized methods);
-    a failed piece leaves ``y`` as it was. A failing compiled CG ends the interval at once
-    (the caller takes the numpy path).
+    a failed piece leaves ``y`` as it was, and CG's memory of the last solutions too (the
+    memory measures implicit Euler's error by the steps taken: :func:`.cg.jacobi_cg`). A
+    failing compiled CG ends the interval at once (the caller takes the numpy path).
 
     Parameters
     ----------
@@ -99,6 +100,9 @@ def halving_interval(y, steps, h, max_halvings, drag, scene, layout, rosenbrock=
     if esdirk is not None:
         esdirk_work = esdirk_workspace(n, scene, layout, esdirk.a.shape[0])
     before = np.empty(n2)
+    memory = scene.cg_memory
+    remembering = memory[CG_LOCAL_ERROR] > 0.0
+    memory_before = np.empty(memory.shape[0] if remembering else 0)
     sizes = np.empty(max_halvings + 2)
     depths = np.empty(max_halvings + 2, dtype=np.int64)
     solved = False
@@ -110,6 +114,8 @@ def halving_interval(y, steps, h, max_halvings, drag, scene, layout, rosenbrock=
             piece, depth = sizes[top], depths[top]
             for k in range(n2):
                 before[k] = y[k]
+            for k in range(memory_before.shape[0]):
+                memory_before[k] = memory[k]
             if rosenbrock is not None:
                 status, moved = rosenbrock_piece(y, piece, rosenbrock, drag, scene, layout, rosenbrock_work)
                 solved = solved or moved
@@ -130,6 +136,8 @@ def halving_interval(y, steps, h, max_halvings, drag, scene, layout, rosenbrock=
                 continue
             for k in range(n2):
                 y[k] = before[k]
+            for k in range(memory_before.shape[0]):
+                memory[k] = memory_before[k]
             if depth < max_halvings:
                 rejected += 1
                 sizes[top], depths[top] = 0.5 * piece, depth + 1  # the second half, run after the first

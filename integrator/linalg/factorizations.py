@@ -36,6 +36,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.linalg import lapack
 
+from ..compiled import kernels
+
 #: Relative residual above which a direct solve is reported as failed
 #: (a singular or badly conditioned matrix; round-off alone stays far below).
 DIRECT_RESIDUAL_LIMIT = 1e-8
@@ -489,8 +491,6 @@ class BlockSmoother:
     ``presmoother`` and ``postsmoother``. The diagonal blocks are inverted once, for the matrix it is made for."""
 
     def __init__(self, matrix):
-        from ..compiled import kernels
-
         self._kernels = kernels()
         self._pattern = (matrix.indptr, matrix.indices, matrix.data)
         self._inverse = np.empty((matrix.shape[0] // 3, 3, 3))

@@ -565,6 +565,7 @@ def _fixed(plan: Plan, dynamics, state, method, H, max_work, solve_memory) -> Ad
     counts = _Counts(budget=max_work - work, per_piece=work / n, cg_budget=budget)
     current, memory = state, None  # memory: a multistep method's history within this interval
     cache = _step_error_cache(plan, dynamics, method, solve_memory)
+    counts.step_memory = None if cache is None else cache.step_memory
     try:
         for substep in range(n):
             try:
@@ -609,6 +610,8 @@ class _Counts:
         self.linear_iterations = self.newton_iterations = self.rejected = 0
         self.at_rest = self.fell_back = False
         self.budget, self.per_piece, self.cg_budget = budget, per_piece, cg_budget
+        #: CG's memory of the last solutions while an interval of implicit Euler solves by CG (else None)
+        self.step_memory = None
 
     def check_cg_budget(self, dt: float) -> None:
         """Refuse the interval once its CG iterations pass what ``max_work`` left them: checked after every
@@ -632,11 +635,16 @@ def _substep(plan: Plan, dynamics, method, state, dt: float, memory, counts: _Co
     interval's work budget; a multistep method restarts after a split (its
     history has another spacing). An explicit method is not split: past its
     stability bound its step is refused, the lesson it is here to show.
-    Returns ``(state, memory)``.
+    Returns ``(state, memory)``. A failed piece leaves CG's memory of the last solutions as it was (it
+    measures implicit Euler's error by the steps taken: :class:`~integrator.linalg.factorizations.StepErrorMemory`).
     """
+    step_memory = counts.step_memory
+    remembered = None if step_memory is None else list(step_memory.solutions)
     try:
         result = checked_step(dynamics, method, state, dt, memory, plan.linear)
     except StepFailure as failure:
+        if step_memory is not None:
+            step_memory.solutions = remembered
         counts.linear_iterations += failure.linear_iterations
         counts.newton_iterations += failure.newton_iterations
         counts.check_cg_budget(dt)
