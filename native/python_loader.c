@@ -319,6 +319,7 @@ typedef struct Instance {
     size_t categories; /* the host's categories (0: all) */
     char category[MAX_CATEGORIES][CATEGORY_SIZE];
     int error_logged; /* the current call logged a message with status fmi2Error or fmi2Fatal */
+    int initializing; /* between an accepted fmi2EnterInitializationMode and the fmi2ExitInitializationMode */
     struct Instance *next;
 } Instance;
 
@@ -576,20 +577,46 @@ fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nC
 FORWARD(fmi2SetupExperiment, (fmi2Component c, fmi2Boolean toleranceDefined, fmi2Real tolerance,
                               fmi2Real startTime, fmi2Boolean stopTimeDefined, fmi2Real stopTime),
         (c, toleranceDefined, tolerance, startTime, stopTimeDefined, stopTime))
-FORWARD(fmi2EnterInitializationMode, (fmi2Component c), (c))
+fmi2Status fmi2EnterInitializationMode(fmi2Component c)
+{
+    if (!READY) return fmi2Error;
+    if (is_fatal(c)) return fmi2Fatal;
+    Instance *instance = begin_call(c);
+    fmi2Status status = end_call(instance, fatal_guard(c, real.fmi2EnterInitializationMode(c)));
+    if (instance != NULL) instance->initializing = status == fmi2OK;
+    return status;
+}
 
-/* Forwarded with pythonfmu's status: a refused initialization (a parameter's value refused) returns
- * fmi2OK, logged with fmi2Error, and the refusal reaches the host as fmi2Discard at the first step.
- * libcosim (libcosimpy 0.0.6) aborted the host process on an fmi2Error from this call (measured
- * 2026-12-18: SIGABRT in simulate_until), while it stops cleanly on a refused step. */
+/* In initialization mode, forwarded with pythonfmu's status: a refused initialization (a parameter's
+ * value refused) returns fmi2OK, logged with fmi2Error, and the refusal reaches the host as
+ * fmi2Discard at the first step. libcosim (libcosimpy 0.0.6) aborted the host process on an fmi2Error
+ * from this call (measured 2026-12-18: SIGABRT in simulate_until), while it stops cleanly on a refused
+ * step. Out of it (no fmi2EnterInitializationMode before, a second exit, after fmi2Terminate) the slave
+ * refuses the call and it returns fmi2Error, as every call out of the FMI state machine. */
 fmi2Status fmi2ExitInitializationMode(fmi2Component c)
 {
     if (!READY) return fmi2Error;
     if (is_fatal(c)) return fmi2Fatal;
-    return fatal_guard(c, real.fmi2ExitInitializationMode(c));
+    Instance *instance = begin_call(c);
+    int initializing = instance != NULL && instance->initializing;
+    if (instance != NULL) instance->initializing = 0;
+    fmi2Status status = fatal_guard(c, real.fmi2ExitInitializationMode(c));
+    return initializing ? status : end_call(instance, status);
 }
-FORWARD(fmi2Terminate, (fmi2Component c), (c))
-FORWARD(fmi2Reset, (fmi2Component c), (c))
+
+/* These leave initialization mode too (a host may terminate or reset an instance it never took out of it). */
+#define FORWARD_LEAVING_INITIALIZATION(name)                      \
+    fmi2Status name(fmi2Component c)                              \
+    {                                                             \
+        if (!READY) return fmi2Error;                             \
+        if (is_fatal(c)) return fmi2Fatal;                        \
+        Instance *instance = begin_call(c);                       \
+        if (instance != NULL) instance->initializing = 0;         \
+        return end_call(instance, fatal_guard(c, real.name(c)));  \
+    }
+
+FORWARD_LEAVING_INITIALIZATION(fmi2Terminate)
+FORWARD_LEAVING_INITIALIZATION(fmi2Reset)
 FORWARD(fmi2GetReal, (fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Real value[]),
         (c, vr, nvr, value))
 FORWARD(fmi2GetInteger, (fmi2Component c, const fmi2ValueReference vr[], size_t nvr, fmi2Integer value[]),

@@ -42,9 +42,11 @@ def test_an_extreme_input_is_stepped_or_refused_with_its_reason(cls, values, ste
         time += step if taken else 0.0
 
 
-def test_an_extrapolation_step_shrunk_below_the_smallest_float_is_refused_not_divided_by():
-    # k = 1e300 and steps of 5e-324 s: the controller's proposal underflows to 0
-    slave = initialized(ParticleOnLine, k=1e300, method="extrapolated_euler", tolerance=1e-3)
+@pytest.mark.parametrize("fx", [0.0, -10.0])
+def test_an_extrapolation_step_shrunk_below_the_smallest_float_is_refused_not_divided_by(fx):
+    # k = 1e300 and steps of 5e-324 s: the controller's proposal underflows to 0 (with a force, the second
+    # step's trial did too, and the step's growth divided by it: the attacks' rerun of 2026-12-18)
+    slave = initialized(ParticleOnLine, k=1e300, method="extrapolated_euler", tolerance=1e-3, fx=fx)
     for time in (0.0, 5e-324):
         slave.do_step(time, 5e-324)
         assert "internal error" not in last_message(slave), last_message(slave)

@@ -298,7 +298,7 @@ def test_a_second_initialization_is_refused_and_the_instance_steps_on_unchanged(
     assert fmu.step(0.05), fmu.refusals
     substeps, y = fmu.get("substeps"), fmu.get("y")
     assert fmu.status(fmu.fmu.enterInitializationMode) == FMI_ERROR
-    fmu.fmu.exitInitializationMode()  # (fmi2OK, its refusal logged: see test_a_refused_initialization_...)
+    assert fmu.status(fmu.fmu.exitInitializationMode) == FMI_ERROR  # (out of initialization mode: refused)
     assert "fmi2EnterInitializationMode refused in step complete" in fmu.errors[-2]
     assert "fmi2ExitInitializationMode refused in step complete" in fmu.errors[-1]
     assert (fmu.get("substeps"), fmu.get("y")) == (substeps, y)
@@ -321,11 +321,17 @@ def test_exit_initialization_mode_without_enter_is_refused(particle_unzipped):
     try:
         fmu.fmu.reset()
         fmu.fmu.setupExperiment(startTime=0.0)
-        fmu.fmu.exitInitializationMode()
+        assert fmu.status(fmu.fmu.exitInitializationMode) == FMI_ERROR
         assert "must follow fmi2EnterInitializationMode" in fmu.errors[-1]
         assert not fmu.step(0.05)
     finally:
         fmu.close()
+
+
+def test_exit_initialization_mode_after_terminate_is_refused_with_an_error(fmu):
+    fmu.fmu.terminate()
+    assert fmu.status(fmu.fmu.exitInitializationMode) == FMI_ERROR
+    assert "fmi2ExitInitializationMode" in fmu.errors[-1]
 
 
 # -- log statuses and categories ----------------------------------------------------------------

@@ -732,7 +732,8 @@ def _adaptive(plan: Plan, dynamics, state, method, H, proposal, max_work) -> Adv
             accepted += 1
             # a last step shortened to end at H says nothing about the step the
             # controller would take: grow from the step it had planned
-            growth = decision.proposal.step / trial
+            # (a trial that underflowed to 0 s, from a proposal of a denormal step, grows by the proposal)
+            growth = decision.proposal.step / trial if trial > 0 else math.inf
             step = min(h_max, max(trial, dt if last else 0.0) * growth)
             previous = decision.proposal._replace(step=step)
             dt, after_rejection = step, False
