@@ -171,30 +171,33 @@ def dumbbell(folder, stiffness: float, **values):
     return pendulum_file(folder, stiffness=[0.0, stiffness], gravity=[0, 0, -9.81], **values)
 
 
+def dumbbell_refusal(folder, stiffness: float, damping=None, **values) -> str:
+    """The refusal of the dumbbell's first communication step of 0.01 s (MassSpring set to ``values``)."""
+    slave = initialized(MassSpring, scene=dumbbell(folder, stiffness, damping=damping), **values)
+    assert not slave.do_step(0.0, 0.01)
+    return last_message(slave)
+
+
 @pytest.mark.parametrize("stiffness", [1e28, 1e50, 1e100, 1e150, 1e200, 1e300])
 def test_a_spring_too_stiff_for_the_masses_it_moves_is_refused_naming_it(tmp_path, stiffness):
     # was "the implicit matrix is singular ...; reduce `h`" (1e150: the springs' round-off), which cannot help
-    slave = initialized(MassSpring, scene=dumbbell(tmp_path, stiffness))
-    assert not slave.do_step(0.0, 0.01)
+    refusal = dumbbell_refusal(tmp_path, stiffness)
     assert f"spring 1 of {stiffness:g} N/m (particles 1-2) is stiffer than double precision carries beside the 2 kg" \
-        in last_message(slave), last_message(slave)
+        in refusal, refusal
 
 
 @pytest.mark.parametrize("method", ["implicit_euler", "bdf2", "sdirk2", "trapezoidal", "extrapolated_euler",
                                     "rosenbrock"])
 def test_a_spring_a_linearized_step_cannot_carry_beside_its_masses_is_refused_not_returned_wrong(tmp_path, method):
     # 1e24 N/m at h = 1e-3: the dumbbell fell 2-46% off its free fall in 0.2 s (by method), every step with OK
-    slave = initialized(MassSpring, scene=dumbbell(tmp_path, 1e24), method=method)
-    assert not slave.do_step(0.0, 0.01)
-    assert "reduce `h` to 1.18e-05 s or less" in last_message(slave), last_message(slave)
+    refusal = dumbbell_refusal(tmp_path, 1e24, method=method)
+    assert "reduce `h` to 1.18e-05 s or less" in refusal, refusal
 
 
 def test_the_step_the_refusal_names_carries_the_spring_to_its_free_fall(tmp_path):
     # implicit Euler's exact free fall from rest, n substeps of dt: z0 - g dt^2 n (n + 1) / 2 (the link rigid)
     scene = dumbbell(tmp_path, 1e22)
-    refused = initialized(MassSpring, scene=scene)
-    refused.do_step(0.0, 0.01)
-    h = float(last_message(refused).split("reduce `h` to ")[1].split()[0])
+    h = float(dumbbell_refusal(tmp_path, 1e22).split("reduce `h` to ")[1].split()[0])
     slave = initialized(MassSpring, scene=scene, h=h)
     for step in range(5):
         assert slave.do_step(0.01 * step, 0.01), last_message(slave)
@@ -205,15 +208,12 @@ def test_the_step_the_refusal_names_carries_the_spring_to_its_free_fall(tmp_path
 
 def test_a_spring_damping_too_large_for_the_masses_it_moves_is_refused_naming_it(tmp_path):
     # 1e18 N s/m at h = 1e-3 (h c / m = 5e14): the fall was 5.5% off in 0.2 s, with OK
-    slave = initialized(MassSpring, scene=dumbbell(tmp_path, 1e3, damping=[0.0, 1e18]))
-    assert not slave.do_step(0.0, 0.01)
-    assert "spring 1 of 1000 N/m and 1e+18 N s/m" in last_message(slave), last_message(slave)
+    refusal = dumbbell_refusal(tmp_path, 1e3, damping=[0.0, 1e18])
+    assert "spring 1 of 1000 N/m and 1e+18 N s/m" in refusal, refusal
 
 
 @pytest.mark.parametrize("method", ["implicit_euler_newton", "esdirk4"])  # (numpy's dense LU, the kernels' LU)
 def test_a_newton_methods_refusal_of_a_spring_too_stiff_for_its_masses_names_it(tmp_path, method):
     # was "dense solve did not converge: ... relative residual inf" and "the implicit matrix is singular; reduce `h`"
-    slave = initialized(MassSpring, scene=dumbbell(tmp_path, 1e300), method=method)
-    assert not slave.do_step(0.0, 0.01)
-    assert "spring 1 of 1e+300 N/m (particles 1-2) is stiffer than double precision carries" in last_message(slave), \
-        last_message(slave)
+    refusal = dumbbell_refusal(tmp_path, 1e300, method=method)
+    assert "spring 1 of 1e+300 N/m (particles 1-2) is stiffer than double precision carries" in refusal, refusal

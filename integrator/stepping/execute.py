@@ -715,10 +715,19 @@ def _adaptive(plan: Plan, dynamics, state, method, H, proposal, max_work) -> Adv
     accepted = rejected = linear_iterations = 0
     after_rejection = at_rest = fell_back = False
     current = state
+
+    def too_small(step: float) -> StepFailure:
+        return StepFailure(
+            f"adaptive {method.name}: the step fell to {step:g} s after {accepted} accepted and {rejected} "
+            f"rejected steps, {elapsed:g} s into the interval of {H:g} s; the tolerance {tolerance:g} cannot be met",
+            linear_iterations=linear_iterations)
+
     while elapsed < H:
         remaining = H - elapsed
         last = dt >= remaining * (1.0 - 1e-12)
         trial = remaining if last else dt
+        if not trial > 0:  # (a proposal that underflowed to 0 s, at steps of denormal length)
+            raise too_small(trial)
         try:
             result = checked_step(dynamics, method, current, trial, previous.order or None, plan.linear, error_norm)
             linear_iterations += result.stats.linear_iterations
@@ -732,8 +741,7 @@ def _adaptive(plan: Plan, dynamics, state, method, H, proposal, max_work) -> Adv
             accepted += 1
             # a last step shortened to end at H says nothing about the step the
             # controller would take: grow from the step it had planned
-            # (a trial that underflowed to 0 s, from a proposal of a denormal step, grows by the proposal)
-            growth = decision.proposal.step / trial if trial > 0 else math.inf
+            growth = decision.proposal.step / trial
             step = min(h_max, max(trial, dt if last else 0.0) * growth)
             previous = decision.proposal._replace(step=step)
             dt, after_rejection = step, False
@@ -743,10 +751,7 @@ def _adaptive(plan: Plan, dynamics, state, method, H, proposal, max_work) -> Adv
             previous = decision.proposal._replace(step=dt)
             after_rejection = True
             if dt < MIN_STEP_FRACTION * H:
-                raise StepFailure(
-                    f"adaptive {method.name}: the step fell to {dt:g} s after {accepted} accepted and {rejected} "
-                    f"rejected steps, {elapsed:g} s into the interval of {H:g} s; the tolerance {tolerance:g} cannot be met",
-                    linear_iterations=linear_iterations)
+                raise too_small(dt)
         if linear_iterations > budget:
             raise StepFailure(cg_budget_message(f"adaptive {method.name}, {accepted + rejected} trial steps",
                                                 linear_iterations, budget), linear_iterations=linear_iterations)
