@@ -387,7 +387,8 @@ class MassSpring(SafeSlave):
             # (an adaptive controller rejects steps as its work; a fixed step redone is the guard's)
             self.warn(f"{plan.scheme.name} at h = {plan.h:g} s: {result.rejected_steps} step(s) of the communication "
                       f"step at t = {current_time:g} s were not physical (energy or linearization check) and were "
-                      "redone in halves; a smaller `h` avoids the extra work")
+                      "corrected (implicit Euler: one Newton iteration) or else redone in halves; a smaller `h` "
+                      "avoids the extra work")
         if self._recorder is not None:  # (before anything changes: a frame that cannot be written refuses the step)
             try:
                 self._recorder.write(current_time + step_size, result.state.x, result.state.v)

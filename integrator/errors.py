@@ -29,15 +29,18 @@ class StepFailure(IntegratorError):
     not_physical : bool
         The guard refused the step: it created energy or left its linearization
         (:mod:`integrator.stepping.guard`), rather than failing to be computed.
+    refused : object, optional
+        The state such a refused step ended in (the executor corrects it, where the method can).
     """
 
     def __init__(self, message: str, *, linear_iterations: int = 0, newton_iterations: int = 0,
-                 not_physical: bool = False):
+                 not_physical: bool = False, refused=None):
         super().__init__(message)
         self.message = message
         self.linear_iterations = linear_iterations
         self.newton_iterations = newton_iterations
         self.not_physical = not_physical
+        self.refused = refused
 
 
 class SceneError(ValueError):

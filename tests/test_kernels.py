@@ -537,8 +537,10 @@ def test_carrying_cgs_memory_saves_iterations_where_each_interval_takes_one_subs
 
 def after_halves(compiled, monkeypatch, fraction, h=1 / 60):
     """The falling cloth:20 after three communication steps of one implicit Euler substep ``h`` each (CG's memory
-    carried), the first redone in halves; the handle, and the CG iterations of the two steps after the halves."""
+    carried), the first redone in halves (not corrected: the halves are the case), the handle, and the CG
+    iterations of the two steps after the halves."""
     monkeypatch.setattr("integrator.linalg.factorizations.CG_LOCAL_ERROR_FRACTION", fraction)
+    monkeypatch.setattr(lib.LinearizedImplicitEuler, "corrects_refused_steps", False)
     setup = cloth(20)
     system = lib.MassSpringSystem(setup.scene)
     dynamics, state, memory, iterations = system.bind(np.array([0.0, 0.0, 0.5])), system.initial_state(setup.positions), None, 0

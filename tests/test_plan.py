@@ -68,10 +68,10 @@ def test_a_compiled_failure_reruns_the_plan_on_numpy_with_the_callers_max_work()
     assert lib.plan(dynamics, state, method, step=0.05, substeps=2).kernel is Kernel.CG
     fallen = lib.advance(dynamics, state, method, 0.1, 0.05)
     assert fallen.compiled_failed and fallen.plan.kernel is None and fallen.path.startswith("cg")
-    # (2e4 units pay for the compiled CG's iterations up to its breakdown, not for what the numpy
-    # path then needs: its substeps split by the guard)
-    with pytest.raises(lib.StepFailure, match=r"would take more work than `max_work` allows"):
-        lib.advance(dynamics, state, method, 0.1, 0.05, max_work=2e4)
+    # (1e4 units pay for the compiled CG's iterations up to its breakdown, not for the numpy path's
+    # CG, which runs on to the iterations its budget leaves before SuperLU would finish)
+    with pytest.raises(lib.StepFailure, match=r"more than the \d+ that `max_work` leaves for them"):
+        lib.advance(dynamics, state, method, 0.1, 0.05, max_work=1e4)
 
 
 def test_a_cg_policy_takes_the_definite_jacobian_on_a_small_scene():

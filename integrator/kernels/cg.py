@@ -2,8 +2,8 @@
 
 import math
 
-from .data import (CG_FAILED, CG_ITERATIONS, CG_LOCAL_ERROR, CG_NEWEST_TAU, CG_OLDER_TAU, CG_REMEMBERED,
-                   CG_SOLUTIONS, OK)
+from .data import (CG_CORRECTION, CG_FAILED, CG_ITERATIONS, CG_LOCAL_ERROR, CG_NEWEST_TAU, CG_OLDER_TAU,
+                   CG_REMEMBERED, CG_SOLUTIONS, OK)
 
 
 def csr_times(storage, indptr, indices, vector, offset, out, out_offset, n):
@@ -77,7 +77,9 @@ def jacobi_cg(storage, n, nnz, scene, b, tau):
     with ``a'`` about ``|a_n - a_{n-1}| / ((tau_n + tau_{n-1}) / 2)``, which is the
     rule above where all three ``tau`` are equal; CG then starts from the newest
     solution scaled to ``tau`` (``tau a_n``). The memory is the interval's: the
-    caller clears it at the interval's start, or sets it to the last interval's.
+    caller clears it at the interval's start, or sets it to the last interval's. While a Newton
+    correction solves, ``CG_LOCAL_ERROR`` is :data:`CG_CORRECTION`: then to ``loosest |b|``, from zero,
+    remembering nothing.
 
     Parameters
     ----------
@@ -124,7 +126,9 @@ def jacobi_cg(storage, n, nnz, scene, b, tau):
             b[i] = 0.0
         return OK
     target = rtol * norm_b
-    if known == 2:
+    if memory[CG_LOCAL_ERROR] == CG_CORRECTION:
+        target = max(target, scene.cg_settings.loosest * norm_b)
+    elif known == 2:
         target = max(target, min(memory[CG_LOCAL_ERROR] * math.sqrt(change), scene.cg_settings.loosest * norm_b))
     elif across_taus:
         error = 2.0 * tau * tau / (newest_tau + older_tau) * math.sqrt(change)

@@ -64,6 +64,9 @@ CG_NEWEST_TAU = 2
 CG_OLDER_TAU = 3
 #: where the newest solution starts; the older follows it
 CG_SOLUTIONS = 4
+#: :data:`CG_LOCAL_ERROR` while a Newton correction solves (:func:`.rosenbrock.implicit_euler_correction`): to
+#: ``loosest |b|`` from zero, remembering nothing (the numpy twin's ``CorrectionTolerance``)
+CG_CORRECTION = -1.0
 
 
 class CGSettings(NamedTuple):
@@ -208,6 +211,9 @@ class RosenbrockCoefficients(NamedTuple):
         Fixed steps are checked with the estimate (its weights on the solution stages only).
     guard_limit : float
         A guarded step whose estimate exceeds this multiple of ``1 + |y0|`` is halved.
+    corrects : bool
+        A fixed step the guard refuses is corrected by one Newton iteration of implicit Euler's
+        equations before it is halved (implicit Euler only: :func:`.rosenbrock.implicit_euler_correction`).
     """
 
     a: np.ndarray
@@ -221,6 +227,7 @@ class RosenbrockCoefficients(NamedTuple):
     error_order: int
     guard: bool
     guard_limit: float
+    corrects: bool
 
 
 class ButcherCoefficients(NamedTuple):

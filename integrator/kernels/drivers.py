@@ -19,13 +19,13 @@ but a function taking a function as argument is not cached by numba.)
 import numpy as np
 
 from .control import finite
-from .data import (CG_FAILURES, CG_ITERATION_BUDGET, CG_ITERATIONS, CG_LOCAL_ERROR, DIVERGED, NOT_FINITE, NOT_PHYSICAL,
-                   OK, SINGULAR, STEP_TOO_SMALL, TOO_MANY_STEPS, WORK_EXCEEDED)
+from .data import (CG_FAILURES, CG_ITERATION_BUDGET, CG_ITERATIONS, CG_LOCAL_ERROR, CG_SOLUTIONS, DIVERGED, NOT_FINITE,
+                   NOT_PHYSICAL, OK, SINGULAR, STEP_TOO_SMALL, TOO_MANY_STEPS, WORK_EXCEEDED)
 from .esdirk import esdirk_attempt, esdirk_piece, esdirk_workspace
 from .explicit import explicit_rk_attempt, explicit_rk_workspace
 from .extrapolation import extrapolation_attempt, extrapolation_piece, extrapolation_workspace
-from .guard import physical
-from .rosenbrock import rosenbrock_attempt, rosenbrock_piece, rosenbrock_workspace
+from .guard import corrected_physical, physical
+from .rosenbrock import implicit_euler_correction, rosenbrock_attempt, rosenbrock_piece, rosenbrock_workspace
 
 #: A step this close to the rest of the interval is the last one, shortened or stretched to end at it.
 LAST_STEP_SLACK = 1e-12
@@ -59,9 +59,12 @@ def halving_interval(y, steps, h, max_halvings, drag, scene, layout, rosenbrock=
     method's own check: RODAS4's estimate, the extrapolation's table, ESDIRK's Newton
     iteration), its matrix is singular, or its state is not finite or not physical
     (:func:`.guard.physical`, with the linearization's check for the linearized methods);
-    a failed piece leaves ``y`` as it was, and CG's memory of the last solutions too (the
-    memory measures implicit Euler's error by the steps taken: :func:`.cg.jacobi_cg`). A
-    failing compiled CG ends the interval at once (the caller takes the numpy path).
+    implicit Euler's piece refused as not physical is first corrected by one Newton iteration
+    (:func:`.rosenbrock.implicit_euler_correction`, counted in ``rejected``) and halved only if the
+    corrected one fails too (:func:`.guard.corrected_physical`); a failed piece leaves ``y`` as it
+    was, and CG's memory of the last solutions too (the memory measures implicit Euler's error by
+    the steps taken: :func:`.cg.jacobi_cg`; a corrected piece's is its corrected velocity change).
+    A failing compiled CG ends the interval at once (the caller takes the numpy path).
 
     Parameters
     ----------
@@ -99,7 +102,7 @@ def halving_interval(y, steps, h, max_halvings, drag, scene, layout, rosenbrock=
         extrapolation_work = extrapolation_workspace(n, scene, layout, extrapolation.order)
     if esdirk is not None:
         esdirk_work = esdirk_workspace(n, scene, layout, esdirk.a.shape[0])
-    before = np.empty(n2)
+    before, refused = np.empty(n2), np.empty(n2)
     memory = scene.cg_memory
     remembering = memory[CG_LOCAL_ERROR] > 0.0
     memory_before = np.empty(memory.shape[0] if remembering else 0)
@@ -134,6 +137,23 @@ def halving_interval(y, steps, h, max_halvings, drag, scene, layout, rosenbrock=
             if status == OK:
                 top -= 1
                 continue
+            if status == NOT_PHYSICAL and rosenbrock is not None and rosenbrock.corrects:
+                for k in range(n2):
+                    refused[k] = y[k]
+                corrected = implicit_euler_correction(before, y, piece, drag, scene, layout, rosenbrock_work)
+                if over_budget(scene):
+                    return WORK_EXCEEDED, step, rejected, not solved
+                if scene.counters[CG_FAILURES] > 0:
+                    return SINGULAR, step, rejected, not solved
+                if corrected == OK and finite(y) and corrected_physical(before, refused, y, piece, drag, scene):
+                    rejected += 1
+                    if remembering:  # (the refused step's solution, the newest, becomes the corrected step's)
+                        for k in range(n):
+                            i = scene.free_index[k]
+                            if i >= 0:
+                                memory[CG_SOLUTIONS + i] += y[n + k] - refused[n + k]
+                    top -= 1
+                    continue
             for k in range(n2):
                 y[k] = before[k]
             for k in range(memory_before.shape[0]):

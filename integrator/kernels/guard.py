@@ -156,6 +156,17 @@ def physical(y0, y1, h, drag, scene, linearized):
     return True
 
 
+def corrected_physical(y0, refused, y1, h, drag, scene):
+    """Whether a step from ``y0`` refused in ``refused`` and corrected to ``y1`` passes the guard: the energy from
+    ``y0``, the linearization from ``refused`` (where the correction was linearized); the numpy twin's
+    ``checked_correction``."""
+    gain, scale = energy_balance(y0, y1, drag, scene)
+    if not gain <= scene.guard.energy_gain * scale:
+        return False
+    error, forces = linearization_error(refused, y1, h, drag, scene)
+    return error <= scene.guard.linearization * forces
+
+
 def interval_growth(y0, y1, seconds, drag, scene):
     """``(gain, held)`` of an interval of ``seconds`` from ``y0`` to ``y1``
     (:meth:`integrator.model.system.MassSpringSystem.interval_growth`, decision for decision)."""

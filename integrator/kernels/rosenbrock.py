@@ -10,8 +10,8 @@ from typing import NamedTuple
 import numpy as np
 
 from .control import STEP_SHRINK_MAX, pi_decision, scaled_error
-from .data import DIVERGED, OK, SINGULAR
-from .forces import add_multiple, assemble, spring_blocks, weight_into, weighted_rate
+from .data import CG_CORRECTION, CG_LOCAL_ERROR, DIVERGED, OK, SINGULAR
+from .forces import add_forces, add_multiple, assemble, spring_blocks, weight_into, weighted_rate
 from .factorizations import factor
 from .guard import physical
 from .linear_implicit import Linearization, linearization, stage_solve
@@ -130,6 +130,37 @@ def rosenbrock_piece(y, h, tableau, drag, scene, layout, work):
     for k in range(n2):
         y[k] = y1[k]
     return OK, solved
+
+
+def implicit_euler_correction(y0, y, h, drag, scene, layout, work):
+    """One Newton iteration of implicit Euler's equations ``x1 = x0 + h v1``, ``M (v1 - v0) = h f(x1, v1)``
+    from ``y0``'s step of ``h`` to ``y`` (which the guard refused), linearized at ``y``, in place on ``y``:
+    OK or SINGULAR. The numpy twin: ``LinearizedImplicitEuler.corrected``.
+
+    The Newton system ``(M - h df/dv - h^2 df/dx) ddv = -R2 - h df/dx R1`` with ``R1 = x1 - x0 - h v1``
+    and ``R2 = M (v1 - v0) - h f(x1, v1)`` is a stage solve of ``W = (-R1, -R2)``; its CG solve is a
+    correction's (:data:`CG_CORRECTION`) where the interval's solves are only as exact as the step.
+    """
+    n = y.shape[0] // 2
+    linear, W, K = work.linear, work.estimate, work.y1
+    spring_blocks(y[:n], y[n:], scene, linear.K, linear.D)
+    assemble(linear.K, linear.D, h, scene, layout, linear.storage[0])
+    if factor(linear.storage[0], layout, linear.pivots[0], scene) != OK:
+        return SINGULAR
+    add_forces(y[:n], y[n:], drag, scene, linear.f)
+    mass = scene.mass
+    for k in range(n):
+        W[k] = y0[k] + h * y[n + k] - y[k]
+        W[n + k] = h * linear.f[k] - mass[k] * (y[n + k] - y0[n + k])
+    memory = scene.cg_memory
+    local_error = memory[CG_LOCAL_ERROR]
+    if local_error > 0.0:  # (where the solves are only as exact as the step; else to rtol, as all of them)
+        memory[CG_LOCAL_ERROR] = CG_CORRECTION
+    stage_solve(W, h, linear.storage[0], linear.pivots[0], scene, layout, linear, K)
+    memory[CG_LOCAL_ERROR] = local_error
+    for k in range(2 * n):
+        y[k] += K[k]
+    return OK
 
 
 def rosenbrock_attempt(y, trial, error, after_rejection, tolerance, tableau, drag, scene, layout, work):

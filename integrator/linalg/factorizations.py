@@ -312,6 +312,24 @@ class StepErrorMemory:
         self.solutions = [*self.solutions[-1:], (tau, x.copy())]
 
 
+class CorrectionTolerance:
+    """The CG tolerance of a Newton correction's solve, in :class:`StepErrorMemory`'s place: ``CG_LOOSEST_RTOL`` of
+    its own right-hand side, from zero, remembering nothing.
+
+    A correction of a step the guard refused (:meth:`integrator.methods.implicit_euler.LinearizedImplicitEuler.
+    corrected`) is not a step's velocity change, so the memory's rule does not apply to it; solved to
+    ``rtol`` (1e-10 by default) from zero it took twice a step's iterations on ``cloth:100``. Its error is
+    then at most a millionth of the correction, which is itself the size of the linearization's error.
+    Only where the interval keeps a :class:`StepErrorMemory` (else every solve is to ``rtol``).
+    """
+
+    def guess_and_floor(self, tau: float, norm_b: float):
+        return None, CG_LOOSEST_RTOL * norm_b
+
+    def remember(self, tau: float, x: np.ndarray) -> None:
+        """Nothing: the interval's memory is the steps'."""
+
+
 class ConjugateGradientSolve:
     """Preconditioned conjugate gradients on one matrix, with an optional SuperLU fallback.
 

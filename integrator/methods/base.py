@@ -105,6 +105,9 @@ class Method:
     #: whether a step is computed with the Jacobian at its start only (its stages solve linear systems,
     #: not the nonlinear equations): its result is then checked against that linear model's validity
     linearized: bool = False
+    #: whether a fixed step the guard refuses is corrected first (:meth:`corrected`: one Newton iteration of the
+    #: method's own implicit equations from where it ended), and redone in halves only if that is refused too
+    corrects_refused_steps: bool = False
     #: an adaptive compiled method's family: the argument of the kernels' adaptive driver
     #: (``"rosenbrock"``, ``"butcher"`` or ``"extrapolation"``) its ``kernel_coefficients`` go to
     kernel_family: str | None = None

@@ -38,7 +38,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import StepFailure
-from ..linalg.factorizations import (BandedLU, BandLayout, MatrixMultigrid, MultigridHierarchy,
+from ..linalg.factorizations import (BandedLU, BandLayout, CorrectionTolerance, MatrixMultigrid, MultigridHierarchy,
                                      coarsening_stays_sparse)
 from ..linalg.policies import DENSE_SIZE_LIMIT, LinearSetup, LinearSolve, factorize, linear_solve_for, matrix_solve, policy_of
 from ..model.state import SecondOrderState
@@ -177,6 +177,9 @@ class Linearization:
 
     order = 0
 
+    #: the solves are a Newton correction's (:class:`SecondOrderLinearization`)
+    _correction = False
+
     def __init__(self, setup: LinearSetup):
         self.setup = setup
         self.policy = setup.policy
@@ -214,7 +217,8 @@ class Linearization:
         if not result.converged:
             raise StepFailure(f"linear solve of the {what} at tau = {tau:g} failed: {result.describe()}",
                               linear_iterations=self.linear_iterations)
-        self.policy.remember(result)
+        if not self._correction:  # (a correction's solution warm-starts no step's solve)
+            self.policy.remember(result)
         return result.x
 
 
@@ -261,8 +265,13 @@ class SecondOrderLinearization(Linearization):
 
     order = 2
 
-    def __init__(self, dynamics, state: SecondOrderState, solver=None, *, evaluation=None):
+    def __init__(self, dynamics, state: SecondOrderState, solver=None, *, evaluation=None, correction: bool = False):
+        """``correction``: the solves are a Newton correction's, to
+        :class:`~integrator.linalg.factorizations.CorrectionTolerance` where the interval's CG solves are only as
+        exact as the step (else a CG solve uses the interval's memory of implicit Euler's steps, where it keeps
+        one: :class:`~integrator.linalg.factorizations.StepErrorMemory`)."""
         system = dynamics.system
+        self._correction = correction
         super().__init__(solver if isinstance(solver, LinearSetup) else system_setup(system, solver))
         self.dynamics, self.system = dynamics, system
         self.n = system.ndof
@@ -324,7 +333,35 @@ class SecondOrderLinearization(Linearization):
                             _MatVec(lambda u: pattern.free_times(values, u)))
         cache = self.system.derived(LinearCache)
         return factorize(solve, self.dynamics.free_system_matrix(self.evaluation, tau), self.policy,
-                         multigrid=lambda: cache.multigrid_hierarchy(tau), step_memory=cache.step_memory, tau=tau)
+                         multigrid=lambda: cache.multigrid_hierarchy(tau),
+                         step_memory=self._step_memory(cache), tau=tau)
+
+    def _step_memory(self, cache):
+        """The interval's CG memory of implicit Euler's steps, or for a correction its tolerance where the interval
+        keeps one (else its solves are to ``rtol``, as every solve of the interval)."""
+        if self._correction:
+            return None if cache.step_memory is None else CorrectionTolerance()
+        return cache.step_memory
+
+
+def newton_iteration(dynamics, state, dx, dv, h, solver, *, correction: bool = False):
+    """One Newton iteration of implicit Euler's equations ``x1 = x0 + h v1``, ``M (v1 - v0) = h f(x1, v1)``
+    from the iterate ``(x0 + dx, v0 + dv)`` (``state`` is ``(x0, v0)``): ``(dx, dv, ddv, linearization)``
+    after it, ``ddv`` its velocity correction.
+
+    Unknowns ``(dx, dv)`` with residuals ``R1 = dx - h (v0 + dv)`` and ``R2 = M dv - h f(x0 + dx, v0 + dv)``.
+    Eliminating ``dx`` from the Newton system leaves ``(M - h df/dv - h^2 df/dx) ddv = -R2 - h df/dx R1``.
+    Starting from ``(0, 0)``, ``R1 = -h v0`` and this is the Baraff-Witkin step. ``correction``: this
+    iteration corrects a step already taken (its solve then to :class:`~integrator.linalg.factorizations.
+    CorrectionTolerance`).
+    """
+    x0, v0 = state.x, state.v
+    lin = SecondOrderLinearization(dynamics, SecondOrderState(x0 + dx, v0 + dv), solver, correction=correction)
+    r1 = dx - h * (v0 + dv)
+    r2 = dynamics.mass_per_dof * dv - h * lin.evaluation.f
+    ddv = lin.velocity_solve(-r2 - h * lin.evaluation.dfdx_times(r1), h)
+    dv = dv + ddv
+    return h * (v0 + dv), dv, ddv, lin
 
 
 class _MatVec:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+from .core import newton_iteration
 from .rosenbrock import RosenbrockMethod, RosenbrockTableau
+from ..model.state import SecondOrderState
 
 #: One stage with gamma = 1: ``(I - h J) U_1 = h f(y0)``, ``y1 = y0 + U_1``. The
 #: second stage, ``(I - h J) U_2 = h f(y1)``, feeds only the error estimate
@@ -28,3 +30,19 @@ class LinearizedImplicitEuler(RosenbrockMethod):
     error_order = 1
     l_stable = True
     stability = "unconditionally stable (A- and L-stable on linear problems)"
+    corrects_refused_steps = True
+
+    def corrected(self, dynamics, state, refused, h: float, solver):
+        """A refused step (``state`` to ``refused``, of ``h``) corrected by one Newton iteration of implicit
+        Euler's equations, linearized where it ended: ``(state, velocity correction, StepStats)``.
+
+        Where the guard refuses a linearized step, the linear model at its start missed the springs'
+        rotation over it; the model at its end has them. On a falling cloth (``cloth:100``, h = 1/60 s)
+        the corrected steps created no energy where the linearized ones created 7-79% of what they
+        moved, at about one more solve where halves take two (docs/methods.md). Its solve is a
+        correction's (:class:`~integrator.linalg.factorizations.CorrectionTolerance`).
+        Second-order scenes only (``dynamics.order == 2``).
+        """
+        dx, dv, ddv, linearization = newton_iteration(dynamics, state, refused.x - state.x, refused.v - state.v,
+                                                      h, solver, correction=True)
+        return SecondOrderState(state.x + dx, state.v + dv), ddv, linearization.stats()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import StepFailure
-from .core import FirstOrderLinearization, SecondOrderLinearization
+from .core import FirstOrderLinearization, newton_iteration
 from ..model.state import SecondOrderState
 from .base import StepResult
 from .implicit_euler import LinearizedImplicitEuler
@@ -77,30 +77,20 @@ class NewtonImplicitEuler(LinearizedImplicitEuler):
         raise self._not_converged(h, linear_iterations)
 
     def _second_order(self, dynamics, state, h, solver):
-        # Unknowns (dx, dv) with residuals R1 = dx - h (v0 + dv) and
-        # R2 = M dv - h f(x0 + dx, v0 + dv). Eliminating dx from the Newton
-        # system leaves (M - h df/dv - h^2 df/dx) ddv = -R2 - h df/dx R1.
-        # Starting from (0, 0), R1 = -h v0 and this is the Baraff-Witkin step.
-        x0, v0 = state.x, state.v
-        mass = dynamics.mass_per_dof
-        dx = np.zeros_like(x0)
-        dv = np.zeros_like(v0)
+        dx = np.zeros_like(state.x)
+        dv = np.zeros_like(state.v)
         linear_iterations = 0
         for iteration in range(1, self.max_iterations + 1):
-            lin = SecondOrderLinearization(dynamics, SecondOrderState(x0 + dx, v0 + dv), solver)
-            r1 = dx - h * (v0 + dv)
-            r2 = mass * dv - h * lin.evaluation.f
             try:
-                ddv = lin.velocity_solve(-r2 - h * lin.evaluation.dfdx_times(r1), h)
+                dx, dv, ddv, lin = newton_iteration(dynamics, state, dx, dv, h, solver)
             except StepFailure as failure:
                 raise StepFailure(failure.message, linear_iterations=linear_iterations + failure.linear_iterations,
                                   newton_iterations=iteration) from None
             linear_iterations += lin.linear_iterations
-            dv = dv + ddv
-            dx = h * (v0 + dv)
             if not (np.all(np.isfinite(dv)) and np.all(np.isfinite(dx))):
                 break
-            if self._converged(ddv, v0 + dv):
-                return StepResult(SecondOrderState(x0 + dx, v0 + dv),
+            if self._converged(ddv, state.v + dv):
+                return StepResult(SecondOrderState(state.x + dx, state.v + dv),
                                   lin.stats(linear_iterations=linear_iterations, newton_iterations=iteration))
         raise self._not_converged(h, linear_iterations)
+

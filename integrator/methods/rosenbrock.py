@@ -188,7 +188,7 @@ class RosenbrockMethod(Method):
         return kernels.RosenbrockCoefficients(
             a=a, c=c, m=m, e=e, gamma=float(t.gamma), new_rate=t.rate_flags, coupled=t.coupled_flags,
             filter_error=bool(t.filter_error), error_order=int(self.error_order or 0),
-            guard=bool(t.guards_fixed_steps), guard_limit=GUARD_LIMIT)
+            guard=bool(t.guards_fixed_steps), guard_limit=GUARD_LIMIT, corrects=bool(self.corrects_refused_steps))
 
     def compiled_interval(self, kernels, scene, layout):
         return kernels.halving_interval.prepared(max_halvings=MAX_HALVINGS, scene=scene, layout=layout,

@@ -39,7 +39,7 @@ from ..model.system import at_most
 from .closed_form import advance_closed_form, advance_linear_coupled
 from .compiled import (CompiledSolveFailure, advance_compiled_adaptive, cg_budget_message, compiled_interval_growth,
                        compiled_observables, keep_fixed_interval, kept_fixed_interval, lightest_solved_mass)
-from .guard import check_explicit_interval, checked_step, halving_advice
+from .guard import check_explicit_interval, checked_correction, checked_step, halving_advice
 from .plan import IntervalPath, Kernel, Plan, default_history, plan, reads_history
 
 #: How far above a whole number H / h may be and still count as it, in substeps
@@ -648,6 +648,9 @@ def _substep(plan: Plan, dynamics, method, state, dt: float, memory, counts: _Co
         counts.linear_iterations += failure.linear_iterations
         counts.newton_iterations += failure.newton_iterations
         counts.check_cg_budget(dt)
+        corrected = _corrected(plan, dynamics, method, state, dt, failure, counts)
+        if corrected is not None:
+            return corrected, None
         if method.explicit:
             raise
         if depth >= MAX_HALVINGS:
@@ -664,6 +667,31 @@ def _substep(plan: Plan, dynamics, method, state, dt: float, memory, counts: _Co
     counts.add(result.stats)
     counts.check_cg_budget(dt)
     return result.state, result.memory
+
+
+def _corrected(plan: Plan, dynamics, method, state, dt: float, failure: StepFailure, counts: _Counts):
+    """The guard's refused step corrected (:func:`~.guard.checked_correction`), counted as a step redone; None
+    where the method does not correct, the work left does not pay for it, or the correction is refused too.
+
+    The interval's CG memory then holds the corrected step's velocity change, as if the step had been
+    solved so (the correction's own solve neither reads nor changes it).
+    """
+    if not (method.corrects_refused_steps and failure.not_physical and failure.refused is not None
+            and dynamics.order == 2 and counts.budget >= counts.per_piece):
+        return None
+    counts.budget -= counts.per_piece
+    try:
+        corrected, stats = checked_correction(dynamics, method, state, failure.refused, dt, plan.linear)
+    except StepFailure as refusal:
+        counts.linear_iterations += refusal.linear_iterations
+        counts.check_cg_budget(dt)
+        return None
+    counts.add(stats)
+    counts.rejected += 1
+    counts.check_cg_budget(dt)
+    if counts.step_memory is not None:
+        counts.step_memory.remember(dt, (corrected.v - state.v)[dynamics.free_dofs])
+    return corrected
 
 
 def _adaptive(plan: Plan, dynamics, state, method, H, proposal, max_work) -> AdvanceResult:

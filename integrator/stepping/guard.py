@@ -92,15 +92,42 @@ def checked_step(dynamics, method, state, dt: float, memory=None, solver=None, e
             if not gain <= ENERGY_GAIN_LIMIT * scale:
                 raise StepFailure(energy_message(method, gain, scale, f"one step of {dt:g} s"),
                                   linear_iterations=result.stats.linear_iterations,
-                                  newton_iterations=result.stats.newton_iterations, not_physical=True)
+                                  newton_iterations=result.stats.newton_iterations, not_physical=True,
+                                  refused=new)
             if method.linearized and dynamics.order == 2:
                 error, forces = dynamics.linearization_error(state, new, dt)
                 if not error <= LINEARIZATION_LIMIT * forces:
                     raise StepFailure(
                         f"{method.name}'s step of {dt:g} s left its linearization: a spring's tension is "
                         f"{error:.3g} N off the model linear in the step, against forces of {forces:.3g} N",
-                        linear_iterations=result.stats.linear_iterations, not_physical=True)
+                        linear_iterations=result.stats.linear_iterations, not_physical=True, refused=new)
     return result
+
+
+def checked_correction(dynamics, method, state, refused, dt: float, solver):
+    """``method.corrected`` of a step from ``state`` that the guard refused in ``refused``: ``(state, stats)``,
+    refused in its turn (:class:`StepFailure`) when not finite or not physical.
+
+    Not physical: the corrected step created more than :data:`ENERGY_GAIN_LIMIT` of the energy it moved,
+    or the springs' tensions left the correction's own linearization (the one at ``refused``) by more than
+    :data:`LINEARIZATION_LIMIT` times its forces: the tests of :func:`checked_step`, each of its model.
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
+        corrected, _, stats = method.corrected(dynamics, state, refused, dt, solver)
+        if not is_finite_state(corrected):
+            raise StepFailure(f"{method.name}'s corrected step of {dt:g} s is not finite",
+                              linear_iterations=stats.linear_iterations)
+        gain, scale = dynamics.energy_balance(state, corrected)
+        if not gain <= ENERGY_GAIN_LIMIT * scale:
+            raise StepFailure(energy_message(method, gain, scale, f"one step of {dt:g} s, corrected"),
+                              linear_iterations=stats.linear_iterations, not_physical=True)
+        error, forces = dynamics.linearization_error(refused, corrected, dt)
+        if not error <= LINEARIZATION_LIMIT * forces:
+            raise StepFailure(
+                f"{method.name}'s corrected step of {dt:g} s left its linearization: a spring's tension is "
+                f"{error:.3g} N off the model linear in the correction, against forces of {forces:.3g} N",
+                linear_iterations=stats.linear_iterations, not_physical=True)
+    return corrected, stats
 
 
 def check_explicit_interval(method, gain: float, held: float, seconds: float, step: float, *,
