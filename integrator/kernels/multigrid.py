@@ -64,7 +64,11 @@ def block_gauss_seidel(indptr, indices, blocks, inverse, x, b, forward):
     for step in range(rows):
         i = step if forward else rows - 1 - step
         r0, r1, r2 = b[3 * i], b[3 * i + 1], b[3 * i + 2]
-        for k in range(indptr[i], indptr[i + 1]):
+        start, end = indptr[i], indptr[i + 1]
+        for offset in range(end - start):
+            # (backward, the blocks too: one descending stream through memory, which the prefetcher follows;
+            # a row's blocks read ascending while the rows descend made the backward sweep 3x the forward one)
+            k = start + offset if forward else end - 1 - offset
             j = indices[k]
             if j != i:
                 a = blocks[k]
