@@ -189,3 +189,34 @@ def test_first_order_form_jacobian_matches_finite_differences_of_its_rhs():
     np.testing.assert_allclose(dynamics.first_order_jacobian(0.0, y).toarray(), numeric, rtol=1e-6, atol=1e-5)
     pinned = np.concatenate([system.scene.pinned.repeat(3)] * 2)
     assert not dynamics.first_order_rhs(0.0, y)[pinned].any()  # pinned dofs stay at rest
+
+
+def scene_with_a_lone_particle():
+    """The chain, and a fifth particle no spring reaches: its diagonal block is only partly in the pattern."""
+    scene, positions = chain_scene()
+    n = positions.shape[0] + 1
+    return Scene(mass=np.linspace(1.0, 2.0, n), pinned=np.array([True] + [False] * (n - 1)), dim=3,
+                 springs=scene.springs, penalty_lines=scene.penalty_lines, gravity=scene.gravity,
+                 linear_damping=scene.linear_damping, handle=n - 2), np.vstack([positions, [[0.0, 2.0, 0.0]]])
+
+
+@pytest.mark.parametrize("compiled_assembly", [True, False], ids=["compiled", "numpy"])
+def test_the_blocked_system_matrix_is_the_csr_one(compiled_assembly):
+    scene, positions = scene_with_a_lone_particle()
+    system = MassSpringSystem(scene)
+    rng = np.random.default_rng(RNG_SEED + 60)
+    x = positions.ravel() + 0.1 * rng.normal(size=system.ndof)
+    v = rng.normal(size=system.ndof)
+    evaluation = system.evaluate(x, v, np.array([1.0, -2.0, 0.5]), compiled_assembly=compiled_assembly)
+    blocked = system.free_system_matrix(evaluation, 0.01, compiled_assembly=compiled_assembly, blocked=True)
+    csr = system.free_system_matrix(evaluation, 0.01, compiled_assembly=compiled_assembly)
+    assert blocked.format == "bsr" and blocked.blocksize == (3, 3)
+    np.testing.assert_array_equal(blocked.toarray(), csr.toarray())
+
+
+def test_a_two_dimensional_scene_has_no_block_layout():
+    scene, _ = chain_scene(dim=2)
+    system = MassSpringSystem(scene)
+    assert system.free_blocks() is None
+    evaluation = system.evaluate(np.arange(system.ndof, dtype=float), np.zeros(system.ndof))
+    assert system.free_system_matrix(evaluation, 0.01, blocked=True).format == "csr"

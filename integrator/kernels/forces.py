@@ -369,7 +369,8 @@ def free_system_values(mass, dfdx, dfdv, slots, h, has_dfdv):
     dfdx, dfdv : ndarray, shape (nnz,)
         Values on the full pattern.
     slots : ndarray of int, shape (nnz_free,)
-        The full pattern's slot of each free entry.
+        The full pattern's slot of each free entry (-1: an entry the pattern has not, zero: a block
+        layout's, :class:`integrator.model.assembly.BlockLayout`).
     h : float
     has_dfdv : bool
 
@@ -381,6 +382,9 @@ def free_system_values(mass, dfdx, dfdv, slots, h, has_dfdv):
     h2 = h * h
     for k in range(slots.shape[0]):
         slot = slots[k]
+        if slot < 0:
+            out[k] = 0.0
+            continue
         value = mass[k] - h2 * dfdx[slot]
         if has_dfdv:
             value -= h * dfdv[slot]

@@ -354,7 +354,8 @@ class ConjugateGradientSolve:
         """``step_memory``: solve only as exactly as implicit Euler's step needs (:class:`StepErrorMemory`),
         this being the matrix at ``tau``."""
         self.step_memory, self.tau = step_memory, tau
-        self.matrix = sp.csr_matrix(matrix)
+        # (a BSR matrix of 3x3 blocks stays one: the multigrid's layout, its product as fast as CSR's)
+        self.matrix = matrix if sp.issparse(matrix) and matrix.format == "bsr" else sp.csr_matrix(matrix)
         self.n = self.matrix.shape[0]
         self.rtol, self.maxiter, self.fallback = rtol, maxiter, fallback
         self.method = "cg_amg" if multigrid else "cg"

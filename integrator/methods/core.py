@@ -332,7 +332,9 @@ class SecondOrderLinearization(Linearization):
             return BandedLU(layout.bands(values), layout.lower, layout.upper,
                             _MatVec(lambda u: pattern.free_times(values, u)))
         cache = self.system.derived(LinearCache)
-        return factorize(solve, self.dynamics.free_system_matrix(self.evaluation, tau), self.policy,
+        # (the multigrid's levels are 3x3 blocks: its matrix is made so, not converted, where the scene allows)
+        matrix = self.dynamics.free_system_matrix(self.evaluation, tau, blocked=solve is LinearSolve.CG_AMG)
+        return factorize(solve, matrix, self.policy,
                          multigrid=lambda: cache.multigrid_hierarchy(tau),
                          step_memory=self._step_memory(cache), tau=tau)
 

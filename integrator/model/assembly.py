@@ -108,6 +108,50 @@ class SparsityPattern:
                              shape=(self.n_free, self.n_free))
 
 
+class BlockLayout:
+    """The free pattern of a 3-D scene as a BSR structure of 3x3 blocks, one block row per free particle.
+
+    The multigrid works on 3x3 blocks (a particle's), and scipy's conversion of each step's CSR
+    matrix to BSR cost about 8 products of it (``cloth:100``, ``cloth:316``); the system values are
+    written in this layout instead (``slots``: each BSR entry's slot of the full pattern, -1 where the
+    CSR pattern has none, a zero of a block only partly stored), and a BSR product costs what a CSR
+    one does (0.83-1.2x). ``mass``: the mass matrix's values in this layout.
+    """
+
+    def __init__(self, indptr: np.ndarray, indices: np.ndarray, slots: np.ndarray, diagonal: tuple, n_free: int):
+        self.indptr, self.indices, self.slots, self.n_free = indptr, indices, slots, n_free
+        self._diagonal = diagonal  # (the diagonal's entries in the free CSR pattern, and here)
+
+    @classmethod
+    def of(cls, pattern: SparsityPattern, free_dofs: np.ndarray) -> "BlockLayout | None":
+        particles = free_dofs.reshape(-1, 3) if free_dofs.size % 3 == 0 else None
+        if particles is None or not (np.all(particles[:, 0] % 3 == 0)
+                                     and np.all(particles == particles[:, :1] + np.arange(3))):
+            return None
+        rows = np.repeat(np.arange(pattern.n_free), np.diff(pattern.free_indptr))
+        cols = pattern.free_indices.astype(np.int64)
+        blocks = particles.shape[0]
+        keys, block_of_entry = np.unique((rows // 3) * blocks + cols // 3, return_inverse=True)
+        indptr = np.searchsorted(keys // blocks, np.arange(blocks + 1)).astype(np.int32)
+        indices = (keys % blocks).astype(np.int32)
+        position = block_of_entry * 9 + (rows % 3) * 3 + cols % 3
+        slots = np.full(keys.size * 9, -1, dtype=np.int64)
+        slots[position] = pattern.free_slots
+        on_diagonal = np.flatnonzero(rows == cols)
+        return cls(indptr, indices, slots, (on_diagonal, position[on_diagonal]), pattern.n_free)
+
+    def mass(self, free_mass_values: np.ndarray) -> np.ndarray:
+        """The mass matrix's values here (``free_mass_values``: on the free CSR pattern, zero off its diagonal)."""
+        in_csr, here = self._diagonal
+        values = np.zeros(self.slots.size)
+        values[here] = free_mass_values[in_csr]
+        return values
+
+    def matrix(self, values: np.ndarray) -> sp.bsr_matrix:
+        """The BSR matrix with these values (shape ``(9 nnzb,)``, this layout's order)."""
+        return sp.bsr_matrix((values.reshape(-1, 3, 3), self.indices, self.indptr), shape=(self.n_free, self.n_free))
+
+
 def pattern_of(ndof: int, parts, free_dofs: np.ndarray) -> SparsityPattern:
     """The pattern holding every triplet of ``parts`` (the kernels' Jacobian triplets), plus the diagonal.
 

@@ -29,7 +29,7 @@ from scipy.sparse.csgraph import connected_components
 from ..compiled import assemble_springs, free_system_values
 from ..errors import SceneError
 from . import forces as F
-from .assembly import ForceEvaluation, pattern_of, summed_values, triplet_slots
+from .assembly import BlockLayout, ForceEvaluation, pattern_of, summed_values, triplet_slots
 from .scene import MOTION, Scene, real_array
 from .state import SecondOrderState
 
@@ -501,22 +501,35 @@ class MassSpringSystem:
             values = values - (h * h) * evaluation.dfdx_values
         return values
 
-    def free_system_values(self, evaluation: ForceEvaluation, h: float, *, compiled_assembly: bool = False) -> np.ndarray:
-        """Values of ``M - h df/dv - h^2 df/dx`` restricted to the free dofs (the free pattern's layout).
+    def free_system_values(self, evaluation: ForceEvaluation, h: float, *, compiled_assembly: bool = False,
+                           blocks: BlockLayout | None = None) -> np.ndarray:
+        """Values of ``M - h df/dv - h^2 df/dx`` restricted to the free dofs, in the free pattern's layout (or in
+        ``blocks``, :meth:`free_blocks`).
 
         ``compiled_assembly``: formed in one compiled pass (as the evaluation was assembled)."""
+        slots = self.pattern.free_slots if blocks is None else blocks.slots
         if compiled_assembly and evaluation.dfdx_values is not None:
             has_dfdv = evaluation.dfdv_values is not None
-            return free_system_values(self._free_mass_values, evaluation.dfdx_values,
+            mass = self._free_mass_values if blocks is None else self.derived(FreeBlocks).mass
+            return free_system_values(mass, evaluation.dfdx_values,
                                       evaluation.dfdv_values if has_dfdv else evaluation.dfdx_values,
-                                      self.pattern.free_slots, h, has_dfdv)
-        return self.system_values(evaluation, h)[self.pattern.free_slots]
+                                      slots, h, has_dfdv)
+        values = self.system_values(evaluation, h)
+        return values[slots] if blocks is None else np.where(slots >= 0, values[slots], 0.0)
 
-    def free_system_matrix(self, evaluation: ForceEvaluation, h: float, *,
-                           compiled_assembly: bool = False) -> sp.csr_matrix:
-        """``M - h df/dv - h^2 df/dx`` restricted to the free dofs."""
+    def free_blocks(self) -> BlockLayout | None:
+        """The free pattern as 3x3 blocks of free particles (:class:`~.assembly.BlockLayout`), or None."""
+        return self.derived(FreeBlocks).layout
+
+    def free_system_matrix(self, evaluation: ForceEvaluation, h: float, *, compiled_assembly: bool = False,
+                           blocked: bool = False) -> sp.spmatrix:
+        """``M - h df/dv - h^2 df/dx`` restricted to the free dofs: CSR, or BSR of 3x3 blocks where ``blocked``
+        and the free dofs are whole particles of a 3-D scene (:meth:`free_blocks`; the multigrid's layout)."""
         pattern = self.pattern
-        values = self.free_system_values(evaluation, h, compiled_assembly=compiled_assembly)
+        blocks = self.free_blocks() if blocked else None
+        values = self.free_system_values(evaluation, h, compiled_assembly=compiled_assembly, blocks=blocks)
+        if blocks is not None:
+            return blocks.matrix(values)
         return sp.csr_matrix((values, pattern.free_indices, pattern.free_indptr), shape=(pattern.n_free, pattern.n_free))
 
     def energy(self, state: SecondOrderState) -> tuple[float, float]:
@@ -736,6 +749,16 @@ class MassSpringSystem:
         return drag
 
 
+class FreeBlocks:
+    """``system.derived(FreeBlocks)``: the free pattern as 3x3 blocks (``layout``, None unless the scene is 3-D
+    and its free dofs are whole particles) and the mass matrix's values in it (``mass``), made at first use."""
+
+    def __init__(self, system: MassSpringSystem):
+        pattern = system.pattern
+        self.layout = BlockLayout.of(pattern, system.free_dofs) if system.scene.dim == 3 else None
+        self.mass = None if self.layout is None else self.layout.mass(system._free_mass_values)
+
+
 @dataclass(frozen=True)
 class BoundMassSpring:
     """A mass-spring system with its input held fixed: what a method integrates.
@@ -788,8 +811,9 @@ class BoundMassSpring:
         """:meth:`MassSpringSystem.linearization_error` of a step of ``h`` with this input held."""
         return self.system.linearization_error(before, after, h, self.drag)
 
-    def free_system_matrix(self, evaluation: ForceEvaluation, tau: float) -> sp.csr_matrix:
-        return self.system.free_system_matrix(evaluation, tau, compiled_assembly=self.compiled_assembly)
+    def free_system_matrix(self, evaluation: ForceEvaluation, tau: float, *, blocked: bool = False) -> sp.spmatrix:
+        return self.system.free_system_matrix(evaluation, tau, compiled_assembly=self.compiled_assembly,
+                                              blocked=blocked)
 
     def forces(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
         return self.system.forces(x, v, self.drag)
