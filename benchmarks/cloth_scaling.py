@@ -28,10 +28,12 @@ step, our default policy) up to ``--reference-up-to`` particles.
 
 Goals (issue 24): assembly at most 3 products; the step time grows at most 1.3x
 faster than the particle count from 10^3 to 10^5; at least 5x faster than the
-straightforward step at 10^4 and 10^5 with the handle as close to the reference.
+straightforward step at 10^4 and 10^5 with the handle as close to the reference; at k = 1e6
+(``--stiffness 1e6``), at least 10x. The baseline's CG stops at ``CG_MAX_ITERATIONS``: where it does
+(its iterations read 2000), its step is not solved, and its handle's error says so.
 
 Usage: python benchmarks/cloth_scaling.py [--widths 32 100 316] [--steps 3] [--rtol 1e-5]
-       [--reference-up-to 10000] [--out FILE]
+       [--reference-up-to 10000] [--stiffness 1e3] [--out FILE]
 """
 
 from __future__ import annotations
@@ -56,7 +58,7 @@ from integrator.compiled import kernels  # noqa: E402
 from integrator.stepping.compiled import scene_arrays  # noqa: E402
 from integrator.linalg.policies import CG_MAX_ITERATIONS, AutoSolver  # noqa: E402
 from integrator.stepping.plan import Kernel  # noqa: E402
-from integrator.model.builders import cloth  # noqa: E402
+from integrator.model.builders import DEFAULT_STIFFNESS, cloth  # noqa: E402
 
 H = 1 / 60
 SCIPY_DEFAULT_RTOL = 1e-5  # scipy.sparse.linalg.cg's own default
@@ -155,14 +157,14 @@ def reference_run(dynamics, initial, steps: int):
     return state
 
 
-def measure(width: int, steps: int, rtol: float, reference_up_to: int) -> dict:
-    setup = cloth(width)
+def measure(width: int, steps: int, rtol: float, reference_up_to: int, stiffness: float) -> dict:
+    setup = cloth(width, stiffness=stiffness)
     system = lib.MassSpringSystem(setup.scene)  # the plan gives large cloth CG and the definite Jacobian
     drag = np.array([0.0, 0.0, 0.5])
     dynamics = system.bind(drag)
     handle = 3 * setup.scene.handle + np.arange(3)
     initial = system.initial_state(setup.positions)
-    row = dict(width=width, particles=width * width, unknowns=int(system.free_dofs.size))
+    row = dict(width=width, particles=width * width, unknowns=int(system.free_dofs.size), stiffness=stiffness)
     for label, tolerance in (("default", LIBRARY_RTOL), ("equal", rtol)):
         states, seconds, iterations, redone, path = our_run(system, dynamics, initial, steps, tolerance)
         row[f"step_seconds_{label}"] = statistics.median(seconds)
@@ -196,10 +198,12 @@ def main(argv=None) -> int:
     parser.add_argument("--rtol", type=float, default=SCIPY_DEFAULT_RTOL, help="our CG tolerance in the 'equal' run")
     parser.add_argument("--reference-up-to", type=int, default=10_000,
                         help="particles up to which the handle is compared with a tight reference (16x the steps)")
+    parser.add_argument("--stiffness", type=float, default=DEFAULT_STIFFNESS,
+                        help="every spring's k, N/m (the cloth's default; issue 24 asks for 1e3 and 1e6)")
     parser.add_argument("--out", type=Path, default=ROOT / "out" / "bench_cloth.json")
     args = parser.parse_args(argv)
 
-    rows = [measure(w, args.steps, args.rtol, args.reference_up_to) for w in args.widths]
+    rows = [measure(w, args.steps, args.rtol, args.reference_up_to, args.stiffness) for w in args.widths]
     for previous, row in zip(rows, rows[1:]):
         growth = row["step_seconds_default"] / previous["step_seconds_default"]
         row["growth_vs_particle_ratio"] = growth / (row["particles"] / previous["particles"])
@@ -209,7 +213,8 @@ def main(argv=None) -> int:
         last["growth_vs_particle_ratio_overall"] = growth / (last["particles"] / first["particles"])
     result = {"machine": machine(), "h": H, "baseline_rtol": SCIPY_DEFAULT_RTOL, "rows": rows}
     write_json(args.out, result)
-    print(f"machine: {result['machine']}; implicit Euler, h = 1/60, {args.steps} steps after one from flat; baseline: "
+    print(f"machine: {result['machine']}; cloth k = {args.stiffness:g} N/m; implicit Euler, h = 1/60, {args.steps} "
+          f"steps after one from flat; baseline: "
           f"COO + Jacobi-CG at rtol {SCIPY_DEFAULT_RTOL:g} from our default run's states; ours at the library's "
           f"default rtol {LIBRARY_RTOL:g} and at rtol {args.rtol:g} (equal)")
     print(f"{'particles':>9} | {'default: path':>14} {'step [ms]':>10} {'CG its':>6} {'redone':>6} | "

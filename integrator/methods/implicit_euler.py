@@ -37,9 +37,10 @@ class LinearizedImplicitEuler(RosenbrockMethod):
         Euler's equations, linearized where it ended: ``(state, velocity correction, StepStats)``.
 
         Where the guard refuses a linearized step, the linear model at its start missed the springs'
-        rotation over it; the model at its end has them. On a falling cloth (``cloth:100``, h = 1/60 s)
-        the corrected steps created no energy where the linearized ones created 7-79% of what they
-        moved, at about one more solve where halves take two (docs/methods.md). Its solve is a
+        rotation over it; the model at its end has them. On a falling cloth (``cloth:100``, h = 1/60 s,
+        the three steps after the first from flat) the corrected steps lost 3-9% of the energy they
+        moved where the linearized ones created 7-79%, at one more solve where halves take two or
+        more (docs/methods.md). Its solve is a
         correction's (:class:`~integrator.linalg.factorizations.CorrectionTolerance`).
         Second-order scenes only (``dynamics.order == 2``).
         """
