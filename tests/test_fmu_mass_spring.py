@@ -31,7 +31,8 @@ def test_fmpy_validate_finds_no_problem(fmu_dir):
     ("cloth:6", 1e-2, "compiled_banded"),
     ("cloth:8", 1e-2, "compiled_banded"),  # (SuperLU on the numpy path: a band of 101)
     ("cloth:20", 1 / 60, "compiled_cg_definite_jacobian"),
-    ("cloth:40", 1 / 60, "compiled_cg_definite_jacobian"),  # 9 202 springs
+    ("cloth:40", 1e-3, "compiled_cg_definite_jacobian"),  # 9 202 springs
+    ("cloth:40", 1 / 60, "cg_amg_definite_jacobian"),  # (stiff at this step: tau^2 k / m = 444, multigrid)
 ])
 def test_each_scene_reports_its_solve_path(mass_spring_unzipped, scene, h, path):
     fmu = Driven(mass_spring_unzipped, start_values=dict(scene=scene, h=h, fy=0.5))

@@ -9,7 +9,7 @@ import pytest
 
 import integrator as lib
 from integrator.model.builders import chain, cloth
-from integrator.linalg.policies import LinearSolve
+from integrator.linalg.policies import AMG_STIFFNESS_RATIO, LinearSolve
 from integrator.stepping.plan import IntervalPath, Kernel
 
 
@@ -235,3 +235,31 @@ def test_a_substep_redone_in_pieces_is_refused_once_its_cg_iterations_pass_the_b
     with pytest.raises(lib.StepFailure, match="a piece of .* the conjugate gradients took 3000 iterations"):
         lib.advance(dynamics, state, method, 1e-3, 1e-3, compiled=False, max_work=base + 2500 * units + 1e3)
     assert chosen.linear.solve.iterative and len(pieces) == 3
+
+
+def stiff_cloth_plan(width: int, h: float, stiffness: float = 1e3):
+    setup = cloth(width, stiffness=stiffness)
+    system = lib.MassSpringSystem(setup.scene)
+    return lib.plan(system.bind(), system.initial_state(setup.positions), lib.LinearizedImplicitEuler(), step=h,
+                    substeps=1), system
+
+
+def test_step_stiffness_is_the_stiffest_spring_over_the_lightest_free_mass_times_the_step_squared():
+    _, system = stiff_cloth_plan(8, 1e-2, stiffness=2e3)
+    lightest = system.mass_per_dof[system.free_dofs].min()
+    assert system.step_stiffness(1e-2) == pytest.approx(1e-4 * 2e3 / lightest, rel=1e-12)
+
+
+def test_a_mid_size_scene_stiff_at_its_step_gets_the_multigrid():
+    plan, system = stiff_cloth_plan(32, 1 / 60)  # 3 066 unknowns, below AMG_MIN_SIZE
+    assert system.step_stiffness(1 / 60) >= AMG_STIFFNESS_RATIO and plan.linear.solve is LinearSolve.CG_AMG
+
+
+def test_the_same_scene_at_a_step_that_leaves_it_soft_keeps_jacobi():
+    plan, system = stiff_cloth_plan(32, 1e-3)
+    assert system.step_stiffness(1e-3) < AMG_STIFFNESS_RATIO and plan.kernel is Kernel.CG
+
+
+def test_a_small_scene_keeps_jacobi_however_stiff_its_step():
+    plan, system = stiff_cloth_plan(20, 1 / 60, stiffness=1e6)  # 1 194 unknowns: the V-cycle's fixed cost would not pay
+    assert system.step_stiffness(1 / 60) > 1e3 * AMG_STIFFNESS_RATIO and plan.kernel is Kernel.CG

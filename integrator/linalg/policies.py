@@ -64,6 +64,15 @@ CG_MIN_SIZE = 1000
 #: iteration count grows with the size and as a cloth deforms, smoothed
 #: aggregation's stays (a 3x3 block-Jacobi did no better than Jacobi).
 AMG_MIN_SIZE = 10_000
+#: ... and from this size where the step makes the matrix stiff: ``tau^2 k_max / m_min`` of at least
+#: :data:`AMG_STIFFNESS_RATIO` (a plan's step; :meth:`~integrator.model.system.MassSpringSystem.step_stiffness`).
+#: Jacobi's iterations grow as the square root of that ratio, the multigrid's do not. Measured on the
+#: falling cloth, per step (2026-12-18, docs/benchmarks.md, "Solve-path thresholds"): 3 072 unknowns
+#: at ratios 284, 2 840 and 2.8e5 Jacobi / multigrid 2.5, 2.1 and 5.0; 6 075 at 562, 5 630, 5.6e5:
+#: 1.6, 2.7, 7.2; at ratios 1-2 multigrid lost 4-5x; at 1 200 unknowns it lost at every ratio
+#: (0.02-0.72: its V-cycle's fixed cost).
+AMG_STIFF_MIN_SIZE = 3_000
+AMG_STIFFNESS_RATIO = 100.0
 #: CG iterations before the auto policy gives up on CG for a solve (the stiff
 #: 10^4-particle cloth converges in about 500; an indefinite system may never).
 CG_MAX_ITERATIONS = 2000
@@ -83,7 +92,8 @@ class DirectSolver:
     def __repr__(self) -> str:
         return "DirectSolver()"
 
-    def cg_options(self, n: int):  # pragma: no cover - the rule never gives this policy a CG solve
+    def cg_options(self, n: int, solve: "LinearSolve | None" = None):  # pragma: no cover - the rule never gives
+        # this policy a CG solve
         raise ValueError("the direct policy has no CG options")
 
     def remember(self, result: LinearSolveResult) -> None:
@@ -120,7 +130,8 @@ class ConjugateGradient:
     def __repr__(self) -> str:
         return f"ConjugateGradient(rtol={self.rtol!r}, maxiter={self.maxiter!r}, preconditioner={self.preconditioner!r})"
 
-    def cg_options(self, n: int) -> dict:
+    def cg_options(self, n: int, solve: "LinearSolve | None" = None) -> dict:
+        """The settings of its CG solves of ``n`` unknowns (its own preconditioner, whatever the ``solve``)."""
         return dict(rtol=self.rtol, maxiter=self.maxiter if self.maxiter is not None else 10 * n,
                     multigrid=self.preconditioner == "amg", fallback=False, warm_start=None)
 
@@ -167,8 +178,10 @@ class AutoSolver:
             return previous
         return None
 
-    def cg_options(self, n: int) -> dict:
-        multigrid = n >= AMG_MIN_SIZE
+    def cg_options(self, n: int, solve: "LinearSolve | None" = None) -> dict:
+        """The settings of its CG solves of ``n`` unknowns: multigrid where the rule chose ``CG_AMG`` (``solve``,
+        :func:`linear_solve_for`), or without the rule's choice from :data:`AMG_MIN_SIZE`."""
+        multigrid = solve is LinearSolve.CG_AMG if solve is not None else n >= AMG_MIN_SIZE
         return dict(rtol=self.rtol, maxiter=AMG_MAX_ITERATIONS if multigrid else CG_MAX_ITERATIONS,
                     multigrid=multigrid, fallback=True, warm_start=self.warm_start)
 
@@ -199,8 +212,9 @@ def cg_settings(policy, n: int) -> tuple:
 
 # -- the rule ---------------------------------------------------------------------
 
-def linear_solve_for(size: int, band_width: int, policy) -> LinearSolve:
-    """The solve of a matrix of ``size`` unknowns whose band is ``band_width`` diagonals, under ``policy``."""
+def linear_solve_for(size: int, band_width: int, policy, *, stiff: bool = False) -> LinearSolve:
+    """The solve of a matrix of ``size`` unknowns whose band is ``band_width`` diagonals, under ``policy``
+    (``stiff``: its ``tau^2 k_max / m_min`` reaches :data:`AMG_STIFFNESS_RATIO`)."""
     kind = policy_of(policy).kind
     if kind == "cg":
         return LinearSolve.CG
@@ -209,7 +223,8 @@ def linear_solve_for(size: int, band_width: int, policy) -> LinearSolve:
     if band_width <= BANDED_WIDTH_LIMIT:
         return LinearSolve.BANDED
     if kind == "auto" and size >= CG_MIN_SIZE:
-        return LinearSolve.CG_AMG if size >= AMG_MIN_SIZE else LinearSolve.CG
+        multigrid = size >= AMG_MIN_SIZE or (stiff and size >= AMG_STIFF_MIN_SIZE)
+        return LinearSolve.CG_AMG if multigrid else LinearSolve.CG
     return LinearSolve.SPARSE_LU
 
 
@@ -254,7 +269,7 @@ def factorize(solve: LinearSolve, A, policy=None, *, layout: BandLayout | None =
         return BandedLU(layout.bands(csr.data), layout.lower, layout.upper, csr)
     if solve is LinearSolve.SPARSE_LU:
         return SparseLU(A)
-    return ConjugateGradientSolve(A, **policy_of(policy).cg_options(A.shape[0]), hierarchy=multigrid,
+    return ConjugateGradientSolve(A, **policy_of(policy).cg_options(A.shape[0], solve), hierarchy=multigrid,
                                   step_memory=step_memory, tau=tau)
 
 

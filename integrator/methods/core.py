@@ -40,7 +40,8 @@ import scipy.sparse as sp
 from ..errors import StepFailure
 from ..linalg.factorizations import (BandedLU, BandLayout, CorrectionTolerance, MatrixMultigrid, MultigridHierarchy,
                                      coarsening_stays_sparse)
-from ..linalg.policies import DENSE_SIZE_LIMIT, LinearSetup, LinearSolve, factorize, linear_solve_for, matrix_solve, policy_of
+from ..linalg.policies import (AMG_STIFFNESS_RATIO, DENSE_SIZE_LIMIT, LinearSetup, LinearSolve, factorize,
+                               linear_solve_for, matrix_solve, policy_of)
 from ..model.state import SecondOrderState
 from .base import StepStats
 
@@ -51,7 +52,7 @@ MAX_CACHED_FACTORIZATIONS = 8
 class LinearCache:
     """What the stage solves of one system keep between steps (the system's :meth:`derived` data).
 
-    * ``setups``: the solve and whether it is factorized once, per policy kind;
+    * ``setups``: the solve and whether it is factorized once, per policy kind and stiffness (:func:`system_setup`);
     * ``factorizations``: a linear scene's constant free-dof matrix, factorized
       once per step ``tau`` (at most :data:`MAX_CACHED_FACTORIZATIONS`);
     * ``multigrid``: the multigrid hierarchy of the scene's springs, built once per
@@ -60,7 +61,7 @@ class LinearCache:
     """
 
     def __init__(self, system):
-        self.setups: dict[str, tuple[LinearSolve, bool]] = {}
+        self.setups: dict[tuple[str, bool], tuple[LinearSolve, bool]] = {}
         self.factorizations: dict[float, object] = {}
         self.multigrid: dict[float, MultigridHierarchy | MatrixMultigrid] = {}
         #: the interval's CG memory while an interval of fixed implicit Euler steps solves by CG, else None
@@ -120,23 +121,26 @@ class LinearCache:
         return hierarchy
 
 
-def system_setup(system, solver=None) -> LinearSetup:
+def system_setup(system, solver=None, *, step: float | None = None) -> LinearSetup:
     """How a mass-spring ``system``'s implicit matrices are solved under the policy ``solver``.
 
-    By the structure of its free-dof matrix (:func:`~integrator.linalg.policies.linear_solve_for`),
-    decided once per system and policy kind; a linear scene's constant matrix is
-    factorized once per step size unless it is tiny or solved by CG.
+    By the structure of its free-dof matrix (:func:`~integrator.linalg.policies.linear_solve_for`)
+    and, given a plan's ``step``, whether that step makes it stiff (``tau^2 k_max / m_min`` at least
+    :data:`~integrator.linalg.policies.AMG_STIFFNESS_RATIO`), decided once per system, policy kind
+    and stiffness; a linear scene's constant matrix is factorized once per step size unless it is
+    tiny or solved by CG.
     """
     policy = policy_of(solver)
     cache = system.derived(LinearCache)
-    found = cache.setups.get(policy.kind)
+    stiff = step is not None and system.step_stiffness(step) >= AMG_STIFFNESS_RATIO
+    found = cache.setups.get((policy.kind, stiff))
     if found is None:
         size = system.pattern.n_free
-        solve = linear_solve_for(size, cache.band_layout.width, policy)
+        solve = linear_solve_for(size, cache.band_layout.width, policy, stiff=stiff)
         if solve is LinearSolve.CG_AMG and not cache.coarsens_sparsely:
             solve = LinearSolve.CG  # (a spring graph whose multigrid fills in: Jacobi, bounded by the work limit)
         once = system.linear and size > DENSE_SIZE_LIMIT and solve in (LinearSolve.BANDED, LinearSolve.SPARSE_LU)
-        found = cache.setups[policy.kind] = (solve, once)
+        found = cache.setups[policy.kind, stiff] = (solve, once)
     return LinearSetup(policy, *found)
 
 

@@ -327,6 +327,18 @@ class MassSpringSystem:
             ends = scene.mass[a[free]] + scene.mass[b[free]]
             return float(np.max(s.stiffness[free] / ends)), float(np.max(s.damping[free] / ends))
 
+    def step_stiffness(self, step: float) -> float:
+        """``step^2 k_max / m_min``: how stiff a step of ``step`` s makes the implicit matrix, the stiffest spring or
+        penalty line against the lightest free particle (0 without either). Jacobi-CG's iterations grow as its
+        square root; the planner gives the multigrid a mid-size scene where it is large
+        (:data:`~integrator.linalg.policies.AMG_STIFFNESS_RATIO`)."""
+        scene = self.scene
+        stiffest = max([float(np.max(part.stiffness)) for part in (scene.springs, scene.penalty_lines)
+                        if part is not None and part.stiffness.size] or [0.0])
+        free = self.free_dofs
+        lightest = float(np.min(self.mass_per_dof[free])) if free.size else math.inf
+        return step * step * stiffest / lightest
+
     def stiff_cluster(self, step: float) -> StiffCluster | None:
         """The springs that a step of ``step`` s cannot carry beside the masses they move (the worst cluster of
         them), or None.

@@ -214,7 +214,7 @@ def _plan(dynamics, state, method, step, substeps, stepwise, solver, compiled, t
         linear = None if method.explicit else linear_setup(dynamics, state, solver)
         return Plan(IntervalPath.STEPPING, step, substeps, tolerance, linear)
     system = dynamics.system
-    setup = system_setup(system, solver)
+    setup = system_setup(system, solver, step=step)
     override = system.definite_jacobian_override
     configuration = dict(
         linear=None if method.explicit else setup,
