@@ -34,7 +34,7 @@ def refused_and_corrected():
     configured = dynamics.configured(definite_jacobian=plan.definite_jacobian, compiled_assembly=plan.compiled_assembly)
     method = lib.LinearizedImplicitEuler()
     refused = method.step(configured, start, H, solver=plan.linear).state
-    corrected, _, _ = method.corrected(configured, start, refused, H, plan.linear)
+    corrected, _ = method.corrected(configured, start, refused, H, plan.linear)
     return start, refused, corrected, system
 
 
@@ -78,7 +78,7 @@ def test_a_step_whose_correction_is_refused_too_is_halved(monkeypatch):
     monkeypatch.setattr(lib.LinearizedImplicitEuler, "step", lambda self, *a, **k: steps.append(a[2]) or step(self, *a, **k))
     # a "correction" that leaves the refused state as it was is refused as that state was
     monkeypatch.setattr(lib.LinearizedImplicitEuler, "corrected",
-                        lambda self, dynamics, state, refused, h, solver: (refused, None, lib.StepStats()))
+                        lambda self, dynamics, state, refused, h, solver: (refused, lib.StepStats()))
     result = lib.advance(dynamics, start, lib.LinearizedImplicitEuler(), H, H, compiled=False)
     assert steps[:2] == [H, H / 2] and result.rejected_steps >= 1
 

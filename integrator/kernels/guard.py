@@ -146,24 +146,26 @@ def linearization_error(y0, y1, h, drag, scene):
 
 def physical(y0, y1, h, drag, scene, linearized):
     """Whether a step of ``h`` from ``y0`` to ``y1`` passes the guard (``linearized``: also the linearization's)."""
-    gain, scale = energy_balance(y0, y1, drag, scene)
-    if not gain <= scene.guard.energy_gain * scale:
-        return False
-    if linearized:
-        error, forces = linearization_error(y0, y1, h, drag, scene)
-        if not error <= scene.guard.linearization * forces:
-            return False
-    return True
+    return gains_no_energy(y0, y1, drag, scene) and (not linearized or holds_linearization(y0, y1, h, drag, scene))
 
 
 def corrected_physical(y0, refused, y1, h, drag, scene):
     """Whether a step from ``y0`` refused in ``refused`` and corrected to ``y1`` passes the guard: the energy from
     ``y0``, the linearization from ``refused`` (where the correction was linearized); the numpy twin's
     ``checked_correction``."""
+    return gains_no_energy(y0, y1, drag, scene) and holds_linearization(refused, y1, h, drag, scene)
+
+
+def gains_no_energy(y0, y1, drag, scene):
+    """The energy test: the step created at most ``scene.guard.energy_gain`` of the energy it moved."""
     gain, scale = energy_balance(y0, y1, drag, scene)
-    if not gain <= scene.guard.energy_gain * scale:
-        return False
-    error, forces = linearization_error(refused, y1, h, drag, scene)
+    return gain <= scene.guard.energy_gain * scale
+
+
+def holds_linearization(y0, y1, h, drag, scene):
+    """The linearization test: the springs at ``y1`` within ``scene.guard.linearization`` times the forces of the
+    model linear at ``y0``."""
+    error, forces = linearization_error(y0, y1, h, drag, scene)
     return error <= scene.guard.linearization * forces
 
 

@@ -34,7 +34,7 @@ class LinearizedImplicitEuler(RosenbrockMethod):
 
     def corrected(self, dynamics, state, refused, h: float, solver):
         """A refused step (``state`` to ``refused``, of ``h``) corrected by one Newton iteration of implicit
-        Euler's equations, linearized where it ended: ``(state, velocity correction, StepStats)``.
+        Euler's equations, linearized where it ended: ``(state, StepStats)``.
 
         Where the guard refuses a linearized step, the linear model at its start missed the springs'
         rotation over it; the model at its end has them. On a falling cloth (``cloth:100``, h = 1/60 s,
@@ -44,6 +44,6 @@ class LinearizedImplicitEuler(RosenbrockMethod):
         correction's (:class:`~integrator.linalg.factorizations.CorrectionTolerance`).
         Second-order scenes only (``dynamics.order == 2``).
         """
-        dx, dv, ddv, linearization = newton_iteration(dynamics, state, refused.x - state.x, refused.v - state.v,
+        dx, dv, _, linearization = newton_iteration(dynamics, state, refused.x - state.x, refused.v - state.v,
                                                       h, solver, correction=True)
-        return SecondOrderState(state.x + dx, state.v + dv), ddv, linearization.stats()
+        return SecondOrderState(state.x + dx, state.v + dv), linearization.stats()

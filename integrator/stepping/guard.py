@@ -88,19 +88,9 @@ def checked_step(dynamics, method, state, dt: float, memory=None, solver=None, e
             return result
         balance = dynamics.energy_balance if dynamics.order == 2 else getattr(dynamics, "energy_balance", None)
         if balance is not None:
-            gain, scale = balance(state, new)
-            if not gain <= ENERGY_GAIN_LIMIT * scale:
-                raise StepFailure(energy_message(method, gain, scale, f"one step of {dt:g} s"),
-                                  linear_iterations=result.stats.linear_iterations,
-                                  newton_iterations=result.stats.newton_iterations, not_physical=True,
-                                  refused=new)
-            if method.linearized and dynamics.order == 2:
-                error, forces = dynamics.linearization_error(state, new, dt)
-                if not error <= LINEARIZATION_LIMIT * forces:
-                    raise StepFailure(
-                        f"{method.name}'s step of {dt:g} s left its linearization: a spring's tension is "
-                        f"{error:.3g} N off the model linear in the step, against forces of {forces:.3g} N",
-                        linear_iterations=result.stats.linear_iterations, not_physical=True, refused=new)
+            linearized_at = state if method.linearized and dynamics.order == 2 else None
+            check_physical(dynamics, method, state, new, dt, result.stats, balance=balance,
+                           linearized_at=linearized_at)
     return result
 
 
@@ -108,26 +98,41 @@ def checked_correction(dynamics, method, state, refused, dt: float, solver):
     """``method.corrected`` of a step from ``state`` that the guard refused in ``refused``: ``(state, stats)``,
     refused in its turn (:class:`StepFailure`) when not finite or not physical.
 
-    Not physical: the corrected step created more than :data:`ENERGY_GAIN_LIMIT` of the energy it moved,
-    or the springs' tensions left the correction's own linearization (the one at ``refused``) by more than
-    :data:`LINEARIZATION_LIMIT` times its forces: the tests of :func:`checked_step`, each of its model.
+    Not physical: :func:`checked_step`'s tests, each of its model: the energy from ``state``, the
+    linearization from ``refused`` (where the correction was linearized).
     """
     with np.errstate(over="ignore", invalid="ignore"):
-        corrected, _, stats = method.corrected(dynamics, state, refused, dt, solver)
+        corrected, stats = method.corrected(dynamics, state, refused, dt, solver)
         if not is_finite_state(corrected):
             raise StepFailure(f"{method.name}'s corrected step of {dt:g} s is not finite",
                               linear_iterations=stats.linear_iterations)
-        gain, scale = dynamics.energy_balance(state, corrected)
-        if not gain <= ENERGY_GAIN_LIMIT * scale:
-            raise StepFailure(energy_message(method, gain, scale, f"one step of {dt:g} s, corrected"),
-                              linear_iterations=stats.linear_iterations, not_physical=True)
-        error, forces = dynamics.linearization_error(refused, corrected, dt)
-        if not error <= LINEARIZATION_LIMIT * forces:
-            raise StepFailure(
-                f"{method.name}'s corrected step of {dt:g} s left its linearization: a spring's tension is "
-                f"{error:.3g} N off the model linear in the correction, against forces of {forces:.3g} N",
-                linear_iterations=stats.linear_iterations, not_physical=True)
+        check_physical(dynamics, method, state, corrected, dt, stats, balance=dynamics.energy_balance,
+                       linearized_at=refused, corrected=True)
     return corrected, stats
+
+
+def check_physical(dynamics, method, state, new, dt: float, stats, *, balance, linearized_at=None,
+                   corrected: bool = False) -> None:
+    """Refuse (:class:`StepFailure`, ``not_physical``, with ``new`` as the refused state) a step from ``state`` to
+    ``new`` that created more than :data:`ENERGY_GAIN_LIMIT` of the energy it moved (``balance``), or whose
+    springs' tensions left the model linear at ``linearized_at`` (None: no linearization to hold) by more than
+    :data:`LINEARIZATION_LIMIT` times the forces. ``corrected``: the step is a correction
+    (:func:`checked_correction`), and the messages say so."""
+    step = "corrected step" if corrected else "step"
+    gain, scale = balance(state, new)
+    if not gain <= ENERGY_GAIN_LIMIT * scale:
+        what = f"one step of {dt:g} s, corrected" if corrected else f"one step of {dt:g} s"
+        raise StepFailure(energy_message(method, gain, scale, what),
+                          linear_iterations=stats.linear_iterations, newton_iterations=stats.newton_iterations,
+                          not_physical=True, refused=new)
+    if linearized_at is not None:
+        error, forces = dynamics.linearization_error(linearized_at, new, dt)
+        if not error <= LINEARIZATION_LIMIT * forces:
+            model = "the correction" if corrected else "the step"
+            raise StepFailure(
+                f"{method.name}'s {step} of {dt:g} s left its linearization: a spring's tension is "
+                f"{error:.3g} N off the model linear in {model}, against forces of {forces:.3g} N",
+                linear_iterations=stats.linear_iterations, not_physical=True, refused=new)
 
 
 def check_explicit_interval(method, gain: float, held: float, seconds: float, step: float, *,
