@@ -19,6 +19,14 @@ temporary one (cached for that process only).
 
 numba itself is imported at the first use, not with the package: scenes that
 never step compiled (the particle's closed form) never pay for it.
+
+The kernels a module lists in its ``PARALLEL`` (the multigrid's block products and sweeps) run on
+all the threads numba may use (``NUMBA_NUM_THREADS``, the cores by default), compiled with
+``parallel=True``, where numba has a thread-safe threading layer: TBB (the ``tbb`` wheel's
+library, loaded from the environment's ``lib``) or else OpenMP. The default layer's fallback,
+the workqueue, aborts the process when two threads launch parallel kernels at once, as two FMU
+instances stepped by a threaded master do; where only it is found, those kernels compile as
+plain loops, to the same results (:func:`parallel_kernels`).
 """
 
 from __future__ import annotations
@@ -73,13 +81,16 @@ def cache_folder() -> Path:
     return base / f"kernels-{KERNEL_DIGEST}"
 
 
-def _writable_copy() -> Path:
-    """The kernel package in the cache folder (each file written once, atomically), or in a temporary folder."""
+def _writable_copy(threaded: bool) -> Path:
+    """The kernel package in the cache folder (each file written once, atomically), or in a temporary folder.
+
+    Threaded and plain builds of the ``PARALLEL`` kernels get folders of their own: numba's cache
+    index is keyed by a function's source and types, not by its ``parallel`` option."""
     for folder in (cache_folder(), None):
         try:
             if folder is None:
                 folder = Path(tempfile.mkdtemp(prefix="stiffspring-kernels-"))
-            package = folder / PACKAGE_NAME
+            package = folder / (PACKAGE_NAME if threaded else f"{PACKAGE_NAME}_serial")
             package.mkdir(parents=True, exist_ok=True)
             for name, source in KERNEL_SOURCES.items():
                 path = package / name
@@ -112,13 +123,92 @@ def kernels():
     return _kernels
 
 
+#: Whether the ``PARALLEL`` kernels run threaded in this process (set when the kernels are loaded).
+_threaded = None
+
+
+def parallel_kernels() -> bool:
+    """Whether the kernels marked ``PARALLEL`` run on several threads here (TBB or OpenMP found)."""
+    kernels()
+    return bool(_threaded)
+
+
+class _BlasOnOneThread:
+    """While the threaded kernels run, the BLAS library (numpy's OpenBLAS) on one thread; its own count after.
+
+    OpenBLAS's threads spin for a while after each call (the dot products of scipy's CG, on
+    vectors of 3e5 entries), on the cores the threaded kernels' threads need: at cloth:316 a CG
+    iteration took 54 ms on two threads as on one, 42 ms with OpenBLAS on one thread. Nested and
+    concurrent uses (two instances solving at once) share one limit, set by the first to enter and
+    lifted by the last to leave (threadpoolctl's limits are process-wide)."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._users = 0
+        self._controller = self._limit = None
+
+    def __enter__(self):
+        with self._lock:
+            if self._users == 0:
+                if self._controller is None:
+                    from threadpoolctl import ThreadpoolController  # (a scan of the loaded libraries: once)
+
+                    self._controller = ThreadpoolController()
+                self._limit = self._controller.limit(limits=1, user_api="blas")
+            self._users += 1
+        return self
+
+    def __exit__(self, *exception):
+        with self._lock:
+            self._users -= 1
+            if self._users == 0:
+                self._limit.restore_original_limits()
+                self._limit = None
+
+
+#: Enter around a solve whose products and sweeps run threaded (:class:`_BlasOnOneThread`).
+blas_on_one_thread = _BlasOnOneThread()
+
+
+def _thread_safe_layer() -> bool:
+    """Start numba's threads on a thread-safe layer (TBB, else OpenMP); False where there is none.
+
+    A layer another library of the process started already stays (numba has one per process): it
+    serves where it is TBB or OpenMP. ``NUMBA_THREADING_LAYER`` set by the user is respected."""
+    import ctypes
+
+    import numba
+    from numba.np.ufunc import parallel
+
+    if not parallel._is_initialized:
+        library = Path(sys.prefix, "lib", "libtbb.so.12")  # (the tbb wheel's, not on the loader's path)
+        if library.exists():
+            try:
+                ctypes.CDLL(str(library), mode=ctypes.RTLD_GLOBAL)
+            except OSError:
+                pass
+        chosen = numba.config.THREADING_LAYER
+        if chosen == "default":
+            numba.config.THREADING_LAYER = "threadsafe"
+        try:
+            parallel._launch_threads()
+        except (ImportError, OSError, ValueError):
+            numba.config.THREADING_LAYER = chosen
+            return False
+    return numba.threading_layer() in ("tbb", "omp")
+
+
 def _load():
+    global _threaded
+    import numba
     from numba import njit  # the first compiled step pays for this import, nothing earlier
 
     package = sys.modules.get(PACKAGE_NAME)
     if package is not None:  # another copy of this project in the process (a second FMU) loaded it
+        _threaded = package.THREADED
         return package
-    folder = _writable_copy()
+    _threaded = _thread_safe_layer()
+    folder = _writable_copy(_threaded)
     spec = importlib.util.spec_from_file_location(PACKAGE_NAME, folder / "__init__.py",
                                                   submodule_search_locations=[str(folder)])
     package = importlib.util.module_from_spec(spec)
@@ -132,7 +222,14 @@ def _load():
     modules = [module for name, module in sys.modules.items() if name.split(".")[0] == PACKAGE_NAME]
     # error_model "numpy": a division by zero gives inf or nan (the kernels check for
     # non-finite results) instead of a Python exception and its checks.
-    compiled = {function: njit(cache=True, nogil=True, error_model="numpy")(function)
+    parallel = {getattr(module, name) for module in modules for name in getattr(module, "PARALLEL", ())}
+    package.THREADED = _threaded
+    if _threaded:
+        for module in modules:
+            if hasattr(module, "PARALLEL"):
+                module.prange = numba.prange
+    compiled = {function: njit(cache=True, nogil=True, error_model="numpy",
+                               parallel=_threaded and function in parallel)(function)
                 for module in modules for function in vars(module).values()
                 if inspect.isfunction(function) and function.__module__ == module.__name__}
     # numba resolves a called function from the caller's module globals when it compiles:

@@ -42,3 +42,18 @@ def reference_second_order(dynamics, state, t_end: float):
     solution = solve_ivp(dynamics.first_order_rhs, (0.0, t_end), y0, method="DOP853", rtol=1e-13, atol=1e-13)
     assert solution.success, solution.message
     return solution.y[:, -1]
+
+
+def cloth_matrices(width=20, tau=1 / 60):
+    """The free-dof matrices of cloth:W at rest and after a step, and the system's kept hierarchy for ``tau``."""
+    import integrator as lib
+    from integrator.methods.core import LinearCache
+    from integrator.model.builders import cloth
+
+    setup = cloth(width)
+    system = lib.MassSpringSystem(setup.scene, definite_jacobian=True)
+    dynamics = system.bind((0.0, 0.0, 1.0))
+    state = system.initial_state(setup.positions)
+    later = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(), 0.05, tau / 4).state
+    matrices = [system.free_system_matrix(system.evaluate(s.x, s.v, definite=True), tau) for s in (state, later)]
+    return matrices, system.derived(LinearCache).multigrid_hierarchy(tau)

@@ -6,6 +6,7 @@ import scipy.sparse as sp
 
 from integrator import ConjugateGradient, DirectSolver
 from integrator.linalg.policies import DENSE_SIZE_LIMIT, LinearSolve
+from tests.helpers import cloth_matrices
 
 
 def laplacian_spd(n, shift=0.1):
@@ -94,21 +95,6 @@ def test_a_fallback_factorization_past_its_work_bound_is_not_tried(monkeypatch):
 
 
 # -- the scene's kept multigrid hierarchy -------------------------------------------------------
-def cloth_matrices(width=20, tau=1 / 60):
-    """The free-dof matrices of cloth:W at rest and after a step, and the system's kept hierarchy for ``tau``."""
-    import integrator as lib
-    from integrator.methods.core import LinearCache
-    from integrator.model.builders import cloth
-
-    setup = cloth(width)
-    system = lib.MassSpringSystem(setup.scene, definite_jacobian=True)
-    dynamics = system.bind((0.0, 0.0, 1.0))
-    state = system.initial_state(setup.positions)
-    later = lib.advance(dynamics, state, lib.LinearizedImplicitEuler(), 0.05, tau / 4).state
-    matrices = [system.free_system_matrix(system.evaluate(s.x, s.v, definite=True), tau) for s in (state, later)]
-    return matrices, system.derived(LinearCache).multigrid_hierarchy(tau)
-
-
 def test_the_kept_multigrid_v_cycle_is_a_symmetric_positive_definite_preconditioner():
     """CG needs it: a smoother set again without its symmetric sweep made CG diverge (CLOTH-NOTES)."""
     (_, deformed), hierarchy = cloth_matrices()
@@ -203,7 +189,7 @@ def test_the_compiled_block_smoother_is_pyamgs_symmetric_block_gauss_seidel():
     rng = np.random.default_rng(4)
     b, start = rng.standard_normal((2, A.shape[0]))
     ours, theirs = start.copy(), start.copy()
-    BlockSmoother(A)(A, ours, b)
+    BlockSmoother(A, chunks=[0, A.shape[0] // 3])(A, ours, b)  # (one chunk: no Jacobi between chunks)
     block_gauss_seidel(A, theirs, b, iterations=1, sweep="symmetric", blocksize=3)
     np.testing.assert_allclose(ours, theirs, rtol=1e-12, atol=1e-12 * np.abs(theirs).max())
 

@@ -23,8 +23,9 @@ By role, each importing only modules listed before it:
   (and explicit Euler's and Runge-Kutta's fixed intervals);
 * :mod:`.drivers`: the fixed-step halving loop and the one adaptive loop;
 * :mod:`.bdf2`: BDF2's interval;
-* :mod:`.multigrid`: block Gauss-Seidel, the smoother of the numpy path's multigrid (called from Python
-  for each sweep, not an interval's kernel).
+* :mod:`.multigrid`: block Gauss-Seidel, the smoother of the numpy path's multigrid, and the product of its
+  block matrices, on all the process's threads (called from Python for each sweep and product, not an
+  interval's kernel).
 
 Nothing allocates per substep but small work arrays made once per call. The Python side
 (:mod:`integrator.stepping.compiled`) names what it calls below.
@@ -42,4 +43,4 @@ from .explicit import explicit_fixed, explicit_rk_fixed, first_same_as_last
 from .factorizations import factor, substitute
 from .forces import add_forces, assemble, assemble_springs, free_system_values, spring_blocks
 from .guard import interval_growth, observables
-from .multigrid import block_gauss_seidel, inverse_diagonal_blocks
+from .multigrid import block_gauss_seidel, block_product, inverse_diagonal_blocks

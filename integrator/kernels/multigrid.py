@@ -5,9 +5,24 @@ generic dense product; on cloth:60 its symmetric sweep took 1.28 ms against 0.34
 loops written for 3x3 blocks (a particle's), to the same result within round-off, and the smoother
 is most of a V-cycle. :class:`integrator.linalg.factorizations.BlockSmoother` puts them into pyamg's
 hierarchy; the tests hold them to pyamg's.
+
+On both cores: the product of a BSR matrix of 3x3 blocks (:func:`block_product`) runs its block
+rows in parallel, and the sweep (:func:`block_gauss_seidel`) its chunks of block rows, each chunk
+Gauss-Seidel inside and reading the other chunks' values from before the sweep (hybrid
+Gauss-Seidel). The chunks are fixed by the caller from the matrix's size alone, never from the
+thread count: every thread count gives the same bits. :data:`PARALLEL` names these kernels;
+:mod:`integrator.compiled` compiles them with ``parallel=True`` where numba has a thread-safe
+threading layer (``prange`` below is then numba's), as plain loops elsewhere.
 """
 
 import math
+
+#: The kernels whose ``prange`` loops run on all the process's threads (see :mod:`integrator.compiled`).
+PARALLEL = ("block_product", "block_gauss_seidel")
+
+#: numba's ``prange`` in the compiled copy of the parallel kernels (:mod:`integrator.compiled` sets it); the
+#: plain ``range`` here and where no thread-safe threading layer is found.
+prange = range
 
 
 def inverse_diagonal_blocks(indptr, indices, blocks, inverse):
@@ -47,9 +62,40 @@ def inverse_diagonal_blocks(indptr, indices, blocks, inverse):
         inverse[i, 2, 2] = (a[0, 0] * a[1, 1] - a[0, 1] * a[1, 0]) * scale
 
 
-def block_gauss_seidel(indptr, indices, blocks, inverse, x, b, forward):
+def block_product(indptr, indices, blocks, x, y):
+    """``y = A x`` for a BSR matrix ``A`` of 3x3 blocks (square or not), its block rows in parallel; each row's
+    sum in the pattern's order whatever the thread count.
+
+    Parameters
+    ----------
+    indptr, indices : ndarray of int
+    blocks : ndarray, shape (nnzb, 3, 3)
+    x : ndarray, shape (3 block columns,)
+    y : ndarray, shape (3 block rows,)
+        Written.
+    """
+    for i in prange(indptr.size - 1):
+        r0 = r1 = r2 = 0.0
+        for k in range(indptr[i], indptr[i + 1]):
+            j = indices[k]
+            a = blocks[k]
+            x0, x1, x2 = x[3 * j], x[3 * j + 1], x[3 * j + 2]
+            r0 += a[0, 0] * x0 + a[0, 1] * x1 + a[0, 2] * x2
+            r1 += a[1, 0] * x0 + a[1, 1] * x1 + a[1, 2] * x2
+            r2 += a[2, 0] * x0 + a[2, 1] * x1 + a[2, 2] * x2
+        y[3 * i] = r0
+        y[3 * i + 1] = r1
+        y[3 * i + 2] = r2
+
+
+def block_gauss_seidel(indptr, indices, blocks, inverse, x, before, b, chunks, forward):
     """One Gauss-Seidel sweep over the block rows of ``A x = b``, in place on ``x``: forward (rows in order)
     or backward. Forward then backward is the symmetric sweep a V-cycle for CG needs.
+
+    The rows are swept in ``chunks`` (``chunks[c]`` to ``chunks[c + 1]``), in parallel: inside a chunk
+    Gauss-Seidel, across chunks Jacobi (another chunk's values are read as they were before the sweep,
+    from ``before``). With one chunk, ``[0, rows]``, it is plain Gauss-Seidel. Forward then backward stays
+    symmetric: the splitting's explicit part, the blocks between chunks, is symmetric where ``A`` is.
 
     Parameters
     ----------
@@ -58,11 +104,21 @@ def block_gauss_seidel(indptr, indices, blocks, inverse, x, b, forward):
     inverse : ndarray, shape (rows, 3, 3)
         The diagonal blocks' inverses (:func:`inverse_diagonal_blocks`).
     x, b : ndarray, shape (3 rows,)
+    before : ndarray, shape (3 rows,)
+        Work space: ``x`` before the sweep (written).
+    chunks : ndarray of int, shape (chunk count + 1,)
+        Ascending block row bounds from 0 to ``rows``.
     forward : bool
     """
-    rows = indptr.size - 1
-    for step in range(rows):
-        i = step if forward else rows - 1 - step
+    before[:] = x
+    for chunk in prange(chunks.size - 1):
+        _sweep_rows(indptr, indices, blocks, inverse, x, before, b, chunks[chunk], chunks[chunk + 1], forward)
+
+
+def _sweep_rows(indptr, indices, blocks, inverse, x, before, b, first, last, forward):
+    """Gauss-Seidel over block rows ``first`` to ``last`` (exclusive), the others' values read from ``before``."""
+    for step in range(last - first):
+        i = first + step if forward else last - 1 - step
         r0, r1, r2 = b[3 * i], b[3 * i + 1], b[3 * i + 2]
         start, end = indptr[i], indptr[i + 1]
         for offset in range(end - start):
@@ -72,7 +128,8 @@ def block_gauss_seidel(indptr, indices, blocks, inverse, x, b, forward):
             j = indices[k]
             if j != i:
                 a = blocks[k]
-                x0, x1, x2 = x[3 * j], x[3 * j + 1], x[3 * j + 2]
+                source = x if first <= j < last else before
+                x0, x1, x2 = source[3 * j], source[3 * j + 1], source[3 * j + 2]
                 r0 -= a[0, 0] * x0 + a[0, 1] * x1 + a[0, 2] * x2
                 r1 -= a[1, 0] * x0 + a[1, 1] * x1 + a[1, 2] * x2
                 r2 -= a[2, 0] * x0 + a[2, 1] * x1 + a[2, 2] * x2
