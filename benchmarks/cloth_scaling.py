@@ -18,10 +18,12 @@ the multigrid's set-up), timing
   at its iteration cap and the cloth fall 200 m in six steps.) Nothing checks
   it: it returns the steps our guard redoes in halves (``rejected_steps``);
 
-and, inside the step, its assembly: the compiled kernels' forces, spring
-Jacobian blocks and free-dof CSR values of ``M - h df/dv - h^2 df/dx`` (the
-same calls the compiled interval makes), in units of one sparse
-matrix-vector product of that matrix (scipy's). The accuracy: the handle after
+and, inside the step, its assembly of ``M - h df/dv - h^2 df/dx`` on the path
+the plan took, in units of one sparse matrix-vector product of that matrix
+(scipy's, CSR): on the compiled CG interval the kernels' forces, spring
+Jacobian blocks and free-dof CSR values; on the multigrid's path the compiled
+evaluation (forces, Jacobian values on the full pattern) and the free dofs'
+BSR matrix. The accuracy: the handle after
 the warm-up and the timed steps, of ours (default) and of the straightforward
 step's own run, against a tight reference (implicit Euler in 16 substeps per
 step, our default policy) up to ``--reference-up-to`` particles.
@@ -104,8 +106,22 @@ def straightforward_step(system, state, drag):
     return lib.SecondOrderState(state.x + H * v, v), iterations
 
 
-def assembly_and_product(system, state, drag):
-    """Seconds of the compiled assembly (forces, blocks, CSR values) and of one scipy product of that matrix."""
+def assembly_and_product(system, state, drag, path: str):
+    """Seconds of the assembly the plan's ``path`` makes and of one scipy product of that matrix (CSR).
+
+    The multigrid's path (``cg_amg...``, numpy's CG): the compiled evaluation (forces and the springs'
+    Jacobian values on the full pattern) and the free dofs' BSR matrix from it. The compiled CG
+    interval's: forces, spring blocks and the free-dof CSR values in one kernel call each."""
+    if path.startswith("cg_amg"):
+        dynamics = system.bind(drag, definite_jacobian=True, compiled_assembly=True)
+
+        def assemble_blocks():
+            return dynamics.free_system_matrix(dynamics.evaluate(state.x, state.v), H, blocked=True)
+
+        matrix = sp.csr_matrix(assemble_blocks())
+        vector = np.ones(matrix.shape[0])
+        product = min(timed(lambda: matrix @ vector)[0] for _ in range(7))
+        return statistics.median(timed(assemble_blocks)[0] for _ in range(5)), product
     scene, layout = scene_arrays(system, Kernel.CG, AutoSolver(), definite=True)
     k = kernels()
     n = system.ndof
@@ -175,7 +191,8 @@ def measure(width: int, steps: int, rtol: float, reference_up_to: int, stiffness
         row[f"handle_{label}"] = states[-1].x[handle].tolist()
         if label == "default":
             trajectory = states
-    row["assembly_seconds"], row["spmv_seconds"] = assembly_and_product(system, trajectory[-1], drag)
+    row["assembly_seconds"], row["spmv_seconds"] = assembly_and_product(system, trajectory[-1], drag,
+                                                                         row["path_default"])
     # the baseline from the very states our default run's timed steps started from
     baseline = [timed(lambda: straightforward_step(system, start, drag)) for start in trajectory[:-1]]
     row["baseline_step_seconds"] = statistics.median(seconds for seconds, _ in baseline)

@@ -382,3 +382,8 @@ def assemble_springs(*args):
 def free_system_values(*args):
     """``M - h df/dv - h^2 df/dx`` on the free pattern (:func:`integrator.kernels.forces.free_system_values`)."""
     return kernels().free_system_values(*args)
+
+
+def csr_product(*args):
+    """``y = A x`` of a CSR matrix on all threads (:func:`integrator.kernels.multigrid.csr_product`)."""
+    return kernels().csr_product(*args)

@@ -80,8 +80,23 @@ def _die_with_coordinator(coordinator_pid: int) -> None:
 PROGRESS, RESULT = "progress", "result"
 
 
-def _worker_main(connection, coordinator_pid: int) -> None:
+def kernel_threads(workers: int, cores: int | None = None) -> int:
+    """The threads each of ``workers`` local workers gives the compiled kernels: the cores shared out, at least one.
+
+    A study is parallel over its runs first; a large scene's threaded kernels (the multigrid's products
+    and sweeps) get what is left, so that workers and their kernels' threads never outnumber the cores."""
+    return max(1, (cores or os.cpu_count() or 1) // max(1, workers))
+
+
+def limit_kernel_threads(threads: int) -> None:
+    """Give this process's compiled kernels ``threads`` threads (``NUMBA_NUM_THREADS``, which numba reads when it
+    is imported: a worker's runs import it later), unless the user chose a count."""
+    os.environ.setdefault("NUMBA_NUM_THREADS", str(threads))
+
+
+def _worker_main(connection, coordinator_pid: int, threads: int = 1) -> None:
     """A local worker: say it is ready, then run what arrives on ``connection`` until told to stop (None)."""
+    limit_kernel_threads(threads)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the coordinator's to handle
     _die_with_coordinator(coordinator_pid)
     connection.send("ready")
@@ -108,9 +123,9 @@ def _exit_reason(exitcode) -> str:
 
 
 class _Worker:
-    def __init__(self, context):
+    def __init__(self, context, threads: int = 1):
         self.connection, child = context.Pipe()
-        self.process = context.Process(target=_worker_main, args=(child, os.getpid()), daemon=True)
+        self.process = context.Process(target=_worker_main, args=(child, os.getpid(), threads), daemon=True)
         self.process.start()
         child.close()
         self.task = None      # (key, point) being run
@@ -155,7 +170,8 @@ def run_local(tasks, digest, fmu_path, config, on_result, *, workers: int | None
         return
     context = multiprocessing.get_context("spawn")
     pending = list(reversed(tasks))
-    pool = [_Worker(context) for _ in range(workers)]  # started together, then waited for
+    threads = kernel_threads(workers)
+    pool = [_Worker(context, threads) for _ in range(workers)]  # started together, then waited for
     try:
         for worker in pool:
             worker.wait_ready()
@@ -174,7 +190,7 @@ def run_local(tasks, digest, fmu_path, config, on_result, *, workers: int | None
                     except (BrokenPipeError, OSError):  # it died while idle: nothing lost, replace it
                         pending.append((key, point))
                         worker.stop(kill=True)
-                        pool[index] = _Worker(context).wait_ready()
+                        pool[index] = _Worker(context, threads).wait_ready()
                         continue
                     worker.task, worker.started = (key, point), time.perf_counter()
             busy = [w for w in pool if w.task]
@@ -203,7 +219,7 @@ def run_local(tasks, digest, fmu_path, config, on_result, *, workers: int | None
                 worker.stop(kill=True)
                 worker.task = None
                 on_result(key, point, result)
-                pool[index] = _Worker(context).wait_ready()
+                pool[index] = _Worker(context, threads).wait_ready()
     finally:
         for worker in pool:
             worker.stop(kill=worker.task is not None)

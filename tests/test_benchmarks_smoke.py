@@ -45,14 +45,15 @@ def test_fmu_overhead_benchmark_runs_and_reports_every_ratio(tmp_path):
 
 def test_cloth_benchmark_runs_and_reports_every_column(tmp_path):
     out = tmp_path / "cloth.json"
-    run("cloth_scaling.py", "--widths", "6", "12", "--steps", "1", "--out", str(out))
+    run("cloth_scaling.py", "--widths", "6", "12", "32", "--steps", "1", "--out", str(out))
     rows = json.loads(out.read_text())["rows"]
-    assert [r["particles"] for r in rows] == [36, 144]
+    assert [r["particles"] for r in rows] == [36, 144, 1024]
+    assert rows[-1]["path_default"].startswith("cg_amg")  # (the multigrid's assembly measured too)
     for key in ("step_seconds_equal", "step_seconds_default", "assembly_seconds", "spmv_seconds",
                 "baseline_step_seconds", "handle_error_ours", "handle_error_baseline"):
         assert all(math.isfinite(r[key]) and r[key] > 0 for r in rows), key
     assert all(r["baseline_cg_iterations"] > 0 and r["redone_default"] >= 0 for r in rows)
-    assert "growth_vs_particle_ratio" in rows[1] and "growth_vs_particle_ratio_overall" in rows[1]
+    assert "growth_vs_particle_ratio" in rows[1] and "growth_vs_particle_ratio_overall" in rows[-1]
 
 
 def work_precision(tmp_path, *args, budget="0.2"):

@@ -710,3 +710,21 @@ def test_the_bar_counts_a_running_runs_fraction_and_then_the_whole_run():
         assert "done 1, failed 0, running 1, remaining 2" in str(bar.bar)
     finally:
         bar.close()
+
+
+def test_local_workers_share_the_cores_out_among_their_kernels_threads():
+    from stiffspring.executors import kernel_threads
+
+    assert [kernel_threads(workers, cores=2) for workers in (1, 2, 3)] == [2, 1, 1]
+    assert kernel_threads(2, cores=8) == 4
+
+
+def test_a_workers_kernel_threads_leave_a_count_the_user_chose(monkeypatch):
+    from stiffspring.executors import limit_kernel_threads
+
+    monkeypatch.setenv("NUMBA_NUM_THREADS", "3")
+    limit_kernel_threads(1)
+    assert os.environ["NUMBA_NUM_THREADS"] == "3"
+    monkeypatch.delenv("NUMBA_NUM_THREADS")
+    limit_kernel_threads(1)
+    assert os.environ["NUMBA_NUM_THREADS"] == "1"

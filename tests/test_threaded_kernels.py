@@ -150,3 +150,19 @@ def test_two_threads_solving_at_once_each_get_what_they_get_alone():
         worker.join()
     for mine, theirs in zip(alone, together):
         assert np.array_equal(mine, theirs)
+
+
+def test_a_large_patterns_compiled_product_is_scipys():
+    import integrator as lib
+    from integrator.model.assembly import COMPILED_PRODUCT_MIN_NNZ
+    from integrator.model.builders import cloth
+
+    setup = cloth(64)
+    system = lib.MassSpringSystem(setup.scene, definite_jacobian=True)
+    x = setup.positions.ravel()
+    evaluation = system.evaluate(x + 0.01 * np.sin(np.arange(x.size)),
+                                 np.zeros(system.ndof), definite=True)
+    assert system.pattern.nnz >= COMPILED_PRODUCT_MIN_NNZ
+    u = np.cos(np.arange(system.ndof))
+    expected = evaluation.dfdx @ u
+    np.testing.assert_allclose(evaluation.dfdx_times(u), expected, rtol=1e-12, atol=1e-12 * abs(expected).max())

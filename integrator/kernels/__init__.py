@@ -43,4 +43,4 @@ from .explicit import explicit_fixed, explicit_rk_fixed, first_same_as_last
 from .factorizations import factor, substitute
 from .forces import add_forces, assemble, assemble_springs, free_system_values, spring_blocks
 from .guard import interval_growth, observables
-from .multigrid import block_gauss_seidel, block_product, inverse_diagonal_blocks
+from .multigrid import block_gauss_seidel, block_product, csr_product, inverse_diagonal_blocks

@@ -11,6 +11,12 @@ import numpy as np
 
 from .data import BLOCK_TRIDIAGONAL
 
+#: The kernels whose ``prange`` loops run on all the process's threads (see :mod:`integrator.compiled`).
+PARALLEL = ("free_system_values",)
+
+#: numba's ``prange`` in the compiled copy of :data:`PARALLEL` (:mod:`integrator.compiled` sets it), else ``range``.
+prange = range
+
 
 def add_forces(x, v, drag, scene, f):
     """The total force at ``(x, v)``.
@@ -380,7 +386,7 @@ def free_system_values(mass, dfdx, dfdv, slots, h, has_dfdv):
     """
     out = np.empty(slots.shape[0])
     h2 = h * h
-    for k in range(slots.shape[0]):
+    for k in prange(slots.shape[0]):
         slot = slots[k]
         if slot < 0:
             out[k] = 0.0

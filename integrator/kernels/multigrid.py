@@ -7,7 +7,7 @@ is most of a V-cycle. :class:`integrator.linalg.factorizations.BlockSmoother` pu
 hierarchy; the tests hold them to pyamg's.
 
 On both cores: the product of a BSR matrix of 3x3 blocks (:func:`block_product`) runs its block
-rows in parallel, and the sweep (:func:`block_gauss_seidel`) its chunks of block rows, each chunk
+rows in parallel (a CSR matrix's, :func:`csr_product`, its rows), and the sweep (:func:`block_gauss_seidel`) its chunks of block rows, each chunk
 Gauss-Seidel inside and reading the other chunks' values from before the sweep (hybrid
 Gauss-Seidel). The chunks are fixed by the caller from the matrix's size alone, never from the
 thread count: every thread count gives the same bits. :data:`PARALLEL` names these kernels;
@@ -18,7 +18,7 @@ threading layer (``prange`` below is then numba's), as plain loops elsewhere.
 import math
 
 #: The kernels whose ``prange`` loops run on all the process's threads (see :mod:`integrator.compiled`).
-PARALLEL = ("block_product", "block_gauss_seidel")
+PARALLEL = ("block_product", "block_gauss_seidel", "csr_product")
 
 #: numba's ``prange`` in the compiled copy of the parallel kernels (:mod:`integrator.compiled` sets it); the
 #: plain ``range`` here and where no thread-safe threading layer is found.
@@ -86,6 +86,25 @@ def block_product(indptr, indices, blocks, x, y):
         y[3 * i] = r0
         y[3 * i + 1] = r1
         y[3 * i + 2] = r2
+
+
+def csr_product(indptr, indices, values, x, y):
+    """``y = A x`` for a CSR matrix ``A``, its rows in parallel, each row's sum in the pattern's order (the
+    spring Jacobian's product in a linearized step's right-hand side, on the full pattern).
+
+    Parameters
+    ----------
+    indptr, indices : ndarray of int
+    values : ndarray, shape (nnz,)
+    x : ndarray, shape (columns,)
+    y : ndarray, shape (rows,)
+        Written.
+    """
+    for i in prange(indptr.size - 1):
+        total = 0.0
+        for k in range(indptr[i], indptr[i + 1]):
+            total += values[k] * x[indices[k]]
+        y[i] = total
 
 
 def block_gauss_seidel(indptr, indices, blocks, inverse, x, before, b, chunks, forward):

@@ -13,6 +13,11 @@ import numpy as np
 import scipy.sparse as sp
 
 
+#: The pattern size from which :meth:`SparsityPattern.times` runs compiled (below, numpy's few calls cost less
+#: than a compiled call's threads; the multigrid's scenes are far above).
+COMPILED_PRODUCT_MIN_NNZ = 100_000
+
+
 class ForceEvaluation:
     """``f`` (shape ``(ndof,)``) and the Jacobians ``df/dx``, ``df/dv`` at one state.
 
@@ -95,7 +100,17 @@ class SparsityPattern:
         return sp.csr_matrix((values, self.indices, self.indptr), shape=(self.ndof, self.ndof))
 
     def times(self, values: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """``A @ u`` for the matrix with these values, without building it (every row stores its diagonal)."""
+        """``A @ u`` for the matrix with these values, without building it (every row stores its diagonal).
+
+        On a large pattern compiled, on all threads: numpy's gather and ``reduceat`` cost about 5 products of
+        scipy's (44 ms at cloth:316, once per linearized step)."""
+        if self.nnz >= COMPILED_PRODUCT_MIN_NNZ:
+            from ..compiled import csr_product
+
+            out = np.empty(self.ndof)
+            csr_product(self.indptr, self.indices, np.ascontiguousarray(values, dtype=float),
+                        np.ascontiguousarray(u, dtype=float), out)
+            return out
         return np.add.reduceat(values * u[self.indices], self.indptr[:-1])
 
     def free_times(self, free_values: np.ndarray, u: np.ndarray) -> np.ndarray:
