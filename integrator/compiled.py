@@ -387,3 +387,23 @@ def free_system_values(*args):
 def csr_product(*args):
     """``y = A x`` of a CSR matrix on all threads (:func:`integrator.kernels.multigrid.csr_product`)."""
     return kernels().csr_product(*args)
+
+
+def spring_terms(*args):
+    """The springs' force and Jacobian blocks (:func:`integrator.kernels.forces.spring_terms`)."""
+    return kernels().spring_terms(*args)
+
+
+def spring_dfdx_times(*args):
+    """``df/dx @ u`` of the springs from their blocks (:func:`integrator.kernels.forces.spring_dfdx_times`)."""
+    return kernels().spring_dfdx_times(*args)
+
+
+def free_block_values(*args):
+    """The springs' ``M - h df/dv - h^2 df/dx`` in the free BSR layout (:func:`integrator.kernels.forces.free_block_values`)."""
+    return kernels().free_block_values(*args)
+
+
+def scatter_spring_blocks(*args):
+    """The springs' blocks as full-pattern values (:func:`integrator.kernels.forces.scatter_spring_blocks`)."""
+    return kernels().scatter_spring_blocks(*args)

@@ -1,5 +1,7 @@
 """Every force kernel's Jacobians against central finite differences, and force invariants."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -212,6 +214,55 @@ def test_the_blocked_system_matrix_is_the_csr_one(compiled_assembly):
     csr = system.free_system_matrix(evaluation, 0.01, compiled_assembly=compiled_assembly)
     assert blocked.format == "bsr" and blocked.blocksize == (3, 3)
     np.testing.assert_array_equal(blocked.toarray(), csr.toarray())
+
+
+def springs_alone_with_a_lone_particle():
+    """:func:`scene_with_a_lone_particle` without its penalty lines and linear damping: the springs are its only
+    forces with a Jacobian, so the compiled evaluation keeps their blocks."""
+    scene, positions = scene_with_a_lone_particle()
+    return dataclasses.replace(scene, penalty_lines=None, linear_damping=0.0), positions
+
+
+def evaluations_of_springs_alone(definite: bool):
+    """The spring blocks' evaluation and the scattered one at a random state, and the system."""
+    scene, positions = springs_alone_with_a_lone_particle()
+    system = MassSpringSystem(scene)
+    rng = np.random.default_rng(RNG_SEED + 61)
+    x = positions.ravel() + 0.1 * rng.normal(size=system.ndof)
+    v = rng.normal(size=system.ndof)
+    drag = np.array([1.0, -2.0, 0.5])
+    blocks = system.evaluate(x, v, drag, definite=definite, compiled_assembly=True)
+    return blocks, system.evaluate(x, v, drag, definite=definite), system
+
+
+@pytest.mark.parametrize("definite", [True, False], ids=["definite", "exact"])
+def test_the_spring_blocks_give_the_scattered_force_and_jacobians(definite):
+    blocks, scattered, _ = evaluations_of_springs_alone(definite)
+    assert blocks.springs is not None and scattered.springs is None
+    np.testing.assert_allclose(blocks.f, scattered.f, rtol=1e-12, atol=1e-12)
+    for ours, theirs in ((blocks.dfdx_values, scattered.dfdx_values), (blocks.dfdv_values, scattered.dfdv_values)):
+        np.testing.assert_allclose(ours, theirs, rtol=1e-12, atol=1e-12 * np.abs(theirs).max())
+
+
+def test_the_matrix_gathered_from_the_spring_blocks_is_the_scattered_one():
+    blocks, scattered, system = evaluations_of_springs_alone(definite=False)
+    gathered = system.free_system_matrix(blocks, 0.01, compiled_assembly=True, blocked=True)
+    csr = system.free_system_matrix(scattered, 0.01)
+    assert gathered.format == "bsr"
+    np.testing.assert_allclose(gathered.toarray(), csr.toarray(), rtol=1e-12, atol=1e-12)
+
+
+def test_df_dx_times_spring_by_spring_is_the_patterns_product():
+    blocks, scattered, system = evaluations_of_springs_alone(definite=False)
+    u = np.cos(np.arange(system.ndof))
+    np.testing.assert_allclose(blocks.dfdx_times(u), scattered.dfdx @ u, rtol=1e-12, atol=1e-12)
+
+
+def test_other_forces_with_a_jacobian_keep_the_scattered_values():
+    scene, positions = scene_with_a_lone_particle()  # (penalty lines, linear damping)
+    system = MassSpringSystem(scene)
+    evaluation = system.evaluate(positions.ravel(), np.zeros(system.ndof), compiled_assembly=True)
+    assert evaluation.springs is None and evaluation.dfdx_values is not None
 
 
 def test_a_two_dimensional_scene_has_no_block_layout():

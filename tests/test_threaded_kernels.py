@@ -99,22 +99,31 @@ def test_sweep_chunks_depend_on_the_size_alone_and_cover_every_row_once():
 def test_every_thread_count_gives_the_same_bits():
     import numba
 
+    import integrator as lib
+    from integrator.model.builders import cloth
+
     A, rows = block_matrix(64)
     smoother = BlockSmoother(A)
     rng = np.random.default_rng(6)
     x0, b = rng.standard_normal((2, A.shape[0]))
+    setup = cloth(64)
+    system = lib.MassSpringSystem(setup.scene)
+    x = setup.positions.ravel() + 0.01 * rng.standard_normal(system.ndof)
+    evaluation = system.evaluate(x, np.zeros(system.ndof), definite=True, compiled_assembly=True)
+    assert evaluation.springs is not None  # (the matrix below gathered from the springs' blocks, by rows)
     results = []
     threads = numba.get_num_threads()
     try:
         for count in sorted({1, numba.config.NUMBA_NUM_THREADS}):
             numba.set_num_threads(count)
-            x = x0.copy()
-            smoother(A, x, b)
-            results.append((BlockProduct(A) @ b, x))
+            smoothed = x0.copy()
+            smoother(A, smoothed, b)
+            gathered = system.free_system_matrix(evaluation, 1 / 60, compiled_assembly=True, blocked=True)
+            results.append((BlockProduct(A) @ b, smoothed, gathered.data, evaluation.dfdx_times(x)))
     finally:
         numba.set_num_threads(threads)
-    for product, smoothed in results[1:]:
-        assert np.array_equal(product, results[0][0]) and np.array_equal(smoothed, results[0][1])
+    for result in results[1:]:
+        assert all(np.array_equal(ours, first) for ours, first in zip(result, results[0]))
 
 
 def test_the_parallel_kernels_are_threaded_where_numba_has_a_thread_safe_layer():

@@ -12,7 +12,7 @@ import numpy as np
 from .data import BLOCK_TRIDIAGONAL
 
 #: The kernels whose ``prange`` loops run on all the process's threads (see :mod:`integrator.compiled`).
-PARALLEL = ("free_system_values",)
+PARALLEL = ("free_system_values", "free_block_values", "spring_terms")
 
 #: numba's ``prange`` in the compiled copy of :data:`PARALLEL` (:mod:`integrator.compiled` sets it), else ``range``.
 prange = range
@@ -316,53 +316,178 @@ def assemble_springs(x, v, i, j, stiffness, rest_length, damping, definite, slot
         Pattern values, accumulated into.
     """
     sign = (1.0, -1.0, -1.0, 1.0)
+    F, K, D = np.empty(3), np.empty((3, 3)), np.empty((3, 3))
     for s in range(i.shape[0]):
         a, b = i[s], j[s]
-        d0 = x[a, 0] - x[b, 0]
-        d1 = x[a, 1] - x[b, 1]
-        d2 = x[a, 2] - x[b, 2]
-        length = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-        inverse = 1.0 / length if length > 0.0 else 0.0
-        u0, u1, u2 = d0 * inverse, d1 * inverse, d2 * inverse
-        ratio = rest_length[s] * inverse
-        k, c = stiffness[s], damping[s]
-        w0 = v[a, 0] - v[b, 0]
-        w1 = v[a, 1] - v[b, 1]
-        w2 = v[a, 2] - v[b, 2]
-        closing = u0 * w0 + u1 * w1 + u2 * w2
-        pull = k * (1.0 - ratio)
-        f0 = -pull * d0 - c * closing * u0
-        f1 = -pull * d1 - c * closing * u1
-        f2 = -pull * d2 - c * closing * u2
-        force[a, 0] += f0
-        force[a, 1] += f1
-        force[a, 2] += f2
-        force[b, 0] -= f0
-        force[b, 1] -= f1
-        force[b, 2] -= f2
-
-        u = (u0, u1, u2)
-        pw = (w0 - closing * u0, w1 - closing * u1, w2 - closing * u2)
-        jacobian_ratio = min(ratio, 1.0) if definite else ratio
-        transverse = -k * (1.0 - jacobian_ratio)
-        along = -k * jacobian_ratio
-        damp_x = (not definite) and c != 0.0
-        c_over_l = c * inverse
+        _spring_term(x, v, a, b, stiffness[s], rest_length[s], damping[s], definite, F, K, D)
         for r in range(3):
+            force[a, r] += F[r]
+            force[b, r] -= F[r]
             for q in range(3):
-                value = along * u[r] * u[q]
-                if r == q:
-                    value += transverse
-                if damp_x:
-                    projector = (1.0 if r == q else 0.0) - u[r] * u[q]
-                    value -= c_over_l * (closing * projector + u[r] * pw[q])
                 entry = 3 * r + q
                 for block in range(4):
-                    dfdx[slots[s, block, entry]] += sign[block] * value
-                if c != 0.0:
-                    dv = -c * u[r] * u[q]
+                    dfdx[slots[s, block, entry]] += sign[block] * K[r, q]
+                if damping[s] != 0.0:
                     for block in range(4):
-                        dfdv[slots[s, block, entry]] += sign[block] * dv
+                        dfdv[slots[s, block, entry]] += sign[block] * D[r, q]
+
+
+def spring_terms(x, v, i, j, stiffness, rest_length, damping, definite, ends_indptr, ends_spring, ends_sign, force,
+                 F, K, D):
+    """The springs' force, and each spring's force on its first particle ``F[s]`` and Jacobian blocks
+    ``K[s] = df_i/dx_i``, ``D[s] = df_i/dv_i`` (the (i, j) and (j, i) blocks are their negatives, (j, j) they).
+
+    The springs in parallel; then each particle's force gathered from its springs in parallel
+    (``ends_spring[ends_indptr[p]:ends_indptr[p + 1]]``, with ``ends_sign`` +1 where the particle is the
+    spring's first end, -1 where its second), in a fixed order. Other arguments as :func:`assemble_springs`;
+    ``force`` (n, 3), ``F`` (s, 3), ``K, D`` (s, 3, 3) written."""
+    for s in prange(i.shape[0]):
+        _spring_term(x, v, i[s], j[s], stiffness[s], rest_length[s], damping[s], definite, F[s], K[s], D[s])
+    for p in prange(force.shape[0]):
+        f0 = f1 = f2 = 0.0
+        for e in range(ends_indptr[p], ends_indptr[p + 1]):
+            s = ends_spring[e]
+            sign = ends_sign[e]
+            f0 += sign * F[s, 0]
+            f1 += sign * F[s, 1]
+            f2 += sign * F[s, 2]
+        force[p, 0] = f0
+        force[p, 1] = f1
+        force[p, 2] = f2
+
+
+def _spring_term(x, v, a, b, k, rest, c, definite, F, K, D):
+    """One spring from particle ``a`` to ``b``: its force on ``a`` into ``F`` (3), its blocks into ``K``, ``D``
+    (3x3), written."""
+    d0 = x[a, 0] - x[b, 0]
+    d1 = x[a, 1] - x[b, 1]
+    d2 = x[a, 2] - x[b, 2]
+    length = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    inverse = 1.0 / length if length > 0.0 else 0.0
+    u0, u1, u2 = d0 * inverse, d1 * inverse, d2 * inverse
+    ratio = rest * inverse
+    w0 = v[a, 0] - v[b, 0]
+    w1 = v[a, 1] - v[b, 1]
+    w2 = v[a, 2] - v[b, 2]
+    closing = u0 * w0 + u1 * w1 + u2 * w2
+    pull = k * (1.0 - ratio)
+    F[0] = -pull * d0 - c * closing * u0
+    F[1] = -pull * d1 - c * closing * u1
+    F[2] = -pull * d2 - c * closing * u2
+
+    u = (u0, u1, u2)
+    pw = (w0 - closing * u0, w1 - closing * u1, w2 - closing * u2)
+    jacobian_ratio = min(ratio, 1.0) if definite else ratio
+    transverse = -k * (1.0 - jacobian_ratio)
+    along = -k * jacobian_ratio
+    damp_x = (not definite) and c != 0.0
+    c_over_l = c * inverse
+    for r in range(3):
+        for q in range(3):
+            value = along * u[r] * u[q]
+            if r == q:
+                value += transverse
+            if damp_x:
+                projector = (1.0 if r == q else 0.0) - u[r] * u[q]
+                value -= c_over_l * (closing * projector + u[r] * pw[q])
+            K[r, q] = value
+            D[r, q] = -c * u[r] * u[q]
+
+
+def scatter_spring_blocks(K, D, slots, damped, dfdx, dfdv):
+    """The springs' blocks (:func:`spring_terms`) as values on the full pattern (what :func:`assemble_springs`
+    adds), written: ``dfdx``, and ``dfdv`` where ``damped``.
+
+    Parameters
+    ----------
+    K, D : ndarray, shape (s, 3, 3)
+    slots : ndarray of int, shape (s, 4, 9)
+    damped : bool
+    dfdx, dfdv : ndarray, shape (nnz,)
+    """
+    sign = (1.0, -1.0, -1.0, 1.0)
+    dfdx[:] = 0.0
+    if damped:
+        dfdv[:] = 0.0
+    for s in range(K.shape[0]):
+        for r in range(3):
+            for q in range(3):
+                entry = 3 * r + q
+                for block in range(4):
+                    dfdx[slots[s, block, entry]] += sign[block] * K[s, r, q]
+                    if damped:
+                        dfdv[slots[s, block, entry]] += sign[block] * D[s, r, q]
+
+
+def spring_dfdx_times(K, i, j, u, out):
+    """``out = df/dx @ u`` of the springs alone, from their blocks (:func:`spring_terms`), without a matrix.
+
+    (Spring by spring, on one thread: gathered by particles on two, each spring's product taken at both
+    ends, it took 7.6-11 ms at cloth:316 against 5.5 ms.)
+
+    Parameters
+    ----------
+    K : ndarray, shape (s, 3, 3)
+    i, j : ndarray of int, shape (s,)
+    u, out : ndarray, shape (n, 3)
+        ``out`` written.
+    """
+    out[:, :] = 0.0
+    for s in range(i.shape[0]):
+        a, b = i[s], j[s]
+        for r in range(3):
+            total = 0.0
+            for q in range(3):
+                total += K[s, r, q] * (u[a, q] - u[b, q])
+            out[a, r] += total
+            out[b, r] -= total
+
+
+def free_block_values(K, D, damped, mass, h, indptr, diagonal, incidence_indptr, incidence_spring, incidence_block,
+                      out):
+    """``M - h df/dv - h^2 df/dx`` of the springs on the free particles' BSR layout, one block row per free
+    particle, the rows in parallel: each row gathers its springs' blocks (a spring is read from both ends), so
+    no two threads write one block and every thread count gives the same bits.
+
+    Parameters
+    ----------
+    K, D : ndarray, shape (s, 3, 3)
+        The springs' blocks (:func:`spring_terms`); ``D`` read only where ``damped``.
+    damped : bool
+    mass : ndarray, shape (rows, 3, 3)
+        The mass matrix's diagonal blocks.
+    h : float
+    indptr : ndarray of int, shape (rows + 1,)
+        The layout's block rows.
+    diagonal : ndarray of int, shape (rows,)
+        Each row's diagonal block.
+    incidence_indptr, incidence_spring, incidence_block : ndarray of int
+        Row ``a``'s springs, ``incidence_spring[incidence_indptr[a]:incidence_indptr[a + 1]]``, and the block of
+        row ``a`` at each one's other end (-1: a pinned particle).
+    out : ndarray, shape (nnzb, 3, 3)
+        Written.
+    """
+    h2 = h * h
+    for a in prange(indptr.size - 1):
+        for k in range(indptr[a], indptr[a + 1]):
+            for r in range(3):
+                for q in range(3):
+                    out[k, r, q] = 0.0
+        own = diagonal[a]
+        for r in range(3):
+            for q in range(3):
+                out[own, r, q] = mass[a, r, q]
+        for e in range(incidence_indptr[a], incidence_indptr[a + 1]):
+            s = incidence_spring[e]
+            other = incidence_block[e]
+            for r in range(3):
+                for q in range(3):
+                    value = h2 * K[s, r, q]
+                    if damped:
+                        value += h * D[s, r, q]
+                    out[own, r, q] -= value
+                    if other >= 0:
+                        out[other, r, q] += value
 
 
 def free_system_values(mass, dfdx, dfdv, slots, h, has_dfdv):

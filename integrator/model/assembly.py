@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+from ..compiled import csr_product, scatter_spring_blocks, spring_dfdx_times
+
 
 #: The pattern size from which :meth:`SparsityPattern.times` runs compiled (below, numpy's few calls cost less
 #: than a compiled call's threads; the multigrid's scenes are far above).
@@ -26,14 +28,32 @@ class ForceEvaluation:
     the implicit system matrix is formed without sparse arithmetic and
     products are taken without building a matrix object; ``dfdx`` and
     ``dfdv`` build the scipy matrices on first use.
+
+    Or, where the springs are the only forces with a Jacobian, as the springs' own blocks
+    (``springs``, :class:`SpringBlocks`): the multigrid's BSR matrix is gathered from them and
+    ``df/dx u`` taken spring by spring; the pattern's values are scattered from them only when
+    something asks for them (:attr:`dfdx_values`).
     """
 
-    __slots__ = ("f", "dfdx_values", "dfdv_values", "pattern", "_dfdx", "_dfdv")
+    __slots__ = ("f", "_dfdx_values", "_dfdv_values", "pattern", "springs", "_dfdx", "_dfdv")
 
-    def __init__(self, f: np.ndarray, pattern: "SparsityPattern", dfdx_values, dfdv_values):
-        self.f, self.pattern = f, pattern
-        self.dfdx_values, self.dfdv_values = dfdx_values, dfdv_values
+    def __init__(self, f: np.ndarray, pattern: "SparsityPattern", dfdx_values, dfdv_values,
+                 springs: "SpringBlocks | None" = None):
+        self.f, self.pattern, self.springs = f, pattern, springs
+        self._dfdx_values, self._dfdv_values = dfdx_values, dfdv_values
         self._dfdx = self._dfdv = None
+
+    @property
+    def dfdx_values(self) -> np.ndarray | None:
+        if self._dfdx_values is None and self.springs is not None:
+            self._dfdx_values, self._dfdv_values = self.springs.pattern_values(self.pattern)
+        return self._dfdx_values
+
+    @property
+    def dfdv_values(self) -> np.ndarray | None:
+        if self.springs is not None:
+            self.dfdx_values  # (both scattered at once)
+        return self._dfdv_values
 
     @property
     def dfdx(self) -> sp.csr_matrix:
@@ -49,9 +69,42 @@ class ForceEvaluation:
 
     def dfdx_times(self, u: np.ndarray) -> np.ndarray:
         """``df/dx @ u``, shape (ndof,)."""
+        if self.springs is not None:
+            return self.springs.dfdx_times(u)
         if self.dfdx_values is None:
             return np.zeros_like(u)
         return self.pattern.times(self.dfdx_values, u)
+
+
+class SpringBlocks:
+    """The springs' Jacobian blocks at one state, ``K[s] = df_i/dx_i`` and ``D[s] = df_i/dv_i`` (shape (s, 3, 3); the
+    (i, j) and (j, i) blocks are their negatives, (j, j) they), of a 3-D scene whose springs are its only forces
+    with a Jacobian (:meth:`integrator.model.system.MassSpringSystem.evaluate`, compiled).
+
+    ``ends``: the springs' particles (:class:`integrator.model.system.SpringEnds`); ``slots`` (shape (s, 4, 9)): each block entry's slot of the
+    full pattern (ii, ij, ji, jj), to scatter the pattern's values when something asks for them; ``damped``: some
+    spring has damping (else ``df/dv`` is zero).
+    """
+
+    __slots__ = ("K", "D", "ends", "slots", "damped")
+
+    def __init__(self, K: np.ndarray, D: np.ndarray, ends, slots: np.ndarray, damped: bool):
+        self.K, self.D, self.ends, self.slots, self.damped = K, D, ends, slots, damped
+
+    def pattern_values(self, pattern: "SparsityPattern") -> tuple:
+        """``(dfdx, dfdv)`` values on ``pattern`` (``dfdv`` None where no spring is damped)."""
+        dfdx = np.empty(pattern.nnz)
+        dfdv = np.empty(pattern.nnz if self.damped else 1)
+        scatter_spring_blocks(self.K, self.D, self.slots, self.damped, dfdx, dfdv)
+        return dfdx, dfdv if self.damped else None
+
+    def dfdx_times(self, u: np.ndarray) -> np.ndarray:
+        """``df/dx @ u`` spring by spring (compiled), shape (ndof,)."""
+        out = np.empty(u.size)
+        ends = self.ends
+        spring_dfdx_times(self.K, ends.first, ends.second, np.ascontiguousarray(u, dtype=float).reshape(-1, 3),
+                          out.reshape(-1, 3))
+        return out
 
 
 class SparsityPattern:
@@ -105,8 +158,6 @@ class SparsityPattern:
         On a large pattern compiled, on all threads: numpy's gather and ``reduceat`` cost about 5 products of
         scipy's (44 ms at cloth:316, once per linearized step)."""
         if self.nnz >= COMPILED_PRODUCT_MIN_NNZ:
-            from ..compiled import csr_product
-
             out = np.empty(self.ndof)
             csr_product(self.indptr, self.indices, np.ascontiguousarray(values, dtype=float),
                         np.ascontiguousarray(u, dtype=float), out)

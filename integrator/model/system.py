@@ -26,10 +26,10 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from ..compiled import assemble_springs, free_system_values
+from ..compiled import assemble_springs, free_block_values, free_system_values, spring_terms
 from ..errors import SceneError
 from . import forces as F
-from .assembly import BlockLayout, ForceEvaluation, pattern_of, summed_values, triplet_slots
+from .assembly import BlockLayout, ForceEvaluation, SpringBlocks, pattern_of, summed_values, triplet_slots
 from .scene import MOTION, Scene, real_array
 from .state import SecondOrderState
 
@@ -481,11 +481,31 @@ class MassSpringSystem:
             f.reshape(shape)[self._loaded] += np.reshape(drag, (-1, scene.dim))
         return f
 
+    @cached_property
+    def _springs_alone_have_jacobians(self) -> bool:
+        """The springs are the only forces with a Jacobian, and the free dofs whole particles: the compiled
+        evaluation keeps the springs' blocks (:class:`~.assembly.SpringBlocks`), the multigrid's matrix is
+        gathered from them."""
+        _, other_dfdx_slots, other_dfdv_slots, _ = self._compiled_slots
+        return other_dfdx_slots is None and other_dfdv_slots is None and self.free_blocks() is not None
+
     def _evaluate_compiled(self, x, v, drag, definite: bool) -> ForceEvaluation:
         slots, other_dfdx_slots, other_dfdv_slots, has_dfdv = self._compiled_slots
         scene, nnz = self.scene, self.pattern.nnz
         springs = scene.springs
         shape = (scene.n_particles, scene.dim)
+        if self._springs_alone_have_jacobians:
+            force = np.empty(shape)
+            count = springs.pairs.shape[0]
+            F, K, D = np.empty((count, 3)), np.empty((count, 3, 3)), np.empty((count, 3, 3))
+            ends = self.derived(SpringEnds)
+            spring_terms(x.reshape(shape), v.reshape(shape), ends.first, ends.second, springs.stiffness,
+                         springs.rest_length, springs.damping, definite, *ends.by_particle, force, F, K, D)
+            f = force.ravel()
+            for term in self.force_terms(x, v, drag, springs=False):
+                f += term.force.ravel()
+            blocks = SpringBlocks(K, D, ends, slots, has_dfdv)
+            return ForceEvaluation(f, self.pattern, None, None, springs=blocks)
         force = np.zeros(shape)
         dfdx = np.zeros(nnz)
         dfdv = np.zeros(nnz) if has_dfdv else np.zeros(1)
@@ -520,6 +540,13 @@ class MassSpringSystem:
 
         ``compiled_assembly``: formed in one compiled pass (as the evaluation was assembled)."""
         slots = self.pattern.free_slots if blocks is None else blocks.slots
+        if blocks is not None and evaluation.springs is not None:
+            free = self.derived(FreeBlocks)
+            out = np.empty((blocks.indices.size, 3, 3))
+            springs = evaluation.springs
+            free_block_values(springs.K, springs.D, springs.damped, free.diagonal_mass, h, blocks.indptr,
+                              free.diagonal, *free.incidence, out)
+            return out.reshape(-1)
         if compiled_assembly and evaluation.dfdx_values is not None:
             has_dfdv = evaluation.dfdv_values is not None
             mass = self._free_mass_values if blocks is None else self.derived(FreeBlocks).mass
@@ -763,12 +790,75 @@ class MassSpringSystem:
 
 class FreeBlocks:
     """``system.derived(FreeBlocks)``: the free pattern as 3x3 blocks (``layout``, None unless the scene is 3-D
-    and its free dofs are whole particles) and the mass matrix's values in it (``mass``), made at first use."""
+    and its free dofs are whole particles) and the mass matrix's values in it (``mass``), made at first use;
+    and, for gathering the springs' blocks into it by rows (:func:`integrator.kernels.forces.free_block_values`),
+    each row's ``diagonal`` block and the ``incidence`` of springs and rows."""
 
     def __init__(self, system: MassSpringSystem):
         pattern = system.pattern
         self.layout = BlockLayout.of(pattern, system.free_dofs) if system.scene.dim == 3 else None
         self.mass = None if self.layout is None else self.layout.mass(system._free_mass_values)
+        self._particles = system.scene.n_particles
+        springs = system.scene.springs
+        self._pairs = springs.pairs if springs is not None else np.zeros((0, 2), dtype=np.int64)
+        self._free_particles = system.free_dofs[::3] // 3 if self.layout is not None else None
+
+    @cached_property
+    def _block_keys(self) -> np.ndarray:
+        """``row * rows + column`` of each block of the layout, ascending (rows, then columns within a row)."""
+        layout = self.layout
+        rows = layout.indptr.size - 1
+        return np.repeat(np.arange(rows), np.diff(layout.indptr)) * rows + layout.indices
+
+    def _block(self, row: np.ndarray, column: np.ndarray) -> np.ndarray:
+        """The layout's block at each ``(row, column)`` (-1 where ``column`` is -1, a pinned particle)."""
+        rows = self.layout.indptr.size - 1
+        found = np.searchsorted(self._block_keys, row * rows + np.maximum(column, 0))
+        return np.where(column >= 0, found, -1).astype(np.int64)
+
+    @cached_property
+    def diagonal(self) -> np.ndarray:
+        rows = np.arange(self.layout.indptr.size - 1)
+        return self._block(rows, rows)
+
+    @cached_property
+    def diagonal_mass(self) -> np.ndarray:
+        """The mass matrix's diagonal blocks, shape (rows, 3, 3) (it has no others)."""
+        return np.ascontiguousarray(self.mass.reshape(-1, 3, 3)[self.diagonal])
+
+    @cached_property
+    def incidence(self) -> tuple:
+        """``(indptr, spring, block)``: row ``a``'s springs, ``spring[indptr[a]:indptr[a + 1]]`` (in the springs'
+        order), and the block of row ``a`` at each one's other end (-1: pinned)."""
+        rows = self.layout.indptr.size - 1
+        row_of_particle = np.full(self._particles, -1, dtype=np.int64)
+        row_of_particle[self._free_particles] = np.arange(rows)
+        ends = row_of_particle[self._pairs]  # (s, 2): each end's row, -1 where pinned
+        spring = np.concatenate([np.arange(ends.shape[0])] * 2)
+        row, other = np.concatenate([ends[:, 0], ends[:, 1]]), np.concatenate([ends[:, 1], ends[:, 0]])
+        kept = np.flatnonzero(row >= 0)
+        order = kept[np.argsort(row[kept], kind="stable")]
+        indptr = np.searchsorted(row[order], np.arange(rows + 1)).astype(np.int64)
+        return indptr, spring[order].astype(np.int64), self._block(row[order], other[order])
+
+
+class SpringEnds:
+    """``system.derived(SpringEnds)``: each spring's ``first`` and ``second`` particle (contiguous: the compiled
+    loops read them a third faster than the pairs' columns), and ``by_particle``, ``(indptr, spring, sign)``:
+    particle ``p``'s springs, ``spring[indptr[p]:indptr[p + 1]]``, each with +1 where ``p`` is its first end and
+    -1 where its second, so that each particle's force is gathered from its springs (every particle, pinned too).
+    """
+
+    def __init__(self, system: MassSpringSystem):
+        pairs = system.scene.springs.pairs
+        count = pairs.shape[0]
+        self.first, self.second = np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1])
+        particle = np.concatenate([self.first, self.second])
+        order = np.argsort(particle, kind="stable")
+        spring = np.concatenate([np.arange(count)] * 2)[order].astype(np.int64)
+        sign = np.concatenate([np.ones(count), -np.ones(count)])[order]
+        indptr = np.searchsorted(particle[order], np.arange(system.scene.n_particles + 1)).astype(np.int64)
+        self.by_particle = (indptr, spring, sign)
 
 
 @dataclass(frozen=True)
