@@ -56,6 +56,20 @@ def test_the_correction_brings_the_step_ten_times_closer_to_implicit_eulers_equa
     assert residual < 0.1 * implicit_euler_residual(system, start, refused)
 
 
+def test_a_correction_solved_to_the_newton_forcing_is_as_close_to_implicit_eulers_equations_as_an_exact_one():
+    """The correction's CG stops at ``NEWTON_FORCING`` of its right-hand side: the quadratic term dominates what is
+    left (an inexact Newton step), so the corrected step is as good as one solved exactly."""
+    from integrator.linalg.factorizations import NEWTON_FORCING
+
+    _, system, dynamics, start = falling_cloth(16)
+    configured = dynamics.configured(definite_jacobian=True, compiled_assembly=False)
+    method = lib.LinearizedImplicitEuler()
+    refused = method.step(configured, start, H, solver=lib.DirectSolver()).state
+    residuals = [implicit_euler_residual(system, start, method.corrected(configured, start, refused, H, solver)[0])
+                 for solver in (lib.DirectSolver(), lib.ConjugateGradient(rtol=NEWTON_FORCING))]
+    assert residuals[1] <= 1.1 * residuals[0] < 0.1 * implicit_euler_residual(system, start, refused)
+
+
 def test_the_corrected_step_creates_no_energy(refused_and_corrected):
     start, _, corrected, system = refused_and_corrected
     gain, _ = system.energy_balance(start, corrected, DRAG)

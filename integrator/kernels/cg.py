@@ -78,7 +78,7 @@ def jacobi_cg(storage, n, nnz, scene, b, tau):
     rule above where all three ``tau`` are equal; CG then starts from the newest
     solution scaled to ``tau`` (``tau a_n``). The memory is the interval's: the
     caller clears it at the interval's start, or sets it to the last interval's. While a Newton
-    correction solves, ``CG_LOCAL_ERROR`` is :data:`CG_CORRECTION`: then to ``loosest |b|``, from zero,
+    correction solves, ``CG_LOCAL_ERROR`` is :data:`CG_CORRECTION`: then to ``forcing |b|``, from zero,
     remembering nothing.
 
     Parameters
@@ -127,7 +127,7 @@ def jacobi_cg(storage, n, nnz, scene, b, tau):
         return OK
     target = rtol * norm_b
     if memory[CG_LOCAL_ERROR] == CG_CORRECTION:
-        target = max(target, scene.cg_settings.loosest * norm_b)
+        target = max(target, scene.cg_settings.forcing * norm_b)
     elif known == 2:
         target = max(target, min(memory[CG_LOCAL_ERROR] * math.sqrt(change), scene.cg_settings.loosest * norm_b))
     elif across_taus:

@@ -71,11 +71,13 @@ CG_CORRECTION = -1.0
 
 class CGSettings(NamedTuple):
     """Jacobi-CG's stopping rule: the recursive residual below ``rtol |b|``, at most ``max_iterations``; a
-    solve only as exact as the step (:func:`.cg.jacobi_cg`) stops no later than at ``loosest |b|``."""
+    solve only as exact as the step (:func:`.cg.jacobi_cg`) stops no later than at ``loosest |b|``, a Newton
+    correction's at ``forcing |b|``."""
 
     rtol: float
     max_iterations: int
     loosest: float
+    forcing: float
 
 
 class GuardLimits(NamedTuple):

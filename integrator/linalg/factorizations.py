@@ -236,6 +236,12 @@ CG_LOCAL_ERROR_FRACTION = 0.1
 #: would otherwise let CG leave its error in the slow ones that matter (a stiff 30-particle chain at
 #: h = 10 ms: half the method's own error at 0.1 without this bound; tests/test_steppers.py).
 CG_LOOSEST_RTOL = 1e-6
+#: A Newton correction's CG solve (:class:`CorrectionTolerance`) stops at this fraction of its right-hand side,
+#: the residual of implicit Euler's equations at the refused step: an inexact Newton step with forcing term
+#: ``eta`` leaves a residual of at most ``eta`` of that plus the quadratic term (Eisenstat and Walker 1996),
+#: which was 0.06-0.09 of it on the falling cloths (tests/test_refused_step_correction.py), so 1e-2 adds
+#: little. At ``cloth:100`` the corrections took 4-5 CG iterations instead of 11-13 at 1e-6.
+NEWTON_FORCING = 1e-2
 
 
 class SolveMemory(NamedTuple):
@@ -314,18 +320,19 @@ class StepErrorMemory:
 
 
 class CorrectionTolerance:
-    """The CG tolerance of a Newton correction's solve, in :class:`StepErrorMemory`'s place: ``CG_LOOSEST_RTOL`` of
+    """The CG tolerance of a Newton correction's solve, in :class:`StepErrorMemory`'s place: ``NEWTON_FORCING`` of
     its own right-hand side, from zero, remembering nothing.
 
     A correction of a step the guard refused (:meth:`integrator.methods.implicit_euler.LinearizedImplicitEuler.
     corrected`) is not a step's velocity change, so the memory's rule does not apply to it; solved to
-    ``rtol`` (1e-10 by default) from zero it took twice a step's iterations on ``cloth:100``. Its error is
-    then at most a millionth of the correction, which is itself the size of the linearization's error.
-    Only where the interval keeps a :class:`StepErrorMemory` (else every solve is to ``rtol``).
+    ``rtol`` (1e-10 by default) from zero it took twice a step's iterations on ``cloth:100``. Its right-hand
+    side is the residual of implicit Euler's equations, and one Newton iteration needs that residual reduced
+    only to about its own quadratic term (:data:`NEWTON_FORCING`). Only where the interval keeps a
+    :class:`StepErrorMemory` (else every solve is to ``rtol``).
     """
 
     def guess_and_floor(self, tau: float, norm_b: float):
-        return None, CG_LOOSEST_RTOL * norm_b
+        return None, NEWTON_FORCING * norm_b
 
     def remember(self, tau: float, x: np.ndarray) -> None:
         """Nothing: the interval's memory is the steps'."""

@@ -146,7 +146,8 @@ def _build(system, kernel: Kernel, cg, definite: bool):
         linear_damping=float(scene.linear_damping), definite=bool(definite), spring_slots=slots,
         diagonal_slots=diagonal, line_slots=line_slots, csr_indptr=indptr, csr_indices=indices,
         cg_settings=k.CGSettings(rtol=float(cg[0]), max_iterations=int(cg[1]),
-                                 loosest=float(max(cg[0], factorizations.CG_LOOSEST_RTOL))),
+                                 loosest=float(max(cg[0], factorizations.CG_LOOSEST_RTOL)),
+                                 forcing=float(max(cg[0], factorizations.NEWTON_FORCING))),
         guard=k.GuardLimits(energy_gain=float(ENERGY_GAIN_LIMIT), linearization=float(LINEARIZATION_LIMIT)),
         counters=np.zeros(3, dtype=np.int64),
         cg_memory=np.zeros(k.CG_SOLUTIONS + (2 * n_free if kind == k.CSR else 0)))
