@@ -239,9 +239,11 @@ CG_LOOSEST_RTOL = 1e-6
 #: A Newton correction's CG solve (:class:`CorrectionTolerance`) stops at this fraction of its right-hand side,
 #: the residual of implicit Euler's equations at the refused step: an inexact Newton step with forcing term
 #: ``eta`` leaves a residual of at most ``eta`` of that plus the quadratic term (Eisenstat and Walker 1996),
-#: which was 0.06-0.09 of it on the falling cloths (tests/test_refused_step_correction.py), so 1e-2 adds
-#: little. At ``cloth:100`` the corrections took 4-5 CG iterations instead of 11-13 at 1e-6.
-NEWTON_FORCING = 1e-2
+#: which was 0.06-0.09 of it on the falling cloths (tests/test_refused_step_correction.py). Measured on the
+#: falling cloth from flat at 1/60 s (2026-12-18): at ``cloth:100`` the corrections took 4-5 CG iterations
+#: at 1e-3 and 3 at 1e-2 instead of 11-13 at 1e-6; at ``cloth:316`` 1e-2 let a correction be refused (and the
+#: step halved) that 1e-3 and 1e-6 passed, the handle 2.5 cm from 1e-6's after five steps, 1e-3's 1 mm.
+NEWTON_FORCING = 1e-3
 
 
 class SolveMemory(NamedTuple):
