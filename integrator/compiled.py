@@ -374,36 +374,18 @@ def _picker(indices: list[int]):
     return lambda args: ()
 
 
-def assemble_springs(*args):
-    """The springs' force and Jacobian values into CSR slots (:func:`integrator.kernels.forces.assemble_springs`)."""
-    return kernels().assemble_springs(*args)
+def _forwarded(name: str):
+    """``integrator.kernels``' function ``name``, compiled at its first call (numba is imported then, not here)."""
+
+    def call(*args):
+        return getattr(kernels(), name)(*args)
+
+    call.__name__ = call.__qualname__ = name
+    call.__doc__ = f"The compiled :func:`integrator.kernels.{name}` (loaded at the first call)."
+    return call
 
 
-def free_system_values(*args):
-    """``M - h df/dv - h^2 df/dx`` on the free pattern (:func:`integrator.kernels.forces.free_system_values`)."""
-    return kernels().free_system_values(*args)
-
-
-def csr_product(*args):
-    """``y = A x`` of a CSR matrix on all threads (:func:`integrator.kernels.multigrid.csr_product`)."""
-    return kernels().csr_product(*args)
-
-
-def spring_terms(*args):
-    """The springs' force and Jacobian blocks (:func:`integrator.kernels.forces.spring_terms`)."""
-    return kernels().spring_terms(*args)
-
-
-def spring_dfdx_times(*args):
-    """``df/dx @ u`` of the springs from their blocks (:func:`integrator.kernels.forces.spring_dfdx_times`)."""
-    return kernels().spring_dfdx_times(*args)
-
-
-def free_block_values(*args):
-    """The springs' ``M - h df/dv - h^2 df/dx`` in the free BSR layout (:func:`integrator.kernels.forces.free_block_values`)."""
-    return kernels().free_block_values(*args)
-
-
-def scatter_spring_blocks(*args):
-    """The springs' blocks as full-pattern values (:func:`integrator.kernels.forces.scatter_spring_blocks`)."""
-    return kernels().scatter_spring_blocks(*args)
+#: The kernels the numpy path calls directly (the model's assembly and products of large scenes).
+(assemble_springs, free_system_values, csr_product, spring_terms, spring_dfdx_times, free_block_values,
+ scatter_spring_blocks) = map(_forwarded, ("assemble_springs", "free_system_values", "csr_product", "spring_terms",
+                                            "spring_dfdx_times", "free_block_values", "scatter_spring_blocks"))

@@ -95,9 +95,11 @@ def test_a_fallback_factorization_past_its_work_bound_is_not_tried(monkeypatch):
 
 
 # -- the scene's kept multigrid hierarchy -------------------------------------------------------
-def test_the_kept_multigrid_v_cycle_is_a_symmetric_positive_definite_preconditioner():
-    """CG needs it: a smoother set again without its symmetric sweep made CG diverge (CLOTH-NOTES)."""
-    (_, deformed), hierarchy = cloth_matrices()
+@pytest.mark.parametrize("width", [20, 64], ids=["one chunk", "chunked"])
+def test_the_kept_multigrid_v_cycle_is_a_symmetric_positive_definite_preconditioner(width):
+    """CG needs it: a smoother set again without its symmetric sweep made CG diverge (CLOTH-NOTES). At cloth:64
+    the finest level is swept in chunks, Jacobi between them (:func:`~integrator.linalg.factorizations.sweep_chunks`)."""
+    (_, deformed), hierarchy = cloth_matrices(width)
     cycle = hierarchy.preconditioner(deformed)
     rng = np.random.default_rng(5)
     u, w = rng.standard_normal((2, deformed.shape[0]))

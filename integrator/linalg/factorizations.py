@@ -366,8 +366,10 @@ class ConjugateGradientSolve:
         self.step_memory, self.tau = step_memory, tau
         # (a BSR matrix of 3x3 blocks stays one: the multigrid's layout, its product as fast as CSR's)
         self.matrix = matrix if sp.issparse(matrix) and matrix.format == "bsr" else sp.csr_matrix(matrix)
-        #: what CG multiplies: a matrix of 3x3 blocks through the compiled, threaded product
+        #: what CG multiplies: a matrix of 3x3 blocks through the compiled, threaded product (and then with
+        #: OpenBLAS on one thread, :data:`integrator.compiled.blas_on_one_thread`)
         self._product = product_of(self.matrix)
+        self._threaded = isinstance(self._product, BlockProduct) and parallel_kernels()
         self.n = self.matrix.shape[0]
         self.rtol, self.maxiter, self.fallback = rtol, maxiter, fallback
         self.method = "cg_amg" if multigrid else "cg"
@@ -421,8 +423,7 @@ class ConjugateGradientSolve:
             nonlocal iterations
             iterations += 1
 
-        threaded = isinstance(self._product, BlockProduct) and parallel_kernels()
-        with blas_on_one_thread if threaded else contextlib.nullcontext():
+        with blas_on_one_thread if self._threaded else contextlib.nullcontext():
             x, info = spla.cg(self._product, b, x0=x0, rtol=self.rtol, atol=atol, maxiter=self.maxiter,
                               M=self.preconditioner, callback=count)
             residual = relative_residual(self._product, x, b)

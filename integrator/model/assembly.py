@@ -43,16 +43,19 @@ class ForceEvaluation:
         self._dfdx_values, self._dfdv_values = dfdx_values, dfdv_values
         self._dfdx = self._dfdv = None
 
-    @property
-    def dfdx_values(self) -> np.ndarray | None:
+    def _scatter_springs(self) -> None:
+        """The pattern's values from the springs' blocks, both at once, at the first ask."""
         if self._dfdx_values is None and self.springs is not None:
             self._dfdx_values, self._dfdv_values = self.springs.pattern_values(self.pattern)
+
+    @property
+    def dfdx_values(self) -> np.ndarray | None:
+        self._scatter_springs()
         return self._dfdx_values
 
     @property
     def dfdv_values(self) -> np.ndarray | None:
-        if self.springs is not None:
-            self.dfdx_values  # (both scattered at once)
+        self._scatter_springs()
         return self._dfdv_values
 
     @property
