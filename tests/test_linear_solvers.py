@@ -129,6 +129,61 @@ def test_a_solve_after_another_matrix_used_the_hierarchy_solves_its_own_matrix()
     assert np.linalg.norm(rest @ again.x - b) <= 1e-9 * np.linalg.norm(b)
 
 
+def galerkin_of_the_finest_level(hierarchy, first):
+    """The finest level's kept Galerkin product, its patterns found for ``first``."""
+    from integrator.linalg.factorizations import GalerkinProduct
+
+    hierarchy.preconditioner(first)
+    level = hierarchy._solver.levels[0]
+    galerkin = GalerkinProduct(level.R, level.P)
+    galerkin(sp.bsr_matrix(first, blocksize=(3, 3)))
+    return galerkin, level
+
+
+def test_the_kept_galerkin_product_of_another_matrix_of_the_same_pattern_is_scipys():
+    (rest, deformed), hierarchy = cloth_matrices(40)  # (cloth:20's finest level is its coarsest)
+    galerkin, level = galerkin_of_the_finest_level(hierarchy, rest)
+    fine = sp.bsr_matrix(deformed, blocksize=(3, 3))
+    expected = (level.R @ fine @ level.P).toarray()
+    np.testing.assert_allclose(galerkin(fine).toarray(), expected, rtol=0, atol=1e-13 * np.abs(expected).max())
+
+
+def test_the_kept_galerkin_product_of_a_matrix_of_another_pattern_finds_its_patterns_again():
+    (rest, deformed), hierarchy = cloth_matrices(40)  # (cloth:20's finest level is its coarsest)
+    galerkin, level = galerkin_of_the_finest_level(hierarchy, rest)
+    # (the diagonal blocks alone: fewer blocks than the patterns kept for `rest` are for)
+    entries = deformed.tocoo()
+    same_particle = entries.row // 3 == entries.col // 3
+    diagonal = sp.bsr_matrix(sp.coo_matrix((entries.data[same_particle], (entries.row[same_particle],
+                                                                         entries.col[same_particle])),
+                                           shape=deformed.shape), blocksize=(3, 3))
+    expected = (level.R @ diagonal @ level.P).toarray()
+    np.testing.assert_allclose(galerkin(diagonal).toarray(), expected, rtol=0, atol=1e-13 * np.abs(expected).max())
+
+
+def test_a_step_solves_start_is_no_farther_from_its_solution_in_energy_than_the_extrapolation_zero_or_the_newest():
+    """:meth:`StepErrorMemory.start`: the remembered solutions' combination nearest the solution in ``A``'s norm."""
+    from scipy.sparse.linalg import spsolve
+
+    from integrator.linalg.factorizations import StepErrorMemory
+
+    (_, deformed), _ = cloth_matrices()
+    rng = np.random.default_rng(8)
+    b = rng.standard_normal(deformed.shape[0])
+    solution = spsolve(deformed.tocsc(), b)
+    memory = StepErrorMemory(scale=1.0)
+    older, newest = (share * solution + 0.1 * rng.standard_normal(b.size) for share in (0.8, 0.9))
+    memory.remember(1 / 60, older)
+    memory.remember(1 / 60, newest)
+    start, _ = memory.start(1 / 60, b, deformed)
+    extrapolated = 2 * newest - older
+
+    def energy(x):
+        return (x - solution) @ (deformed @ (x - solution))
+
+    assert energy(start) <= (1 + 1e-12) * min(energy(extrapolated), energy(np.zeros_like(b)), energy(newest))
+
+
 def cg_iterations_with(hierarchy, matrix):
     from integrator.linalg.factorizations import ConjugateGradientSolve
 

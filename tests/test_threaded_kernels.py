@@ -13,7 +13,7 @@ import pytest
 import scipy.sparse as sp
 
 from integrator.compiled import kernels, parallel_kernels
-from integrator.linalg.factorizations import BlockProduct, BlockSmoother, sweep_chunks
+from integrator.linalg.factorizations import BlockProduct, BlockSmoother, GalerkinProduct, sweep_chunks
 from tests.helpers import cloth_matrices
 
 
@@ -96,6 +96,10 @@ def test_every_thread_count_gives_the_same_bits():
 
     A, rows = block_matrix(64)
     smoother = BlockSmoother(A)
+    (_, deformed), hierarchy = cloth_matrices(64)
+    hierarchy.preconditioner(deformed)
+    level = hierarchy._solver.levels[0]
+    galerkin, fine = GalerkinProduct(level.R, level.P), sp.bsr_matrix(deformed, blocksize=(3, 3))
     rng = np.random.default_rng(6)
     x0, b = rng.standard_normal((2, A.shape[0]))
     setup = cloth(64)
@@ -111,7 +115,8 @@ def test_every_thread_count_gives_the_same_bits():
             smoothed = x0.copy()
             smoother(A, smoothed, b)
             gathered = system.free_system_matrix(evaluation, 1 / 60, compiled_assembly=True, blocked=True)
-            results.append((BlockProduct(A) @ b, smoothed, gathered.data, evaluation.dfdx_times(x)))
+            results.append((BlockProduct(A) @ b, smoothed, gathered.data, evaluation.dfdx_times(x),
+                            galerkin(fine).data))
     finally:
         numba.set_num_threads(threads)
     for result in results[1:]:

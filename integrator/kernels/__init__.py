@@ -44,4 +44,4 @@ from .factorizations import factor, substitute
 from .forces import (add_forces, assemble, assemble_springs, free_block_values, free_system_values,
                      scatter_spring_blocks, spring_blocks, spring_dfdx_times, spring_terms)
 from .guard import interval_growth, observables
-from .multigrid import block_gauss_seidel, block_product, csr_product, inverse_diagonal_blocks
+from .multigrid import block_gauss_seidel, block_matrix_product, block_product, csr_product, inverse_diagonal_blocks

@@ -7,8 +7,9 @@ is most of a V-cycle. :class:`integrator.linalg.factorizations.BlockSmoother` pu
 hierarchy; the tests hold them to pyamg's.
 
 On both cores: the product of a BSR matrix of 3x3 blocks (:func:`block_product`) runs its block
-rows in parallel (a CSR matrix's, :func:`csr_product`, its rows), and the sweep (:func:`block_gauss_seidel`) its chunks of block rows, each chunk
-Gauss-Seidel inside and reading the other chunks' values from before the sweep (hybrid
+rows in parallel (a CSR matrix's, :func:`csr_product`, its rows; the Galerkin products' values,
+:func:`block_matrix_product`, theirs), and the sweep (:func:`block_gauss_seidel`) its chunks of
+block rows, each chunk Gauss-Seidel inside and reading the other chunks' values from before the sweep (hybrid
 Gauss-Seidel). The chunks are fixed by the caller from the matrix's size alone, never from the
 thread count: every thread count gives the same bits. :data:`PARALLEL` names these kernels;
 :mod:`integrator.compiled` compiles them with ``parallel=True`` where numba has a thread-safe
@@ -17,8 +18,10 @@ threading layer (``prange`` below is then numba's), as plain loops elsewhere.
 
 import math
 
+import numpy as np
+
 #: The kernels whose ``prange`` loops run on all the process's threads (see :mod:`integrator.compiled`).
-PARALLEL = ("block_product", "block_gauss_seidel", "csr_product")
+PARALLEL = ("block_product", "block_gauss_seidel", "csr_product", "block_matrix_product")
 
 #: numba's ``prange`` in the compiled copy of the parallel kernels (:mod:`integrator.compiled` sets it); the
 #: plain ``range`` here and where no thread-safe threading layer is found.
@@ -86,6 +89,45 @@ def block_product(indptr, indices, blocks, x, y):
         y[3 * i] = r0
         y[3 * i + 1] = r1
         y[3 * i + 2] = r2
+
+
+def block_matrix_product(a_indptr, a_indices, a_blocks, b_indptr, b_indices, b_blocks, c_indptr, c_indices,
+                         c_blocks, columns, chunks):
+    """``C = A B`` for BSR matrices of 3x3 blocks, on a pattern of ``C`` known to hold ``A B``'s (a Galerkin
+    product ``R (A P)`` of the multigrid, whose patterns do not change from step to step): the values only,
+    the block rows in parallel in ``chunks``. Each block of ``C`` sums its products in the patterns' order
+    whatever the chunks and threads.
+
+    Parameters
+    ----------
+    a_indptr, a_indices, b_indptr, b_indices, c_indptr, c_indices : ndarray of int
+    a_blocks, b_blocks : ndarray, shape (nnzb, 3, 3)
+    c_blocks : ndarray, shape (nnzb of C, 3, 3)
+        Written (blocks of ``C``'s pattern that ``A B`` does not reach are zero).
+    columns : int
+        ``C``'s block columns.
+    chunks : ndarray of int, shape (chunk count + 1,)
+        Ascending block row bounds from 0 to ``C``'s block rows.
+    """
+    for chunk in prange(chunks.size - 1):
+        where = np.empty(columns, np.int64)  # (a row's block column -> its block in C, this chunk's own)
+        for i in range(chunks[chunk], chunks[chunk + 1]):
+            for q in range(c_indptr[i], c_indptr[i + 1]):
+                where[c_indices[q]] = q
+                c_blocks[q, :, :] = 0.0
+            for p in range(a_indptr[i], a_indptr[i + 1]):
+                k = a_indices[p]
+                # (A's block in registers across B's row: 1.4x the speed of indexing it in the innermost loop)
+                a00, a01, a02 = a_blocks[p, 0, 0], a_blocks[p, 0, 1], a_blocks[p, 0, 2]
+                a10, a11, a12 = a_blocks[p, 1, 0], a_blocks[p, 1, 1], a_blocks[p, 1, 2]
+                a20, a21, a22 = a_blocks[p, 2, 0], a_blocks[p, 2, 1], a_blocks[p, 2, 2]
+                for r in range(b_indptr[k], b_indptr[k + 1]):
+                    q = where[b_indices[r]]
+                    for column in range(3):
+                        b0, b1, b2 = b_blocks[r, 0, column], b_blocks[r, 1, column], b_blocks[r, 2, column]
+                        c_blocks[q, 0, column] += a00 * b0 + a01 * b1 + a02 * b2
+                        c_blocks[q, 1, column] += a10 * b0 + a11 * b1 + a12 * b2
+                        c_blocks[q, 2, column] += a20 * b0 + a21 * b1 + a22 * b2
 
 
 def csr_product(indptr, indices, values, x, y):

@@ -38,6 +38,7 @@ import scipy.sparse.linalg as spla
 from scipy.linalg import lapack
 
 from ..compiled import blas_on_one_thread, kernels, parallel_kernels
+from ..kernels.cg import start_weights
 
 #: Relative residual above which a direct solve is reported as failed
 #: (a singular or badly conditioned matrix; round-off alone stays far below).
@@ -280,13 +281,14 @@ class StepErrorMemory:
     """CG's last two solutions, for a solve only as exact as implicit Euler's step.
 
     The numpy twin of the kernels' ``cg_memory`` (:func:`integrator.kernels.cg.jacobi_cg` says why):
-    with two solutions of the same ``tau`` remembered, a solve starts from their extrapolation and may
-    stop at ``|r| <= scale |dv_n - dv_(n-1)|`` where that is looser than ``rtol |b|`` (but no looser than
-    ``CG_LOOSEST_RTOL |b|``); ``scale`` is ``CG_LOCAL_ERROR_FRACTION`` times half the lightest free mass. Two of
-    other ``tau`` (a step redone in halves, the step after them) measure the error by their mean accelerations
-    ``a = x / tau``, as ``2 tau^2 / (tau_n + tau_(n-1)) |a_n - a_(n-1)|`` in place of ``|dv_n - dv_(n-1)|``, and the
-    solve starts from the newest scaled to ``tau``; one solution only warm-starts (scaled so). Made for each interval (:func:`integrator.stepping.execute.advance`) from the
-    caller's :class:`SolveMemory` (``start``), if any; :meth:`kept` is what it leaves the next one.
+    with two solutions of the same ``tau`` remembered, a solve may stop at ``|r| <= scale |dv_n - dv_(n-1)|``
+    where that is looser than ``rtol |b|`` (but no looser than ``CG_LOOSEST_RTOL |b|``); ``scale`` is
+    ``CG_LOCAL_ERROR_FRACTION`` times half the lightest free mass. Two of other ``tau`` (a step redone in halves,
+    the step after them) measure the error by their mean accelerations ``a = x / tau``, as
+    ``2 tau^2 / (tau_n + tau_(n-1)) |a_n - a_(n-1)|`` in place of ``|dv_n - dv_(n-1)|`` (:meth:`floor`). Whatever
+    is remembered, one solution or two, the solve starts from their combination nearest its solution
+    (:meth:`start`). Made for each interval (:func:`integrator.stepping.execute.advance`) from the caller's
+    :class:`SolveMemory` (``start``), if any; :meth:`kept` is what it leaves the next one.
     """
 
     def __init__(self, scale: float, start: SolveMemory | None = None):
@@ -302,20 +304,36 @@ class StepErrorMemory:
         taus, solutions = zip(*self.solutions)
         return SolveMemory(tuple(taus), tuple(solutions))
 
-    def guess_and_floor(self, tau: float, norm_b: float):
-        """``(x0 or None, atol)`` for a solve at ``tau`` of a right-hand side of norm ``norm_b``."""
-        if not self.solutions:
-            return None, 0.0
-        newest_tau, newest = self.solutions[-1]
-        if len(self.solutions) == 2 and all(t == tau for t, _ in self.solutions):
-            change = newest - self.solutions[0][1]
-            return newest + change, min(self.scale * float(np.linalg.norm(change)), CG_LOOSEST_RTOL * norm_b)
-        guess = newest if newest_tau == tau else (tau / newest_tau) * newest
+    def floor(self, tau: float, norm_b: float) -> float:
+        """The ``atol`` of a solve at ``tau`` of a right-hand side of norm ``norm_b`` (0: to CG's ``rtol``)."""
         if len(self.solutions) < 2:
-            return guess, 0.0
-        older_tau, older = self.solutions[0]
-        error = 2.0 * tau * tau / (newest_tau + older_tau) * float(np.linalg.norm(newest / newest_tau - older / older_tau))
-        return guess, min(self.scale * error, CG_LOOSEST_RTOL * norm_b)
+            return 0.0
+        (older_tau, older), (newest_tau, newest) = self.solutions
+        if older_tau == newest_tau == tau:
+            error = float(np.linalg.norm(newest - older))
+        else:
+            error = 2.0 * tau * tau / (newest_tau + older_tau) * float(np.linalg.norm(newest / newest_tau
+                                                                                       - older / older_tau))
+        return min(self.scale * error, CG_LOOSEST_RTOL * norm_b)
+
+    def start(self, tau: float, b: np.ndarray, product):
+        """``(x0 or None, atol)`` for a solve of ``A x = b`` at ``tau`` (``product``: ``A``'s): :meth:`floor`, and for ``x0`` the combination of the remembered solutions nearest ``A^-1 b`` in ``A``'s energy norm
+        (the weights: :func:`integrator.kernels.cg.start_weights`, the compiled twin's).
+
+        That span holds the extrapolation, the newest solution scaled and zero, so no start of theirs is nearer
+        the solution in the norm CG minimizes; it costs a product per solution. On the falling ``cloth:100`` the
+        extrapolation's residual was 3-7 times ``|b|`` (the fast modes change ``dv`` a lot from step to step and
+        the matrix magnifies them), and this start saved 1-3 of 15-21 CG iterations a step."""
+        atol = self.floor(tau, float(np.linalg.norm(b)))
+        if not self.solutions:
+            return None, atol
+        basis = [solution for _, solution in reversed(self.solutions)]  # (the newest first)
+        images = [product @ solution for solution in basis]
+        newest, image = basis[0], images[0]
+        older, older_image = (basis[1], images[1]) if len(basis) == 2 else (np.zeros_like(newest),) * 2
+        first, second = start_weights(float(newest @ image), float(newest @ older_image), float(older @ older_image),
+                                      float(newest @ b), float(older @ b))
+        return first * newest + second * older, atol
 
     def remember(self, tau: float, x: np.ndarray) -> None:
         self.solutions = [*self.solutions[-1:], (tau, x.copy())]
@@ -333,8 +351,8 @@ class CorrectionTolerance:
     :class:`StepErrorMemory` (else every solve is to ``rtol``).
     """
 
-    def guess_and_floor(self, tau: float, norm_b: float):
-        return None, NEWTON_FORCING * norm_b
+    def start(self, tau: float, b: np.ndarray, product):
+        return None, NEWTON_FORCING * float(np.linalg.norm(b))
 
     def remember(self, tau: float, x: np.ndarray) -> None:
         """Nothing: the interval's memory is the steps'."""
@@ -413,7 +431,7 @@ class ConjugateGradientSolve:
         x0 = self.warm_start(self.matrix, b) if self.warm_start is not None else None
         atol = 0.0
         if self.step_memory is not None:
-            guess, atol = self.step_memory.guess_and_floor(self.tau, float(np.linalg.norm(b)))
+            guess, atol = self.step_memory.start(self.tau, b, self._product)
             x0 = guess if guess is not None else x0
         if self._hierarchy is not None:  # (refreshed again if another matrix used it since)
             self.preconditioner = self._hierarchy.preconditioner(self.matrix)
@@ -586,6 +604,63 @@ class BlockSmoother:
         sweep(*self._pattern, self._inverse, flat, self._before, right, self._chunks, False)
 
 
+#: A Galerkin product's block rows per parallel chunk, at least (fewer rows: one chunk, serial).
+GALERKIN_CHUNK_ROWS = 64
+
+
+class GalerkinProduct:
+    """A level's coarse matrix ``R A P`` for each new ``A``: scipy's product finds the patterns of ``A P`` and
+    ``R A P`` once for ``A``'s pattern (and multiplies wherever a factor is not of 3x3 particles' blocks), the
+    values are computed on them (:func:`integrator.kernels.multigrid.block_matrix_product`, ``A P`` and then ``R (A P)``,
+    on all threads).
+
+    ``R`` and ``P`` are the hierarchy's, fixed for the scene, and a scene's matrices share their pattern, so
+    the patterns of ``A P`` and ``R A P`` do not change from step to step; scipy finds them anew for every
+    product (at cloth:100 24 ms of a level's 26 ms, about a hundred products of the finest matrix, each
+    step and each Newton correction).
+    """
+
+    def __init__(self, R, P):
+        self.R, self.P = R, P
+        self._pattern = None  # A's (indptr, indices) the kept patterns were found for
+        self._AP = self._RAP = None
+
+    def __call__(self, A):
+        R, P = self.R, self.P
+        if not (is_block_matrix(A) and is_block_matrix(R) and is_block_matrix(P)):
+            product = R @ A @ P
+            return sp.bsr_matrix(product, blocksize=(3, 3)) if product.shape[0] % 3 == 0 else product.tocsr()
+        if self._pattern is None or not (np.array_equal(self._pattern[0], A.indptr)
+                                         and np.array_equal(self._pattern[1], A.indices)):
+            # (scipy's products of the patterns, all ones, so that no block cancels out and is left out; the
+            # values are the kernel's on every matrix, so that a V-cycle is the same function of its matrix
+            # at its hierarchy's first refresh as at any other)
+            self._AP = _ones(_ones(A) @ _ones(P))
+            self._RAP = _ones(_ones(R) @ self._AP)
+            self._pattern = (A.indptr.copy(), A.indices.copy())
+        multiply = kernels().block_matrix_product
+        AP, RAP = self._AP, self._RAP
+        multiply(A.indptr, A.indices, np.ascontiguousarray(A.data), P.indptr, P.indices, P.data,
+                 AP.indptr, AP.indices, AP.data, AP.shape[1] // 3, _galerkin_chunks(AP.shape[0] // 3))
+        values = np.empty_like(RAP.data)
+        multiply(R.indptr, R.indices, R.data, AP.indptr, AP.indices, AP.data,
+                 RAP.indptr, RAP.indices, values, RAP.shape[1] // 3, _galerkin_chunks(RAP.shape[0] // 3))
+        return sp.bsr_matrix((values, RAP.indices, RAP.indptr), shape=RAP.shape)
+
+
+def _ones(matrix):
+    """A BSR matrix of 3x3 blocks with ``matrix``'s block pattern, every entry one (its own index arrays)."""
+    matrix = sp.bsr_matrix(matrix, blocksize=(3, 3))
+    return sp.bsr_matrix((np.ones_like(matrix.data), matrix.indices.copy(), matrix.indptr.copy()), shape=matrix.shape)
+
+
+def _galerkin_chunks(rows: int) -> np.ndarray:
+    """The block row bounds of a Galerkin product's parallel chunks (:data:`SMOOTHER_CHUNKS` at most, each at least
+    :data:`GALERKIN_CHUNK_ROWS`); the product's bits do not depend on them."""
+    count = max(1, min(SMOOTHER_CHUNKS, rows // GALERKIN_CHUNK_ROWS))
+    return np.linspace(0, rows, count + 1).round().astype(np.int64)
+
+
 class CoarseSolve:
     """The coarsest level's solve: a dense Cholesky factorization of it, made at the first solve.
 
@@ -637,6 +712,7 @@ class MultigridHierarchy:
             keep=True, presmoother=BLOCK_SMOOTHER, postsmoother=BLOCK_SMOOTHER)
         self._matrix = None  # the matrix the levels hold now
         self._operator = None
+        self._galerkin = None  # each level's R A P, made at the first matrix (GalerkinProduct)
 
     def sibling(self) -> "MultigridHierarchy":
         """A hierarchy on the same aggregates and prolongations, for the matrices of another ``tau``.
@@ -654,7 +730,7 @@ class MultigridHierarchy:
         twin = copy.copy(self)
         twin._solver = copy.copy(self._solver)
         twin._solver.levels = [copy.copy(level) for level in self._solver.levels]
-        twin._matrix = twin._operator = None
+        twin._matrix = twin._operator = twin._galerkin = None
         return twin
 
     @classmethod
@@ -676,9 +752,10 @@ class MultigridHierarchy:
 
             levels = self._solver.levels
             levels[0].A = sp.bsr_matrix(matrix, blocksize=(3, 3))
-            for fine, coarse in zip(levels[:-1], levels[1:]):
-                product = fine.R @ fine.A @ fine.P
-                coarse.A = sp.bsr_matrix(product, blocksize=(3, 3)) if product.shape[0] % 3 == 0 else product.tocsr()
+            if self._galerkin is None:
+                self._galerkin = [GalerkinProduct(level.R, level.P) for level in levels[:-1]]
+            for fine, coarse, galerkin in zip(levels[:-1], levels[1:], self._galerkin):
+                coarse.A = galerkin(fine.A)
             # pyamg's smoother only where a level is not of 3x3 blocks (its set-up inverts the blocks too)
             compiled = [is_block_matrix(level.A) for level in levels[:-1]]
             smoothers = [None if is_compiled else BLOCK_SMOOTHER for is_compiled in compiled]
