@@ -387,5 +387,6 @@ def _forwarded(name: str):
 
 #: The kernels the numpy path calls directly (the model's assembly and products of large scenes).
 (assemble_springs, free_system_values, csr_product, spring_terms, spring_dfdx_times, free_block_values,
- scatter_spring_blocks) = map(_forwarded, ("assemble_springs", "free_system_values", "csr_product", "spring_terms",
-                                            "spring_dfdx_times", "free_block_values", "scatter_spring_blocks"))
+ scatter_spring_blocks, spring_energies, linearization_misses) = map(
+    _forwarded, ("assemble_springs", "free_system_values", "csr_product", "spring_terms", "spring_dfdx_times",
+                 "free_block_values", "scatter_spring_blocks", "spring_energies", "linearization_misses"))

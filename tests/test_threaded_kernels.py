@@ -106,6 +106,7 @@ def test_every_thread_count_gives_the_same_bits():
     system = lib.MassSpringSystem(setup.scene)
     x = setup.positions.ravel() + 0.01 * rng.standard_normal(system.ndof)
     evaluation = system.evaluate(x, np.zeros(system.ndof), definite=True, compiled_assembly=True)
+    _, before, after = large_cloth_step()  # (the guard's sums, compiled at this size)
     assert evaluation.springs is not None  # (the matrix below gathered from the springs' blocks, by rows)
     results = []
     threads = numba.get_num_threads()
@@ -116,7 +117,8 @@ def test_every_thread_count_gives_the_same_bits():
             smoother(A, smoothed, b)
             gathered = system.free_system_matrix(evaluation, 1 / 60, compiled_assembly=True, blocked=True)
             results.append((BlockProduct(A) @ b, smoothed, gathered.data, evaluation.dfdx_times(x),
-                            galerkin(fine).data))
+                            galerkin(fine).data, np.array(system.energy_balance(before, after)),
+                            np.array(system.linearization_error(before, after, 1 / 60))))
     finally:
         numba.set_num_threads(threads)
     for result in results[1:]:
@@ -172,3 +174,32 @@ def test_a_large_patterns_compiled_product_is_scipys():
     u = np.cos(np.arange(system.ndof))
     expected = evaluation.dfdx @ u
     np.testing.assert_allclose(evaluation.dfdx_times(u), expected, rtol=1e-12, atol=1e-12 * abs(expected).max())
+
+
+def large_cloth_step():
+    """cloth:64 (16 000 springs, past COMPILED_GUARD_MIN_SPRINGS) and a deformed state moving from its rest."""
+    import integrator as lib
+    from integrator.model.builders import cloth
+
+    setup = cloth(64)
+    rng = np.random.default_rng(9)
+    before = lib.MassSpringSystem(setup.scene).initial_state(setup.positions)
+    after = type(before)(before.x + 0.01 * rng.standard_normal(before.x.size),
+                         before.v + 0.1 * rng.standard_normal(before.v.size))
+    return setup, before, after
+
+
+@pytest.mark.parametrize("check", ["energy_balance", "linearization_error"])
+def test_the_guards_compiled_sums_over_a_large_scenes_springs_are_numpys(monkeypatch, check):
+    import integrator as lib
+    from integrator.model import system as system_module
+
+    setup, before, after = large_cloth_step()
+    compiled = lib.MassSpringSystem(setup.scene)
+    assert compiled._compiled_guard
+    monkeypatch.setattr(system_module, "COMPILED_GUARD_MIN_SPRINGS", 10**9)
+    readable = lib.MassSpringSystem(setup.scene)
+    assert not readable._compiled_guard
+    arguments = (before, after, None) if check == "energy_balance" else (before, after, 1 / 60, None)
+    np.testing.assert_allclose(getattr(compiled, check)(*arguments), getattr(readable, check)(*arguments),
+                               rtol=1e-12)

@@ -42,6 +42,7 @@ from .drivers import adaptive_interval, halving_interval
 from .explicit import explicit_fixed, explicit_rk_fixed, first_same_as_last
 from .factorizations import factor, substitute
 from .forces import (add_forces, assemble, assemble_springs, free_block_values, free_system_values,
-                     scatter_spring_blocks, spring_blocks, spring_dfdx_times, spring_terms)
+                     linearization_misses, scatter_spring_blocks, spring_blocks, spring_dfdx_times, spring_energies,
+                     spring_terms)
 from .guard import interval_growth, observables
 from .multigrid import block_gauss_seidel, block_matrix_product, block_product, csr_product, inverse_diagonal_blocks

@@ -26,13 +26,20 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from ..compiled import assemble_springs, free_block_values, free_system_values, spring_terms
+from ..compiled import (assemble_springs, free_block_values, free_system_values, linearization_misses,
+                        spring_energies, spring_terms)
 from ..errors import SceneError
 from . import forces as F
 from .assembly import BlockLayout, ForceEvaluation, SpringBlocks, pattern_of, summed_values, triplet_slots
 from .scene import MOTION, Scene, real_array
 from .state import SecondOrderState
 
+
+#: From this many springs of a 3-D scene the guard's sums over them (the elastic energies of
+#: :meth:`MassSpringSystem.energy_balance`, :meth:`MassSpringSystem.linearization_error`) run compiled, on all
+#: threads: numpy's gathers of both ends cost 15 ms of each check at cloth:100 (40 000 springs), about
+#: a tenth of the step.
+COMPILED_GUARD_MIN_SPRINGS = 10_000
 
 #: How far the springs' entries in a step's implicit matrix may outweigh the masses they move. A
 #: cluster of springs joined to the rest of a scene only by its particles' masses (or by much softer
@@ -594,8 +601,13 @@ class MassSpringSystem:
         from the displacements, not as differences of potentials whose origin is
         arbitrary.
         """
-        kinetic0, elastic0 = self._kinetic_and_elastic(before)
-        kinetic1, elastic1 = self._kinetic_and_elastic(after)
+        if self._compiled_guard:
+            kinetic0, kinetic1 = self._kinetic(before), self._kinetic(after)
+            elastic0, elastic1 = self._spring_sums(spring_energies, before, after, np.sum)
+            elastic0, elastic1 = elastic0 + self._penalty_energy(before), elastic1 + self._penalty_energy(after)
+        else:
+            kinetic0, elastic0 = self._kinetic_and_elastic(before)
+            kinetic1, elastic1 = self._kinetic_and_elastic(after)
         scene = self.scene
         displacement = (after.x - before.x).reshape(scene.n_particles, scene.dim)
         work = 0.0
@@ -730,6 +742,9 @@ class MassSpringSystem:
             scale += float(np.sum(np.linalg.norm(np.reshape(drag, (-1, scene.dim)), axis=1)))
         if not self.n_springs:
             return 0.0, scale
+        if self._compiled_guard:
+            error, tension = self._spring_sums(linearization_misses, before, after, np.max)
+            return float(error), scale + float(tension)
         s = scene.springs
         x0 = before.x.reshape(scene.n_particles, scene.dim)
         x1 = after.x.reshape(scene.n_particles, scene.dim)
@@ -744,19 +759,41 @@ class MassSpringSystem:
 
     def _kinetic_and_elastic(self, state: SecondOrderState) -> tuple[float, float]:
         scene = self.scene
-        kinetic = 0.5 * float(np.sum(self.mass_per_dof * state.v**2))
         xs = state.x.reshape(scene.n_particles, scene.dim)
         elastic = 0.0
         if self.n_springs:
             s = scene.springs
             length = np.linalg.norm(xs[s.pairs[:, 0]] - xs[s.pairs[:, 1]], axis=1)
             elastic += 0.5 * float(np.sum(s.stiffness * (length - s.rest_length) ** 2))
-        if scene.penalty_lines is not None:
-            p = scene.penalty_lines
-            offset = xs[p.particles] - p.points
-            along = np.einsum("qa,qa->q", offset, p.directions)[:, None] * p.directions
-            elastic += 0.5 * float(np.sum(p.stiffness * np.sum((offset - along) ** 2, axis=1)))
-        return kinetic, elastic
+        return self._kinetic(state), elastic + self._penalty_energy(state)
+
+    def _kinetic(self, state: SecondOrderState) -> float:
+        return 0.5 * float(np.sum(self.mass_per_dof * state.v**2))
+
+    def _penalty_energy(self, state: SecondOrderState) -> float:
+        scene = self.scene
+        if scene.penalty_lines is None:
+            return 0.0
+        p = scene.penalty_lines
+        offset = state.x.reshape(scene.n_particles, scene.dim)[p.particles] - p.points
+        along = np.einsum("qa,qa->q", offset, p.directions)[:, None] * p.directions
+        return 0.5 * float(np.sum(p.stiffness * np.sum((offset - along) ** 2, axis=1)))
+
+    @cached_property
+    def _compiled_guard(self) -> bool:
+        """Whether the guard's sums over the springs run compiled (:data:`COMPILED_GUARD_MIN_SPRINGS`)."""
+        return self.scene.dim == 3 and self.n_springs >= COMPILED_GUARD_MIN_SPRINGS
+
+    def _spring_sums(self, kernel, before: SecondOrderState, after: SecondOrderState, combine) -> np.ndarray:
+        """``kernel``'s two per-chunk figures over the springs (:func:`integrator.kernels.forces.spring_energies`,
+        :func:`~integrator.kernels.forces.linearization_misses`) from ``before`` to ``after``, each combined over the
+        chunks in their order (``np.sum`` or ``np.max``): the same bits at every thread count."""
+        scene, ends = self.scene, self.derived(SpringEnds)
+        shape = (scene.n_particles, scene.dim)
+        figures = np.empty((ends.chunks.size - 1, 2))
+        kernel(before.x.reshape(shape), after.x.reshape(shape), ends.first, ends.second, scene.springs.stiffness,
+               scene.springs.rest_length, ends.chunks, figures)
+        return combine(figures, axis=0)
 
     def bind(self, drag=None, *, definite_jacobian: bool | None = None,
              compiled_assembly: bool = False) -> "BoundMassSpring":
@@ -859,6 +896,9 @@ class SpringEnds:
         sign = np.concatenate([np.ones(count), -np.ones(count)])[order]
         indptr = np.searchsorted(particle[order], np.arange(system.scene.n_particles + 1)).astype(np.int64)
         self.by_particle = (indptr, spring, sign)
+        #: the springs in chunks of at least 1 024 (at most 64), by their count alone, for sums over them on all
+        #: threads that come out the same at every thread count (:meth:`MassSpringSystem._spring_sums`)
+        self.chunks = np.linspace(0, count, min(64, max(1, count // 1024)) + 1).round().astype(np.int64)
 
 
 @dataclass(frozen=True)
