@@ -162,7 +162,8 @@ def test_the_kept_galerkin_product_of_a_matrix_of_another_pattern_finds_its_patt
 
 
 def test_a_step_solves_start_is_no_farther_from_its_solution_in_energy_than_the_extrapolation_zero_or_the_newest():
-    """:meth:`StepErrorMemory.start`: the remembered solutions' combination nearest the solution in ``A``'s norm."""
+    """:meth:`StepErrorMemory.start` for the multigrid: the remembered solutions' combination nearest the solution in
+    ``A``'s norm."""
     from scipy.sparse.linalg import spsolve
 
     from integrator.linalg.factorizations import StepErrorMemory
@@ -175,8 +176,9 @@ def test_a_step_solves_start_is_no_farther_from_its_solution_in_energy_than_the_
     older, newest = (share * solution + 0.1 * rng.standard_normal(b.size) for share in (0.8, 0.9))
     memory.remember(1 / 60, older)
     memory.remember(1 / 60, newest)
-    start, _ = memory.start(1 / 60, b, deformed)
-    extrapolated = 2 * newest - older
+    start, _ = memory.start(1 / 60, b, deformed, nearest=True)
+    extrapolated, _ = memory.start(1 / 60, b, deformed)
+    np.testing.assert_array_equal(extrapolated, 2 * newest - older)
 
     def energy(x):
         return (x - solution) @ (deformed @ (x - solution))

@@ -69,13 +69,14 @@ def jacobi_cg(storage, n, nnz, scene, b, tau):
     that is looser than ``rtol |b|`` (but no looser than ``loosest |b|``, the scene's
     :class:`CGSettings`: the step's error is over every mode, and a stiff scene's fast
     ones would leave CG's error in the slow ones): the solve then errs by at most
-    ``fraction`` of the step's own error. It starts from the remembered solutions' combination
-    nearest the solution in ``A``'s norm (:func:`start_weights`), the warm start. Solutions of
+    ``fraction`` of the step's own error. It starts from the remembered solutions' linear
+    extrapolation (one of the same ``tau``: from it), the warm start. Solutions of
     other ``tau`` (a step redone in halves, and the step after them) measure the
     error too, by the change of the mean accelerations ``a = dv / tau`` between
     them: implicit Euler's error in ``v`` over a step ``tau`` is ``tau^2 |a'| / 2``
     with ``a'`` about ``|a_n - a_{n-1}| / ((tau_n + tau_{n-1}) / 2)``, which is the
-    rule above where all three ``tau`` are equal. The memory is the interval's: the
+    rule above where all three ``tau`` are equal; CG then starts from the newest
+    solution scaled to ``tau`` (``tau a_n``). The memory is the interval's: the
     caller clears it at the interval's start, or sets it to the last interval's. While a Newton
     correction solves, ``CG_LOCAL_ERROR`` is :data:`CG_CORRECTION`: then to ``forcing |b|``, from zero,
     remembering nothing.
@@ -95,11 +96,13 @@ def jacobi_cg(storage, n, nnz, scene, b, tau):
     remembering = memory[CG_LOCAL_ERROR] > 0.0
     remembered = memory[CG_REMEMBERED] if remembering else 0.0
     newest_tau, older_tau = memory[CG_NEWEST_TAU], memory[CG_OLDER_TAU]
-    # what the error is measured by: 0 (nothing remembered), 1 (one solution, or two of other taus: their mean
-    # accelerations) or 2 (two of this tau: their change); wherever something is, CG starts from it
-    known = 0
+    # the start: 0 (zero), 1 (the newest solution times `scale`) or 2 (the extrapolation of two of this tau)
+    known, scale = 0, 1.0
     if remembered >= 1:
-        known = 2 if remembered >= 2 and newest_tau == tau and older_tau == tau else 1
+        if newest_tau == tau:
+            known = 2 if remembered >= 2 and older_tau == tau else 1
+        else:
+            known, scale = 1, tau / newest_tau
     across_taus = known != 2 and remembered >= 2  # (the error measured by the accelerations' change)
     newest, older = CG_SOLUTIONS, CG_SOLUTIONS + n
     norm_b = 0.0
@@ -111,10 +114,12 @@ def jacobi_cg(storage, n, nnz, scene, b, tau):
         if known == 2:
             difference = memory[newest + i] - memory[older + i]
             change += difference * difference
-        elif across_taus:
-            difference = memory[newest + i] / newest_tau - memory[older + i] / older_tau
-            change += difference * difference
-        b[i] = 0.0
+            b[i] = memory[newest + i] + difference
+        else:
+            if across_taus:
+                difference = memory[newest + i] / newest_tau - memory[older + i] / older_tau
+                change += difference * difference
+            b[i] = scale * memory[newest + i] if known == 1 else 0.0
     norm_b = math.sqrt(norm_b)
     if norm_b == 0.0:
         for i in range(n):
@@ -128,10 +133,13 @@ def jacobi_cg(storage, n, nnz, scene, b, tau):
     elif across_taus:
         error = 2.0 * tau * tau / (newest_tau + older_tau) * math.sqrt(change)
         target = max(target, min(memory[CG_LOCAL_ERROR] * error, scene.cg_settings.loosest * norm_b))
-    for i in range(n):
-        storage[r + i] = storage[original + i]
-    if known:
-        _start_nearest_in_energy(storage, n, nnz, indptr, indices, memory, 2 if remembered >= 2 else 1, b)
+    if known:  # r = b - A x0
+        csr_times(storage, indptr, indices, b, 0, storage, q, n)
+        for i in range(n):
+            storage[r + i] = storage[original + i] - storage[q + i]
+    else:
+        for i in range(n):
+            storage[r + i] = storage[original + i]
     status = _iterate(storage, n, nnz, indptr, indices, counters, maxiter, target, b)
     if status == OK and remembering:
         for i in range(n):
@@ -141,46 +149,6 @@ def jacobi_cg(storage, n, nnz, scene, b, tau):
         memory[CG_NEWEST_TAU] = tau
         memory[CG_REMEMBERED] = min(memory[CG_REMEMBERED] + 1.0, 2.0)
     return status
-
-
-def _start_nearest_in_energy(storage, n, nnz, indptr, indices, memory, count, x):
-    """``x``: the combination of the ``count`` remembered solutions nearest ``A^-1 b`` in ``A``'s norm, and the
-    residual ``r = b - A x`` in the work space (``r`` holding ``b``), by :func:`start_weights` (the numpy twin:
-    :meth:`integrator.linalg.factorizations.StepErrorMemory.start`). The images ``A u`` go to ``z`` and ``p``, free
-    until CG starts: one product per solution, and none more for the residual."""
-    r, z, p = nnz + n, nnz + 2 * n, nnz + 3 * n
-    newest, older = CG_SOLUTIONS, CG_SOLUTIONS + n
-    csr_times(storage, indptr, indices, memory, newest, storage, z, n)
-    g11 = g12 = g22 = b1 = b2 = 0.0
-    if count == 2:
-        csr_times(storage, indptr, indices, memory, older, storage, p, n)
-    for i in range(n):
-        u, w = memory[newest + i], memory[older + i] if count == 2 else 0.0
-        g11 += u * storage[z + i]
-        b1 += u * storage[r + i]
-        if count == 2:
-            g12 += u * storage[p + i]
-            g22 += w * storage[p + i]
-            b2 += w * storage[r + i]
-    first, second = start_weights(g11, g12, g22, b1, b2)
-    for i in range(n):
-        x[i] = first * memory[newest + i]
-        storage[r + i] -= first * storage[z + i]
-        if second != 0.0:
-            x[i] += second * memory[older + i]
-            storage[r + i] -= second * storage[p + i]
-
-
-def start_weights(g11, g12, g22, b1, b2):
-    """The weights of the newest and the older solution ``u, w`` in the start nearest ``A^-1 b`` in ``A``'s norm:
-    the Gram system ``[[u.Au, u.Aw], [w.Au, w.Aw]] c = [u.b, w.b]`` (``g11, g12, g22, b1, b2``); the newest alone where
-    the two are all but parallel (or there is no older, all zero), zero where the newest has no energy."""
-    determinant = g11 * g22 - g12 * g12
-    if determinant > 1e-12 * g11 * g22 and g11 > 0.0:
-        return (b1 * g22 - b2 * g12) / determinant, (g11 * b2 - g12 * b1) / determinant
-    if g11 > 0.0:
-        return b1 / g11, 0.0
-    return 0.0, 0.0
 
 
 def _iterate(storage, n, nnz, indptr, indices, counters, maxiter, target, b):

@@ -38,7 +38,6 @@ import scipy.sparse.linalg as spla
 from scipy.linalg import lapack
 
 from ..compiled import blas_on_one_thread, kernels, parallel_kernels
-from ..kernels.cg import start_weights
 
 #: Relative residual above which a direct solve is reported as failed
 #: (a singular or badly conditioned matrix; round-off alone stays far below).
@@ -285,9 +284,9 @@ class StepErrorMemory:
     where that is looser than ``rtol |b|`` (but no looser than ``CG_LOOSEST_RTOL |b|``); ``scale`` is
     ``CG_LOCAL_ERROR_FRACTION`` times half the lightest free mass. Two of other ``tau`` (a step redone in halves,
     the step after them) measure the error by their mean accelerations ``a = x / tau``, as
-    ``2 tau^2 / (tau_n + tau_(n-1)) |a_n - a_(n-1)|`` in place of ``|dv_n - dv_(n-1)|`` (:meth:`floor`). Whatever
-    is remembered, one solution or two, the solve starts from their combination nearest its solution
-    (:meth:`start`). Made for each interval (:func:`integrator.stepping.execute.advance`) from the caller's
+    ``2 tau^2 / (tau_n + tau_(n-1)) |a_n - a_(n-1)|`` in place of ``|dv_n - dv_(n-1)|`` (:meth:`floor`). A solve
+    starts from their extrapolation, or from the newest scaled to ``tau``; under the multigrid from their
+    combination nearest its solution (:meth:`start`). Made for each interval (:func:`integrator.stepping.execute.advance`) from the caller's
     :class:`SolveMemory` (``start``), if any; :meth:`kept` is what it leaves the next one.
     """
 
@@ -316,27 +315,47 @@ class StepErrorMemory:
                                                                                        - older / older_tau))
         return min(self.scale * error, CG_LOOSEST_RTOL * norm_b)
 
-    def start(self, tau: float, b: np.ndarray, product):
-        """``(x0 or None, atol)`` for a solve of ``A x = b`` at ``tau`` (``product``: ``A``'s): :meth:`floor`, and for ``x0`` the combination of the remembered solutions nearest ``A^-1 b`` in ``A``'s energy norm
-        (the weights: :func:`integrator.kernels.cg.start_weights`, the compiled twin's).
+    def start(self, tau: float, b: np.ndarray, product, nearest: bool = False):
+        """``(x0 or None, atol)`` for a solve of ``A x = b`` at ``tau`` (``product``: ``A``'s): :meth:`floor`, and for
+        ``x0`` the extrapolation of two solutions of this ``tau``, else the newest scaled to ``tau`` (the compiled
+        twin's start); ``nearest``: the combination of the remembered solutions nearest ``A^-1 b`` in ``A``'s energy
+        norm instead (:func:`nearest_in_energy`), for CG preconditioned by the multigrid.
 
         That span holds the extrapolation, the newest solution scaled and zero, so no start of theirs is nearer
         the solution in the norm CG minimizes; it costs a product per solution. On the falling ``cloth:100`` the
         extrapolation's residual was 3-7 times ``|b|`` (the fast modes change ``dv`` a lot from step to step and
-        the matrix magnifies them), and this start saved 1-3 of 15-21 CG iterations a step."""
+        the matrix magnifies them), and this start saved 1-3 of the 15-21 multigrid CG iterations of a step (at
+        ``cloth:40`` 124 instead of 138 in ten steps). Under Jacobi's preconditioner, whose CG takes hundreds of
+        iterations, it took 0.3-9% more than the extrapolation (cloth:20 and cloth:30, 1 to 4 substeps, the
+        compiled path): there the extrapolation stays."""
         atol = self.floor(tau, float(np.linalg.norm(b)))
         if not self.solutions:
             return None, atol
-        basis = [solution for _, solution in reversed(self.solutions)]  # (the newest first)
-        images = [product @ solution for solution in basis]
-        newest, image = basis[0], images[0]
-        older, older_image = (basis[1], images[1]) if len(basis) == 2 else (np.zeros_like(newest),) * 2
-        first, second = start_weights(float(newest @ image), float(newest @ older_image), float(older @ older_image),
-                                      float(newest @ b), float(older @ b))
-        return first * newest + second * older, atol
+        if nearest:
+            return nearest_in_energy([solution for _, solution in reversed(self.solutions)], b, product), atol
+        newest_tau, newest = self.solutions[-1]
+        if len(self.solutions) == 2 and self.solutions[0][0] == newest_tau == tau:
+            return 2.0 * newest - self.solutions[0][1], atol
+        return (newest if newest_tau == tau else (tau / newest_tau) * newest), atol
 
     def remember(self, tau: float, x: np.ndarray) -> None:
         self.solutions = [*self.solutions[-1:], (tau, x.copy())]
+
+
+def nearest_in_energy(basis: list, b: np.ndarray, product) -> np.ndarray:
+    """The combination of ``basis`` (one or two vectors, the newest first) nearest ``A^-1 b`` in ``A``'s norm: the Gram
+    system ``[[u.Au, u.Aw], [w.Au, w.Aw]] c = [u.b, w.b]``; the newest alone where the two are all but parallel,
+    zero where it has no energy."""
+    images = [product @ vector for vector in basis]
+    newest, image = basis[0], images[0]
+    g11, b1 = float(newest @ image), float(newest @ b)
+    if len(basis) == 2:
+        older, older_image = basis[1], images[1]
+        g12, g22, b2 = float(newest @ older_image), float(older @ older_image), float(older @ b)
+        determinant = g11 * g22 - g12 * g12
+        if g11 > 0.0 and determinant > 1e-12 * g11 * g22:
+            return ((b1 * g22 - b2 * g12) * newest + (g11 * b2 - g12 * b1) * older) / determinant
+    return (b1 / g11) * newest if g11 > 0.0 else np.zeros_like(newest)
 
 
 class CorrectionTolerance:
@@ -351,7 +370,7 @@ class CorrectionTolerance:
     :class:`StepErrorMemory` (else every solve is to ``rtol``).
     """
 
-    def start(self, tau: float, b: np.ndarray, product):
+    def start(self, tau: float, b: np.ndarray, product, nearest: bool = False):
         return None, NEWTON_FORCING * float(np.linalg.norm(b))
 
     def remember(self, tau: float, x: np.ndarray) -> None:
@@ -431,7 +450,7 @@ class ConjugateGradientSolve:
         x0 = self.warm_start(self.matrix, b) if self.warm_start is not None else None
         atol = 0.0
         if self.step_memory is not None:
-            guess, atol = self.step_memory.start(self.tau, b, self._product)
+            guess, atol = self.step_memory.start(self.tau, b, self._product, nearest=self._hierarchy is not None)
             x0 = guess if guess is not None else x0
         if self._hierarchy is not None:  # (refreshed again if another matrix used it since)
             self.preconditioner = self._hierarchy.preconditioner(self.matrix)
