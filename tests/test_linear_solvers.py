@@ -186,6 +186,45 @@ def test_a_step_solves_start_is_no_farther_from_its_solution_in_energy_than_the_
     assert energy(start) <= (1 + 1e-12) * min(energy(extrapolated), energy(np.zeros_like(b)), energy(newest))
 
 
+@pytest.mark.parametrize("width", [40, 64], ids=["one chunk", "chunked"])
+def test_the_compiled_v_cycle_is_the_python_one(width):
+    (_, deformed), hierarchy = cloth_matrices(width)
+    python_cycle = hierarchy.preconditioner(deformed)
+    w = np.random.default_rng(10).standard_normal(deformed.shape[0])
+    expected = python_cycle.matvec(w)
+    np.testing.assert_allclose(hierarchy.compiled.v_cycle(w), expected, rtol=0, atol=1e-12 * np.abs(expected).max())
+
+
+def test_the_compiled_multigrid_cg_is_scipys_cg_with_the_python_v_cycle():
+    import scipy.sparse.linalg as spla
+
+    (_, deformed), hierarchy = cloth_matrices(40)
+    python_cycle = hierarchy.preconditioner(deformed)
+    b = np.random.default_rng(11).standard_normal(deformed.shape[0])
+    counted = []
+    expected, info = spla.cg(deformed, b, rtol=1e-8, maxiter=200, M=python_cycle, callback=counted.append)
+    x, iterations, converged = hierarchy.compiled.solve(b, None, 1e-8 * np.linalg.norm(b), 200)
+    assert info == 0 and converged and iterations == len(counted)
+    np.testing.assert_allclose(x, expected, rtol=0, atol=1e-9 * np.abs(expected).max())
+
+
+def test_a_hierarchy_whose_coarsest_level_is_not_definite_keeps_the_python_v_cycle():
+    """The compiled CG solves the coarsest level by its Cholesky factor; where there is none, the pseudo-inverse of
+    :class:`CoarseSolve` in the Python V-cycle serves."""
+    from integrator.linalg.factorizations import CompiledMultigrid
+
+    (_, deformed), hierarchy = cloth_matrices(40)
+    hierarchy.preconditioner(deformed)
+    levels = hierarchy._solver.levels
+    assert CompiledMultigrid.of(levels) is not None
+    coarsest = levels[-1].A
+    levels[-1].A = -coarsest
+    try:
+        assert CompiledMultigrid.of(levels) is None
+    finally:
+        levels[-1].A = coarsest
+
+
 def cg_iterations_with(hierarchy, matrix):
     from integrator.linalg.factorizations import ConjugateGradientSolve
 

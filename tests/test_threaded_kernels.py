@@ -100,6 +100,7 @@ def test_every_thread_count_gives_the_same_bits():
     hierarchy.preconditioner(deformed)
     level = hierarchy._solver.levels[0]
     galerkin, fine = GalerkinProduct(level.R, level.P), sp.bsr_matrix(deformed, blocksize=(3, 3))
+    cloth_b = np.random.default_rng(12).standard_normal(fine.shape[0])  # (five compiled CG iterations)
     rng = np.random.default_rng(6)
     x0, b = rng.standard_normal((2, A.shape[0]))
     setup = cloth(64)
@@ -117,7 +118,8 @@ def test_every_thread_count_gives_the_same_bits():
             smoother(A, smoothed, b)
             gathered = system.free_system_matrix(evaluation, 1 / 60, compiled_assembly=True, blocked=True)
             results.append((BlockProduct(A) @ b, smoothed, gathered.data, evaluation.dfdx_times(x),
-                            galerkin(fine).data, np.array(system.energy_balance(before, after)),
+                            galerkin(fine).data, hierarchy.compiled.solve(cloth_b, None, 0.0, 5)[0],
+                            np.array(system.energy_balance(before, after)),
                             np.array(system.linearization_error(before, after, 1 / 60))))
     finally:
         numba.set_num_threads(threads)

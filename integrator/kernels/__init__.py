@@ -45,4 +45,5 @@ from .forces import (add_forces, assemble, assemble_springs, free_block_values, 
                      linearization_misses, scatter_spring_blocks, spring_blocks, spring_dfdx_times, spring_energies,
                      spring_terms)
 from .guard import interval_growth, observables
-from .multigrid import block_gauss_seidel, block_matrix_product, block_product, csr_product, inverse_diagonal_blocks
+from .multigrid import (block_gauss_seidel, block_matrix_product, block_product, cholesky_solve, csr_product,
+                        inverse_diagonal_blocks, multigrid_cg, v_cycle)

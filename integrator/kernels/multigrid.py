@@ -198,3 +198,127 @@ def _sweep_rows(indptr, indices, blocks, inverse, x, before, b, first, last, for
         x[3 * i] = d[0, 0] * r0 + d[0, 1] * r1 + d[0, 2] * r2
         x[3 * i + 1] = d[1, 0] * r0 + d[1, 1] * r1 + d[1, 2] * r2
         x[3 * i + 2] = d[2, 0] * r0 + d[2, 1] * r1 + d[2, 2] * r2
+
+
+def cholesky_solve(lower, upper, b, x):
+    """``x = (L L^T)^-1 b`` by two substitutions: ``lower`` is ``L`` and ``upper`` its transpose (each read along its
+    rows), the coarsest level's factor (:class:`integrator.linalg.factorizations.CompiledMultigrid`)."""
+    n = b.size
+    for i in range(n):
+        total = b[i]
+        for k in range(i):
+            total -= lower[i, k] * x[k]
+        x[i] = total / lower[i, i]
+    for i in range(n - 1, -1, -1):
+        total = x[i]
+        for k in range(i + 1, n):
+            total -= upper[i, k] * x[k]
+        x[i] = total / upper[i, i]
+
+
+def v_cycle(a_indptr, a_indices, a_blocks, r_indptr, r_indices, r_blocks, p_indptr, p_indices, p_blocks, inverses,
+            chunks, lower, upper, xs, bs, residuals, befores, coarse_b, coarse_x):
+    """One V-cycle from zero, ``xs[0] = V bs[0]``: on each level but the coarsest a symmetric block Gauss-Seidel
+    smoothing (forward, backward) before and after the coarse correction, the coarsest solved by its Cholesky factor.
+    The same steps as :meth:`integrator.linalg.factorizations.MultigridHierarchy.v_cycle`, in one call: the
+    threaded kernels' parallel regions follow each other without Python between them, where the workers would
+    fall asleep (a V-cycle of cloth:100 took 2.2 ms back to back, CG's 4.7-5.3 ms an iteration with it).
+
+    Parameters
+    ----------
+    a_indptr, a_indices, a_blocks, r_indptr, ..., p_blocks : tuples over the levels but the coarsest
+        Each level's matrix ``A``, restriction ``R`` and prolongation ``P``, BSR of 3x3 blocks.
+    inverses, chunks : tuples over the same levels
+        The diagonal blocks' inverses (:func:`inverse_diagonal_blocks`) and the sweeps' chunks.
+    lower, upper : ndarray, shape (coarse, coarse)
+        The coarsest level's Cholesky factor and its transpose.
+    xs, bs, residuals, befores : tuples of ndarray over the same levels
+        Work space: each level's solution, right-hand side (``bs[0]`` read), residual and sweep copy.
+    coarse_b, coarse_x : ndarray
+        The coarsest level's right-hand side and solution (work space).
+    """
+    levels = len(a_indptr)
+    for level in range(levels):
+        x, b, residual = xs[level], bs[level], residuals[level]
+        x[:] = 0.0
+        _symmetric_sweep(a_indptr[level], a_indices[level], a_blocks[level], inverses[level], x, befores[level], b,
+                         chunks[level])
+        block_product(a_indptr[level], a_indices[level], a_blocks[level], x, residual)
+        for i in range(b.size):
+            residual[i] = b[i] - residual[i]
+        coarser = bs[level + 1] if level + 1 < levels else coarse_b
+        block_product(r_indptr[level], r_indices[level], r_blocks[level], residual, coarser)
+    cholesky_solve(lower, upper, coarse_b, coarse_x)
+    for level in range(levels - 1, -1, -1):
+        x, residual = xs[level], residuals[level]
+        coarser = xs[level + 1] if level + 1 < levels else coarse_x
+        block_product(p_indptr[level], p_indices[level], p_blocks[level], coarser, residual)
+        for i in range(x.size):
+            x[i] += residual[i]
+        _symmetric_sweep(a_indptr[level], a_indices[level], a_blocks[level], inverses[level], x, befores[level],
+                         bs[level], chunks[level])
+
+
+def _symmetric_sweep(indptr, indices, blocks, inverse, x, before, b, chunks):
+    block_gauss_seidel(indptr, indices, blocks, inverse, x, before, b, chunks, True)
+    block_gauss_seidel(indptr, indices, blocks, inverse, x, before, b, chunks, False)
+
+
+def multigrid_cg(a_indptr, a_indices, a_blocks, r_indptr, r_indices, r_blocks, p_indptr, p_indices, p_blocks,
+                 inverses, chunks, lower, upper, xs, bs, residuals, befores, coarse_b, coarse_x, b, x, atol, maxiter,
+                 r, p, q):
+    """CG on the finest level's matrix (``a_*[0]``) preconditioned by :func:`v_cycle`, in place on ``x`` (its start):
+    ``(iterations, converged)``, stopping once ``|r| <= atol`` (the recursive residual: the caller checks the true
+    one) or after ``maxiter`` iterations, or where ``p.Ap <= 0`` (not definite: not converged). scipy's ``cg``, its
+    dot products in order (the same bits at every thread count), in one call.
+
+    Parameters
+    ----------
+    (the V-cycle's, :func:`v_cycle`)
+    b, x : ndarray, shape (n,)
+    atol : float
+    maxiter : int
+    r, p, q : ndarray, shape (n,)
+        Work space.
+    """
+    n = b.size
+    block_product(a_indptr[0], a_indices[0], a_blocks[0], x, q)
+    norm = 0.0
+    for i in range(n):
+        r[i] = b[i] - q[i]
+        norm += r[i] * r[i]
+    if math.sqrt(norm) <= atol:
+        return 0, True
+    rho_previous = 0.0
+    z, right = xs[0], bs[0]
+    for iteration in range(maxiter):
+        for i in range(n):
+            right[i] = r[i]
+        v_cycle(a_indptr, a_indices, a_blocks, r_indptr, r_indices, r_blocks, p_indptr, p_indices, p_blocks, inverses,
+                chunks, lower, upper, xs, bs, residuals, befores, coarse_b, coarse_x)
+        rho = 0.0
+        for i in range(n):
+            rho += r[i] * z[i]
+        if iteration == 0:
+            for i in range(n):
+                p[i] = z[i]
+        else:
+            beta = rho / rho_previous
+            for i in range(n):
+                p[i] = z[i] + beta * p[i]
+        block_product(a_indptr[0], a_indices[0], a_blocks[0], p, q)
+        pq = 0.0
+        for i in range(n):
+            pq += p[i] * q[i]
+        if not pq > 0.0:
+            return iteration + 1, False
+        alpha = rho / pq
+        norm = 0.0
+        for i in range(n):
+            x[i] += alpha * p[i]
+            r[i] -= alpha * q[i]
+            norm += r[i] * r[i]
+        rho_previous = rho
+        if math.sqrt(norm) <= atol:
+            return iteration + 1, True
+    return maxiter, False

@@ -454,6 +454,11 @@ class ConjugateGradientSolve:
             x0 = guess if guess is not None else x0
         if self._hierarchy is not None:  # (refreshed again if another matrix used it since)
             self.preconditioner = self._hierarchy.preconditioner(self.matrix)
+        compiled = getattr(self._hierarchy, "compiled", None)
+        if compiled is not None:
+            norm_b = float(np.linalg.norm(b))
+            x, iterations, converged = compiled.solve(b, x0, max(self.rtol * norm_b, atol), self.maxiter)
+            return self._result(b, x, converged, iterations, atol)
         iterations = 0
 
         def count(_xk):
@@ -463,12 +468,16 @@ class ConjugateGradientSolve:
         with blas_on_one_thread if self._threaded else contextlib.nullcontext():
             x, info = spla.cg(self._product, b, x0=x0, rtol=self.rtol, atol=atol, maxiter=self.maxiter,
                               M=self.preconditioner, callback=count)
-            residual = relative_residual(self._product, x, b)
+        return self._result(b, x, info == 0, iterations, atol)
+
+    def _result(self, b: np.ndarray, x: np.ndarray, stopped: bool, iterations: int, atol: float) -> LinearSolveResult:
+        """The solve's result: converged where CG ``stopped`` at its target and the true residual is there too."""
+        residual = relative_residual(self._product, x, b)
         # A little slack over the target: the recursive residual CG stops on and the
         # true residual differ by round-off.
         norm_b = float(np.linalg.norm(b))
         target = max(self.rtol, atol / norm_b) if norm_b > 0 else self.rtol
-        converged = bool(info == 0 and np.all(np.isfinite(x)) and residual <= 10 * target)
+        converged = bool(stopped and np.all(np.isfinite(x)) and residual <= 10 * target)
         if converged and self.step_memory is not None:
             self.step_memory.remember(self.tau, x)
         return LinearSolveResult(x, converged, iterations, residual, self.method)
@@ -704,6 +713,67 @@ class CoarseSolve:
         return self._pseudo_inverse @ b
 
 
+class CompiledMultigrid:
+    """A refreshed hierarchy's levels as :func:`integrator.kernels.multigrid.multigrid_cg` takes them: each level's
+    ``A``, ``R``, ``P``, diagonal inverses and sweep chunks in tuples, the coarsest level's Cholesky factor, and the
+    work vectors. CG and its V-cycles then run in one compiled call per solve (:meth:`solve`); the same steps as
+    the V-cycle in Python (:meth:`MultigridHierarchy.v_cycle`) and scipy's CG, to round-off (the coarsest solve's
+    substitutions are the kernel's own)."""
+
+    def __init__(self, levels, lower):
+        smoothed = levels[:-1]
+
+        def pattern(matrix):
+            return (matrix.indptr.astype(np.int64), matrix.indices.astype(np.int64),
+                    np.ascontiguousarray(matrix.data, dtype=float))
+
+        structure = []
+        for name in ("A", "R", "P"):
+            triples = [pattern(getattr(level, name)) for level in smoothed]
+            structure += [tuple(triple[part] for triple in triples) for part in range(3)]
+        inverses = tuple(level.presmoother._inverse for level in smoothed)
+        chunks = tuple(level.presmoother._chunks for level in smoothed)
+        sizes = [level.A.shape[0] for level in smoothed]
+        work = tuple(tuple(np.zeros(size) for size in sizes) for _ in range(4))  # x, b, residual, sweep copy
+        coarse = lower.shape[0]
+        self._arguments = (*structure, inverses, chunks, lower, np.ascontiguousarray(lower.T), *work, np.zeros(coarse),
+                           np.zeros(coarse))
+        self._vectors = tuple(np.zeros(sizes[0]) for _ in range(3))  # CG's r, p, q
+        self._kernels = kernels()
+
+    @classmethod
+    def of(cls, levels) -> "CompiledMultigrid | None":
+        """The compiled levels of a refreshed hierarchy; None where a level is not of 3x3 blocks or its smoother is
+        not :class:`BlockSmoother`, or the coarsest level is not definite (the Python V-cycle serves those)."""
+        import scipy.linalg
+
+        smoothed = levels[:-1]
+        if not smoothed or not all(is_block_matrix(level.A) and is_block_matrix(level.R) and is_block_matrix(level.P)
+                                   and isinstance(level.presmoother, BlockSmoother) for level in smoothed):
+            return None
+        try:
+            lower = scipy.linalg.cholesky(levels[-1].A.toarray(), lower=True)
+        except np.linalg.LinAlgError:
+            return None
+        return cls(levels, np.ascontiguousarray(lower))
+
+    def v_cycle(self, b: np.ndarray) -> np.ndarray:
+        """One V-cycle from zero for the finest level's ``b``."""
+        arguments = self._arguments
+        xs, bs = arguments[13], arguments[14]
+        bs[0][:] = b
+        self._kernels.v_cycle(*arguments)
+        return xs[0].copy()
+
+    def solve(self, b: np.ndarray, x0: np.ndarray | None, atol: float, maxiter: int):
+        """``(x, iterations, converged)``: CG from ``x0`` (None: zero) to ``|r| <= atol``, at most ``maxiter``
+        iterations (:func:`integrator.kernels.multigrid.multigrid_cg`)."""
+        x = np.zeros_like(b) if x0 is None else np.array(x0, dtype=float)
+        iterations, converged = self._kernels.multigrid_cg(*self._arguments, np.ascontiguousarray(b, dtype=float), x,
+                                                           float(atol), int(maxiter), *self._vectors)
+        return x, int(iterations), bool(converged)
+
+
 class MultigridHierarchy:
     """Smoothed aggregation set up once for a scene (other step sizes get its :meth:`sibling`), refreshed for
     each new matrix.
@@ -732,6 +802,8 @@ class MultigridHierarchy:
         self._matrix = None  # the matrix the levels hold now
         self._operator = None
         self._galerkin = None  # each level's R A P, made at the first matrix (GalerkinProduct)
+        #: the levels as the compiled CG takes them (:class:`CompiledMultigrid`), None where they cannot be
+        self.compiled = None
 
     def sibling(self) -> "MultigridHierarchy":
         """A hierarchy on the same aggregates and prolongations, for the matrices of another ``tau``.
@@ -749,7 +821,7 @@ class MultigridHierarchy:
         twin = copy.copy(self)
         twin._solver = copy.copy(self._solver)
         twin._solver.levels = [copy.copy(level) for level in self._solver.levels]
-        twin._matrix = twin._operator = twin._galerkin = None
+        twin._matrix = twin._operator = twin._galerkin = twin.compiled = None
         return twin
 
     @classmethod
@@ -785,6 +857,7 @@ class MultigridHierarchy:
             self._solver.coarse_solver = CoarseSolve()
             #: each level's A, R and P as the V-cycle multiplies them (compiled where they are of 3x3 blocks)
             self._products = [(product_of(level.A), product_of(level.R), product_of(level.P)) for level in levels[:-1]]
+            self.compiled = CompiledMultigrid.of(levels)
             n = matrix.shape[0]
             self._operator = spla.LinearOperator((n, n), matvec=lambda b: self.v_cycle(0, np.ravel(b)), dtype=float)
             self._matrix = matrix
