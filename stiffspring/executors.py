@@ -27,7 +27,9 @@ import ctypes
 import multiprocessing
 import os
 import signal
+import sys
 import time
+from collections import Counter
 from multiprocessing.connection import wait
 from pathlib import Path
 
@@ -240,10 +242,40 @@ def _received(worker, key, on_progress):
     return None
 
 
-def _dask_run(fmu_bytes, digest, point, config):
-    """The Dask task: runs on a worker, the FMU unzipped there once per process."""
+def workers_per_host(workers: dict) -> dict:
+    """``Client.scheduler_info()["workers"]`` (address -> info) counted by host: how many workers share its cores."""
+    from distributed.comm import get_address_host
+
+    return dict(Counter(get_address_host(address) for address in workers))
+
+
+def limit_dask_kernel_threads(per_host: dict) -> None:
+    """In a Dask task: give the compiled kernels of this worker its share of its host's cores, as a local worker's
+    (:func:`kernel_threads`, ``per_host`` from :func:`workers_per_host`), unless ``NUMBA_NUM_THREADS`` is set (the
+    user's count, or this one's from an earlier task).
+
+    Before numba is imported the count goes to ``NUMBA_NUM_THREADS``, which it reads then; after, to
+    ``numba.set_num_threads``, which holds for the calling thread, the one that steps the FMU.
+    """
+    if "NUMBA_NUM_THREADS" in os.environ:
+        return
+    from distributed import get_worker
+    from distributed.comm import get_address_host
+
+    threads = kernel_threads(per_host.get(get_address_host(get_worker().address), 1))
+    numba = sys.modules.get("numba")
+    if numba is None:
+        os.environ["NUMBA_NUM_THREADS"] = str(threads)
+    else:
+        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+
+
+def _dask_run(fmu_bytes, digest, point, config, per_host=None):
+    """The Dask task: runs on a worker, the FMU unzipped there once per process, its kernels on the worker's share
+    of the host's cores (``per_host``: :func:`workers_per_host` of the cluster when the study was submitted)."""
     from stiffspring.runner import run_point as run
 
+    limit_dask_kernel_threads(per_host or {})
     return run(digest, point, config, fmu_bytes=fmu_bytes)
 
 
@@ -258,11 +290,13 @@ def run_dask(tasks, digest, fmu_path, config, on_result, *, scheduler: str) -> N
     with Client(scheduler, timeout=30) as client:
         # the workers there now; one that joins later with more threads is not seen (the scheduler's
         # `dask worker --nthreads` is the place to fix that)
-        check_one_thread_per_worker(client.scheduler_info()["workers"])
+        workers = client.scheduler_info()["workers"]
+        check_one_thread_per_worker(workers)
+        per_host = workers_per_host(workers)
         fmu_bytes = client.scatter(Path(fmu_path).read_bytes(), broadcast=True)
         futures = {}
         for key, point in tasks:
-            future = client.submit(_dask_run, fmu_bytes, digest, point, config, pure=False,
+            future = client.submit(_dask_run, fmu_bytes, digest, point, config, per_host, pure=False,
                                    key=f"stiffspring-run-{digest[:12]}-{len(futures)}-{time.monotonic_ns()}")
             futures[future] = (key, point)
         try:

@@ -637,6 +637,26 @@ def test_a_study_on_a_dask_cluster_gives_the_local_results(dask_cluster, issue_s
     assert comparable(study.results(db)) == comparable(study.results(local_db))
 
 
+def test_dask_workers_share_their_hosts_cores_out_among_their_kernels_threads(dask_cluster):
+    """Two one-thread workers on this machine: each gives its kernels half the cores, as local workers do."""
+    import distributed
+
+    from stiffspring.executors import kernel_threads, limit_dask_kernel_threads, workers_per_host
+
+    def kernels_threads_in_a_task(per_host):
+        limit_dask_kernel_threads(per_host)
+        import numba
+
+        return numba.get_num_threads()
+
+    with distributed.Client(dask_cluster.scheduler_address) as client:
+        per_host = workers_per_host(client.scheduler_info()["workers"])
+        assert list(per_host.values()) == [2]
+        futures = [client.submit(kernels_threads_in_a_task, per_host, pure=False, workers=[address])
+                   for address in client.scheduler_info()["workers"]]
+        assert client.gather(futures) == [kernel_threads(2)] * 2
+
+
 def test_the_cli_runs_on_a_dask_scheduler_and_resumes_there(dask_cluster, tmp_path, particle_fmu):
     spec = slow_spec(tmp_path, particle_fmu, points=4, stop_time=0.2)
     db = tmp_path / "dask-cli.sqlite"
