@@ -454,7 +454,7 @@ class ConjugateGradientSolve:
             x0 = guess if guess is not None else x0
         if self._hierarchy is not None:  # (refreshed again if another matrix used it since)
             self.preconditioner = self._hierarchy.preconditioner(self.matrix)
-        compiled = getattr(self._hierarchy, "compiled", None)
+        compiled = self._hierarchy.compiled if self._hierarchy is not None else None
         if compiled is not None:
             norm_b = float(np.linalg.norm(b))
             x, iterations, converged = compiled.solve(b, x0, max(self.rtol * norm_b, atol), self.maxiter)
@@ -549,6 +549,9 @@ class MatrixMultigrid:
     """pyamg's set-up for each matrix alone (where no kept :class:`MultigridHierarchy` applies): the same
     ``preconditioner(matrix)`` as the hierarchy's, made again when another matrix used it since."""
 
+    #: (no compiled levels: scipy's CG with pyamg's V-cycle)
+    compiled = None
+
     def __init__(self):
         self._matrix = self._operator = None
 
@@ -618,9 +621,10 @@ class BlockSmoother:
         self._kernels = kernels()
         self._pattern = (matrix.indptr, matrix.indices, matrix.data)
         rows = matrix.shape[0] // 3
-        self._inverse = np.empty((rows, 3, 3))
-        self._kernels.inverse_diagonal_blocks(*self._pattern, self._inverse)
-        self._chunks = sweep_chunks(rows) if chunks is None else np.asarray(chunks, dtype=np.int64)
+        #: the diagonal blocks' inverses and the sweep's chunks (:class:`CompiledMultigrid` sweeps with them too)
+        self.inverse = np.empty((rows, 3, 3))
+        self._kernels.inverse_diagonal_blocks(*self._pattern, self.inverse)
+        self.chunks = sweep_chunks(rows) if chunks is None else np.asarray(chunks, dtype=np.int64)
         self._before = np.empty(matrix.shape[0])  # (the sweep's work space: x before it)
 
     def __call__(self, A, x, b):
@@ -628,8 +632,8 @@ class BlockSmoother:
         flat = x.reshape(-1)  # (a view: pyamg's vectors are contiguous)
         right = np.ascontiguousarray(b, dtype=float).reshape(-1)
         sweep = self._kernels.block_gauss_seidel
-        sweep(*self._pattern, self._inverse, flat, self._before, right, self._chunks, True)
-        sweep(*self._pattern, self._inverse, flat, self._before, right, self._chunks, False)
+        sweep(*self._pattern, self.inverse, flat, self._before, right, self.chunks, True)
+        sweep(*self._pattern, self.inverse, flat, self._before, right, self.chunks, False)
 
 
 #: A Galerkin product's block rows per parallel chunk, at least (fewer rows: one chunk, serial).
@@ -731,13 +735,15 @@ class CompiledMultigrid:
         for name in ("A", "R", "P"):
             triples = [pattern(getattr(level, name)) for level in smoothed]
             structure += [tuple(triple[part] for triple in triples) for part in range(3)]
-        inverses = tuple(level.presmoother._inverse for level in smoothed)
-        chunks = tuple(level.presmoother._chunks for level in smoothed)
+        inverses = tuple(level.presmoother.inverse for level in smoothed)
+        chunks = tuple(level.presmoother.chunks for level in smoothed)
         sizes = [level.A.shape[0] for level in smoothed]
-        work = tuple(tuple(np.zeros(size) for size in sizes) for _ in range(4))  # x, b, residual, sweep copy
+        # each level's solution and right-hand side (the finest's: the V-cycle's result and argument), residual and
+        # sweep copy
+        self._xs, self._bs, residuals, befores = (tuple(np.zeros(size) for size in sizes) for _ in range(4))
         coarse = lower.shape[0]
-        self._arguments = (*structure, inverses, chunks, lower, np.ascontiguousarray(lower.T), *work, np.zeros(coarse),
-                           np.zeros(coarse))
+        self._arguments = (*structure, inverses, chunks, lower, np.ascontiguousarray(lower.T), self._xs, self._bs,
+                           residuals, befores, np.zeros(coarse), np.zeros(coarse))
         self._vectors = tuple(np.zeros(sizes[0]) for _ in range(3))  # CG's r, p, q
         self._kernels = kernels()
 
@@ -759,11 +765,9 @@ class CompiledMultigrid:
 
     def v_cycle(self, b: np.ndarray) -> np.ndarray:
         """One V-cycle from zero for the finest level's ``b``."""
-        arguments = self._arguments
-        xs, bs = arguments[13], arguments[14]
-        bs[0][:] = b
-        self._kernels.v_cycle(*arguments)
-        return xs[0].copy()
+        self._bs[0][:] = b
+        self._kernels.v_cycle(*self._arguments)
+        return self._xs[0].copy()
 
     def solve(self, b: np.ndarray, x0: np.ndarray | None, atol: float, maxiter: int):
         """``(x, iterations, converged)``: CG from ``x0`` (None: zero) to ``|r| <= atol``, at most ``maxiter``
