@@ -198,6 +198,16 @@ def _thread_safe_layer() -> bool:
     return numba.threading_layer() in ("tbb", "omp")
 
 
+def limit_threads(threads: int) -> None:
+    """Run the parallel kernels the calling thread launches on at most ``threads`` threads
+    (``numba.set_num_threads``, which holds for that thread), numba's threads started on the thread-safe
+    layer first: started by ``set_num_threads`` they would come up on numba's default layer."""
+    import numba
+
+    _thread_safe_layer()
+    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+
+
 def _load():
     global _threaded
     import numba

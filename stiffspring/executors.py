@@ -255,7 +255,7 @@ def limit_dask_kernel_threads(per_host: dict) -> None:
     user's count, or this one's from an earlier task).
 
     Before numba is imported the count goes to ``NUMBA_NUM_THREADS``, which it reads then; after, to
-    ``numba.set_num_threads``, which holds for the calling thread, the one that steps the FMU.
+    :func:`integrator.compiled.limit_threads`, which holds for the calling thread, the one that steps the FMU.
     """
     if "NUMBA_NUM_THREADS" in os.environ:
         return
@@ -263,11 +263,12 @@ def limit_dask_kernel_threads(per_host: dict) -> None:
     from distributed.comm import get_address_host
 
     threads = kernel_threads(per_host.get(get_address_host(get_worker().address), 1))
-    numba = sys.modules.get("numba")
-    if numba is None:
+    if "numba" not in sys.modules:
         os.environ["NUMBA_NUM_THREADS"] = str(threads)
     else:
-        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+        from integrator.compiled import limit_threads
+
+        limit_threads(threads)
 
 
 def _dask_run(fmu_bytes, digest, point, config, per_host=None):

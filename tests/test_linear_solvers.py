@@ -225,6 +225,28 @@ def test_a_hierarchy_whose_coarsest_level_is_not_definite_keeps_the_python_v_cyc
         levels[-1].A = coarsest
 
 
+def test_the_compiled_multigrid_cg_solves_a_zero_right_hand_side_by_zero_from_any_start():
+    (_, deformed), hierarchy = cloth_matrices(40)
+    hierarchy.preconditioner(deformed)
+    start = np.random.default_rng(13).standard_normal(deformed.shape[0])
+    x, iterations, converged = hierarchy.compiled.solve(np.zeros(deformed.shape[0]), start, 0.0, 50)
+    assert converged and iterations == 0 and not np.any(x)
+
+
+def test_the_multigrid_set_up_gives_the_same_bits_every_time_and_leaves_numpys_random_state_alone():
+    """pyamg's spectral radius estimate starts from ``np.random.rand``: seeded for the set-up, restored after."""
+    from integrator.linalg.factorizations import MultigridHierarchy
+
+    (rest, _), _ = cloth_matrices(40)
+    np.random.seed(123)
+    expected_draw = np.random.rand()
+    np.random.seed(123)
+    first, second = MultigridHierarchy(rest), MultigridHierarchy(rest)
+    assert np.random.rand() == expected_draw
+    for one, other in zip(first._solver.levels[:-1], second._solver.levels[:-1]):
+        np.testing.assert_array_equal(one.P.toarray(), other.P.toarray())
+
+
 def cg_iterations_with(hierarchy, matrix):
     from integrator.linalg.factorizations import ConjugateGradientSolve
 

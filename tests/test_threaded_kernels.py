@@ -179,7 +179,7 @@ def test_a_large_patterns_compiled_product_is_scipys():
 
 
 def large_cloth_step():
-    """cloth:64 (16 000 springs, past COMPILED_GUARD_MIN_SPRINGS) and a deformed state moving from its rest."""
+    """cloth:64 (23 938 springs, past COMPILED_GUARD_MIN_SPRINGS) and a deformed state moving from its rest."""
     import integrator as lib
     from integrator.model.builders import cloth
 
@@ -205,3 +205,16 @@ def test_the_guards_compiled_sums_over_a_large_scenes_springs_are_numpys(monkeyp
     arguments = (before, after, None) if check == "energy_balance" else (before, after, 1 / 60, None)
     np.testing.assert_allclose(getattr(compiled, check)(*arguments), getattr(readable, check)(*arguments),
                                rtol=1e-12)
+
+
+def test_the_guards_compiled_linearization_test_passes_a_non_finite_state_on_as_numpy_does():
+    """A NaN among the springs' misses makes the error NaN (numpy's max), which the guard refuses."""
+    import integrator as lib
+
+    setup, before, after = large_cloth_step()
+    system = lib.MassSpringSystem(setup.scene)
+    broken = type(after)(after.x.copy(), after.v)
+    broken.x[5] = np.nan
+    assert system._compiled_guard
+    error, _ = system.linearization_error(before, broken, 1 / 60, None)
+    assert np.isnan(error)

@@ -558,7 +558,11 @@ def linearization_misses(x0, x1, i, j, stiffness, rest_length, chunks, misses):
                 along += d0 * (d1 - d0)
             l0, l1 = math.sqrt(l0), math.sqrt(l1)
             along = along / l0 if l0 > 0.0 else 0.0
-            error = max(error, stiffness[s] * abs(l1 - (l0 + along)))
-            tension = max(tension, stiffness[s] * abs(l0 - rest_length[s]))
+            # (a NaN wins and stays, as in numpy's max, and the guard refuses it)
+            missed, held = stiffness[s] * abs(l1 - (l0 + along)), stiffness[s] * abs(l0 - rest_length[s])
+            if missed > error or missed != missed:
+                error = missed
+            if held > tension or held != held:
+                tension = held
         misses[chunk, 0] = error
         misses[chunk, 1] = tension

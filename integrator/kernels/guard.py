@@ -139,8 +139,12 @@ def linearization_error(y0, y1, h, drag, scene):
             along += d0 * (d1 - d0)
         l0, l1 = math.sqrt(l0), math.sqrt(l1)
         along = along / l0 if l0 > 0.0 else 0.0
-        error = max(error, spring[s, 0] * abs(l1 - (l0 + along)))
-        tension = max(tension, spring[s, 0] * abs(l0 - spring[s, 1]))
+        # (a NaN wins and stays, as in numpy's max, and the guard refuses it)
+        missed, held = spring[s, 0] * abs(l1 - (l0 + along)), spring[s, 0] * abs(l0 - spring[s, 1])
+        if missed > error or missed != missed:
+            error = missed
+        if held > tension or held != held:
+            tension = held
     return error, scale + tension
 
 

@@ -509,9 +509,26 @@ def _multigrid(matrix):
     import pyamg  # only large scenes need it, and it takes 0.3 s to import
 
     n = matrix.shape[0]
-    hierarchy = pyamg.smoothed_aggregation_solver(matrix, B=_translations(n), strength=("symmetric", {"theta": 0.0}),
-                                                  max_coarse=500)
+    hierarchy = _reproducibly(pyamg.smoothed_aggregation_solver, matrix, B=_translations(n),
+                              strength=("symmetric", {"theta": 0.0}), max_coarse=500)
     return hierarchy.aspreconditioner(cycle="V")
+
+
+#: The seed of pyamg's set-up (:func:`_reproducibly`).
+MULTIGRID_SEED = 0
+
+
+def _reproducibly(setup, *args, **options):
+    """``setup(*args, **options)`` with numpy's global random state seeded by :data:`MULTIGRID_SEED` and restored
+    after: pyamg's estimate of the spectral radius that scales the prolongator's smoothing starts from
+    ``np.random.rand``, so that two runs of one scene had prolongators 3e-5 apart and their states differed
+    in the last bits; the caller's own random state is left as it was."""
+    state = np.random.get_state()
+    np.random.seed(MULTIGRID_SEED)
+    try:
+        return setup(*args, **options)
+    finally:
+        np.random.set_state(state)
 
 
 def _translations(n: int) -> np.ndarray | None:
@@ -670,6 +687,9 @@ class GalerkinProduct:
             self._AP = _ones(_ones(A) @ _ones(P))
             self._RAP = _ones(_ones(R) @ self._AP)
             self._pattern = (A.indptr.copy(), A.indices.copy())
+            # (each coarse matrix shares these: read-only, so that nothing prunes the pattern the kernel writes by)
+            for kept in (self._AP, self._RAP):
+                kept.indices.flags.writeable = kept.indptr.flags.writeable = False
         multiply = kernels().block_matrix_product
         AP, RAP = self._AP, self._RAP
         multiply(A.indptr, A.indices, np.ascontiguousarray(A.data), P.indptr, P.indices, P.data,
@@ -772,7 +792,9 @@ class CompiledMultigrid:
     def solve(self, b: np.ndarray, x0: np.ndarray | None, atol: float, maxiter: int):
         """``(x, iterations, converged)``: CG from ``x0`` (None: zero) to ``|r| <= atol``, at most ``maxiter``
         iterations (:func:`integrator.kernels.multigrid.multigrid_cg`)."""
-        x = np.zeros_like(b) if x0 is None else np.array(x0, dtype=float)
+        if not np.any(b):  # (the solution is zero; CG's target |r| <= 0 would run to maxiter from another start)
+            return np.zeros(b.shape), 0, True
+        x = np.zeros(b.shape) if x0 is None else np.array(x0, dtype=float)
         iterations, converged = self._kernels.multigrid_cg(*self._arguments, np.ascontiguousarray(b, dtype=float), x,
                                                            float(atol), int(maxiter), *self._vectors)
         return x, int(iterations), bool(converged)
@@ -800,9 +822,10 @@ class MultigridHierarchy:
         import pyamg  # only large scenes need it, and it takes 0.3 s to import
 
         blocked = sp.bsr_matrix(surrogate, blocksize=(3, 3))
-        self._solver = pyamg.smoothed_aggregation_solver(
-            blocked, B=_translations(blocked.shape[0]), strength=("symmetric", {"theta": 0.0}), max_coarse=500,
-            keep=True, presmoother=BLOCK_SMOOTHER, postsmoother=BLOCK_SMOOTHER)
+        self._solver = _reproducibly(
+            pyamg.smoothed_aggregation_solver, blocked, B=_translations(blocked.shape[0]),
+            strength=("symmetric", {"theta": 0.0}), max_coarse=500, keep=True, presmoother=BLOCK_SMOOTHER,
+            postsmoother=BLOCK_SMOOTHER)
         self._matrix = None  # the matrix the levels hold now
         self._operator = None
         self._galerkin = None  # each level's R A P, made at the first matrix (GalerkinProduct)

@@ -37,8 +37,8 @@ from .state import SecondOrderState
 
 #: From this many springs of a 3-D scene the guard's sums over them (the elastic energies of
 #: :meth:`MassSpringSystem.energy_balance`, :meth:`MassSpringSystem.linearization_error`) run compiled, on all
-#: threads: numpy's gathers of both ends cost 15 ms of each check at cloth:100 (40 000 springs), about
-#: a tenth of the step.
+#: threads: numpy's gathers of both ends cost 15 ms or more of each check at cloth:100 (59 002 springs) by
+#: cProfile, and the step took a third longer with them.
 COMPILED_GUARD_MIN_SPRINGS = 10_000
 
 #: How far the springs' entries in a step's implicit matrix may outweigh the masses they move. A
@@ -896,8 +896,8 @@ class SpringEnds:
         sign = np.concatenate([np.ones(count), -np.ones(count)])[order]
         indptr = np.searchsorted(particle[order], np.arange(system.scene.n_particles + 1)).astype(np.int64)
         self.by_particle = (indptr, spring, sign)
-        #: the springs in chunks of at least 1 024 (at most 64), by their count alone, for sums over them on all
-        #: threads that come out the same at every thread count (:meth:`MassSpringSystem._spring_sums`)
+        #: the springs in chunks (at most 64, of about 1 024 springs or more), by their count alone, for sums over
+        #: them on all threads that come out the same at every thread count (:meth:`MassSpringSystem._spring_sums`)
         self.chunks = np.linspace(0, count, min(64, max(1, count // 1024)) + 1).round().astype(np.int64)
 
 
