@@ -41,6 +41,8 @@ import tempfile
 import threading
 from pathlib import Path
 
+import numpy as np
+
 #: The kernel package's sources by file name, read now: an FMU's bundle folder may be gone at the first use.
 KERNEL_SOURCES = {path.name: path.read_text(encoding="utf-8")
                   for path in sorted(Path(__file__).with_name("kernels").glob("*.py"))}
@@ -196,6 +198,14 @@ def _thread_safe_layer() -> bool:
             numba.config.THREADING_LAYER = chosen
             return False
     return numba.threading_layer() in ("tbb", "omp")
+
+
+def chunk_bounds(count: int, most: int, fewest: int):
+    """The bounds of at most ``most`` chunks of ``count`` items (rows, springs), each of at least ``fewest`` (one
+    chunk where there are fewer): how a parallel kernel splits its work, from the count alone, so that its bits
+    do not depend on the thread count."""
+    chunks = max(1, min(most, count // fewest))
+    return np.linspace(0, count, chunks + 1).round().astype(np.int64)
 
 
 def limit_threads(threads: int) -> None:

@@ -264,7 +264,7 @@ def limit_dask_kernel_threads(per_host: dict) -> None:
 
     threads = kernel_threads(per_host.get(get_address_host(get_worker().address), 1))
     if "numba" not in sys.modules:
-        os.environ["NUMBA_NUM_THREADS"] = str(threads)
+        limit_kernel_threads(threads)
     else:
         from integrator.compiled import limit_threads
 

@@ -128,13 +128,17 @@ def chain_scene(n=4, dim=3):
     ), positions
 
 
+def random_motion(system, positions, seed):
+    """A state near ``positions`` (moved by about 0.1 m, random velocities) and a dragging force."""
+    rng = np.random.default_rng(seed)
+    x = positions.ravel() + 0.1 * rng.normal(size=system.ndof)
+    return x, rng.normal(size=system.ndof), np.array([1.0, -2.0, 0.5])
+
+
 def test_assembled_system_jacobians_match_finite_differences():
     scene, positions = chain_scene()
     system = MassSpringSystem(scene)
-    rng = np.random.default_rng(RNG_SEED + 50)
-    x = positions.ravel() + 0.1 * rng.normal(size=system.ndof)
-    v = rng.normal(size=system.ndof)
-    drag = np.array([1.0, -2.0, 0.5])
+    x, v, drag = random_motion(system, positions, RNG_SEED + 50)
     evaluation = system.evaluate(x, v, drag)
     np.testing.assert_allclose(
         evaluation.dfdx.toarray(), finite_difference_jacobian(lambda z: system.evaluate(z, v, drag).f, x), atol=1e-6
@@ -206,10 +210,8 @@ def scene_with_a_lone_particle():
 def test_the_blocked_system_matrix_is_the_csr_one(compiled_assembly):
     scene, positions = scene_with_a_lone_particle()
     system = MassSpringSystem(scene)
-    rng = np.random.default_rng(RNG_SEED + 60)
-    x = positions.ravel() + 0.1 * rng.normal(size=system.ndof)
-    v = rng.normal(size=system.ndof)
-    evaluation = system.evaluate(x, v, np.array([1.0, -2.0, 0.5]), compiled_assembly=compiled_assembly)
+    x, v, drag = random_motion(system, positions, RNG_SEED + 60)
+    evaluation = system.evaluate(x, v, drag, compiled_assembly=compiled_assembly)
     blocked = system.free_system_matrix(evaluation, 0.01, compiled_assembly=compiled_assembly, blocked=True)
     csr = system.free_system_matrix(evaluation, 0.01, compiled_assembly=compiled_assembly)
     assert blocked.format == "bsr" and blocked.blocksize == (3, 3)
@@ -227,10 +229,7 @@ def evaluations_of_springs_alone(definite: bool):
     """The spring blocks' evaluation and the scattered one at a random state, and the system."""
     scene, positions = springs_alone_with_a_lone_particle()
     system = MassSpringSystem(scene)
-    rng = np.random.default_rng(RNG_SEED + 61)
-    x = positions.ravel() + 0.1 * rng.normal(size=system.ndof)
-    v = rng.normal(size=system.ndof)
-    drag = np.array([1.0, -2.0, 0.5])
+    x, v, drag = random_motion(system, positions, RNG_SEED + 61)
     blocks = system.evaluate(x, v, drag, definite=definite, compiled_assembly=True)
     return blocks, system.evaluate(x, v, drag, definite=definite), system
 

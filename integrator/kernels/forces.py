@@ -10,6 +10,7 @@ import math
 import numpy as np
 
 from .data import BLOCK_TRIDIAGONAL
+from .guard import largest, spring_energy, spring_miss
 
 #: The kernels whose ``prange`` loops run on all the process's threads (see :mod:`integrator.compiled`).
 PARALLEL = ("free_system_values", "free_block_values", "spring_terms", "spring_energies", "linearization_misses")
@@ -524,45 +525,29 @@ def free_system_values(mass, dfdx, dfdv, slots, h, has_dfdv):
 
 
 def spring_energies(x0, x1, i, j, stiffness, rest_length, chunks, energies):
-    """The springs' elastic energy at ``x0`` and at ``x1`` (shape (particles, 3)), summed over the springs of each
-    of ``chunks`` (ascending spring bounds) in parallel: ``energies[c] = (at x0, at x1)`` for chunk ``c``, which the
-    caller adds in order, so that the sum is the same at every thread count (the guard's energy balance of a large
-    scene, :meth:`integrator.model.system.MassSpringSystem.energy_balance`).
+    """The springs' elastic energy at ``x0`` and at ``x1`` (flat, 3-D), summed over the springs of each of ``chunks``
+    (ascending spring bounds) in parallel: ``energies[c] = (at x0, at x1)`` for chunk ``c``, which the caller adds
+    in order, so that the sum is the same at every thread count (the guard's energy balance of a large scene,
+    :meth:`integrator.model.system.MassSpringSystem.energy_balance`; each spring's as the compiled guard's).
     """
     for chunk in prange(chunks.size - 1):
         before = after = 0.0
         for s in range(chunks[chunk], chunks[chunk + 1]):
-            a, b = i[s], j[s]
-            l0 = math.sqrt((x0[a, 0] - x0[b, 0]) ** 2 + (x0[a, 1] - x0[b, 1]) ** 2 + (x0[a, 2] - x0[b, 2]) ** 2)
-            l1 = math.sqrt((x1[a, 0] - x1[b, 0]) ** 2 + (x1[a, 1] - x1[b, 1]) ** 2 + (x1[a, 2] - x1[b, 2]) ** 2)
-            before += stiffness[s] * (l0 - rest_length[s]) ** 2
-            after += stiffness[s] * (l1 - rest_length[s]) ** 2
-        energies[chunk, 0] = 0.5 * before
-        energies[chunk, 1] = 0.5 * after
+            before += spring_energy(x0, 3 * i[s], 3 * j[s], 3, stiffness[s], rest_length[s])
+            after += spring_energy(x1, 3 * i[s], 3 * j[s], 3, stiffness[s], rest_length[s])
+        energies[chunk, 0] = before
+        energies[chunk, 1] = after
 
 
 def linearization_misses(x0, x1, i, j, stiffness, rest_length, chunks, misses):
     """Per chunk of springs, in parallel: ``misses[c] = (largest k |l1 - (l0 + u0 . dd)|, largest k |l0 - rest|)``,
-    the tension a model linear in the step from ``x0`` to ``x1`` misses and the tension at ``x0``
-    (:meth:`integrator.model.system.MassSpringSystem.linearization_error` of a large scene)."""
+    the tension a model linear in the step from ``x0`` to ``x1`` (flat, 3-D) misses and the tension at ``x0``
+    (:meth:`integrator.model.system.MassSpringSystem.linearization_error` of a large scene; each spring's as the
+    compiled guard's, :func:`integrator.kernels.guard.spring_miss`)."""
     for chunk in prange(chunks.size - 1):
         error = tension = 0.0
         for s in range(chunks[chunk], chunks[chunk + 1]):
-            a, b = i[s], j[s]
-            l0 = l1 = along = 0.0
-            for r in range(3):
-                d0 = x0[a, r] - x0[b, r]
-                d1 = x1[a, r] - x1[b, r]
-                l0 += d0 * d0
-                l1 += d1 * d1
-                along += d0 * (d1 - d0)
-            l0, l1 = math.sqrt(l0), math.sqrt(l1)
-            along = along / l0 if l0 > 0.0 else 0.0
-            # (a NaN wins and stays, as in numpy's max, and the guard refuses it)
-            missed, held = stiffness[s] * abs(l1 - (l0 + along)), stiffness[s] * abs(l0 - rest_length[s])
-            if missed > error or missed != missed:
-                error = missed
-            if held > tension or held != held:
-                tension = held
+            missed, held = spring_miss(x0, x1, 3 * i[s], 3 * j[s], 3, stiffness[s], rest_length[s])
+            error, tension = largest(error, missed), largest(tension, held)
         misses[chunk, 0] = error
         misses[chunk, 1] = tension

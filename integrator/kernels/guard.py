@@ -87,13 +87,7 @@ def elastic_energy(y, scene):
     pairs, spring, dim = scene.pairs, scene.spring, scene.dim
     energy = 0.0
     for s in range(pairs.shape[0]):
-        a, b = pairs[s, 0] * dim, pairs[s, 1] * dim
-        length2 = 0.0
-        for r in range(dim):
-            d = y[a + r] - y[b + r]
-            length2 += d * d
-        stretch = math.sqrt(length2) - spring[s, 1]
-        energy += 0.5 * spring[s, 0] * stretch * stretch
+        energy += spring_energy(y, pairs[s, 0] * dim, pairs[s, 1] * dim, dim, spring[s, 0], spring[s, 1])
     lines, line_data = scene.line_particles, scene.line_data
     for q in range(lines.shape[0]):
         p = lines[q] * dim
@@ -129,23 +123,40 @@ def linearization_error(y0, y1, h, drag, scene):
     pairs, spring = scene.pairs, scene.spring
     error = tension = 0.0
     for s in range(pairs.shape[0]):
-        a, b = pairs[s, 0] * dim, pairs[s, 1] * dim
-        l0 = l1 = along = 0.0
-        for r in range(dim):
-            d0 = y0[a + r] - y0[b + r]
-            d1 = y1[a + r] - y1[b + r]
-            l0 += d0 * d0
-            l1 += d1 * d1
-            along += d0 * (d1 - d0)
-        l0, l1 = math.sqrt(l0), math.sqrt(l1)
-        along = along / l0 if l0 > 0.0 else 0.0
-        # (a NaN wins and stays, as in numpy's max, and the guard refuses it)
-        missed, held = spring[s, 0] * abs(l1 - (l0 + along)), spring[s, 0] * abs(l0 - spring[s, 1])
-        if missed > error or missed != missed:
-            error = missed
-        if held > tension or held != held:
-            tension = held
+        missed, held = spring_miss(y0, y1, pairs[s, 0] * dim, pairs[s, 1] * dim, dim, spring[s, 0], spring[s, 1])
+        error, tension = largest(error, missed), largest(tension, held)
     return error, scale + tension
+
+
+def spring_energy(y, a, b, dim, stiffness, rest_length):
+    """The elastic energy of the spring between the particles at ``y[a:a + dim]`` and ``y[b:b + dim]``."""
+    length2 = 0.0
+    for r in range(dim):
+        d = y[a + r] - y[b + r]
+        length2 += d * d
+    stretch = math.sqrt(length2) - rest_length
+    return 0.5 * stiffness * stretch * stretch
+
+
+def spring_miss(y0, y1, a, b, dim, stiffness, rest_length):
+    """``(k |l1 - (l0 + u0 . dd)|, k |l0 - rest|)`` of the spring between the particles at ``a`` and ``b`` (flat
+    offsets) over a step from ``y0`` to ``y1``: the tension a model linear in the step misses, and the tension at
+    ``y0``."""
+    l0 = l1 = along = 0.0
+    for r in range(dim):
+        d0 = y0[a + r] - y0[b + r]
+        d1 = y1[a + r] - y1[b + r]
+        l0 += d0 * d0
+        l1 += d1 * d1
+        along += d0 * (d1 - d0)
+    l0, l1 = math.sqrt(l0), math.sqrt(l1)
+    along = along / l0 if l0 > 0.0 else 0.0
+    return stiffness * abs(l1 - (l0 + along)), stiffness * abs(l0 - rest_length)
+
+
+def largest(largest_yet, value):
+    """The larger of the two, a NaN winning and staying (numpy's max): the guard refuses it."""
+    return value if value > largest_yet or value != value else largest_yet
 
 
 def physical(y0, y1, h, drag, scene, linearized):

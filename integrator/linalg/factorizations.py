@@ -37,7 +37,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.linalg import lapack
 
-from ..compiled import blas_on_one_thread, kernels, parallel_kernels
+from ..compiled import blas_on_one_thread, chunk_bounds, kernels, parallel_kernels
 
 #: Relative residual above which a direct solve is reported as failed
 #: (a singular or badly conditioned matrix; round-off alone stays far below).
@@ -622,8 +622,7 @@ MIN_CHUNK_ROWS = 1024
 def sweep_chunks(rows: int) -> np.ndarray:
     """The block row bounds of a sweep's chunks: from the matrix's size alone, so that every thread count gives
     the same smoothing (at most :data:`SMOOTHER_CHUNKS`, each at least :data:`MIN_CHUNK_ROWS` rows)."""
-    count = max(1, min(SMOOTHER_CHUNKS, rows // MIN_CHUNK_ROWS))
-    return np.linspace(0, rows, count + 1).round().astype(np.int64)
+    return chunk_bounds(rows, SMOOTHER_CHUNKS, MIN_CHUNK_ROWS)
 
 
 class BlockSmoother:
@@ -672,7 +671,7 @@ class GalerkinProduct:
     def __init__(self, R, P):
         self.R, self.P = R, P
         self._pattern = None  # A's (indptr, indices) the kept patterns were found for
-        self._AP = self._RAP = None
+        self._AP = self._RAP = self._chunks = None
 
     def __call__(self, A):
         R, P = self.R, self.P
@@ -690,13 +689,16 @@ class GalerkinProduct:
             # (each coarse matrix shares these: read-only, so that nothing prunes the pattern the kernel writes by)
             for kept in (self._AP, self._RAP):
                 kept.indices.flags.writeable = kept.indptr.flags.writeable = False
+            # (the products' parallel chunks of block rows; their bits do not depend on them)
+            self._chunks = [chunk_bounds(kept.shape[0] // 3, SMOOTHER_CHUNKS, GALERKIN_CHUNK_ROWS)
+                            for kept in (self._AP, self._RAP)]
         multiply = kernels().block_matrix_product
-        AP, RAP = self._AP, self._RAP
+        (AP, RAP), (AP_chunks, RAP_chunks) = (self._AP, self._RAP), self._chunks
         multiply(A.indptr, A.indices, np.ascontiguousarray(A.data), P.indptr, P.indices, P.data,
-                 AP.indptr, AP.indices, AP.data, AP.shape[1] // 3, _galerkin_chunks(AP.shape[0] // 3))
+                 AP.indptr, AP.indices, AP.data, AP.shape[1] // 3, AP_chunks)
         values = np.empty_like(RAP.data)
         multiply(R.indptr, R.indices, R.data, AP.indptr, AP.indices, AP.data,
-                 RAP.indptr, RAP.indices, values, RAP.shape[1] // 3, _galerkin_chunks(RAP.shape[0] // 3))
+                 RAP.indptr, RAP.indices, values, RAP.shape[1] // 3, RAP_chunks)
         return sp.bsr_matrix((values, RAP.indices, RAP.indptr), shape=RAP.shape)
 
 
@@ -704,13 +706,6 @@ def _ones(matrix):
     """A BSR matrix of 3x3 blocks with ``matrix``'s block pattern, every entry one (its own index arrays)."""
     matrix = sp.bsr_matrix(matrix, blocksize=(3, 3))
     return sp.bsr_matrix((np.ones_like(matrix.data), matrix.indices.copy(), matrix.indptr.copy()), shape=matrix.shape)
-
-
-def _galerkin_chunks(rows: int) -> np.ndarray:
-    """The block row bounds of a Galerkin product's parallel chunks (:data:`SMOOTHER_CHUNKS` at most, each at least
-    :data:`GALERKIN_CHUNK_ROWS`); the product's bits do not depend on them."""
-    count = max(1, min(SMOOTHER_CHUNKS, rows // GALERKIN_CHUNK_ROWS))
-    return np.linspace(0, rows, count + 1).round().astype(np.int64)
 
 
 class CoarseSolve:

@@ -26,8 +26,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from ..compiled import (assemble_springs, free_block_values, free_system_values, linearization_misses,
-                        spring_energies, spring_terms)
+from ..compiled import (assemble_springs, chunk_bounds, free_block_values, free_system_values,
+                        linearization_misses, spring_energies, spring_terms)
 from ..errors import SceneError
 from . import forces as F
 from .assembly import BlockLayout, ForceEvaluation, SpringBlocks, pattern_of, summed_values, triplet_slots
@@ -788,11 +788,10 @@ class MassSpringSystem:
         """``kernel``'s two per-chunk figures over the springs (:func:`integrator.kernels.forces.spring_energies`,
         :func:`~integrator.kernels.forces.linearization_misses`) from ``before`` to ``after``, each combined over the
         chunks in their order (``np.sum`` or ``np.max``): the same bits at every thread count."""
-        scene, ends = self.scene, self.derived(SpringEnds)
-        shape = (scene.n_particles, scene.dim)
+        springs, ends = self.scene.springs, self.derived(SpringEnds)
         figures = np.empty((ends.chunks.size - 1, 2))
-        kernel(before.x.reshape(shape), after.x.reshape(shape), ends.first, ends.second, scene.springs.stiffness,
-               scene.springs.rest_length, ends.chunks, figures)
+        kernel(before.x, after.x, ends.first, ends.second, springs.stiffness, springs.rest_length, ends.chunks,
+               figures)
         return combine(figures, axis=0)
 
     def bind(self, drag=None, *, definite_jacobian: bool | None = None,
@@ -898,7 +897,7 @@ class SpringEnds:
         self.by_particle = (indptr, spring, sign)
         #: the springs in chunks (at most 64, of about 1 024 springs or more), by their count alone, for sums over
         #: them on all threads that come out the same at every thread count (:meth:`MassSpringSystem._spring_sums`)
-        self.chunks = np.linspace(0, count, min(64, max(1, count // 1024)) + 1).round().astype(np.int64)
+        self.chunks = chunk_bounds(count, 64, 1024)
 
 
 @dataclass(frozen=True)
