@@ -243,13 +243,16 @@ def _load():
     # error_model "numpy": a division by zero gives inf or nan (the kernels check for
     # non-finite results) instead of a Python exception and its checks.
     parallel = {getattr(module, name) for module in modules for name in getattr(module, "PARALLEL", ())}
+    # a module's INLINE: small per-item functions several kernels share, inlined into each (numba's IR): called,
+    # the guard's per-spring test made a chain's substep 8% slower
+    inlined = {getattr(module, name) for module in modules for name in getattr(module, "INLINE", ())}
     package.THREADED = _threaded
     if _threaded:
         for module in modules:
             if hasattr(module, "PARALLEL"):
                 module.prange = numba.prange
-    compiled = {function: njit(cache=True, nogil=True, error_model="numpy",
-                               parallel=_threaded and function in parallel)(function)
+    compiled = {function: njit(cache=True, nogil=True, error_model="numpy", parallel=_threaded and function in parallel,
+                               inline="always" if function in inlined else "never")(function)
                 for module in modules for function in vars(module).values()
                 if inspect.isfunction(function) and function.__module__ == module.__name__}
     # numba resolves a called function from the caller's module globals when it compiles:

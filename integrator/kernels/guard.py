@@ -10,6 +10,10 @@ Jacobian at its start, when a spring's tension left that linear model by more th
 
 import math
 
+#: The per-spring functions the large scenes' threaded sums share (:mod:`integrator.kernels.forces`), inlined into
+#: each caller (see :mod:`integrator.compiled`).
+INLINE = ("spring_energy", "spring_miss", "largest")
+
 
 def energy_balance(y0, y1, drag, scene):
     """``(gain, scale)``: the energy a step from ``y0`` to ``y1`` (shape (2 ndof,)) created, and the energy it moved."""
